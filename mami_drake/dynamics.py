@@ -1,0 +1,173 @@
+"""Reduced dynamics of the closed chain in the actuated coordinates (paper Eq. 1).
+
+With v = S(phi) phidot and vdot = S phiddot + s(phi, phidot) on the loop closure
+(:meth:`MamiKinematics.generalized_velocity_map`; S spans the null space of the
+closure Jacobian), the tree's equations M vdot + C(q, v) v - tau_g = B u + J_c^T lambda
+projected onto S (S^T J_c^T = 0, S^T B = I because the actuated rows of S are the
+identity and the passive joints carry no actuator) give
+
+    I*(phi) phiddot + N(phi, phidot) = T_phi,                               (Eq. 1)
+    I* = S^T M S,     N = S^T (C v - tau_g + M s).
+
+M, C v and tau_g are Drake's tree quantities (``CalcMassMatrix``, ``CalcBiasTerm``,
+``CalcGravityGeneralizedForces``). Both I* and N are affine in the plate mass m
+(paper-notes 3.9): I* = I_0 + m I_m, N = N_0 + m N_m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .kinematics import MamiKinematics, TaskKinematics
+from .model import AddMamiPlant, MamiPlant
+from .parameters import ModelParameters
+
+__all__ = ["ReducedDynamics", "MamiModel", "ModelStep"]
+
+
+@dataclass(frozen=True)
+class ModelStep:
+    """Everything one control step needs from the model, at (phi, phidot).
+
+    Attributes:
+        actual: task kinematics of u = f(phi) (Eqs. 2-3).
+        virtual: task kinematics of u_hat = f(phi_l, phi_s0) (Eqs. 13-14, 40-41).
+        inertia: I*(phi) (6x6); bias: N(phi, phidot) (6).
+    """
+
+    actual: TaskKinematics
+    virtual: TaskKinematics
+    inertia: np.ndarray
+    bias: np.ndarray
+
+    @property
+    def G_tilde(self) -> np.ndarray:
+        """G~ = [[G_l, G_s], [G_hat_l, 0]] (Eqs. 38, 40)."""
+        return np.vstack([self.actual.G, self.virtual.G])
+
+    @property
+    def H_tilde_phidot(self) -> np.ndarray:
+        """phidot^T (x) {H~} (x) phidot = (Gdot phidot, G_hat_dot phidot) (Eqs. 39, 41)."""
+        return np.concatenate([self.actual.Gdot_phidot, self.virtual.Gdot_phidot])
+
+
+class ReducedDynamics:
+    """I*(phi) and N(phi, phidot) from Drake's tree dynamics.
+
+    Holds one plant context of its own. It is overwritten whole (all positions and
+    velocities) on each call, so the object has no memory between calls and may be
+    used from a Calc method.
+    """
+
+    def __init__(self, mami: MamiPlant, kinematics: MamiKinematics):
+        self.mami = mami
+        self.kinematics = kinematics
+        self.plant = mami.plant
+        self.context = self.plant.CreateDefaultContext()
+
+    def evaluate(self, tk: TaskKinematics, phidot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(I*, N) at the closure of ``tk`` with actuated velocity ``phidot``."""
+        S, s = self.kinematics.generalized_velocity_map(tk)
+        plant, ctx = self.plant, self.context
+        v = S @ phidot
+        plant.SetPositionsAndVelocities(ctx, np.concatenate([tk.solution.q, v]))
+        M = plant.CalcMassMatrix(ctx)
+        Cv = plant.CalcBiasTerm(ctx)
+        tau_g = plant.CalcGravityGeneralizedForces(ctx)
+        MS = M @ S
+        inertia = S.T @ MS
+        inertia = 0.5 * (inertia + inertia.T)
+        bias = S.T @ (Cv - tau_g + M @ s)
+        return inertia, bias
+
+    def kinetic_energy(self, q: np.ndarray, v: np.ndarray) -> float:
+        """The plant's kinetic energy of a full state (for checks)."""
+        self.plant.SetPositionsAndVelocities(self.context, np.concatenate([q, v]))
+        return self.plant.CalcKineticEnergy(self.context)
+
+
+class MamiModel:
+    """A loaded manipulator model with its closure kinematics and reduced dynamics.
+
+    This is the object a researcher reaches for first::
+
+        model = MamiModel()                       # the SDF, 30 kg plate
+        sol = model.solve_closure(phi)            # full configuration, Newton
+        u = model.end_effector_pose(phi)          # f(phi)
+        G_l, G_s = model.task_jacobians(phi)      # Eq. 2
+        I, N = model.reduced_dynamics(phi, phidot)  # Eq. 1
+
+    Args:
+        parameters: overrides (plate mass, payload error, link masses, time step).
+        model_path: another SDF of the same mechanism.
+    """
+
+    def __init__(
+        self,
+        parameters: ModelParameters = ModelParameters(),
+        *,
+        model_path=None,
+        mami: MamiPlant | None = None,
+    ):
+        self.mami = mami if mami is not None else AddMamiPlant(None, parameters, model_path=model_path)
+        self.parameters = self.mami.parameters
+        self.plant = self.mami.plant
+        self.kinematics = MamiKinematics(self.mami)
+        self.dynamics = ReducedDynamics(self.mami, self.kinematics)
+
+    # Kinematics, delegated (see MamiKinematics for the documentation).
+    @property
+    def plate_mass(self) -> float:
+        return self.mami.plate_mass
+
+    @property
+    def phi0(self) -> np.ndarray:
+        return self.kinematics.phi0.copy()
+
+    def solve_closure(self, phi, guess=None):
+        return self.kinematics.solve_closure(phi, guess)
+
+    def end_effector_pose(self, phi, guess=None):
+        return self.kinematics.end_effector_pose(phi, guess)
+
+    def virtual_end_effector_pose(self, phi, guess=None):
+        return self.kinematics.virtual_end_effector_pose(phi, guess)
+
+    def task_jacobians(self, phi, guess=None):
+        return self.kinematics.task_jacobians(phi, guess)
+
+    def velocity_product(self, phi, phidot, guess=None):
+        return self.kinematics.velocity_product(phi, phidot, guess)
+
+    def virtual_task_jacobian(self, phi, guess=None) -> np.ndarray:
+        """G_hat_l (3x3), the virtual pose's Jacobian w.r.t. phi_l (Eqs. 14, 40)."""
+        tk = self.kinematics.virtual_task_kinematics(phi, np.zeros(6), guess)
+        return tk.G_l.copy()
+
+    def virtual_velocity_product(self, phi, phidot, guess=None) -> np.ndarray:
+        """G_hat_dot phidot_l (Eq. 41)."""
+        return self.kinematics.virtual_task_kinematics(phi, phidot, guess).Gdot_phidot
+
+    def reduced_dynamics(self, phi, phidot, guess=None) -> tuple[np.ndarray, np.ndarray]:
+        """(I*(phi), N(phi, phidot)) of Eq. 1."""
+        tk = self.kinematics.task_kinematics(phi, phidot, guess)
+        return self.dynamics.evaluate(tk, np.asarray(phidot, dtype=float))
+
+    def step(self, phi, phidot, guess=None) -> ModelStep:
+        """All of one control step's model work: both closures, G~, H~ phidot, I*, N.
+
+        ``guess`` warm-starts the actual closure (e.g. the plant's measured q); the
+        virtual closure starts from the actual one.
+        """
+        kin = self.kinematics
+        actual = kin.task_kinematics(phi, phidot, guess)
+        virtual = kin.virtual_task_kinematics(phi, phidot, actual.solution.y)
+        inertia, bias = self.dynamics.evaluate(actual, np.asarray(phidot, dtype=float))
+        return ModelStep(actual, virtual, inertia, bias)
+
+    def forward_dynamics(self, phi, phidot, torque, guess=None) -> np.ndarray:
+        """phiddot = I*^-1 (T - N)."""
+        inertia, bias = self.reduced_dynamics(phi, phidot, guess)
+        return np.linalg.solve(inertia, np.asarray(torque, dtype=float) - bias)
