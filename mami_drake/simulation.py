@@ -169,10 +169,14 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         state_port = plant.get_state_output_port()
         actuation_port = plant.get_actuation_input_port()
         if meshcat is not None:
-            from pydrake.geometry import MeshcatVisualizer
+            from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
 
-            MeshcatVisualizer.AddToBuilder(builder, mami.scene_graph, meshcat)
+            vis_params = MeshcatVisualizerParams()
+            vis_params.publish_period = max(s.time_step, 1.0 / 60.0)
+            visualizer = MeshcatVisualizer.AddToBuilder(builder, mami.scene_graph, meshcat, vis_params)
     else:
+        if meshcat is not None:
+            raise ValueError("the Meshcat animation (--html) needs the SAP plant (--plant sap)")
         from .exact_plant import ReducedPlant
 
         exact = builder.AddSystem(ReducedPlant(model=plant_model))
@@ -210,7 +214,10 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         logger.set_name(f"log_{name}")
     diagram = builder.Build()
     diagram.set_name("mami_simulation")
-    return BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, mami, exact)
+    built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, mami, exact)
+    if meshcat is not None:
+        built.extras["visualizer"] = visualizer
+    return built
 
 
 @dataclass
@@ -253,13 +260,11 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
         integrator = simulator.get_mutable_integrator()
         integrator.set_target_accuracy(s.integrator_accuracy)
         integrator.set_maximum_step_size(s.time_step)
-    if meshcat is not None:
-        simulator.set_target_realtime_rate(0.0)
+    visualizer = built.extras.get("visualizer")
+    if visualizer is not None:
+        visualizer.StartRecording(False)
     simulator.Initialize()
     start = time.perf_counter()
-    if meshcat is not None:
-        from pydrake.geometry import MeshcatVisualizer  # noqa: F401
-
     try:
         simulator.AdvanceTo(s.duration)
     except ClosureError:
@@ -268,6 +273,9 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
         # Errors raised inside a Calc reach us wrapped by pybind; keep the first line.
         raise RuntimeError(str(exc).splitlines()[0]) from exc
     wall = time.perf_counter() - start
+    if visualizer is not None:
+        visualizer.StopRecording()
+        visualizer.PublishRecording()
     log = collect_log(built, context)
     metrics = compute_metrics(log, wall_time=wall)
     return SimulationResult(s, log, metrics, wall, built if keep_diagram else None)

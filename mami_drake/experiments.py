@@ -1,0 +1,129 @@
+"""The paper's comparison (section 3.4, Figs. 3-12) and the writing of run outputs."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from .controllers import AssumptionViolation
+from .plotting import label_of, paper_figures, run_figure
+from .simulation import Scenario, SimulationResult, simulate
+
+__all__ = ["write_run", "comparison_runs", "reproduce", "metrics_table"]
+
+
+def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None = None) -> dict:
+    """Writes DIR/log.npz (named arrays), DIR/metrics.json and DIR/run.png."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(out / "log.npz", **result.log)
+    metrics = dict(result.metrics)
+    metrics["scenario"] = asdict(result.scenario)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+    key = key or _key(result.scenario)
+    run_figure(result.log, out / "run.png", key=key, title=f"{label_of(key)}: {_describe(result.scenario)}")
+    return metrics
+
+
+def _key(s: Scenario) -> str:
+    if s.controller != "robust":
+        return s.controller
+    if s.robust_form == "paper":
+        return "robust_paper"
+    return "robust_interval" if s.bounds == "interval" else "robust"
+
+
+def _describe(s: Scenario) -> str:
+    return (
+        f"payload error {s.payload_error:+.0%}, f = {s.frequency:g} Hz, A = {s.amplitude:g} m, "
+        f"h = {s.time_step:g} s, {s.plant} plant"
+        + (f", s = {s.q_scale:g}" if s.controller == "robust" else "")
+    )
+
+
+def comparison_runs(base: Scenario) -> dict[str, Scenario]:
+    """The controllers of the comparison, keyed as in plotting.CONTROLLER_STYLES."""
+    return {
+        "resolved_acceleration": base.replace(controller="resolved_acceleration"),
+        "minimum_torque": base.replace(controller="minimum_torque"),
+        "mami_decomposition": base.replace(controller="mami_decomposition"),
+        "stabilizing": base.replace(controller="stabilizing"),
+        "robust": base.replace(controller="robust", robust_form="weighted", bounds="oracle"),
+        "robust_interval": base.replace(controller="robust", robust_form="weighted", bounds="interval"),
+        "robust_paper": base.replace(controller="robust", robust_form="paper", bounds="oracle"),
+    }
+
+
+_TABLE_COLUMNS = [
+    ("peak_error_x", "peak e_x [mm]", 1e3),
+    ("peak_error_y", "peak e_y [mm]", 1e3),
+    ("peak_error_theta", "peak e_θ [mrad]", 1e3),
+    ("rms_error_x", "RMS e_x [mm]", 1e3),
+    ("rms_error_y", "RMS e_y [mm]", 1e3),
+    ("peak_small_joint_excursion", "peak |φ_s − φ_s0| [rad]", 1.0),
+    ("peak_torque_norm", "peak ‖T‖ [N m]", 1.0),
+    ("rms_torque_norm", "RMS ‖T‖ [N m]", 1.0),
+    ("torque_total_variation", "TV(T) [N m]", 1.0),
+]
+
+
+def metrics_table(rows: list[tuple[str, str, dict | str]]) -> str:
+    """A markdown table of (payload label, controller key, metrics or failure text)."""
+    head = "| payload | controller | " + " | ".join(c[1] for c in _TABLE_COLUMNS) + " |"
+    sep = "|" + "---|" * (len(_TABLE_COLUMNS) + 2)
+    lines = [head, sep]
+    for payload, key, m in rows:
+        if isinstance(m, str):
+            lines.append(f"| {payload} | {label_of(key)} | {m} |" + " |" * (len(_TABLE_COLUMNS) - 1))
+            continue
+        cells = [f"{m[c] * scale:.3g}" for c, _, scale in _TABLE_COLUMNS]
+        lines.append(f"| {payload} | {label_of(key)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def reproduce(out_dir: str | Path, base: Scenario | None = None, *, payload_errors=(0.2, -0.2), progress=print):
+    """Runs the comparison at each payload error; writes figures, logs and a table.
+
+    Returns ``{payload_error: {key: metrics or failure text}}``.
+    """
+    base = base or Scenario()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict = {}
+    rows = []
+    for pe in payload_errors:
+        tag = f"payload_{'plus' if pe >= 0 else 'minus'}{abs(round(pe * 100)):02d}"
+        logs = {}
+        results[pe] = {}
+        for key, scenario in comparison_runs(base.replace(payload_error=pe)).items():
+            try:
+                res = simulate(scenario)
+            except AssumptionViolation as exc:
+                text = f"refused: {str(exc).split(';')[0]}"
+                results[pe][key] = text
+                rows.append((f"{pe:+.0%}", key, text))
+                progress(f"  {tag} {key}: {text}")
+                continue
+            metrics = write_run(res, out / tag / key, key=key)
+            logs[key] = res.log
+            results[pe][key] = metrics
+            rows.append((f"{pe:+.0%}", key, metrics))
+            progress(
+                f"  {tag} {key}: peak position error {1e3 * metrics['peak_position_error']:.3f} mm, "
+                f"small-joint excursion {metrics['peak_small_joint_excursion']:.3f} rad "
+                f"({res.wall_time:.1f} s)"
+            )
+        # The paper's figures: robust vs resolved acceleration, the others beside them.
+        # Proposition 2 drives its small joints to their limits and loses the task by
+        # ~0.4 m; drawn, it would flatten every other curve, so it is in the table only.
+        shown = {k: v for k, v in logs.items() if k != "minimum_torque"}
+        paper_figures(shown, out / tag / "figures", subtitle=_describe(base.replace(payload_error=pe)))
+    table = metrics_table(rows)
+    (out / "metrics.md").write_text(
+        "# The paper's comparison (section 3.4)\n\n" + _describe(base) + "\n\n" + table + "\n"
+    )
+    (out / "metrics.json").write_text(json.dumps({str(k): v for k, v in results.items()}, indent=2, default=float))
+    return results
