@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .analysis import check_lyapunov_log
 from .controllers import AssumptionViolation
 from .plotting import label_of, paper_figures, run_figure
 from .simulation import Scenario, SimulationResult, simulate
@@ -21,10 +22,21 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "log.npz", **result.log)
     metrics = dict(result.metrics)
+    if result.scenario.controller in ("robust", "stabilizing"):
+        # Theorem 1 / Corollary 1 on this run: V against its bound (Eq. 94), ||eps||
+        # against the envelope, dV/dt against -delta_m V + 1/4 (Eq. 161).
+        check = check_lyapunov_log(result.log, result.scenario.gains)
+        metrics["lyapunov_check"] = check.as_dict()
     metrics["scenario"] = asdict(result.scenario)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
     key = key or _key(result.scenario)
-    run_figure(result.log, out / "run.png", key=key, title=f"{label_of(key)}: {_describe(result.scenario)}")
+    run_figure(
+        result.log,
+        out / "run.png",
+        key=key,
+        title=f"{label_of(key)}: {_describe(result.scenario)}",
+        gains=result.scenario.gains if "lyapunov_check" in metrics else None,
+    )
     return metrics
 
 
@@ -63,7 +75,7 @@ _TABLE_COLUMNS = [
     ("peak_error_theta", "peak e_θ [mrad]", 1e3),
     ("rms_error_x", "RMS e_x [mm]", 1e3),
     ("rms_error_y", "RMS e_y [mm]", 1e3),
-    ("peak_small_joint_excursion", "peak |φ_s − φ_s0| [rad]", 1.0),
+    ("peak_small_joint_excursion", "peak φ_s excursion [rad]", 1.0),
     ("peak_torque_norm", "peak ‖T‖ [N m]", 1.0),
     ("rms_torque_norm", "RMS ‖T‖ [N m]", 1.0),
     ("torque_total_variation", "TV(T) [N m]", 1.0),

@@ -60,9 +60,9 @@ _PAPER_FIGS = [
 
 def _finish(fig, ax, path: Path, title: str):
     ax.set_xlabel("time $t$ [s]")
-    ax.set_title(title)
+    ax.set_title(title, fontsize=10)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)
@@ -74,7 +74,7 @@ def paper_figures(logs: dict[str, dict], out_dir: str | Path, *, subtitle: str =
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for number, title, fname, fn, ylabel in _PAPER_FIGS:
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        fig, ax = plt.subplots(figsize=(8.6, 3.6))
         for key, log in logs.items():
             st = style_of(key)
             ax.plot(log["t"], fn(log), color=st["color"], ls=st["ls"], lw=1.4, label=st["label"])
@@ -88,8 +88,11 @@ def paper_figures(logs: dict[str, dict], out_dir: str | Path, *, subtitle: str =
     return paths
 
 
-def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str = "") -> Path:
-    """One run on one page: errors, small joints, torque norm, V and the bounds."""
+def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str = "", gains=None) -> Path:
+    """One run on one page: errors, small joints, torque norm, V and the bounds.
+
+    With ``gains`` (a FeedbackGains), V is drawn under its Theorem 1 bound (Eq. 94).
+    """
     path = Path(path)
     st = style_of(key)
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
@@ -109,6 +112,12 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
     ax.set_ylabel("torque [N m]")
     ax = axes[1, 1]
     ax.semilogy(t, np.maximum(log["V"], 1e-16), color=st["color"], label="$V$")
+    if gains is not None:
+        from .analysis import lyapunov_constants, v_bound
+
+        c = lyapunov_constants(gains)
+        ax.semilogy(t, v_bound(t, log["V"][0], t[0], c.delta_m), color="k", lw=1.0,
+                    label="bound on $V$ (Eq. 94)")
     if np.any(log["beta"] > 0):
         ax.semilogy(t, np.maximum(log["beta"], 1e-16), color="k", ls="--", label=r"$\beta$")
         ax.semilogy(t, np.maximum(log["z_norm"], 1e-16), color="gray", ls=":", label=r"$\|z\|$")

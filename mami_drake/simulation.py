@@ -54,8 +54,9 @@ class Scenario:
     """"oracle" or "interval" (RobustSettings)."""
     relative_mass_uncertainty: float = 0.2
     """r of the interval set: |m - m~| <= r m~ (section 3.4: 20 %)."""
-    q_scale: float = 1e4
-    """Scale s of Q (Eq. 113); see the README's trade-off table for the choice."""
+    q_scale: float = 2e4
+    """Scale s of Q (Eq. 113). 2e4: the largest scale at which, at 1 kHz and +-20 %
+    payload error, ||z|| never saturates (no chattering); see the README's trade-off."""
     lambdas: tuple[float, ...] = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
     """Eqs. 115-116."""
     payload_error: float = 0.2
