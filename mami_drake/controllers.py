@@ -29,8 +29,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.math import RealContinuousLyapunovEquation
 from pydrake.common.value import AbstractValue
+from pydrake.math import RealContinuousLyapunovEquation
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from .dynamics import MamiModel, ModelStep

@@ -48,13 +48,19 @@ class ModelError(ValueError):
 
 
 def models_dir() -> Path:
-    """The folder holding ``package.xml`` and the SDF, from a checkout or a wheel."""
-    checkout = Path(__file__).resolve().parents[1] / "models"
-    if (checkout / "package.xml").is_file():
-        return checkout
+    """The folder holding ``package.xml`` and the SDF, from a wheel or a checkout.
+
+    An installed wheel carries the models as ``mami_drake/models`` (pyproject.toml maps
+    the top-level ``models/`` there). The package's own folder is tried first: next to an
+    installed package, ``parents[1] / "models"`` is ``site-packages/models``, which
+    belongs to no one.
+    """
     installed = Path(str(resources.files("mami_drake") / "models"))
     if (installed / "package.xml").is_file():
         return installed
+    checkout = Path(__file__).resolve().parents[1] / "models"
+    if (checkout / "package.xml").is_file():
+        return checkout
     raise ModelError(
         f"cannot find the mami_drake models: neither {checkout} nor {installed} holds package.xml"
     )
@@ -170,13 +176,24 @@ def _set_link_mass(model: ET.Element, link_name: str, mass: float, path: Path) -
     inertia_el = link.find("inertial/inertia")
     if mass_el is None or inertia_el is None:
         raise ModelError(f"{path}: link '{link_name}' has no <inertial><mass>/<inertia>")
-    old = float(mass_el.text)
+    old = _read_number(mass_el, f"{path}: link '{link_name}'")
     if not old > 0:
         raise ModelError(f"{path}: link '{link_name}' has non-positive mass {old}")
     scale = mass / old
     mass_el.text = repr(float(mass))
     for el in inertia_el:
-        el.text = repr(float(el.text) * scale)
+        el.text = repr(_read_number(el, f"{path}: link '{link_name}'") * scale)
+
+
+def _read_number(el: ET.Element, what: str) -> float:
+    """The finite number in ``el``'s text, or a ModelError naming ``what`` and the tag."""
+    try:
+        value = float((el.text or "").strip())
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise ModelError(f"{what}: <{el.tag}> must be a finite number, got {el.text!r}")
+    return value
 
 
 def _check_mass(name: str, value: float | None) -> None:
@@ -192,20 +209,24 @@ def _prepare_sdf(path: Path, params: ModelParameters) -> tuple[str, tuple, float
         raise ModelError(f"model file not found: {path}")
     try:
         ET.register_namespace(_DRAKE_NS, "http://drake.mit.edu")
-        raw = path.read_text()
-        # SDF uses the drake: prefix without declaring it; declare it for ElementTree.
-        tree_root = ET.fromstring(
-            raw.replace("<sdf ", '<sdf xmlns:drake="http://drake.mit.edu" ', 1)
-        )
+        raw = path.read_text(encoding="utf-8")
+        # SDF uses the drake: prefix without declaring it; declare it for ElementTree
+        # (unless the file already does: a second declaration is an XML error).
+        if "xmlns:drake" not in raw:
+            raw = raw.replace("<sdf ", '<sdf xmlns:drake="http://drake.mit.edu" ', 1)
+        tree_root = ET.fromstring(raw)
     except ET.ParseError as exc:
         raise ModelError(f"malformed model file {path}: {exc}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ModelError(f"cannot read model file {path}: {exc}") from exc
     model = tree_root.find("model")
     if model is None:
         raise ModelError(f"{path}: no <model> element")
     plate = model.find("link[@name='plate']/inertial/mass")
     if plate is None:
         raise ModelError(f"{path}: no link named 'plate' with an <inertial><mass>")
-    plate_mass = float(plate.text) if params.plate_mass is None else float(params.plate_mass)
+    sdf_plate_mass = _read_number(plate, f"{path}: link 'plate'")
+    plate_mass = sdf_plate_mass if params.plate_mass is None else float(params.plate_mass)
     plate_mass *= 1.0 + params.payload_error
     if not (math.isfinite(plate_mass) and plate_mass > 0):
         raise ValueError(
@@ -225,8 +246,8 @@ def _prepare_sdf(path: Path, params: ModelParameters) -> tuple[str, tuple, float
         what = f"{path}: drake:ball_constraint #{len(balls) + 1}"
         body_A = node.find(f"{ns}ball_constraint_body_A")
         body_B = node.find(f"{ns}ball_constraint_body_B")
-        if body_A is None or body_B is None:
-            raise ModelError(f"{what}: missing body_A or body_B")
+        if any(b is None or not (b.text or "").strip() for b in (body_A, body_B)):
+            raise ModelError(f"{what}: missing or empty body_A or body_B")
         balls.append(
             BallConstraintSpec(
                 body_A.text.strip(),

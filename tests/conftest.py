@@ -1,0 +1,176 @@
+"""Shared fixtures and Drake-side helpers for the model tests.
+
+The helpers here compute everything from Drake's tree (frames, Jacobians, bias terms)
+and never from ``mami_drake.kinematics``, so the tests compare two independent
+implementations of the same closed chain.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydrake.multibody.tree import JacobianWrtVariable
+
+from mami_drake import MamiModel
+
+# Sampling box around home used throughout (paper-notes 1: the micro range is +-0.5 rad;
+# the large joints move the plate ~0.15 m at +-0.15 rad, far from any singularity).
+LARGE_RANGE = 0.15
+SMALL_RANGE = 0.3
+
+
+@pytest.fixture(scope="session")
+def model() -> MamiModel:
+    """The nominal model (SDF as committed, 30 kg plate), shared by all tests.
+
+    Its plant context is overwritten whole by every dynamics call, so sharing it is safe.
+    """
+    return MamiModel()
+
+
+def sample_phi(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n random actuated configurations in the box around home, shape (n, 6)."""
+    large = rng.uniform(-LARGE_RANGE, LARGE_RANGE, size=(n, 3))
+    small = rng.uniform(-SMALL_RANGE, SMALL_RANGE, size=(n, 3))
+    return np.hstack([large, small])
+
+
+def solve_by_continuation(model: MamiModel, phi: np.ndarray, steps: int = 4):
+    """solve_closure at phi, walking from home in ``steps`` warm-started increments.
+
+    The continuation keeps the solution on the home pose's assembly mode.
+    """
+    sol = model.solve_closure(model.phi0)
+    for t in np.linspace(0.0, 1.0, steps + 1)[1:]:
+        sol = model.solve_closure(t * np.asarray(phi), sol)
+    return sol
+
+
+@pytest.fixture(scope="session")
+def reachable(model):
+    """40 random reachable configurations near home with their closure solutions."""
+    rng = np.random.default_rng(20240611)
+    return [solve_by_continuation(model, phi) for phi in sample_phi(rng, 40)]
+
+
+# ---------------------------------------------------------------------- Drake side
+def drake_context(model: MamiModel, q, v=None):
+    """A fresh context of the model's plant at (q, v)."""
+    plant = model.plant
+    ctx = plant.CreateDefaultContext()
+    plant.SetPositions(ctx, np.asarray(q))
+    if v is not None:
+        plant.SetVelocities(ctx, np.asarray(v))
+    return ctx
+
+
+def drake_loop_gaps(mami, plant, ctx) -> np.ndarray:
+    """|p_W(tip_k) - p_W(vertex_k)| for legs 1..3 [m], by Drake's forward kinematics."""
+    W = plant.world_frame()
+    zero = np.zeros(3)
+    return np.array(
+        [
+            np.linalg.norm(
+                plant.CalcPointsPositions(ctx, tip, zero, W) - plant.CalcPointsPositions(ctx, vert, zero, W)
+            )
+            for tip, vert in zip(mami.tip_frames, mami.vertex_frames, strict=True)
+        ]
+    )
+
+
+def drake_closure_jacobian(mami, plant, ctx, legs=(1, 2)) -> np.ndarray:
+    """J_c: x-y rows of v-Jacobian of (tip_k - vertex_k) for the given 0-based legs."""
+    W = plant.world_frame()
+    zero = np.zeros(3)
+    rows = []
+    for k in legs:
+        J_tip = plant.CalcJacobianTranslationalVelocity(
+            ctx, JacobianWrtVariable.kV, mami.tip_frames[k], zero, W, W
+        )
+        J_vert = plant.CalcJacobianTranslationalVelocity(
+            ctx, JacobianWrtVariable.kV, mami.vertex_frames[k], zero, W, W
+        )
+        rows.append((J_tip - J_vert)[:2])
+    return np.vstack(rows)
+
+
+def drake_closure_bias(mami, plant, ctx, legs=(1, 2)) -> np.ndarray:
+    """Jdot_c v: x-y bias accelerations of (tip_k - vertex_k) at the context's v."""
+    W = plant.world_frame()
+    zero = np.zeros(3)
+    rows = []
+    for k in legs:
+        a_tip = plant.CalcBiasTranslationalAcceleration(
+            ctx, JacobianWrtVariable.kV, mami.tip_frames[k], zero, W, W
+        )
+        a_vert = plant.CalcBiasTranslationalAcceleration(
+            ctx, JacobianWrtVariable.kV, mami.vertex_frames[k], zero, W, W
+        )
+        rows.append((a_tip - a_vert)[:2, 0])
+    return np.concatenate(rows)
+
+
+# ------------------------------------------------------------------ simulations
+def simulate_sap(torque_phi_source, T: float, time_step: float, monitor=None):
+    """Runs the SDF's SAP plant from home at rest under a torque source (phi order).
+
+    ``torque_phi_source(builder, actuator_phi_indices)`` adds a system and returns its
+    output port, already in the plant's actuator order. ``monitor(mami, plant_context)``
+    is called after every step. Returns (mami, plant context at T).
+    """
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder, EventStatus
+
+    from mami_drake import AddMamiPlant, ModelParameters
+
+    builder = DiagramBuilder()
+    mami = AddMamiPlant(builder, ModelParameters(time_step=time_step))
+    port = torque_phi_source(builder, mami.actuator_phi_indices())
+    builder.Connect(port, mami.plant.get_actuation_input_port())
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    if monitor is not None:
+
+        def _monitor(root):
+            monitor(mami, mami.plant.GetMyContextFromRoot(root))
+            return EventStatus.Succeeded()
+
+        simulator.set_monitor(_monitor)
+    simulator.AdvanceTo(T)
+    return mami, mami.plant.GetMyContextFromRoot(simulator.get_context())
+
+
+def simulate_reduced(model, torque_phi_source, T: float, accuracy: float, phi=None, phidot=None):
+    """Integrates ReducedPlant(model) with Drake's default error-controlled integrator.
+
+    Returns (plant system, its context at T, simulator).
+    """
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from mami_drake.exact_plant import ReducedPlant
+
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(ReducedPlant(model))
+    port = torque_phi_source(builder, model.mami.actuator_phi_indices())
+    builder.Connect(port, plant.get_input_port(0))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = plant.GetMyContextFromRoot(simulator.get_mutable_context())
+    if phi is not None:
+        plant.SetPhiState(context, phi, phidot)
+    integrator = simulator.get_mutable_integrator()
+    integrator.set_target_accuracy(accuracy)
+    simulator.AdvanceTo(T)
+    return plant, plant.GetMyContextFromRoot(simulator.get_context()), simulator
+
+
+def constant_torque(torque_phi):
+    """A torque source factory for the simulate_* helpers (phi order in, plant order out)."""
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    def add(builder, actuator_phi):
+        src = builder.AddSystem(ConstantVectorSource(np.asarray(torque_phi, dtype=float)[actuator_phi]))
+        return src.get_output_port()
+
+    return add

@@ -1,0 +1,111 @@
+"""The command line: outputs of a run, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mami_drake.cli import main
+from mami_drake.simulation import LOG_FIELDS
+
+
+def test_simulate_writes_log_metrics_and_plot(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(
+        [
+            "simulate",
+            "--controller",
+            "robust",
+            "--payload-error",
+            "0.2",
+            "--frequency",
+            "0.5",
+            "--amplitude",
+            "0.15",
+            "--duration",
+            "0.3",
+            "--time-step",
+            "1e-3",
+            "--out",
+            str(out),
+            "--robust-form",
+            "weighted",
+            "--bounds",
+            "interval",
+            "--q-scale",
+            "1e4",
+            "--seed",
+            "3",
+        ]
+    )
+    assert rc == 0
+    log = np.load(out / "log.npz")
+    assert set(LOG_FIELDS) <= set(log.files)
+    n = len(log["t"])
+    assert n == 301  # samples at 0, 1 ms, ..., 0.3 s
+    assert log["phi"].shape == (n, 6) and log["eps"].shape == (n, 6) and log["torque"].shape == (n, 6)
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in (
+        "peak_error_x",
+        "rms_error_theta",
+        "peak_small_joint_excursion",
+        "peak_torque_norm",
+        "rms_torque_norm",
+        "torque_total_variation",
+        "wall_time_s",
+    ):
+        assert np.isfinite(metrics[key]), key
+    assert metrics["scenario"]["bounds"] == "interval" and metrics["scenario"]["q_scale"] == 1e4
+    np.testing.assert_allclose(metrics["peak_error_x"], np.max(np.abs(log["e"][:, 0])))
+    assert (out / "run.png").stat().st_size > 10_000
+    assert "peak position error" in capsys.readouterr().out
+
+
+BAD = [
+    (["simulate", "--controller", "pid", "--out", "X"], "invalid choice: 'pid'"),
+    (["simulate", "--duration", "two", "--out", "X"], "invalid float value: 'two'"),
+    (["simulate", "--payload-error", "-1.5", "--out", "X"], "makes the plant's plate mass non-positive"),
+    (["simulate", "--time-step", "0", "--out", "X"], "time_step must be a positive finite number"),
+    (["simulate", "--time-step=-1e-3", "--out", "X"], "time_step must be a positive finite number"),
+    (["simulate", "--duration", "0", "--out", "X"], "duration must be a positive finite number"),
+    (["simulate", "--duration", "nan", "--out", "X"], "duration must be a positive finite number"),
+    (["simulate", "--q-scale", "-1", "--out", "X"], "q_scale must be a positive finite number"),
+    (
+        ["simulate", "--amplitude", "1.5", "--out", "X"],
+        "leaves the workspace at t=0.325 s: leg 2 cannot reach",
+    ),
+    (["simulate", "--initial-offset", "0.1,0.2", "--out", "X"], "expected DX,DY,DTHETA"),
+    (
+        ["simulate", "--robust-form", "paper", "--duration", "0.05", "--out", "X"],
+        "Assumption 1 of Theorem 1 fails at t=0 s",
+    ),
+    (["simulate", "--frobnicate", "--out", "X"], "unrecognized arguments: --frobnicate"),
+    (["launch"], "invalid choice: 'launch'"),
+]
+
+
+@pytest.mark.parametrize("argv,message", BAD, ids=[" ".join(a[:3]) for a, _ in BAD])
+def test_bad_input_is_one_line_and_exit_2(argv, message, capsys, tmp_path):
+    argv = [str(tmp_path / "o") if a == "X" else a for a in argv]
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("mami-drake: error:")
+    assert message in err
+
+
+def test_entry_point_exits_2_without_traceback(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "mami_drake.cli", "simulate", "--controller", "nope", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("mami-drake: error:")
