@@ -100,10 +100,16 @@ class ControlOutput:
     sigma: np.ndarray | None = None
 
 
+SINGULARITY_RATIO = 1e-12
+"""A Jacobian counts as singular when |det A| / prod_i ||row_i(A)|| (Hadamard's ratio, 1
+for orthogonal rows, 0 for dependent ones) falls below this. At home G~ has ratio ~2e-4;
+1e-12 is where a double-precision solve has lost all but ~4 significant digits."""
+
+
 def _solve(A, b, what: str, t: float | None):
     try:
-        cond = np.linalg.cond(A)
-        if not np.isfinite(cond) or cond > 1e12:
+        ratio = abs(np.linalg.det(A)) / np.prod(np.linalg.norm(A, axis=1))
+        if not ratio >= SINGULARITY_RATIO:  # also catches NaN
             raise np.linalg.LinAlgError
         return np.linalg.solve(A, b)
     except np.linalg.LinAlgError:
@@ -368,6 +374,44 @@ def robust_torque(
 
 _BOUND_NAMES = ("alpha", "beta", "gamma", "delta", "z_norm")
 
+DIAGNOSTICS_LAYOUT = (
+    ("torque", 6),
+    ("torque_robust", 6),
+    ("u", 3),
+    ("u_hat", 3),
+    ("eps", 6),
+    ("eps_dot", 6),
+    ("V", 1),
+    ("alpha", 1),
+    ("beta", 1),
+    ("gamma", 1),
+    ("delta", 1),
+    ("z_norm", 1),
+)
+"""Layout of the ``diagnostics`` output: every logged quantity, in one vector, so that
+one logger records a run (one publish per step instead of one per quantity)."""
+DIAGNOSTICS_LAYOUT_NAMES = tuple(
+    f"{name}[{i}]" if size > 1 else name for name, size in DIAGNOSTICS_LAYOUT for i in range(size)
+)
+
+
+def diagnostics_slices() -> dict[str, slice]:
+    """Name -> slice of the ``diagnostics`` vector (DIAGNOSTICS_LAYOUT)."""
+    out, start = {}, 0
+    for name, size in DIAGNOSTICS_LAYOUT:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+def _diagnostics_vector(o: ControlOutput) -> np.ndarray:
+    return np.concatenate(
+        [
+            o.torque, o.torque_r, o.u, o.u_hat, o.eps, o.eps_dot,
+            [o.V, o.alpha, o.beta, o.gamma, o.delta, o.z_norm],
+        ]
+    )
+
 
 class MamiController(LeafSystem):
     """One of the paper's controllers, wired between trajectory source and plant.
@@ -387,6 +431,7 @@ class MamiController(LeafSystem):
         - augmented_error
         - lyapunov
         - bounds
+        - diagnostics
 
     Ports:
         state: the plant's full state (q, v) (20), the SAP MultibodyPlant's layout (or
@@ -398,6 +443,7 @@ class MamiController(LeafSystem):
         augmented_error: (eps, eps_dot) (12), Eqs. 33, 35.
         lyapunov: V = x^T P x / 2 (1), Eq. 141.
         bounds: (alpha, beta, gamma, delta, ||z||) (5); zeros for laws without T^r.
+        diagnostics: all of the above but actuation in one vector (36), DIAGNOSTICS_LAYOUT.
 
     Only the actuated angles and rates are read from ``state`` (a real robot measures
     its actuated joints); the passive coordinates are used only to warm-start the
@@ -476,6 +522,7 @@ class MamiController(LeafSystem):
         self.bounds_output = vec_out(
             "bounds", 5, lambda o: np.array([o.alpha, o.beta, o.gamma, o.delta, o.z_norm])
         )
+        self.diagnostics_output = vec_out("diagnostics", len(DIAGNOSTICS_LAYOUT_NAMES), _diagnostics_vector)
 
     def _output(self, context) -> ControlOutput:
         return self._cache.Eval(context)

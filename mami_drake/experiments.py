@@ -96,7 +96,9 @@ def metrics_table(rows: list[tuple[str, str, dict | str]]) -> str:
     return "\n".join(lines)
 
 
-def reproduce(out_dir: str | Path, base: Scenario | None = None, *, payload_errors=(0.2, -0.2), progress=print):
+def reproduce(
+    out_dir: str | Path, base: Scenario | None = None, *, payload_errors=(0.2, -0.2), progress=print
+):
     """Runs the comparison at each payload error; writes figures, logs and a table.
 
     Returns ``{payload_error: {key: metrics or failure text}}``.
@@ -137,5 +139,7 @@ def reproduce(out_dir: str | Path, base: Scenario | None = None, *, payload_erro
     (out / "metrics.md").write_text(
         "# The paper's comparison (section 3.4)\n\n" + _describe(base) + "\n\n" + table + "\n"
     )
-    (out / "metrics.json").write_text(json.dumps({str(k): v for k, v in results.items()}, indent=2, default=float))
+    (out / "metrics.json").write_text(
+        json.dumps({str(k): v for k, v in results.items()}, indent=2, default=float)
+    )
     return results

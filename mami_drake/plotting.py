@@ -42,19 +42,44 @@ def label_of(key: str) -> str:
 _PAPER_FIGS = [
     (3, "X-direction error at end effector", "fig03_x_error.png", lambda L: 1e3 * L["e"][:, 0], "$e_x$ [mm]"),
     (4, "Y-direction error at end effector", "fig04_y_error.png", lambda L: 1e3 * L["e"][:, 1], "$e_y$ [mm]"),
-    (5, "Orientation error at end effector", "fig05_theta_error.png",
-     lambda L: 1e3 * L["e"][:, 2], r"$e_\theta$ [mrad]"),
+    (
+        5,
+        "Orientation error at end effector",
+        "fig05_theta_error.png",
+        lambda L: 1e3 * L["e"][:, 2],
+        r"$e_\theta$ [mrad]",
+    ),
     (6, r"Motion of small joint $\phi_2$", "fig06_phi2.png", lambda L: L["phi"][:, 3], r"$\phi_2$ [rad]"),
     (7, r"Motion of small joint $\phi_4$", "fig07_phi4.png", lambda L: L["phi"][:, 4], r"$\phi_4$ [rad]"),
     (8, r"Motion of small joint $\phi_6$", "fig08_phi6.png", lambda L: L["phi"][:, 5], r"$\phi_6$ [rad]"),
-    (9, r"Required torque at $\phi_2$", "fig09_torque_phi2.png",
-     lambda L: L["torque"][:, 3], r"$T_{\phi_2}$ [N m]"),
-    (10, r"Required torque at $\phi_4$", "fig10_torque_phi4.png",
-     lambda L: L["torque"][:, 4], r"$T_{\phi_4}$ [N m]"),
-    (11, r"Required torque at $\phi_6$", "fig11_torque_phi6.png",
-     lambda L: L["torque"][:, 5], r"$T_{\phi_6}$ [N m]"),
-    (12, r"Norm of the total torque $\|T_\phi\|_2$", "fig12_torque_norm.png",
-     lambda L: np.linalg.norm(L["torque"], axis=1), r"$\|T_\phi\|_2$ [N m]"),
+    (
+        9,
+        r"Required torque at $\phi_2$",
+        "fig09_torque_phi2.png",
+        lambda L: L["torque"][:, 3],
+        r"$T_{\phi_2}$ [N m]",
+    ),
+    (
+        10,
+        r"Required torque at $\phi_4$",
+        "fig10_torque_phi4.png",
+        lambda L: L["torque"][:, 4],
+        r"$T_{\phi_4}$ [N m]",
+    ),
+    (
+        11,
+        r"Required torque at $\phi_6$",
+        "fig11_torque_phi6.png",
+        lambda L: L["torque"][:, 5],
+        r"$T_{\phi_6}$ [N m]",
+    ),
+    (
+        12,
+        r"Norm of the total torque $\|T_\phi\|_2$",
+        "fig12_torque_norm.png",
+        lambda L: np.linalg.norm(L["torque"], axis=1),
+        r"$\|T_\phi\|_2$ [N m]",
+    ),
 ]
 
 
@@ -116,8 +141,9 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
         from .analysis import lyapunov_constants, v_bound
 
         c = lyapunov_constants(gains)
-        ax.semilogy(t, v_bound(t, log["V"][0], t[0], c.delta_m), color="k", lw=1.0,
-                    label="bound on $V$ (Eq. 94)")
+        ax.semilogy(
+            t, v_bound(t, log["V"][0], t[0], c.delta_m), color="k", lw=1.0, label="bound on $V$ (Eq. 94)"
+        )
     if np.any(log["beta"] > 0):
         ax.semilogy(t, np.maximum(log["beta"], 1e-16), color="k", ls="--", label=r"$\beta$")
         ax.semilogy(t, np.maximum(log["z_norm"], 1e-16), color="gray", ls=":", label=r"$\|z\|$")

@@ -24,7 +24,13 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
-from .controllers import CONTROLLER_NAMES, MamiController, RobustSettings, make_controller
+from .controllers import (
+    CONTROLLER_NAMES,
+    MamiController,
+    RobustSettings,
+    diagnostics_slices,
+    make_controller,
+)
 from .dynamics import MamiModel
 from .kinematics import ClosureError
 from .model import AddMamiPlant
@@ -36,8 +42,25 @@ __all__ = ["Scenario", "SimulationResult", "build_diagram", "simulate", "compute
 PLANTS = ("sap", "exact")
 
 LOG_FIELDS = (
-    "t", "phi", "phidot", "q", "u", "u_d", "u_hat", "e", "e_bar", "eps", "eps_dot",
-    "torque", "torque_robust", "V", "alpha", "beta", "gamma", "delta", "z_norm",
+    "t",
+    "phi",
+    "phidot",
+    "q",
+    "u",
+    "u_d",
+    "u_hat",
+    "e",
+    "e_bar",
+    "eps",
+    "eps_dot",
+    "torque",
+    "torque_robust",
+    "V",
+    "alpha",
+    "beta",
+    "gamma",
+    "delta",
+    "z_norm",
 )
 """Named arrays of a run's log (``log.npz``); each has one row per sample time ``t``."""
 
@@ -82,11 +105,15 @@ class Scenario:
 
     def __post_init__(self):
         if self.controller not in CONTROLLER_NAMES:
-            raise ValueError(f"unknown controller {self.controller!r}; choose from {', '.join(CONTROLLER_NAMES)}")
+            raise ValueError(
+                f"unknown controller {self.controller!r}; choose from {', '.join(CONTROLLER_NAMES)}"
+            )
         if self.plant not in PLANTS:
             raise ValueError(f"plant must be one of {PLANTS}, got {self.plant!r}")
         if self.controller_sampling not in ("sampled", "continuous"):
-            raise ValueError(f"controller_sampling must be 'sampled' or 'continuous', got {self.controller_sampling!r}")
+            raise ValueError(
+                f"controller_sampling must be 'sampled' or 'continuous', got {self.controller_sampling!r}"
+            )
         for name in ("time_step", "duration", "nominal_plate_mass", "q_scale", "integrator_accuracy"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -102,7 +129,9 @@ class Scenario:
             raise ValueError(f"time_step {self.time_step} is longer than the duration {self.duration}")
         offset = np.asarray(self.initial_offset, dtype=float)
         if offset.shape != (3,) or not np.all(np.isfinite(offset)):
-            raise ValueError(f"initial_offset must be 3 finite numbers (dx, dy, dtheta), got {self.initial_offset!r}")
+            raise ValueError(
+                f"initial_offset must be 3 finite numbers (dx, dy, dtheta), got {self.initial_offset!r}"
+            )
         RobustSettings(self.robust_form, self.bounds, self.relative_mass_uncertainty)
         FeedbackGains(tuple(self.lambdas), self.q_scale)
         TrajectoryParameters(self.amplitude, self.frequency, self.duration)
@@ -201,21 +230,14 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         "desired": LogVectorOutput(traj.desired_output, builder, period),
         "state": LogVectorOutput(state_port, builder, period),
     }
-    for port in (
-        controller.torque_output,
-        controller.torque_robust_output,
-        controller.pose_output,
-        controller.virtual_pose_output,
-        controller.augmented_error_output,
-        controller.lyapunov_output,
-        controller.bounds_output,
-    ):
-        loggers[port.get_name()] = LogVectorOutput(port, builder, period)
+    loggers["diagnostics"] = LogVectorOutput(controller.diagnostics_output, builder, period)
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
     diagram = builder.Build()
     diagram.set_name("mami_simulation")
-    built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, mami, exact)
+    built = BuiltDiagram(
+        diagram, plant, controller, traj, loggers, controller_model, plant_model, mami, exact
+    )
     if meshcat is not None:
         built.extras["visualizer"] = visualizer
     return built
@@ -300,29 +322,16 @@ def collect_log(built: BuiltDiagram, context) -> dict:
     phi = np.array([kin.phi_from_positions(qq) for qq in q])
     phidot = np.array([kin.phidot_from_velocities(vv) for vv in v])
     desired = data("desired")
-    ae = data("augmented_error")
-    bounds = data("bounds")
-    return {
-        "t": t,
-        "phi": phi,
-        "phidot": phidot,
-        "q": q,
-        "u": data("pose"),
-        "u_d": desired[:, :3],
-        "u_hat": data("virtual_pose"),
-        "e": ae[:, 0:3],
-        "e_bar": ae[:, 3:6],
-        "eps": ae[:, 0:6],
-        "eps_dot": ae[:, 6:12],
-        "torque": data("torque"),
-        "torque_robust": data("torque_robust"),
-        "V": data("lyapunov")[:, 0],
-        "alpha": bounds[:, 0],
-        "beta": bounds[:, 1],
-        "gamma": bounds[:, 2],
-        "delta": bounds[:, 3],
-        "z_norm": bounds[:, 4],
-    }
+    diag = data("diagnostics")
+    sl = diagnostics_slices()
+    log = {"t": t, "phi": phi, "phidot": phidot, "q": q, "u_d": desired[:, :3]}
+    for name in ("u", "u_hat", "eps", "eps_dot", "torque", "torque_robust"):
+        log[name] = diag[:, sl[name]]
+    log["e"] = log["eps"][:, 0:3]
+    log["e_bar"] = log["eps"][:, 3:6]
+    for name in ("V", "alpha", "beta", "gamma", "delta", "z_norm"):
+        log[name] = diag[:, sl[name]][:, 0]
+    return {k: log[k] for k in LOG_FIELDS}
 
 
 def compute_metrics(log: dict, *, wall_time: float | None = None) -> dict:

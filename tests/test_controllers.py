@@ -55,6 +55,7 @@ EXPECTED_PORTS = {
         "pose": 3,
         "virtual_pose": 3,
         "augmented_error": 12,
+        "diagnostics": 36,
         "lyapunov": 1,
         "bounds": 5,
     },
