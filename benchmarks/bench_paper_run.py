@@ -64,18 +64,12 @@ def main() -> None:
     alone = [plant_alone(args.duration) for _ in range(args.repeats)]
     run = [paper_run(args.duration) for _ in range(args.repeats)]
     a, r = statistics.median(alone), statistics.median(run)
-    print(
-        f"machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}"
-    )
-    print(
-        f"command: python benchmarks/bench_paper_run.py --repeats {args.repeats} --duration {args.duration}"
-    )
-    print(
-        f"SDF plant alone, constant torques: median {a:.3f} s  ({1e6 * a / (args.duration / 1e-3):.0f} us/step)"
-    )
-    print(
-        f"paper run, weighted robust:        median {r:.3f} s  ({1e6 * r / (args.duration / 1e-3):.0f} us/step)"
-    )
+    steps = args.duration / 1e-3
+    print(f"machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} cores")
+    print(f"python {platform.python_version()}; command: python benchmarks/bench_paper_run.py "
+          f"--repeats {args.repeats} --duration {args.duration}")
+    print(f"SDF plant alone, constant torques: median {a:.3f} s ({1e6 * a / steps:.0f} us/step)")
+    print(f"paper run, weighted robust:        median {r:.3f} s ({1e6 * r / steps:.0f} us/step)")
     print(f"ratio (paper run / plant alone): {r / a:.2f}  (target <= 3)")
 
 
