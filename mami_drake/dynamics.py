@@ -12,6 +12,10 @@ identity and the passive joints carry no actuator) give
 M, C v and tau_g are Drake's tree quantities (``CalcMassMatrix``, ``CalcBiasTerm``,
 ``CalcGravityGeneralizedForces``). Both I* and N are affine in the plate mass m
 (paper-notes 3.9): I* = I_0 + m I_m, N = N_0 + m N_m.
+
+On the paper's mechanism every joint turns about the vertical and gravity is vertical
+(section 3.4: the plane of motion is horizontal), so tau_g = 0 identically; this is
+checked once per model (:meth:`ReducedDynamics._tau_g_vanishes`) and the term skipped.
 """
 
 from __future__ import annotations
@@ -19,8 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.multibody.tree import RevoluteJoint
 
-from .kinematics import MamiKinematics, TaskKinematics
+from .kinematics import NUM_LEGS, MamiKinematics, TaskKinematics, _as_vector
 from .model import AddMamiPlant, MamiPlant
 from .parameters import ModelParameters
 
@@ -66,20 +71,63 @@ class ReducedDynamics:
         self.kinematics = kinematics
         self.plant = mami.plant
         self.context = self.plant.CreateDefaultContext()
+        self._nq = self.plant.num_positions()
+        self._x = np.zeros(self._nq + self.plant.num_velocities())
+        self._gravity_free = self._tau_g_vanishes()
+
+    def _tau_g_vanishes(self, samples: int = 5, atol: float = 1e-12) -> bool:
+        """Whether tau_g(q) = 0 for every q, so that N may omit it (checked once, at construction).
+
+        True when gravity is zero, or when every joint is revolute with its axis parallel
+        to gravity at the home pose and tau_g vanishes (to ``atol``) at ``samples`` random
+        configurations. Parallel axes at home stay parallel everywhere (every body then
+        only turns about the gravity direction), so gravity does no work on any motion
+        and tau_g = -dV/dq = 0 identically; the random samples confirm it numerically.
+        Otherwise :meth:`evaluate` keeps the term. (A gravity field changed on the plant
+        after this object is built is not seen: build a new model instead.)
+        """
+        plant = self.plant
+        ctx = plant.CreateDefaultContext()
+        g = plant.gravity_field().gravity_vector()
+        g_norm = float(np.linalg.norm(g))
+        if g_norm == 0.0:
+            return True
+        for index in plant.GetJointIndices():
+            joint = plant.get_joint(index)
+            if joint.num_velocities() == 0:
+                continue
+            if not isinstance(joint, RevoluteJoint):
+                return False
+            axis_W = joint.frame_on_parent().CalcPoseInWorld(ctx).rotation().multiply(joint.revolute_axis())
+            if np.linalg.norm(np.cross(axis_W, g / g_norm)) > 1e-12:
+                return False
+        rng = np.random.default_rng(0)
+        for _ in range(samples):
+            plant.SetPositions(ctx, rng.uniform(-np.pi, np.pi, plant.num_positions()))
+            if np.max(np.abs(plant.CalcGravityGeneralizedForces(ctx))) > atol:
+                return False
+        return True
 
     def evaluate(self, tk: TaskKinematics, phidot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(I*, N) at the closure of ``tk`` with actuated velocity ``phidot``."""
+        """(I*, N) at the closure of ``tk`` with actuated velocity ``phidot`` (Eq. 1).
+
+        I* = S^T M S (symmetrized), N = S^T (C v - tau_g + M s), with v = S phidot and
+        S, s from :meth:`MamiKinematics.generalized_velocity_map`. One
+        ``SetPositionsAndVelocities`` and two Drake calls (three when tau_g is not zero).
+        """
         S, s = self.kinematics.generalized_velocity_map(tk)
         plant, ctx = self.plant, self.context
-        v = S @ phidot
-        plant.SetPositionsAndVelocities(ctx, np.concatenate([tk.solution.q, v]))
+        x = self._x
+        x[: self._nq] = tk.solution.q
+        np.matmul(S, phidot, out=x[self._nq :])  # v = S phidot
+        plant.SetPositionsAndVelocities(ctx, x)
         M = plant.CalcMassMatrix(ctx)
         Cv = plant.CalcBiasTerm(ctx)
-        tau_g = plant.CalcGravityGeneralizedForces(ctx)
-        MS = M @ S
-        inertia = S.T @ MS
+        if not self._gravity_free:
+            Cv = Cv - plant.CalcGravityGeneralizedForces(ctx)
+        inertia = S.T @ (M @ S)
         inertia = 0.5 * (inertia + inertia.T)
-        bias = S.T @ (Cv - tau_g + M @ s)
+        bias = S.T @ (Cv + M @ s)
         return inertia, bias
 
     def kinetic_energy(self, q: np.ndarray, v: np.ndarray) -> float:
@@ -162,9 +210,16 @@ class MamiModel:
         virtual closure starts from the actual one.
         """
         kin = self.kinematics
-        actual = kin.task_kinematics(phi, phidot, guess)
-        virtual = kin.virtual_task_kinematics(phi, phidot, actual.solution.y)
-        inertia, bias = self.dynamics.evaluate(actual, np.asarray(phidot, dtype=float))
+        phi = _as_vector("phi", phi, 2 * NUM_LEGS)
+        phidot = _as_vector("phidot", phidot, 2 * NUM_LEGS)
+        # Same work as task_kinematics + virtual_task_kinematics, validating once.
+        actual = kin._task(phi, phidot, kin._guess(guess))
+        phi_v = phi.copy()
+        phi_v[NUM_LEGS:] = kin.phi0[NUM_LEGS:]
+        phidot_v = phidot.copy()
+        phidot_v[NUM_LEGS:] = 0.0
+        virtual = kin._virtual_task(phi_v, phidot_v, actual.solution.y)
+        inertia, bias = self.dynamics.evaluate(actual, phidot)
         return ModelStep(actual, virtual, inertia, bias)
 
     def forward_dynamics(self, phi, phidot, torque, guess=None) -> np.ndarray:

@@ -37,9 +37,6 @@ __all__ = [
     "TaskKinematics",
 ]
 
-_ROT90 = np.array([[0.0, -1.0], [1.0, 0.0]])
-
-
 class ClosureError(RuntimeError):
     """A loop cannot close at the requested actuated angles.
 
@@ -111,11 +108,19 @@ class TaskKinematics:
         return self.G[:, NUM_LEGS:]
 
 
+def _max_abs(r) -> float:
+    """max_i |r_i| of a list of floats, NaN when any r_i is NaN (as ``np.max(np.abs(r))``)."""
+    m = max(map(abs, r))
+    if m != m or any(map(math.isnan, r)):
+        return math.nan
+    return m
+
+
 def _as_vector(name: str, value, n: int) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (n,):
         raise ValueError(f"{name} must have shape ({n},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite, got {arr}")
     return arr
 
@@ -124,8 +129,9 @@ class MamiKinematics:
     """Closure kinematics, read from a loaded :class:`MamiPlant`.
 
     The geometry is extracted once from the plant's default (home) context; after
-    construction no Drake call is made, so the per-step cost is a few small NumPy
-    operations.
+    construction no Drake call is made. The per-step work is scalar arithmetic on
+    Python floats plus a handful of NumPy calls per closure (``benchmarks/
+    bench_model_step.py`` times it).
     """
 
     def __init__(self, mami: MamiPlant, *, tolerance: float = 1e-13, max_iterations: int = 50):
@@ -171,6 +177,7 @@ class MamiKinematics:
         self.phi0 = np.zeros(2 * NUM_LEGS)
         """Nominal configuration (phi_l0, phi_s0): the home pose, all joint angles zero."""
         self.y_home = np.concatenate([np.zeros(NUM_LEGS), self.home_pose])
+        self._y_home_list = self.y_home.tolist()
         self._q_index_l = np.array([j.position_start() for j in mami.large_joints])
         self._q_index_s = np.array([j.position_start() for j in mami.small_joints])
         self._q_index_e = np.array([j.position_start() for j in mami.elbow_joints])
@@ -181,6 +188,33 @@ class MamiKinematics:
         self._v_index_v = mami.vertex_joint.velocity_start()
         self.num_positions = plant.num_positions()
         self.num_velocities = plant.num_velocities()
+        # Plain-float copies of the geometry for the per-step scalar math: on 3-element
+        # arrays every NumPy call costs ~1 us of overhead, math.cos/sin on floats ~50 ns.
+        self._geometry = tuple(
+            (*map(float, self.base[k]), *map(float, self.lengths[k]), *map(float, self.home_angles[k]),
+             *map(float, self.vertices_P[k]))
+            for k in range(NUM_LEGS)
+        )
+        self._q_slots = (
+            tuple(int(i) for i in self._q_index_l),
+            tuple(int(i) for i in self._q_index_s),
+            tuple(int(i) for i in self._q_index_e),
+            int(self._q_index_v),
+        )
+        # v = S phidot, vdot = S phiddot + s: S = P D + S_0 and s = P b, where P copies
+        # D's elbow rows and forms the vertex row D[5] - D[0], and S_0 holds the identity
+        # rows of the actuated joints and the vertex joint's -1 entries
+        # (q_v = theta - q_l1 - q_e1 - q_s1; see generalized_velocity_map).
+        n_phi = 2 * NUM_LEGS
+        self._velocity_P = np.zeros((self.num_velocities, n_phi))
+        self._velocity_P[self._v_index_e, np.arange(NUM_LEGS)] = 1.0
+        self._velocity_P[self._v_index_v, 5] = 1.0
+        self._velocity_P[self._v_index_v, 0] = -1.0
+        self._velocity_S0 = np.zeros((self.num_velocities, n_phi))
+        self._velocity_S0[self._v_index_l, np.arange(NUM_LEGS)] = 1.0
+        self._velocity_S0[self._v_index_s, NUM_LEGS + np.arange(NUM_LEGS)] = 1.0
+        self._velocity_S0[self._v_index_v, 0] = -1.0
+        self._velocity_S0[self._v_index_v, NUM_LEGS] = -1.0
         r0 = self._residual_parts(self.phi0, self.y_home)[0]
         if np.max(np.abs(r0)) > 1e-9:
             k = int(np.argmax(np.linalg.norm(r0.reshape(3, 2), axis=1)))
@@ -193,98 +227,254 @@ class MamiKinematics:
             )
 
     # ----------------------------------------------------------------- internals
-    def _angles(self, phi, y):
-        """Absolute angles (3 legs x 3 links) of proximal, distal and small links."""
-        q_l = phi[:NUM_LEGS]
-        q_s = phi[NUM_LEGS:]
-        q_e = y[:NUM_LEGS]
-        a = self.home_angles
-        alpha = np.empty((NUM_LEGS, 3))
-        alpha[:, 0] = a[:, 0] + q_l
-        alpha[:, 1] = a[:, 1] + q_l + q_e
-        alpha[:, 2] = a[:, 2] + q_l + q_e + q_s
-        return alpha
+    #
+    # The per-step path works on plain Python floats (lists of 6): a Newton iteration
+    # (residual, structured solve of dr/dy, backtracking) makes no NumPy call at all, and
+    # the Jacobians D, b of a solved closure take one 6x12 array, one inverse and three
+    # products. At these sizes NumPy's per-call overhead (~1-4 us) dominates the
+    # arithmetic, so fewer calls is what makes the step fast. The residual and Jacobian
+    # entries are formed in the same order of operations as the array formulation they
+    # replace; the results agree with it to rounding (~1e-15 relative).
+
+    def _terms(self, phi, y):
+        """The residual r(y, phi) and the link vectors it is made of, in plain floats.
+
+        With alpha_k = (h_k1 + q_l,k, h_k2 + q_l,k + q_e,k, h_k3 + q_l,k + q_e,k + q_s,k)
+        the absolute angles of leg k's proximal, distal and small links (h: home angles),
+
+            r_k = b_k + sum_i L_ki e(alpha_ki) - (p_c + R(theta) v_k),   e(a) = (cos a, sin a).
+
+        Args:
+            phi, y: sequences of 6 floats.
+
+        Returns:
+            (r, parts): r, the 6 residuals, leg by leg (x, y) [m]; parts[k] =
+            (L1 cos a1, L1 sin a1, L2 cos a2, L2 sin a2, L3 cos a3, L3 sin a3, (R v_k)_x,
+            (R v_k)_y), what :meth:`_jacobian`, :meth:`_newton_step` and the bias term need.
+        """
+        cos, sin = math.cos, math.sin
+        try:
+            ct, st = cos(y[5]), sin(y[5])
+            cx, cy = y[3], y[4]
+            r = []
+            parts = []
+            for k, (bx, by, L1, L2, L3, h1, h2, h3, vx, vy) in enumerate(self._geometry):
+                ql, qe, qs = phi[k], y[k], phi[NUM_LEGS + k]
+                a1 = h1 + ql
+                a2 = h2 + ql + qe
+                a3 = h3 + ql + qe + qs
+                c1, s1 = L1 * cos(a1), L1 * sin(a1)
+                c2, s2 = L2 * cos(a2), L2 * sin(a2)
+                c3, s3 = L3 * cos(a3), L3 * sin(a3)
+                Rvx = ct * vx - st * vy
+                Rvy = st * vx + ct * vy
+                r.append(bx + (c1 + c2 + c3) - cx - Rvx)
+                r.append(by + (s1 + s2 + s3) - cy - Rvy)
+                parts.append((c1, s1, c2, s2, c3, s3, Rvx, Rvy))
+        except ValueError:  # math.cos(inf): a diverged iterate; NaN makes Newton back off.
+            nan = math.nan
+            return [nan] * 6, [(nan,) * 8] * NUM_LEGS
+        return r, parts
 
     def _residual_parts(self, phi, y):
-        """Residual r (6), the link unit vectors, and the plate vertex offsets R v."""
-        alpha = self._angles(phi, y)
-        c, s = np.cos(alpha), np.sin(alpha)
-        Lc = self.lengths * c
-        Ls = self.lengths * s
-        tip = self.base + np.stack([Lc.sum(axis=1), Ls.sum(axis=1)], axis=1)
-        ct, st = math.cos(y[5]), math.sin(y[5])
-        v = self.vertices_P
-        Rv = np.stack([ct * v[:, 0] - st * v[:, 1], st * v[:, 0] + ct * v[:, 1]], axis=1)
-        r = (tip - y[3:5] - Rv).reshape(-1)
-        return r, Lc, Ls, Rv
+        """Residual r (6,) as an array, and the per-leg parts of :meth:`_terms`."""
+        r, parts = self._terms(phi, y)
+        return np.array(r), parts
 
-    def _jacobians(self, Lc, Ls, Rv):
-        """dr/dy (6x6) and dr/dphi (6x6) from the parts of :meth:`_residual_parts`."""
-        # Planar derivative of L e(alpha) w.r.t. alpha is L (-sin, cos).
-        J_y = np.zeros((6, 6))
-        J_phi = np.zeros((6, 6))
-        for k in range(NUM_LEGS):
-            rows = slice(2 * k, 2 * k + 2)
-            d_small = np.array([-Ls[k, 2], Lc[k, 2]])
-            d_elbow = d_small + np.array([-Ls[k, 1], Lc[k, 1]])
-            d_large = d_elbow + np.array([-Ls[k, 0], Lc[k, 0]])
-            J_y[rows, k] = d_elbow
-            J_y[rows, 3:5] = -np.eye(2)
-            J_y[rows, 5] = -(_ROT90 @ Rv[k])
-            J_phi[rows, k] = d_large
-            J_phi[rows, NUM_LEGS + k] = d_small
-        return J_y, J_phi
+    @staticmethod
+    def _jacobian(parts) -> np.ndarray:
+        """[dr/dy | dr/dphi] (6x12) from the parts of :meth:`_terms`.
+
+        The planar derivative of L e(alpha) w.r.t. alpha is L e(alpha)^perp = L (-sin, cos);
+        so, for leg k (rows 2k, 2k+1), with d_s, d_e, d_l the sums of L e^perp over the
+        small link, the distal and small links, and all three links,
+
+            dr_k/dq_e,k = d_e,  dr_k/dp_c = -I,  dr_k/dtheta = -(R v_k)^perp,
+            dr_k/dphi_l,k = d_l,  dr_k/dphi_s,k = d_s.
+        """
+        rows = []
+        for k, (c1, s1, c2, s2, c3, s3, Rvx, Rvy) in enumerate(parts):
+            ds_x, ds_y = -s3, c3
+            de_x, de_y = ds_x + -s2, ds_y + c2
+            dl_x, dl_y = de_x + -s1, de_y + c1
+            row_x = [0.0, 0.0, 0.0, -1.0, 0.0, Rvy, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+            row_y = [0.0, 0.0, 0.0, 0.0, -1.0, -Rvx, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+            row_x[k], row_y[k] = de_x, de_y
+            row_x[6 + k], row_y[6 + k] = dl_x, dl_y
+            row_x[9 + k], row_y[9 + k] = ds_x, ds_y
+            rows.append(row_x)
+            rows.append(row_y)
+        return np.array(rows)
+
+    @staticmethod
+    def _newton_step(parts, r):
+        """dy = (dr/dy)^-1 r, using the structure of dr/dy (pure Python, no NumPy call).
+
+        Leg k's two rows read d_e,k dq_e,k - dp_c + p_k dtheta = r_k, with d_e,k as in
+        :meth:`_jacobian` and p_k = -(R v_k)^perp. Dotting them with n_k = d_e,k^perp
+        eliminates the elbow, leaving three equations in (dp_c, dtheta),
+
+            -n_k . dp_c + (n_k . p_k) dtheta = n_k . r_k,       k = 1..3,
+
+        solved by Cramer's rule; then dq_e,k = d_e,k . (r_k + dp_c - p_k dtheta) / |d_e,k|^2.
+        This is exact in exact arithmetic and ~3x cheaper than ``np.linalg.solve`` on the
+        6x6 matrix (whose per-call overhead dominates at this size).
+
+        Raises:
+            np.linalg.LinAlgError: dr/dy is singular.
+        """
+        A = []  # rows (a_x, a_y, a_theta) of the reduced 3x3 system
+        g = []  # its right-hand side
+        legs = []
+        for k, (_, _, c2, s2, c3, s3, Rvx, Rvy) in enumerate(parts):
+            ex, ey = -s3 + -s2, c3 + c2  # d_e,k; n_k = (-ey, ex); p_k = (Rvy, -Rvx)
+            rx, ry = r[2 * k], r[2 * k + 1]
+            A.append((ey, -ex, -(ey * Rvy + ex * Rvx)))
+            g.append(ex * ry - ey * rx)
+            legs.append((ex, ey, rx, ry, Rvx, Rvy))
+        (a, b, c), (d, e, f), (p, q, s) = A
+        # Cofactors of the 3x3 matrix [[a, b, c], [d, e, f], [p, q, s]].
+        C11, C12, C13 = e * s - f * q, f * p - d * s, d * q - e * p
+        det = a * C11 + b * C12 + c * C13
+        if det == 0.0 or det != det:
+            raise np.linalg.LinAlgError("singular closure Jacobian")
+        g1, g2, g3 = g
+        dx = (C11 * g1 + (c * q - b * s) * g2 + (b * f - c * e) * g3) / det
+        dy = (C12 * g1 + (a * s - c * p) * g2 + (c * d - a * f) * g3) / det
+        dth = (C13 * g1 + (b * p - a * q) * g2 + (a * e - b * d) * g3) / det
+        step = [0.0, 0.0, 0.0, dx, dy, dth]
+        for k, (ex, ey, rx, ry, Rvx, Rvy) in enumerate(legs):
+            step[k] = (ex * (rx + dx - Rvy * dth) + ey * (ry + dy + Rvx * dth)) / (ex * ex + ey * ey)
+        return step
+
+    def _jacobians(self, parts):
+        """dr/dy (6x6) and dr/dphi (6x6) as arrays."""
+        J = self._jacobian(parts)
+        return J[:, :6], J[:, 6:]
 
     def _fail(self, phi, r, iterations, why):
-        norms = np.linalg.norm(r.reshape(NUM_LEGS, 2), axis=1)
+        norms = np.linalg.norm(np.reshape(r, (NUM_LEGS, 2)), axis=1)
         k = int(np.argmax(norms))
         raise ClosureError(
-            f"loop of leg {k + 1} cannot close at phi={np.array2string(phi, precision=4)}: "
+            f"loop of leg {k + 1} cannot close at phi={np.array2string(np.asarray(phi), precision=4)}: "
             f"residual {norms[k]:.3g} m after {iterations} Newton iterations ({why})",
             leg=k + 1,
             residual=float(norms[k]),
-            phi=phi.copy(),
+            phi=np.array(phi, dtype=float),
         )
 
     def _solve(self, phi, y0):
-        y = self.y_home.copy() if y0 is None else np.array(y0, dtype=float)
-        r, Lc, Ls, Rv = self._residual_parts(phi, y)
-        err = np.max(np.abs(r))
+        """Newton's method on r(y, phi) = 0 from y0 (the home pose when None).
+
+        No iteration is made when y0 already meets the tolerance (a warm start at a
+        converged solution). Each step is damped by backtracking, which keeps Newton
+        from jumping to another assembly mode.
+
+        Args:
+            phi: (6,) array of actuated angles.
+            y0: None or a sequence of 6 floats.
+
+        Returns:
+            (y, r, parts, iterations), y and r lists of 6 floats, parts as in :meth:`_terms`.
+
+        Raises:
+            ValueError: y0 is not finite.
+            ClosureError: no convergence, a singular Jacobian, or a stalled residual.
+        """
+        phi_f = phi.tolist()
+        if y0 is None:
+            y = self._y_home_list
+        elif isinstance(y0, np.ndarray):
+            y = y0.tolist()
+        else:
+            y = [float(v) for v in y0]
+        r, parts = self._terms(phi_f, y)
+        err = _max_abs(r)
+        if err != err:  # NaN: phi is validated by the callers, so the guess is not finite.
+            raise ValueError(f"the closure guess must be finite, got y = {np.array(y)}")
         it = 0
-        while err > self.tolerance:
+        tol = self.tolerance
+        while err > tol:
             if it >= self.max_iterations:
                 self._fail(phi, r, it, "no convergence")
-            J_y, _ = self._jacobians(Lc, Ls, Rv)
             try:
-                step = np.linalg.solve(J_y, r)
+                step = self._newton_step(parts, r)
             except np.linalg.LinAlgError:
                 self._fail(phi, r, it, "singular closure Jacobian")
-            # Backtracking keeps Newton from jumping to another assembly mode.
             t = 1.0
             while True:
-                y_new = y - t * step
-                r_new, Lc_n, Ls_n, Rv_n = self._residual_parts(phi, y_new)
-                err_new = np.max(np.abs(r_new))
+                y_new = [yi - t * si for yi, si in zip(y, step, strict=True)]
+                r_new, parts_new = self._terms(phi_f, y_new)
+                err_new = _max_abs(r_new)
                 if err_new < err or t < 1e-4:
                     break
                 t *= 0.5
             it += 1
             if not err_new < err:
-                if err_new <= 10 * self.tolerance:
-                    y, r, err = y_new, r_new, err_new
+                if err_new <= 10 * tol:
+                    y, r, parts, err = y_new, r_new, parts_new, err_new
                     break
                 self._fail(phi, r, it, "residual stopped decreasing")
-            y, r, Lc, Ls, Rv, err = y_new, r_new, Lc_n, Ls_n, Rv_n, err_new
-        return y, r, Lc, Ls, Rv, it
+            y, r, parts, err = y_new, r_new, parts_new, err_new
+        return y, r, parts, it
 
     def _q_from(self, phi, y):
-        q = np.empty(self.num_positions)
-        q[self._q_index_l] = phi[:NUM_LEGS]
-        q[self._q_index_s] = phi[NUM_LEGS:]
-        q[self._q_index_e] = y[:NUM_LEGS]
+        """The plant's q (10,) from phi and y (sequences of 6 floats)."""
+        q = [0.0] * self.num_positions
+        (l1, l2, l3), (s1, s2, s3), (e1, e2, e3), v = self._q_slots
+        q[l1], q[l2], q[l3] = phi[0], phi[1], phi[2]
+        q[s1], q[s2], q[s3] = phi[3], phi[4], phi[5]
+        q[e1], q[e2], q[e3] = y[0], y[1], y[2]
         # Plate yaw = home yaw + q_l1 + q_e1 + q_s1 + q_v1 (all axes are +z).
-        q[self._q_index_v] = y[5] - (phi[0] + y[0] + phi[NUM_LEGS])
-        return q
+        q[v] = y[5] - (phi[0] + y[0] + phi[NUM_LEGS])
+        return np.array(q)
+
+    def _task_from_solution(self, phi, phidot, closure) -> TaskKinematics:
+        """Task kinematics (Eqs. 2-3) at a solved closure ``closure = _solve(phi, .)``.
+
+        D = -(dr/dy)^-1 dr/dphi, ydot = D phidot and b = -(dr/dy)^-1 c(phidot, ydot), where
+        c = -sum_i w_i^2 L_i e(alpha_i) + thetadot^2 R v_k is r_k's acceleration at zero
+        angular accelerations (w_1 = phidot_l,k, w_2 = w_1 + qdot_e,k, w_3 = w_2 + phidot_s,k,
+        the absolute rates of leg k's links).
+
+        Args:
+            phi, phidot: (6,) arrays.
+        """
+        y, r, parts, it = closure
+        J = self._jacobian(parts)
+        try:
+            # One inverse serves D and b: at 6x6, np.linalg.solve costs as much as inv
+            # (its overhead is per call), and inv + two products is cheaper than two solves.
+            J_y_inv = np.linalg.inv(J[:, :6])
+        except np.linalg.LinAlgError:
+            self._fail(phi, r, it, "singular closure Jacobian")
+        D = -(J_y_inv @ J[:, 6:])
+        ydot = D @ phidot
+        yd = ydot.tolist()
+        pd = phidot.tolist()
+        thetadot2 = yd[5] * yd[5]
+        c = []
+        for k, (c1, s1, c2, s2, c3, s3, Rvx, Rvy) in enumerate(parts):
+            w1 = pd[k]
+            w2 = w1 + yd[k]
+            w3 = w2 + pd[NUM_LEGS + k]
+            w1, w2, w3 = w1 * w1, w2 * w2, w3 * w3
+            c.append(-(w1 * c1 + w2 * c2 + w3 * c3) + thetadot2 * Rvx)
+            c.append(-(w1 * s1 + w2 * s2 + w3 * s3) + thetadot2 * Rvy)
+        b = -(J_y_inv @ c)
+        y_arr = np.array(y)
+        sol = ClosureSolution(phi, y_arr, self._q_from(phi.tolist(), y), _max_abs(r), it)
+        return TaskKinematics(sol, y_arr[3:6].copy(), D[3:6].copy(), ydot[3:6], b[3:6], D, b)
+
+    def _task(self, phi, phidot, y0) -> TaskKinematics:
+        return self._task_from_solution(phi, phidot, self._solve(phi, y0))
+
+    def _virtual_task(self, phi_v, phidot_v, y0) -> TaskKinematics:
+        """:meth:`_task` at (phi_l, phi_s0) with phidot_s = 0, small-joint columns of G zeroed."""
+        tk = self._task(phi_v, phidot_v, y0)
+        G = tk.G.copy()
+        G[:, NUM_LEGS:] = 0.0
+        return TaskKinematics(tk.solution, tk.u, G, tk.u_dot, tk.Gdot_phidot, tk.D, tk.b)
 
     # ----------------------------------------------------------------- public API
     def solve_closure(self, phi, guess=None) -> ClosureSolution:
@@ -296,16 +486,16 @@ class MamiKinematics:
                 start from; the home pose when None.
 
         Raises:
-            ValueError: phi has the wrong shape or is not finite.
+            ValueError: phi has the wrong shape or is not finite, or the guess is not finite.
             ClosureError: no assembled configuration is reachable from the guess; the
                 message names the leg with the largest residual and its size.
         """
         phi = _as_vector("phi", phi, 2 * NUM_LEGS)
-        y0 = self._guess(guess)
-        y, r, _, _, _, it = self._solve(phi, y0)
-        return ClosureSolution(phi, y, self._q_from(phi, y), float(np.max(np.abs(r))), it)
+        y, r, _, it = self._solve(phi, self._guess(guess))
+        return ClosureSolution(phi, np.array(y), self._q_from(phi.tolist(), y), _max_abs(r), it)
 
     def _guess(self, guess):
+        """The Newton start y0 (a (6,) array or list of floats), or None for the home pose."""
         if guess is None:
             return None
         if isinstance(guess, ClosureSolution):
@@ -314,24 +504,27 @@ class MamiKinematics:
         if g.shape == (6,):
             return g
         if g.shape == (self.num_positions,):
-            return self.y_from_positions(g)
+            return self._y_list_from_positions(g.tolist())
         raise ValueError(f"guess must be a ClosureSolution, a (6,) y or a (10,) q; got shape {g.shape}")
+
+    def _y_list_from_positions(self, q):
+        """:meth:`y_from_positions` on a list of 10 floats, returning a list of 6."""
+        (l1, _, _), (s1, _, _), (e1, e2, e3), iv = self._q_slots
+        bx, by, L1, L2, L3, h1, h2, h3, vx, vy = self._geometry[0]
+        ql, qe, qs = q[l1], q[e1], q[s1]
+        a1 = h1 + ql
+        a2 = h2 + (ql + qe)
+        a3 = h3 + (ql + qe + qs)
+        cos, sin = math.cos, math.sin
+        tip_x = bx + (L1 * cos(a1) + L2 * cos(a2) + L3 * cos(a3))
+        tip_y = by + (L1 * sin(a1) + L2 * sin(a2) + L3 * sin(a3))
+        theta = ql + qe + qs + q[iv]
+        ct, st = cos(theta), sin(theta)
+        return [qe, q[e2], q[e3], tip_x - (ct * vx - st * vy), tip_y - (st * vx + ct * vy), theta]
 
     def y_from_positions(self, q) -> np.ndarray:
         """Elbows and plate pose of a plant configuration q (by leg 1's chain)."""
-        q = np.asarray(q, dtype=float)
-        phi = self.phi_from_positions(q)
-        q_e = q[self._q_index_e]
-        alpha = self.home_angles[0] + np.array(
-            [phi[0], phi[0] + q_e[0], phi[0] + q_e[0] + phi[NUM_LEGS]]
-        )
-        L = self.lengths[0]
-        tip = self.base[0] + (L[:, None] * np.stack([np.cos(alpha), np.sin(alpha)], 1)).sum(0)
-        theta = phi[0] + q_e[0] + phi[NUM_LEGS] + q[self._q_index_v]
-        ct, st = math.cos(theta), math.sin(theta)
-        v = self.vertices_P[0]
-        c = tip - np.array([ct * v[0] - st * v[1], st * v[0] + ct * v[1]])
-        return np.concatenate([q_e, c, [theta]])
+        return np.array(self._y_list_from_positions(np.asarray(q, dtype=float).tolist()))
 
     def phi_from_positions(self, q) -> np.ndarray:
         """The actuated angles phi = (phi_l, phi_s) in a plant configuration q."""
@@ -374,29 +567,7 @@ class MamiKinematics:
         phi = self.virtual_phi(phi)
         phidot = _as_vector("phidot", phidot, 2 * NUM_LEGS).copy()
         phidot[NUM_LEGS:] = 0.0
-        tk = self._task(phi, phidot, self._guess(guess))
-        G = tk.G.copy()
-        G[:, NUM_LEGS:] = 0.0
-        return TaskKinematics(tk.solution, tk.u, G, tk.u_dot, tk.Gdot_phidot, tk.D, tk.b)
-
-    def _task(self, phi, phidot, y0) -> TaskKinematics:
-        y, r, Lc, Ls, Rv, it = self._solve(phi, y0)
-        J_y, J_phi = self._jacobians(Lc, Ls, Rv)
-        try:
-            D = -np.linalg.solve(J_y, J_phi)
-        except np.linalg.LinAlgError:
-            self._fail(phi, r, it, "singular closure Jacobian")
-        ydot = D @ phidot
-        # Angular rates of the three links of each leg.
-        w1 = phidot[:NUM_LEGS]
-        w2 = w1 + ydot[:NUM_LEGS]
-        w3 = w2 + phidot[NUM_LEGS:]
-        w2s = np.stack([w1 * w1, w2 * w2, w3 * w3], axis=1)
-        c_tip = -np.stack([(w2s * Lc).sum(axis=1), (w2s * Ls).sum(axis=1)], axis=1)
-        c = (c_tip + ydot[5] ** 2 * Rv).reshape(-1)
-        b = -np.linalg.solve(J_y, c)
-        sol = ClosureSolution(phi, y, self._q_from(phi, y), float(np.max(np.abs(r))), it)
-        return TaskKinematics(sol, y[3:6].copy(), D[3:6].copy(), ydot[3:6], b[3:6], D, b)
+        return self._virtual_task(phi, phidot, self._guess(guess))
 
     def task_jacobians(self, phi, guess=None) -> tuple[np.ndarray, np.ndarray]:
         """(G_l, G_s) of Eq. 2 at phi."""
@@ -411,16 +582,11 @@ class MamiKinematics:
         """S (10x6) and s (10) with v = S phidot and vdot = S phiddot + s on the closure.
 
         S spans the null space of the loop-closure Jacobian (v satisfies J_c v = 0).
+        The actuated rows are the identity; the elbow rows are D's (qdot_e = D[0:3] phidot);
+        the vertex joint's row follows from q_v = theta - (q_l1 + q_e1 + q_s1):
+        S_v = D[5] - D[0] - e_l1 - e_s1 and s_v = b[5] - b[0]. Computed as S = P D + S_0,
+        s = P b with the constant 0/+-1 matrices P, S_0 built at construction (the products
+        with 0 and +-1 are exact, so this is the row copy it describes, in two NumPy calls).
         """
-        D, b = tk.D, tk.b
-        S = np.zeros((self.num_velocities, 2 * NUM_LEGS))
-        s = np.zeros(self.num_velocities)
-        S[self._v_index_l, np.arange(NUM_LEGS)] = 1.0
-        S[self._v_index_s, NUM_LEGS + np.arange(NUM_LEGS)] = 1.0
-        S[self._v_index_e] = D[:NUM_LEGS]
-        S[self._v_index_v] = D[5] - D[0]
-        S[self._v_index_v, 0] -= 1.0
-        S[self._v_index_v, NUM_LEGS] -= 1.0
-        s[self._v_index_e] = b[:NUM_LEGS]
-        s[self._v_index_v] = b[5] - b[0]
-        return S, s
+        P = self._velocity_P
+        return P @ tk.D + self._velocity_S0, P @ tk.b
