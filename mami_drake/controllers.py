@@ -128,20 +128,25 @@ def augmented_error(step: ModelStep, desired: np.ndarray) -> tuple[np.ndarray, n
 
 
 def commanded_acceleration(
-    step: ModelStep, desired: np.ndarray, gains: FeedbackGains, t: float | None = None
+    step: ModelStep, desired: np.ndarray, gains: FeedbackGains, t: float | None = None, *, error=None
 ) -> np.ndarray:
-    """Sigma = G~^-1 (K_v eps_dot + K_p eps - H~ phidot + (u_dd_d, u_dd_d)) (Eq. 74)."""
-    eps, eps_dot = augmented_error(step, desired)
+    """Sigma = G~^-1 (K_v eps_dot + K_p eps - H~ phidot + (u_dd_d, u_dd_d)) (Eq. 74).
+
+    ``error`` = (eps, eps_dot) if already computed. K_p, K_v are diagonal (Eqs. 110-111).
+    """
+    eps, eps_dot = augmented_error(step, desired) if error is None else error
     u_dd_d = desired[6:9]
-    rhs = gains.K_v @ eps_dot + gains.K_p @ eps - step.H_tilde_phidot + np.concatenate([u_dd_d, u_dd_d])
+    rhs = gains.kv_diagonal * eps_dot + gains.kp_diagonal * eps - step.H_tilde_phidot
+    rhs[:3] += u_dd_d
+    rhs[3:] += u_dd_d
     return _solve(step.G_tilde, rhs, "G~ (Eq. 38)", t)
 
 
 def stabilizing_torque(
-    step: ModelStep, desired: np.ndarray, gains: FeedbackGains, t: float | None = None
+    step: ModelStep, desired: np.ndarray, gains: FeedbackGains, t: float | None = None, *, error=None
 ) -> tuple[np.ndarray, np.ndarray]:
     """(T^s, Sigma) with T^s = N~ + I~ Sigma (Eqs. 86-87)."""
-    sigma = commanded_acceleration(step, desired, gains, t)
+    sigma = commanded_acceleration(step, desired, gains, t, error=error)
     return step.bias + step.inertia @ sigma, sigma
 
 
@@ -481,13 +486,9 @@ class MamiController(LeafSystem):
         self.robust = robust
         self.true_model = true_model
         self.P = RealContinuousLyapunovEquation(gains.A_hat, gains.Q)  # Eq. 85
-        self._mass_model = None
-        if law == "robust" and robust.bounds == "interval":
-            # I* and N are affine in the plate mass: one more model at m~ + dm gives
-            # their derivatives exactly (dm = m~ keeps the difference well scaled).
-            m_nom = model.plate_mass
-            self._mass_model = MamiModel(model.parameters.replace(plate_mass=2.0 * m_nom, payload_error=0.0))
-            self._dm = 2.0 * m_nom - m_nom
+        # The oracle's true plant differs from the model only in the plate mass, and
+        # I*, N are affine in it (MamiModel.mass_derivative): I = I~ + dm I_m.
+        self._oracle_dm = None if true_model is None else true_model.plate_mass - model.plate_mass
         kin = model.kinematics
         self._phi_q = np.concatenate([kin._q_index_l, kin._q_index_s])
         self._phi_v = kin.num_positions + np.concatenate([kin._v_index_l, kin._v_index_s])
@@ -536,7 +537,7 @@ class MamiController(LeafSystem):
         """The control law at one state: the same numbers the output ports give."""
         xs = np.asarray(plant_state, dtype=float)
         desired = np.asarray(desired, dtype=float)
-        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(desired))):
+        if not math.isfinite(xs.sum() + desired.sum()):  # any NaN or inf makes the sum non-finite
             raise ValueError(f"non-finite state or desired trajectory at t={t:.4g} s")
         q = xs[: self._nq]
         phi = xs[self._phi_q]
@@ -562,17 +563,17 @@ class MamiController(LeafSystem):
         if law == "mami_decomposition":
             T = mami_decomposition_law(step, desired, self.task_gains, self.model, phidot, t)
             return ControlOutput(torque=T, torque_s=T, torque_r=zeros, **out)
-        T_s, sigma = stabilizing_torque(step, desired, self.gains, t)
+        T_s, sigma = stabilizing_torque(step, desired, self.gains, t, error=(eps, eps_dot))
         if law == "stabilizing":
             return ControlOutput(torque=T_s, torque_s=T_s, torque_r=zeros, sigma=sigma, **out)
         true_step = None
         mass_derivative = None
+        I_m, N_m = self.model.mass_derivative(step.actual)
         if self.robust.bounds == "oracle":
-            I_true, N_true = self.true_model.dynamics.evaluate(step.actual, phidot)
-            true_step = ModelStep(step.actual, step.virtual, I_true, N_true)
+            dm = self._oracle_dm
+            true_step = ModelStep(step.actual, step.virtual, step.inertia + dm * I_m, step.bias + dm * N_m)
         else:
-            I2, N2 = self._mass_model.dynamics.evaluate(step.actual, phidot)
-            mass_derivative = ((I2 - step.inertia) / self._dm, (N2 - step.bias) / self._dm)
+            mass_derivative = (I_m, N_m)
         rt = robust_torque(
             step,
             sigma,

@@ -20,6 +20,7 @@ checked once per model (:meth:`ReducedDynamics._tau_g_vanishes`) and the term sk
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,9 +48,9 @@ class ModelStep:
     inertia: np.ndarray
     bias: np.ndarray
 
-    @property
+    @functools.cached_property
     def G_tilde(self) -> np.ndarray:
-        """G~ = [[G_l, G_s], [G_hat_l, 0]] (Eqs. 38, 40)."""
+        """G~ = [[G_l, G_s], [G_hat_l, 0]] (Eqs. 38, 40); computed once per step."""
         return np.vstack([self.actual.G, self.virtual.G])
 
     @property
@@ -164,6 +165,7 @@ class MamiModel:
         self.plant = self.mami.plant
         self.kinematics = MamiKinematics(self.mami)
         self.dynamics = ReducedDynamics(self.mami, self.kinematics)
+        self._plate_gyration = None
 
     # Kinematics, delegated (see MamiKinematics for the documentation).
     @property
@@ -221,6 +223,36 @@ class MamiModel:
         virtual = kin._virtual_task(phi_v, phidot_v, actual.solution.y)
         inertia, bias = self.dynamics.evaluate(actual, phidot)
         return ModelStep(actual, virtual, inertia, bias)
+
+    @property
+    def plate_gyration(self) -> np.ndarray:
+        """W = diag(1, 1, k^2): the plate's spatial inertia per unit mass in the plane.
+
+        k^2 = I_zz / m about the plate's centre of mass, read from the plant; the plate
+        frame's origin must be its centre of mass (the centroid), as in the SDF.
+        """
+        if self._plate_gyration is None:
+            plate = self.mami.plate
+            ctx = self.plant.CreateDefaultContext()
+            M = plate.CalcSpatialInertiaInBodyFrame(ctx)
+            if np.linalg.norm(M.get_com()) > 1e-12:
+                raise ValueError("the plate frame's origin must be the plate's centre of mass")
+            k2 = M.CalcRotationalInertia().get_moments()[2] / M.get_mass()
+            self._plate_gyration = np.array([1.0, 1.0, k2])
+        return self._plate_gyration
+
+    def mass_derivative(self, actual: TaskKinematics) -> tuple[np.ndarray, np.ndarray]:
+        """(I_m, N_m) = d(I*, N)/dm, the derivatives w.r.t. the plate mass m.
+
+        The plate (centre of mass at the origin of u = (x, y, theta)) contributes
+        m G^T W G to I* and m G^T W Gdot phidot to N (a planar rigid body has no
+        gyroscopic term), with W = :attr:`plate_gyration`. So I* = I_0 + m I_m and
+        N = N_0 + m N_m (paper-notes 3.9) with I_m = G^T W G, N_m = G^T W Gdot phidot,
+        from the task kinematics alone: no second evaluation of the tree.
+        """
+        G = actual.G
+        WG = self.plate_gyration[:, None] * G
+        return G.T @ WG, WG.T @ actual.Gdot_phidot
 
     def forward_dynamics(self, phi, phidot, torque, guess=None) -> np.ndarray:
         """phiddot = I*^-1 (T - N)."""

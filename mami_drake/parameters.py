@@ -8,6 +8,7 @@ they hold no numbers of their own.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -109,6 +110,16 @@ class FeedbackGains:
             raise ValueError(f"lambdas must be 6 positive finite numbers, got {self.lambdas!r}")
         if not (math.isfinite(self.q_scale) and self.q_scale > 0):
             raise ValueError(f"q_scale must be positive and finite, got {self.q_scale!r}")
+
+    @functools.cached_property
+    def kp_diagonal(self) -> np.ndarray:
+        """The diagonal of K_p, -lambda_i^2 (Eq. 110)."""
+        return -np.asarray(self.lambdas, dtype=float) ** 2
+
+    @functools.cached_property
+    def kv_diagonal(self) -> np.ndarray:
+        """The diagonal of K_v, -2 lambda_i (Eq. 111, sign corrected)."""
+        return -2.0 * np.asarray(self.lambdas, dtype=float)
 
     @property
     def K_p(self) -> np.ndarray:

@@ -147,3 +147,27 @@ def test_step_bundles_consistent_quantities(model, reachable):
         atol=1e-12,
     )
     assert np.linalg.cond(st.G_tilde) < 1e3  # Eq. 38's G~ is invertible near home
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mass_derivative_matches_two_tree_evaluations(seed):
+    """I*, N are affine in the plate mass; MamiModel.mass_derivative is their slope.
+
+    The analytic slope (G^T W G, G^T W Gdot phidot) must equal the finite difference of
+    two full Drake evaluations at different plate masses. Affine means the difference
+    quotient is exact up to rounding of ~1e2-sized entries: tolerance 1e-11.
+    """
+    from mami_drake import MamiModel, ModelParameters
+
+    rng = np.random.default_rng(seed)
+    light, heavy = MamiModel(ModelParameters(plate_mass=24.0)), MamiModel(ModelParameters(plate_mass=36.0))
+    phi = np.concatenate([rng.uniform(-0.15, 0.15, 3), rng.uniform(-0.3, 0.3, 3)])
+    phidot = rng.normal(size=6)
+    step = light.step(phi, phidot)
+    I_h, N_h = heavy.reduced_dynamics(phi, phidot)
+    I_m, N_m = light.mass_derivative(step.actual)
+    np.testing.assert_allclose((I_h - step.inertia) / 12.0, I_m, atol=1e-11)
+    np.testing.assert_allclose((N_h - step.bias) / 12.0, N_m, atol=1e-11)
+    # I_0 = I* - m I_m is positive semidefinite (the links alone), as the interval
+    # bounds of paper-notes 3.9 require.
+    assert np.linalg.eigvalsh(step.inertia - 24.0 * I_m).min() > 0
