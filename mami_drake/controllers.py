@@ -349,7 +349,12 @@ def robust_torque(
             K = np.linalg.solve(I_nom, I_m)
             k = r * m_nom * float(np.linalg.norm(K, 2))
             if k >= 1.0:
-                alpha = -math.inf  # the set contains plants for which the bound is void
+                when = "" if t is None else f" at t={t:.4g} s"
+                raise AssumptionViolation(
+                    f"Assumption 1 of Theorem 1 fails{when}: no positive alpha holds for the whole set "
+                    f"(paper form, interval bounds: r m~ ||I~^-1 I_m|| = {k:.3g} >= 1, so "
+                    "sigma_min(I + Gamma) has no positive lower bound; paper-notes 3.8)"
+                )
             else:
                 g = k / (1.0 - k)
                 alpha = 1.0 - g
