@@ -335,5 +335,6 @@ def test_runs_are_reproducible():
 def test_paper_form_with_interval_bounds_refuses_naming_the_set():
     # r m~ ||I~^-1 I_m||_2 >= 1 on this mechanism: the interval bound of the paper's
     # form is void for the +-20 % set (its small-joint rows amplify the payload's share).
-    with pytest.raises(AssumptionViolation, match=r"interval bounds: r m~ \|\|I~\^-1 I_m\|\| = \d+\.\d+ >= 1"):
+    message = r"interval bounds: r m~ \|\|I~\^-1 I_m\|\| = \d+\.\d+ >= 1"
+    with pytest.raises(AssumptionViolation, match=message):
         simulate(Scenario(robust_form="paper", bounds="interval", duration=0.01))
