@@ -116,14 +116,188 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_diagram(args) -> int:
+    from .diagram_picture import draw_diagram
+
+    path = draw_diagram(args.out, _scenario_from_args(args), max_depth=args.max_depth)
+    print(f"wrote {path}")
+    return 0
+
+
+CHECK_VIOLATED_EXIT = 3
+"""Exit code of ``mami-drake check`` when the log was read but violates the V bound."""
+
+
+def _floats(count: int | None):
+    def parse(text: str):
+        try:
+            values = tuple(float(p) for p in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+        if count is not None and len(values) != count:
+            raise argparse.ArgumentTypeError(
+                f"expected {count} comma-separated numbers, got {len(values)}: {text!r}"
+            )
+        return values
+
+    return parse
+
+
+def _load_log(path: Path) -> dict:
+    import zipfile
+
+    import numpy as np
+
+    if not path.is_file():
+        raise CliError(f"{path}: no such file")
+    if not zipfile.is_zipfile(path):  # np.load would guess "pickled data" for any other bytes
+        raise CliError(f"{path}: not an .npz archive (expected the named arrays t, eps, eps_dot of np.savez)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CliError(f"{path}: cannot read as .npz: {msg}") from None
+
+
+def _gains_for_log(path: Path, args):
+    """Gains of a logged run: the options, else the run's metrics.json beside it, else defaults."""
+    from .parameters import FeedbackGains
+    from .simulation import Scenario
+
+    base = Scenario()
+    q_scale, lambdas, source = base.q_scale, tuple(base.lambdas), "defaults"
+    metrics = path.parent / "metrics.json"
+    if metrics.is_file() and (args.q_scale is None or args.lambdas is None):
+        try:
+            sc = json.loads(metrics.read_text()).get("scenario", {})
+            q_scale = float(sc.get("q_scale", q_scale))
+            lambdas = tuple(float(v) for v in sc.get("lambdas", lambdas))
+            source = str(metrics)
+        except (ValueError, TypeError, AttributeError) as exc:
+            raise CliError(f"{metrics}: cannot read the run's gains: {exc}") from None
+    if args.q_scale is not None or args.lambdas is not None:
+        both = args.q_scale is not None and args.lambdas is not None
+        source = "options" if both else source + " and options"
+    q_scale = args.q_scale if args.q_scale is not None else q_scale
+    lambdas = args.lambdas if args.lambdas is not None else lambdas
+    return FeedbackGains(tuple(lambdas), q_scale), source
+
+
+def _cmd_check(args) -> int:
+    from .analysis import check_lyapunov_log
+
+    path = Path(args.log)
+    log = _load_log(path)
+    gains, source = _gains_for_log(path, args)
+    d = check_lyapunov_log(log, gains, rtol=args.rtol).as_dict()
+    print(f"{path}: {d['n_samples']} samples, t = {d['t0']:.6g}..{d['t_end']:.6g} s; "
+          f"lambda = {tuple(gains.lambdas)}, s = {gains.q_scale:g} (from {source})")
+    print(f"  delta_m = {d['delta_m']:.6g}, 1/(4 delta_m) = {d['v_ultimate']:.6g}, V0 = {d['V0']:.6g}, "
+          f"V_max = {d['V_max']:.6g}, V_final = {d['V_final']:.6g}")
+    print(f"  V bound (Eq. 94):      margin {d['v_margin']:.6g} (atol {d['atol']:.3g}), "
+          f"worst relative violation {d['worst_relative_violation']:.6g}")
+    print(f"  eps envelope (Cor. 1): margin {d['eps_envelope_margin']:.6g} m, "
+          f"projected {d['eps_projected_margin']:.6g} m, holds {d['eps_envelope_holds']}")
+    print(f"  dV/dt (Eq. 161):       margin {d['dvdt_margin']:.6g}, "
+          f"fraction of samples {d['dvdt_fraction']:.4g}")
+    if d["v_log_mismatch"] is not None:
+        print(f"  logged V vs V(eps):    {d['v_log_mismatch']:.3g} relative")
+    print(f"  Theorem 1 V bound: {'holds' if d['holds'] else 'VIOLATED'} (rtol {d['rtol']:g})")
+    return 0 if d["holds"] else CHECK_VIOLATED_EXIT
+
+
+def _cmd_montecarlo(args) -> int:
+    from .montecarlo import run_montecarlo, write_montecarlo
+
+    base = _scenario_from_args(args)
+    result = run_montecarlo(
+        base,
+        runs=args.runs,
+        seed=args.seed if args.seed is not None else 0,
+        processes=args.processes,
+        payload_range=args.payload_range,
+        max_offset=args.max_offset,
+    )
+    write_montecarlo(result, args.out)
+    print(
+        f"{result.n_runs} runs (seed {result.seed}): {result.fraction_inside:.1%} inside the envelope, "
+        f"worst eps-envelope margin {result.worst_envelope_margin:.4g} m, worst V margin "
+        f"{result.worst_relative_margin:.4g} (relative); wrote {args.out}"
+    )
+    return 0
+
+
+def _cmd_tradeoff(args) -> int:
+    from .tradeoff import run_tradeoff, write_tradeoff
+
+    base = _scenario_from_args(args)
+    rows = run_tradeoff(
+        base,
+        scales=args.scales,
+        time_steps=args.time_steps,
+        payload_errors=args.payload_errors,
+        processes=args.processes,
+    )
+    paths = write_tradeoff(rows, args.out, base=base)
+    print(f"{len(rows)} runs; wrote {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+def _add_verification_commands(sub) -> None:
+    """The Theorem 1 verification commands: check, montecarlo, tradeoff."""
+    chk = sub.add_parser(
+        "check",
+        help="check a logged run (log.npz) against Theorem 1 / Corollary 1 and print the margins",
+        description="Exit 0 if the V bound (Eq. 94) holds, 3 if it is violated, 2 on a bad file or option. "
+        "Gains: --q-scale/--lambdas, else the metrics.json beside the log, else the defaults.",
+    )
+    chk.add_argument("log", help="a log.npz with t, eps, eps_dot (and optionally V)")
+    chk.add_argument("--q-scale", dest="q_scale", type=float, default=None, help="scale s of Q (Eq. 113)")
+    chk.add_argument("--lambdas", type=_floats(6), default=None, metavar="L1,...,L6",
+                     help="the six lambdas of Eqs. 115-116")
+    chk.add_argument("--rtol", type=float, default=0.0, help="relative tolerance of the V bound (default 0)")
+    chk.set_defaults(func=_cmd_check)
+
+    mc = sub.add_parser(
+        "montecarlo",
+        help="Monte Carlo over payload error and initial offset: fraction inside the envelope",
+    )
+    _add_scenario_options(mc, with_controller=False)
+    mc.add_argument("--runs", type=int, required=True, help="number of runs")
+    mc.add_argument("--processes", type=int, default=1, help="worker processes (results do not depend on it)")
+    mc.add_argument("--payload-range", dest="payload_range", type=float, default=0.2,
+                    help="payload error drawn uniformly in [-R, R] (default 0.2)")
+    mc.add_argument("--max-offset", dest="max_offset", type=_floats(3), default=(0.005, 0.005, 0.01),
+                    metavar="DX,DY,DTHETA", help="initial offsets drawn uniformly in [-max, max] per axis")
+    mc.add_argument("--out", required=True, help="output directory")
+    mc.set_defaults(func=_cmd_montecarlo)
+
+    tr = sub.add_parser("tradeoff", help="the scale s of Q against bound, error, torque and chattering")
+    _add_scenario_options(tr, with_controller=False)
+    tr.add_argument("--scales", type=_floats(None), default=None, help="values of s (comma-separated)")
+    tr.add_argument("--time-steps", dest="time_steps", type=_floats(None), default=None,
+                    help="control periods [s] (comma-separated; default 1e-3,1e-4)")
+    tr.add_argument("--payload-errors", dest="payload_errors", type=_floats(None), default=None,
+                    help="payload errors (comma-separated; default 0.2,-0.2)")
+    tr.add_argument("--processes", type=int, default=2, help="worker processes")
+    tr.add_argument("--out", required=True, help="output directory")
+    tr.set_defaults(func=_cmd_tradeoff)
+
+
 def _add_scenario_options(p, *, with_controller: bool):
     from .controllers import CONTROLLER_NAMES
 
     if with_controller:
         p.add_argument("--controller", choices=CONTROLLER_NAMES, default=None)
     p.add_argument("--scenario", default=None, help="a scenario YAML file; options override it")
-    p.add_argument("--payload-error", dest="payload_error", type=float, default=None,
-                   help="plant plate mass = nominal * (1 + this), e.g. 0.2")
+    p.add_argument(
+        "--payload-error",
+        dest="payload_error",
+        type=float,
+        default=None,
+        help="plant plate mass = nominal * (1 + this), e.g. 0.2",
+    )
     p.add_argument("--frequency", type=float, default=None, help="f of Eqs. 117-118 [Hz]")
     p.add_argument("--amplitude", type=float, default=None, help="A of Eqs. 117-118 [m]")
     p.add_argument("--duration", type=float, default=None, help="simulated time [s]")
@@ -131,12 +305,23 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--robust-form", dest="robust_form", choices=("weighted", "paper"), default=None)
     p.add_argument("--bounds", choices=("oracle", "interval"), default=None)
     p.add_argument("--q-scale", dest="q_scale", type=float, default=None, help="scale s of Q (Eq. 113)")
-    p.add_argument("--relative-uncertainty", dest="relative_mass_uncertainty", type=float, default=None,
-                   help="r of the interval bounds, |m - m~| <= r m~")
+    p.add_argument(
+        "--relative-uncertainty",
+        dest="relative_mass_uncertainty",
+        type=float,
+        default=None,
+        help="r of the interval bounds, |m - m~| <= r m~",
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--plant", choices=("sap", "exact"), default=None)
-    p.add_argument("--initial-offset", dest="initial_offset", type=_offset, default=None,
-                   metavar="DX,DY,DTHETA", help="plate pose offset at t = 0 [m, m, rad]")
+    p.add_argument(
+        "--initial-offset",
+        dest="initial_offset",
+        type=_offset,
+        default=None,
+        metavar="DX,DY,DTHETA",
+        help="plate pose offset at t = 0 [m, m, rad]",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,6 +340,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_options(repro, with_controller=False)
     repro.add_argument("--out", required=True, help="output directory")
     repro.set_defaults(func=_cmd_reproduce)
+    diag = sub.add_parser("diagram", help="draw the simulation diagram (Graphviz dot) to FILE")
+    _add_scenario_options(diag, with_controller=True)
+    diag.add_argument("--out", required=True, help="FILE.svg, FILE.png, FILE.pdf or FILE.dot")
+    diag.add_argument(
+        "--max-depth",
+        dest="max_depth",
+        type=int,
+        default=1,
+        help="expand subdiagrams to this depth (1: the plant is one box)",
+    )
+    diag.set_defaults(func=_cmd_diagram)
+    _add_verification_commands(sub)
     return parser
 
 

@@ -74,6 +74,8 @@ def load_scenario(path: str | Path) -> Scenario:
     if not path.is_file():
         raise ScenarioError(f"scenario file not found: {path}")
     text = path.read_text()
+    if _is_blank(text):  # an empty file (or only comments) is the default scenario
+        return Scenario()
     try:
         raw = yaml_load_typed(schema=_ScenarioYaml, data=text)
     except Exception as exc:  # yaml's, ValueError or RuntimeError: find the field
@@ -82,6 +84,25 @@ def load_scenario(path: str | Path) -> Scenario:
         return _to_scenario(raw)
     except (ValueError, TypeError) as exc:
         raise ScenarioError(f"{path}: {exc}") from None
+
+
+def _is_blank(text: str) -> bool:
+    return all(not line.strip() or line.lstrip().startswith("#") for line in text.splitlines())
+
+
+def _list_fields() -> set[str]:
+    hints = typing.get_type_hints(Scenario)
+    return {f.name for f in dataclasses.fields(Scenario) if typing.get_origin(hints[f.name]) is tuple}
+
+
+def _as_number(value):
+    """PyYAML reads ``1e-3`` (no dot) as a string; Drake's loader reads it as a float."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
 
 
 def _explain(text: str, exc: Exception) -> str:
@@ -99,7 +120,11 @@ def _explain(text: str, exc: Exception) -> str:
     unknown = sorted(set(data) - known)
     if unknown:
         return f"unknown field(s) {unknown}; known fields: {sorted(known)}"
+    lists = _list_fields()
     for key, value in data.items():
+        if key in lists and not isinstance(value, list):
+            return f"field '{key}' must be a list of numbers, got {value!r}"
+        value = [_as_number(v) for v in value] if isinstance(value, list) else _as_number(value)
         try:
             yaml_load_typed(schema=_ScenarioYaml, data=yaml.safe_dump({key: value}))
         except Exception as fexc:
