@@ -41,6 +41,7 @@ __all__ = [
     "printed_gains_A_hat",
     "solve_lyapunov",
     "v_bound",
+    "v_bound_atol",
 ]
 
 Z_TERM_MAX = 0.25
@@ -54,6 +55,9 @@ MIN_LOG_SAMPLES = 3
 
 _FD_EDGE_ORDER = 2
 """Edge order of np.gradient: second-order one-sided differences at both ends."""
+
+FP_CANCELLATION_ULPS = 8.0
+"""Machine epsilons in the absolute tolerance of the V bound (see :func:`v_bound_atol`)."""
 
 
 # --------------------------------------------------------------------------------------
@@ -261,6 +265,24 @@ def v_bound(t, V0, t0: float, delta_m: float) -> np.ndarray:
     return v_ult + (np.asarray(V0, dtype=float) - v_ult) * np.exp(-delta_m * (t - t0))
 
 
+def v_bound_atol(V0: float, v_ultimate: float) -> float:
+    """Absolute floating-point tolerance of comparing V(t) with v_bound(t).
+
+    v_bound = v_ult + (V0 - v_ult) exp(-delta_m (t - t0)) is evaluated in floating point:
+    the difference V0 - v_ult, the product with exp(.) and the final sum each round to
+    within one unit in the last place, so the computed bound differs from the exact one by
+    at most ~ (2 |V0 - v_ult| + v_bound) eps <= 3 eps (V0 + v_ult). The worst case is
+    t = t0, where the exact bound *equals* V0: with V0 << v_ult (a run starting on the
+    desired trajectory, V0 ~ 1e-27) the subtraction cancels V0 completely and the computed
+    bound is 0 or a few ulps of v_ult off V0, a spurious "violation" of ~1e-27 (and an
+    infinite relative one). V itself, a 12-term quadratic form, carries a relative error of
+    ~12 eps, which is covered for V <= V0 + v_ult. FP_CANCELLATION_ULPS = 8 machine epsilons
+    of (V0 + v_ult) cover both with a factor ~2 to spare, and are ~1e-16 for the paper's
+    gains: far below any physical margin (integration errors are >= 1e-10 of v_ult).
+    """
+    return FP_CANCELLATION_ULPS * float(np.finfo(float).eps) * (abs(float(V0)) + float(v_ultimate))
+
+
 def eps_envelope(t, V0, t0: float, constants: LyapunovConstants) -> np.ndarray:
     """Corollary 1 from V: ||eps(t)|| <= ||x(t)|| <= sqrt(2 v_bound(t) / lambda_min(P)).
 
@@ -308,16 +330,22 @@ class LyapunovCheck:
         n_samples, t0, t_end: the log's extent (t0 = t[0] is the t0 of Eq. 94).
         V0, V_max, V_final: V = x^T P x / 2 (Eq. 141) at t0, its maximum, its last value.
         v_ultimate: 1/(4 delta_m); delta_m: Eq. (145).
-        v_margin: min_k (V_bound(t_k) - V(t_k)) (Eq. 94); >= 0 means the bound held.
-        worst_relative_violation: max_k (V - V_bound) / V_bound (<= 0 when the bound held).
-        eps_envelope_margin: min_k (envelope(t_k) - ||eps(t_k)||) (Corollary 1, from V).
+        v_margin: min_k (V_bound(t_k) - V(t_k)) (Eq. 94), raw (no tolerance); >= -atol
+            means the bound held to floating-point accuracy.
+        atol: the absolute floating-point tolerance of the comparison,
+            :func:`v_bound_atol` (8 eps (V0 + 1/(4 delta_m))).
+        worst_relative_violation: max_k (V - V_bound - atol) / (V_bound + atol): <= 0 when
+            the bound held to within atol; finite even when V_bound(t0) = V0 = 0.
+        eps_envelope_margin: min_k (envelope(t_k) - ||eps(t_k)||) (Corollary 1, from V), raw.
+        eps_envelope_holds: ||eps|| <= sqrt(2 ((1 + rtol) V_bound + atol) / lambda_min(P))
+            at every sample (the envelope with the same tolerances as ``holds``).
         eps_projected_margin: the same with the tighter projected envelope
             sqrt(2 V_bound lambda_max(C P^-1 C^T)).
         dvdt_margin: min_k (-delta_m V + 1/4 - dV/dt) with dV/dt by central differences
             (Eq. 161); dvdt_fraction: fraction of samples where that margin is >= 0.
         v_log_mismatch: max |V_log - V| / max(V) if the log carried V, else None.
         rtol: the tolerance used; holds: worst_relative_violation <= rtol, i.e.
-            V(t_k) <= (1 + rtol) V_bound(t_k) at every sample. The envelope follows from the
+            V(t_k) <= (1 + rtol) (V_bound(t_k) + atol) at every sample. The envelope follows from the
             V bound exactly, so ``holds`` covers it; Eq. (161) is only a sufficient condition
             and its finite-difference check is reported, not part of ``holds``.
     """
@@ -331,8 +359,10 @@ class LyapunovCheck:
     delta_m: float
     v_ultimate: float
     v_margin: float
+    atol: float
     worst_relative_violation: float
     eps_envelope_margin: float
+    eps_envelope_holds: bool
     eps_projected_margin: float
     dvdt_margin: float
     dvdt_fraction: float
@@ -374,9 +404,10 @@ def check_lyapunov_log(log: Mapping, gains: FeedbackGains, rtol: float = 0.0) ->
         log: a mapping (dict, or the NpzFile of ``np.load``) with ``t`` (N,), ``eps`` (N, 6),
             ``eps_dot`` (N, 6), and optionally ``V`` (N,) as logged by the controller.
         gains: the gains the run used (they fix P, Q, delta_m).
-        rtol: relative tolerance of ``holds`` (V <= (1 + rtol) V_bound at every sample).
-            Default 0: the theorem as stated; a sampled or integrated run may need a small
-            positive value for round-off and integration error.
+        rtol: relative tolerance of ``holds`` (V <= (1 + rtol) (V_bound + atol) at every
+            sample, atol = :func:`v_bound_atol`, the floating-point error of evaluating the
+            bound). Default 0: the theorem as stated; an integrated run may need a small
+            positive value for its integration error.
 
     Raises:
         ValueError: a field is missing, misshapen, non-finite (the message names it), t is
@@ -406,11 +437,14 @@ def check_lyapunov_log(log: Mapping, gains: FeedbackGains, rtol: float = 0.0) ->
     v = c.lyapunov_value(x)
     t0 = float(t[0])
     vb = v_bound(t, v[0], t0, c.delta_m)
-    excess = v - vb
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rel = np.where(vb > 0.0, excess / vb, np.where(excess > 0.0, np.inf, 0.0))
+    # Without a tolerance a perfect run "fails" at t0, where the exact bound equals V0 and
+    # the computed one is off by round-off (see v_bound_atol); atol > 0 also keeps the
+    # relative measure finite when V0 = 0.
+    atol = v_bound_atol(v[0], c.v_ultimate)
+    rel = (v - vb - atol) / (np.maximum(vb, 0.0) + atol)
     eps_norm = np.linalg.norm(eps, axis=1)
     envelope = eps_envelope(t, v[0], t0, c)
+    tolerant_envelope = np.sqrt(np.maximum((1.0 + rtol) * (vb + atol), 0.0) / (V_FACTOR * c.lambda_min_P))
     projected = np.sqrt(np.maximum(vb, 0.0) * c.eps_projection_gain / V_FACTOR)
     dvdt = np.gradient(v, t, edge_order=_FD_EDGE_ORDER)
     dvdt_slack = -c.delta_m * v + Z_TERM_MAX - dvdt
@@ -428,8 +462,10 @@ def check_lyapunov_log(log: Mapping, gains: FeedbackGains, rtol: float = 0.0) ->
         delta_m=c.delta_m,
         v_ultimate=c.v_ultimate,
         v_margin=float(np.min(vb - v)),
+        atol=float(atol),
         worst_relative_violation=worst,
         eps_envelope_margin=float(np.min(envelope - eps_norm)),
+        eps_envelope_holds=bool(np.all(eps_norm <= tolerant_envelope)),
         eps_projected_margin=float(np.min(projected - eps_norm)),
         dvdt_margin=float(dvdt_slack.min()),
         dvdt_fraction=float(np.mean(dvdt_slack >= 0.0)),

@@ -16,7 +16,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["CONTROLLER_STYLES", "label_of", "paper_figures", "run_figure", "style_of"]
+__all__ = [
+    "CONTROLLER_STYLES",
+    "envelope_ensemble_figure",
+    "label_of",
+    "paper_figures",
+    "run_figure",
+    "style_of",
+    "tradeoff_figure",
+]
 
 CONTROLLER_STYLES = {
     "resolved_acceleration": dict(color="#d62728", label="resolved acceleration (Luh 1980)", ls="-"),
@@ -144,10 +152,19 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
         ax.semilogy(
             t, v_bound(t, log["V"][0], t[0], c.delta_m), color="k", lw=1.0, label="bound on $V$ (Eq. 94)"
         )
+        # Corollary 1 on the same axes: ||eps|| [m, rad] under sqrt(2 V_bound / lambda_min(P)).
+        from .analysis import eps_envelope
+
+        eps_norm = np.linalg.norm(log["eps"], axis=1)
+        ax.semilogy(t, np.maximum(eps_norm, 1e-16), color="#2ca02c", lw=1.0, label=r"$\|\varepsilon\|$")
+        ax.semilogy(
+            t, eps_envelope(t, log["V"][0], t[0], c), color="#2ca02c", ls="-.", lw=1.0,
+            label=r"envelope of $\|\varepsilon\|$ (Cor. 1)",
+        )
     if np.any(log["beta"] > 0):
         ax.semilogy(t, np.maximum(log["beta"], 1e-16), color="k", ls="--", label=r"$\beta$")
         ax.semilogy(t, np.maximum(log["z_norm"], 1e-16), color="gray", ls=":", label=r"$\|z\|$")
-    ax.set_ylabel("V, bounds [-]")
+    ax.set_ylabel(r"V, bounds [-]; $\|\varepsilon\|$ [m, rad]" if gains is not None else "V, bounds [-]")
     for ax in axes.ravel():
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
@@ -156,5 +173,78 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
     fig.suptitle(title or st["label"])
     fig.tight_layout()
     fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def envelope_ensemble_figure(runs: list[dict], path: str | Path, *, title: str = "") -> Path:
+    """Every run's ||eps(t)|| under its own Corollary 1 envelope (log scale).
+
+    ``runs``: dicts with ``t``, ``eps_norm``, ``envelope`` (arrays) and ``inside`` (bool).
+    Runs that leave their envelope are drawn in red; the envelopes are thin grey.
+    """
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(8.6, 4.6))
+    n_out = 0
+    for k, r in enumerate(runs):
+        first = k == 0
+        ax.semilogy(r["t"], r["envelope"], color="0.55", lw=0.6, alpha=0.7,
+                    label=r"envelope $\sqrt{2 V_b(t) / \lambda_{min}(P)}$" if first else None)
+        inside = bool(r["inside"])
+        n_out += not inside
+        ax.semilogy(r["t"], np.maximum(r["eps_norm"], 1e-12), color="#1f77b4" if inside else "#d62728",
+                    lw=0.8, alpha=0.8, label=r"$\|\varepsilon(t)\|$ of a run" if first else None)
+    if n_out:
+        ax.plot([], [], color="#d62728", label=f"outside its envelope ({n_out})")
+    ax.set_ylabel(r"$\|\varepsilon\|$ [m, rad]")
+    _finish(fig, ax, path, title or f"{len(runs)} runs under their Corollary 1 envelopes")
+    return path
+
+
+def tradeoff_figure(rows: list[dict], path: str | Path, *, title: str = "") -> Path:
+    """The scale s of Q against the guaranteed bound, peak error, peak torque and TV(T).
+
+    ``rows``: dicts with ``q_scale``, ``time_step``, ``payload_error``, ``eps_bound_projected``,
+    ``peak_position_error``, ``peak_torque_norm``, ``torque_total_variation``,
+    ``saturated_fraction`` and ``v_bound_holds``. One line per (rate, payload error); a
+    large open marker where the V bound was violated.
+    """
+    path = Path(path)
+    fig, axes = plt.subplots(2, 2, figsize=(10.5, 7.0), sharex=True)
+    keys = sorted({(r["time_step"], r["payload_error"]) for r in rows}, key=lambda k: (-k[0], -k[1]))
+    rates = sorted({k[0] for k in keys}, reverse=True)
+    styles = {k: dict(color=f"C{rates.index(k[0])}", ls="-" if k[1] >= 0 else "--") for k in keys}
+    panels = [
+        (axes[0, 0], "peak_position_error", 1e3, "peak position error [mm]"),
+        (axes[0, 1], "peak_torque_norm", 1.0, r"peak $\|T\|$ [N m]"),
+        (axes[1, 0], "torque_total_variation", 1.0, r"total variation of $T$ [N m]"),
+        (axes[1, 1], "saturated_fraction", 1.0, r"fraction of steps with $\|z\| > 1$"),
+    ]
+    for ax, name, scale, ylabel in panels:
+        for key in keys:
+            sel = sorted((r for r in rows if (r["time_step"], r["payload_error"]) == key),
+                         key=lambda r: r["q_scale"])
+            s = np.array([r["q_scale"] for r in sel])
+            y = np.array([r[name] for r in sel]) * scale
+            ok = np.array([bool(r["v_bound_holds"]) for r in sel])
+            ax.plot(s, y, marker="o", ms=4, label=f"{1 / key[0]:g} Hz, payload {key[1]:+.0%}", **styles[key])
+            if np.any(~ok):
+                ax.plot(s[~ok], y[~ok], ls="none", marker="o", ms=9, mfc="none", mec="k")
+        ax.set_xscale("log")
+        if name != "saturated_fraction":
+            ax.set_yscale("log")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, which="both", alpha=0.3)
+    guaranteed = sorted({(r["q_scale"], r["eps_bound_projected"]) for r in rows})
+    axes[0, 0].plot([g[0] for g in guaranteed], [1e3 * g[1] for g in guaranteed], color="k", lw=1.0,
+                    label=r"guaranteed ultimate $\|\varepsilon\|$ (projected)")
+    axes[0, 0].plot([], [], ls="none", marker="o", ms=9, mfc="none", mec="k", label="V bound violated")
+    axes[0, 0].legend(fontsize=7)
+    axes[1, 1].legend(fontsize=7)
+    for ax in axes[1]:
+        ax.set_xlabel("scale $s$ of $Q$ (Eq. 113)")
+    fig.suptitle(title or "The scale of Q: guarantee, error, torque, chattering", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
     plt.close(fig)
     return path

@@ -380,3 +380,56 @@ def test_too_few_samples():
 def test_negative_rtol():
     with pytest.raises(ValueError, match="rtol"):
         check_lyapunov_log(_good_log(), FeedbackGains(), rtol=-1e-3)
+
+
+# ------------------------------------------------------- floating-point tolerance
+
+
+def test_perfect_run_starting_on_the_trajectory_holds():
+    # A run that starts on the desired trajectory has V0 ~ 1e-27 (closure round-off). The
+    # exact bound equals V0 at t0, but v_ult + (V0 - v_ult) cancels V0 completely: the raw
+    # margin is -V0 and the raw relative violation infinite. With the floating-point atol
+    # (8 eps (V0 + v_ult) ~ 2e-16) the check holds and every reported number is finite.
+    g = FeedbackGains(q_scale=2e4)
+    c = lyapunov_constants(g)
+    t = np.linspace(0.0, 1.0, 101)
+    eps = np.zeros((t.size, N))
+    eps[0, 0] = 1e-15  # V0 = P_00 eps^2 / 2 ~ 1e-26
+    eps[1:, 0] = 1e-4 * t[1:] ** 2  # a slow drift, far below the bound
+    eps_dot = np.zeros_like(eps)
+    eps_dot[1:, 0] = 2e-4 * t[1:]
+    r = check_lyapunov_log({"t": t, "eps": eps, "eps_dot": eps_dot}, g)
+    assert 0.0 < r.V0 < 1e-20
+    assert v_bound(0.0, r.V0, 0.0, c.delta_m) != r.V0  # the cancellation itself
+    assert r.atol == pytest.approx(8.0 * np.finfo(float).eps * (r.V0 + c.v_ultimate), rel=1e-12)
+    assert -r.atol <= r.v_margin < 0.0  # the raw margin is the round-off, within atol
+    assert r.holds and r.eps_envelope_holds
+    assert math.isfinite(r.worst_relative_violation) and r.worst_relative_violation <= 0.0
+
+
+def test_zero_initial_state_gives_a_finite_relative_violation():
+    r = check_lyapunov_log(_good_log(), FeedbackGains())
+    assert r.V0 == 0.0 and r.holds
+    # V = 0 everywhere: (0 - V_bound - atol) / (V_bound + atol) = -1 at every sample (it was
+    # 0/0 -> special-cased before; now the denominator is >= atol > 0).
+    assert r.worst_relative_violation == pytest.approx(-1.0, rel=1e-12)
+
+
+def test_a_violation_just_above_the_tolerance_is_reported():
+    # V(t) = V_bound(t) + 10 atol at one sample: far above round-off, so it must fail.
+    g = FeedbackGains()
+    c = lyapunov_constants(g)
+    t = np.linspace(0.0, 0.1, 11)
+    x0 = np.zeros(2 * N)
+    x0[0] = 0.3
+    v0 = float(c.lyapunov_value(x0))
+    vb = v_bound(t, v0, 0.0, c.delta_m)
+    scale = np.sqrt(vb / v0)
+    k = 5
+    atol = 8.0 * np.finfo(float).eps * (v0 + c.v_ultimate)
+    scale[k] = math.sqrt((vb[k] + 10.0 * atol) / v0)
+    xs = scale[:, None] * x0
+    r = check_lyapunov_log({"t": t, "eps": xs[:, :N], "eps_dot": xs[:, N:]}, g)
+    assert not r.holds
+    assert r.worst_relative_violation > 0.0
+    assert r.v_margin == pytest.approx(-10.0 * r.atol, rel=0.05)

@@ -1,0 +1,332 @@
+"""Monte Carlo verification of Corollary 1 over the payload uncertainty and initial errors.
+
+Each run draws a payload error uniform in [-R, R] (R = 0.2: the paper's +-20 %) and an
+initial plate offset uniform in [-max, max] per axis, runs the scenario (weighted robust
+controller by default) and checks its log with :func:`~mami_drake.analysis.check_lyapunov_log`:
+V under its bound (Eq. 94) and ||eps|| under its envelope (Corollary 1).
+
+Drake's :func:`~pydrake.systems.analysis.MonteCarloSimulation` runs the samples (its Python
+binding runs them serially), so the runs are split into chunks and each chunk is one
+``MonteCarloSimulation`` call in a worker process of a ``ProcessPoolExecutor`` (spawn).
+
+Reproducibility: run i draws from ``np.random.default_rng(SeedSequence(seed, spawn_key=(i,)))``,
+a stream fixed by (master seed, run index) alone; Drake's generator of each chunk is seeded
+from the same pair for its first run. So a seed gives identical results whatever the number
+of processes or the chunking.
+
+Drake's ``RandomSimulation`` resets the context with ``SetRandomContext`` after
+``make_simulator``; the initial configuration is therefore installed as the plant's
+*default* positions (``MultibodyPlant.SetDefaultPositions``). :class:`ReducedPlant` has no
+settable default state, so the Monte Carlo runs on the SAP plant only.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .simulation import Scenario
+
+__all__ = ["MonteCarloResult", "draw_run", "run_montecarlo", "run_seed", "write_montecarlo"]
+
+DEFAULT_MAX_OFFSET = (0.005, 0.005, 0.01)
+"""Initial offsets (dx [m], dy [m], dtheta [rad]) are drawn uniformly in +-these. At the default
+s = 2e4 a 5 mm offset already gives V0 ~ 3, i.e. 25 x 1/(4 delta_m): both branches of Eq. (94)
+are sampled (offsets near zero start inside {V <= 1/(4 delta_m)})."""
+
+
+def run_seed(seed: int, index: int) -> int:
+    """The 32-bit seed of run ``index`` under master ``seed`` (independent of the chunking)."""
+    return int(np.random.SeedSequence(int(seed), spawn_key=(int(index),)).generate_state(1)[0])
+
+
+def draw_run(
+    seed: int, index: int, payload_range: float, max_offset
+) -> tuple[float, tuple[float, float, float]]:
+    """(payload_error, initial_offset) of run ``index``: uniform draws from its own stream."""
+    rng = np.random.default_rng(run_seed(seed, index))
+    payload = float(rng.uniform(-payload_range, payload_range))
+    m = np.asarray(max_offset, dtype=float)
+    offset = tuple(float(v) for v in rng.uniform(-m, m))
+    return payload, offset
+
+
+@dataclass
+class MonteCarloResult:
+    """Outcome of :func:`run_montecarlo`.
+
+    Attributes:
+        runs: one dict per run, ordered by index: index, seed, payload_error, initial_offset,
+            inside (V bound and envelope both held), failed (text if the run raised),
+            the check's margins, and t / eps_norm / envelope arrays for the figure.
+        fraction_inside: fraction of runs with ``inside`` (failed runs count as outside).
+        worst_envelope_margin: min over runs of min_k (envelope - ||eps||) [m, rad] (raw; at
+            t0 it is >= 0 analytically, since ||eps0|| <= sqrt(2 V0 / lambda_min(P))).
+        worst_relative_margin: min over runs of min_{k >= 1} (V_bound - V) / V_bound: the
+            physical margin of Eq. (94) (at t0 the bound equals V0 exactly).
+        worst_envelope_relative_margin: the same for the envelope, min_{k >= 1} of
+            (envelope - ||eps||) / envelope.
+    """
+
+    seed: int
+    n_runs: int
+    payload_range: float
+    max_offset: tuple[float, float, float]
+    scenario: dict
+    runs: list[dict] = field(default_factory=list)
+    fraction_inside: float = 0.0
+    worst_envelope_margin: float = float("nan")
+    worst_relative_margin: float = float("nan")
+    worst_envelope_relative_margin: float = float("nan")
+    wall_time_s: float = 0.0
+
+    def summary(self) -> dict:
+        """Everything but the per-run arrays (JSON-serializable)."""
+        d = asdict(self)
+        arrays = ("t", "eps_norm", "envelope")
+        d["runs"] = [{k: v for k, v in r.items() if k not in arrays} for r in self.runs]
+        return d
+
+
+# ----------------------------------------------------------------------------- workers
+
+
+def _set_initial_state_as_default(built, scenario: Scenario) -> None:
+    from .simulation import initial_phi
+
+    kin = built.controller_model.kinematics
+    phi0 = initial_phi(scenario, built.controller_model)
+    sol0 = kin.solve_closure(phi0)
+    plant = built.plant
+    plant.SetDefaultPositions(sol0.q)  # RandomSimulation's SetRandomContext installs these
+
+
+def _evaluate(built, context, scenario: Scenario) -> dict:
+    from .analysis import check_lyapunov_log, eps_envelope, lyapunov_constants, v_bound
+    from .simulation import collect_log
+
+    log = collect_log(built, context)
+    check = check_lyapunov_log(log, scenario.gains)
+    c = lyapunov_constants(scenario.gains)
+    t = log["t"]
+    eps_norm = np.linalg.norm(log["eps"], axis=1)
+    env = eps_envelope(t, check.V0, t[0], c)
+    vb = v_bound(t, check.V0, t[0], c.delta_m)
+    d = check.as_dict()
+    d.update(
+        inside=bool(check.holds and check.eps_envelope_holds),
+        relative_margin=float(np.min((vb[1:] - log["V"][1:]) / vb[1:])),
+        envelope_relative_margin=float(np.min((env[1:] - eps_norm[1:]) / env[1:])),
+        peak_position_error=float(np.max(np.linalg.norm(log["e"][:, :2], axis=1))),
+        t=t,
+        eps_norm=eps_norm,
+        envelope=env,
+    )
+    return d
+
+
+def _run_chunk(base: Scenario, seed: int, indices: list[int], payload_range: float, max_offset) -> list[dict]:
+    """One MonteCarloSimulation over the runs ``indices`` (in a worker process)."""
+    from pydrake.common import RandomGenerator
+    from pydrake.systems.analysis import MonteCarloSimulation, Simulator
+
+    from .simulation import build_diagram
+    from .trajectories import check_workspace
+
+    pending = list(indices)
+    current: dict = {}
+    results: dict[int, dict] = {}
+
+    def make_simulator(generator):
+        i = pending.pop(0)
+        payload, offset = draw_run(seed, i, payload_range, max_offset)
+        s = base.replace(payload_error=payload, initial_offset=offset, seed=run_seed(seed, i))
+        built = build_diagram(s)
+        check_workspace(built.controller_model.kinematics, s.trajectory)
+        _set_initial_state_as_default(built, s)
+        current.update(index=i, scenario=s, built=built, payload=payload, offset=offset)
+        return Simulator(built.diagram)
+
+    def output(system, context):
+        i = current["index"]
+        d = _evaluate(current["built"], context, current["scenario"])
+        d.update(index=i, seed=run_seed(seed, i), payload_error=current["payload"],
+                 initial_offset=list(current["offset"]), failed=None)
+        results[i] = d
+        return float(d["relative_margin"])
+
+    def one_by_one(todo):
+        for i in todo:
+            pending[:] = [i]
+            try:
+                MonteCarloSimulation(make_simulator=make_simulator, output=output, final_time=base.duration,
+                                     num_samples=1, generator=RandomGenerator(run_seed(seed, i)))
+            except Exception as exc:  # a run that cannot finish is reported, not fatal
+                payload, offset = draw_run(seed, i, payload_range, max_offset)
+                results[i] = dict(index=i, seed=run_seed(seed, i), payload_error=payload,
+                                  initial_offset=list(offset), inside=False,
+                                  failed=str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc))
+
+    try:
+        MonteCarloSimulation(make_simulator=make_simulator, output=output, final_time=base.duration,
+                             num_samples=len(indices), generator=RandomGenerator(run_seed(seed, indices[0])))
+    except Exception:
+        # Redo the runs that did not finish one at a time, so that one failure is isolated.
+        one_by_one([i for i in indices if i not in results])
+    return [results[i] for i in indices]
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+class _Progress:
+    """tqdm if installed, else a counter on stderr."""
+
+    def __init__(self, total: int, enabled: bool):
+        self._bar = None
+        self._n = 0
+        self._total = total
+        self._enabled = enabled
+        if enabled:
+            try:
+                from tqdm import tqdm
+
+                self._bar = tqdm(total=total, desc="monte carlo", unit="run", file=sys.stderr)
+            except ImportError:
+                self._bar = None
+
+    def update(self, n: int) -> None:
+        self._n += n
+        if self._bar is not None:
+            self._bar.update(n)
+        elif self._enabled:
+            print(f"\rmonte carlo: {self._n}/{self._total} runs", end="", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        elif self._enabled:
+            print(file=sys.stderr)
+
+
+def run_montecarlo(
+    base: Scenario | None = None,
+    *,
+    runs: int,
+    seed: int = 0,
+    processes: int = 1,
+    payload_range: float = 0.2,
+    max_offset=DEFAULT_MAX_OFFSET,
+    chunk_size: int | None = None,
+    progress: bool = True,
+) -> MonteCarloResult:
+    """``runs`` random runs of ``base`` (payload error and initial offset drawn per run).
+
+    Raises:
+        ValueError: runs < 1, processes < 1, payload_range outside [0, 1), a negative or
+            non-finite max_offset, or an exact-plant base scenario (see the module doc).
+    """
+    base = base or Scenario()
+    if not (isinstance(runs, int) and runs >= 1):
+        raise ValueError(f"runs must be a positive integer, got {runs!r}")
+    if not (isinstance(processes, int) and processes >= 1):
+        raise ValueError(f"processes must be a positive integer, got {processes!r}")
+    if not (0.0 <= payload_range < 1.0):
+        raise ValueError(f"payload_range must be in [0, 1), got {payload_range!r}")
+    mo = np.asarray(max_offset, dtype=float)
+    if mo.shape != (3,) or not np.all(np.isfinite(mo)) or np.any(mo < 0):
+        raise ValueError(f"max_offset must be 3 finite non-negative numbers, got {max_offset!r}")
+    if base.plant != "sap":
+        raise ValueError(
+            "the Monte Carlo runs on the SAP plant only: Drake's RandomSimulation resets the context "
+            "to the default state and ReducedPlant's default state cannot be set"
+        )
+    max_offset = tuple(float(v) for v in mo)
+    if chunk_size is None:
+        chunk_size = max(1, min(8, -(-runs // (4 * processes))))
+    indices = list(range(runs))
+    chunks = [indices[k : k + chunk_size] for k in range(0, runs, chunk_size)]
+    start = time.perf_counter()
+    bar = _Progress(runs, progress)
+    done: dict[int, dict] = {}
+    try:
+        if processes == 1:
+            for ch in chunks:
+                for d in _run_chunk(base, seed, ch, payload_range, max_offset):
+                    done[d["index"]] = d
+                bar.update(len(ch))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
+                futures = {
+                    pool.submit(_run_chunk, base, seed, ch, payload_range, max_offset): ch for ch in chunks
+                }
+                for fut in as_completed(futures):
+                    for d in fut.result():
+                        done[d["index"]] = d
+                    bar.update(len(futures[fut]))
+    finally:
+        bar.close()
+    ordered = [done[i] for i in indices]
+    ok = [r for r in ordered if not r.get("failed")]
+
+    def worst(key):
+        return float(min(r[key] for r in ok)) if ok else float("nan")
+
+    return MonteCarloResult(
+        seed=int(seed),
+        n_runs=runs,
+        payload_range=float(payload_range),
+        max_offset=max_offset,
+        scenario=asdict(base),
+        runs=ordered,
+        fraction_inside=float(np.mean([bool(r["inside"]) for r in ordered])),
+        worst_envelope_margin=worst("eps_envelope_margin"),
+        worst_relative_margin=worst("relative_margin"),
+        worst_envelope_relative_margin=worst("envelope_relative_margin"),
+        wall_time_s=time.perf_counter() - start,
+    )
+
+
+def write_montecarlo(result: MonteCarloResult, out_dir: str | Path) -> list[Path]:
+    """DIR/montecarlo.json (summary), DIR/montecarlo.md and DIR/montecarlo_envelopes.png."""
+    from .plotting import envelope_ensemble_figure
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    js = out / "montecarlo.json"
+    js.write_text(json.dumps(result.summary(), indent=2, default=float))
+    ok = [r for r in result.runs if not r.get("failed")]
+    fig = envelope_ensemble_figure(
+        [dict(t=r["t"], eps_norm=r["eps_norm"], envelope=r["envelope"], inside=r["inside"]) for r in ok],
+        out / "montecarlo_envelopes.png",
+        title=(
+            f"{result.n_runs} runs, payload error U(+-{result.payload_range:.0%}), "
+            f"offsets U(+-{result.max_offset}), "
+            f"seed {result.seed}: {result.fraction_inside:.1%} inside"
+        ),
+    )
+    failed = [r for r in result.runs if r.get("failed")]
+    lines = [
+        "# Monte Carlo of Corollary 1",
+        "",
+        f"- runs: {result.n_runs} (seed {result.seed}), {len(failed)} failed",
+        f"- payload error uniform in +-{result.payload_range:.0%}; "
+        f"initial offset uniform in +-{result.max_offset}",
+        f"- fraction inside the envelope (V bound and ||eps|| envelope at every sample): "
+        f"{result.fraction_inside:.4f}",
+        f"- worst envelope margin: {result.worst_envelope_margin:.4g} m (raw, over all samples)",
+        f"- worst relative V margin after t0: {result.worst_relative_margin:.4g}",
+        f"- worst relative envelope margin after t0: {result.worst_envelope_relative_margin:.4g}",
+        "",
+    ] + [f"- run {r['index']} failed: {r['failed']}" for r in failed]
+    md = out / "montecarlo.md"
+    md.write_text("\n".join(lines) + "\n")
+    return [js, md, fig]

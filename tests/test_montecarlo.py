@@ -1,0 +1,87 @@
+"""Monte Carlo of Corollary 1 (mami_drake.montecarlo): reproducibility and reporting."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mami_drake.analysis import lyapunov_constants
+from mami_drake.montecarlo import draw_run, run_montecarlo, run_seed, write_montecarlo
+from mami_drake.simulation import Scenario
+
+BASE = Scenario(duration=0.3)  # 300 samples per run: the claims here do not need the full motion
+RUNS = 5
+SEED = 1234
+
+
+@pytest.fixture(scope="module")
+def two_processes():
+    return run_montecarlo(BASE, runs=RUNS, seed=SEED, processes=2, progress=False)
+
+
+def test_draws_depend_on_seed_and_index_only():
+    a = [draw_run(SEED, i, 0.2, (0.005, 0.005, 0.01)) for i in range(4)]
+    b = [draw_run(SEED, i, 0.2, (0.005, 0.005, 0.01)) for i in (3, 2, 1, 0)][::-1]
+    assert a == b  # no hidden state: order of drawing does not matter
+    assert len({p for p, _ in a}) == 4  # distinct runs get distinct draws
+    assert draw_run(SEED + 1, 0, 0.2, (0.005, 0.005, 0.01)) != a[0]
+    assert run_seed(SEED, 0) != run_seed(SEED, 1)
+    for p, off in a:
+        assert -0.2 <= p <= 0.2 and np.all(np.abs(off) <= np.array([0.005, 0.005, 0.01]))
+
+
+@pytest.mark.slow
+def test_same_seed_same_results_whatever_the_processes(two_processes):
+    one = run_montecarlo(BASE, runs=RUNS, seed=SEED, processes=1, chunk_size=2, progress=False)
+    assert [r["index"] for r in two_processes.runs] == list(range(RUNS))
+    for a, b in zip(two_processes.runs, one.runs, strict=True):
+        assert a["payload_error"] == b["payload_error"] and a["initial_offset"] == b["initial_offset"]
+        # deterministic simulation: bit-identical margins
+        assert a["v_margin"] == b["v_margin"] and a["eps_envelope_margin"] == b["eps_envelope_margin"]
+        np.testing.assert_array_equal(a["eps_norm"], b["eps_norm"])
+    assert one.fraction_inside == two_processes.fraction_inside
+    assert one.worst_relative_margin == two_processes.worst_relative_margin
+
+
+@pytest.mark.slow
+def test_fraction_and_margins_are_reported(two_processes, tmp_path):
+    r = two_processes
+    c = lyapunov_constants(BASE.gains)
+    assert 0.0 <= r.fraction_inside <= 1.0
+    # The weighted robust controller meets Theorem 1's assumptions: every run stays inside
+    # (SAP at 1 kHz; measured relative V margins after t0 >= 1e-3).
+    assert r.fraction_inside == 1.0
+    assert all(not run["failed"] for run in r.runs)
+    assert r.worst_relative_margin > 0.0 and r.worst_envelope_margin > 0.0
+    # the random offsets really vary V0 (both branches of Eq. 94 are possible)
+    v0 = np.array([run["V0"] for run in r.runs])
+    assert v0.max() > c.v_ultimate and np.ptp(v0) > 0.0
+    # each run's V0 is that of its drawn offset: the initial state reached the simulation
+    for run in r.runs:
+        assert run["V0"] > 0.0
+    paths = write_montecarlo(r, tmp_path)
+    assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
+    summary = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert summary["fraction_inside"] == r.fraction_inside and len(summary["runs"]) == RUNS
+    assert "worst_envelope_margin" in summary
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(runs=0), "runs"),
+        (dict(runs=2, processes=0), "processes"),
+        (dict(runs=2, payload_range=1.5), "payload_range"),
+        (dict(runs=2, max_offset=(0.1, -0.1, 0.0)), "max_offset"),
+    ],
+)
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        run_montecarlo(BASE, progress=False, **kwargs)
+
+
+def test_exact_plant_is_refused_with_the_reason():
+    with pytest.raises(ValueError, match="SAP plant only"):
+        run_montecarlo(BASE.replace(plant="exact"), runs=1, progress=False)
