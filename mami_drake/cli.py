@@ -63,6 +63,8 @@ _SCENARIO_OPTIONS = {
     "plant": "plant",
     "initial_offset": "initial_offset",
     "relative_mass_uncertainty": "relative_mass_uncertainty",
+    "controller_sampling": "controller_sampling",
+    "integrator_accuracy": "integrator_accuracy",
 }
 
 
@@ -314,6 +316,10 @@ def _add_scenario_options(p, *, with_controller: bool):
     )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--plant", choices=("sap", "exact"), default=None)
+    p.add_argument("--controller-sampling", dest="controller_sampling", choices=("sampled", "continuous"),
+                   default=None, help="exact plant: zero-order hold at --time-step, or continuous")
+    p.add_argument("--integrator-accuracy", dest="integrator_accuracy", type=float, default=None,
+                   help="exact plant: target accuracy of Drake's error-controlled integrator")
     p.add_argument(
         "--initial-offset",
         dest="initial_offset",

@@ -62,7 +62,8 @@ class ReducedPlant(LeafSystem):
       (phi_l1, phi_l2, phi_l3, phi_s1, phi_s2, phi_s3).
 
     The continuous state is x = (phi, phidot) (6 generalized positions, 6 generalized
-    velocities); its default is the home pose at rest. Set it with :meth:`SetPhiState`.
+    velocities); its default is the home pose at rest, or (``default_phi``,
+    ``default_phidot``) given to the constructor. Set it in a context with :meth:`SetPhiState`.
 
     The dynamics are evaluated by ``model`` (its closure kinematics and its reduced
     dynamics), which may carry another payload than a controller's model. The model
@@ -76,7 +77,14 @@ class ReducedPlant(LeafSystem):
             names the simulation time, the leg and its residual.
     """
 
-    def __init__(self, model: MamiModel, *, name: str = "ReducedPlant"):
+    def __init__(
+        self,
+        model: MamiModel,
+        *,
+        name: str = "ReducedPlant",
+        default_phi=None,
+        default_phidot=None,
+    ):
         super().__init__()
         if not isinstance(model, MamiModel):
             raise TypeError(f"model must be a MamiModel, got {type(model).__name__}")
@@ -90,7 +98,11 @@ class ReducedPlant(LeafSystem):
         if sorted(self._actuator_phi.tolist()) != list(range(_NPHI)):
             raise ValueError(f"actuator map {self._actuator_phi} is not a permutation of phi")
 
-        self.DeclareContinuousState(_NPHI, _NPHI, 0)
+        # The default state (what Drake's SetDefaultContext / SetRandomContext install,
+        # e.g. in RandomSimulation) is fixed here: home at rest unless given.
+        phi0 = np.zeros(_NPHI) if default_phi is None else _as_vector("default_phi", default_phi)
+        phidot0 = np.zeros(_NPHI) if default_phidot is None else _as_vector("default_phidot", default_phidot)
+        self.DeclareContinuousState(BasicVector(np.concatenate([phi0, phidot0])), _NPHI, _NPHI, 0)
         self._actuation = self.DeclareVectorInputPort("actuation", _NPHI)
         self._closure = self.DeclareCacheEntry(
             "loop closure at (phi, phidot)",

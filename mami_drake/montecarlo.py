@@ -16,8 +16,8 @@ of processes or the chunking.
 
 Drake's ``RandomSimulation`` resets the context with ``SetRandomContext`` after
 ``make_simulator``; the initial configuration is therefore installed as the plant's
-*default* positions (``MultibodyPlant.SetDefaultPositions``). :class:`ReducedPlant` has no
-settable default state, so the Monte Carlo runs on the SAP plant only.
+*default* positions (``MultibodyPlant.SetDefaultPositions``); :class:`ReducedPlant` is built
+with it as its default state (``build_diagram``). Both plants are supported.
 """
 
 from __future__ import annotations
@@ -104,8 +104,9 @@ def _set_initial_state_as_default(built, scenario: Scenario) -> None:
     kin = built.controller_model.kinematics
     phi0 = initial_phi(scenario, built.controller_model)
     sol0 = kin.solve_closure(phi0)
-    plant = built.plant
-    plant.SetDefaultPositions(sol0.q)  # RandomSimulation's SetRandomContext installs these
+    if scenario.plant == "sap":
+        built.plant.SetDefaultPositions(sol0.q)  # RandomSimulation's SetRandomContext installs these
+    # The exact plant (ReducedPlant) is built with the initial phi as its default state.
 
 
 def _evaluate(built, context, scenario: Scenario) -> dict:
@@ -231,7 +232,7 @@ def run_montecarlo(
 
     Raises:
         ValueError: runs < 1, processes < 1, payload_range outside [0, 1), a negative or
-            non-finite max_offset, or an exact-plant base scenario (see the module doc).
+            non-finite max_offset.
     """
     base = base or Scenario()
     if not (isinstance(runs, int) and runs >= 1):
@@ -243,11 +244,6 @@ def run_montecarlo(
     mo = np.asarray(max_offset, dtype=float)
     if mo.shape != (3,) or not np.all(np.isfinite(mo)) or np.any(mo < 0):
         raise ValueError(f"max_offset must be 3 finite non-negative numbers, got {max_offset!r}")
-    if base.plant != "sap":
-        raise ValueError(
-            "the Monte Carlo runs on the SAP plant only: Drake's RandomSimulation resets the context "
-            "to the default state and ReducedPlant's default state cannot be set"
-        )
     max_offset = tuple(float(v) for v in mo)
     if chunk_size is None:
         chunk_size = max(1, min(8, -(-runs // (4 * processes))))

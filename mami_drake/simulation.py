@@ -209,7 +209,9 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
             raise ValueError("the Meshcat animation (--html) needs the SAP plant (--plant sap)")
         from .exact_plant import ReducedPlant
 
-        exact = builder.AddSystem(ReducedPlant(model=plant_model))
+        # The run's initial configuration is the plant's default state, so Drake's
+        # RandomSimulation (which resets contexts to defaults) starts there too.
+        exact = builder.AddSystem(ReducedPlant(plant_model, default_phi=initial_phi(s, controller_model)))
         exact.set_name("exact_plant")
         plant = exact
         state_port = exact.GetOutputPort("state")

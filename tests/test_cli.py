@@ -109,3 +109,13 @@ def test_entry_point_exits_2_without_traceback(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("mami-drake: error:")
+
+
+def test_exact_plant_options_reach_the_scenario(tmp_path):
+    out = tmp_path / "exact"
+    rc = main(["simulate", "--plant", "exact", "--controller-sampling", "continuous",
+               "--integrator-accuracy", "1e-7", "--duration", "0.1", "--out", str(out)])
+    assert rc == 0
+    scenario = json.loads((out / "metrics.json").read_text())["scenario"]
+    assert (scenario["plant"], scenario["controller_sampling"], scenario["integrator_accuracy"]) == (
+        "exact", "continuous", 1e-7)

@@ -82,6 +82,13 @@ def test_bad_arguments(kwargs, match):
         run_montecarlo(BASE, progress=False, **kwargs)
 
 
-def test_exact_plant_is_refused_with_the_reason():
-    with pytest.raises(ValueError, match="SAP plant only"):
-        run_montecarlo(BASE.replace(plant="exact"), runs=1, progress=False)
+@pytest.mark.slow
+def test_exact_plant_runs_start_from_their_drawn_offsets(two_processes):
+    # RandomSimulation resets each context to the system's defaults; ReducedPlant is built
+    # with the drawn initial configuration as its default state, so every run starts at
+    # its own offset: V0 equals the SAP run's V0 for the same draw (same closure, at rest).
+    exact = run_montecarlo(BASE.replace(plant="exact"), runs=2, seed=SEED, processes=1, progress=False)
+    assert exact.fraction_inside == 1.0 and all(not run["failed"] for run in exact.runs)
+    for a, b in zip(exact.runs, two_processes.runs[:2], strict=True):
+        assert a["initial_offset"] == b["initial_offset"]
+        np.testing.assert_allclose(a["V0"], b["V0"], rtol=1e-9)
