@@ -550,9 +550,7 @@ class MamiController(LeafSystem):
         try:
             step = self.model.step(phi, phidot, guess=q)
         except ClosureError as exc:
-            raise ClosureError(
-                f"at t={t:.4g} s: {exc}", leg=exc.leg, residual=exc.residual, phi=exc.phi
-            ) from exc
+            raise exc.prefixed(f"at t={t:.4g} s: ") from exc
         eps, eps_dot = augmented_error(step, desired)
         x = np.concatenate([eps, eps_dot])
         V = 0.5 * float(x @ self.P @ x)

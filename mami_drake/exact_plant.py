@@ -171,11 +171,8 @@ class ReducedPlant(LeafSystem):
                 first_error = first_error or exc
         if tk is None:
             exc = first_error
-            raise ClosureError(
-                f"{self.get_name()}: loop closure failed at t = {context.get_time():.9g} s: {exc}",
-                leg=exc.leg,
-                residual=exc.residual,
-                phi=exc.phi,
+            raise exc.prefixed(
+                f"{self.get_name()}: loop closure failed at t = {context.get_time():.9g} s: "
             ) from exc
         S, s = kin.generalized_velocity_map(tk)
         abstract_value.set_value(_Closure(tk, S, s))

@@ -52,6 +52,10 @@ class ClosureError(RuntimeError):
         self.residual = residual
         self.phi = phi
 
+    def prefixed(self, prefix: str) -> ClosureError:
+        """The same error with ``prefix`` (e.g. the time) before its message."""
+        return ClosureError(f"{prefix}{self}", leg=self.leg, residual=self.residual, phi=self.phi)
+
 
 @dataclass(frozen=True)
 class ClosureSolution:

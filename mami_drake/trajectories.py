@@ -157,9 +157,4 @@ def check_workspace(
             phi = inverse_kinematics(kinematics, u)
             guess = kinematics.solve_closure(phi, guess)
         except ClosureError as exc:
-            raise ClosureError(
-                f"the trajectory leaves the workspace at t={t:.4g} s: {exc}",
-                leg=exc.leg,
-                residual=exc.residual,
-                phi=exc.phi,
-            ) from exc
+            raise exc.prefixed(f"the trajectory leaves the workspace at t={t:.4g} s: ") from exc
