@@ -165,6 +165,9 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
         ax.semilogy(t, np.maximum(log["beta"], 1e-16), color="k", ls="--", label=r"$\beta$")
         ax.semilogy(t, np.maximum(log["z_norm"], 1e-16), color="gray", ls=":", label=r"$\|z\|$")
     ax.set_ylabel(r"V, bounds [-]; $\|\varepsilon\|$ [m, rad]" if gains is not None else "V, bounds [-]")
+    # Runs start on the trajectory (V(0) ~ 1e-27): show eight decades below the top only.
+    top = max(line.get_ydata().max() for line in ax.get_lines())
+    ax.set_ylim(bottom=1e-8 * top)
     for ax in axes.ravel():
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
