@@ -266,6 +266,8 @@ def _gerschgorin_lower(A: np.ndarray) -> float:
 
 @dataclass
 class RobustTerms:
+    """T^r (phi's order) with the bound functions it used (Eqs. 79, 91, 96, 105, 107)."""
+
     torque: np.ndarray
     alpha: float
     beta: float
@@ -382,7 +384,6 @@ def robust_torque(
     return RobustTerms(torque, float(alpha), float(beta), float(gamma), float(delta), z_norm)
 
 
-_BOUND_NAMES = ("alpha", "beta", "gamma", "delta", "z_norm")
 
 DIAGNOSTICS_LAYOUT = (
     ("torque", 6),
