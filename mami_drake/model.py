@@ -260,6 +260,41 @@ def _prepare_sdf(path: Path, params: ModelParameters) -> tuple[str, tuple, float
     return text, tuple(balls), plate_mass
 
 
+def _parse_into(plant: MultibodyPlant, path: Path, text: str) -> ModelInstanceIndex:
+    """Parses the (prepared) SDF text of ``path`` into ``plant``; returns the instance."""
+    parser = Parser(plant)
+    parser.package_map().AddPackageXml(str(models_dir() / "package.xml"))
+    if path.parent.resolve() != models_dir().resolve() and (path.parent / "package.xml").is_file():
+        parser.package_map().AddPackageXml(str(path.parent / "package.xml"))
+    try:
+        (instance,) = parser.AddModelsFromString(text, "sdf")
+    except Exception as exc:  # Drake raises RuntimeError with the parser's diagnostic.
+        raise ModelError(f"Drake could not parse {path}: {exc}") from exc
+    return instance
+
+
+def MakeMamiGeometryPlant(
+    scene_graph: SceneGraph,
+    parameters: ModelParameters = ModelParameters(),
+    *,
+    model_path: str | Path | None = None,
+) -> MultibodyPlant:
+    """A finalized, query-only plant of the manipulator registered with ``scene_graph``.
+
+    It is not added to any diagram (so it is never simulated): it only gives the
+    geometry of a configuration, e.g. to draw the exact reduced plant
+    (:class:`~mami_drake.exact_plant.ReducedPlant`) through
+    ``MultibodyPositionToGeometryPose``. The caller keeps it alive as long as the diagram.
+    """
+    path = Path(model_path) if model_path is not None else default_model_path()
+    text, _, _ = _prepare_sdf(path, parameters)
+    plant = MultibodyPlant(time_step=0.0)
+    plant.RegisterAsSourceForSceneGraph(scene_graph)
+    _parse_into(plant, path, text)
+    plant.Finalize()
+    return plant
+
+
 def AddMamiPlant(
     builder: DiagramBuilder | None = None,
     parameters: ModelParameters = ModelParameters(),
@@ -291,14 +326,7 @@ def AddMamiPlant(
         discrete_contact_approximation=params.discrete_contact_approximation,
     )
     plant, scene_graph = AddMultibodyPlant(config, builder)
-    parser = Parser(plant)
-    parser.package_map().AddPackageXml(str(models_dir() / "package.xml"))
-    if path.parent.resolve() != models_dir().resolve() and (path.parent / "package.xml").is_file():
-        parser.package_map().AddPackageXml(str(path.parent / "package.xml"))
-    try:
-        (instance,) = parser.AddModelsFromString(text, "sdf")
-    except Exception as exc:  # Drake raises RuntimeError with the parser's diagnostic.
-        raise ModelError(f"Drake could not parse {path}: {exc}") from exc
+    instance = _parse_into(plant, path, text)
     plant.Finalize()
 
     def joint(name):

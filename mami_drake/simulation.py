@@ -205,8 +205,6 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
             vis_params.publish_period = max(s.time_step, 1.0 / 60.0)
             visualizer = MeshcatVisualizer.AddToBuilder(builder, mami.scene_graph, meshcat, vis_params)
     else:
-        if meshcat is not None:
-            raise ValueError("the Meshcat animation (--html) needs the SAP plant (--plant sap)")
         from .exact_plant import ReducedPlant
 
         # The run's initial configuration is the plant's default state, so Drake's
@@ -216,6 +214,25 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         plant = exact
         state_port = exact.GetOutputPort("state")
         actuation_port = exact.GetInputPort("actuation")
+        if meshcat is not None:
+            # Draw the exact plant: its q through a query-only plant's geometry.
+            from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams, SceneGraph
+            from pydrake.systems.rendering import MultibodyPositionToGeometryPose
+
+            from .model import MakeMamiGeometryPlant
+
+            scene_graph = builder.AddSystem(SceneGraph())
+            geometry_plant = MakeMamiGeometryPlant(scene_graph, true_params)
+            to_pose = builder.AddSystem(
+                MultibodyPositionToGeometryPose(geometry_plant, input_multibody_state=True)
+            )
+            builder.Connect(state_port, to_pose.get_input_port())
+            builder.Connect(
+                to_pose.get_output_port(), scene_graph.get_source_pose_port(geometry_plant.get_source_id())
+            )
+            vis_params = MeshcatVisualizerParams()
+            vis_params.publish_period = max(s.time_step, 1.0 / 60.0)
+            visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, vis_params)
     builder.Connect(traj.desired_output, controller.desired_input)
     builder.Connect(state_port, controller.state_input)
     if s.plant == "exact" and s.controller_sampling == "sampled":
@@ -242,6 +259,9 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     )
     if meshcat is not None:
         built.extras["visualizer"] = visualizer
+        if s.plant == "exact":
+            # MultibodyPositionToGeometryPose holds only a reference to it.
+            built.extras["geometry_plant"] = geometry_plant
     return built
 
 

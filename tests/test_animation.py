@@ -106,3 +106,17 @@ def test_an_empty_meshcat_page_fails_the_same_check(tmp_path):
     ok, counts = mechanism_is_drawn(img)
     assert not ok, counts
     assert counts["plate"] < 50 and counts["blue"] < 50, counts
+
+
+def test_exact_plant_page_shows_the_mechanism(tmp_path):
+    # The exact plant has no SceneGraph of its own: its q is drawn through a query-only
+    # plant (MakeMamiGeometryPlant + MultibodyPositionToGeometryPose).
+    html = tmp_path / "exact.html"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mami_drake.cli", "simulate", "--plant", "exact", "--duration", "0.1",
+         "--out", str(tmp_path / "run"), "--html", str(html)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    ok, counts = mechanism_is_drawn(screenshot(html, tmp_path / "exact.png", tmp_path / "profile"))
+    assert ok, counts
