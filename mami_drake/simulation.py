@@ -32,7 +32,6 @@ from .controllers import (
     make_controller,
 )
 from .dynamics import MamiModel
-from .kinematics import ClosureError
 from .model import AddMamiPlant
 from .parameters import FeedbackGains, ModelParameters, TaskGains
 from .trajectories import PaperTrajectory, TrajectoryParameters, check_workspace, inverse_kinematics
@@ -310,13 +309,9 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
         visualizer.StartRecording(False)
     simulator.Initialize()
     start = time.perf_counter()
-    try:
-        simulator.AdvanceTo(s.duration)
-    except ClosureError:
-        raise
-    except RuntimeError as exc:
-        # Errors raised inside a Calc reach us wrapped by pybind; keep the first line.
-        raise RuntimeError(str(exc).splitlines()[0]) from exc
+    # Errors raised inside a Calc method (ClosureError, AssumptionViolation,
+    # SingularJacobianError, ...) reach here with their own type through pybind.
+    simulator.AdvanceTo(s.duration)
     wall = time.perf_counter() - start
     if visualizer is not None:
         visualizer.StopRecording()

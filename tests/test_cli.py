@@ -119,3 +119,23 @@ def test_exact_plant_options_reach_the_scenario(tmp_path):
     scenario = json.loads((out / "metrics.json").read_text())["scenario"]
     assert (scenario["plant"], scenario["controller_sampling"], scenario["integrator_accuracy"]) == (
         "exact", "continuous", 1e-7)
+
+
+def test_failure_during_the_run_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path):
+    """An error raised inside a Calc after t = 0 crosses pybind with its type intact."""
+    from mami_drake import controllers
+    from mami_drake.kinematics import ClosureError
+
+    real = controllers.MamiController.compute
+
+    def failing(self, t, state, desired):
+        if t > 0.05:  # a loop that stops closing mid-run
+            raise ClosureError(f"at t={t:.4g} s: loop of leg 2 cannot close", leg=2, residual=0.01,
+                               phi=np.zeros(6))
+        return real(self, t, state, desired)
+
+    monkeypatch.setattr(controllers.MamiController, "compute", failing)
+    rc = main(["simulate", "--duration", "0.1", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "at t=0.051 s: loop of leg 2 cannot close" in err
