@@ -32,6 +32,7 @@ from .controllers import (
     make_controller,
 )
 from .dynamics import MamiModel
+from .kinematics import ClosureError
 from .model import AddMamiPlant
 from .parameters import FeedbackGains, ModelParameters, TaskGains
 from .trajectories import PaperTrajectory, TrajectoryParameters, check_workspace, inverse_kinematics
@@ -276,7 +277,10 @@ class SimulationResult:
 def initial_phi(scenario: Scenario, model: MamiModel) -> np.ndarray:
     """The actuated angles at t = 0: the plate at home plus the initial offset."""
     u0 = model.kinematics.home_pose + np.asarray(scenario.initial_offset, dtype=float)
-    return inverse_kinematics(model.kinematics, u0)
+    try:
+        return inverse_kinematics(model.kinematics, u0)
+    except ClosureError as exc:
+        raise exc.prefixed(f"the initial offset {tuple(scenario.initial_offset)} is outside the workspace: ") from exc
 
 
 def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) -> SimulationResult:

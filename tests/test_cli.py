@@ -79,6 +79,8 @@ BAD = [
         "leaves the workspace at t=0.325 s: leg 2 cannot reach",
     ),
     (["simulate", "--initial-offset", "0.1,0.2", "--out", "X"], "expected DX,DY,DTHETA"),
+    (["simulate", "--initial-offset", "2,0,0", "--out", "X"],
+     "the initial offset (2.0, 0.0, 0.0) is outside the workspace: leg 1 cannot reach"),
     (
         ["simulate", "--robust-form", "paper", "--duration", "0.05", "--out", "X"],
         "Assumption 1 of Theorem 1 fails at t=0 s",
