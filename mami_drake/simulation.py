@@ -280,7 +280,8 @@ def initial_phi(scenario: Scenario, model: MamiModel) -> np.ndarray:
     try:
         return inverse_kinematics(model.kinematics, u0)
     except ClosureError as exc:
-        raise exc.prefixed(f"the initial offset {tuple(scenario.initial_offset)} is outside the workspace: ") from exc
+        where = f"the initial offset {tuple(scenario.initial_offset)} is outside the workspace: "
+        raise exc.prefixed(where) from exc
 
 
 def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) -> SimulationResult:
