@@ -93,7 +93,7 @@ def conditioning_grid(model: MamiModel, xs, ys, *, theta: float = 0.0, phi_s=Non
     at ``phi_s``, nominal by default) and evaluated by :meth:`MamiModel.step`; unreachable
     poses (a leg too short or too long, or a closure that fails) are NaN.
     """
-    from .trajectories import inverse_kinematics
+    from .trajectories import inverse_closure
 
     xs = np.asarray(xs, dtype=float)
     ys = np.asarray(ys, dtype=float)
@@ -104,10 +104,11 @@ def conditioning_grid(model: MamiModel, xs, ys, *, theta: float = 0.0, phi_s=Non
     for i, y in enumerate(ys):
         for j, x in enumerate(xs):
             try:
-                phi = inverse_kinematics(model.kinematics, [x, y, theta], phi_s)
-                step = model.step(phi, zero)
+                # The closed form places the plate (and the elbows) on the home assembly mode.
+                sol = inverse_closure(model.kinematics, [x, y, theta], phi_s)
+                step = model.step(sol.phi, zero, guess=sol)
             except ClosureError:
-                continue
+                continue  # outside the workspace: a leg too short or too long
             if not np.allclose(step.actual.u, [x, y, theta], atol=1e-6):
                 continue  # the closure found another assembly mode: not this pose
             c_l[i, j] = np.linalg.cond(step.actual.G_l)

@@ -35,7 +35,13 @@ from .dynamics import MamiModel
 from .kinematics import ClosureError
 from .model import AddMamiPlant
 from .parameters import FeedbackGains, ModelParameters, TaskGains
-from .trajectories import PaperTrajectory, TrajectoryParameters, check_workspace, inverse_kinematics
+from .trajectories import (
+    PaperTrajectory,
+    TrajectoryParameters,
+    check_workspace,
+    inverse_closure,
+    inverse_kinematics,
+)
 
 __all__ = ["Scenario", "SimulationResult", "build_diagram", "simulate", "compute_metrics", "LOG_FIELDS"]
 
@@ -296,7 +302,7 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
     kin = built.controller_model.kinematics
     check_workspace(kin, s.trajectory)
     phi0 = initial_phi(s, built.controller_model)
-    sol0 = kin.solve_closure(phi0)
+    sol0 = inverse_closure(kin, kin.home_pose + np.asarray(s.initial_offset, dtype=float))
     simulator = Simulator(built.diagram)
     context = simulator.get_mutable_context()
     if s.plant == "sap":

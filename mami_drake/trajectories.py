@@ -19,9 +19,15 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
-from .kinematics import ClosureError, MamiKinematics
+from .kinematics import ClosureError, ClosureSolution, MamiKinematics
 
-__all__ = ["TrajectoryParameters", "PaperTrajectory", "inverse_kinematics", "check_workspace"]
+__all__ = [
+    "TrajectoryParameters",
+    "PaperTrajectory",
+    "inverse_kinematics",
+    "inverse_closure",
+    "check_workspace",
+]
 
 
 @dataclass(frozen=True)
@@ -84,6 +90,23 @@ class PaperTrajectory(LeafSystem):
 
 
 def inverse_kinematics(kinematics: MamiKinematics, u, phi_s=None) -> np.ndarray:
+    """phi = (phi_l, phi_s) placing the plate at pose u; see :func:`inverse_closure`."""
+    return _inverse(kinematics, u, phi_s)[0]
+
+
+def inverse_closure(kinematics: MamiKinematics, u, phi_s=None) -> ClosureSolution:
+    """The whole assembled configuration with the plate at pose u (small joints at phi_s).
+
+    The closed form gives phi and the elbows; Newton then only polishes the residual to
+    the solver's tolerance (one or two steps), so the result is on the home assembly mode
+    even far from home, where Newton from the home pose can fail or change mode.
+    """
+    phi, q_e = _inverse(kinematics, u, phi_s)
+    y = np.concatenate([q_e, np.asarray(u, dtype=float)])
+    return kinematics.solve_closure(phi, y)
+
+
+def _inverse(kinematics: MamiKinematics, u, phi_s=None) -> tuple[np.ndarray, np.ndarray]:
     """phi = (phi_l, phi_s) placing the plate at pose u with the small joints at phi_s.
 
     Closed form: with phi_s fixed, each leg is a two-link arm whose second link is the
@@ -99,6 +122,7 @@ def inverse_kinematics(kinematics: MamiKinematics, u, phi_s=None) -> np.ndarray:
     phi_s = np.zeros(3) if phi_s is None else np.asarray(phi_s, dtype=float)
     ct, st = math.cos(u[2]), math.sin(u[2])
     phi_l = np.empty(3)
+    q_e = np.empty(3)
     for k in range(3):
         L1, L2, Ls = kin.lengths[k]
         a1, a2, a3 = kin.home_angles[k]
@@ -134,7 +158,13 @@ def inverse_kinematics(kinematics: MamiKinematics, u, phi_s=None) -> np.ndarray:
         base_angle = math.atan2(d_vec[1], d_vec[0])
         alpha1 = base_angle + side * beta
         phi_l[k] = math.atan2(math.sin(alpha1 - a1), math.cos(alpha1 - a1))
-    return np.concatenate([phi_l, phi_s])
+        # The elbow: the rigid pair distal + small link points from E to V, rotated back
+        # by the angle of w; q_e = alpha2 - alpha1 - (a2 - a1).
+        E = kin.base[k] + L1 * np.array([math.cos(alpha1), math.sin(alpha1)])
+        alpha2 = math.atan2(V[1] - E[1], V[0] - E[0]) - math.atan2(w[1], w[0])
+        d_e = alpha2 - alpha1 - (a2 - a1)
+        q_e[k] = math.atan2(math.sin(d_e), math.cos(d_e))
+    return np.concatenate([phi_l, phi_s]), q_e
 
 
 def check_workspace(
@@ -150,11 +180,9 @@ def check_workspace(
         ClosureError: naming the first time at which a leg cannot reach, and the leg.
     """
     n = max(2, int(math.ceil(trajectory.duration * samples_per_second)) + 1)
-    guess = None
     for t in np.linspace(0.0, trajectory.duration, n):
         u = trajectory.evaluate(float(t), origin)[:3]
         try:
-            phi = inverse_kinematics(kinematics, u)
-            guess = kinematics.solve_closure(phi, guess)
+            inverse_closure(kinematics, u)
         except ClosureError as exc:
             raise exc.prefixed(f"the trajectory leaves the workspace at t={t:.4g} s: ") from exc

@@ -273,3 +273,22 @@ def test_continuation_reaches_edge_of_sampling_box(model):
         phi = sign * np.array([0.15, -0.15, 0.15, 0.3, -0.3, 0.3])
         sol = solve_by_continuation(model, phi)
         assert sol.residual <= CLOSURE_TOL
+
+
+@pytest.mark.parametrize("u", [(0.45, 0.55, 0.0), (0.5, 0.5, 0.0), (-0.65, 0.2, 0.0), (0.1, -0.3, 0.08)])
+def test_inverse_closure_is_exact_where_newton_from_home_fails(model, u):
+    """The closed-form inverse (plate pose -> phi and elbows) assembles any reachable pose.
+
+    Newton's method from the home pose fails at the first three poses (the elbows are far
+    from home); the closed form needs no Newton step at all (0 iterations): the residual is
+    rounding of ~1 m lengths.
+    """
+    from mami_drake.trajectories import inverse_closure
+
+    sol = inverse_closure(model.kinematics, u)
+    assert sol.iterations == 0
+    assert sol.residual <= 1e-12
+    np.testing.assert_allclose(sol.pose, u, atol=1e-12)
+    if u != (0.1, -0.3, 0.08):
+        with pytest.raises(ClosureError):
+            model.kinematics.solve_closure(sol.phi, np.array([0.0, 0.0, 0.0, *u]))
