@@ -3,9 +3,11 @@
 The diagram (see :func:`build_diagram`)::
 
     PaperTrajectory --desired--> MamiController --actuation--> plant (SAP MultibodyPlant
-          ^                         ^   |                       or ReducedPlant)
-          |                         +---|---------state---------------+
-          +-- loggers on desired, the plant state and every controller output
+                                    ^                           or ReducedPlant, behind a
+                                    +-----------state-----------  zero-order hold if sampled)
+
+    three loggers, one sample per control period: desired, the plant state, and the
+    controller's ``diagnostics`` output (every logged controller quantity in one vector)
 
 The controller's model has the nominal plate (30 kg); the plant's plate is off by
 ``payload_error`` (the paper's 20 %). Runs are deterministic: the same scenario gives
