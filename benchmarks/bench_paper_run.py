@@ -12,12 +12,11 @@ diagram construction excluded) and the medians are compared. Target: ratio <= 3.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import time
 
 import numpy as np
+from bench_model_step import machine_info  # benchmarks/ is on sys.path when run as a script
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
@@ -44,16 +43,6 @@ def paper_run(duration: float) -> float:
     return simulate(Scenario(controller="robust", duration=duration)).wall_time
 
 
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -65,9 +54,9 @@ def main() -> None:
     run = [paper_run(args.duration) for _ in range(args.repeats)]
     a, r = statistics.median(alone), statistics.median(run)
     steps = args.duration / 1e-3
-    print(f"machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} cores")
-    print(f"python {platform.python_version()}; command: python benchmarks/bench_paper_run.py "
-          f"--repeats {args.repeats} --duration {args.duration}")
+    print(machine_info())
+    print(f"command: python benchmarks/bench_paper_run.py --repeats {args.repeats} "
+          f"--duration {args.duration}")
     print(f"SDF plant alone, constant torques: median {a:.3f} s ({1e6 * a / steps:.0f} us/step)")
     print(f"paper run, weighted robust:        median {r:.3f} s ({1e6 * r / steps:.0f} us/step)")
     print(f"ratio (paper run / plant alone): {r / a:.2f}  (target <= 3)")

@@ -99,11 +99,9 @@ class MonteCarloResult:
 
 
 def _set_initial_state_as_default(built, scenario: Scenario) -> None:
-    from .simulation import initial_phi
+    from .simulation import initial_closure
 
-    kin = built.controller_model.kinematics
-    phi0 = initial_phi(scenario, built.controller_model)
-    sol0 = kin.solve_closure(phi0)
+    sol0 = initial_closure(scenario, built.controller_model)
     if scenario.plant == "sap":
         built.plant.SetDefaultPositions(sol0.q)  # RandomSimulation's SetRandomContext installs these
     # The exact plant (ReducedPlant) is built with the initial phi as its default state.

@@ -34,7 +34,7 @@ from .controllers import (
     make_controller,
 )
 from .dynamics import MamiModel
-from .kinematics import ClosureError
+from .kinematics import ClosureError, ClosureSolution
 from .model import AddMamiPlant
 from .parameters import FeedbackGains, ModelParameters, TaskGains
 from .trajectories import (
@@ -42,7 +42,6 @@ from .trajectories import (
     TrajectoryParameters,
     check_workspace,
     inverse_closure,
-    inverse_kinematics,
 )
 
 __all__ = ["Scenario", "SimulationResult", "build_diagram", "simulate", "compute_metrics", "LOG_FIELDS"]
@@ -282,14 +281,20 @@ class SimulationResult:
     built: BuiltDiagram | None = None
 
 
-def initial_phi(scenario: Scenario, model: MamiModel) -> np.ndarray:
-    """The actuated angles at t = 0: the plate at home plus the initial offset."""
+def initial_closure(scenario: Scenario, model: MamiModel) -> ClosureSolution:
+    """The assembled configuration at t = 0: the plate at home plus the initial offset,
+    small joints at nominal, at rest (closed form, :func:`inverse_closure`)."""
     u0 = model.kinematics.home_pose + np.asarray(scenario.initial_offset, dtype=float)
     try:
-        return inverse_kinematics(model.kinematics, u0)
+        return inverse_closure(model.kinematics, u0)
     except ClosureError as exc:
         where = f"the initial offset {tuple(scenario.initial_offset)} is outside the workspace: "
         raise exc.prefixed(where) from exc
+
+
+def initial_phi(scenario: Scenario, model: MamiModel) -> np.ndarray:
+    """The actuated angles at t = 0 (see :func:`initial_closure`)."""
+    return initial_closure(scenario, model).phi
 
 
 def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) -> SimulationResult:
@@ -303,8 +308,7 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
     built = build_diagram(s, meshcat=meshcat)
     kin = built.controller_model.kinematics
     check_workspace(kin, s.trajectory)
-    phi0 = initial_phi(s, built.controller_model)
-    sol0 = inverse_closure(kin, kin.home_pose + np.asarray(s.initial_offset, dtype=float))
+    sol0 = initial_closure(s, built.controller_model)
     simulator = Simulator(built.diagram)
     context = simulator.get_mutable_context()
     if s.plant == "sap":
@@ -313,7 +317,7 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
         built.plant.SetVelocities(plant_context, np.zeros(built.plant.num_velocities()))
     else:
         exact_context = built.exact_plant.GetMyMutableContextFromRoot(context)
-        built.exact_plant.SetPhiState(exact_context, phi0, np.zeros(6))
+        built.exact_plant.SetPhiState(exact_context, sol0.phi, np.zeros(6))
         integrator = simulator.get_mutable_integrator()
         integrator.set_target_accuracy(s.integrator_accuracy)
         integrator.set_maximum_step_size(s.time_step)
