@@ -21,8 +21,8 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from mami_drake.model import AddMamiPlant
-from mami_drake.parameters import ModelParameters
+from mami_drake.mechanisms.parallel.geometry import ModelParameters
+from mami_drake.mechanisms.parallel.sdf import AddMamiPlant
 from mami_drake.simulation import Scenario, simulate
 
 

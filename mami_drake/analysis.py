@@ -10,7 +10,7 @@ This module computes P (Drake's Lyapunov solver and the corrected closed form; t
 Eq. 114 is kept only to show that it is wrong), the constants delta_m, delta_M,
 lambda_min(P), the ultimate bounds, the time envelopes, and checks a logged run against
 them. The derivation is written out in ``docs/theorem1.md``; the corrections to the printed
-paper are paper-notes 3.1-3.3.
+paper are docs/paper-errata.md §3.1-3.3.
 
 Block layout everywhere: x = (eps, eps_dot), so 12x12 matrices are [[ee, ed], [de, dd]]
 with 6x6 diagonal blocks for diagonal gains.
@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from pydrake.math import RealContinuousLyapunovEquation
 
-from .parameters import FeedbackGains
+from mami_drake.control.gains import FeedbackGains
 
 __all__ = [
     "LyapunovCheck",
@@ -121,7 +121,7 @@ def closed_form_P(gains: FeedbackGains) -> np.ndarray:
         (2,2): 2 b - 4 lambda c = -s              -> c = s (lambda + 1) / (4 lambda^2)
         (1,2): a - 2 lambda b - lambda^2 c = 0    -> a = s (lambda + 5) / 4
 
-    which is paper-notes 3.2 (derived in docs/theorem1.md). It replaces the printed Eq. (114).
+    which is docs/paper-errata.md §3.2 (derived in docs/theorem1.md). It replaces the printed Eq. (114).
     """
     lam = np.asarray(gains.lambdas, dtype=float)
     s = gains.q_scale
@@ -141,7 +141,7 @@ def printed_P_eq114(gains: FeedbackGains) -> np.ndarray:
 def printed_gains_A_hat(gains: FeedbackGains) -> np.ndarray:
     """A_hat = [[0, I], [K_p, K_v]] with K_v = diag(+2 lambda) as printed in Eq. (111).
 
-    Its eigenvalues are the double +lambda_i (unstable; paper-notes 3.1).
+    Its eigenvalues are the double +lambda_i (unstable; docs/paper-errata.md §3.1).
     """
     lam = np.asarray(gains.lambdas, dtype=float)
     n = lam.size
@@ -170,7 +170,7 @@ class LyapunovConstants:
         v_ultimate: 1/(4 delta_m), the limit of the V bound of Eq. (94) as t -> oo, and the
             level of the invariant sublevel set {V <= 1/(4 delta_m)} that Eq. (161) gives.
         x_ultimate_bound: sqrt(2 v_ultimate / lambda_min(P)): ultimate bound on ||x||
-            (paper-notes 3.3, with V = x^T P x / 2, Eq. 141).
+            (docs/paper-errata.md §3.3, with V = x^T P x / 2, Eq. 141).
         eps_ultimate_bound: the same number, as a bound on ||eps|| (||eps|| <= ||x||).
         eps_ultimate_bound_projected: sqrt(2 v_ultimate lambda_max(C P^-1 C^T)), C = [I 0]:
             the largest ||eps|| on the ellipsoid {V <= v_ultimate}. Also valid, and much

@@ -35,9 +35,9 @@ def _offset(text: str):
 
 
 def _cmd_report(args) -> int:
-    from .dynamics import MamiModel
-    from .parameters import ModelParameters
-    from .report import format_report, model_report
+    from mami_drake.mechanisms.parallel.dynamics import MamiModel
+    from mami_drake.mechanisms.parallel.geometry import ModelParameters
+    from mami_drake.mechanisms.parallel.report import format_report, model_report
 
     model = MamiModel(ModelParameters(payload_error=args.payload_error))
     report = model_report(model)
@@ -56,7 +56,7 @@ _SCENARIO_OPTIONS = {
     "amplitude": "amplitude",
     "duration": "duration",
     "time_step": "time_step",
-    "robust_form": "robust_form",
+    "robust_form": "form",
     "bounds": "bounds",
     "q_scale": "q_scale",
     "seed": "seed",
@@ -64,16 +64,17 @@ _SCENARIO_OPTIONS = {
     "initial_offset": "initial_offset",
     "relative_mass_uncertainty": "relative_mass_uncertainty",
     "controller_sampling": "controller_sampling",
-    "integrator_accuracy": "integrator_accuracy",
+    "mechanism": "mechanism",
 }
+"""Command-line option -> Scenario field, or field of the controller's settings."""
 
 
 def _scenario_from_args(args):
-    from .simulation import Scenario
+    from mami_drake.simulation import Scenario
 
     base = Scenario()
     if getattr(args, "scenario", None):
-        from .scenario import load_scenario
+        from mami_drake.scenario import load_scenario
 
         base = load_scenario(args.scenario)
     changes = {}
@@ -81,27 +82,43 @@ def _scenario_from_args(args):
         value = getattr(args, opt, None)
         if value is not None:
             changes[field] = value
+    if getattr(args, "integrator_accuracy", None) is not None:
+        import dataclasses
+
+        changes["simulator"] = dataclasses.replace(base.simulator, accuracy=args.integrator_accuracy)
+    controller = changes.get("controller", base.controller)
+    law_fields = {"form", "bounds", "q_scale", "relative_mass_uncertainty"} & set(changes)
+    if law_fields:
+        import dataclasses
+
+        from mami_drake.control.laws import law_settings_class
+
+        cls = law_settings_class(controller) if isinstance(controller, str) else type(controller)
+        names = {f.name for f in dataclasses.fields(cls)}
+        for f in sorted(law_fields - names):
+            option = "--" + {v: k for k, v in _SCENARIO_OPTIONS.items()}[f].replace("_", "-")
+            raise CliError(f"option {option} does not apply to the {cls.name} controller")
     return base.replace(**changes)
 
 
 def _cmd_simulate(args) -> int:
-    from .experiments import write_run
-    from .simulation import simulate
+    from mami_drake.simulation import simulate
+    from mami_drake.studies.comparison import write_run
 
     scenario = _scenario_from_args(args)
     meshcat = None
     if args.html:
-        from .animation import start_meshcat
+        from mami_drake.viz.animation import start_meshcat
 
         meshcat = start_meshcat()
     result = simulate(scenario, meshcat=meshcat)
     metrics = write_run(result, args.out)
     if args.html:
-        from .animation import write_html
+        from mami_drake.viz.animation import write_html
 
         write_html(meshcat, args.html)
     print(
-        f"{scenario.controller}: peak position error {1e3 * metrics['peak_position_error']:.4g} mm, "
+        f"{scenario.controller.name}: peak position error {1e3 * metrics['peak_position_error']:.4g} mm, "
         f"peak small-joint excursion {metrics['peak_small_joint_excursion']:.4g} rad, "
         f"peak torque {metrics['peak_torque_norm']:.4g} N m; wrote {args.out}"
     )
@@ -109,7 +126,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from .experiments import reproduce
+    from mami_drake.studies.comparison import reproduce
 
     base = _scenario_from_args(args)
     print(f"reproducing the paper's comparison into {args.out}")
@@ -119,7 +136,7 @@ def _cmd_reproduce(args) -> int:
 
 
 def _cmd_diagram(args) -> int:
-    from .diagram_picture import draw_diagram
+    from mami_drake.viz.diagram import draw_diagram
 
     path = draw_diagram(args.out, _scenario_from_args(args), max_depth=args.max_depth)
     print(f"wrote {path}")
@@ -164,17 +181,17 @@ def _load_log(path: Path) -> dict:
 
 def _gains_for_log(path: Path, args):
     """Gains of a logged run: the options, else the run's metrics.json beside it, else defaults."""
-    from .parameters import FeedbackGains
-    from .simulation import Scenario
+    from mami_drake.control.gains import FeedbackGains
+    from mami_drake.simulation import Scenario
 
-    base = Scenario()
+    base = Scenario().gains
     q_scale, lambdas, source = base.q_scale, tuple(base.lambdas), "defaults"
     metrics = path.parent / "metrics.json"
     if metrics.is_file() and (args.q_scale is None or args.lambdas is None):
         try:
-            sc = json.loads(metrics.read_text()).get("scenario", {})
-            q_scale = float(sc.get("q_scale", q_scale))
-            lambdas = tuple(float(v) for v in sc.get("lambdas", lambdas))
+            gains = json.loads(metrics.read_text()).get("feedback_gains", {})
+            q_scale = float(gains.get("q_scale", q_scale))
+            lambdas = tuple(float(v) for v in gains.get("lambdas", lambdas))
             source = str(metrics)
         except (ValueError, TypeError, AttributeError) as exc:
             raise CliError(f"{metrics}: cannot read the run's gains: {exc}") from None
@@ -187,7 +204,7 @@ def _gains_for_log(path: Path, args):
 
 
 def _cmd_check(args) -> int:
-    from .analysis import check_lyapunov_log
+    from mami_drake.analysis import check_lyapunov_log
 
     path = Path(args.log)
     log = _load_log(path)
@@ -210,7 +227,7 @@ def _cmd_check(args) -> int:
 
 
 def _cmd_montecarlo(args) -> int:
-    from .montecarlo import run_montecarlo, write_montecarlo
+    from mami_drake.studies.montecarlo import run_montecarlo, write_montecarlo
 
     base = _scenario_from_args(args)
     result = run_montecarlo(
@@ -231,7 +248,7 @@ def _cmd_montecarlo(args) -> int:
 
 
 def _cmd_tradeoff(args) -> int:
-    from .tradeoff import run_tradeoff, write_tradeoff
+    from mami_drake.studies.tradeoff import run_tradeoff, write_tradeoff
 
     base = _scenario_from_args(args)
     rows = run_tradeoff(
@@ -288,11 +305,16 @@ def _add_verification_commands(sub) -> None:
 
 
 def _add_scenario_options(p, *, with_controller: bool):
-    from .controllers import CONTROLLER_NAMES
+    from mami_drake.control.laws import LAWS
 
     if with_controller:
-        p.add_argument("--controller", choices=CONTROLLER_NAMES, default=None)
+        p.add_argument("--controller", choices=tuple(LAWS), default=None)
     p.add_argument("--scenario", default=None, help="a scenario YAML file; options override it")
+    p.add_argument(
+        "--mechanism",
+        default=None,
+        help="parallel (default), parallel-drake, serial, or a mechanism description *.yaml",
+    )
     p.add_argument(
         "--payload-error",
         dest="payload_error",
@@ -304,7 +326,8 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--amplitude", type=float, default=None, help="A of Eqs. 117-118 [m]")
     p.add_argument("--duration", type=float, default=None, help="simulated time [s]")
     p.add_argument("--time-step", dest="time_step", type=float, default=None, help="plant/control period [s]")
-    p.add_argument("--robust-form", dest="robust_form", choices=("weighted", "paper"), default=None)
+    p.add_argument("--robust-form", dest="robust_form", choices=("weighted", "paper"), default=None,
+                   help="robust controller: the weighted form or the paper's")
     p.add_argument("--bounds", choices=("oracle", "interval"), default=None)
     p.add_argument("--q-scale", dest="q_scale", type=float, default=None, help="scale s of Q (Eq. 113)")
     p.add_argument(
@@ -362,9 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .controllers import AssumptionViolation, SingularJacobianError
-    from .kinematics import ClosureError
-    from .model import ModelError
+    from mami_drake.control.common import AssumptionViolation, SingularJacobianError
+    from mami_drake.mechanisms.base import ClosureError
+    from mami_drake.mechanisms.base import MechanismError as ModelError
 
     try:
         args = build_parser().parse_args(argv)

@@ -1,28 +1,35 @@
 """Scenarios as YAML files, loaded with pydrake's ``yaml_load_typed``.
 
 A scenario file holds any subset of the fields of
-:class:`~mami_drake.simulation.Scenario` (the rest keep their defaults)::
+:class:`~mami_drake.simulation.Scenario` (the rest keep their defaults). The controller
+is a tagged union: its YAML tag names the law's settings class, its mapping any subset
+of that law's settings::
 
-    controller: robust
+    mechanism: parallel
+    controller: !Robust
+      q_scale: 1.0e4
+      bounds: interval
     payload_error: 0.2
-    q_scale: 1.0e4
-    lambdas: [10, 10, 10, 5, 5, 5]
+    simulator: {accuracy: 1.0e-8}
 
-``Scenario`` is frozen, and ``yaml_load_typed`` fills an object field by field, so
-the file is read into a mutable twin of ``Scenario`` (same fields, same types, same
-defaults) and then validated by constructing the frozen ``Scenario``. A bad file gets
-a ``ScenarioError`` naming the file and the field.
+``Scenario`` and the settings are frozen, and ``yaml_load_typed`` fills an object field
+by field, so the file is read into mutable twins (same names, fields, types and defaults;
+nested dataclasses and the union's members are twinned too) and then validated by
+constructing the frozen objects. A bad file gets a ``ScenarioError`` naming the file and
+the field.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import re
 import typing
 from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
-from .simulation import Scenario
+from mami_drake.simulation import Scenario
 
 __all__ = ["ScenarioError", "load_scenario", "dump_scenario", "paper_scenario_path"]
 
@@ -31,36 +38,93 @@ class ScenarioError(ValueError):
     """A scenario file is missing, malformed, or has a bad field."""
 
 
-def _yaml_type(tp):
+def _twin_type(tp):
+    """The YAML-loadable type of a field type: tuples become lists, frozen dataclasses
+    (also inside a Union) their mutable twins."""
     origin = typing.get_origin(tp)
     if origin is tuple:
         (arg, *_) = typing.get_args(tp)
         return list[arg]
+    if origin is typing.Union:
+        args = typing.get_args(tp)
+        if type(None) in args:  # Optional[x]
+            return tp
+        return typing.Union[tuple(_twin_type(a) for a in args)]  # noqa: UP007
+    if dataclasses.is_dataclass(tp):
+        return _twin(tp)
     return tp
 
 
-def _mutable_twin():
-    hints = typing.get_type_hints(Scenario)
+@functools.cache
+def _twin(cls):
+    """A mutable dataclass with ``cls``'s name, fields, types and defaults."""
+    hints = typing.get_type_hints(cls)
     fields = []
-    for f in dataclasses.fields(Scenario):
-        tp = _yaml_type(hints[f.name])
+    for f in dataclasses.fields(cls):
+        tp = _twin_type(hints[f.name])
         default = f.default
-        if isinstance(default, tuple):
+        if dataclasses.is_dataclass(default):
+            fields.append((f.name, tp, dataclasses.field(default_factory=lambda d=default: _to_twin(d))))
+        elif isinstance(default, tuple):
             fields.append((f.name, tp, dataclasses.field(default_factory=lambda d=default: list(d))))
         else:
             fields.append((f.name, tp, dataclasses.field(default=default)))
-    return dataclasses.make_dataclass("ScenarioYaml", fields)
+    return dataclasses.make_dataclass(cls.__name__, fields)
 
 
-_ScenarioYaml = _mutable_twin()
+_ORIGINALS: dict[str, type] = {}
 
 
-def _to_scenario(raw) -> Scenario:
-    values = {f.name: getattr(raw, f.name) for f in dataclasses.fields(Scenario)}
-    for k, v in values.items():
-        if isinstance(v, list):
-            values[k] = tuple(v)
-    return Scenario(**values)
+def _to_twin(obj):
+    cls = type(obj)
+    _ORIGINALS[cls.__name__] = cls
+    values = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            v = _to_twin(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        values[f.name] = v
+    return _twin(cls)(**values)
+
+
+def _from_twin(raw, cls):
+    """The frozen object of ``cls`` (or of the union member named like ``raw``'s class)."""
+    if not dataclasses.is_dataclass(cls):
+        cls = _ORIGINALS[type(raw).__name__]
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for f in dataclasses.fields(cls):
+        v = getattr(raw, f.name)
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(v):
+            target = tp if dataclasses.is_dataclass(tp) else _member_named(tp, type(v).__name__)
+            v = _from_twin(v, target)
+        elif isinstance(v, list):
+            v = tuple(v)
+        values[f.name] = v
+    return cls(**values)
+
+
+def _member_named(tp, name: str):
+    for arg in typing.get_args(tp):
+        if getattr(arg, "__name__", None) == name:
+            return arg
+    raise KeyError(name)
+
+
+def _register_union_members():
+    hints = typing.get_type_hints(Scenario)
+    for f in dataclasses.fields(Scenario):
+        tp = hints[f.name]
+        for arg in (typing.get_args(tp) if typing.get_origin(tp) is typing.Union else (tp,)):
+            if dataclasses.is_dataclass(arg):
+                _ORIGINALS[arg.__name__] = arg
+
+
+_register_union_members()
+_ScenarioYaml = _twin(Scenario)
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -73,17 +137,50 @@ def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     if not path.is_file():
         raise ScenarioError(f"scenario file not found: {path}")
-    text = path.read_text()
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"cannot read scenario file {path}: {exc}") from None
+    return scenario_from_text(text, where=str(path))
+
+
+def scenario_from_text(text: str, *, where: str = "<scenario>") -> Scenario:
+    """The Scenario in YAML text (see :func:`load_scenario`)."""
     if _is_blank(text):  # an empty file (or only comments) is the default scenario
         return Scenario()
     try:
+        text = _tag_plain_controller(text)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+    try:
         raw = yaml_load_typed(schema=_ScenarioYaml, data=text)
     except Exception as exc:  # yaml's, ValueError or RuntimeError: find the field
-        raise ScenarioError(f"{path}: {_explain(text, exc)}") from None
+        raise ScenarioError(f"{where}: {_explain(text, exc)}") from None
     try:
-        return _to_scenario(raw)
+        return _from_twin(raw, Scenario)
     except (ValueError, TypeError) as exc:
-        raise ScenarioError(f"{path}: {exc}") from None
+        raise ScenarioError(f"{where}: {exc}") from None
+
+
+_PLAIN_CONTROLLER = re.compile(r"^controller:[ \t]*([A-Za-z_][A-Za-z0-9_]*)[ \t]*(#.*)?$", re.MULTILINE)
+
+
+def _tag_plain_controller(text: str) -> str:
+    """``controller: robust`` (a law's name) means that law's default settings: ``!Robust {}``.
+
+    An unknown name is left as it is, for the loader to refuse naming the field.
+    """
+    from mami_drake.control.laws import LAWS
+
+    def tag(match):
+        name = match.group(1)
+        if name not in LAWS:
+            raise ScenarioError(
+                f"field 'controller': unknown controller {name!r}; choose from {', '.join(LAWS)}"
+            )
+        return f"controller: !{LAWS[name].__name__} {{}}"
+
+    return _PLAIN_CONTROLLER.sub(tag, text)
 
 
 def _is_blank(text: str) -> bool:
@@ -105,12 +202,29 @@ def _as_number(value):
     return value
 
 
+class _TaggedLoader:
+    """A PyYAML SafeLoader that keeps ``!Tag`` mappings as (tag, mapping) pairs."""
+
+    @staticmethod
+    def make():
+        import yaml
+
+        class Loader(yaml.SafeLoader):
+            pass
+
+        def tagged(loader, suffix, node):
+            return ("!" + suffix, loader.construct_mapping(node) if isinstance(node, yaml.MappingNode) else None)
+
+        Loader.add_multi_constructor("!", tagged)
+        return Loader
+
+
 def _explain(text: str, exc: Exception) -> str:
     """Names the offending field: each top-level entry is loaded on its own."""
     import yaml
 
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_TaggedLoader.make())  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as yexc:
         first = str(yexc).splitlines()
         return "not valid YAML: " + " ".join(s.strip() for s in first[:3])
@@ -121,30 +235,40 @@ def _explain(text: str, exc: Exception) -> str:
     if unknown:
         return f"unknown field(s) {unknown}; known fields: {sorted(known)}"
     lists = _list_fields()
+    first_line = str(exc).splitlines()[0]
     for key, value in data.items():
         if key in lists and not isinstance(value, list):
             return f"field '{key}' must be a list of numbers, got {value!r}"
+        if key == "controller":
+            from mami_drake.control.laws import LAWS
+
+            tags = ", ".join(f"!{cls.__name__}" for cls in LAWS.values())
+            if not isinstance(value, tuple):
+                return (
+                    f"field 'controller' must be a law's name ({', '.join(LAWS)}) or a tagged mapping "
+                    f"({tags}), got {value!r}"
+                )
+            if value[0][1:] not in {cls.__name__ for cls in LAWS.values()}:
+                return f"field 'controller' has an unknown tag {value[0]}; choose from {tags}"
+            return f"field 'controller' ({value[0]}) has a bad value: {first_line}"
         value = [_as_number(v) for v in value] if isinstance(value, list) else _as_number(value)
         try:
             yaml_load_typed(schema=_ScenarioYaml, data=yaml.safe_dump({key: value}))
         except Exception as fexc:
             return f"field '{key}' has a bad value {value!r}: {str(fexc).splitlines()[0]}"
-    return str(exc).splitlines()[0]
+    return first_line
 
 
 def dump_scenario(scenario: Scenario) -> str:
     """YAML text of a scenario (loadable by :func:`load_scenario`)."""
-    raw = _ScenarioYaml(
-        **{
-            f.name: (list(v) if isinstance(v := getattr(scenario, f.name), tuple) else v)
-            for f in dataclasses.fields(Scenario)
-        }
-    )
-    return yaml_dump_typed(raw)
+    text = yaml_dump_typed(_to_twin(scenario))
+    # Drake writes no tag for the union's first member; write it always, for the reader.
+    tag = f"controller: !{type(scenario.controller).__name__}"
+    return re.sub(r"^controller:(?=\n)", tag, text, count=1, flags=re.MULTILINE)
 
 
 def paper_scenario_path() -> Path:
     """The shipped scenario of the paper's simulation (section 3.4)."""
-    from .model import models_dir
+    from mami_drake.resources import models_dir
 
     return models_dir() / "scenarios" / "paper.yaml"

@@ -2,16 +2,18 @@
 
 The diagram (see :func:`build_diagram`)::
 
-    PaperTrajectory --desired--> MamiController --actuation--> plant (SAP MultibodyPlant
-                                    ^                           or ReducedPlant, behind a
-                                    +-----------state-----------  zero-order hold if sampled)
+    PaperTrajectory --desired--> MamiController --actuation--> plant (the mechanism's SAP
+                                    ^                           MultibodyPlant, or the exact
+                                    +-----------state-----------  ReducedPlant behind a
+                                                                  zero-order hold if sampled)
 
     three loggers, one sample per control period: desired, the plant state, and the
     controller's ``diagnostics`` output (every logged controller quantity in one vector)
 
-The controller's model has the nominal plate (30 kg); the plant's plate is off by
-``payload_error`` (the paper's 20 %). Runs are deterministic: the same scenario gives
-identical logs.
+The controller's model has the nominal payload; the plant's payload is off by
+``payload_error`` (the paper's 20 %). Nothing here knows the mechanism's sizes or parts:
+they come from the mechanism (:mod:`mami_drake.mechanisms`). Runs are deterministic: the
+same scenario gives identical logs.
 """
 
 from __future__ import annotations
@@ -22,29 +24,25 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.systems.analysis import Simulator
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorConfig
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
-from .controllers import (
-    CONTROLLER_NAMES,
-    MamiController,
-    RobustSettings,
-    diagnostics_slices,
-    make_controller,
-)
-from .dynamics import MamiModel
-from .kinematics import ClosureError, ClosureSolution
-from .model import AddMamiPlant
-from .parameters import FeedbackGains, ModelParameters, TaskGains
-from .trajectories import (
-    PaperTrajectory,
-    TrajectoryParameters,
-    check_workspace,
-    inverse_closure,
-)
+from mami_drake.control.laws import LAWS, ControllerSettings, Robust, law_settings_class
+from mami_drake.control.system import MamiController
+from mami_drake.mechanisms import PLANAR_TASK_DIM, ClosureError, ClosureSolution, load_mechanism
+from mami_drake.trajectories import PaperTrajectory, TrajectoryParameters, check_workspace
 
-__all__ = ["Scenario", "SimulationResult", "build_diagram", "simulate", "compute_metrics", "LOG_FIELDS"]
+__all__ = [
+    "Scenario",
+    "SimulatorSettings",
+    "SimulationResult",
+    "build_diagram",
+    "simulate",
+    "compute_metrics",
+    "make_simulator",
+    "LOG_FIELDS",
+]
 
 PLANTS = ("sap", "exact")
 
@@ -61,59 +59,107 @@ LOG_FIELDS = (
     "eps",
     "eps_dot",
     "torque",
-    "torque_robust",
     "V",
-    "alpha",
-    "beta",
-    "gamma",
-    "delta",
-    "z_norm",
+    "n_macro",
+    "phi_labels",
 )
-"""Named arrays of a run's log (``log.npz``); each has one row per sample time ``t``."""
+"""Named arrays every run's log (``log.npz``) has; each time series has one row per sample
+time ``t``. ``n_macro`` (a scalar) splits phi's columns; ``phi_labels`` names them. A log
+also holds every diagnostic the run's law declares (the robust law: ``torque_robust``,
+``alpha``, ``beta``, ``gamma``, ``delta``, ``z_norm``)."""
+
+
+@dataclass(frozen=True)
+class SimulatorSettings:
+    """The integrator of a run with continuous state (the exact plant), for every study.
+
+    Turned into Drake's ``SimulatorConfig`` and applied with ``ApplySimulatorConfig``
+    (:func:`make_simulator`), so simulate, Monte Carlo and the trade-off integrate alike.
+    """
+
+    integration_scheme: str = "runge_kutta3"
+    """Drake's integrator name (``ResetIntegratorFromFlags``)."""
+    accuracy: float = 1e-8
+    """The error-controlled integrator's target accuracy."""
+    max_step_size: float | None = None
+    """Largest integrator step [s]; None: the control period (the run's time_step)."""
+    use_error_control: bool = True
+    """Whether the integrator controls its error (else fixed steps of max_step_size)."""
+
+    def __post_init__(self):
+        if not isinstance(self.integration_scheme, str) or not self.integration_scheme:
+            raise ValueError(
+                f"simulator.integration_scheme must be an integrator name, got {self.integration_scheme!r}"
+            )
+        _positive("simulator.accuracy", self.accuracy)
+        if self.max_step_size is not None:
+            _positive("simulator.max_step_size", self.max_step_size)
+        if not isinstance(self.use_error_control, bool):
+            raise ValueError(f"simulator.use_error_control must be true or false, got {self.use_error_control!r}")
+
+    def to_config(self, default_max_step: float) -> SimulatorConfig:
+        return SimulatorConfig(
+            integration_scheme=self.integration_scheme,
+            max_step_size=self.max_step_size if self.max_step_size is not None else default_max_step,
+            accuracy=self.accuracy,
+            use_error_control=self.use_error_control,
+        )
+
+
+def _positive(name: str, v) -> None:
+    if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {v!r}")
 
 
 @dataclass(frozen=True)
 class Scenario:
-    """Everything that defines a run (loadable from YAML, see :mod:`mami_drake.scenario`)."""
+    """Everything that defines a run (loadable from YAML, see :mod:`mami_drake.scenario`).
 
-    controller: str = "robust"
-    """One of CONTROLLER_NAMES."""
-    robust_form: str = "weighted"
-    """"weighted" (paper-notes 3.9) or "paper" (Eqs. 88-91)."""
-    bounds: str = "oracle"
-    """"oracle" or "interval" (RobustSettings)."""
-    relative_mass_uncertainty: float = 0.2
-    """r of the interval set: |m - m~| <= r m~ (section 3.4: 20 %)."""
-    q_scale: float = 2e4
-    """Scale s of Q (Eq. 113). 2e4: the largest scale at which, at 1 kHz and +-20 %
-    payload error, ||z|| never saturates (no chattering); see the README's trade-off."""
-    lambdas: tuple[float, ...] = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
-    """Eqs. 115-116."""
+    ``controller`` is one member of the tagged union of the registered laws' settings
+    (YAML: ``controller: !Robust {bounds: interval}``); a law's name (``"robust"``) is
+    accepted and means its default settings.
+    """
+
+    mechanism: str = "parallel"
+    """A built-in mechanism ("parallel", "parallel-drake", "serial") or a description path."""
+    controller: ControllerSettings = Robust()
+    """The law and its settings (Robust: Theorem 1, the weighted form, oracle bounds)."""
     payload_error: float = 0.2
-    """Plant plate mass = nominal (1 + payload_error) (section 3.4: 20 %)."""
-    nominal_plate_mass: float = 30.0
-    """The controller's plate mass m~ [kg] (section 3.4)."""
+    """Plant payload mass = nominal (1 + payload_error) (section 3.4: 20 %)."""
+    nominal_payload_mass: float | None = None
+    """The controller's payload mass m~ [kg]; None: the model file's (the parallel SDF: 30 kg)."""
     amplitude: float = 0.15
+    """A of Eqs. 117-118 [m]."""
     frequency: float = 0.5
+    """f of Eqs. 117-118 [Hz]."""
     duration: float = 2.0
     """Simulated time [s]; the planned motion of Eqs. 117-119 lasts this long too."""
     time_step: float = 1e-3
     """SAP plant period = control period [s] (exact plant: the controller's sample period)."""
     plant: str = "sap"
-    """"sap" (the SDF MultibodyPlant) or "exact" (reduced dynamics, error-controlled)."""
+    """"sap" (the model's discrete MultibodyPlant) or "exact" (reduced dynamics, integrated)."""
     controller_sampling: str = "sampled"
     """Exact plant only: "sampled" (zero-order hold at time_step) or "continuous"."""
-    integrator_accuracy: float = 1e-8
-    """Exact plant only: the error-controlled integrator's target accuracy."""
-    initial_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Plate pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
+    simulator: SimulatorSettings = SimulatorSettings()
+    """Exact plant only: the integrator (one config for every study)."""
+    initial_offset: tuple[float, ...] = (0.0, 0.0, 0.0)
+    """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
     seed: int = 0
     """Seed of any random choice of the run (Monte Carlo draws use it)."""
 
     def __post_init__(self):
-        if self.controller not in CONTROLLER_NAMES:
+        if isinstance(self.controller, str):
+            object.__setattr__(self, "controller", law_settings_class(self.controller)())
+        if not isinstance(self.controller, tuple(LAWS.values())):
             raise ValueError(
-                f"unknown controller {self.controller!r}; choose from {', '.join(CONTROLLER_NAMES)}"
+                f"controller must be the settings of one of the laws {', '.join(LAWS)}, got {self.controller!r}"
+            )
+        from mami_drake.mechanisms import BUILTIN_MECHANISMS
+
+        m = self.mechanism
+        if not isinstance(m, str) or not (m in BUILTIN_MECHANISMS or m.lower().endswith((".yaml", ".yml"))):
+            raise ValueError(
+                f"mechanism must be one of {', '.join(BUILTIN_MECHANISMS)} or a description *.yaml, got {m!r}"
             )
         if self.plant not in PLANTS:
             raise ValueError(f"plant must be one of {PLANTS}, got {self.plant!r}")
@@ -121,47 +167,70 @@ class Scenario:
             raise ValueError(
                 f"controller_sampling must be 'sampled' or 'continuous', got {self.controller_sampling!r}"
             )
-        for name in ("time_step", "duration", "nominal_plate_mass", "q_scale", "integrator_accuracy"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-        if not (isinstance(self.payload_error, (int, float)) and math.isfinite(self.payload_error)):
-            raise ValueError(f"payload_error must be a finite number, got {self.payload_error!r}")
-        if self.nominal_plate_mass * (1.0 + self.payload_error) <= 0:
-            raise ValueError(
-                f"payload_error {self.payload_error!r} makes the plant's plate mass non-positive "
-                f"({self.nominal_plate_mass * (1 + self.payload_error):.4g} kg)"
-            )
+        for name in ("time_step", "duration"):
+            _positive(name, getattr(self, name))
+        if self.nominal_payload_mass is not None:
+            _positive("nominal_payload_mass", self.nominal_payload_mass)
+        pe = self.payload_error
+        if isinstance(pe, bool) or not (isinstance(pe, (int, float)) and math.isfinite(pe)):
+            raise ValueError(f"payload_error must be a finite number, got {pe!r}")
+        if pe <= -1.0:
+            raise ValueError(f"payload_error {pe!r} makes the plant's payload mass non-positive")
         if self.time_step > self.duration:
             raise ValueError(f"time_step {self.time_step} is longer than the duration {self.duration}")
+        if not isinstance(self.simulator, SimulatorSettings):
+            raise ValueError(f"simulator must be SimulatorSettings, got {self.simulator!r}")
         offset = np.asarray(self.initial_offset, dtype=float)
-        if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+        if offset.shape != (PLANAR_TASK_DIM,) or not np.all(np.isfinite(offset)):
             raise ValueError(
                 f"initial_offset must be 3 finite numbers (dx, dy, dtheta), got {self.initial_offset!r}"
             )
-        RobustSettings(self.robust_form, self.bounds, self.relative_mass_uncertainty)
-        FeedbackGains(tuple(self.lambdas), self.q_scale)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         TrajectoryParameters(self.amplitude, self.frequency, self.duration)
 
     def replace(self, **changes) -> Scenario:
-        return dataclasses.replace(self, **changes)
+        """A copy with ``changes``. Fields of the controller's settings may be given flat
+        (``replace(bounds="interval")``); ``controller="name"`` switches the law, keeping the
+        settings the two laws share (e.g. lambdas, q_scale)."""
+        own = {f.name for f in dataclasses.fields(Scenario)}
+        law_changes = {k: v for k, v in changes.items() if k not in own}
+        changes = {k: v for k, v in changes.items() if k in own}
+        controller = changes.pop("controller", self.controller)
+        if isinstance(controller, str):
+            cls = law_settings_class(controller)
+            names = {f.name for f in dataclasses.fields(cls)}
+            kept = {
+                f.name: getattr(self.controller, f.name)
+                for f in dataclasses.fields(self.controller)
+                if f.name in names
+            }
+            controller = cls(**kept)
+        if law_changes:
+            names = {f.name for f in dataclasses.fields(controller)}
+            unknown = sorted(set(law_changes) - names)
+            if unknown:
+                raise ValueError(
+                    f"{unknown} are neither Scenario fields nor settings of the {controller.name!r} "
+                    f"controller (its settings: {sorted(names)})"
+                )
+            controller = dataclasses.replace(controller, **law_changes)
+        return dataclasses.replace(self, controller=controller, **changes)
 
     @property
-    def gains(self) -> FeedbackGains:
-        return FeedbackGains(tuple(self.lambdas), self.q_scale)
-
-    @property
-    def robust_settings(self) -> RobustSettings:
-        return RobustSettings(self.robust_form, self.bounds, self.relative_mass_uncertainty)
+    def gains(self):
+        """The augmented-error gains of the run's law (its logged V and Theorem 1's check)."""
+        return self.controller.feedback_gains(PLANAR_TASK_DIM)
 
     @property
     def trajectory(self) -> TrajectoryParameters:
         return TrajectoryParameters(self.amplitude, self.frequency, self.duration)
 
-    @property
-    def task_gains(self) -> TaskGains:
-        lam = tuple(self.lambdas)
-        return TaskGains(lambda_e=lam[0], lambda_virtual=lam[3])
+    def models(self):
+        """(controller's model, plant's model): the nominal and the true payload."""
+        nominal = load_mechanism(self.mechanism, payload_mass=self.nominal_payload_mass)
+        true = nominal.with_payload_mass(nominal.payload_mass * (1.0 + self.payload_error))
+        return nominal, true
 
 
 @dataclass
@@ -171,48 +240,39 @@ class BuiltDiagram:
     controller: MamiController
     trajectory: PaperTrajectory
     loggers: dict
-    controller_model: MamiModel
-    plant_model: MamiModel
-    mami: object = None
+    controller_model: object
+    plant_model: object
+    sap: object = None
     exact_plant: object = None
     extras: dict = field(default_factory=dict)
 
 
-def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
-    """The simulation diagram of a scenario (plant, controller, trajectory, loggers)."""
+def build_diagram(scenario: Scenario, *, meshcat=None, models=None) -> BuiltDiagram:
+    """The simulation diagram of a scenario (plant, controller, trajectory, loggers).
+
+    ``models`` = (controller's model, plant's model) reuses loaded mechanisms.
+    """
     s = scenario
     builder = DiagramBuilder()
-    nominal = ModelParameters(time_step=s.time_step, plate_mass=s.nominal_plate_mass)
-    true_params = nominal.replace(payload_error=s.payload_error)
-    controller_model = MamiModel(nominal)
-    plant_model = MamiModel(true_params)
-    traj = builder.AddSystem(PaperTrajectory(s.trajectory))
+    controller_model, plant_model = s.models() if models is None else models
+    traj = builder.AddSystem(PaperTrajectory(s.trajectory, origin=controller_model.home_pose))
     traj.set_name("paper_trajectory")
     controller = builder.AddSystem(
-        make_controller(
-            s.controller,
-            model=controller_model,
-            gains=s.gains,
-            task_gains=s.task_gains,
-            robust=s.robust_settings,
-            true_model=plant_model,
-        )
+        MamiController(settings=s.controller, model=controller_model, true_model=plant_model)
     )
-    mami = None
+    controller.set_name(f"{s.controller.name}_controller")
+    sap = None
     exact = None
+    visualizer = None
+    geometry_plant = None
     if s.plant == "sap":
-        mami = AddMamiPlant(builder, true_params)
-        plant = mami.plant
+        sap = plant_model.AddToBuilder(builder, time_step=s.time_step)
+        plant = sap.plant
         state_port = plant.get_state_output_port()
         actuation_port = plant.get_actuation_input_port()
-        if meshcat is not None:
-            from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
-
-            vis_params = MeshcatVisualizerParams()
-            vis_params.publish_period = max(s.time_step, 1.0 / 60.0)
-            visualizer = MeshcatVisualizer.AddToBuilder(builder, mami.scene_graph, meshcat, vis_params)
+        scene_graph = sap.scene_graph
     else:
-        from .exact_plant import ReducedPlant
+        from mami_drake.plants.exact import ReducedPlant
 
         # The run's initial configuration is the plant's default state, so Drake's
         # RandomSimulation (which resets contexts to defaults) starts there too.
@@ -221,15 +281,14 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         plant = exact
         state_port = exact.GetOutputPort("state")
         actuation_port = exact.GetInputPort("actuation")
+        scene_graph = None
         if meshcat is not None:
             # Draw the exact plant: its q through a query-only plant's geometry.
-            from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams, SceneGraph
+            from pydrake.geometry import SceneGraph
             from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
-            from .model import MakeMamiGeometryPlant
-
             scene_graph = builder.AddSystem(SceneGraph())
-            geometry_plant = MakeMamiGeometryPlant(scene_graph, true_params)
+            geometry_plant = plant_model.MakeGeometryPlant(scene_graph)
             to_pose = builder.AddSystem(
                 MultibodyPositionToGeometryPose(geometry_plant, input_multibody_state=True)
             )
@@ -237,15 +296,18 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
             builder.Connect(
                 to_pose.get_output_port(), scene_graph.get_source_pose_port(geometry_plant.get_source_id())
             )
-            vis_params = MeshcatVisualizerParams()
-            vis_params.publish_period = max(s.time_step, 1.0 / 60.0)
-            visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, vis_params)
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
+
+        vis_params = MeshcatVisualizerParams()
+        vis_params.publish_period = max(s.time_step, 1.0 / 60.0)
+        visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, vis_params)
     builder.Connect(traj.desired_output, controller.desired_input)
     builder.Connect(state_port, controller.state_input)
     if s.plant == "exact" and s.controller_sampling == "sampled":
         from pydrake.systems.primitives import ZeroOrderHold
 
-        zoh = builder.AddSystem(ZeroOrderHold(s.time_step, 6))
+        zoh = builder.AddSystem(ZeroOrderHold(s.time_step, controller_model.n_phi))
         zoh.set_name("control_sample_and_hold")
         builder.Connect(controller.actuation_output, zoh.get_input_port())
         builder.Connect(zoh.get_output_port(), actuation_port)
@@ -255,20 +317,18 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     loggers = {
         "desired": LogVectorOutput(traj.desired_output, builder, period),
         "state": LogVectorOutput(state_port, builder, period),
+        "diagnostics": LogVectorOutput(controller.diagnostics_output, builder, period),
     }
-    loggers["diagnostics"] = LogVectorOutput(controller.diagnostics_output, builder, period)
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
     diagram = builder.Build()
     diagram.set_name("mami_simulation")
-    built = BuiltDiagram(
-        diagram, plant, controller, traj, loggers, controller_model, plant_model, mami, exact
-    )
-    if meshcat is not None:
+    built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
+    if visualizer is not None:
         built.extras["visualizer"] = visualizer
-        if s.plant == "exact":
-            # MultibodyPositionToGeometryPose holds only a reference to it.
-            built.extras["geometry_plant"] = geometry_plant
+    if geometry_plant is not None:
+        # MultibodyPositionToGeometryPose holds only a reference to it.
+        built.extras["geometry_plant"] = geometry_plant
     return built
 
 
@@ -281,46 +341,54 @@ class SimulationResult:
     built: BuiltDiagram | None = None
 
 
-def initial_closure(scenario: Scenario, model: MamiModel) -> ClosureSolution:
-    """The assembled configuration at t = 0: the plate at home plus the initial offset,
-    small joints at nominal, at rest (closed form, :func:`inverse_closure`)."""
-    u0 = model.kinematics.home_pose + np.asarray(scenario.initial_offset, dtype=float)
+def initial_closure(scenario: Scenario, model) -> ClosureSolution:
+    """The assembled configuration at t = 0: the end effector at home plus the initial
+    offset, small joints at nominal, at rest (the mechanism's inverse kinematics)."""
+    u0 = model.home_pose + np.asarray(scenario.initial_offset, dtype=float)
     try:
-        return inverse_closure(model.kinematics, u0)
+        return model.inverse(u0)
     except ClosureError as exc:
         where = f"the initial offset {tuple(scenario.initial_offset)} is outside the workspace: "
         raise exc.prefixed(where) from exc
 
 
-def initial_phi(scenario: Scenario, model: MamiModel) -> np.ndarray:
+def initial_phi(scenario: Scenario, model) -> np.ndarray:
     """The actuated angles at t = 0 (see :func:`initial_closure`)."""
     return initial_closure(scenario, model).phi
 
 
-def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) -> SimulationResult:
-    """Runs a scenario; returns its log (LOG_FIELDS), metrics and wall time.
-
-    Raises:
-        ClosureError: the trajectory leaves the workspace (found before the run) or a
-            loop cannot close during it (the message names the time and the leg).
-    """
-    s = scenario
-    built = build_diagram(s, meshcat=meshcat)
-    kin = built.controller_model.kinematics
-    check_workspace(kin, s.trajectory)
-    sol0 = initial_closure(s, built.controller_model)
-    simulator = Simulator(built.diagram)
-    context = simulator.get_mutable_context()
-    if s.plant == "sap":
+def set_initial_state(built: BuiltDiagram, context, scenario: Scenario) -> None:
+    """Installs the run's initial state (:func:`initial_closure`) in a diagram context."""
+    sol0 = initial_closure(scenario, built.controller_model)
+    if scenario.plant == "sap":
         plant_context = built.plant.GetMyMutableContextFromRoot(context)
         built.plant.SetPositions(plant_context, sol0.q)
         built.plant.SetVelocities(plant_context, np.zeros(built.plant.num_velocities()))
     else:
         exact_context = built.exact_plant.GetMyMutableContextFromRoot(context)
-        built.exact_plant.SetPhiState(exact_context, sol0.phi, np.zeros(6))
-        integrator = simulator.get_mutable_integrator()
-        integrator.set_target_accuracy(s.integrator_accuracy)
-        integrator.set_maximum_step_size(s.time_step)
+        built.exact_plant.SetPhiState(exact_context, sol0.phi, np.zeros(built.controller_model.n_phi))
+
+
+def make_simulator(built: BuiltDiagram, scenario: Scenario, context=None) -> Simulator:
+    """A Simulator of the diagram with the scenario's integrator settings applied."""
+    simulator = Simulator(built.diagram) if context is None else Simulator(built.diagram, context)
+    ApplySimulatorConfig(scenario.simulator.to_config(scenario.time_step), simulator)
+    return simulator
+
+
+def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False, models=None) -> SimulationResult:
+    """Runs a scenario; returns its log (LOG_FIELDS and the law's diagnostics), metrics and wall time.
+
+    Raises:
+        ClosureError: the trajectory leaves the workspace (found before the run) or a
+            loop cannot close during it (the message names the time and the loop).
+    """
+    s = scenario
+    built = build_diagram(s, meshcat=meshcat, models=models)
+    check_workspace(built.controller_model, s.trajectory)
+    simulator = make_simulator(built, s)
+    context = simulator.get_mutable_context()
+    set_initial_state(built, context, s)
     visualizer = built.extras.get("visualizer")
     if visualizer is not None:
         visualizer.StartRecording(False)
@@ -339,33 +407,33 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
 
 
 def collect_log(built: BuiltDiagram, context) -> dict:
-    """The named arrays of a finished run (LOG_FIELDS), one row per logged sample."""
+    """The named arrays of a finished run, one row per logged sample."""
     logs = {k: lg.FindLog(context) for k, lg in built.loggers.items()}
     t = logs["state"].sample_times()
     n = len(t)
 
     def data(name):
-        d = logs[name].data().T
-        return d[:n]
+        return logs[name].data().T[:n]
 
-    kin = built.controller_model.kinematics
+    model = built.controller_model
+    m = model.task_dim
     state = data("state")
-    nq = kin.num_positions
+    nq = model.num_positions
     q = state[:, :nq]
-    v = state[:, nq:]
-    phi = np.array([kin.phi_from_positions(qq) for qq in q])
-    phidot = np.array([kin.phidot_from_velocities(vv) for vv in v])
+    meas = [model.measured(x) for x in state]
+    phi = np.array([mm.phi for mm in meas]).reshape(n, model.n_phi)
+    phidot = np.array([mm.phidot for mm in meas]).reshape(n, model.n_phi)
     desired = data("desired")
     diag = data("diagnostics")
-    sl = diagnostics_slices()
-    log = {"t": t, "phi": phi, "phidot": phidot, "q": q, "u_d": desired[:, :3]}
-    for name in ("u", "u_hat", "eps", "eps_dot", "torque", "torque_robust"):
-        log[name] = diag[:, sl[name]]
-    log["e"] = log["eps"][:, 0:3]
-    log["e_bar"] = log["eps"][:, 3:6]
-    for name in ("V", "alpha", "beta", "gamma", "delta", "z_norm"):
-        log[name] = diag[:, sl[name]][:, 0]
-    return {k: log[k] for k in LOG_FIELDS}
+    log = {"t": t, "phi": phi, "phidot": phidot, "q": q, "u_d": desired[:, :m]}
+    for name, sl in built.controller.diagnostics_slices().items():
+        col = diag[:, sl]
+        log[name] = col[:, 0] if sl.stop - sl.start == 1 else col
+    log["e"] = log["eps"][:, 0:m]
+    log["e_bar"] = log["eps"][:, m : 2 * m]
+    log["n_macro"] = np.array(model.n_macro)
+    log["phi_labels"] = np.array(getattr(model, "phi_labels", model.actuator_names))
+    return log
 
 
 def compute_metrics(log: dict, *, wall_time: float | None = None) -> dict:
@@ -373,7 +441,8 @@ def compute_metrics(log: dict, *, wall_time: float | None = None) -> dict:
     e = log["e"]
     torque = log["torque"]
     tn = np.linalg.norm(torque, axis=1)
-    phi_s = log["phi"][:, 3:6]
+    n_macro = int(log["n_macro"]) if "n_macro" in log else log["phi"].shape[1] // 2
+    phi_s = log["phi"][:, n_macro:]
     axes = ("x", "y", "theta")
     m = {}
     for i, a in enumerate(axes):

@@ -13,7 +13,7 @@ from pydrake.multibody.tree import JacobianWrtVariable
 
 from mami_drake import MamiModel
 
-# Sampling box around home used throughout (paper-notes 1: the micro range is +-0.5 rad;
+# Sampling box around home used throughout (docs/paper-errata.md §1: the micro range is +-0.5 rad;
 # the large joints move the plate ~0.15 m at +-0.15 rad, far from any singularity).
 LARGE_RANGE = 0.15
 SMALL_RANGE = 0.3
@@ -148,7 +148,7 @@ def simulate_reduced(model, torque_phi_source, T: float, accuracy: float, phi=No
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
-    from mami_drake.exact_plant import ReducedPlant
+    from mami_drake.plants.exact import ReducedPlant
 
     builder = DiagramBuilder()
     plant = builder.AddSystem(ReducedPlant(model))

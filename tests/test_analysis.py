@@ -28,7 +28,7 @@ from mami_drake.analysis import (
     solve_lyapunov,
     v_bound,
 )
-from mami_drake.parameters import FeedbackGains
+from mami_drake.control.gains import FeedbackGains
 
 N = 6
 RESIDUAL_RTOL = 1e-10
@@ -78,7 +78,7 @@ def test_closed_form_P_equals_drake(gains):
 
 
 def test_closed_form_one_block_by_hand():
-    # lambda = 10, s = 1: P_i = [[15/4, 1/20], [1/20, 11/400]] (paper-notes 3.2).
+    # lambda = 10, s = 1: P_i = [[15/4, 1/20], [1/20, 11/400]] (docs/paper-errata.md §3.2).
     p = closed_form_P(FeedbackGains())
     assert p[0, 0] == pytest.approx(3.75, rel=1e-15)
     assert p[0, N] == pytest.approx(0.05, rel=1e-15)
@@ -146,7 +146,7 @@ def test_paper_numbers():
     # closed forms (docs/theorem1.md): delta_m from the lambda = 5 pairs, lambda_min(P) from lambda = 10
     assert c.delta_m == pytest.approx(_delta_pair(5.0), rel=1e-10)
     assert c.lambda_min_P == pytest.approx(_lambda_min_pair(10.0), rel=1e-10)
-    # paper-notes 3.6: delta_m ~ 2, lambda_min(P) ~ 0.027, ultimate ||x|| ~ 3 (to 4-5 digits)
+    # docs/paper-errata.md §3.6: delta_m ~ 2, lambda_min(P) ~ 0.027, ultimate ||x|| ~ 3 (to 4-5 digits)
     assert c.delta_m == pytest.approx(1.98216, abs=1e-5)
     assert c.lambda_min_P == pytest.approx(0.0268285, abs=1e-7)
     assert c.v_ultimate == pytest.approx(0.126125, abs=1e-6)

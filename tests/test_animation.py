@@ -99,7 +99,7 @@ def test_screenshot_shows_plate_and_links(recorded_page, tmp_path):
 
 
 def test_an_empty_meshcat_page_fails_the_same_check(tmp_path):
-    from mami_drake.animation import start_meshcat, write_html
+    from mami_drake.viz.animation import start_meshcat, write_html
 
     html = write_html(start_meshcat(), tmp_path / "empty.html")
     img = screenshot(html, tmp_path / "empty.png", tmp_path / "profile")

@@ -59,7 +59,8 @@ def test_simulate_writes_log_metrics_and_plot(tmp_path, capsys):
         "wall_time_s",
     ):
         assert np.isfinite(metrics[key]), key
-    assert metrics["scenario"]["bounds"] == "interval" and metrics["scenario"]["q_scale"] == 1e4
+    ctrl = metrics["scenario"]["controller"]
+    assert ctrl["bounds"] == "interval" and ctrl["q_scale"] == 1e4
     np.testing.assert_allclose(metrics["peak_error_x"], np.max(np.abs(log["e"][:, 0])))
     assert (out / "run.png").stat().st_size > 10_000
     assert "peak position error" in capsys.readouterr().out
@@ -68,12 +69,12 @@ def test_simulate_writes_log_metrics_and_plot(tmp_path, capsys):
 BAD = [
     (["simulate", "--controller", "pid", "--out", "X"], "invalid choice: 'pid'"),
     (["simulate", "--duration", "two", "--out", "X"], "invalid float value: 'two'"),
-    (["simulate", "--payload-error", "-1.5", "--out", "X"], "makes the plant's plate mass non-positive"),
+    (["simulate", "--payload-error", "-1.5", "--out", "X"], "makes the plant's payload mass non-positive"),
     (["simulate", "--time-step", "0", "--out", "X"], "time_step must be a positive finite number"),
     (["simulate", "--time-step=-1e-3", "--out", "X"], "time_step must be a positive finite number"),
     (["simulate", "--duration", "0", "--out", "X"], "duration must be a positive finite number"),
     (["simulate", "--duration", "nan", "--out", "X"], "duration must be a positive finite number"),
-    (["simulate", "--q-scale", "-1", "--out", "X"], "q_scale must be a positive finite number"),
+    (["simulate", "--q-scale", "-1", "--out", "X"], "q_scale must be positive and finite"),
     (
         ["simulate", "--amplitude", "1.5", "--out", "X"],
         "leaves the workspace at t=0.325 s: leg 2 cannot reach",
@@ -119,24 +120,24 @@ def test_exact_plant_options_reach_the_scenario(tmp_path):
                "--integrator-accuracy", "1e-7", "--duration", "0.1", "--out", str(out)])
     assert rc == 0
     scenario = json.loads((out / "metrics.json").read_text())["scenario"]
-    assert (scenario["plant"], scenario["controller_sampling"], scenario["integrator_accuracy"]) == (
+    assert (scenario["plant"], scenario["controller_sampling"], scenario["simulator"]["accuracy"]) == (
         "exact", "continuous", 1e-7)
 
 
 def test_failure_during_the_run_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path):
     """An error raised inside a Calc after t = 0 crosses pybind with its type intact."""
-    from mami_drake import controllers
-    from mami_drake.kinematics import ClosureError
+    from mami_drake.control import system
+    from mami_drake.mechanisms.base import ClosureError
 
-    real = controllers.MamiController.compute
+    real = system.MamiController.compute
 
-    def failing(self, t, state, desired):
+    def failing(self, t, state, desired, **kw):
         if t > 0.05:  # a loop that stops closing mid-run
-            raise ClosureError(f"at t={t:.4g} s: loop of leg 2 cannot close", leg=2, residual=0.01,
+            raise ClosureError(f"at t={t:.4g} s: loop of leg 2 cannot close", loop=2, residual=0.01,
                                phi=np.zeros(6))
-        return real(self, t, state, desired)
+        return real(self, t, state, desired, **kw)
 
-    monkeypatch.setattr(controllers.MamiController, "compute", failing)
+    monkeypatch.setattr(system.MamiController, "compute", failing)
     rc = main(["simulate", "--duration", "0.1", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1

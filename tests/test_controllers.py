@@ -6,19 +6,24 @@ import numpy as np
 import pytest
 
 from mami_drake import MamiModel, ModelParameters
-from mami_drake.controllers import (
-    CONTROLLER_NAMES,
-    AssumptionViolation,
-    RobustSettings,
-    SingularJacobianError,
-    make_controller,
-)
-from mami_drake.kinematics import ClosureError
-from mami_drake.parameters import FeedbackGains, TaskGains
+from mami_drake.control.common import AssumptionViolation, SingularJacobianError
+from mami_drake.control.gains import FeedbackGains, TaskGains
+from mami_drake.control.laws import LAWS, Robust, law_settings_class
+from mami_drake.control.system import MamiController
+from mami_drake.mechanisms.base import ClosureError
+from mami_drake.mechanisms.parallel.inverse import inverse_kinematics
 from mami_drake.simulation import Scenario, simulate
-from mami_drake.trajectories import TrajectoryParameters, inverse_kinematics
+from mami_drake.trajectories import TrajectoryParameters
 
 NOMINAL = 30.0
+CONTROLLER_NAMES = tuple(LAWS)
+
+
+def make_controller(name, *, model, true_model=None, gains=None):
+    """A controller by law name with its default settings (``gains``: lambdas and q_scale)."""
+    cls = law_settings_class(name)
+    kw = {} if gains is None else dict(lambdas=tuple(gains.lambdas), q_scale=gains.q_scale)
+    return MamiController(settings=cls(**kw), model=model, true_model=true_model)
 
 
 @pytest.fixture(scope="module")
@@ -46,20 +51,20 @@ def _desired(rng):
     return np.concatenate([rng.uniform(-0.05, 0.2, 3), rng.normal(size=3) * 0.3, rng.normal(size=3)])
 
 
-EXPECTED_PORTS = {
+COMMON_PORTS = {
     "inputs": {"state": 20, "desired": 9},
     "outputs": {
         "actuation": 6,
         "torque": 6,
-        "torque_robust": 6,
         "pose": 3,
         "virtual_pose": 3,
         "augmented_error": 12,
-        "diagnostics": 36,
         "lyapunov": 1,
-        "bounds": 5,
+        # torque 6, u 3, u_hat 3, eps 6, eps_dot 6, V 1
+        "diagnostics": 25,
     },
 }
+ROBUST_PORTS = {"torque_robust": 6, "alpha": 1, "beta": 1, "gamma": 1, "delta": 1, "z_norm": 1}
 
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
@@ -70,8 +75,12 @@ def test_port_names_and_sizes(models, name):
     outputs = {
         c.get_output_port(i).get_name(): c.get_output_port(i).size() for i in range(c.num_output_ports())
     }
-    assert inputs == EXPECTED_PORTS["inputs"]
-    assert outputs == EXPECTED_PORTS["outputs"]
+    assert inputs == COMMON_PORTS["inputs"]
+    expected = dict(COMMON_PORTS["outputs"])
+    if name == "robust":  # the law's own diagnostics: one port each, and in the diagnostics vector
+        expected.update(ROBUST_PORTS)
+        expected["diagnostics"] += sum(ROBUST_PORTS.values())
+    assert outputs == expected
 
 
 def _evaluate(controller, state, desired, t=0.0):
@@ -79,8 +88,8 @@ def _evaluate(controller, state, desired, t=0.0):
     context.SetTime(t)
     controller.GetInputPort("state").FixValue(context, state)
     controller.GetInputPort("desired").FixValue(context, desired)
-    out = {name: controller.GetOutputPort(name).Eval(context) for name in EXPECTED_PORTS["outputs"]}
-    return out
+    names = [controller.get_output_port(i).get_name() for i in range(controller.num_output_ports())]
+    return {name: controller.GetOutputPort(name).Eval(context) for name in names}
 
 
 def _hand_stabilizing(step, desired, gains):
@@ -110,7 +119,7 @@ def test_stabilizing_torque_by_hand(models, seed):
     np.testing.assert_allclose(out["torque"], T, rtol=0, atol=1e-9)
     # Actuators follow the paper's numbering phi_1..phi_6 = (l1, s1, l2, s2, l3, s3).
     np.testing.assert_array_equal(out["actuation"], out["torque"][[0, 3, 1, 4, 2, 5]])
-    np.testing.assert_array_equal(out["bounds"], np.zeros(5))
+    assert "alpha" not in out  # T^s alone declares no robust diagnostics
 
 
 @pytest.mark.parametrize("seed", [3, 4])
@@ -142,7 +151,8 @@ def test_weighted_robust_oracle_torque_by_hand(models, seed):
     T_r = -beta * L @ sat
     np.testing.assert_allclose(out["torque_robust"], T_r, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(out["torque"], T_s + T_r, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(out["bounds"], [alpha, beta, gamma, delta, np.linalg.norm(z)], rtol=1e-9)
+    bounds = [out[k][0] for k in ("alpha", "beta", "gamma", "delta", "z_norm")]
+    np.testing.assert_allclose(bounds, [alpha, beta, gamma, delta, np.linalg.norm(z)], rtol=1e-9)
     np.testing.assert_allclose(out["lyapunov"][0], 0.5 * x @ P @ x, rtol=1e-12)
     # Oracle alpha is a valid lower bound of lambda_min(S) (Assumption 1 in weighted form).
     assert alpha <= np.linalg.eigvalsh(0.5 * (S + S.T)).min() + 1e-12
@@ -203,12 +213,12 @@ def test_unknown_controller_and_missing_oracle(models):
     nominal, _ = models
     with pytest.raises(ValueError, match="unknown controller 'pid'"):
         make_controller("pid", model=nominal)
-    with pytest.raises(ValueError, match="oracle bounds needs true_model"):
+    with pytest.raises(ValueError, match="oracle bounds needs the true plant's model"):
         make_controller("robust", model=nominal)
     with pytest.raises(ValueError, match="robust form must be one of"):
-        RobustSettings(form="literal")
+        Robust(form="literal")
     with pytest.raises(ValueError, match="relative_mass_uncertainty"):
-        RobustSettings(bounds="interval", relative_mass_uncertainty=1.5)
+        Robust(bounds="interval", relative_mass_uncertainty=1.5)
 
 
 def test_singular_G_tilde_is_a_clear_error(models):
@@ -322,7 +332,7 @@ def test_paper_form_refuses_with_assumption_1():
     with pytest.raises(
         AssumptionViolation, match=r"Assumption 1 of Theorem 1 fails at t=0 s: alpha = -0\.\d+"
     ):
-        simulate(Scenario(robust_form="paper", duration=0.01))
+        simulate(Scenario(duration=0.01).replace(form="paper"))
 
 
 def test_runs_are_reproducible():
@@ -337,4 +347,4 @@ def test_paper_form_with_interval_bounds_refuses_naming_the_set():
     # form is void for the +-20 % set (its small-joint rows amplify the payload's share).
     message = r"interval bounds: r m~ \|\|I~\^-1 I_m\|\| = \d+\.\d+ >= 1"
     with pytest.raises(AssumptionViolation, match=message):
-        simulate(Scenario(robust_form="paper", bounds="interval", duration=0.01))
+        simulate(Scenario(duration=0.01).replace(form="paper", bounds="interval"))

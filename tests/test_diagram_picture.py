@@ -7,8 +7,8 @@ import shutil
 import pytest
 
 from mami_drake.cli import main
-from mami_drake.diagram_picture import diagram_dot, draw_diagram
 from mami_drake.simulation import Scenario
+from mami_drake.viz.diagram import diagram_dot, draw_diagram
 
 NAMES = ("paper_trajectory", "robust_controller", "plant", "scene_graph", "log_state", "log_desired")
 needs_dot = pytest.mark.skipif(

@@ -24,7 +24,7 @@ def test_inertia_symmetric_positive_definite(model, reachable):
 
 
 def test_inertia_spread_of_macro_and_micro(model):
-    """Paper-notes 3.8: the small joints' inertia is ~1000 times the large joints'."""
+    """docs/paper-errata.md §3.8: the small joints' inertia is ~1000 times the large joints'."""
     I, _ = model.reduced_dynamics(model.phi0, np.zeros(6))
     large = np.diag(I)[:3]
     small = np.diag(I)[3:]
@@ -103,7 +103,7 @@ def test_forward_dynamics_equals_lagrange_multiplier_solution(model, reachable, 
 
 
 def test_reduced_dynamics_affine_in_plate_mass(model, reachable):
-    """Paper-notes 3.9: I* and N are affine in the plate mass m."""
+    """docs/paper-errata.md §3.9: I* and N are affine in the plate mass m."""
     heavy = MamiModel(ModelParameters(plate_mass=45.0))
     light = MamiModel(ModelParameters(plate_mass=15.0))
     rng = np.random.default_rng(600)
@@ -169,5 +169,5 @@ def test_mass_derivative_matches_two_tree_evaluations(seed):
     np.testing.assert_allclose((I_h - step.inertia) / 12.0, I_m, atol=1e-11)
     np.testing.assert_allclose((N_h - step.bias) / 12.0, N_m, atol=1e-11)
     # I_0 = I* - m I_m is positive semidefinite (the links alone), as the interval
-    # bounds of paper-notes 3.9 require.
+    # bounds of docs/paper-errata.md §3.9 require.
     assert np.linalg.eigvalsh(step.inertia - 24.0 * I_m).min() > 0

@@ -16,7 +16,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Adder, ConstantVectorSource, MatrixGain
 
 from mami_drake import AddMamiPlant, ClosureError, MamiModel, ModelParameters
-from mami_drake.exact_plant import ReducedPlant
+from mami_drake.plants.exact import ReducedPlant
 
 
 @pytest.fixture
@@ -32,7 +32,8 @@ def test_ports_mirror_the_multibody_plant(plant):
     assert plant.GetOutputPort("phi_state").size() == 12
     ctx = plant.CreateDefaultContext()
     assert ctx.num_continuous_states() == 12
-    assert ctx.num_discrete_state_groups() == 0 and ctx.num_abstract_states() == 0
+    # One abstract state: the closure the next solve starts from (updated once per step).
+    assert ctx.num_discrete_state_groups() == 0 and ctx.num_abstract_states() == 1
     assert plant.get_actuation_input_port().get_index() == plant.GetInputPort("actuation").get_index()
 
 
@@ -96,10 +97,12 @@ def test_closure_cache_warm_starts_from_previous_solution(model, plant, reachabl
     sol = reachable[5]
     ctx = plant.CreateDefaultContext()
     plant.SetPhiState(ctx, sol.phi)
-    cold = plant.EvalClosure(ctx).solution
+    cold = plant.EvalReducedState(ctx).solution
     assert cold.iterations >= 3  # from home, Newton needs several steps
+    ctx = plant.CreateDefaultContext()
     plant.SetPhiState(ctx, sol.phi + 1e-7)
-    warm = plant.EvalClosure(ctx).solution
+    plant.SetWarmStart(ctx, cold)  # what the per-step update installs after a step
+    warm = plant.EvalReducedState(ctx).solution
     # A 1e-7 rad change from the cached solution: one or two Newton steps, not 3+.
     assert warm.iterations <= 2, warm.iterations
     assert warm.residual <= 1e-12
@@ -116,16 +119,17 @@ def test_closure_cache_falls_back_to_home(monkeypatch, reachable):
     def warm_start_fails(phi, phidot, guess=None):
         calls.append(guess is None)
         if guess is not None:
-            raise ClosureError("warm start lost (test): residual 1 m", leg=2, residual=1.0, phi=phi)
+            raise ClosureError("warm start lost (test): residual 1 m", loop=2, residual=1.0, phi=phi)
         return real(phi, phidot, guess)
 
     plant = ReducedPlant(model)
     ctx = plant.CreateDefaultContext()
-    plant.EvalClosure(ctx)  # home, nothing cached yet: solved from home directly
+    home = plant.EvalReducedState(ctx).solution  # no warm start yet: solved from home directly
     monkeypatch.setattr(kin, "task_kinematics", warm_start_fails)
     sol = reachable[2]
     plant.SetPhiState(ctx, sol.phi)
-    tk = plant.EvalClosure(ctx)
+    plant.SetWarmStart(ctx, home)
+    tk = plant.EvalReducedState(ctx)
     assert calls == [False, True]  # warm start tried first, then home
     np.testing.assert_allclose(tk.solution.q, sol.q, rtol=0, atol=1e-12)
 
@@ -146,7 +150,7 @@ def test_set_phi_state_validates(plant, phi, phidot, name):
 
 
 def test_requires_a_model():
-    with pytest.raises(TypeError, match="MamiModel"):
+    with pytest.raises(TypeError, match="MacroMicroMechanism"):
         ReducedPlant(None)
 
 
@@ -291,7 +295,7 @@ def test_closure_failure_during_integration_names_the_time(monkeypatch):
     def failing(phi, phidot, guess=None):
         if phi[0] > 0.01:
             raise ClosureError(
-                "loop of leg 1 cannot close (test): residual 1 m", leg=1, residual=1.0, phi=np.asarray(phi)
+                "loop of leg 1 cannot close (test): residual 1 m", loop=1, residual=1.0, phi=np.asarray(phi)
             )
         return real(phi, phidot, guess)
 

@@ -82,7 +82,7 @@ def test_round_trip_pose_and_configuration(model, reachable):
 
 
 def test_home_pose_is_centred(model):
-    """Home (phi = 0): the plate is centred at the origin at its home yaw (paper-notes 1)."""
+    """Home (phi = 0): the plate is centred at the origin at its home yaw (docs/paper-errata.md §1)."""
     sol = model.solve_closure(model.phi0)
     assert sol.iterations == 0  # the SDF's zero configuration is already assembled
     np.testing.assert_allclose(sol.pose, [0.0, 0.0, 0.0], atol=1e-12)
@@ -125,8 +125,8 @@ def test_task_jacobians_match_finite_differences(model, reachable, index):
     G_fd = _fd_jacobian(lambda p: model.end_effector_pose(p, sol), sol.phi, H_G)
     np.testing.assert_allclose(G_l, G_fd[:, :3], rtol=0, atol=TOL_G)
     np.testing.assert_allclose(G_s, G_fd[:, 3:], rtol=0, atol=TOL_G)
-    # Paper-notes 1: G_s is square, invertible and ~1/17 of G_l (the micro resolution).
-    assert np.linalg.cond(G_s) < 3.0  # ~1.5 measured (paper-notes 1: ~1.4 at home)
+    # docs/paper-errata.md §1: G_s is square, invertible and ~1/17 of G_l (the micro resolution).
+    assert np.linalg.cond(G_s) < 3.0  # ~1.5 measured (docs/paper-errata.md §1: ~1.4 at home)
     ratio = np.linalg.norm(G_s, 2) / np.linalg.norm(G_l, 2)
     assert 1 / 40 < ratio < 1 / 8, f"|G_s|/|G_l| = {ratio:.3g}"
 
@@ -283,7 +283,7 @@ def test_inverse_closure_is_exact_where_newton_from_home_fails(model, u):
     from home); the closed form needs no Newton step at all (0 iterations): the residual is
     rounding of ~1 m lengths.
     """
-    from mami_drake.trajectories import inverse_closure
+    from mami_drake.mechanisms.parallel.inverse import inverse_closure
 
     sol = inverse_closure(model.kinematics, u)
     assert sol.iterations == 0

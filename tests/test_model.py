@@ -16,7 +16,7 @@ import pytest
 
 import mami_drake
 from mami_drake import AddMamiPlant, ClosureError, MamiModel, MechanismGeometry, ModelError, ModelParameters
-from mami_drake.model import default_model_path, models_dir
+from mami_drake.mechanisms.parallel.sdf import default_model_path, models_dir
 
 REPO = Path(__file__).resolve().parents[1]
 

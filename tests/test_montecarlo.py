@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from mami_drake.analysis import lyapunov_constants
-from mami_drake.montecarlo import draw_run, run_montecarlo, run_seed, write_montecarlo
 from mami_drake.simulation import Scenario
+from mami_drake.studies.montecarlo import draw_run, run_montecarlo, run_seed, write_montecarlo
 
 BASE = Scenario(duration=0.3)  # 300 samples per run: the claims here do not need the full motion
 RUNS = 5

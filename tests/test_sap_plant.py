@@ -1,6 +1,6 @@
 """Drake's discrete SAP plant of the SDF model against the exact reduced dynamics.
 
-Paper-notes 4: SAP enforces the ball constraints with a small compliance, so the loops
+docs/paper-errata.md §4: SAP enforces the ball constraints with a small compliance, so the loops
 open by an amount shrinking as time_step^2, and its trajectories converge to the exact
 constrained motion to first order in time_step. Both claims are measured here.
 """

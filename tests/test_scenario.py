@@ -13,8 +13,9 @@ import pytest
 
 from mami_drake import models_dir
 from mami_drake.cli import main
+from mami_drake.control.laws import LAWS, MamiDecomposition, Robust, Stabilizing
 from mami_drake.scenario import ScenarioError, dump_scenario, load_scenario, paper_scenario_path
-from mami_drake.simulation import Scenario
+from mami_drake.simulation import Scenario, SimulatorSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 FIELDS = [f.name for f in dataclasses.fields(Scenario)]
@@ -28,21 +29,25 @@ def _write(tmp_path: Path, text: str, name: str = "s.yaml") -> Path:
 
 # ----------------------------------------------------------------------- round trip
 ALTERED = Scenario(
-    controller="stabilizing",
-    robust_form="paper",
-    bounds="interval",
-    relative_mass_uncertainty=0.1,
-    q_scale=123.5,
-    lambdas=(1.0, 2.0, 3.0, 4.0, 5.0, 6.5),
+    mechanism="serial",
+    controller=Robust(
+        form="paper",
+        bounds="interval",
+        relative_mass_uncertainty=0.1,
+        q_scale=123.5,
+        lambdas=(1.0, 2.0, 3.0, 4.0, 5.0, 6.5),
+    ),
     payload_error=-0.15,
-    nominal_plate_mass=25.0,
+    nominal_payload_mass=25.0,
     amplitude=0.05,
     frequency=0.25,
     duration=0.7,
     time_step=5e-4,
     plant="exact",
     controller_sampling="continuous",
-    integrator_accuracy=1e-6,
+    simulator=SimulatorSettings(
+        integration_scheme="runge_kutta5", accuracy=1e-6, max_step_size=2e-4, use_error_control=False
+    ),
     initial_offset=(0.001, -0.002, 0.003),
     seed=42,
 )
@@ -53,6 +58,18 @@ def test_altered_scenario_differs_from_default_in_every_field():
     default = Scenario()
     same = [f for f in FIELDS if getattr(ALTERED, f) == getattr(default, f)]
     assert same == []
+    for group in ("controller", "simulator"):
+        inner = [f.name for f in dataclasses.fields(getattr(ALTERED, group))]
+        same = [f for f in inner if getattr(getattr(ALTERED, group), f) == getattr(getattr(default, group), f)]
+        assert same == [], group
+
+
+@pytest.mark.parametrize("law", sorted(LAWS))
+def test_every_law_round_trips_with_its_tag(tmp_path, law):
+    s = Scenario(controller=law)
+    text = dump_scenario(s)
+    assert f"controller: !{LAWS[law].__name__}" in text
+    assert load_scenario(_write(tmp_path, text)) == s
 
 
 @pytest.mark.parametrize("scenario", [Scenario(), ALTERED], ids=["default", "altered"])
@@ -60,14 +77,21 @@ def test_dump_load_round_trip(tmp_path, scenario):
     path = _write(tmp_path, dump_scenario(scenario))
     loaded = load_scenario(path)
     assert loaded == scenario
-    assert isinstance(loaded.lambdas, tuple) and isinstance(loaded.initial_offset, tuple)
+    assert isinstance(loaded.controller.lambdas, tuple) and isinstance(loaded.initial_offset, tuple)
 
 
 def test_a_subset_of_fields_keeps_the_other_defaults(tmp_path):
-    path = _write(tmp_path, "controller: stabilizing\nq_scale: 1.0e4\nlambdas: [9, 9, 9, 4, 4, 4]\n")
+    path = _write(tmp_path, "controller: !Stabilizing\n  q_scale: 1.0e4\n  lambdas: [9, 9, 9, 4, 4, 4]\n")
     s = load_scenario(path)
     lambdas = (9.0, 9.0, 9.0, 4.0, 4.0, 4.0)
     assert s == Scenario().replace(controller="stabilizing", q_scale=1e4, lambdas=lambdas)
+    assert s.controller == Stabilizing(lambdas=lambdas, q_scale=1e4)
+
+
+def test_a_law_name_means_its_default_settings(tmp_path):
+    assert load_scenario(_write(tmp_path, "controller: mami_decomposition  # Prop. 4\n")) == Scenario(
+        controller=MamiDecomposition()
+    )
 
 
 @pytest.mark.parametrize("text", ["", "# only a comment\n\n"], ids=["empty", "comments"])
@@ -87,11 +111,14 @@ def test_paper_scenario_sets_every_field_and_explains_each_one():
     lines = paper_scenario_path().read_text().splitlines()
     keys = {}
     for i, line in enumerate(lines):
-        if line and not line.startswith("#") and ":" in line:
+        if line.strip() and not line.strip().startswith("#") and ":" in line:
             keys[line.split(":", 1)[0].strip()] = i
-    assert sorted(keys) == sorted(FIELDS)
+    inner = [f.name for f in dataclasses.fields(Robust)] + [
+        f.name for f in dataclasses.fields(SimulatorSettings) if f.name != "max_step_size"
+    ]
+    assert sorted(keys) == sorted([f for f in FIELDS if f != "nominal_payload_mass"] + inner)
     for key, i in keys.items():
-        assert lines[i - 1].startswith("#"), f"paper.yaml: no comment above '{key}'"
+        assert lines[i - 1].strip().startswith("#"), f"paper.yaml: no comment above '{key}'"
     text = "\n".join(lines)
     for eq in ("Eq. 111", "Eq. 113", "Eqs. 115-116", "Eqs. 117-119", "Eq. 107"):
         assert eq in text
@@ -110,12 +137,16 @@ BAD = [
     ("wrong_type", "time_step: fast\n", "time_step"),
     ("wrong_int", "seed: 1.5\n", "seed"),
     ("negative_duration", "duration: -1.0\n", "duration"),
-    ("infinite_q_scale", "q_scale: .inf\n", "q_scale"),
-    ("lambdas_too_short", "lambdas: [10, 10, 10, 5, 5]\n", "lambdas"),
-    ("lambdas_not_a_list", "lambdas: 10\n", "lambdas"),
-    ("lambdas_not_numbers", "lambdas: [10, 10, 10, 5, 5, x]\n", "lambdas"),
+    ("infinite_q_scale", "controller: !Robust {q_scale: .inf}\n", "q_scale"),
+    ("lambdas_too_short", "controller: !Robust {lambdas: [10, 10, 10, 5, 5]}\n", "lambdas"),
+    ("lambdas_not_a_list", "controller: !Robust {lambdas: 10}\n", "controller"),
+    ("lambdas_not_numbers", "controller: !Stabilizing {lambdas: [10, 10, 10, 5, 5, x]}\n", "controller"),
+    ("law_field_of_another_law", "controller: !ResolvedAcceleration {q_scale: 3}\n", "controller"),
     ("offset_wrong_length", "initial_offset: [0.0, 0.1]\n", "initial_offset"),
     ("unknown_controller", "controller: pid\n", "controller"),
+    ("unknown_controller_tag", "controller: !Pid {}\n", "!Pid"),
+    ("bad_simulator", "simulator: {accuracy: -1}\n", "simulator.accuracy"),
+    ("unknown_mechanism", "mechanism: delta-robot\n", "delta-robot"),
     ("malformed_yaml", "controller: [robust\n", "not valid YAML"),
     ("not_a_mapping", "- 1\n- 2\n", "mapping"),
 ]
@@ -174,7 +205,7 @@ def test_cli_runs_a_scenario_file_and_options_override_it(tmp_path, capsys):
     assert main(["simulate", "--scenario", str(path), "--duration", "0.05", "--out", str(out)]) == 0
     assert capsys.readouterr().out.startswith("stabilizing:")
     saved = json.loads((out / "metrics.json").read_text())["scenario"]
-    assert saved["controller"] == "stabilizing"
+    assert saved["controller"]["law"] == "stabilizing"
     assert saved["payload_error"] == -0.1 and saved["seed"] == 7
     assert saved["duration"] == 0.05  # the option wins over the file's 0.3
-    assert saved["q_scale"] == Scenario().q_scale
+    assert saved["controller"]["q_scale"] == Stabilizing().q_scale

@@ -17,7 +17,7 @@ Corollary 1 envelope on ||eps||, and that the bound functions the controller use
 valid at every step (oracle: alpha <= lambda_min(S), alpha beta >= ||L^T Omega|| with the
 true plant; interval: the same for every plate mass of the declared set, sampled at
 m~ (1 + k r / 4), k = -4..4). Separately, Assumption 1 in the paper's own form (Eq. 107)
-is shown to fail along the paper's run (paper-notes 3.8).
+is shown to fail along the paper's run (docs/paper-errata.md §3.8).
 
 The 15 runs are simulated once per session, spread over two spawned processes (~1 min).
 """
@@ -31,6 +31,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
+from mami_drake import MamiModel
 from mami_drake.analysis import check_lyapunov_log, lyapunov_constants, v_bound
 from mami_drake.simulation import Scenario
 
@@ -46,10 +47,10 @@ OFFSET_Q_SCALE = 1e3
 
 CASES = {
     "paper": Scenario(duration=DURATION),  # section 3.4: +20 % payload, oracle bounds
-    "offset": Scenario(duration=DURATION, q_scale=OFFSET_Q_SCALE, initial_offset=OFFSET),
+    "offset": Scenario(duration=DURATION, initial_offset=OFFSET).replace(q_scale=OFFSET_Q_SCALE),
     "minus20": Scenario(duration=DURATION, payload_error=-0.2),
-    "interval_plus20": Scenario(duration=DURATION, bounds="interval"),
-    "interval_minus20": Scenario(duration=DURATION, bounds="interval", payload_error=-0.2),
+    "interval_plus20": Scenario(duration=DURATION).replace(bounds="interval"),
+    "interval_minus20": Scenario(duration=DURATION, payload_error=-0.2).replace(bounds="interval"),
 }
 PLANTS = {
     "sap": dict(plant="sap"),
@@ -80,19 +81,19 @@ def _analyse(key: tuple[str, str]) -> dict:
 
     Module-level so that a spawned worker can unpickle it.
     """
-    from mami_drake.controllers import commanded_acceleration
-    from mami_drake.dynamics import MamiModel
-    from mami_drake.parameters import ModelParameters
+    from mami_drake.control.common import commanded_acceleration
+    from mami_drake.mechanisms.parallel.dynamics import MamiModel
+    from mami_drake.mechanisms.parallel.geometry import ModelParameters
     from mami_drake.simulation import simulate
 
     case, plant = key
     s = CASES[case].replace(**PLANTS[plant])
     res = simulate(s)
     log = res.log
-    nominal = MamiModel(ModelParameters(plate_mass=s.nominal_plate_mass))
-    m_nom = s.nominal_plate_mass
-    if s.bounds == "interval":
-        masses = m_nom * (1.0 + MASS_STEPS * s.relative_mass_uncertainty / 4.0)
+    nominal = MamiModel(ModelParameters())
+    m_nom = nominal.payload_mass
+    if s.controller.bounds == "interval":
+        masses = m_nom * (1.0 + MASS_STEPS * s.controller.relative_mass_uncertainty / 4.0)
     else:
         masses = np.array([m_nom * (1.0 + s.payload_error)])
     plants = [MamiModel(ModelParameters(plate_mass=float(m))) for m in masses]
@@ -104,7 +105,7 @@ def _analyse(key: tuple[str, str]) -> dict:
     sigma_norm = np.empty(n)
     for k in range(n):
         phidot = log["phidot"][k]
-        step = nominal.step(log["phi"][k], phidot, guess=log["q"][k])
+        step = nominal.step(log["phi"][k], phidot, hint=log["q"][k])
         desired = s.trajectory.evaluate(float(log["t"][k]))
         sigma = commanded_acceleration(step, desired, s.gains)
         sigma_norm[k] = np.linalg.norm(sigma)
@@ -209,12 +210,12 @@ def test_bound_functions_valid_at_every_step(runs, key):
     ab = alpha * beta
     worst_o = np.min(ab[None, :] * (1.0 + BOUND_RTOL) + 1e-12 - r["lt_omega"])
     assert worst_o >= 0.0, worst_o
-    if s.bounds == "interval":
-        np.testing.assert_allclose(alpha, 1.0 / (1.0 + s.relative_mass_uncertainty), rtol=1e-15)
+    if s.controller.bounds == "interval":
+        np.testing.assert_allclose(alpha, 1.0 / (1.0 + s.controller.relative_mass_uncertainty), rtol=1e-15)
         assert len(r["masses"]) == 9
         # the true plate is in the set and the set's ends are +-r
         assert r["masses"][[0, -1]] == pytest.approx(
-            s.nominal_plate_mass * (1.0 + np.array([-1.0, 1.0]) * s.relative_mass_uncertainty)
+            MamiModel().payload_mass * (1.0 + np.array([-1.0, 1.0]) * s.controller.relative_mass_uncertainty)
         )
         # the set's bounds are conservative, not void: the true plant uses a fraction of them
         true_k = 4 if s.payload_error > 0 else -4
@@ -228,7 +229,7 @@ def test_bound_functions_valid_at_every_step(runs, key):
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["paper", "minus20"])
 def test_assumption_1_fails_in_the_paper_form_along_the_run(runs, case):
-    # paper-notes 3.8: with the paper's I + Gamma (Eqs. 69-70) the Gerschgorin alpha of Eq. (107)
+    # docs/paper-errata.md §3.8: with the paper's I + Gamma (Eqs. 69-70) the Gerschgorin alpha of Eq. (107)
     # is negative along the paper's run: the literal T^r would be positive feedback. Evaluated
     # with the oracle (true plant) at the weighted robust run's logged states (SAP, 1 s).
     r = runs[(case, "sap")]

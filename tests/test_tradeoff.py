@@ -8,7 +8,7 @@ import math
 import pytest
 
 from mami_drake.simulation import Scenario
-from mami_drake.tradeoff import recommended_scale, run_tradeoff, tradeoff_table, write_tradeoff
+from mami_drake.studies.tradeoff import recommended_scale, run_tradeoff, tradeoff_table, write_tradeoff
 
 # 0.3 s at 1 kHz, +20 % payload: long enough for the robust term to act (beta ~ 5-10) and, at
 # s = 1e6, to saturate; short enough for a test (~1 s of simulation in all).
@@ -31,7 +31,7 @@ def test_guarantee_shrinks_as_inverse_sqrt_s_and_gain_causes_chattering(rows):
     assert not lo["failed"] and lo["saturated_fraction"] == 0.0 and lo["v_bound_holds"]
     assert lo["chattering"] is False  # the reference of its own group
     # s = 1e6 at 1 kHz: the robust term's gain ~ s makes ||z|| saturate and T^r flip sign each
-    # step (paper-notes 3.9-3.10: the prototype chattered at 1e6), visible as a TV jump.
+    # step (docs/paper-errata.md §3.9-3.10: the prototype chattered at 1e6), visible as a TV jump.
     assert not hi["failed"]
     assert hi["saturated_fraction"] > 0.1  # measured: 99.7 % of the steps
     assert hi["torque_total_variation"] > 3.0 * lo["torque_total_variation"]  # measured: 54x

@@ -8,53 +8,66 @@
 # hold any subset (the rest keep their defaults). This file equals Scenario() field by
 # field (tests/test_scenario.py checks it). Values marked "paper" are the paper's;
 # values marked "project" are choices the printed paper leaves open or gets wrong
-# (README, "Where the printed paper was corrected"; docs/theorem1.md).
+# (README, "Where the printed paper was corrected"; docs/paper-errata.md).
 
-# --- the controller -----------------------------------------------------------------
+# --- the mechanism ------------------------------------------------------------------
+# paper (section 3.4): the three-leg parallel-type MAMI manipulator (models/mami_parallel.sdf).
+# Others: "serial" (the serial type of Fig. 1, models/serial/), "parallel-drake" (the same
+# SDF through Drake's own kinematics), or the path of a mechanism description *.yaml.
+mechanism: parallel
+
+# --- the controller: a tagged union, one member per registered law ---------------------
 # Theorem 1: T = T^s + T^r, the stabilizing term (Eq. 86) plus the robust term
-# (Eqs. 87-91). Others: resolved_acceleration (Luh 1980, the paper's baseline),
-# minimum_torque (Prop. 2), mami_decomposition (Prop. 4), stabilizing (T^s alone).
-controller: robust
-# project: "weighted" is the inertia-weighted robust term z = alpha_o beta L^-1 w,
-# T^r = -beta L sat(z) with I~ = L L^T (paper-notes 3.9), for which Assumption 1 holds.
-# "paper" is Eqs. 88-91 as printed; its Gerschgorin alpha (Eq. 107) is negative on
-# this mechanism, so that run is refused (Assumption 1 fails; paper-notes 3.8).
-robust_form: weighted
-# paper: the bounds delta, gamma of Eqs. 96 and 105 use the true plant's I* and N
-# ("oracle"), as the paper's simulation evidently did. "interval" bounds them over every
-# plate mass m with |m - m~| <= r m~ from the nominal model alone (deployable).
-bounds: oracle
-# paper (section 3.4: +-20 % payload error): r of the interval bounds.
-relative_mass_uncertainty: 0.2
-
-# --- the gains ----------------------------------------------------------------------
-# project: Q = s diag(lambda_i, 1) per pair (Eq. 113 is s = 1). With s = 1 the ultimate
-# bound on ||x|| is about 3 (m, rad): the theorem guarantees almost nothing. 2e4 is
-# the largest s at which, at 1 kHz and +-20 % payload error, ||z|| never saturates
-# (no chattering); README "Trade-off: the scale of Q".
-q_scale: 2.0e4
-# paper (Eqs. 115-116): lambda for e (x, y, theta) then e_bar (x, y, theta). The gains
-# are K_p = diag(-lambda^2) (Eq. 110) and K_v = diag(-2 lambda): Eq. 111 prints +2 lambda,
-# which makes A_hat unstable (double eigenvalue +lambda; paper-notes 3.1).
-lambdas: [10.0, 10.0, 10.0, 5.0, 5.0, 5.0]
+# (Eqs. 87-91). Others: !ResolvedAcceleration (Luh 1980, the paper's baseline),
+# !MinimumTorque (Prop. 2), !MamiDecomposition (Prop. 4), !Stabilizing (T^s alone).
+controller: !Robust
+  # paper (Eqs. 115-116): lambda for e (x, y, theta) then e_bar (x, y, theta). The gains
+  # are K_p = diag(-lambda^2) (Eq. 110) and K_v = diag(-2 lambda): Eq. 111 prints +2 lambda,
+  # which makes A_hat unstable (double eigenvalue +lambda; docs/paper-errata.md §3.1).
+  lambdas: [10.0, 10.0, 10.0, 5.0, 5.0, 5.0]
+  # project: Q = s diag(lambda_i, 1) per pair (Eq. 113 is s = 1). With s = 1 the ultimate
+  # bound on ||x|| is about 3 (m, rad): the theorem guarantees almost nothing. 2e4 is
+  # the largest s at which, at 1 kHz and +-20 % payload error, ||z|| never saturates
+  # (no chattering); README "Trade-off: the scale of Q".
+  q_scale: 2.0e4
+  # project: "weighted" is the inertia-weighted robust term z = alpha_o beta L^-1 w,
+  # T^r = -beta L sat(z) with I~ = L L^T (docs/paper-errata.md §3.9), for which
+  # Assumption 1 holds. "paper" is Eqs. 88-91 as printed; its Gerschgorin alpha (Eq. 107)
+  # is negative on this mechanism, so that run is refused (docs/paper-errata.md §3.8).
+  form: weighted
+  # paper: the bounds delta, gamma of Eqs. 96 and 105 use the true plant's I* and N
+  # ("oracle"), as the paper's simulation evidently did. "interval" bounds them over every
+  # payload mass m with |m - m~| <= r m~ from the nominal model alone (deployable).
+  bounds: oracle
+  # paper (section 3.4: +-20 % payload error): r of the interval bounds.
+  relative_mass_uncertainty: 0.2
 
 # --- the plant and its payload ------------------------------------------------------
-# paper (section 3.4: 20 %): the plant's plate mass is m~ (1 + payload_error).
+# paper (section 3.4: 20 %): the plant's payload mass is m~ (1 + payload_error).
 payload_error: 0.2
-# paper (section 3.4): the controller's plate mass m~ [kg].
-nominal_plate_mass: 30.0
-# project: "sap" is the SDF's MultibodyPlant (discrete, SAP loop closures, compliance
-# ~1e-6 m); "exact" integrates the reduced dynamics of Eq. 1 with error control.
+# The controller's payload mass m~ [kg]: absent (or null) means the model file's
+# (section 3.4: the parallel SDF's 30 kg plate).
+# nominal_payload_mass: 30.0
+# project: "sap" is the model's discrete MultibodyPlant (SAP loop closures, compliance
+# ~1e-5 m at 1 ms); "exact" integrates the reduced dynamics of Eq. 1 with error control.
 plant: sap
 # project: the SAP plant's period, and the controller's sample period [s] (1 kHz).
 time_step: 0.001
 # exact plant only: "sampled" holds the torque for time_step, "continuous" does not.
 controller_sampling: sampled
-# exact plant only: the error-controlled integrator's target accuracy.
-integrator_accuracy: 1.0e-08
+# exact plant only: Drake's integrator (one setting for simulate, Monte Carlo and the
+# trade-off); max_step_size absent means the control period.
+simulator:
+  # project: Drake's default error-controlled integrator (Runge-Kutta 3).
+  integration_scheme: runge_kutta3
+  # project: its target accuracy, far below the micron errors it judges.
+  accuracy: 1.0e-08
+  # project: error control on (off: fixed steps of max_step_size).
+  use_error_control: true
 
 # --- the desired motion (Eqs. 117-119) ------------------------------------------------
-# x_d = x_0 + A (1 - cos 2 pi f t), y_d = y_0 + A (1 - cos 2 pi f t), theta_d = theta_0.
+# x_d = x_0 + A (1 - cos 2 pi f t), y_d = y_0 + A (1 - cos 2 pi f t), theta_d = theta_0,
+# about the mechanism's home pose (x_0, y_0, theta_0).
 # paper: A [m] (Eqs. 117-118).
 amplitude: 0.15
 # paper (section 3.4): f [Hz].
@@ -63,7 +76,7 @@ frequency: 0.5
 duration: 2.0
 
 # --- the start ----------------------------------------------------------------------
-# paper: the plate starts at home on the trajectory (zero error): (dx [m], dy [m],
+# paper: the end effector starts at home on the trajectory (zero error): (dx [m], dy [m],
 # dtheta [rad]) offsets it, small joints at their nominal phi_s0.
 initial_offset: [0.0, 0.0, 0.0]
 # project: seed of any random choice (Monte Carlo draws); the paper's run is deterministic.

@@ -21,7 +21,7 @@ FORMATS = ("svg", "png", "pdf", "dot")
 
 def diagram_dot(scenario=None, *, max_depth: int = 1) -> str:
     """Graphviz text of the simulation diagram of ``scenario`` (default: the paper's)."""
-    from .simulation import Scenario, build_diagram
+    from mami_drake.simulation import Scenario, build_diagram
 
     scenario = scenario if scenario is not None else Scenario()
     built = build_diagram(scenario)

@@ -11,7 +11,7 @@ identity and the passive joints carry no actuator) give
 
 M, C v and tau_g are Drake's tree quantities (``CalcMassMatrix``, ``CalcBiasTerm``,
 ``CalcGravityGeneralizedForces``). Both I* and N are affine in the plate mass m
-(paper-notes 3.9): I* = I_0 + m I_m, N = N_0 + m N_m.
+(docs/paper-errata.md §3.9): I* = I_0 + m I_m, N = N_0 + m N_m.
 
 On the paper's mechanism every joint turns about the vertical and gravity is vertical
 (section 3.4: the plane of motion is horizontal), so tau_g = 0 identically; this is
@@ -20,43 +20,26 @@ checked once per model (:meth:`ReducedDynamics._tau_g_vanishes`) and the term sk
 
 from __future__ import annotations
 
-import functools
-from dataclasses import dataclass
+import math
 
 import numpy as np
 from pydrake.multibody.tree import RevoluteJoint
 
-from .kinematics import NUM_LEGS, MamiKinematics, TaskKinematics, _as_vector
-from .model import AddMamiPlant, MamiPlant
-from .parameters import ModelParameters
+from mami_drake.mechanisms.base import (
+    ClosureSolution,
+    Measurement,
+    ModelStep,
+    ReducedState,
+    SapPlant,
+    as_vector,
+)
+from mami_drake.mechanisms.parallel.geometry import ModelParameters
+from mami_drake.mechanisms.parallel.kinematics import NUM_LEGS, MamiKinematics, TaskKinematics
+from mami_drake.mechanisms.parallel.sdf import PAPER_PHI_NAMES, AddMamiPlant, MakeMamiGeometryPlant, MamiPlant
 
-__all__ = ["ReducedDynamics", "MamiModel", "ModelStep"]
+__all__ = ["ReducedDynamics", "MamiModel", "ModelStep", "ParallelMechanism"]
 
-
-@dataclass(frozen=True)
-class ModelStep:
-    """Everything one control step needs from the model, at (phi, phidot).
-
-    Attributes:
-        actual: task kinematics of u = f(phi) (Eqs. 2-3).
-        virtual: task kinematics of u_hat = f(phi_l, phi_s0) (Eqs. 13-14, 40-41).
-        inertia: I*(phi) (6x6); bias: N(phi, phidot) (6).
-    """
-
-    actual: TaskKinematics
-    virtual: TaskKinematics
-    inertia: np.ndarray
-    bias: np.ndarray
-
-    @functools.cached_property
-    def G_tilde(self) -> np.ndarray:
-        """G~ = [[G_l, G_s], [G_hat_l, 0]] (Eqs. 38, 40); computed once per step."""
-        return np.vstack([self.actual.G, self.virtual.G])
-
-    @property
-    def H_tilde_phidot(self) -> np.ndarray:
-        """phidot^T (x) {H~} (x) phidot = (Gdot phidot, G_hat_dot phidot) (Eqs. 39, 41)."""
-        return np.concatenate([self.actual.Gdot_phidot, self.virtual.Gdot_phidot])
+_as_vector = as_vector
 
 
 class ReducedDynamics:
@@ -110,14 +93,20 @@ class ReducedDynamics:
         return True
 
     def evaluate(self, tk: TaskKinematics, phidot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(I*, N) at the closure of ``tk`` with actuated velocity ``phidot`` (Eq. 1).
+        """(I*, N) at the closure of ``tk`` with actuated velocity ``phidot`` (Eq. 1)."""
+        inertia, bias, _ = self.evaluate_with_velocity(tk, phidot)
+        return inertia, bias
+
+    def evaluate_with_velocity(self, tk: TaskKinematics, phidot: np.ndarray, context=None):
+        """(I*, N, v) at the closure of ``tk`` with actuated velocity ``phidot`` (Eq. 1).
 
         I* = S^T M S (symmetrized), N = S^T (C v - tau_g + M s), with v = S phidot and
         S, s from :meth:`MamiKinematics.generalized_velocity_map`. One
         ``SetPositionsAndVelocities`` and two Drake calls (three when tau_g is not zero).
         """
         S, s = self.kinematics.generalized_velocity_map(tk)
-        plant, ctx = self.plant, self.context
+        plant = self.plant
+        ctx = self.context if context is None else context
         x = self._x
         x[: self._nq] = tk.solution.q
         np.matmul(S, phidot, out=x[self._nq :])  # v = S phidot
@@ -129,7 +118,7 @@ class ReducedDynamics:
         inertia = S.T @ (M @ S)
         inertia = 0.5 * (inertia + inertia.T)
         bias = S.T @ (Cv + M @ s)
-        return inertia, bias
+        return inertia, bias, x[self._nq :].copy()
 
     def kinetic_energy(self, q: np.ndarray, v: np.ndarray) -> float:
         """The plant's kinetic energy of a full state (for checks)."""
@@ -138,9 +127,11 @@ class ReducedDynamics:
 
 
 class MamiModel:
-    """A loaded manipulator model with its closure kinematics and reduced dynamics.
+    """The paper's parallel mechanism: a :class:`~mami_drake.mechanisms.base.MacroMicroMechanism`
+    with closed-form closure kinematics and Drake's reduced dynamics.
 
-    This is the object a researcher reaches for first::
+    Besides the mechanism interface (``step``, ``measured``, ``payload_sensitivity``, ...),
+    it answers the parallel mechanism's own questions::
 
         model = MamiModel()                       # the SDF, 30 kg plate
         sol = model.solve_closure(phi)            # full configuration, Newton
@@ -166,6 +157,87 @@ class MamiModel:
         self.kinematics = MamiKinematics(self.mami)
         self.dynamics = ReducedDynamics(self.mami, self.kinematics)
         self._plate_gyration = None
+        self._model_path = model_path
+        kin = self.kinematics
+        self._phi_q = np.concatenate([kin._q_index_l, kin._q_index_s])
+        self._phi_v = kin.num_positions + np.concatenate([kin._v_index_l, kin._v_index_s])
+        joints = self.mami.actuated_joints
+        self.actuator_names = tuple(j.name() for j in joints)
+        self.actuator_phi_indices = self.mami.actuator_phi_indices()
+        self.phi_lower = np.array([j.position_lower_limits()[0] for j in joints])
+        self.phi_upper = np.array([j.position_upper_limits()[0] for j in joints])
+        self.home_pose = kin.home_pose.copy()
+        # The paper's names in phi's order: phi_1, phi_3, phi_5 large, phi_2, phi_4, phi_6 small.
+        paper = self.mami.paper_phi_indices()
+        self.phi_labels = tuple(PAPER_PHI_NAMES[int(np.where(paper == i)[0][0])] for i in range(self.n_phi))
+        self.num_positions = kin.num_positions
+        self.num_velocities = kin.num_velocities
+
+    # ------------------------------------------------------- the mechanism interface
+    name = "parallel"
+    n_macro = NUM_LEGS
+    n_micro = NUM_LEGS
+    task_dim = 3
+    n_phi = 2 * NUM_LEGS
+
+    @property
+    def payload_mass(self) -> float:
+        """The plate's mass with its payload [kg] (the payload body is the plate)."""
+        return self.mami.plate_mass
+
+    def measured(self, plant_state) -> Measurement:
+        """phi, phidot from the plant's state (q, v); the hint is the measured q."""
+        xs = np.asarray(plant_state, dtype=float)
+        n = self.num_positions + self.num_velocities
+        if xs.shape != (n,):
+            raise ValueError(f"plant state must have shape ({n},), got {xs.shape}")
+        return Measurement(xs[self._phi_q], xs[self._phi_v], xs[: self.num_positions])
+
+    def make_scratch(self):
+        """A plant context of this model's plant (overwritten whole by each evaluation)."""
+        return self.plant.CreateDefaultContext()
+
+    def reduced_state(self, phi, phidot, hint=None, *, scratch=None) -> ReducedState:
+        """The closure, v = S phidot, I* and N at (phi, phidot) (Eq. 1)."""
+        tk = self.kinematics.task_kinematics(phi, phidot, hint)
+        inertia, bias, v = self.dynamics.evaluate_with_velocity(
+            tk, as_vector("phidot", phidot, NUM_LEGS * 2), scratch
+        )
+        return ReducedState(tk.solution, v, inertia, bias)
+
+    def task_bias(self, step: ModelStep, phidot) -> np.ndarray:
+        """Gdot(phi) phidot at the step's configuration for another phidot (Eqs. 8-9)."""
+        return self.kinematics.task_kinematics(step.phi, phidot, step.actual.solution).Gdot_phidot
+
+    def payload_sensitivity(self, step: ModelStep) -> tuple[np.ndarray, np.ndarray]:
+        """(I_m, N_m): see :meth:`mass_derivative`."""
+        return self.mass_derivative(step.actual)
+
+    def inverse(self, u, phi_s=None, hint=None) -> ClosureSolution:
+        """The closed-form inverse (:func:`~mami_drake.mechanisms.parallel.inverse.inverse_closure`);
+        ``hint`` is not needed and ignored."""
+        from mami_drake.mechanisms.parallel.inverse import inverse_closure
+
+        return inverse_closure(self.kinematics, u, phi_s)
+
+    def with_payload_mass(self, mass: float) -> MamiModel:
+        """The same SDF with the plate's mass (and its inertia, uniform density) set to ``mass``."""
+        if not (isinstance(mass, (int, float)) and math.isfinite(mass) and mass > 0):
+            raise ValueError(f"payload mass must be a positive finite number of kg, got {mass!r}")
+        params = self.parameters.replace(plate_mass=float(mass), payload_error=0.0)
+        return MamiModel(params, model_path=self._model_path)
+
+    def AddToBuilder(self, builder, *, time_step: float, discrete_contact_approximation: str = "sap") -> SapPlant:
+        """Adds the SDF (this plate mass) to ``builder`` as a discrete SAP plant."""
+        params = self.parameters.replace(
+            time_step=time_step, discrete_contact_approximation=discrete_contact_approximation
+        )
+        mami = AddMamiPlant(builder, params, model_path=self._model_path)
+        return SapPlant(mami.plant, mami.scene_graph, mami.model_instance)
+
+    def MakeGeometryPlant(self, scene_graph):
+        """A query-only plant of the SDF registered with ``scene_graph`` (for drawing)."""
+        return MakeMamiGeometryPlant(scene_graph, self.parameters, model_path=self._model_path)
 
     # Kinematics, delegated (see MamiKinematics for the documentation).
     @property
@@ -205,24 +277,24 @@ class MamiModel:
         tk = self.kinematics.task_kinematics(phi, phidot, guess)
         return self.dynamics.evaluate(tk, np.asarray(phidot, dtype=float))
 
-    def step(self, phi, phidot, guess=None) -> ModelStep:
+    def step(self, phi, phidot, hint=None, *, scratch=None) -> ModelStep:
         """All of one control step's model work: both closures, G~, H~ phidot, I*, N.
 
-        ``guess`` warm-starts the actual closure (e.g. the plant's measured q); the
+        ``hint`` warm-starts the actual closure (e.g. the plant's measured q); the
         virtual closure starts from the actual one.
         """
         kin = self.kinematics
         phi = _as_vector("phi", phi, 2 * NUM_LEGS)
         phidot = _as_vector("phidot", phidot, 2 * NUM_LEGS)
         # Same work as task_kinematics + virtual_task_kinematics, validating once.
-        actual = kin._task(phi, phidot, kin._guess(guess))
+        actual = kin._task(phi, phidot, kin._guess(hint))
         phi_v = phi.copy()
         phi_v[NUM_LEGS:] = kin.phi0[NUM_LEGS:]
         phidot_v = phidot.copy()
         phidot_v[NUM_LEGS:] = 0.0
         virtual = kin._virtual_task(phi_v, phidot_v, actual.solution.y)
-        inertia, bias = self.dynamics.evaluate(actual, phidot)
-        return ModelStep(actual, virtual, inertia, bias)
+        inertia, bias, v = self.dynamics.evaluate_with_velocity(actual, phidot, scratch)
+        return ModelStep(actual, virtual, inertia, bias, phidot, v)
 
     @property
     def plate_gyration(self) -> np.ndarray:
@@ -247,7 +319,7 @@ class MamiModel:
         The plate (centre of mass at the origin of u = (x, y, theta)) contributes
         m G^T W G to I* and m G^T W Gdot phidot to N (a planar rigid body has no
         gyroscopic term), with W = :attr:`plate_gyration`. So I* = I_0 + m I_m and
-        N = N_0 + m N_m (paper-notes 3.9) with I_m = G^T W G, N_m = G^T W Gdot phidot,
+        N = N_0 + m N_m (docs/paper-errata.md §3.9) with I_m = G^T W G, N_m = G^T W Gdot phidot,
         from the task kinematics alone: no second evaluation of the tree.
         """
         G = actual.G
@@ -258,3 +330,7 @@ class MamiModel:
         """phiddot = I*^-1 (T - N)."""
         inertia, bias = self.reduced_dynamics(phi, phidot, guess)
         return np.linalg.solve(inertia, np.asarray(torque, dtype=float) - bias)
+
+
+ParallelMechanism = MamiModel
+"""The paper's three-leg parallel mechanism (the name it has in the mechanism registry)."""

@@ -3,7 +3,7 @@
 The model lives in ``models/mami_parallel.sdf`` (package ``mami_drake``, found through
 ``models/package.xml`` both from a source checkout and from an installed wheel). Loop
 closures are ``<drake:ball_constraint>`` elements, which only a discrete SAP plant
-simulates (paper-notes 4). Parameter overrides (plate mass, link masses) are applied
+simulates (docs/paper-errata.md §4). Parameter overrides (plate mass, link masses) are applied
 to the parsed XML in memory: the file on disk is never edited.
 """
 
@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +21,9 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, Multibody
 from pydrake.multibody.tree import JointIndex, ModelInstanceIndex, RevoluteJoint, RigidBody
 from pydrake.systems.framework import DiagramBuilder
 
-from .parameters import ModelParameters
+from mami_drake.mechanisms.base import MechanismError
+from mami_drake.mechanisms.parallel.geometry import ModelParameters
+from mami_drake.resources import models_dir
 
 __all__ = [
     "ModelError",
@@ -43,27 +44,8 @@ PAPER_PHI_NAMES = ("phi_1", "phi_2", "phi_3", "phi_4", "phi_5", "phi_6")
 _DRAKE_NS = "drake"
 
 
-class ModelError(ValueError):
-    """The model file is missing, malformed, or not the mechanism this library expects."""
-
-
-def models_dir() -> Path:
-    """The folder holding ``package.xml`` and the SDF, from a wheel or a checkout.
-
-    An installed wheel carries the models as ``mami_drake/models`` (pyproject.toml maps
-    the top-level ``models/`` there). The package's own folder is tried first: next to an
-    installed package, ``parents[1] / "models"`` is ``site-packages/models``, which
-    belongs to no one.
-    """
-    installed = Path(str(resources.files("mami_drake") / "models"))
-    if (installed / "package.xml").is_file():
-        return installed
-    checkout = Path(__file__).resolve().parents[1] / "models"
-    if (checkout / "package.xml").is_file():
-        return checkout
-    raise ModelError(
-        f"cannot find the mami_drake models: neither {checkout} nor {installed} holds package.xml"
-    )
+ModelError = MechanismError
+"""The model file is missing, malformed, or not the mechanism this library expects."""
 
 
 def default_model_path() -> Path:

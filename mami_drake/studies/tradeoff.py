@@ -5,7 +5,7 @@ Scaling Q (Eq. 113) by s scales P by s, so the guaranteed ultimate bounds shrink
 (z = alpha beta L^-1 G~^T B^T P x) grows as s. Under a sampled controller the loop
 eventually stops obeying the continuous-time theorem: ||z|| saturates, T^r flips sign from
 one sample to the next (chattering), the torque's total variation jumps, and V may leave
-its bound (paper-notes 3.6, 3.10). :func:`run_tradeoff` measures, per (s, control rate,
+its bound (docs/paper-errata.md §3.6, §3.10). :func:`run_tradeoff` measures, per (s, control rate,
 payload error): the guaranteed bound, the peak position error, the peak torque, the
 torque's total variation, the fraction of steps with ||z|| > 1 and whether the V bound of
 Eq. (94) held. The control rate is the SAP plant's step (time_step 1e-3: 1 kHz, 1e-4: 10 kHz).
@@ -14,14 +14,12 @@ Eq. (94) held. The control rate is the SAP plant's step (time_step 1e-3: 1 kHz, 
 from __future__ import annotations
 
 import json
-import multiprocessing
-import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
 
-from .simulation import Scenario
+from mami_drake.simulation import Scenario
+from mami_drake.studies.runner import RUN_ERRORS, failure_text, map_runs
 
 __all__ = ["DEFAULT_SCALES", "run_tradeoff", "tradeoff_row", "tradeoff_table", "write_tradeoff"]
 
@@ -37,12 +35,12 @@ measured 600-650 N m at 1 kHz below s = 3e4, then 7585 N m at s = 5e4)."""
 
 def tradeoff_row(scenario: Scenario) -> dict:
     """One run of the trade-off: its measured and guaranteed numbers (failures as text)."""
-    from .analysis import check_lyapunov_log, lyapunov_constants
-    from .simulation import simulate
+    from mami_drake.analysis import check_lyapunov_log, lyapunov_constants
+    from mami_drake.simulation import simulate
 
     c = lyapunov_constants(scenario.gains)
     row = dict(
-        q_scale=float(scenario.q_scale),
+        q_scale=float(scenario.controller.q_scale),
         time_step=float(scenario.time_step),
         payload_error=float(scenario.payload_error),
         x_ultimate_bound=c.x_ultimate_bound,
@@ -51,8 +49,8 @@ def tradeoff_row(scenario: Scenario) -> dict:
     )
     try:
         res = simulate(scenario)
-    except Exception as exc:  # an unstable or refused run is a data point of the trade-off
-        row["failed"] = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
+    except RUN_ERRORS as exc:  # an unstable or refused run is a data point of the trade-off
+        row["failed"] = failure_text(exc)
         return row
     m = res.metrics
     check = check_lyapunov_log(res.log, scenario.gains)
@@ -81,11 +79,11 @@ def run_tradeoff(
 ) -> list[dict]:
     """Rows of :func:`tradeoff_row` over scales x time_steps x payload_errors (SAP plant by default)."""
     base = base or Scenario()
+    if base.controller.name != "robust":
+        raise ValueError(f"the trade-off of s needs the robust controller, got {base.controller.name!r}")
     scales = tuple(scales or DEFAULT_SCALES)
     time_steps = tuple(time_steps or DEFAULT_TIME_STEPS)
     payload_errors = tuple(payload_errors or DEFAULT_PAYLOAD_ERRORS)
-    if not (isinstance(processes, int) and processes >= 1):
-        raise ValueError(f"processes must be a positive integer, got {processes!r}")
     scenarios = [
         base.replace(q_scale=float(s), time_step=float(h), payload_error=float(pe))
         for h in time_steps
@@ -93,24 +91,10 @@ def run_tradeoff(
         for s in scales
     ]  # Scenario validates every value here, before any run
     # the slow (fine-step) runs first, so that the workers finish together
-    order = sorted(range(len(scenarios)), key=lambda i: scenarios[i].time_step)
-    rows: dict[int, dict] = {}
-    if processes == 1:
-        for n, i in enumerate(order):
-            rows[i] = tradeoff_row(scenarios[i])
-            if progress:
-                print(f"\rtradeoff: {n + 1}/{len(order)} runs", end="", file=sys.stderr, flush=True)
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
-            futures = {pool.submit(tradeoff_row, scenarios[i]): i for i in order}
-            for n, fut in enumerate(as_completed(futures)):
-                rows[futures[fut]] = fut.result()
-                if progress:
-                    print(f"\rtradeoff: {n + 1}/{len(order)} runs", end="", file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
-    out = [rows[i] for i in range(len(scenarios))]
+    out = map_runs(
+        tradeoff_row, scenarios, processes=processes, progress=progress, desc="tradeoff",
+        weight=lambda s: 1.0 / s.time_step,
+    )
     _flag_chattering(out)
     return out
 
@@ -178,9 +162,11 @@ def recommended_scale(rows: list[dict], time_step: float) -> float | None:
 
 def write_tradeoff(rows: list[dict], out_dir: str | Path, *, base: Scenario | None = None) -> list[Path]:
     """DIR/tradeoff.json, DIR/tradeoff.md (table) and DIR/tradeoff.png."""
-    from .plotting import tradeoff_figure
+    from mami_drake.viz.plotting import tradeoff_figure
 
     base = base or Scenario()
+    if base.controller.name != "robust":
+        raise ValueError(f"the trade-off of s needs the robust controller, got {base.controller.name!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     js = out / "tradeoff.json"
@@ -190,7 +176,7 @@ def write_tradeoff(rows: list[dict], out_dir: str | Path, *, base: Scenario | No
         ok_rows,
         out / "tradeoff.png",
         title=(
-            f"Scale s of Q: weighted robust, {base.bounds} bounds, SAP plant, {base.duration:g} s of the "
+            f"Scale s of Q: weighted robust, {base.controller.bounds} bounds, SAP plant, {base.duration:g} s of the "
             f"paper's motion (open circles: V bound violated)"
         ),
     )

@@ -38,57 +38,67 @@ CONTROLLER_STYLES = {
 
 
 def style_of(key: str) -> dict:
-    """Colour and line style of a controller key (fallback: grey)."""
-    return CONTROLLER_STYLES.get(key, dict(color="#17becf", label=key, ls="-"))
+    """Colour and line style of a controller key; a law without a style of its own gets
+    its registered label in a fallback colour."""
+    if key in CONTROLLER_STYLES:
+        return CONTROLLER_STYLES[key]
+    from mami_drake.control.laws import LAWS
+
+    label = LAWS[key].label if key in LAWS else key
+    return dict(color="#17becf", label=label, ls="-")
 
 
 def label_of(key: str) -> str:
     return style_of(key)["label"]
 
 
-# (paper figure number, title, file name, function of a log, y label)
-_PAPER_FIGS = [
-    (3, "X-direction error at end effector", "fig03_x_error.png", lambda L: 1e3 * L["e"][:, 0], "$e_x$ [mm]"),
-    (4, "Y-direction error at end effector", "fig04_y_error.png", lambda L: 1e3 * L["e"][:, 1], "$e_y$ [mm]"),
-    (
-        5,
-        "Orientation error at end effector",
-        "fig05_theta_error.png",
-        lambda L: 1e3 * L["e"][:, 2],
-        r"$e_\theta$ [mrad]",
-    ),
-    (6, r"Motion of small joint $\phi_2$", "fig06_phi2.png", lambda L: L["phi"][:, 3], r"$\phi_2$ [rad]"),
-    (7, r"Motion of small joint $\phi_4$", "fig07_phi4.png", lambda L: L["phi"][:, 4], r"$\phi_4$ [rad]"),
-    (8, r"Motion of small joint $\phi_6$", "fig08_phi6.png", lambda L: L["phi"][:, 5], r"$\phi_6$ [rad]"),
-    (
-        9,
-        r"Required torque at $\phi_2$",
-        "fig09_torque_phi2.png",
-        lambda L: L["torque"][:, 3],
-        r"$T_{\phi_2}$ [N m]",
-    ),
-    (
-        10,
-        r"Required torque at $\phi_4$",
-        "fig10_torque_phi4.png",
-        lambda L: L["torque"][:, 4],
-        r"$T_{\phi_4}$ [N m]",
-    ),
-    (
-        11,
-        r"Required torque at $\phi_6$",
-        "fig11_torque_phi6.png",
-        lambda L: L["torque"][:, 5],
-        r"$T_{\phi_6}$ [N m]",
-    ),
-    (
-        12,
-        r"Norm of the total torque $\|T_\phi\|_2$",
-        "fig12_torque_norm.png",
-        lambda L: np.linalg.norm(L["torque"], axis=1),
-        r"$\|T_\phi\|_2$ [N m]",
-    ),
-]
+def _joint_tex(label: str) -> str:
+    """LaTeX of a joint label: "phi_2" -> $\\phi_2$, any other name as text."""
+    if label.startswith("phi_"):
+        return rf"$\phi_{{{label[4:]}}}$"
+    return label.replace("_", " ")
+
+
+def _n_macro(log) -> int:
+    return int(log["n_macro"]) if "n_macro" in log else log["phi"].shape[1] // 2
+
+
+def _small_joint_labels(log) -> list[str]:
+    n_macro = _n_macro(log)
+    if "phi_labels" in log:
+        return [str(x) for x in np.asarray(log["phi_labels"])[n_macro:]]
+    return [f"small joint {k + 1}" for k in range(log["phi"].shape[1] - n_macro)]
+
+
+def _paper_figs(log) -> list:
+    """(paper figure number, title, file name, function of a log, y label) of Figs. 3-12.
+
+    Figs. 6-11 are one per small joint (the paper's three: phi_2, phi_4, phi_6), numbered
+    on from 6; the torque norm is the last figure (the paper's 12).
+    """
+    figs = [
+        (3, "X-direction error at end effector", "fig03_x_error.png", lambda L: 1e3 * L["e"][:, 0], "$e_x$ [mm]"),
+        (4, "Y-direction error at end effector", "fig04_y_error.png", lambda L: 1e3 * L["e"][:, 1], "$e_y$ [mm]"),
+        (5, "Orientation error at end effector", "fig05_theta_error.png", lambda L: 1e3 * L["e"][:, 2],
+         r"$e_\theta$ [mrad]"),
+    ]
+    n_macro = _n_macro(log)
+    labels = _small_joint_labels(log)
+    n_s = len(labels)
+    for k, label in enumerate(labels):
+        col = n_macro + k
+        tex, slug = _joint_tex(label), label.replace("_", "")
+        figs.append((6 + k, f"Motion of small joint {tex}", f"fig{6 + k:02d}_{slug}.png",
+                     lambda L, c=col: L["phi"][:, c], f"{tex} [rad]"))
+    for k, label in enumerate(labels):
+        col = n_macro + k
+        tex, slug = _joint_tex(label), label.replace("_", "")
+        figs.append((6 + n_s + k, f"Required torque at {tex}", f"fig{6 + n_s + k:02d}_torque_{slug}.png",
+                     lambda L, c=col: L["torque"][:, c], f"$T$ at {tex} [N m]"))
+    figs.append((6 + 2 * n_s, r"Norm of the total torque $\|T_\phi\|_2$",
+                 f"fig{6 + 2 * n_s:02d}_torque_norm.png",
+                 lambda L: np.linalg.norm(L["torque"], axis=1), r"$\|T_\phi\|_2$ [N m]"))
+    return figs
 
 
 def _finish(fig, ax, path: Path, title: str):
@@ -106,13 +116,15 @@ def paper_figures(logs: dict[str, dict], out_dir: str | Path, *, subtitle: str =
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for number, title, fname, fn, ylabel in _PAPER_FIGS:
+    first = next(iter(logs.values()))
+    n_s = first["phi"].shape[1] - _n_macro(first)
+    for number, title, fname, fn, ylabel in _paper_figs(first):
         fig, ax = plt.subplots(figsize=(8.6, 3.6))
         for key, log in logs.items():
             st = style_of(key)
             ax.plot(log["t"], fn(log), color=st["color"], ls=st["ls"], lw=1.4, label=st["label"])
         ax.set_ylabel(ylabel)
-        if 6 <= number <= 8:
+        if 6 <= number < 6 + n_s:
             ax.axhline(0.0, color="k", lw=0.6)
         full = f"Fig. {number} analogue: {title}" + (f"\n{subtitle}" if subtitle else "")
         path = out / fname
@@ -136,24 +148,27 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
     ax.plot(t, 1e3 * log["e"][:, 2], color="k", ls=":", label=r"$e_\theta$ [mrad]")
     ax.set_ylabel("end-effector error [mm, mrad]")
     ax = axes[0, 1]
-    for i, ls in enumerate(("-", "--", ":")):
-        ax.plot(t, log["phi"][:, 3 + i], color=st["color"], ls=ls, label=rf"$\phi_{2 * i + 2}$")
+    n_macro = _n_macro(log)
+    for i, label in enumerate(_small_joint_labels(log)):
+        ax.plot(t, log["phi"][:, n_macro + i], color=st["color"], ls=("-", "--", ":", "-.")[i % 4],
+                label=_joint_tex(label))
     ax.set_ylabel("small joints [rad]")
     ax = axes[1, 0]
     ax.plot(t, np.linalg.norm(log["torque"], axis=1), color=st["color"], label=r"$\|T_\phi\|$")
-    ax.plot(t, np.linalg.norm(log["torque_robust"], axis=1), color="k", ls="--", label=r"$\|T^r\|$")
+    if "torque_robust" in log:
+        ax.plot(t, np.linalg.norm(log["torque_robust"], axis=1), color="k", ls="--", label=r"$\|T^r\|$")
     ax.set_ylabel("torque [N m]")
     ax = axes[1, 1]
     ax.semilogy(t, np.maximum(log["V"], 1e-16), color=st["color"], label="$V$")
     if gains is not None:
-        from .analysis import lyapunov_constants, v_bound
+        from mami_drake.analysis import lyapunov_constants, v_bound
 
         c = lyapunov_constants(gains)
         ax.semilogy(
             t, v_bound(t, log["V"][0], t[0], c.delta_m), color="k", lw=1.0, label="bound on $V$ (Eq. 94)"
         )
         # Corollary 1 on the same axes: ||eps|| [m, rad] under sqrt(2 V_bound / lambda_min(P)).
-        from .analysis import eps_envelope
+        from mami_drake.analysis import eps_envelope
 
         eps_norm = np.linalg.norm(log["eps"], axis=1)
         ax.semilogy(t, np.maximum(eps_norm, 1e-16), color="#2ca02c", lw=1.0, label=r"$\|\varepsilon\|$")
@@ -161,7 +176,7 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
             t, eps_envelope(t, log["V"][0], t[0], c), color="#2ca02c", ls="-.", lw=1.0,
             label=r"envelope of $\|\varepsilon\|$ (Cor. 1)",
         )
-    if np.any(log["beta"] > 0):
+    if "beta" in log and np.any(log["beta"] > 0):
         ax.semilogy(t, np.maximum(log["beta"], 1e-16), color="k", ls="--", label=r"$\beta$")
         ax.semilogy(t, np.maximum(log["z_norm"], 1e-16), color="gray", ls=":", label=r"$\|z\|$")
     ax.set_ylabel(r"V, bounds [-]; $\|\varepsilon\|$ [m, rad]" if gains is not None else "V, bounds [-]")

@@ -28,7 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .model import NUM_LEGS, MamiPlant, ModelError
+from mami_drake.mechanisms.base import ClosureError, ClosureSolution
+from mami_drake.mechanisms.base import TaskKinematics as BaseTaskKinematics
+from mami_drake.mechanisms.base import as_vector as _as_vector
+from mami_drake.mechanisms.parallel.sdf import NUM_LEGS, MamiPlant, ModelError
 
 __all__ = [
     "ClosureError",
@@ -37,79 +40,17 @@ __all__ = [
     "TaskKinematics",
 ]
 
-class ClosureError(RuntimeError):
-    """A loop cannot close at the requested actuated angles.
-
-    Attributes:
-        leg: 1-based number of the leg whose residual is largest.
-        residual: that leg's residual norm [m].
-        phi: the actuated angles asked for.
-    """
-
-    def __init__(self, message: str, *, leg: int, residual: float, phi: np.ndarray):
-        super().__init__(message)
-        self.leg = leg
-        self.residual = residual
-        self.phi = phi
-
-    def prefixed(self, prefix: str) -> ClosureError:
-        """The same error with ``prefix`` (e.g. the time) before its message."""
-        return ClosureError(f"{prefix}{self}", leg=self.leg, residual=self.residual, phi=self.phi)
-
-
 @dataclass(frozen=True)
-class ClosureSolution:
-    """The assembled configuration at phi.
+class TaskKinematics(BaseTaskKinematics):
+    """:class:`~mami_drake.mechanisms.base.TaskKinematics` of a parallel closure, with the
+    closure's own derivatives (what the velocity map S, s is made of).
 
     Attributes:
-        phi: actuated angles (phi_l, phi_s) [rad].
-        y: passive elbows q_e1..3 [rad] and plate pose (x [m], y [m], theta [rad]).
-        q: all 10 plant joint coordinates, in the plant's order.
-        residual: max |r_k| over the legs after the solve [m].
-        iterations: Newton iterations used.
+        D: 6x6 derivative of y (elbows, plate pose) w.r.t. phi; b: y's acceleration bias (6).
     """
 
-    phi: np.ndarray
-    y: np.ndarray
-    q: np.ndarray
-    residual: float
-    iterations: int
-
-    @property
-    def pose(self) -> np.ndarray:
-        """Plate pose u = f(phi) = (x, y, theta)."""
-        return self.y[3:6]
-
-
-@dataclass(frozen=True)
-class TaskKinematics:
-    """Task-space kinematics at (phi, phidot) for one closure (actual or virtual).
-
-    Attributes:
-        solution: the closure solution.
-        u: plate pose (x, y, theta).
-        G: 3x6 task Jacobian [G_l G_s] (Eq. 2); for the virtual closure the small-joint
-           columns are those of the closure with phi_s fixed, and only G_l is used.
-        u_dot: G phidot.
-        Gdot_phidot: velocity-product term of Eq. 3 (phidot^T (x) {H} (x) phidot).
-        D: 6x6 derivative of y w.r.t. phi; b: y's acceleration bias (6).
-    """
-
-    solution: ClosureSolution
-    u: np.ndarray
-    G: np.ndarray
-    u_dot: np.ndarray
-    Gdot_phidot: np.ndarray
     D: np.ndarray
     b: np.ndarray
-
-    @property
-    def G_l(self) -> np.ndarray:
-        return self.G[:, :NUM_LEGS]
-
-    @property
-    def G_s(self) -> np.ndarray:
-        return self.G[:, NUM_LEGS:]
 
 
 def _max_abs(r) -> float:
@@ -118,15 +59,6 @@ def _max_abs(r) -> float:
     if m != m or any(map(math.isnan, r)):
         return math.nan
     return m
-
-
-def _as_vector(name: str, value, n: int) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite, got {arr}")
-    return arr
 
 
 class MamiKinematics:
@@ -225,7 +157,7 @@ class MamiKinematics:
             raise ClosureError(
                 f"{mami.model_path}: the zero configuration is not assembled: loop of leg "
                 f"{k + 1} is open by {np.linalg.norm(r0.reshape(3, 2)[k]):.3g} m",
-                leg=k + 1,
+                loop=k + 1,
                 residual=float(np.linalg.norm(r0.reshape(3, 2)[k])),
                 phi=self.phi0,
             )
@@ -362,7 +294,7 @@ class MamiKinematics:
         raise ClosureError(
             f"loop of leg {k + 1} cannot close at phi={np.array2string(np.asarray(phi), precision=4)}: "
             f"residual {norms[k]:.3g} m after {iterations} Newton iterations ({why})",
-            leg=k + 1,
+            loop=k + 1,
             residual=float(norms[k]),
             phi=np.array(phi, dtype=float),
         )
@@ -467,8 +399,8 @@ class MamiKinematics:
             c.append(-(w1 * s1 + w2 * s2 + w3 * s3) + thetadot2 * Rvy)
         b = -(J_y_inv @ c)
         y_arr = np.array(y)
-        sol = ClosureSolution(phi, y_arr, self._q_from(phi.tolist(), y), _max_abs(r), it)
-        return TaskKinematics(sol, y_arr[3:6].copy(), D[3:6].copy(), ydot[3:6], b[3:6], D, b)
+        sol = ClosureSolution(phi, y_arr, self._q_from(phi.tolist(), y), _max_abs(r), it, y_arr[3:6])
+        return TaskKinematics(sol, y_arr[3:6].copy(), D[3:6].copy(), ydot[3:6], b[3:6], NUM_LEGS, D, b)
 
     def _task(self, phi, phidot, y0) -> TaskKinematics:
         return self._task_from_solution(phi, phidot, self._solve(phi, y0))
@@ -478,7 +410,7 @@ class MamiKinematics:
         tk = self._task(phi_v, phidot_v, y0)
         G = tk.G.copy()
         G[:, NUM_LEGS:] = 0.0
-        return TaskKinematics(tk.solution, tk.u, G, tk.u_dot, tk.Gdot_phidot, tk.D, tk.b)
+        return TaskKinematics(tk.solution, tk.u, G, tk.u_dot, tk.Gdot_phidot, NUM_LEGS, tk.D, tk.b)
 
     # ----------------------------------------------------------------- public API
     def solve_closure(self, phi, guess=None) -> ClosureSolution:
@@ -496,7 +428,8 @@ class MamiKinematics:
         """
         phi = _as_vector("phi", phi, 2 * NUM_LEGS)
         y, r, _, it = self._solve(phi, self._guess(guess))
-        return ClosureSolution(phi, np.array(y), self._q_from(phi.tolist(), y), _max_abs(r), it)
+        y_arr = np.array(y)
+        return ClosureSolution(phi, y_arr, self._q_from(phi.tolist(), y), _max_abs(r), it, y_arr[3:6])
 
     def _guess(self, guess):
         """The Newton start y0 (a (6,) array or list of floats), or None for the home pose."""

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import MamiModel
-from .kinematics import ClosureError
+from mami_drake.mechanisms.parallel.dynamics import MamiModel
+from mami_drake.mechanisms.parallel.kinematics import ClosureError
 
 __all__ = ["ConditioningGrid", "conditioning_grid", "format_report", "mechanism_outline", "model_report"]
 
@@ -89,11 +89,11 @@ class ConditioningGrid:
 def conditioning_grid(model: MamiModel, xs, ys, *, theta: float = 0.0, phi_s=None) -> ConditioningGrid:
     """cond(G_l), cond(G_s), cond(G~) at plate poses (x, y, theta) over the grid xs x ys.
 
-    Each pose is placed by :func:`~mami_drake.trajectories.inverse_kinematics` (small joints
+    Each pose is placed by :func:`~mami_drake.mechanisms.parallel.inverse.inverse_kinematics` (small joints
     at ``phi_s``, nominal by default) and evaluated by :meth:`MamiModel.step`; unreachable
     poses (a leg too short or too long, or a closure that fails) are NaN.
     """
-    from .trajectories import inverse_closure
+    from mami_drake.mechanisms.parallel.inverse import inverse_closure
 
     xs = np.asarray(xs, dtype=float)
     ys = np.asarray(ys, dtype=float)
@@ -106,7 +106,7 @@ def conditioning_grid(model: MamiModel, xs, ys, *, theta: float = 0.0, phi_s=Non
             try:
                 # The closed form places the plate (and the elbows) on the home assembly mode.
                 sol = inverse_closure(model.kinematics, [x, y, theta], phi_s)
-                step = model.step(sol.phi, zero, guess=sol)
+                step = model.step(sol.phi, zero, hint=sol)
             except ClosureError:
                 continue  # outside the workspace: a leg too short or too long
             if not np.allclose(step.actual.u, [x, y, theta], atol=1e-6):

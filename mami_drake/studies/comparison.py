@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import check_lyapunov_log
-from .controllers import AssumptionViolation
-from .plotting import label_of, paper_figures, run_figure
-from .simulation import Scenario, SimulationResult, simulate
+from mami_drake.analysis import check_lyapunov_log
+from mami_drake.control.laws import Robust
+from mami_drake.simulation import Scenario, SimulationResult, simulate
+from mami_drake.studies.runner import RUN_ERRORS, failure_text
+from mami_drake.viz.plotting import label_of, paper_figures, run_figure
 
 __all__ = ["write_run", "comparison_runs", "reproduce", "metrics_table"]
 
@@ -22,12 +23,14 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "log.npz", **result.log)
     metrics = dict(result.metrics)
-    if result.scenario.controller in ("robust", "stabilizing"):
+    if result.scenario.controller.augmented_error_law:
         # Theorem 1 / Corollary 1 on this run: V against its bound (Eq. 94), ||eps||
         # against the envelope, dV/dt against -delta_m V + 1/4 (Eq. 161).
         check = check_lyapunov_log(result.log, result.scenario.gains)
         metrics["lyapunov_check"] = check.as_dict()
-    metrics["scenario"] = asdict(result.scenario)
+    metrics["scenario"] = scenario_dict(result.scenario)
+    gains = result.scenario.gains
+    metrics["feedback_gains"] = {"lambdas": list(gains.lambdas), "q_scale": gains.q_scale}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
     key = key or _key(result.scenario)
     run_figure(
@@ -40,33 +43,41 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
     return metrics
 
 
+def scenario_dict(s: Scenario) -> dict:
+    """The scenario as JSON-ready data, the controller tagged with its law's name."""
+    d = asdict(s)
+    d["controller"] = {"law": s.controller.name, **asdict(s.controller)}
+    return d
+
+
 def _key(s: Scenario) -> str:
-    if s.controller != "robust":
-        return s.controller
-    if s.robust_form == "paper":
+    c = s.controller
+    if not isinstance(c, Robust):
+        return c.name
+    if c.form == "paper":
         return "robust_paper"
-    return "robust_interval" if s.bounds == "interval" else "robust"
+    return "robust_interval" if c.bounds == "interval" else "robust"
 
 
 def _describe(s: Scenario) -> str:
+    q = getattr(s.controller, "q_scale", None)
     return (
-        f"payload error {s.payload_error:+.0%}, f = {s.frequency:g} Hz, A = {s.amplitude:g} m, "
-        f"h = {s.time_step:g} s, {s.plant} plant"
-        + (f", s = {s.q_scale:g}" if s.controller == "robust" else "")
+        f"{s.mechanism} mechanism, payload error {s.payload_error:+.0%}, f = {s.frequency:g} Hz, "
+        f"A = {s.amplitude:g} m, h = {s.time_step:g} s, {s.plant} plant"
+        + (f", s = {q:g}" if isinstance(s.controller, Robust) else "")
     )
 
 
 def comparison_runs(base: Scenario) -> dict[str, Scenario]:
-    """The controllers of the comparison, keyed as in plotting.CONTROLLER_STYLES."""
-    return {
-        "resolved_acceleration": base.replace(controller="resolved_acceleration"),
-        "minimum_torque": base.replace(controller="minimum_torque"),
-        "mami_decomposition": base.replace(controller="mami_decomposition"),
-        "stabilizing": base.replace(controller="stabilizing"),
-        "robust": base.replace(controller="robust", robust_form="weighted", bounds="oracle"),
-        "robust_interval": base.replace(controller="robust", robust_form="weighted", bounds="interval"),
-        "robust_paper": base.replace(controller="robust", robust_form="paper", bounds="oracle"),
-    }
+    """The controllers of the comparison, keyed as in plotting.CONTROLLER_STYLES: every
+    registered law with its default settings, and the robust law's three variants."""
+    from mami_drake.control.laws import LAWS
+
+    runs = {name: base.replace(controller=name) for name in LAWS if name != "robust"}
+    runs["robust"] = base.replace(controller="robust", form="weighted", bounds="oracle")
+    runs["robust_interval"] = base.replace(controller="robust", form="weighted", bounds="interval")
+    runs["robust_paper"] = base.replace(controller="robust", form="paper", bounds="oracle")
+    return runs
 
 
 _TABLE_COLUMNS = [
@@ -110,13 +121,14 @@ def reproduce(
     rows = []
     for pe in payload_errors:
         tag = f"payload_{'plus' if pe >= 0 else 'minus'}{abs(round(pe * 100)):02d}"
+        models = base.replace(payload_error=pe).models()  # loaded once for all the controllers
         logs = {}
         results[pe] = {}
         for key, scenario in comparison_runs(base.replace(payload_error=pe)).items():
             try:
-                res = simulate(scenario)
-            except AssumptionViolation as exc:
-                text = f"refused: {str(exc).split(';')[0]}"
+                res = simulate(scenario, models=models)
+            except RUN_ERRORS as exc:
+                text = f"refused: {failure_text(exc).split(';')[0]}"
                 results[pe][key] = text
                 rows.append((f"{pe:+.0%}", key, text))
                 progress(f"  {tag} {key}: {text}")

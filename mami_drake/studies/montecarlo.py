@@ -23,16 +23,15 @@ with it as its default state (``build_diagram``). Both plants are supported.
 from __future__ import annotations
 
 import json
-import multiprocessing
-import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .simulation import Scenario
+from mami_drake.simulation import Scenario
+from mami_drake.studies.comparison import scenario_dict
+from mami_drake.studies.runner import RUN_ERRORS, failure_text, map_runs
 
 __all__ = ["MonteCarloResult", "draw_run", "run_montecarlo", "run_seed", "write_montecarlo"]
 
@@ -99,7 +98,7 @@ class MonteCarloResult:
 
 
 def _set_initial_state_as_default(built, scenario: Scenario) -> None:
-    from .simulation import initial_closure
+    from mami_drake.simulation import initial_closure
 
     sol0 = initial_closure(scenario, built.controller_model)
     if scenario.plant == "sap":
@@ -108,8 +107,8 @@ def _set_initial_state_as_default(built, scenario: Scenario) -> None:
 
 
 def _evaluate(built, context, scenario: Scenario) -> dict:
-    from .analysis import check_lyapunov_log, eps_envelope, lyapunov_constants, v_bound
-    from .simulation import collect_log
+    from mami_drake.analysis import check_lyapunov_log, eps_envelope, lyapunov_constants, v_bound
+    from mami_drake.simulation import collect_log
 
     log = collect_log(built, context)
     check = check_lyapunov_log(log, scenario.gains)
@@ -134,10 +133,11 @@ def _evaluate(built, context, scenario: Scenario) -> dict:
 def _run_chunk(base: Scenario, seed: int, indices: list[int], payload_range: float, max_offset) -> list[dict]:
     """One MonteCarloSimulation over the runs ``indices`` (in a worker process)."""
     from pydrake.common import RandomGenerator
-    from pydrake.systems.analysis import MonteCarloSimulation, Simulator
+    from pydrake.systems.analysis import MonteCarloSimulation
 
-    from .simulation import build_diagram
-    from .trajectories import check_workspace
+    from mami_drake.simulation import build_diagram
+    from mami_drake.simulation import make_simulator as make_sim
+    from mami_drake.trajectories import check_workspace
 
     pending = list(indices)
     current: dict = {}
@@ -148,10 +148,10 @@ def _run_chunk(base: Scenario, seed: int, indices: list[int], payload_range: flo
         payload, offset = draw_run(seed, i, payload_range, max_offset)
         s = base.replace(payload_error=payload, initial_offset=offset, seed=run_seed(seed, i))
         built = build_diagram(s)
-        check_workspace(built.controller_model.kinematics, s.trajectory)
+        check_workspace(built.controller_model, s.trajectory)
         _set_initial_state_as_default(built, s)
         current.update(index=i, scenario=s, built=built, payload=payload, offset=offset)
-        return Simulator(built.diagram)
+        return make_sim(built, s)
 
     def output(system, context):
         i = current["index"]
@@ -167,16 +167,15 @@ def _run_chunk(base: Scenario, seed: int, indices: list[int], payload_range: flo
             try:
                 MonteCarloSimulation(make_simulator=make_simulator, output=output, final_time=base.duration,
                                      num_samples=1, generator=RandomGenerator(run_seed(seed, i)))
-            except Exception as exc:  # a run that cannot finish is reported, not fatal
+            except RUN_ERRORS as exc:  # a run that cannot finish is reported, not fatal
                 payload, offset = draw_run(seed, i, payload_range, max_offset)
                 results[i] = dict(index=i, seed=run_seed(seed, i), payload_error=payload,
-                                  initial_offset=list(offset), inside=False,
-                                  failed=str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc))
+                                  initial_offset=list(offset), inside=False, failed=failure_text(exc))
 
     try:
         MonteCarloSimulation(make_simulator=make_simulator, output=output, final_time=base.duration,
                              num_samples=len(indices), generator=RandomGenerator(run_seed(seed, indices[0])))
-    except Exception:
+    except RUN_ERRORS:
         # Redo the runs that did not finish one at a time, so that one failure is isolated.
         one_by_one([i for i in indices if i not in results])
     return [results[i] for i in indices]
@@ -185,34 +184,17 @@ def _run_chunk(base: Scenario, seed: int, indices: list[int], payload_range: flo
 # ----------------------------------------------------------------------------- driver
 
 
-class _Progress:
-    """tqdm if installed, else a counter on stderr."""
+@dataclass(frozen=True)
+class _ChunkTask:
+    """A picklable call of :func:`_run_chunk` on one chunk of run indices."""
 
-    def __init__(self, total: int, enabled: bool):
-        self._bar = None
-        self._n = 0
-        self._total = total
-        self._enabled = enabled
-        if enabled:
-            try:
-                from tqdm import tqdm
+    base: Scenario
+    seed: int
+    payload_range: float
+    max_offset: tuple
 
-                self._bar = tqdm(total=total, desc="monte carlo", unit="run", file=sys.stderr)
-            except ImportError:
-                self._bar = None
-
-    def update(self, n: int) -> None:
-        self._n += n
-        if self._bar is not None:
-            self._bar.update(n)
-        elif self._enabled:
-            print(f"\rmonte carlo: {self._n}/{self._total} runs", end="", file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
-        elif self._enabled:
-            print(file=sys.stderr)
+    def __call__(self, indices: list[int]) -> list[dict]:
+        return _run_chunk(self.base, self.seed, indices, self.payload_range, self.max_offset)
 
 
 def run_montecarlo(
@@ -235,7 +217,7 @@ def run_montecarlo(
     base = base or Scenario()
     if not (isinstance(runs, int) and runs >= 1):
         raise ValueError(f"runs must be a positive integer, got {runs!r}")
-    if not (isinstance(processes, int) and processes >= 1):
+    if isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1):
         raise ValueError(f"processes must be a positive integer, got {processes!r}")
     if not (0.0 <= payload_range < 1.0):
         raise ValueError(f"payload_range must be in [0, 1), got {payload_range!r}")
@@ -248,26 +230,11 @@ def run_montecarlo(
     indices = list(range(runs))
     chunks = [indices[k : k + chunk_size] for k in range(0, runs, chunk_size)]
     start = time.perf_counter()
-    bar = _Progress(runs, progress)
-    done: dict[int, dict] = {}
-    try:
-        if processes == 1:
-            for ch in chunks:
-                for d in _run_chunk(base, seed, ch, payload_range, max_offset):
-                    done[d["index"]] = d
-                bar.update(len(ch))
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
-                futures = {
-                    pool.submit(_run_chunk, base, seed, ch, payload_range, max_offset): ch for ch in chunks
-                }
-                for fut in as_completed(futures):
-                    for d in fut.result():
-                        done[d["index"]] = d
-                    bar.update(len(futures[fut]))
-    finally:
-        bar.close()
+    chunk_results = map_runs(
+        _ChunkTask(base, seed, payload_range, max_offset), chunks, processes=processes, progress=progress,
+        desc="monte carlo",
+    )
+    done = {d["index"]: d for ch in chunk_results for d in ch}
     ordered = [done[i] for i in indices]
     ok = [r for r in ordered if not r.get("failed")]
 
@@ -279,7 +246,7 @@ def run_montecarlo(
         n_runs=runs,
         payload_range=float(payload_range),
         max_offset=max_offset,
-        scenario=asdict(base),
+        scenario=scenario_dict(base),
         runs=ordered,
         fraction_inside=float(np.mean([bool(r["inside"]) for r in ordered])),
         worst_envelope_margin=worst("eps_envelope_margin"),
@@ -291,7 +258,7 @@ def run_montecarlo(
 
 def write_montecarlo(result: MonteCarloResult, out_dir: str | Path) -> list[Path]:
     """DIR/montecarlo.json (summary), DIR/montecarlo.md and DIR/montecarlo_envelopes.png."""
-    from .plotting import envelope_ensemble_figure
+    from mami_drake.viz.plotting import envelope_ensemble_figure
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

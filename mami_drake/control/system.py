@@ -1,0 +1,178 @@
+"""Any registered control law as a Drake LeafSystem, on any macro-micro mechanism."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RealContinuousLyapunovEquation
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from mami_drake.control.common import augmented_error
+from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
+
+__all__ = ["MamiController", "ControlOutput", "COMMON_DIAGNOSTICS"]
+
+
+def COMMON_DIAGNOSTICS(n_phi: int, task_dim: int) -> tuple[tuple[str, int], ...]:
+    """(name, size) of what every controller logs, whatever its law."""
+    return (
+        ("torque", n_phi),
+        ("u", task_dim),
+        ("u_hat", task_dim),
+        ("eps", 2 * task_dim),
+        ("eps_dot", 2 * task_dim),
+        ("V", 1),
+    )
+
+
+class ControlOutput(dict):
+    """One evaluation of the controller: name -> value for every diagnostic (common and the
+    law's own), attribute access for convenience (``out.torque``, ``out.V``)."""
+
+    def __getattr__(self, name):
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+
+class MamiController(LeafSystem):
+    """A control law wired between a trajectory source and a plant.
+
+    .. pydrake_system::
+
+        name: MamiController
+        input_ports:
+        - state
+        - desired
+        output_ports:
+        - actuation
+        - torque
+        - pose
+        - virtual_pose
+        - augmented_error
+        - lyapunov
+        - (one port per diagnostic the law declares)
+        - diagnostics
+
+    Ports:
+        state: the plant's full state (q, v), the SAP MultibodyPlant's layout (or
+            :class:`~mami_drake.plants.exact.ReducedPlant`'s "state" output).
+        desired: (u_d, u_d_dot, u_d_ddot) (3 task_dim).
+        actuation: T_phi in the plant's actuator order (n_phi).
+        torque: T_phi in phi's order (phi_l, phi_s) (n_phi).
+        pose: u = f(phi) (task_dim); virtual_pose: u_hat = f(phi_l, phi_s0) (task_dim).
+        augmented_error: (eps, eps_dot) (4 task_dim), Eqs. 33, 35.
+        lyapunov: V = x^T P x / 2 (1), Eq. 141, with P of the law's feedback gains (Eq. 85).
+        law diagnostics: e.g. the robust law's torque_robust, alpha, beta, gamma, delta, z_norm.
+        diagnostics: every logged quantity in one vector, in :attr:`diagnostics_layout` order
+            (one logger records a run).
+
+    Only the actuated angles and rates are read from ``state`` (a real robot measures its
+    actuated joints); the passive coordinates only warm-start the closure solve. All outputs
+    come from one evaluation per context, held in a cache entry; the mechanism's scratch
+    (its plant contexts) lives in another cache entry, one per Context, so two Contexts
+    never share one.
+
+    Args:
+        settings: the law's settings (a member of
+            :data:`~mami_drake.control.laws.ControllerSettings`).
+        model: the controller's model (nominal payload: the paper's "~").
+        true_model: the plant's true model, for oracle bounds.
+    """
+
+    def __init__(self, *, settings, model: MacroMicroMechanism, true_model: MacroMicroMechanism | None = None):
+        super().__init__()
+        self.settings = settings
+        self.model = model
+        self.law = settings.build(model, true_model=true_model)
+        m, n = model.task_dim, model.n_phi
+        self.gains = settings.feedback_gains(m)
+        if len(self.gains.lambdas) != 2 * m:
+            raise ValueError(
+                f"{settings.name}: lambdas has {len(self.gains.lambdas)} entries; the augmented error of "
+                f"mechanism {model.name!r} has 2 task_dim = {2 * m}"
+            )
+        self.P = RealContinuousLyapunovEquation(self.gains.A_hat, self.gains.Q)  # Eq. 85
+        self.diagnostics_layout = COMMON_DIAGNOSTICS(n, m) + tuple(self.law.diagnostics)
+        self._actuator_phi = np.asarray(model.actuator_phi_indices)
+        nx = model.num_positions + model.num_velocities
+        self.state_input = self.DeclareVectorInputPort("state", nx)
+        self.desired_input = self.DeclareVectorInputPort("desired", 3 * m)
+        self._scratch = self.DeclareCacheEntry(
+            "model_scratch",
+            ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
+            {self.nothing_ticket()},
+        )
+        self._cache = self.DeclareCacheEntry(
+            "control_output",
+            ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self._calc_cache),
+            {self.all_input_ports_ticket()},
+        )
+
+        def vec_out(name, size, getter):
+            return self.DeclareVectorOutputPort(
+                name,
+                size,
+                lambda context, output: output.SetFromVector(getter(self._cache.Eval(context))),
+                prerequisites_of_calc={self._cache.ticket()},
+            )
+
+        self.actuation_output = vec_out("actuation", n, lambda o: o["torque"][self._actuator_phi])
+        self.torque_output = vec_out("torque", n, lambda o: o["torque"])
+        self.pose_output = vec_out("pose", m, lambda o: o["u"])
+        self.virtual_pose_output = vec_out("virtual_pose", m, lambda o: o["u_hat"])
+        self.augmented_error_output = vec_out(
+            "augmented_error", 4 * m, lambda o: np.concatenate([o["eps"], o["eps_dot"]])
+        )
+        self.lyapunov_output = vec_out("lyapunov", 1, lambda o: np.array([o["V"]]))
+        self.law_outputs = {
+            name: vec_out(name, size, lambda o, name=name: np.atleast_1d(o[name]))
+            for name, size in self.law.diagnostics
+        }
+        size = sum(s for _, s in self.diagnostics_layout)
+        self.diagnostics_output = vec_out("diagnostics", size, self._diagnostics_vector)
+
+    def diagnostics_slices(self) -> dict[str, slice]:
+        """Name -> slice of the ``diagnostics`` vector."""
+        out, start = {}, 0
+        for name, size in self.diagnostics_layout:
+            out[name] = slice(start, start + size)
+            start += size
+        return out
+
+    def _diagnostics_vector(self, o) -> np.ndarray:
+        return np.concatenate([np.atleast_1d(o[name]) for name, _ in self.diagnostics_layout])
+
+    def _calc_cache(self, context, abstract_value):
+        xs = self.state_input.Eval(context)
+        desired = self.desired_input.Eval(context)
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        abstract_value.set_value(self.compute(context.get_time(), xs, desired, scratch=scratch))
+
+    def compute(self, t: float, plant_state, desired, *, scratch=None) -> ControlOutput:
+        """The control law at one state: the same numbers the output ports give."""
+        xs = np.asarray(plant_state, dtype=float)
+        desired = np.asarray(desired, dtype=float)
+        if not math.isfinite(xs.sum() + desired.sum()):  # any NaN or inf makes the sum non-finite
+            raise ValueError(f"non-finite state or desired trajectory at t={t:.4g} s")
+        meas = self.model.measured(xs)
+        try:
+            step = self.model.step(meas.phi, meas.phidot, meas.hint, scratch=scratch)
+        except ClosureError as exc:
+            raise exc.prefixed(f"at t={t:.4g} s: ") from exc
+        eps, eps_dot = augmented_error(step, desired)
+        x = np.concatenate([eps, eps_dot])
+        out = self.law(step, desired, t)
+        result = ControlOutput(
+            torque=out.torque,
+            u=step.actual.u,
+            u_hat=step.virtual.u,
+            eps=eps,
+            eps_dot=eps_dot,
+            V=0.5 * float(x @ self.P @ x),
+        )
+        result.update(out.diagnostics)
+        return result

@@ -1,0 +1,194 @@
+"""The exact constrained plant: the reduced dynamics (paper Eq. 1) as a Drake system.
+
+Drake's SAP plant enforces loop closures with a small compliance and converges to the
+exact constrained motion only to first order in its time step (docs/paper-errata.md §4).
+:class:`ReducedPlant` integrates the reduced dynamics of any
+:class:`~mami_drake.mechanisms.base.MacroMicroMechanism` instead,
+
+    I*(phi) phiddot + N(phi, phidot) = T_phi,
+
+with the loop closure satisfied exactly (to Newton's tolerance) at every evaluation, so
+with an error-controlled integrator it is the reference the SAP plant converges to. For
+a tree (no loops) it is the tree's own dynamics in the actuated coordinates. Its ports
+mirror the SDF MultibodyPlant's actuation input and state output, so a controller can be
+wired to either plant unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
+
+from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism, as_vector
+
+__all__ = ["ReducedPlant"]
+
+
+class ReducedPlant(LeafSystem):
+    """A macro-micro mechanism's exact reduced dynamics, with a MultibodyPlant's ports.
+
+    .. pydrake_system::
+
+        name: ReducedPlant
+        input_ports:
+        - actuation
+        output_ports:
+        - state
+        - phi_state
+
+    - ``actuation`` (n_phi): joint torques in the plant's actuator order, i.e. the same
+      vector as the SDF MultibodyPlant's actuation input, mapped to phi's order with the
+      mechanism's ``actuator_phi_indices``. Unconnected means zero.
+    - ``state`` (num_positions + num_velocities): the full tree state (q, v) in the layout
+      of the model's MultibodyPlant state output. q is the loop closure at phi; v lies in
+      the null space of the closure Jacobian.
+    - ``phi_state`` (2 n_phi): the continuous state x = (phi, phidot).
+
+    The continuous state is x = (phi, phidot); its default is the mechanism's phi0 at rest,
+    or (``default_phi``, ``default_phidot``). Set it in a context with :meth:`SetPhiState`.
+
+    The closure solve is warm-started from the closure of the last accepted step, held
+    as abstract *state* (updated by a per-step event, so a result never depends on the
+    order in which contexts or trial states were evaluated); the mechanism's scratch
+    (its plant contexts) lives in a cache entry, one per Context.
+
+    Raises (during simulation):
+        ClosureError: the loop closure cannot be solved at the current phi; the message
+            names the simulation time, the loop and its residual.
+    """
+
+    def __init__(
+        self,
+        model: MacroMicroMechanism,
+        *,
+        name: str = "ReducedPlant",
+        default_phi=None,
+        default_phidot=None,
+    ):
+        super().__init__()
+        if not isinstance(model, MacroMicroMechanism):
+            raise TypeError(f"model must be a MacroMicroMechanism, got {type(model).__name__}")
+        self.set_name(name)
+        self._model = model
+        n = model.n_phi
+        self._n = n
+        self._actuator_phi = np.asarray(model.actuator_phi_indices, dtype=int)
+        if sorted(self._actuator_phi.tolist()) != list(range(n)):
+            raise ValueError(f"actuator map {self._actuator_phi} is not a permutation of phi")
+        phi0 = model.phi0 if default_phi is None else as_vector("default_phi", default_phi, n)
+        phidot0 = np.zeros(n) if default_phidot is None else as_vector("default_phidot", default_phidot, n)
+        self.DeclareContinuousState(BasicVector(np.concatenate([phi0, phidot0])), n, n, 0)
+        self._warm_start = self.DeclareAbstractState(AbstractValue.Make(None))
+        self.DeclarePerStepUnrestrictedUpdateEvent(self._update_warm_start)
+        self._actuation = self.DeclareVectorInputPort("actuation", n)
+        self._scratch = self.DeclareCacheEntry(
+            "model_scratch",
+            ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
+            {self.nothing_ticket()},
+        )
+        self._closure = self.DeclareCacheEntry(
+            "reduced state at (phi, phidot)",
+            ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self._calc_reduced),
+            {self.all_state_ticket()},
+        )
+        self.DeclareVectorOutputPort(
+            "state",
+            BasicVector(model.num_positions + model.num_velocities),
+            self._calc_state,
+            {self._closure.ticket()},
+        )
+        self.DeclareVectorOutputPort(
+            "phi_state", BasicVector(2 * n), self._calc_phi_state, {self.all_state_ticket()}
+        )
+
+    # ------------------------------------------------------------------ accessors
+    @property
+    def model(self) -> MacroMicroMechanism:
+        """The mechanism whose dynamics this plant integrates."""
+        return self._model
+
+    def get_actuation_input_port(self):
+        return self._actuation
+
+    def get_state_output_port(self):
+        return self.GetOutputPort("state")
+
+    def get_phi_state_output_port(self):
+        return self.GetOutputPort("phi_state")
+
+    def SetPhiState(self, context, phi, phidot=None) -> None:
+        """Sets x = (phi, phidot) in ``context`` (phidot defaults to rest).
+
+        Raises:
+            ValueError: phi or phidot is not a finite vector of n_phi numbers.
+        """
+        phi = as_vector("phi", phi, self._n)
+        phidot = np.zeros(self._n) if phidot is None else as_vector("phidot", phidot, self._n)
+        self.ValidateContext(context)
+        context.SetContinuousState(np.concatenate([phi, phidot]))
+
+    def SetWarmStart(self, context, solution) -> None:
+        """Sets the closure the next solve starts from (a ClosureSolution, or None: phi0)."""
+        self.ValidateContext(context)
+        context.get_mutable_abstract_state(int(self._warm_start)).set_value(solution)
+
+    def EvalReducedState(self, context):
+        """The cached :class:`~mami_drake.mechanisms.base.ReducedState` of ``context``."""
+        return self._closure.Eval(context)
+
+    # ------------------------------------------------------------------ internals
+    def _phi_phidot(self, context) -> tuple[np.ndarray, np.ndarray]:
+        x = context.get_continuous_state_vector().CopyToVector()
+        return x[: self._n], x[self._n :]
+
+    def _update_warm_start(self, context, state) -> None:
+        state.get_mutable_abstract_state(int(self._warm_start)).set_value(
+            self._closure.Eval(context).solution
+        )
+
+    def _calc_reduced(self, context, abstract_value) -> None:
+        phi, phidot = self._phi_phidot(context)
+        previous = context.get_abstract_state(int(self._warm_start)).get_value()
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        model = self._model
+        result = None
+        first_error = None
+        guesses = [None] if previous is None else [previous, None]
+        for guess in guesses:
+            try:
+                result = model.reduced_state(phi, phidot, guess, scratch=scratch)
+                break
+            except ClosureError as exc:
+                first_error = first_error or exc
+        if result is None:
+            exc = first_error
+            raise exc.prefixed(
+                f"{self.get_name()}: loop closure failed at t = {context.get_time():.9g} s: "
+            ) from exc
+        abstract_value.set_value(result)
+
+    def _calc_state(self, context, output) -> None:
+        r = self._closure.Eval(context)
+        output.SetFromVector(np.concatenate([r.solution.q, r.v]))
+
+    def _calc_phi_state(self, context, output) -> None:
+        output.SetFromVector(context.get_continuous_state_vector().CopyToVector())
+
+    def _torque(self, context) -> np.ndarray:
+        if not self._actuation.HasValue(context):
+            return np.zeros(self._n)
+        u = np.asarray(self._actuation.Eval(context), dtype=float)
+        if not np.all(np.isfinite(u)):
+            raise ValueError(
+                f"{self.get_name()}: actuation at t = {context.get_time():.9g} s is not finite: {u}"
+            )
+        torque = np.empty(self._n)
+        torque[self._actuator_phi] = u
+        return torque
+
+    def DoCalcTimeDerivatives(self, context, derivatives) -> None:
+        _, phidot = self._phi_phidot(context)
+        r = self._closure.Eval(context)
+        phiddot = np.linalg.solve(r.inertia, self._torque(context) - r.bias)
+        derivatives.get_mutable_vector().SetFromVector(np.concatenate([phidot, phiddot]))

@@ -1,0 +1,192 @@
+"""The mechanism interface as one contract, checked on every mechanism the library ships.
+
+Each test reads only the interface (``step``, ``payload_sensitivity``, ``with_payload_mass``,
+the sizes) and Drake's own tree quantities, so a new mechanism passes or fails the same
+checks: G and Gdot phidot against finite differences through the closure, the closure's
+velocity in the null space of the constraint Jacobian, I* symmetric positive definite,
+the kinetic energy equal to Drake's, the reduced accelerations equal to the constrained
+tree's (Lagrange multipliers), and I*, N affine in the payload mass.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydrake.multibody.tree import JacobianWrtVariable
+
+from mami_drake.mechanisms import MacroMicroMechanism, load_mechanism
+
+MECHANISMS = ("parallel", "parallel-drake", "serial")
+
+
+@pytest.fixture(scope="module", params=MECHANISMS)
+def mechanism(request) -> MacroMicroMechanism:
+    return load_mechanism(request.param)
+
+
+def _states(mech, seed: int, n: int = 5):
+    """n states near phi0: large joints within +-0.1 rad, small within +-0.2 rad, rates within +-1 rad/s."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        d = np.concatenate([rng.uniform(-0.1, 0.1, mech.n_macro), rng.uniform(-0.2, 0.2, mech.n_micro)])
+        out.append((mech.phi0 + d, rng.uniform(-1.0, 1.0, mech.n_phi)))
+    return out
+
+
+def _closure(mech, phi):
+    """The step at phi, reached from phi0 by warm-started continuation (stays on the home assembly)."""
+    hint = None
+    for s in np.linspace(0.0, 1.0, 5)[1:]:
+        hint = mech.step(mech.phi0 + s * (phi - mech.phi0), np.zeros(mech.n_phi), hint).actual.solution
+    return hint
+
+
+def _constraints(mech):
+    """(body_A, p_AP, body_B, p_BQ) of each loop closure, from the mechanism's model."""
+    specs = getattr(mech, "ball_constraints", None)
+    if specs is None:
+        specs = mech.mami.ball_constraints
+    plant = mech.plant
+    return [
+        (plant.GetBodyByName(c.body_A), np.asarray(c.p_AP), plant.GetBodyByName(c.body_B), np.asarray(c.p_BQ))
+        for c in specs
+    ]
+
+
+def _constraint_jacobian(mech, ctx):
+    """J_c (3 per loop x nv) and Jdot_c v: the velocity of P on A relative to Q on B."""
+    plant = mech.plant
+    W = plant.world_frame()
+    rows, bias = [], []
+    for A, p_AP, B, p_BQ in _constraints(mech):
+        JA = plant.CalcJacobianTranslationalVelocity(ctx, JacobianWrtVariable.kV, A.body_frame(), p_AP, W, W)
+        JB = plant.CalcJacobianTranslationalVelocity(ctx, JacobianWrtVariable.kV, B.body_frame(), p_BQ, W, W)
+        bA = plant.CalcBiasTranslationalAcceleration(ctx, JacobianWrtVariable.kV, A.body_frame(), p_AP, W, W)
+        bB = plant.CalcBiasTranslationalAcceleration(ctx, JacobianWrtVariable.kV, B.body_frame(), p_BQ, W, W)
+        rows.append(JA - JB)
+        bias.append((bA - bB)[:, 0])
+    nv = plant.num_velocities()
+    if not rows:
+        return np.zeros((0, nv)), np.zeros(0)
+    return np.vstack(rows), np.concatenate(bias)
+
+
+def _drake_context(mech, step):
+    ctx = mech.plant.CreateDefaultContext()
+    if hasattr(mech, "with_payload_mass") and hasattr(mech, "mami"):
+        pass  # the parallel model's plant carries its own payload mass already
+    mech.plant.SetPositions(ctx, step.q)
+    mech.plant.SetVelocities(ctx, step.v)
+    return ctx
+
+
+def test_sizes_and_limits(mechanism):
+    m = mechanism
+    assert m.n_macro + m.n_micro == m.n_phi and 2 * m.task_dim == m.n_phi  # G~ square (Eq. 38)
+    assert sorted(np.asarray(m.actuator_phi_indices).tolist()) == list(range(m.n_phi))
+    assert m.phi_lower.shape == m.phi_upper.shape == (m.n_phi,)
+    assert np.all(m.phi_lower <= m.phi0) and np.all(m.phi0 <= m.phi_upper)
+    # every micro joint has a finite range (the micro robot's), as both models declare
+    assert np.all(np.isfinite(m.phi_lower[m.n_macro:])) and np.all(np.isfinite(m.phi_upper[m.n_macro:]))
+    step = m.step(m.phi0, np.zeros(m.n_phi))
+    np.testing.assert_allclose(step.actual.u, m.home_pose, atol=1e-12)
+
+
+def test_G_and_velocity_product_match_finite_differences(mechanism):
+    m = mechanism
+    h = 1e-5
+    for phi, phidot in _states(m, seed=1, n=3):
+        hint = _closure(m, phi)
+        step = m.step(phi, phidot, hint)
+        G_fd = np.empty_like(step.actual.G)
+        for i in range(m.n_phi):
+            e = np.zeros(m.n_phi)
+            e[i] = h
+            up = m.step(phi + e, np.zeros(m.n_phi), hint).actual.u
+            dn = m.step(phi - e, np.zeros(m.n_phi), hint).actual.u
+            G_fd[:, i] = (up - dn) / (2 * h)
+        # Central differences: truncation ~h^2 |f'''| ~ 1e-10, rounding ~1e-13 / h = 1e-8.
+        np.testing.assert_allclose(step.actual.G, G_fd, atol=1e-7)
+        Gp = m.step(phi + h * phidot, np.zeros(m.n_phi), hint).actual.G
+        Gm = m.step(phi - h * phidot, np.zeros(m.n_phi), hint).actual.G
+        # d/dt (G) phidot along the motion; the same error budget times |phidot| <= sqrt(n).
+        np.testing.assert_allclose(step.actual.Gdot_phidot, (Gp - Gm) / (2 * h) @ phidot, atol=1e-6)
+        # The virtual pose: the same closure with the small joints at nominal (Eq. 13).
+        virt = np.concatenate([phi[: m.n_macro], m.phi0[m.n_macro:]])
+        np.testing.assert_allclose(step.virtual.u, m.step(virt, np.zeros(m.n_phi), hint).actual.u, atol=1e-12)
+        np.testing.assert_array_equal(step.virtual.G[:, m.n_macro:], 0.0)  # Eq. 40
+
+
+def test_closure_velocity_is_in_the_constraint_null_space(mechanism):
+    m = mechanism
+    for phi, phidot in _states(m, seed=2):
+        step = m.step(phi, phidot, _closure(m, phi))
+        ctx = _drake_context(m, step)
+        J, _ = _constraint_jacobian(m, ctx)
+        # J_c S phidot = 0: the Newton tolerance (1e-13 m) times the Jacobian's scale (~1 m).
+        np.testing.assert_allclose(J @ step.v, 0.0, atol=1e-11)
+
+
+def test_inertia_is_spd_and_the_kinetic_energy_is_drakes(mechanism):
+    m = mechanism
+    for phi, phidot in _states(m, seed=3):
+        step = m.step(phi, phidot, _closure(m, phi))
+        np.testing.assert_array_equal(step.inertia, step.inertia.T)
+        assert np.linalg.eigvalsh(step.inertia).min() > 0.0
+        ke = m.plant.CalcKineticEnergy(_drake_context(m, step))
+        assert 0.5 * phidot @ step.inertia @ phidot == pytest.approx(ke, rel=1e-12)
+
+
+def test_reduced_accelerations_are_the_constrained_trees(mechanism):
+    m = mechanism
+    plant = m.plant
+    rng = np.random.default_rng(4)
+    for phi, phidot in _states(m, seed=4):
+        step = m.step(phi, phidot, _closure(m, phi))
+        torque = rng.uniform(-50.0, 50.0, m.n_phi)
+        phiddot = np.linalg.solve(step.inertia, torque - step.bias)
+        ctx = _drake_context(m, step)
+        M = plant.CalcMassMatrix(ctx)
+        rhs = plant.MakeActuationMatrix() @ torque[np.asarray(m.actuator_phi_indices)]
+        rhs = rhs - plant.CalcBiasTerm(ctx) + plant.CalcGravityGeneralizedForces(ctx)
+        J, Jdot_v = _constraint_jacobian(m, ctx)
+        # Planar loops: the ball constraints' z rows vanish identically; keep the independent rows.
+        keep = np.linalg.norm(J, axis=1) > 1e-12
+        J, Jdot_v = J[keep], Jdot_v[keep]
+        nv, nc = plant.num_velocities(), J.shape[0]
+        K = np.block([[M, J.T], [J, np.zeros((nc, nc))]])
+        vdot = np.linalg.solve(K, np.concatenate([rhs, -Jdot_v]))[:nv]
+        v_phi = np.array([plant.GetJointByName(n).velocity_start() for n in m.actuator_names])
+        scale = np.max(np.abs(phiddot))
+        np.testing.assert_allclose(vdot[v_phi], phiddot, rtol=0, atol=1e-9 * max(scale, 1.0))
+
+
+def test_reduced_dynamics_are_affine_in_the_payload_mass(mechanism):
+    m = mechanism
+    heavy = m.with_payload_mass(1.3 * m.payload_mass)
+    dm = heavy.payload_mass - m.payload_mass
+    for phi, phidot in _states(m, seed=5, n=3):
+        hint = _closure(m, phi)
+        step = m.step(phi, phidot, hint)
+        I_m, N_m = m.payload_sensitivity(step)
+        big = heavy.step(phi, phidot, hint)
+        # Exact affinity: rounding of ~1e2-sized entries only.
+        np.testing.assert_allclose(big.inertia, step.inertia + dm * I_m, rtol=0, atol=1e-10 * np.abs(big.inertia).max())
+        np.testing.assert_allclose(big.bias, step.bias + dm * N_m, rtol=0, atol=1e-10 * max(np.abs(big.bias).max(), 1))
+
+
+def test_scratch_contexts_make_results_independent_of_evaluation_order(mechanism):
+    m = mechanism
+    (phi_a, v_a), (phi_b, v_b) = _states(m, seed=6, n=2)
+    ha, hb = _closure(m, phi_a), _closure(m, phi_b)
+    alone_a = m.step(phi_a, v_a, ha, scratch=m.make_scratch())
+    alone_b = m.step(phi_b, v_b, hb, scratch=m.make_scratch())
+    sa, sb = m.make_scratch(), m.make_scratch()
+    for _ in range(2):  # interleaved on two scratches, twice
+        a = m.step(phi_a, v_a, ha, scratch=sa)
+        b = m.step(phi_b, v_b, hb, scratch=sb)
+        np.testing.assert_array_equal(a.inertia, alone_a.inertia)
+        np.testing.assert_array_equal(a.bias, alone_a.bias)
+        np.testing.assert_array_equal(b.inertia, alone_b.inertia)
+        np.testing.assert_array_equal(b.bias, alone_b.bias)
