@@ -190,3 +190,41 @@ def test_scratch_contexts_make_results_independent_of_evaluation_order(mechanism
         np.testing.assert_array_equal(a.bias, alone_a.bias)
         np.testing.assert_array_equal(b.inertia, alone_b.inertia)
         np.testing.assert_array_equal(b.bias, alone_b.bias)
+
+
+def test_two_controller_contexts_interleaved_equal_each_alone(mechanism):
+    """The controller's scratch lives in a cache entry per Context: interleaving contexts
+    changes nothing (bit-identical outputs)."""
+    from mami_drake.control.laws import Robust
+    from mami_drake.control.system import MamiController
+
+    m = mechanism
+    c = MamiController(settings=Robust(bounds="interval"), model=m)
+    (phi_a, v_a), (phi_b, v_b) = _states(m, seed=7, n=2)
+
+    def plant_state(phi, phidot):
+        step = m.step(phi, phidot, _closure(m, phi))
+        return np.concatenate([step.q, step.v])
+
+    xa, xb = plant_state(phi_a, v_a), plant_state(phi_b, v_b)
+    desired = np.concatenate([m.home_pose, np.zeros(2 * m.task_dim)])
+
+    def context(x):
+        ctx = c.CreateDefaultContext()
+        c.GetInputPort("state").FixValue(ctx, x)
+        c.GetInputPort("desired").FixValue(ctx, desired)
+        return ctx
+
+    alone_a = c.GetOutputPort("diagnostics").Eval(context(xa)).copy()
+    alone_b = c.GetOutputPort("diagnostics").Eval(context(xb)).copy()
+    ca, cb = context(xa), context(xb)
+    for k in range(3):
+        # Change each context's input (invalidating its cache) between the other's evaluations.
+        c.GetInputPort("desired").FixValue(ca, desired + k * 1e-3)
+        c.GetInputPort("desired").FixValue(cb, desired + k * 1e-3)
+        c.GetInputPort("desired").FixValue(ca, desired)
+        out_a = c.GetOutputPort("diagnostics").Eval(ca)
+        c.GetInputPort("desired").FixValue(cb, desired)
+        out_b = c.GetOutputPort("diagnostics").Eval(cb)
+        np.testing.assert_array_equal(out_a, alone_a)
+        np.testing.assert_array_equal(out_b, alone_b)

@@ -52,7 +52,12 @@ def test_model_shape(model):
     assert len(mami.ball_constraints) == 2
     # The plant's actuators are the paper's phi_1..phi_6 = (l1, s1, l2, s2, l3, s3).
     np.testing.assert_array_equal(mami.actuator_phi_indices(), [0, 3, 1, 4, 2, 5])
-    np.testing.assert_array_equal(mami.paper_phi_indices(), [0, 3, 1, 4, 2, 5])
+    # The paper's phi_1..phi_6 alternate large and small joints leg by leg (section 3.4):
+    # phi_{2k-1} is leg k's large joint, phi_{2k} its small one; derived from the joint names.
+    names = [j.name() for j in mami.actuated_joints]
+    paper = [names.index(f"leg{k}_{kind}_joint") for k in (1, 2, 3) for kind in ("large", "small")]
+    np.testing.assert_array_equal(mami.paper_phi_indices(), paper)
+    assert model.phi_labels == ("phi_1", "phi_3", "phi_5", "phi_2", "phi_4", "phi_6")
     for k, joint in enumerate(mami.small_joints):
         # Micro range +-0.5 rad (MechanismGeometry.small_joint_limit), exact from the SDF.
         assert joint.position_lower_limits()[0] == -0.5, k

@@ -49,7 +49,6 @@ def test_same_seed_same_results_whatever_the_processes(two_processes):
 def test_fraction_and_margins_are_reported(two_processes, tmp_path):
     r = two_processes
     c = lyapunov_constants(BASE.gains)
-    assert 0.0 <= r.fraction_inside <= 1.0
     # The weighted robust controller meets Theorem 1's assumptions: every run stays inside
     # (SAP at 1 kHz; measured relative V margins after t0 >= 1e-3).
     assert r.fraction_inside == 1.0
@@ -92,3 +91,21 @@ def test_exact_plant_runs_start_from_their_drawn_offsets(two_processes):
     for a, b in zip(exact.runs, two_processes.runs[:2], strict=True):
         assert a["initial_offset"] == b["initial_offset"]
         np.testing.assert_allclose(a["V0"], b["V0"], rtol=1e-9)
+
+
+def test_exact_plant_runs_use_the_scenarios_integrator_settings():
+    # One simulator config for every study: a coarse accuracy changes the exact plant's
+    # Monte Carlo run (it was silently ignored before); the fine one matches simulate().
+    import dataclasses
+
+    from mami_drake.simulation import simulate
+
+    base = BASE.replace(plant="exact", duration=0.1)
+    coarse = base.replace(simulator=dataclasses.replace(base.simulator, accuracy=1e-2))
+    fine = run_montecarlo(base, runs=1, seed=SEED, processes=1, progress=False).runs[0]
+    rough = run_montecarlo(coarse, runs=1, seed=SEED, processes=1, progress=False).runs[0]
+    assert not np.array_equal(fine["eps_norm"], rough["eps_norm"])
+    payload, offset = draw_run(SEED, 0, 0.2, (0.005, 0.005, 0.01))
+    ref = simulate(base.replace(payload_error=payload, initial_offset=offset))
+    # The same run through simulate(): same integrator, same settings, same samples.
+    np.testing.assert_allclose(fine["eps_norm"], np.linalg.norm(ref.log["eps"], axis=1), rtol=1e-9, atol=1e-12)
