@@ -48,10 +48,14 @@ class ReducedPlant(LeafSystem):
     The continuous state is x = (phi, phidot); its default is the mechanism's phi0 at rest,
     or (``default_phi``, ``default_phidot``). Set it in a context with :meth:`SetPhiState`.
 
-    The closure solve is warm-started from the closure of the last accepted step, held
-    as abstract *state* (updated by a per-step event, so a result never depends on the
-    order in which contexts or trial states were evaluated); the mechanism's scratch
-    (its plant contexts) lives in a cache entry, one per Context.
+    The closure solve starts from the abstract *state* ``warm start`` (a ClosureSolution,
+    or None: the model's phi0 configuration), never from a previous evaluation, so a result
+    never depends on the order in which contexts or trial states were evaluated. By default
+    it stays None (Newton from phi0 converges in a few more iterations near home, and costs
+    less than an event per step: measured 2.7 s against 5.0 s for the paper run);
+    ``warm_start_per_step=True`` updates it to the last accepted step's closure once per
+    step, for motions far from phi0. The mechanism's scratch (its plant contexts) lives in a
+    cache entry, one per Context.
 
     Raises (during simulation):
         ClosureError: the loop closure cannot be solved at the current phi; the message
@@ -65,6 +69,7 @@ class ReducedPlant(LeafSystem):
         name: str = "ReducedPlant",
         default_phi=None,
         default_phidot=None,
+        warm_start_per_step: bool = False,
     ):
         super().__init__()
         if not isinstance(model, MacroMicroMechanism):
@@ -80,7 +85,8 @@ class ReducedPlant(LeafSystem):
         phidot0 = np.zeros(n) if default_phidot is None else as_vector("default_phidot", default_phidot, n)
         self.DeclareContinuousState(BasicVector(np.concatenate([phi0, phidot0])), n, n, 0)
         self._warm_start = self.DeclareAbstractState(AbstractValue.Make(None))
-        self.DeclarePerStepUnrestrictedUpdateEvent(self._update_warm_start)
+        if warm_start_per_step:
+            self.DeclarePerStepUnrestrictedUpdateEvent(self._update_warm_start)
         self._actuation = self.DeclareVectorInputPort("actuation", n)
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
