@@ -29,7 +29,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_model_step import CONTROL_DT, _stats, machine_info, make_trajectory  # benchmarks/ is on sys.path
+from bench_model_step import (  # benchmarks/ is on sys.path
+    CONTROL_DT,
+    _stats,
+    machine_info,
+    make_trajectory,
+    time_step,
+)
 
 from mami_drake import MamiModel
 from mami_drake.mechanisms.generic import DrakeMechanism
@@ -37,22 +43,6 @@ from mami_drake.mechanisms.generic import DrakeMechanism
 MODELS = Path(__file__).resolve().parents[1] / "models"
 PARALLEL_YAML = MODELS / "mami_parallel.mechanism.yaml"
 SERIAL_YAML = MODELS / "serial" / "mechanism.yaml"
-
-
-def time_step(model, phi: np.ndarray, phidot: np.ndarray, repeats: int) -> list[int]:
-    """Wall time [ns] of each ``model.step`` call, warm-started from the previous q."""
-    samples = []
-    clock = time.perf_counter_ns
-    for _ in range(repeats):
-        hint = None
-        for i in range(len(phi)):
-            p, pd = phi[i], phidot[i]
-            t0 = clock()
-            out = model.step(p, pd, hint)
-            t1 = clock()
-            samples.append(t1 - t0)
-            hint = out.actual.solution.q
-    return samples
 
 
 def time_sensitivity(mech: DrakeMechanism, phi: np.ndarray, phidot: np.ndarray, repeats: int) -> list[int]:

@@ -202,21 +202,18 @@ def _as_number(value):
     return value
 
 
-class _TaggedLoader:
+def _tagged_loader():
     """A PyYAML SafeLoader that keeps ``!Tag`` mappings as (tag, mapping) pairs."""
+    import yaml
 
-    @staticmethod
-    def make():
-        import yaml
+    class Loader(yaml.SafeLoader):
+        pass
 
-        class Loader(yaml.SafeLoader):
-            pass
+    def tagged(loader, suffix, node):
+        return ("!" + suffix, loader.construct_mapping(node) if isinstance(node, yaml.MappingNode) else None)
 
-        def tagged(loader, suffix, node):
-            return ("!" + suffix, loader.construct_mapping(node) if isinstance(node, yaml.MappingNode) else None)
-
-        Loader.add_multi_constructor("!", tagged)
-        return Loader
+    Loader.add_multi_constructor("!", tagged)
+    return Loader
 
 
 def _explain(text: str, exc: Exception) -> str:
@@ -224,7 +221,7 @@ def _explain(text: str, exc: Exception) -> str:
     import yaml
 
     try:
-        data = yaml.load(text, Loader=_TaggedLoader.make())  # noqa: S506 (a SafeLoader subclass)
+        data = yaml.load(text, Loader=_tagged_loader())  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as yexc:
         first = str(yexc).splitlines()
         return "not valid YAML: " + " ".join(s.strip() for s in first[:3])

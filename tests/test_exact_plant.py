@@ -32,8 +32,8 @@ def test_ports_mirror_the_multibody_plant(plant):
     assert plant.GetOutputPort("phi_state").size() == 12
     ctx = plant.CreateDefaultContext()
     assert ctx.num_continuous_states() == 12
-    # One abstract state: the closure the next solve starts from (updated once per step).
-    assert ctx.num_discrete_state_groups() == 0 and ctx.num_abstract_states() == 1
+    # One discrete state: the plant q the next closure solve starts from (updated per step).
+    assert ctx.num_discrete_state_groups() == 1 and ctx.num_abstract_states() == 0
     assert plant.get_actuation_input_port().get_index() == plant.GetInputPort("actuation").get_index()
 
 
@@ -101,7 +101,7 @@ def test_closure_cache_warm_starts_from_previous_solution(model, plant, reachabl
     assert cold.iterations >= 3  # from home, Newton needs several steps
     ctx = plant.CreateDefaultContext()
     plant.SetPhiState(ctx, sol.phi + 1e-7)
-    plant.SetWarmStart(ctx, cold)  # what the per-step update installs after a step
+    plant.SetWarmStart(ctx, cold.q)  # what the per-step update installs after a step
     warm = plant.EvalReducedState(ctx).solution
     # A 1e-7 rad change from the cached solution: one or two Newton steps, not 3+.
     assert warm.iterations <= 2, warm.iterations
@@ -124,11 +124,11 @@ def test_closure_cache_falls_back_to_home(monkeypatch, reachable):
 
     plant = ReducedPlant(model)
     ctx = plant.CreateDefaultContext()
-    home = plant.EvalReducedState(ctx).solution  # no warm start yet: solved from home directly
+    home = plant.EvalReducedState(ctx).solution  # the default warm start: the home configuration
     monkeypatch.setattr(kin, "task_kinematics", warm_start_fails)
     sol = reachable[2]
     plant.SetPhiState(ctx, sol.phi)
-    plant.SetWarmStart(ctx, home)
+    plant.SetWarmStart(ctx, home.q)
     tk = plant.EvalReducedState(ctx)
     assert calls == [False, True]  # warm start tried first, then home
     np.testing.assert_allclose(tk.solution.q, sol.q, rtol=0, atol=1e-12)

@@ -74,8 +74,6 @@ def _constraint_jacobian(mech, ctx):
 
 def _drake_context(mech, step):
     ctx = mech.plant.CreateDefaultContext()
-    if hasattr(mech, "with_payload_mass") and hasattr(mech, "mami"):
-        pass  # the parallel model's plant carries its own payload mass already
     mech.plant.SetPositions(ctx, step.q)
     mech.plant.SetVelocities(ctx, step.v)
     return ctx

@@ -12,10 +12,10 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 from mami_drake.control.common import augmented_error
 from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
 
-__all__ = ["MamiController", "ControlOutput", "COMMON_DIAGNOSTICS"]
+__all__ = ["MamiController", "common_diagnostics"]
 
 
-def COMMON_DIAGNOSTICS(n_phi: int, task_dim: int) -> tuple[tuple[str, int], ...]:
+def common_diagnostics(n_phi: int, task_dim: int) -> tuple[tuple[str, int], ...]:
     """(name, size) of what every controller logs, whatever its law."""
     return (
         ("torque", n_phi),
@@ -25,17 +25,6 @@ def COMMON_DIAGNOSTICS(n_phi: int, task_dim: int) -> tuple[tuple[str, int], ...]
         ("eps_dot", 2 * task_dim),
         ("V", 1),
     )
-
-
-class ControlOutput(dict):
-    """One evaluation of the controller: name -> value for every diagnostic (common and the
-    law's own), attribute access for convenience (``out.torque``, ``out.V``)."""
-
-    def __getattr__(self, name):
-        try:
-            return self[name]
-        except KeyError:
-            raise AttributeError(name) from None
 
 
 class MamiController(LeafSystem):
@@ -96,7 +85,7 @@ class MamiController(LeafSystem):
                 f"mechanism {model.name!r} has 2 task_dim = {2 * m}"
             )
         self.P = RealContinuousLyapunovEquation(self.gains.A_hat, self.gains.Q)  # Eq. 85
-        self.diagnostics_layout = COMMON_DIAGNOSTICS(n, m) + tuple(self.law.diagnostics)
+        self.diagnostics_layout = common_diagnostics(n, m) + tuple(self.law.diagnostics)
         self._actuator_phi = np.asarray(model.actuator_phi_indices)
         nx = model.num_positions + model.num_velocities
         self.state_input = self.DeclareVectorInputPort("state", nx)
@@ -152,8 +141,9 @@ class MamiController(LeafSystem):
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         abstract_value.set_value(self.compute(context.get_time(), xs, desired, scratch=scratch))
 
-    def compute(self, t: float, plant_state, desired, *, scratch=None) -> ControlOutput:
-        """The control law at one state: the same numbers the output ports give."""
+    def compute(self, t: float, plant_state, desired, *, scratch=None) -> dict:
+        """The control law at one state: name -> value of every diagnostic (common and the
+        law's own), the same numbers the output ports give."""
         xs = np.asarray(plant_state, dtype=float)
         desired = np.asarray(desired, dtype=float)
         if not math.isfinite(xs.sum() + desired.sum()):  # any NaN or inf makes the sum non-finite
@@ -166,7 +156,7 @@ class MamiController(LeafSystem):
         eps, eps_dot = augmented_error(step, desired)
         x = np.concatenate([eps, eps_dot])
         out = self.law(step, desired, t)
-        result = ControlOutput(
+        result = dict(
             torque=out.torque,
             u=step.actual.u,
             u_hat=step.virtual.u,

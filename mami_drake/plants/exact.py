@@ -48,14 +48,14 @@ class ReducedPlant(LeafSystem):
     The continuous state is x = (phi, phidot); its default is the mechanism's phi0 at rest,
     or (``default_phi``, ``default_phidot``). Set it in a context with :meth:`SetPhiState`.
 
-    The closure solve starts from the abstract *state* ``warm start`` (a ClosureSolution,
-    or None: the model's phi0 configuration), never from a previous evaluation, so a result
-    never depends on the order in which contexts or trial states were evaluated. By default
-    it stays None (Newton from phi0 converges in a few more iterations near home, and costs
-    less than an event per step: measured 2.7 s against 5.0 s for the paper run);
-    ``warm_start_per_step=True`` updates it to the last accepted step's closure once per
-    step, for motions far from phi0. The mechanism's scratch (its plant contexts) lives in a
-    cache entry, one per Context.
+    The closure solve starts from the discrete *state* ``warm start``, the plant q of the
+    last accepted step (a per-step discrete update; phi0's configuration at first), never
+    from a previous evaluation, so a result does not depend on the order in which contexts
+    or trial states were evaluated. The cached closure depends on the continuous state only:
+    the warm start changes how many Newton steps it takes, not where it converges (to the
+    solver's 1e-13 m), and a discrete update then leaves the cache valid. If Newton fails
+    from the warm start it is retried from phi0. The mechanism's scratch (its plant
+    contexts) lives in a cache entry, one per Context.
 
     Raises (during simulation):
         ClosureError: the loop closure cannot be solved at the current phi; the message
@@ -69,7 +69,6 @@ class ReducedPlant(LeafSystem):
         name: str = "ReducedPlant",
         default_phi=None,
         default_phidot=None,
-        warm_start_per_step: bool = False,
     ):
         super().__init__()
         if not isinstance(model, MacroMicroMechanism):
@@ -84,9 +83,11 @@ class ReducedPlant(LeafSystem):
         phi0 = model.phi0 if default_phi is None else as_vector("default_phi", default_phi, n)
         phidot0 = np.zeros(n) if default_phidot is None else as_vector("default_phidot", default_phidot, n)
         self.DeclareContinuousState(BasicVector(np.concatenate([phi0, phidot0])), n, n, 0)
-        self._warm_start = self.DeclareAbstractState(AbstractValue.Make(None))
-        if warm_start_per_step:
-            self.DeclarePerStepUnrestrictedUpdateEvent(self._update_warm_start)
+        # The warm start: the plant q of the last accepted step (discrete state, so updating
+        # it leaves the continuous-state cache below valid).
+        q0 = model.reduced_state(model.phi0, np.zeros(n)).solution.q
+        self._warm_start = self.DeclareDiscreteState(q0)
+        self.DeclarePerStepDiscreteUpdateEvent(self._update_warm_start)
         self._actuation = self.DeclareVectorInputPort("actuation", n)
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
@@ -96,7 +97,7 @@ class ReducedPlant(LeafSystem):
         self._closure = self.DeclareCacheEntry(
             "reduced state at (phi, phidot)",
             ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self._calc_reduced),
-            {self.all_state_ticket()},
+            {self.xc_ticket()},
         )
         self.DeclareVectorOutputPort(
             "state",
@@ -134,10 +135,10 @@ class ReducedPlant(LeafSystem):
         self.ValidateContext(context)
         context.SetContinuousState(np.concatenate([phi, phidot]))
 
-    def SetWarmStart(self, context, solution) -> None:
-        """Sets the closure the next solve starts from (a ClosureSolution, or None: phi0)."""
+    def SetWarmStart(self, context, q) -> None:
+        """Sets the plant configuration the next closure solve starts from."""
         self.ValidateContext(context)
-        context.get_mutable_abstract_state(int(self._warm_start)).set_value(solution)
+        context.SetDiscreteState(int(self._warm_start), as_vector("q", q, self._model.num_positions))
 
     def EvalReducedState(self, context):
         """The cached :class:`~mami_drake.mechanisms.base.ReducedState` of ``context``."""
@@ -148,19 +149,19 @@ class ReducedPlant(LeafSystem):
         x = context.get_continuous_state_vector().CopyToVector()
         return x[: self._n], x[self._n :]
 
-    def _update_warm_start(self, context, state) -> None:
-        state.get_mutable_abstract_state(int(self._warm_start)).set_value(
-            self._closure.Eval(context).solution
+    def _update_warm_start(self, context, discrete_state) -> None:
+        discrete_state.get_mutable_vector(int(self._warm_start)).SetFromVector(
+            self._closure.Eval(context).solution.q
         )
 
     def _calc_reduced(self, context, abstract_value) -> None:
         phi, phidot = self._phi_phidot(context)
-        previous = context.get_abstract_state(int(self._warm_start)).get_value()
+        previous = context.get_discrete_state(int(self._warm_start)).CopyToVector()
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         model = self._model
         result = None
         first_error = None
-        guesses = [None] if previous is None else [previous, None]
+        guesses = [previous, None]
         for guess in guesses:
             try:
                 result = model.reduced_state(phi, phidot, guess, scratch=scratch)

@@ -26,9 +26,8 @@ from typing import ClassVar
 import numpy as np
 
 from mami_drake.control.common import solve_checked
-from mami_drake.control.gains import DEFAULT_Q_SCALE, FeedbackGains
-from mami_drake.control.laws._validate import positive
-from mami_drake.control.laws.base import LawOutput, register_law
+from mami_drake.control.laws.base import register_law
+from mami_drake.control.laws.task_space import FunctionLaw, TaskSpaceSettings
 
 __all__ = ["MamiDecomposition", "mami_decomposition_law"]
 
@@ -61,23 +60,14 @@ def mami_decomposition_law(
 
 @register_law
 @dataclass(frozen=True)
-class MamiDecomposition:
-    """Settings of the section-2 decomposition (Propositions 3-4)."""
+class MamiDecomposition(TaskSpaceSettings):
+    """Settings of the section-2 decomposition (Propositions 3-4): lambda_e on the actual
+    error e, small-joint channel (Eqs. 12, 115); lambda_virtual on the virtual error e_bar,
+    large-joint channel (Eqs. 11, 116)."""
 
     name: ClassVar[str] = "mami_decomposition"
     label: ClassVar[str] = "MAMI decomposition (Prop. 4)"
     augmented_error_law: ClassVar[bool] = False
-
-    lambda_e: float = 10.0
-    """Double eigenvalue on the actual error e, small-joint channel (Eqs. 12, 115) [1/s]."""
-    lambda_virtual: float = 5.0
-    """Double eigenvalue on the virtual error e_bar, large-joint channel (Eqs. 11, 116) [1/s]."""
-
-    def __post_init__(self):
-        positive(self, "lambda_e", "lambda_virtual")
-
-    def feedback_gains(self, task_dim: int) -> FeedbackGains:
-        return FeedbackGains((self.lambda_e,) * task_dim + (self.lambda_virtual,) * task_dim, DEFAULT_Q_SCALE)
 
     def build(self, model, *, true_model=None):
         if not (model.n_macro == model.n_micro == model.task_dim):
@@ -85,15 +75,8 @@ class MamiDecomposition:
                 f"the MAMI decomposition needs square G_l and G_s (n_macro = n_micro = task_dim); "
                 f"mechanism {model.name!r} has {model.n_macro}, {model.n_micro}, {model.task_dim}"
             )
-        return _Law(self, model)
 
+        def law(step, desired, settings, t):
+            return mami_decomposition_law(step, desired, settings, model, t)
 
-class _Law:
-    diagnostics = ()
-
-    def __init__(self, settings: MamiDecomposition, model):
-        self.settings = settings
-        self.model = model
-
-    def __call__(self, step, desired, t):
-        return LawOutput(mami_decomposition_law(step, desired, self.settings, self.model, t))
+        return FunctionLaw(law, self)

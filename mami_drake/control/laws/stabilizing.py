@@ -12,7 +12,8 @@ from typing import ClassVar
 
 from mami_drake.control.common import stabilizing_torque
 from mami_drake.control.gains import DEFAULT_Q_SCALE, FeedbackGains
-from mami_drake.control.laws.base import LawOutput, register_law
+from mami_drake.control.laws.base import register_law
+from mami_drake.control.laws.task_space import FunctionLaw
 
 __all__ = ["Stabilizing"]
 
@@ -38,15 +39,9 @@ class Stabilizing:
         return FeedbackGains(tuple(self.lambdas), self.q_scale)
 
     def build(self, model, *, true_model=None):
-        return _Law(self.feedback_gains(model.task_dim))
+        gains = self.feedback_gains(model.task_dim)
 
+        def law(step, desired, settings, t):
+            return stabilizing_torque(step, desired, gains, t)[0]
 
-class _Law:
-    diagnostics = ()
-
-    def __init__(self, gains: FeedbackGains):
-        self.gains = gains
-
-    def __call__(self, step, desired, t):
-        T_s, _ = stabilizing_torque(step, desired, self.gains, t)
-        return LawOutput(T_s)
+        return FunctionLaw(law, self)
