@@ -130,7 +130,7 @@ def _cmd_reproduce(args) -> int:
 
     base = _scenario_from_args(args)
     print(f"reproducing the paper's comparison into {args.out}")
-    reproduce(args.out, base)
+    reproduce(args.out, base, processes=args.processes)
     print(f"wrote {Path(args.out) / 'metrics.md'}")
     return 0
 
@@ -368,6 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
     repro = sub.add_parser("reproduce", help="the paper's comparison: Figs. 3-12 analogues and a table")
     _add_scenario_options(repro, with_controller=False)
     repro.add_argument("--out", required=True, help="output directory")
+    repro.add_argument("--processes", type=int, default=1, help="worker processes (results do not depend on it)")
     repro.set_defaults(func=_cmd_reproduce)
     diag = sub.add_parser("diagram", help="draw the simulation diagram (Graphviz dot) to FILE")
     _add_scenario_options(diag, with_controller=True)

@@ -247,14 +247,11 @@ class BuiltDiagram:
     extras: dict = field(default_factory=dict)
 
 
-def build_diagram(scenario: Scenario, *, meshcat=None, models=None) -> BuiltDiagram:
-    """The simulation diagram of a scenario (plant, controller, trajectory, loggers).
-
-    ``models`` = (controller's model, plant's model) reuses loaded mechanisms.
-    """
+def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
+    """The simulation diagram of a scenario (plant, controller, trajectory, loggers)."""
     s = scenario
     builder = DiagramBuilder()
-    controller_model, plant_model = s.models() if models is None else models
+    controller_model, plant_model = s.models()
     traj = builder.AddSystem(PaperTrajectory(s.trajectory, origin=controller_model.home_pose))
     traj.set_name("paper_trajectory")
     controller = builder.AddSystem(
@@ -376,7 +373,7 @@ def make_simulator(built: BuiltDiagram, scenario: Scenario, context=None) -> Sim
     return simulator
 
 
-def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False, models=None) -> SimulationResult:
+def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) -> SimulationResult:
     """Runs a scenario; returns its log (LOG_FIELDS and the law's diagnostics), metrics and wall time.
 
     Raises:
@@ -384,7 +381,7 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False, mo
             loop cannot close during it (the message names the time and the loop).
     """
     s = scenario
-    built = build_diagram(s, meshcat=meshcat, models=models)
+    built = build_diagram(s, meshcat=meshcat)
     check_workspace(built.controller_model, s.trajectory)
     simulator = make_simulator(built, s)
     context = simulator.get_mutable_context()

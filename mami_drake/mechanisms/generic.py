@@ -434,18 +434,24 @@ class _StepCache:
     s: np.ndarray
     P: np.ndarray
     J_E: np.ndarray
+    scratch: _Scratch | None = None
+    """The scratch the step was computed in: the payload sensitivity and the velocity-product
+    split of the same step reuse it, so a step never touches another Context's contexts."""
 
 
 class _Scratch:
-    """A plant context and a state buffer (q, v), overwritten whole by each evaluation."""
+    """A plant context and a state buffer (q, v), overwritten whole by each evaluation;
+    ``unit`` is the same for the payload-sensitivity context (see ``_configure_unit_mass``)."""
 
-    def __init__(self, context, n: int):
+    def __init__(self, context, n: int, unit: _Scratch | None = None):
         self.context = context
         self.x = np.zeros(n)
+        self.unit = unit
 
     def __deepcopy__(self, memo) -> _Scratch:
         # Drake copies cache-entry values when it clones a Context; a clone is another scratch.
-        return _Scratch(self.context.Clone(), self.x.size)
+        unit = None if self.unit is None else self.unit.__deepcopy__(memo)
+        return _Scratch(self.context.Clone(), self.x.size, unit)
 
 
 class DrakeMechanism:
@@ -632,11 +638,12 @@ class DrakeMechanism:
         self._world = plant.world_frame()
         self._wrt = JacobianWrtVariable.kV
         self._scratch = self.make_scratch()
-        # The sensitivity context: the payload at unit mass (its unit inertia and centre of
-        # mass unchanged), every other body massless, no reflected rotor inertia. Its M, C v
-        # and tau_g are d/dm of the real ones, since those are linear in the inertias.
-        self._scratch_m = self.make_scratch()
-        ctx_m = self._scratch_m.context
+
+    def _configure_unit_mass(self, ctx_m) -> None:
+        """The sensitivity context: the payload at unit mass (its unit inertia and centre of
+        mass unchanged), every other body massless, no reflected rotor inertia. Its M, C v
+        and tau_g are d/dm of the real ones, since those are linear in the inertias."""
+        plant = self.plant
         for i in range(1, plant.num_bodies()):
             body = plant.get_body(BodyIndex(i))
             if body.index() == self._payload.index():
@@ -689,7 +696,10 @@ class DrakeMechanism:
     def make_scratch(self) -> _Scratch:
         """A new scratch object (a plant context and a state buffer) for :meth:`step`,
         :meth:`reduced_state` and :meth:`solve_closure`; each evaluation overwrites it whole."""
-        return _Scratch(self.plant.CreateDefaultContext(), self.num_positions + self.num_velocities)
+        n = self.num_positions + self.num_velocities
+        ctx_m = self.plant.CreateDefaultContext()
+        self._configure_unit_mass(ctx_m)
+        return _Scratch(self.plant.CreateDefaultContext(), n, _Scratch(ctx_m, n))
 
     def _scratch_of(self, scratch) -> _Scratch:
         if scratch is None:
@@ -990,7 +1000,7 @@ class DrakeMechanism:
         v, s, Gdot_phidot = self._acceleration_terms(scr, S, P, J_E, phidot)
         G = J_E @ S
         tk = TaskKinematics(sol, sol.pose, G, G @ phidot, Gdot_phidot, self.n_macro)
-        return tk, _StepCache(S, s, P, J_E), v
+        return tk, _StepCache(S, s, P, J_E, scr), v
 
     def _dynamics(self, scr: _Scratch, S, s):
         """(S^T M S symmetrized, S^T (C v - tau_g + M s)) at the state of the context (Eq. 1)."""
@@ -1069,8 +1079,8 @@ class DrakeMechanism:
     def task_bias(self, step: ModelStep, phidot) -> np.ndarray:
         """Gdot(phi) phidot at ``step``'s actual configuration for another phidot (Eqs. 8-9)."""
         phidot = as_vector("phidot", phidot, self.n_phi)
-        scr = self._scratch
         cache = self._cache(step)
+        scr = cache.scratch
         self._set_state(scr, step.q)
         return self._acceleration_terms(scr, cache.S, cache.P, cache.J_E, phidot)[2]
 
@@ -1081,8 +1091,9 @@ class DrakeMechanism:
         nothing else has any (the payload's centre of mass and unit inertia fixed).
         """
         cache = self._cache(step)
-        self._set_state(self._scratch_m, step.q, step.v)
-        return self._dynamics(self._scratch_m, cache.S, cache.s)
+        unit = cache.scratch.unit
+        self._set_state(unit, step.q, step.v)
+        return self._dynamics(unit, cache.S, cache.s)
 
     def _cache(self, step: ModelStep) -> _StepCache:
         if isinstance(step.extra, _StepCache):
@@ -1092,7 +1103,7 @@ class DrakeMechanism:
         self._set_state(scr, step.q)
         S, P, J_E, _ = self._velocity_map(scr, step.q)
         _, s, _ = self._acceleration_terms(scr, S, P, J_E, step.phidot)
-        return _StepCache(S, s, P, J_E)
+        return _StepCache(S, s, P, J_E, scr)
 
     def inverse(self, u, phi_s=None, hint=None) -> ClosureSolution:
         """The configuration placing the end effector at u with the micro joints at phi_s.

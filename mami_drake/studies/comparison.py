@@ -11,7 +11,7 @@ import numpy as np
 from mami_drake.analysis import check_lyapunov_log
 from mami_drake.control.laws import Robust
 from mami_drake.simulation import Scenario, SimulationResult, simulate
-from mami_drake.studies.runner import RUN_ERRORS, failure_text
+from mami_drake.studies.runner import RUN_ERRORS, failure_text, map_runs
 from mami_drake.viz.plotting import label_of, paper_figures, run_figure
 
 __all__ = ["write_run", "comparison_runs", "reproduce", "metrics_table"]
@@ -68,12 +68,26 @@ def _describe(s: Scenario) -> str:
     )
 
 
+PAPER_ORDER = ("resolved_acceleration", "minimum_torque", "mami_decomposition", "stabilizing")
+"""The comparison's rows in the paper's order (section 2's laws, then T^s); any other
+registered law follows, then the robust law's variants."""
+
+
+def _comparison_run(scenario: Scenario):
+    """One run of the comparison (a study-runner task): its result, or why it was refused."""
+    try:
+        return simulate(scenario)
+    except RUN_ERRORS as exc:
+        return f"refused: {failure_text(exc).split(';')[0]}"
+
+
 def comparison_runs(base: Scenario) -> dict[str, Scenario]:
     """The controllers of the comparison, keyed as in plotting.CONTROLLER_STYLES: every
     registered law with its default settings, and the robust law's three variants."""
     from mami_drake.control.laws import LAWS
 
-    runs = {name: base.replace(controller=name) for name in LAWS if name != "robust"}
+    names = [n for n in PAPER_ORDER if n in LAWS] + [n for n in LAWS if n not in PAPER_ORDER]
+    runs = {name: base.replace(controller=name) for name in names if name != "robust"}
     runs["robust"] = base.replace(controller="robust", form="weighted", bounds="oracle")
     runs["robust_interval"] = base.replace(controller="robust", form="weighted", bounds="interval")
     runs["robust_paper"] = base.replace(controller="robust", form="paper", bounds="oracle")
@@ -108,9 +122,15 @@ def metrics_table(rows: list[tuple[str, str, dict | str]]) -> str:
 
 
 def reproduce(
-    out_dir: str | Path, base: Scenario | None = None, *, payload_errors=(0.2, -0.2), progress=print
+    out_dir: str | Path,
+    base: Scenario | None = None,
+    *,
+    payload_errors=(0.2, -0.2),
+    progress=print,
+    processes: int = 1,
 ):
-    """Runs the comparison at each payload error; writes figures, logs and a table.
+    """Runs the comparison at each payload error (on the study runner, in ``processes``
+    worker processes); writes figures, logs and a table.
 
     Returns ``{payload_error: {key: metrics or failure text}}``.
     """
@@ -121,14 +141,13 @@ def reproduce(
     rows = []
     for pe in payload_errors:
         tag = f"payload_{'plus' if pe >= 0 else 'minus'}{abs(round(pe * 100)):02d}"
-        models = base.replace(payload_error=pe).models()  # loaded once for all the controllers
         logs = {}
         results[pe] = {}
-        for key, scenario in comparison_runs(base.replace(payload_error=pe)).items():
-            try:
-                res = simulate(scenario, models=models)
-            except RUN_ERRORS as exc:
-                text = f"refused: {failure_text(exc).split(';')[0]}"
+        runs = comparison_runs(base.replace(payload_error=pe))
+        outcomes = map_runs(_comparison_run, list(runs.values()), processes=processes, desc=tag)
+        for key, res in zip(runs, outcomes, strict=True):
+            if isinstance(res, str):
+                text = res
                 results[pe][key] = text
                 rows.append((f"{pe:+.0%}", key, text))
                 progress(f"  {tag} {key}: {text}")

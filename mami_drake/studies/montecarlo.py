@@ -7,7 +7,8 @@ V under its bound (Eq. 94) and ||eps|| under its envelope (Corollary 1).
 
 Drake's :func:`~pydrake.systems.analysis.MonteCarloSimulation` runs the samples (its Python
 binding runs them serially), so the runs are split into chunks and each chunk is one
-``MonteCarloSimulation`` call in a worker process of a ``ProcessPoolExecutor`` (spawn).
+``MonteCarloSimulation`` call, mapped over worker processes by the study runner
+(:func:`~mami_drake.studies.runner.map_runs`).
 
 Reproducibility: run i draws from ``np.random.default_rng(SeedSequence(seed, spawn_key=(i,)))``,
 a stream fixed by (master seed, run index) alone; Drake's generator of each chunk is seeded
@@ -232,7 +233,7 @@ def run_montecarlo(
     start = time.perf_counter()
     chunk_results = map_runs(
         _ChunkTask(base, seed, payload_range, max_offset), chunks, processes=processes, progress=progress,
-        desc="monte carlo",
+        desc="monte carlo", unit="chunk",
     )
     done = {d["index"]: d for ch in chunk_results for d in ch}
     ordered = [done[i] for i in indices]

@@ -32,17 +32,18 @@ def failure_text(exc: BaseException) -> str:
 class Progress:
     """tqdm on stderr when enabled (a counter if tqdm is missing)."""
 
-    def __init__(self, total: int, *, enabled: bool, desc: str):
+    def __init__(self, total: int, *, enabled: bool, desc: str, unit: str = "run"):
         self._bar = None
         self._n = 0
         self._total = total
         self._enabled = enabled
         self._desc = desc
+        self._unit = unit
         if enabled:
             try:
                 from tqdm import tqdm
 
-                self._bar = tqdm(total=total, desc=desc, unit="run", file=sys.stderr)
+                self._bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr)
             except ImportError:
                 self._bar = None
 
@@ -51,7 +52,7 @@ class Progress:
         if self._bar is not None:
             self._bar.update(n)
         elif self._enabled:
-            print(f"\r{self._desc}: {self._n}/{self._total} runs", end="", file=sys.stderr, flush=True)
+            print(f"\r{self._desc}: {self._n}/{self._total} {self._unit}s", end="", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self._bar is not None:
@@ -67,6 +68,7 @@ def map_runs(
     processes: int = 1,
     progress: bool = False,
     desc: str = "runs",
+    unit: str = "run",
     weight: Callable | None = None,
 ) -> list:
     """``[fn(task) for task in tasks]``, in worker processes (spawn) when processes > 1.
@@ -81,7 +83,7 @@ def map_runs(
     if weight is not None:
         order.sort(key=lambda i: -weight(tasks[i]))
     results: dict[int, object] = {}
-    bar = Progress(len(tasks), enabled=progress, desc=desc)
+    bar = Progress(len(tasks), enabled=progress, desc=desc, unit=unit)
     try:
         if processes == 1 or len(tasks) <= 1:
             for i in order:
