@@ -56,6 +56,7 @@ _SCENARIO_OPTIONS = {
     "amplitude": "amplitude",
     "duration": "duration",
     "time_step": "time_step",
+    "control_period": "control_period",
     "robust_form": "form",
     "bounds": "bounds",
     "q_scale": "q_scale",
@@ -65,6 +66,7 @@ _SCENARIO_OPTIONS = {
     "relative_mass_uncertainty": "relative_mass_uncertainty",
     "controller_sampling": "controller_sampling",
     "mechanism": "mechanism",
+    "hold_compensation": "hold_compensation",
 }
 """Command-line option -> Scenario field, or field of the controller's settings."""
 
@@ -325,7 +327,9 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--frequency", type=float, default=None, help="f of Eqs. 117-118 [Hz]")
     p.add_argument("--amplitude", type=float, default=None, help="A of Eqs. 117-118 [m]")
     p.add_argument("--duration", type=float, default=None, help="simulated time [s]")
-    p.add_argument("--time-step", dest="time_step", type=float, default=None, help="plant/control period [s]")
+    p.add_argument("--time-step", dest="time_step", type=float, default=None, help="SAP plant step [s]")
+    p.add_argument("--control-period", dest="control_period", type=float, default=None,
+                   help="controller sample period [s] (a whole number of SAP steps; default 1e-3)")
     p.add_argument("--robust-form", dest="robust_form", choices=("weighted", "paper"), default=None,
                    help="robust controller: the weighted form or the paper's")
     p.add_argument("--bounds", choices=("oracle", "interval"), default=None)
@@ -337,10 +341,12 @@ def _add_scenario_options(p, *, with_controller: bool):
         default=None,
         help="r of the interval bounds, |m - m~| <= r m~",
     )
+    p.add_argument("--hold-compensation", dest="hold_compensation", action="store_true", default=None,
+                   help="evaluate the law at the middle of each hold (docs/hold_compensation.md)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--plant", choices=("sap", "exact"), default=None)
     p.add_argument("--controller-sampling", dest="controller_sampling", choices=("sampled", "continuous"),
-                   default=None, help="exact plant: zero-order hold at --time-step, or continuous")
+                   default=None, help="exact plant: zero-order hold at --control-period, or continuous")
     p.add_argument("--integrator-accuracy", dest="integrator_accuracy", type=float, default=None,
                    help="exact plant: target accuracy of Drake's error-controlled integrator")
     p.add_argument(

@@ -82,7 +82,7 @@ class SimulatorSettings:
     accuracy: float = 1e-8
     """The error-controlled integrator's target accuracy."""
     max_step_size: float | None = None
-    """Largest integrator step [s]; None: the control period (the run's time_step)."""
+    """Largest integrator step [s]; None: the control period."""
     use_error_control: bool = True
     """Whether the integrator controls its error (else fixed steps of max_step_size)."""
 
@@ -135,11 +135,19 @@ class Scenario:
     duration: float = 2.0
     """Simulated time [s]; the planned motion of Eqs. 117-119 lasts this long too."""
     time_step: float = 1e-3
-    """SAP plant period = control period [s] (exact plant: the controller's sample period)."""
+    """The SAP plant's period [s] (the exact plant has none: it is integrated)."""
+    control_period: float = 1e-3
+    """The controller's sample period [s] (1 kHz): the law is evaluated once per period and
+    its torque held (a zero-order hold) until the next. On SAP it must be a whole number of
+    plant steps; equal to time_step, the controller is evaluated at every plant step with
+    no hold (the previous release's only setting)."""
+    hold_compensation: bool = False
+    """Evaluate the law at the state predicted for the middle of each hold (a sampled
+    controller only; docs/hold_compensation.md)."""
     plant: str = "sap"
     """"sap" (the model's discrete MultibodyPlant) or "exact" (reduced dynamics, integrated)."""
     controller_sampling: str = "sampled"
-    """Exact plant only: "sampled" (zero-order hold at time_step) or "continuous"."""
+    """Exact plant only: "sampled" (zero-order hold at control_period) or "continuous"."""
     simulator: SimulatorSettings = SimulatorSettings()
     """Exact plant only: the integrator (one config for every study)."""
     initial_offset: tuple[float, ...] = (0.0, 0.0, 0.0)
@@ -167,7 +175,7 @@ class Scenario:
             raise ValueError(
                 f"controller_sampling must be 'sampled' or 'continuous', got {self.controller_sampling!r}"
             )
-        for name in ("time_step", "duration"):
+        for name in ("time_step", "control_period", "duration"):
             _positive(name, getattr(self, name))
         if self.nominal_payload_mass is not None:
             _positive("nominal_payload_mass", self.nominal_payload_mass)
@@ -176,8 +184,18 @@ class Scenario:
             raise ValueError(f"payload_error must be a finite number, got {pe!r}")
         if pe <= -1.0:
             raise ValueError(f"payload_error {pe!r} makes the plant's payload mass non-positive")
-        if self.time_step > self.duration:
-            raise ValueError(f"time_step {self.time_step} is longer than the duration {self.duration}")
+        for name in ("time_step", "control_period"):
+            if getattr(self, name) > self.duration:
+                raise ValueError(f"{name} {getattr(self, name)} is longer than the duration {self.duration}")
+        if self.plant == "sap":
+            ratio = self.control_period / self.time_step
+            if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
+                raise ValueError(
+                    f"control_period {self.control_period} must be a whole number of SAP plant steps "
+                    f"(time_step {self.time_step})"
+                )
+        if not isinstance(self.hold_compensation, bool):
+            raise ValueError(f"hold_compensation must be true or false, got {self.hold_compensation!r}")
         if not isinstance(self.simulator, SimulatorSettings):
             raise ValueError(f"simulator must be SimulatorSettings, got {self.simulator!r}")
         offset = np.asarray(self.initial_offset, dtype=float)
@@ -218,6 +236,14 @@ class Scenario:
         return dataclasses.replace(self, controller=controller, **changes)
 
     @property
+    def held(self) -> bool:
+        """Whether a zero-order hold sits between controller and plant: a sampled controller
+        on the exact plant, or one slower than the SAP plant's step."""
+        if self.plant == "exact":
+            return self.controller_sampling == "sampled"
+        return abs(self.control_period - self.time_step) > 1e-12 * self.control_period
+
+    @property
     def gains(self):
         """The augmented-error gains of the run's law (its logged V and Theorem 1's check)."""
         return self.controller.feedback_gains(PLANAR_TASK_DIM)
@@ -252,10 +278,20 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     s = scenario
     builder = DiagramBuilder()
     controller_model, plant_model = s.models()
-    traj = builder.AddSystem(PaperTrajectory(s.trajectory, origin=controller_model.home_pose))
+    hold = s.control_period if (s.hold_compensation and s.held) else None
+    traj = builder.AddSystem(
+        PaperTrajectory(
+            s.trajectory, origin=controller_model.home_pose, lookahead=None if hold is None else 0.5 * hold
+        )
+    )
     traj.set_name("paper_trajectory")
     controller = builder.AddSystem(
-        MamiController(settings=s.controller, model=controller_model, true_model=plant_model)
+        MamiController(
+            settings=s.controller,
+            model=controller_model,
+            true_model=plant_model,
+            hold=hold,
+        )
     )
     controller.set_name(f"{s.controller.name}_controller")
     sap = None
@@ -297,20 +333,22 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
 
         vis_params = MeshcatVisualizerParams()
-        vis_params.publish_period = max(s.time_step, 1.0 / 60.0)
+        vis_params.publish_period = max(s.control_period, 1.0 / 60.0)
         visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, vis_params)
     builder.Connect(traj.desired_output, controller.desired_input)
+    if hold is not None:
+        builder.Connect(traj.desired_ahead_output, controller.desired_ahead_input)
     builder.Connect(state_port, controller.state_input)
-    if s.plant == "exact" and s.controller_sampling == "sampled":
+    if s.held:
         from pydrake.systems.primitives import ZeroOrderHold
 
-        zoh = builder.AddSystem(ZeroOrderHold(s.time_step, controller_model.n_phi))
+        zoh = builder.AddSystem(ZeroOrderHold(s.control_period, controller_model.n_phi))
         zoh.set_name("control_sample_and_hold")
         builder.Connect(controller.actuation_output, zoh.get_input_port())
         builder.Connect(zoh.get_output_port(), actuation_port)
     else:
         builder.Connect(controller.actuation_output, actuation_port)
-    period = s.time_step
+    period = s.control_period
     loggers = {
         "desired": LogVectorOutput(traj.desired_output, builder, period),
         "state": LogVectorOutput(state_port, builder, period),
@@ -369,7 +407,7 @@ def set_initial_state(built: BuiltDiagram, context, scenario: Scenario) -> None:
 def make_simulator(built: BuiltDiagram, scenario: Scenario, context=None) -> Simulator:
     """A Simulator of the diagram with the scenario's integrator settings applied."""
     simulator = Simulator(built.diagram) if context is None else Simulator(built.diagram, context)
-    ApplySimulatorConfig(scenario.simulator.to_config(scenario.time_step), simulator)
+    ApplySimulatorConfig(scenario.simulator.to_config(scenario.control_period), simulator)
     return simulator
 
 

@@ -69,11 +69,20 @@ class PaperTrajectory(LeafSystem):
         name: PaperTrajectory
         output_ports:
         - desired
+        - desired_ahead
 
-    Port ``desired``: (u_d, u_d_dot, u_d_ddot) (9).
+    Ports: ``desired``, (u_d, u_d_dot, u_d_ddot) (9) at the time t; ``desired_ahead``, the
+    same at t + ``lookahead`` (only when a lookahead is given: what a hold-compensated
+    controller needs, docs/hold_compensation.md; a planner knows its own trajectory ahead).
     """
 
-    def __init__(self, parameters: TrajectoryParameters = TrajectoryParameters(), origin=(0.0, 0.0, 0.0)):
+    def __init__(
+        self,
+        parameters: TrajectoryParameters = TrajectoryParameters(),
+        origin=(0.0, 0.0, 0.0),
+        *,
+        lookahead: float | None = None,
+    ):
         super().__init__()
         self.parameters = parameters
         self.origin = tuple(float(v) for v in origin)
@@ -85,6 +94,18 @@ class PaperTrajectory(LeafSystem):
             ),
             prerequisites_of_calc={self.time_ticket()},
         )
+        self.desired_ahead_output = None
+        if lookahead is not None:
+            if not (math.isfinite(lookahead) and lookahead > 0):
+                raise ValueError(f"lookahead must be a positive finite time [s], got {lookahead!r}")
+            self.desired_ahead_output = self.DeclareVectorOutputPort(
+                "desired_ahead",
+                9,
+                lambda context, output: output.SetFromVector(
+                    self.parameters.evaluate(context.get_time() + lookahead, self.origin)
+                ),
+                prerequisites_of_calc={self.time_ticket()},
+            )
 
 
 def check_workspace(

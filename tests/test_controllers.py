@@ -276,12 +276,10 @@ def test_exact_model_tracks_to_the_time_step_floor(controller):
 
 
 def test_exact_model_floor_is_first_order_in_the_time_step():
-    errors = [
-        simulate(Scenario(controller="stabilizing", payload_error=0.0, duration=1.0, time_step=h)).metrics[
-            "peak_position_error"
-        ]
-        for h in (1e-3, 5e-4)
-    ]
+    # The controller at every plant step (control_period = time_step): SAP's own floor.
+    runs = [Scenario(controller="stabilizing", payload_error=0.0, duration=1.0, time_step=h, control_period=h)
+            for h in (1e-3, 5e-4)]
+    errors = [simulate(s).metrics["peak_position_error"] for s in runs]
     ratio = errors[0] / errors[1]
     # First order: halving h halves the floor (a floor of modelling error would not move).
     assert 1.8 < ratio < 2.2, (errors, ratio)

@@ -36,6 +36,7 @@ class MamiController(LeafSystem):
         input_ports:
         - state
         - desired
+        - desired_ahead (with hold compensation)
         output_ports:
         - actuation
         - torque
@@ -50,6 +51,7 @@ class MamiController(LeafSystem):
         state: the plant's full state (q, v), the SAP MultibodyPlant's layout (or
             :class:`~mami_drake.plants.exact.ReducedPlant`'s "state" output).
         desired: (u_d, u_d_dot, u_d_ddot) (3 task_dim).
+        desired_ahead: the same at t + hold / 2 (only with hold compensation).
         actuation: T_phi in the plant's actuator order (n_phi).
         torque: T_phi in phi's order (phi_l, phi_s) (n_phi).
         pose: u = f(phi) (task_dim); virtual_pose: u_hat = f(phi_l, phi_s0) (task_dim).
@@ -70,10 +72,25 @@ class MamiController(LeafSystem):
             :data:`~mami_drake.control.laws.ControllerSettings`).
         model: the controller's model (nominal payload: the paper's "~").
         true_model: the plant's true model, for oracle bounds.
+        hold: hold compensation (docs/hold_compensation.md): the duration [s] the torque will
+            be held for (the control period). The law is then evaluated at the state and time
+            predicted for the middle of the hold, from the measured state and the acceleration
+            the law commands now; None evaluates it at the measured state. The logged errors
+            and V are those of the measured state either way.
     """
 
-    def __init__(self, *, settings, model: MacroMicroMechanism, true_model: MacroMicroMechanism | None = None):
+    def __init__(
+        self,
+        *,
+        settings,
+        model: MacroMicroMechanism,
+        true_model: MacroMicroMechanism | None = None,
+        hold: float | None = None,
+    ):
         super().__init__()
+        if hold is not None and not (isinstance(hold, (int, float)) and math.isfinite(hold) and hold > 0):
+            raise ValueError(f"hold must be a positive finite duration [s] or None, got {hold!r}")
+        self.hold = None if hold is None else float(hold)
         self.settings = settings
         self.model = model
         self.law = settings.build(model, true_model=true_model)
@@ -90,6 +107,9 @@ class MamiController(LeafSystem):
         nx = model.num_positions + model.num_velocities
         self.state_input = self.DeclareVectorInputPort("state", nx)
         self.desired_input = self.DeclareVectorInputPort("desired", 3 * m)
+        self.desired_ahead_input = None
+        if self.hold is not None:
+            self.desired_ahead_input = self.DeclareVectorInputPort("desired_ahead", 3 * m)
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
@@ -138,10 +158,31 @@ class MamiController(LeafSystem):
     def _calc_cache(self, context, abstract_value):
         xs = self.state_input.Eval(context)
         desired = self.desired_input.Eval(context)
+        ahead = None if self.desired_ahead_input is None else self.desired_ahead_input.Eval(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
-        abstract_value.set_value(self.compute(context.get_time(), xs, desired, scratch=scratch))
+        abstract_value.set_value(
+            self.compute(context.get_time(), xs, desired, desired_ahead=ahead, scratch=scratch)
+        )
 
-    def compute(self, t: float, plant_state, desired, *, scratch=None) -> dict:
+    def _at_middle_of_hold(self, step, desired_m, t, first, scratch):
+        """The law at the state and time predicted for t + hold / 2 (docs/hold_compensation.md).
+
+        The prediction assumes the acceleration a that ``first`` (the law at the measured
+        state) commands on the controller's model, a = I~^-1 (T - N~), constant over the half
+        hold: phi + phidot tau + a tau^2 / 2, phidot + a tau, with tau = hold / 2.
+        ``desired_m`` is the desired motion at t + tau (the ``desired_ahead`` port).
+        """
+        tau = 0.5 * self.hold
+        a = np.linalg.solve(step.inertia, first.torque - step.bias)
+        phi_m = step.phi + tau * step.phidot + (0.5 * tau * tau) * a
+        phidot_m = step.phidot + tau * a
+        try:
+            step_m = self.model.step(phi_m, phidot_m, step.actual.solution, scratch=scratch)
+        except ClosureError as exc:
+            raise exc.prefixed(f"at t={t:.4g} s (hold compensation's predicted state): ") from exc
+        return self.law(step_m, desired_m, t + tau)
+
+    def compute(self, t: float, plant_state, desired, *, desired_ahead=None, scratch=None) -> dict:
         """The control law at one state: name -> value of every diagnostic (common and the
         law's own), the same numbers the output ports give."""
         xs = np.asarray(plant_state, dtype=float)
@@ -156,6 +197,13 @@ class MamiController(LeafSystem):
         eps, eps_dot = augmented_error(step, desired)
         x = np.concatenate([eps, eps_dot])
         out = self.law(step, desired, t)
+        if self.hold is not None:
+            if desired_ahead is None:
+                raise ValueError("hold compensation needs the desired motion at t + hold / 2 (desired_ahead)")
+            ahead = np.asarray(desired_ahead, dtype=float)
+            if not np.all(np.isfinite(ahead)):
+                raise ValueError(f"non-finite desired_ahead at t={t:.4g} s")
+            out = self._at_middle_of_hold(step, ahead, t, out, scratch)
         result = dict(
             torque=out.torque,
             u=step.actual.u,

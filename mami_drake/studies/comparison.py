@@ -63,7 +63,8 @@ def _describe(s: Scenario) -> str:
     q = getattr(s.controller, "q_scale", None)
     return (
         f"{s.mechanism} mechanism, payload error {s.payload_error:+.0%}, f = {s.frequency:g} Hz, "
-        f"A = {s.amplitude:g} m, h = {s.time_step:g} s, {s.plant} plant"
+        f"A = {s.amplitude:g} m, control period {s.control_period:g} s, "
+        + (f"SAP plant h = {s.time_step:g} s" if s.plant == "sap" else f"exact plant ({s.controller_sampling})")
         + (f", s = {q:g}" if isinstance(s.controller, Robust) else "")
     )
 

@@ -8,7 +8,8 @@ one sample to the next (chattering), the torque's total variation jumps, and V m
 its bound (docs/paper-errata.md §3.6, §3.10). :func:`run_tradeoff` measures, per (s, control rate,
 payload error): the guaranteed bound, the peak position error, the peak torque, the
 torque's total variation, the fraction of steps with ||z|| > 1 and whether the V bound of
-Eq. (94) held. The control rate is the SAP plant's step (time_step 1e-3: 1 kHz, 1e-4: 10 kHz).
+Eq. (94) held. The control rate is the SAP plant's step, the controller evaluated at every
+plant step (time_step = control_period: 1e-3 is 1 kHz, 1e-4 is 10 kHz).
 """
 
 from __future__ import annotations
@@ -85,7 +86,7 @@ def run_tradeoff(
     time_steps = tuple(time_steps or DEFAULT_TIME_STEPS)
     payload_errors = tuple(payload_errors or DEFAULT_PAYLOAD_ERRORS)
     scenarios = [
-        base.replace(q_scale=float(s), time_step=float(h), payload_error=float(pe))
+        base.replace(q_scale=float(s), time_step=float(h), control_period=float(h), payload_error=float(pe))
         for h in time_steps
         for pe in payload_errors
         for s in scales

@@ -51,9 +51,17 @@ payload_error: 0.2
 # project: "sap" is the model's discrete MultibodyPlant (SAP loop closures, compliance
 # ~1e-5 m at 1 ms); "exact" integrates the reduced dynamics of Eq. 1 with error control.
 plant: sap
-# project: the SAP plant's period, and the controller's sample period [s] (1 kHz).
+# project: the SAP plant's period [s]. 1e-3 is the previous release's setting, where the
+# controller runs at every plant step; 1e-4 under a 1 kHz controller judges smaller errors.
 time_step: 0.001
-# exact plant only: "sampled" holds the torque for time_step, "continuous" does not.
+# project (the paper names no rate; 1 kHz is a common robot loop): the controller's sample
+# period [s]; its torque is held between samples (equal to time_step on SAP: no hold, the
+# controller evaluated at every plant step).
+control_period: 0.001
+# project: false evaluates the law at the measured state; true at the state predicted for
+# the middle of each hold (docs/hold_compensation.md). The paper's controller has no hold.
+hold_compensation: false
+# exact plant only: "sampled" holds the torque for control_period, "continuous" does not.
 controller_sampling: sampled
 # exact plant only: Drake's integrator (one setting for simulate, Monte Carlo and the
 # trade-off); max_step_size absent means the control period.
