@@ -39,8 +39,18 @@ def plant_alone(duration: float) -> float:
     return time.perf_counter() - start
 
 
-def paper_run(duration: float) -> float:
-    return simulate(Scenario(controller="robust", duration=duration)).wall_time
+def paper_run(duration: float, **changes) -> float:
+    return simulate(Scenario(controller="robust", duration=duration).replace(**changes)).wall_time
+
+
+NEW_PARTS = {
+    # The same run with each new part switched on, one at a time (SAP at 1e-3, 1 kHz).
+    "robust + hold compensation": dict(time_step=5e-4, control_period=1e-3, hold_compensation=True),
+    "robust, hold, no compensation": dict(time_step=5e-4, control_period=1e-3, hold_compensation=False),
+    "adaptive (estimator + law, compensated)": dict(controller="adaptive", time_step=5e-4, control_period=1e-3),
+}
+"""The new parts need a hold, so these run SAP at 0.5 ms under a 1 kHz controller: compare
+them with each other (the plant's cost is the same in all three), not with the paper run."""
 
 
 def main() -> None:
@@ -60,6 +70,12 @@ def main() -> None:
     print(f"SDF plant alone, constant torques: median {a:.3f} s ({1e6 * a / steps:.0f} us/step)")
     print(f"paper run, weighted robust:        median {r:.3f} s ({1e6 * r / steps:.0f} us/step)")
     print(f"ratio (paper run / plant alone): {r / a:.2f}  (target <= 3)")
+    print("new parts (SAP 0.5 ms, 1 kHz controller; per control period):")
+    base = None
+    for label, changes in NEW_PARTS.items():
+        w = statistics.median(paper_run(args.duration, **changes) for _ in range(args.repeats))
+        base = base if base is not None else w
+        print(f"  {label:42s} median {w:.3f} s ({1e6 * w / steps:.0f} us/period)")
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from pydrake.math import RealContinuousLyapunovEquation
 from mami_drake.control.gains import FeedbackGains
 
 __all__ = [
+    "check_estimate_log",
     "LyapunovCheck",
     "LyapunovConstants",
     "check_lyapunov_log",
@@ -473,3 +474,45 @@ def check_lyapunov_log(log: Mapping, gains: FeedbackGains, rtol: float = 0.0) ->
         rtol=float(rtol),
         holds=bool(worst <= rtol),
     )
+
+
+ESTIMATE_TOLERANCE = 5e-3
+"""|m_hat - m| / m counted as converged (0.5 %)."""
+
+
+def check_estimate_log(log, *, relative_uncertainty: float, at: float = 0.1) -> dict:
+    """The adaptive law's payload estimate against the truth (docs/adaptive.md §4).
+
+    Reads ``t``, ``m_hat``, ``radius``, ``payload_mass_true`` and ``payload_mass_nominal``.
+    Returns: the relative error at ``at`` seconds, the time from which it stays within
+    0.5 %, the fraction of samples whose interval [m_hat - radius, m_hat + radius] holds the
+    true mass, whether it held at every sample (the assumption the robust term's bounds rest
+    on), whether the true mass is in the declared set [m~ (1 - r), m~ (1 + r)], and whether
+    the projection was active.
+    """
+    t = np.asarray(log["t"], dtype=float)
+    m_hat = np.asarray(log["m_hat"], dtype=float)
+    radius = np.asarray(log["radius"], dtype=float)
+    m = float(log["payload_mass_true"])
+    m_nom = float(log["payload_mass_nominal"])
+    rel = np.abs(m_hat - m) / m
+    k = min(int(np.searchsorted(t, at - 1e-12)), t.size - 1)
+    bad = np.flatnonzero(rel > ESTIMATE_TOLERANCE)
+    converged_at = float(t[0]) if bad.size == 0 else (float(t[bad[-1] + 1]) if bad[-1] + 1 < t.size else None)
+    # Inside up to the regression's rounding (1e-9 kg on tens of kg).
+    inside = np.abs(m_hat - m) <= radius + 1e-9 * m
+    lo, hi = m_nom * (1.0 - relative_uncertainty), m_nom * (1.0 + relative_uncertainty)
+    outside = np.flatnonzero(~inside)
+    return {
+        "true_mass": m,
+        "relative_error_at": float(at),
+        "relative_error": float(rel[k]),
+        "converged_within_0.5%_from": converged_at,
+        "inside_fraction": float(np.mean(inside)),
+        "interval_holds": bool(inside.all()),
+        "first_outside_time": None if outside.size == 0 else float(t[outside[0]]),
+        "true_mass_in_declared_set": bool(lo <= m <= hi),
+        "projection_active": bool(np.any((m_hat <= lo * (1 + 1e-12)) | (m_hat >= hi * (1 - 1e-12)))),
+        "final_m_hat": float(m_hat[-1]),
+        "final_radius": float(radius[-1]),
+    }

@@ -62,7 +62,7 @@ def _twin(cls):
     fields = []
     for f in dataclasses.fields(cls):
         tp = _twin_type(hints[f.name])
-        default = f.default
+        default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
         if dataclasses.is_dataclass(default):
             fields.append((f.name, tp, dataclasses.field(default_factory=lambda d=default: _to_twin(d))))
         elif isinstance(default, tuple):

@@ -62,9 +62,12 @@ LOG_FIELDS = (
     "V",
     "n_macro",
     "phi_labels",
+    "payload_mass_nominal",
+    "payload_mass_true",
 )
 """Named arrays every run's log (``log.npz``) has; each time series has one row per sample
-time ``t``. ``n_macro`` (a scalar) splits phi's columns; ``phi_labels`` names them. A log
+time ``t``. ``n_macro`` (a scalar) splits phi's columns; ``phi_labels`` names them;
+``payload_mass_nominal`` and ``payload_mass_true`` are the controller's and the plant's. A log
 also holds every diagnostic the run's law declares (the robust law: ``torque_robust``,
 ``alpha``, ``beta``, ``gamma``, ``delta``, ``z_norm``)."""
 
@@ -141,9 +144,10 @@ class Scenario:
     its torque held (a zero-order hold) until the next. On SAP it must be a whole number of
     plant steps; equal to time_step, the controller is evaluated at every plant step with
     no hold (the previous release's only setting)."""
-    hold_compensation: bool = False
+    hold_compensation: bool | None = None
     """Evaluate the law at the state predicted for the middle of each hold (a sampled
-    controller only; docs/hold_compensation.md)."""
+    controller only; docs/hold_compensation.md). None: the law's default (on for the
+    adaptive law, off for the others)."""
     plant: str = "sap"
     """"sap" (the model's discrete MultibodyPlant) or "exact" (reduced dynamics, integrated)."""
     controller_sampling: str = "sampled"
@@ -194,8 +198,8 @@ class Scenario:
                     f"control_period {self.control_period} must be a whole number of SAP plant steps "
                     f"(time_step {self.time_step})"
                 )
-        if not isinstance(self.hold_compensation, bool):
-            raise ValueError(f"hold_compensation must be true or false, got {self.hold_compensation!r}")
+        if self.hold_compensation is not None and not isinstance(self.hold_compensation, bool):
+            raise ValueError(f"hold_compensation must be true, false or null, got {self.hold_compensation!r}")
         if not isinstance(self.simulator, SimulatorSettings):
             raise ValueError(f"simulator must be SimulatorSettings, got {self.simulator!r}")
         offset = np.asarray(self.initial_offset, dtype=float)
@@ -244,6 +248,14 @@ class Scenario:
         return abs(self.control_period - self.time_step) > 1e-12 * self.control_period
 
     @property
+    def compensates_hold(self) -> bool:
+        """Whether the law is evaluated at the middle of each hold (there must be a hold)."""
+        on = self.hold_compensation
+        if on is None:
+            on = bool(getattr(self.controller, "hold_compensation_default", False))
+        return on and self.held
+
+    @property
     def gains(self):
         """The augmented-error gains of the run's law (its logged V and Theorem 1's check)."""
         return self.controller.feedback_gains(PLANAR_TASK_DIM)
@@ -278,10 +290,20 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     s = scenario
     builder = DiagramBuilder()
     controller_model, plant_model = s.models()
-    hold = s.control_period if (s.hold_compensation and s.held) else None
+    hold = s.control_period if s.compensates_hold else None
+    # Drake steps the SAP plant before it runs the other discrete updates of the same
+    # instant, so a sampler (the hold, the estimator) updating at t sees the state of
+    # t + time_step. On SAP the samplers therefore fire one plant step before each control
+    # instant t_k, where they see x(t_k), and the controller is given the desired motion of
+    # the state's time (shifted by one plant step); the torque then acts from t_k exactly.
+    shift = s.time_step if (s.plant == "sap" and s.held) else 0.0
+    sample_offset = s.control_period - shift if shift else 0.0
     traj = builder.AddSystem(
         PaperTrajectory(
-            s.trajectory, origin=controller_model.home_pose, lookahead=None if hold is None else 0.5 * hold
+            s.trajectory,
+            origin=controller_model.home_pose,
+            lookahead=None if hold is None else 0.5 * hold,
+            control_shift=shift,
         )
     )
     traj.set_name("paper_trajectory")
@@ -335,30 +357,55 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         vis_params = MeshcatVisualizerParams()
         vis_params.publish_period = max(s.control_period, 1.0 / 60.0)
         visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, vis_params)
-    builder.Connect(traj.desired_output, controller.desired_input)
+    builder.Connect(traj.desired_control_output, controller.desired_input)
+    estimator = None
+    if hasattr(s.controller, "make_estimator"):
+        # The law's payload estimator, sampled at the control period beside it.
+        estimator = builder.AddSystem(
+            s.controller.make_estimator(controller_model, period=s.control_period, offset=sample_offset)
+        )
+        estimator.set_name("payload_estimator")
+        builder.Connect(state_port, estimator.state_input)
+        builder.Connect(controller.torque_output, estimator.torque_input)
+        builder.Connect(estimator.estimate_output, controller.law_inputs["payload_estimate"])
     if hold is not None:
         builder.Connect(traj.desired_ahead_output, controller.desired_ahead_input)
     builder.Connect(state_port, controller.state_input)
     if s.held:
         from pydrake.systems.primitives import ZeroOrderHold
 
-        zoh = builder.AddSystem(ZeroOrderHold(s.control_period, controller_model.n_phi))
+        zoh = builder.AddSystem(ZeroOrderHold(s.control_period, controller_model.n_phi, sample_offset))
         zoh.set_name("control_sample_and_hold")
         builder.Connect(controller.actuation_output, zoh.get_input_port())
         builder.Connect(zoh.get_output_port(), actuation_port)
+        holds = [zoh]
     else:
         builder.Connect(controller.actuation_output, actuation_port)
+        holds = []
     period = s.control_period
+    diagnostics_port = controller.diagnostics_output
+    if shift:
+        # Log what the hold sampled (the same evaluation as the applied torque), not a
+        # second evaluation of the controller at the logging instant.
+        size = diagnostics_port.size()
+        diag_hold = builder.AddSystem(ZeroOrderHold(s.control_period, size, sample_offset))
+        diag_hold.set_name("diagnostics_sample_and_hold")
+        builder.Connect(controller.diagnostics_output, diag_hold.get_input_port())
+        diagnostics_port = diag_hold.get_output_port()
+        holds.append(diag_hold)
     loggers = {
         "desired": LogVectorOutput(traj.desired_output, builder, period),
         "state": LogVectorOutput(state_port, builder, period),
-        "diagnostics": LogVectorOutput(controller.diagnostics_output, builder, period),
+        "diagnostics": LogVectorOutput(diagnostics_port, builder, period),
     }
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
     diagram = builder.Build()
     diagram.set_name("mami_simulation")
     built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
+    # The holds that sample before the first control instant start from the controller's
+    # output at t = 0 (set_initial_state), not from Drake's default zeros.
+    built.extras["early_holds"] = holds if shift else []
     if visualizer is not None:
         built.extras["visualizer"] = visualizer
     if geometry_plant is not None:
@@ -402,6 +449,10 @@ def set_initial_state(built: BuiltDiagram, context, scenario: Scenario) -> None:
     else:
         exact_context = built.exact_plant.GetMyMutableContextFromRoot(context)
         built.exact_plant.SetPhiState(exact_context, sol0.phi, np.zeros(built.controller_model.n_phi))
+    for hold in built.extras.get("early_holds", []):
+        # The held value over [0, first sample): the controller at the initial state.
+        value = hold.get_input_port().Eval(hold.GetMyContextFromRoot(context))
+        hold.SetVectorState(hold.GetMyMutableContextFromRoot(context), value)
 
 
 def make_simulator(built: BuiltDiagram, scenario: Scenario, context=None) -> Simulator:
@@ -467,6 +518,8 @@ def collect_log(built: BuiltDiagram, context) -> dict:
     log["e"] = log["eps"][:, 0:m]
     log["e_bar"] = log["eps"][:, m : 2 * m]
     log["n_macro"] = np.array(model.n_macro)
+    log["payload_mass_nominal"] = np.array(model.payload_mass)
+    log["payload_mass_true"] = np.array(built.plant_model.payload_mass)
     log["phi_labels"] = np.array(getattr(model, "phi_labels", model.actuator_names))
     return log
 

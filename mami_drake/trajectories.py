@@ -69,11 +69,15 @@ class PaperTrajectory(LeafSystem):
         name: PaperTrajectory
         output_ports:
         - desired
+        - desired_control
         - desired_ahead
 
-    Ports: ``desired``, (u_d, u_d_dot, u_d_ddot) (9) at the time t; ``desired_ahead``, the
-    same at t + ``lookahead`` (only when a lookahead is given: what a hold-compensated
-    controller needs, docs/hold_compensation.md; a planner knows its own trajectory ahead).
+    Ports: ``desired``, (u_d, u_d_dot, u_d_ddot) (9) at the time t; ``desired_control``, the
+    same at t + ``control_shift`` (only when the shift is positive: a controller sampled at
+    an event that precedes the state's time, see simulation.build_diagram); ``desired_ahead``,
+    the same at t + control_shift + ``lookahead`` (only when a lookahead is given: what a
+    hold-compensated controller needs, docs/hold_compensation.md; a planner knows its own
+    trajectory ahead).
     """
 
     def __init__(
@@ -82,10 +86,13 @@ class PaperTrajectory(LeafSystem):
         origin=(0.0, 0.0, 0.0),
         *,
         lookahead: float | None = None,
+        control_shift: float = 0.0,
     ):
         super().__init__()
         self.parameters = parameters
         self.origin = tuple(float(v) for v in origin)
+        if not (math.isfinite(control_shift) and control_shift >= 0):
+            raise ValueError(f"control_shift must be a non-negative finite time [s], got {control_shift!r}")
         self.desired_output = self.DeclareVectorOutputPort(
             "desired",
             9,
@@ -94,6 +101,16 @@ class PaperTrajectory(LeafSystem):
             ),
             prerequisites_of_calc={self.time_ticket()},
         )
+        self.desired_control_output = self.desired_output
+        if control_shift > 0:
+            self.desired_control_output = self.DeclareVectorOutputPort(
+                "desired_control",
+                9,
+                lambda context, output: output.SetFromVector(
+                    self.parameters.evaluate(context.get_time() + control_shift, self.origin)
+                ),
+                prerequisites_of_calc={self.time_ticket()},
+            )
         self.desired_ahead_output = None
         if lookahead is not None:
             if not (math.isfinite(lookahead) and lookahead > 0):
@@ -102,7 +119,7 @@ class PaperTrajectory(LeafSystem):
                 "desired_ahead",
                 9,
                 lambda context, output: output.SetFromVector(
-                    self.parameters.evaluate(context.get_time() + lookahead, self.origin)
+                    self.parameters.evaluate(context.get_time() + control_shift + lookahead, self.origin)
                 ),
                 prerequisites_of_calc={self.time_ticket()},
             )

@@ -65,6 +65,7 @@ COMMON_PORTS = {
     },
 }
 ROBUST_PORTS = {"torque_robust": 6, "alpha": 1, "beta": 1, "gamma": 1, "delta": 1, "z_norm": 1}
+ADAPTIVE_PORTS = {"torque_robust": 6, "m_hat": 1, "radius": 1, "alpha": 1, "beta": 1, "z_norm": 1}
 
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
@@ -75,11 +76,15 @@ def test_port_names_and_sizes(models, name):
     outputs = {
         c.get_output_port(i).get_name(): c.get_output_port(i).size() for i in range(c.num_output_ports())
     }
-    assert inputs == COMMON_PORTS["inputs"]
+    expected_inputs = dict(COMMON_PORTS["inputs"])
     expected = dict(COMMON_PORTS["outputs"])
-    if name == "robust":  # the law's own diagnostics: one port each, and in the diagnostics vector
-        expected.update(ROBUST_PORTS)
-        expected["diagnostics"] += sum(ROBUST_PORTS.values())
+    law_ports = {"robust": ROBUST_PORTS, "adaptive": ADAPTIVE_PORTS}.get(name, {})
+    # The law's own diagnostics: one port each, and in the diagnostics vector.
+    expected.update(law_ports)
+    expected["diagnostics"] += sum(law_ports.values())
+    if name == "adaptive":
+        expected_inputs["payload_estimate"] = 2  # (m_hat, radius) from the estimator
+    assert inputs == expected_inputs
     assert outputs == expected
 
 

@@ -37,6 +37,7 @@ class MamiController(LeafSystem):
         - state
         - desired
         - desired_ahead (with hold compensation)
+        - (one port per input the law declares)
         output_ports:
         - actuation
         - torque
@@ -52,6 +53,7 @@ class MamiController(LeafSystem):
             :class:`~mami_drake.plants.exact.ReducedPlant`'s "state" output).
         desired: (u_d, u_d_dot, u_d_ddot) (3 task_dim).
         desired_ahead: the same at t + hold / 2 (only with hold compensation).
+        law inputs: e.g. the adaptive law's payload_estimate (m_hat, radius).
         actuation: T_phi in the plant's actuator order (n_phi).
         torque: T_phi in phi's order (phi_l, phi_s) (n_phi).
         pose: u = f(phi) (task_dim); virtual_pose: u_hat = f(phi_l, phi_s0) (task_dim).
@@ -110,6 +112,10 @@ class MamiController(LeafSystem):
         self.desired_ahead_input = None
         if self.hold is not None:
             self.desired_ahead_input = self.DeclareVectorInputPort("desired_ahead", 3 * m)
+        # The law's own inputs (e.g. the adaptive law's payload estimate): one port each.
+        self.law_inputs = {
+            name: self.DeclareVectorInputPort(name, size) for name, size in getattr(self.law, "inputs", ())
+        }
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
@@ -159,30 +165,37 @@ class MamiController(LeafSystem):
         xs = self.state_input.Eval(context)
         desired = self.desired_input.Eval(context)
         ahead = None if self.desired_ahead_input is None else self.desired_ahead_input.Eval(context)
+        law_inputs = {name: port.Eval(context) for name, port in self.law_inputs.items()}
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         abstract_value.set_value(
-            self.compute(context.get_time(), xs, desired, desired_ahead=ahead, scratch=scratch)
+            self.compute(
+                context.get_time(), xs, desired, desired_ahead=ahead, law_inputs=law_inputs, scratch=scratch
+            )
         )
 
-    def _at_middle_of_hold(self, step, desired_m, t, first, scratch):
+    def _at_middle_of_hold(self, step, desired_m, t, first, scratch, law_inputs):
         """The law at the state and time predicted for t + hold / 2 (docs/hold_compensation.md).
 
         The prediction assumes the acceleration a that ``first`` (the law at the measured
-        state) commands on the controller's model, a = I~^-1 (T - N~), constant over the half
+        state) commands on the law's model (a = I~^-1 (T - N~) unless the law says), constant over the half
         hold: phi + phidot tau + a tau^2 / 2, phidot + a tau, with tau = hold / 2.
         ``desired_m`` is the desired motion at t + tau (the ``desired_ahead`` port).
         """
         tau = 0.5 * self.hold
-        a = np.linalg.solve(step.inertia, first.torque - step.bias)
+        a = first.acceleration
+        if a is None:
+            a = np.linalg.solve(step.inertia, first.torque - step.bias)
         phi_m = step.phi + tau * step.phidot + (0.5 * tau * tau) * a
         phidot_m = step.phidot + tau * a
         try:
             step_m = self.model.step(phi_m, phidot_m, step.actual.solution, scratch=scratch)
         except ClosureError as exc:
             raise exc.prefixed(f"at t={t:.4g} s (hold compensation's predicted state): ") from exc
-        return self.law(step_m, desired_m, t + tau)
+        return self.law(step_m, desired_m, t + tau, **law_inputs)
 
-    def compute(self, t: float, plant_state, desired, *, desired_ahead=None, scratch=None) -> dict:
+    def compute(
+        self, t: float, plant_state, desired, *, desired_ahead=None, law_inputs=None, scratch=None
+    ) -> dict:
         """The control law at one state: name -> value of every diagnostic (common and the
         law's own), the same numbers the output ports give."""
         xs = np.asarray(plant_state, dtype=float)
@@ -196,14 +209,18 @@ class MamiController(LeafSystem):
             raise exc.prefixed(f"at t={t:.4g} s: ") from exc
         eps, eps_dot = augmented_error(step, desired)
         x = np.concatenate([eps, eps_dot])
-        out = self.law(step, desired, t)
+        law_inputs = {} if law_inputs is None else law_inputs
+        missing = sorted(set(self.law_inputs) - set(law_inputs))
+        if missing:
+            raise ValueError(f"the {self.settings.name} law needs its input(s) {missing}")
+        out = self.law(step, desired, t, **law_inputs)
         if self.hold is not None:
             if desired_ahead is None:
                 raise ValueError("hold compensation needs the desired motion at t + hold / 2 (desired_ahead)")
             ahead = np.asarray(desired_ahead, dtype=float)
             if not np.all(np.isfinite(ahead)):
                 raise ValueError(f"non-finite desired_ahead at t={t:.4g} s")
-            out = self._at_middle_of_hold(step, ahead, t, out, scratch)
+            out = self._at_middle_of_hold(step, ahead, t, out, scratch, law_inputs)
         result = dict(
             torque=out.torque,
             u=step.actual.u,

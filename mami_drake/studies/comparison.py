@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mami_drake.analysis import check_lyapunov_log
+from mami_drake.analysis import check_estimate_log, check_lyapunov_log
 from mami_drake.control.laws import Robust
 from mami_drake.simulation import Scenario, SimulationResult, simulate
 from mami_drake.studies.runner import RUN_ERRORS, failure_text, map_runs
@@ -28,6 +28,11 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
         # against the envelope, dV/dt against -delta_m V + 1/4 (Eq. 161).
         check = check_lyapunov_log(result.log, result.scenario.gains)
         metrics["lyapunov_check"] = check.as_dict()
+    if "m_hat" in result.log:
+        # The estimate against the truth, and whether the robust term's interval held it.
+        metrics["estimate_check"] = check_estimate_log(
+            result.log, relative_uncertainty=result.scenario.controller.relative_mass_uncertainty
+        )
     metrics["scenario"] = scenario_dict(result.scenario)
     gains = result.scenario.gains
     metrics["feedback_gains"] = {"lambdas": list(gains.lambdas), "q_scale": gains.q_scale}

@@ -140,7 +140,9 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
     """
     path = Path(path)
     st = style_of(key)
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
+    adaptive = "m_hat" in log
+    rows = 3 if adaptive else 2
+    fig, axes = plt.subplots(rows, 2, figsize=(10, 3.25 * rows), sharex=True)
     t = log["t"]
     ax = axes[0, 0]
     for i, (name, ls) in enumerate(zip(("x", "y"), ("-", "--"), strict=True)):
@@ -183,12 +185,28 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
     # Runs start on the trajectory (V(0) ~ 1e-27): show eight decades below the top only.
     top = max(line.get_ydata().max() for line in ax.get_lines())
     ax.set_ylim(bottom=1e-8 * top)
+    if adaptive:
+        m_hat, radius = np.asarray(log["m_hat"]), np.asarray(log["radius"])
+        ax = axes[2, 0]
+        ax.fill_between(t, m_hat - radius, m_hat + radius, color=st["color"], alpha=0.2,
+                        label=r"$\hat m \pm \rho$")
+        ax.plot(t, m_hat, color=st["color"], label=r"$\hat m$")
+        if "payload_mass_true" in log:
+            ax.axhline(float(log["payload_mass_true"]), color="k", ls="--", lw=1.0, label="true mass")
+        ax.set_ylabel("payload estimate [kg]")
+        ax = axes[2, 1]
+        if "payload_mass_true" in log:
+            m = float(log["payload_mass_true"])
+            ax.semilogy(t, np.maximum(np.abs(m_hat - m) / m, 1e-12), color=st["color"],
+                        label=r"$|\hat m - m| / m$")
+        ax.semilogy(t, np.maximum(radius / m_hat, 1e-12), color="k", ls="--", label=r"$\rho / \hat m$")
+        ax.set_ylabel("relative [-]")
     for ax in axes.ravel():
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
-    for ax in axes[1]:
+    for ax in axes[-1]:
         ax.set_xlabel("time $t$ [s]")
-    fig.suptitle(title or st["label"])
+    fig.suptitle(title or st["label"], fontsize=9, wrap=True)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)

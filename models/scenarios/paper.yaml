@@ -19,7 +19,8 @@ mechanism: parallel
 # --- the controller: a tagged union, one member per registered law ---------------------
 # Theorem 1: T = T^s + T^r, the stabilizing term (Eq. 86) plus the robust term
 # (Eqs. 87-91). Others: !ResolvedAcceleration (Luh 1980, the paper's baseline),
-# !MinimumTorque (Prop. 2), !MamiDecomposition (Prop. 4), !Stabilizing (T^s alone).
+# !MinimumTorque (Prop. 2), !MamiDecomposition (Prop. 4), !Stabilizing (T^s alone),
+# !Adaptive (an on-line payload estimate plus a robust term about it; docs/adaptive.md).
 controller: !Robust
   # paper (Eqs. 115-116): lambda for e (x, y, theta) then e_bar (x, y, theta). The gains
   # are K_p = diag(-lambda^2) (Eq. 110) and K_v = diag(-2 lambda): Eq. 111 prints +2 lambda,
@@ -59,8 +60,9 @@ time_step: 0.001
 # controller evaluated at every plant step).
 control_period: 0.001
 # project: false evaluates the law at the measured state; true at the state predicted for
-# the middle of each hold (docs/hold_compensation.md). The paper's controller has no hold.
-hold_compensation: false
+# the middle of each hold (docs/hold_compensation.md); null, the law's default (on for the
+# adaptive law only).
+hold_compensation: null
 # exact plant only: "sampled" holds the torque for control_period, "continuous" does not.
 controller_sampling: sampled
 # exact plant only: Drake's integrator (one setting for simulate, Monte Carlo and the

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import typing
 
+from mami_drake.control.laws.adaptive import Adaptive
 from mami_drake.control.laws.base import LAWS, ControlLaw, LawOutput, law_settings_class, register_law
 from mami_drake.control.laws.mami_decomposition import MamiDecomposition
 from mami_drake.control.laws.minimum_torque import MinimumTorque
@@ -16,6 +17,7 @@ from mami_drake.control.laws.robust import Robust
 from mami_drake.control.laws.stabilizing import Stabilizing
 
 __all__ = [
+    "Adaptive",
     "LAWS",
     "ControlLaw",
     "ControllerSettings",

@@ -35,10 +35,15 @@ class LawOutput:
     Attributes:
         torque: T_phi (n_phi) [N m].
         diagnostics: name -> value (a float or a vector) for each name the law declares.
+        acceleration: see the field.
     """
 
     torque: np.ndarray
     diagnostics: dict = field(default_factory=dict)
+    acceleration: np.ndarray | None = None
+    """The acceleration the torque commands on the law's own model, when that model is not
+    the controller's nominal one (the adaptive law's model at m_hat); the hold compensation
+    predicts the state with it. None: I~^-1 (T - N~) on the nominal model."""
 
 
 class ControlLaw(Protocol):
@@ -46,8 +51,11 @@ class ControlLaw(Protocol):
 
     diagnostics: tuple[tuple[str, int], ...]
     """(name, size) of every diagnostic the law returns, in a fixed order."""
+    inputs: tuple[tuple[str, int], ...]
+    """(name, size) of the law's own inputs, passed as keyword arguments (optional: most
+    laws have none; the adaptive law reads its payload estimate)."""
 
-    def __call__(self, step: ModelStep, desired: np.ndarray, t: float) -> LawOutput: ...
+    def __call__(self, step: ModelStep, desired: np.ndarray, t: float, **inputs) -> LawOutput: ...
 
 
 class LawSettings(Protocol):

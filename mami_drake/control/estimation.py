@@ -1,0 +1,182 @@
+"""On-line estimation of the payload mass from the measured motion and the applied torques.
+
+The reduced dynamics are affine in the payload mass m (the mechanism's payload
+sensitivity): I*(m) = I~ + (m - m~) I_m, N(m) = N~ + (m - m~) N_m, with I~, N~ the model at the
+nominal m~. Over one control period [t_{k-1}, t_k] the torque T_{k-1} is held, so at the
+period's midpoint
+
+    T_{k-1} - I~ a - N~ = (m - m~) (I_m a + N_m) + O(h^2),   a = (phidot_k - phidot_{k-1}) / h,
+
+n_phi equations in the one unknown dm = m - m~. They are weighted by L^-1 (I~ = L L^T), which
+puts every joint's equation in the same units, whatever the ratio of the macro and micro
+inertias, and accumulated by least squares with exponential forgetting (recursive least
+squares on a scalar):
+
+    S_k = lam S_{k-1} + |L^-1 phi_k|^2,   R_k = lam R_{k-1} + (L^-1 phi_k) . (L^-1 y_k),
+    dm_hat = R_k / S_k,   E_k = lam E_{k-1} + |L^-1 (y_k - dm_hat phi_k)|^2.
+
+The estimate is projected onto the declared set [m~ (1 - r), m~ (1 + r)]. Its radius, the
+uncertainty the robust term must still cover, is the declared one, r m~, until the motion has
+excited the regressor (S_k >= ``min_excitation``), and then the least-squares standard error
+times ``confidence``, confidence sqrt(E_k / (n_eff n_phi) / S_k), plus a floor, never more than the
+declared set allows (docs/adaptive.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
+
+__all__ = ["EstimatorSettings", "PayloadEstimator", "ESTIMATE_SIZE"]
+
+ESTIMATE_SIZE = 2
+"""The estimator's output: (m_hat [kg], radius [kg])."""
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Settings of the payload estimator (docs/adaptive.md)."""
+
+    forgetting_time: float = 1.0
+    """Time constant of the exponential forgetting [s]: lam = exp(-h / this)."""
+    min_excitation: float = 1e-2
+    """S_k below this [kg^-1 ... weighted regressor energy, (m/s^2)^2 per kg^2 of payload]:
+    the data do not yet determine m, and the radius stays the declared one."""
+    confidence: float = 3.0
+    """Multiple of the least-squares standard error taken as the radius (three sigma)."""
+    radius_floor: float = 1e-3
+    """Smallest radius, relative to m~ (0.1 %): what the O(h^2) regression error can hide."""
+
+    def __post_init__(self):
+        for name in ("forgetting_time", "min_excitation", "confidence", "radius_floor"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"EstimatorSettings.{name} must be a positive finite number, got {v!r}")
+
+
+class PayloadEstimator(LeafSystem):
+    """Recursive least-squares estimate of the payload mass, sampled at the control period.
+
+    .. pydrake_system::
+
+        name: PayloadEstimator
+        input_ports:
+        - state
+        - torque
+        output_ports:
+        - payload_estimate
+
+    Ports:
+        state: the plant's full state (q, v); only the actuated phi, phidot are read.
+        torque: the controller's torque in phi's order at the sample; it is the torque held
+            over the next period, so the estimator keeps it (discrete state) for the next update.
+        payload_estimate: (m_hat, radius) [kg]: the estimate from the data up to the measured
+            state now (the newest period's regression included). Before any excitation, and
+            at the first sample, (m~, r m~).
+
+    Everything it remembers is discrete state (the previous sample and torque, the sums S,
+    R, E), updated once per period, so a result does not depend on the order of evaluations.
+    The model's scratch lives in a cache entry per Context.
+    """
+
+    def __init__(
+        self,
+        *,
+        model: MacroMicroMechanism,
+        period: float,
+        relative_mass_uncertainty: float,
+        settings: EstimatorSettings = EstimatorSettings(),
+        offset: float = 0.0,
+    ):
+        super().__init__()
+        if not (math.isfinite(period) and period > 0):
+            raise ValueError(f"period must be a positive finite time [s], got {period!r}")
+        r = relative_mass_uncertainty
+        if not (math.isfinite(r) and 0 < r < 1):
+            raise ValueError(f"relative_mass_uncertainty must be in (0, 1), got {r!r}")
+        self.model = model
+        self.period = float(period)
+        self.settings = settings
+        self.m_nominal = float(model.payload_mass)
+        self.m_low, self.m_high = self.m_nominal * (1.0 - r), self.m_nominal * (1.0 + r)
+        self.declared_radius = r * self.m_nominal
+        self.forgetting = math.exp(-self.period / settings.forgetting_time)
+        n = model.n_phi
+        self._n = n
+        # Layout of the memory: [seen, phi_prev (n), phidot_prev (n), torque_prev (n), S, R, E, n_eff]
+        self._mem = self.DeclareDiscreteState(np.zeros(4 + 3 * n + 1))
+        self.state_input = self.DeclareVectorInputPort("state", model.num_positions + model.num_velocities)
+        self.torque_input = self.DeclareVectorInputPort("torque", n)
+        self._scratch = self.DeclareCacheEntry(
+            "model_scratch",
+            ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
+            {self.nothing_ticket()},
+        )
+        # The estimate with the newest sample: a function of the measured state and the
+        # memory, not of the torque input (the torque enters the next period's regression),
+        # so the controller reading it forms no algebraic loop.
+        self._estimate = self.DeclareCacheEntry(
+            "estimate",
+            ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self._calc_estimate),
+            {self.input_port_ticket(self.state_input.get_index()), self.xd_ticket()},
+        )
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, offset, self._update)
+        self.estimate_output = self.DeclareVectorOutputPort(
+            "payload_estimate",
+            ESTIMATE_SIZE,
+            lambda context, output: output.SetFromVector(self._estimate.Eval(context)[1]),
+            prerequisites_of_calc={self._estimate.ticket()},
+        )
+
+    def _calc_estimate(self, context, abstract_value) -> None:
+        """(new memory but the torque, (m_hat, radius)) with the sample at this time."""
+        n, h = self._n, self.period
+        mem = context.get_discrete_state(self._mem).CopyToVector()
+        meas = self.model.measured(self.state_input.Eval(context))
+        seen = mem[0] > 0.5
+        phi_p, phidot_p, torque_p = mem[1 : 1 + n], mem[1 + n : 1 + 2 * n], mem[1 + 2 * n : 1 + 3 * n]
+        S, R, E, n_eff = mem[1 + 3 * n : 5 + 3 * n]
+        m_hat, radius = self.m_nominal, self.declared_radius
+        if seen:
+            a = (meas.phidot - phidot_p) / h
+            phi_mid = 0.5 * (meas.phi + phi_p)
+            phidot_mid = 0.5 * (meas.phidot + phidot_p)
+            scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+            try:
+                step = self.model.step(phi_mid, phidot_mid, meas.hint, scratch=scratch)
+            except ClosureError as exc:
+                raise exc.prefixed(f"payload estimator at t={context.get_time():.4g} s: ") from exc
+            I_m, N_m = self.model.payload_sensitivity(step)
+            L = np.linalg.cholesky(step.inertia)
+            phi_w = np.linalg.solve(L, I_m @ a + N_m)  # regressor, weighted by L^-1
+            y_w = np.linalg.solve(L, torque_p - step.inertia @ a - step.bias)
+            lam = self.forgetting
+            S = lam * S + float(phi_w @ phi_w)
+            R = lam * R + float(phi_w @ y_w)
+            n_eff = lam * n_eff + 1.0
+            if S >= self.settings.min_excitation:
+                dm = R / S
+                E = lam * E + float(np.sum((y_w - dm * phi_w) ** 2))
+                m_hat = min(max(self.m_nominal + dm, self.m_low), self.m_high)
+                stderr = math.sqrt(E / (S * max(n_eff, 1.0) * n))  # sigma^2 = E / (n_eff n)
+                radius = self.settings.confidence * stderr + self.settings.radius_floor * self.m_nominal
+                radius = min(radius, self.declared_radius)
+        new = mem.copy()
+        new[0] = 1.0
+        new[1 : 1 + n], new[1 + n : 1 + 2 * n] = meas.phi, meas.phidot
+        new[1 + 3 * n : 5 + 3 * n] = (S, R, E, n_eff)
+        abstract_value.set_value((new, np.array([m_hat, radius])))
+
+    def _update(self, context, discrete_state) -> None:
+        new, _ = self._estimate.Eval(context)
+        new = new.copy()
+        n = self._n
+        # The torque computed at this sample is the one held over the next period.
+        new[1 + 2 * n : 1 + 3 * n] = np.asarray(self.torque_input.Eval(context), dtype=float)
+        discrete_state.set_value(self._mem, new)
