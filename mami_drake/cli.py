@@ -128,11 +128,14 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from mami_drake.studies.comparison import reproduce
+    from mami_drake.studies.comparison import reproduce, reproduce_on_judges
 
     base = _scenario_from_args(args)
     print(f"reproducing the paper's comparison into {args.out}")
-    reproduce(args.out, base, processes=args.processes)
+    if any(getattr(args, o, None) is not None for o in ("plant", "time_step", "control_period")):
+        reproduce(args.out, base, processes=args.processes)  # on the plant the options name
+    else:
+        reproduce_on_judges(args.out, base, processes=args.processes)
     print(f"wrote {Path(args.out) / 'metrics.md'}")
     return 0
 
@@ -371,10 +374,15 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", required=True, help="output directory")
     sim.add_argument("--html", default=None, help="also record a Meshcat animation to this HTML file")
     sim.set_defaults(func=_cmd_simulate)
-    repro = sub.add_parser("reproduce", help="the paper's comparison: Figs. 3-12 analogues and a table")
+    repro = sub.add_parser(
+        "reproduce",
+        help="the paper's comparison on the exact plant, SAP at 0.1 ms and SAP at 1 ms (or on the plant "
+        "--plant/--time-step/--control-period name): Figs. 3-12 analogues and tables",
+    )
     _add_scenario_options(repro, with_controller=False)
     repro.add_argument("--out", required=True, help="output directory")
-    repro.add_argument("--processes", type=int, default=1, help="worker processes (results do not depend on it)")
+    repro.add_argument("--processes", type=int, default=2,
+                       help="worker processes (default 2; results do not depend on it)")
     repro.set_defaults(func=_cmd_reproduce)
     diag = sub.add_parser("diagram", help="draw the simulation diagram (Graphviz dot) to FILE")
     _add_scenario_options(diag, with_controller=True)
@@ -395,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     from mami_drake.control.common import AssumptionViolation, SingularJacobianError
     from mami_drake.mechanisms.base import ClosureError
     from mami_drake.mechanisms.base import MechanismError as ModelError
+    from mami_drake.simulation import SimulationDiverged
 
     try:
         args = build_parser().parse_args(argv)
@@ -405,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         ClosureError,
         AssumptionViolation,
         SingularJacobianError,
+        SimulationDiverged,
         ValueError,
         FileNotFoundError,
     ) as exc:

@@ -35,6 +35,7 @@ from mami_drake.trajectories import PaperTrajectory, TrajectoryParameters, check
 
 __all__ = [
     "Scenario",
+    "SimulationDiverged",
     "SimulatorSettings",
     "SimulationResult",
     "build_diagram",
@@ -70,6 +71,10 @@ time ``t``. ``n_macro`` (a scalar) splits phi's columns; ``phi_labels`` names th
 ``payload_mass_nominal`` and ``payload_mass_true`` are the controller's and the plant's. A log
 also holds every diagnostic the run's law declares (the robust law: ``torque_robust``,
 ``alpha``, ``beta``, ``gamma``, ``delta``, ``z_norm``)."""
+
+
+class SimulationDiverged(RuntimeError):
+    """The motion ran away: the exact plant's error-controlled integrator could not go on."""
 
 
 @dataclass(frozen=True)
@@ -482,7 +487,15 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
     start = time.perf_counter()
     # Errors raised inside a Calc method (ClosureError, AssumptionViolation,
     # SingularJacobianError, ...) reach here with their own type through pybind.
-    simulator.AdvanceTo(s.duration)
+    try:
+        simulator.AdvanceTo(s.duration)
+    except RuntimeError as exc:
+        if "smaller than minimum allowed" not in str(exc):
+            raise
+        raise SimulationDiverged(
+            f"the {s.plant} plant's integration diverged at t = {context.get_time():.4g} s "
+            "(the error-controlled step fell below Drake's minimum)"
+        ) from exc
     wall = time.perf_counter() - start
     if visualizer is not None:
         visualizer.StopRecording()

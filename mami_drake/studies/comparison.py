@@ -87,13 +87,13 @@ def _comparison_run(scenario: Scenario):
         return f"refused: {failure_text(exc).split(';')[0]}"
 
 
-def comparison_runs(base: Scenario) -> dict[str, Scenario]:
+def comparison_runs(base: Scenario, *, exclude=()) -> dict[str, Scenario]:
     """The controllers of the comparison, keyed as in plotting.CONTROLLER_STYLES: every
     registered law with its default settings, and the robust law's three variants."""
     from mami_drake.control.laws import LAWS
 
     names = [n for n in PAPER_ORDER if n in LAWS] + [n for n in LAWS if n not in PAPER_ORDER]
-    runs = {name: base.replace(controller=name) for name in names if name != "robust"}
+    runs = {name: base.replace(controller=name) for name in names if name != "robust" and name not in exclude}
     runs["robust"] = base.replace(controller="robust", form="weighted", bounds="oracle")
     runs["robust_interval"] = base.replace(controller="robust", form="weighted", bounds="interval")
     runs["robust_paper"] = base.replace(controller="robust", form="paper", bounds="oracle")
@@ -134,9 +134,10 @@ def reproduce(
     payload_errors=(0.2, -0.2),
     progress=print,
     processes: int = 1,
+    exclude=(),
 ):
     """Runs the comparison at each payload error (on the study runner, in ``processes``
-    worker processes); writes figures, logs and a table.
+    worker processes); writes figures, logs and a table. ``exclude``: law names left out.
 
     Returns ``{payload_error: {key: metrics or failure text}}``.
     """
@@ -149,7 +150,7 @@ def reproduce(
         tag = f"payload_{'plus' if pe >= 0 else 'minus'}{abs(round(pe * 100)):02d}"
         logs = {}
         results[pe] = {}
-        runs = comparison_runs(base.replace(payload_error=pe))
+        runs = comparison_runs(base.replace(payload_error=pe), exclude=exclude)
         outcomes = map_runs(_comparison_run, list(runs.values()), processes=processes, desc=tag)
         for key, res in zip(runs, outcomes, strict=True):
             if isinstance(res, str):
@@ -178,5 +179,99 @@ def reproduce(
     )
     (out / "metrics.json").write_text(
         json.dumps({str(k): v for k, v in results.items()}, indent=2, default=float)
+    )
+    return results
+
+
+JUDGES = {
+    "exact": dict(plant="exact", controller_sampling="sampled", control_period=1e-3),
+    "sap_0.1ms": dict(plant="sap", time_step=1e-4, control_period=1e-3),
+    "sap_1ms": dict(plant="sap", time_step=1e-3, control_period=1e-3),
+}
+"""The plants the comparison is judged on, all under a 1 kHz controller: the exact plant (the
+micron judge), SAP at 0.1 ms (Drake's own physics, first order in its step) and SAP at 1 ms
+with the controller at every plant step (the previous release's setting)."""
+
+JUDGE_EXCLUDES = {"exact": ("minimum_torque",), "sap_0.1ms": ("minimum_torque",)}
+"""Proposition 2 runs its small joints out of their range within 0.5 s (README): SAP's stops
+hold them at 1 ms, where it stays in the table; without stops (the exact plant) its closure
+turns singular, and at 0.1 ms it only costs time."""
+
+JUDGE_LABELS = {
+    "exact": "exact plant, 1 kHz hold",
+    "sap_0.1ms": "SAP 0.1 ms, 1 kHz hold",
+    "sap_1ms": "SAP 1 ms (previous release)",
+}
+
+
+def reproduce_on_judges(
+    out_dir: str | Path,
+    base: Scenario | None = None,
+    *,
+    judges=tuple(JUDGES),
+    payload_errors=(0.2, -0.2),
+    progress=print,
+    processes: int = 1,
+) -> dict:
+    """:func:`reproduce` on each plant of :data:`JUDGES`, into ``DIR/<judge>/``, and a headline
+    table of every controller's peak position error on every plant (``DIR/metrics.md``), with
+    a log-scale figure of ||e_xy(t)|| per plant and payload error (``DIR/error_norm_*.png``).
+
+    Returns ``{judge: {payload_error: {key: metrics or failure text}}}``.
+    """
+    from mami_drake.viz.plotting import error_norm_figure
+
+    base = base or Scenario()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for judge in judges:
+        if judge not in JUDGES:
+            raise ValueError(f"unknown judge {judge!r}; choose from {', '.join(JUDGES)}")
+        progress(f"{JUDGE_LABELS[judge]}:")
+        results[judge] = reproduce(
+            out / judge, base.replace(**JUDGES[judge]), payload_errors=payload_errors, progress=progress,
+            processes=processes, exclude=JUDGE_EXCLUDES.get(judge, ()),
+        )
+    keys = []
+    for j in judges:
+        for key in next(iter(results[j].values())):
+            if key not in keys:
+                keys.append(key)
+    head = "| controller | " + " | ".join(
+        f"{JUDGE_LABELS[j]}, {pe:+.0%} [um]" for j in judges for pe in payload_errors
+    ) + " |"
+    lines = [head, "|" + "---|" * (1 + len(judges) * len(payload_errors))]
+    for key in keys:
+        cells = []
+        for j in judges:
+            for pe in payload_errors:
+                m = results[j][pe].get(key)
+                if m is None:
+                    cells.append("not run")
+                else:
+                    cells.append("refused" if isinstance(m, str) else f"{1e6 * m['peak_position_error']:.3g}")
+        lines.append(f"| {label_of(key)} | " + " | ".join(cells) + " |")
+    figures = []
+    for j in judges:
+        for pe in payload_errors:
+            tag = f"payload_{'plus' if pe >= 0 else 'minus'}{abs(round(pe * 100)):02d}"
+            logs = {}
+            for key in keys:
+                path = out / j / tag / key / "log.npz"
+                if path.is_file():
+                    with np.load(path) as data:
+                        logs[key] = {k: data[k] for k in ("t", "e")}
+            fig = out / f"error_norm_{j}_{tag}.png"
+            error_norm_figure(logs, fig, title=f"{JUDGE_LABELS[j]}, payload error {pe:+.0%}")
+            figures.append(fig)
+    text = (
+        "# The paper's comparison on the plants that judge it\n\n"
+        f"Peak plate position error ||e_xy|| over the {base.duration:g} s motion; one folder per plant "
+        "holds its full table, logs and figures.\n\n" + "\n".join(lines) + "\n"
+    )
+    (out / "metrics.md").write_text(text)
+    (out / "metrics.json").write_text(
+        json.dumps({j: {str(k): v for k, v in r.items()} for j, r in results.items()}, indent=2, default=float)
     )
     return results

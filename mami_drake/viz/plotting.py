@@ -19,6 +19,7 @@ import numpy as np  # noqa: E402
 __all__ = [
     "CONTROLLER_STYLES",
     "envelope_ensemble_figure",
+    "error_norm_figure",
     "label_of",
     "paper_figures",
     "run_figure",
@@ -34,6 +35,7 @@ CONTROLLER_STYLES = {
     "robust": dict(color="#1f77b4", label="robust $T^s+T^r$ (Thm. 1)", ls="-"),
     "robust_interval": dict(color="#2ca02c", label="robust, interval bounds", ls=":"),
     "robust_paper": dict(color="#7f7f7f", label="robust, paper form", ls=":"),
+    "adaptive": dict(color="#000000", label="adaptive (estimate + robust)", ls="-"),
 }
 
 
@@ -210,6 +212,19 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+    return path
+
+
+def error_norm_figure(logs: dict[str, dict], path: str | Path, *, title: str = "") -> Path:
+    """||e_xy(t)|| of every controller on a log scale (``logs``: key -> dict with t, e)."""
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(8.6, 4.2))
+    for key, log in logs.items():
+        st = style_of(key)
+        e = np.linalg.norm(np.asarray(log["e"])[:, :2], axis=1)
+        ax.semilogy(log["t"], np.maximum(1e6 * e, 1e-4), color=st["color"], ls=st["ls"], lw=1.3, label=st["label"])
+    ax.set_ylabel(r"$\|e_{xy}\|$ [um]")
+    _finish(fig, ax, path, title or "plate position error")
     return path
 
 
