@@ -46,8 +46,8 @@ class EstimatorSettings:
     forgetting_time: float = 1.0
     """Time constant of the exponential forgetting [s]: lam = exp(-h / this)."""
     min_excitation: float = 1e-2
-    """S_k below this [kg^-1 ... weighted regressor energy, (m/s^2)^2 per kg^2 of payload]:
-    the data do not yet determine m, and the radius stays the declared one."""
+    """Below this weighted regressor energy S_k (a sum of |L^-1 (I_m a + N_m)|^2, in
+    (rad/s^2)^2 per kg), the data do not yet determine m, and the radius stays the declared one."""
     confidence: float = 3.0
     """Multiple of the least-squares standard error taken as the radius (three sigma)."""
     radius_floor: float = 1e-3

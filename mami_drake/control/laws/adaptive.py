@@ -74,6 +74,16 @@ class Adaptive:
         )
 
 
+@dataclass(frozen=True)
+class _IntervalBounds:
+    """What :func:`robust_torque` reads of a Robust setting: the weighted form with interval
+    bounds of relative radius r (built each sample, without Robust's validation)."""
+
+    relative_mass_uncertainty: float
+    form: str = "weighted"
+    bounds: str = "interval"
+
+
 class AdaptiveLaw:
     """T^s on the model at m_hat plus T^r with interval bounds of radius rho about m_hat."""
 
@@ -109,10 +119,7 @@ class AdaptiveLaw:
         T_s, sigma = stabilizing_torque(step_hat, desired, self.gains, t, error=(eps, eps_dot))
         # The radius the robust term covers, relative to the estimate (0 < r' < 1).
         r = min(max(radius / m_hat, 1e-12), 1.0 - 1e-9)
-        bounds = Robust(
-            lambdas=tuple(self.settings.lambdas), q_scale=self.settings.q_scale, bounds="interval",
-            relative_mass_uncertainty=r,
-        )
+        bounds = _IntervalBounds(relative_mass_uncertainty=r)
         rt = robust_torque(
             step_hat, sigma, x, self.P, bounds, mass_derivative=(I_m, N_m), nominal_plate_mass=m_hat, t=t
         )
