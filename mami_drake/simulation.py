@@ -46,6 +46,7 @@ __all__ = [
 ]
 
 PLANTS = ("sap", "exact")
+CONTROLLER_BACKENDS = ("compiled", "python", "reference")
 
 LOG_FIELDS = (
     "t",
@@ -163,6 +164,13 @@ class Scenario:
     """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
     seed: int = 0
     """Seed of any random choice of the run (Monte Carlo draws use it)."""
+    controller_backend: str = "compiled"
+    """How the controller runs: "compiled" (one compiled kernel call per control period,
+    in :class:`~mami_drake.control.sampled.SampledMamiController`, with the trajectory in
+    C++ systems; the Python law where no kernel exists), "python" (the same wiring with the
+    Python law) or "reference" (the previous release's wiring: the feedthrough
+    :class:`~mami_drake.control.system.MamiController`, zero-order holds and the Python
+    trajectory source). The exact plant with a continuous controller always runs the last."""
 
     def __post_init__(self):
         if isinstance(self.controller, str):
@@ -203,6 +211,10 @@ class Scenario:
                     f"control_period {self.control_period} must be a whole number of SAP plant steps "
                     f"(time_step {self.time_step})"
                 )
+        if self.controller_backend not in CONTROLLER_BACKENDS:
+            raise ValueError(
+                f"controller_backend must be one of {CONTROLLER_BACKENDS}, got {self.controller_backend!r}"
+            )
         if self.hold_compensation is not None and not isinstance(self.hold_compensation, bool):
             raise ValueError(f"hold_compensation must be true, false or null, got {self.hold_compensation!r}")
         if not isinstance(self.simulator, SimulatorSettings):
@@ -253,6 +265,14 @@ class Scenario:
         return abs(self.control_period - self.time_step) > 1e-12 * self.control_period
 
     @property
+    def sampled_wiring(self) -> bool:
+        """Whether the run uses the one-call-per-period controller (every backend but
+        "reference"; the exact plant's continuous controller is a feedthrough)."""
+        if self.controller_backend == "reference":
+            return False
+        return not (self.plant == "exact" and self.controller_sampling == "continuous")
+
+    @property
     def compensates_hold(self) -> bool:
         """Whether the law is evaluated at the middle of each hold (there must be a hold)."""
         on = self.hold_compensation
@@ -290,41 +310,13 @@ class BuiltDiagram:
     extras: dict = field(default_factory=dict)
 
 
-def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
-    """The simulation diagram of a scenario (plant, controller, trajectory, loggers)."""
-    s = scenario
-    builder = DiagramBuilder()
-    controller_model, plant_model = s.models()
-    hold = s.control_period if s.compensates_hold else None
-    # Drake steps the SAP plant before it runs the other discrete updates of the same
-    # instant, so a sampler (the hold, the estimator) updating at t sees the state of
-    # t + time_step. On SAP the samplers therefore fire one plant step before each control
-    # instant t_k, where they see x(t_k), and the controller is given the desired motion of
-    # the state's time (shifted by one plant step); the torque then acts from t_k exactly.
-    shift = s.time_step if (s.plant == "sap" and s.held) else 0.0
-    sample_offset = s.control_period - shift if shift else 0.0
-    traj = builder.AddSystem(
-        PaperTrajectory(
-            s.trajectory,
-            origin=controller_model.home_pose,
-            lookahead=None if hold is None else 0.5 * hold,
-            control_shift=shift,
-        )
-    )
-    traj.set_name("paper_trajectory")
-    controller = builder.AddSystem(
-        MamiController(
-            settings=s.controller,
-            model=controller_model,
-            true_model=plant_model,
-            hold=hold,
-        )
-    )
-    controller.set_name(f"{s.controller.name}_controller")
+def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat):
+    """The run's plant (SAP or exact) and, with ``meshcat``, its visualizer.
+
+    Returns (plant, state port, actuation port, sap, exact, extras)."""
     sap = None
     exact = None
-    visualizer = None
-    geometry_plant = None
+    extras = {}
     if s.plant == "sap":
         sap = plant_model.AddToBuilder(builder, time_step=s.time_step)
         plant = sap.plant
@@ -336,7 +328,13 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
 
         # The run's initial configuration is the plant's default state, so Drake's
         # RandomSimulation (which resets contexts to defaults) starts there too.
-        exact = builder.AddSystem(ReducedPlant(plant_model, default_phi=initial_phi(s, controller_model)))
+        exact = builder.AddSystem(
+            ReducedPlant(
+                plant_model,
+                default_phi=initial_phi(s, controller_model),
+                compiled=s.controller_backend == "compiled",
+            )
+        )
         exact.set_name("exact_plant")
         plant = exact
         state_port = exact.GetOutputPort("state")
@@ -356,12 +354,60 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
             builder.Connect(
                 to_pose.get_output_port(), scene_graph.get_source_pose_port(geometry_plant.get_source_id())
             )
+            # MultibodyPositionToGeometryPose holds only a reference to it.
+            extras["geometry_plant"] = geometry_plant
     if meshcat is not None:
         from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
 
         vis_params = MeshcatVisualizerParams()
         vis_params.publish_period = max(s.control_period, 1.0 / 60.0)
-        visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, vis_params)
+        extras["visualizer"] = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, vis_params)
+    return plant, state_port, actuation_port, sap, exact, extras
+
+
+def _sampler_timing(s: Scenario) -> tuple[float, float]:
+    """(shift, sample offset) of the control samplers.
+
+    Drake steps the SAP plant before it runs the other discrete updates of the same
+    instant, so a sampler (the hold, the estimator) updating at t sees the state of
+    t + time_step. On SAP the samplers therefore fire one plant step before each control
+    instant t_k, where they see x(t_k), and the controller is given the desired motion of
+    the state's time (shifted by one plant step); the torque then acts from t_k exactly.
+    """
+    shift = s.time_step if (s.plant == "sap" and (s.held or s.sampled_wiring)) else 0.0
+    return shift, (s.control_period - shift if shift else 0.0)
+
+
+def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
+    """The simulation diagram of a scenario (plant, controller, trajectory, loggers)."""
+    if scenario.sampled_wiring:
+        return _build_sampled_diagram(scenario, meshcat=meshcat)
+    s = scenario
+    builder = DiagramBuilder()
+    controller_model, plant_model = s.models()
+    hold = s.control_period if s.compensates_hold else None
+    shift, sample_offset = _sampler_timing(s)
+    traj = builder.AddSystem(
+        PaperTrajectory(
+            s.trajectory,
+            origin=controller_model.home_pose,
+            lookahead=None if hold is None else 0.5 * hold,
+            control_shift=shift,
+        )
+    )
+    traj.set_name("paper_trajectory")
+    controller = builder.AddSystem(
+        MamiController(
+            settings=s.controller,
+            model=controller_model,
+            true_model=plant_model,
+            hold=hold,
+        )
+    )
+    controller.set_name(f"{s.controller.name}_controller")
+    plant, state_port, actuation_port, sap, exact, extras = _add_plant(
+        builder, s, controller_model, plant_model, meshcat
+    )
     builder.Connect(traj.desired_control_output, controller.desired_input)
     estimator = None
     if hasattr(s.controller, "make_estimator"):
@@ -408,14 +454,69 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     diagram = builder.Build()
     diagram.set_name("mami_simulation")
     built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
+    built.extras.update(extras)
     # The holds that sample before the first control instant start from the controller's
     # output at t = 0 (set_initial_state), not from Drake's default zeros.
     built.extras["early_holds"] = holds if shift else []
-    if visualizer is not None:
-        built.extras["visualizer"] = visualizer
-    if geometry_plant is not None:
-        # MultibodyPositionToGeometryPose holds only a reference to it.
-        built.extras["geometry_plant"] = geometry_plant
+    return built
+
+
+def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
+    """The diagram with :class:`~mami_drake.control.sampled.SampledMamiController`: one
+    Python call per control period, everything else Drake's C++ systems."""
+    from mami_drake.control.sampled import SampledMamiController
+    from mami_drake.trajectories import PaperTrajectorySource
+
+    builder = DiagramBuilder()
+    controller_model, plant_model = s.models()
+    hold = s.control_period if s.compensates_hold else None
+    shift, sample_offset = _sampler_timing(s)
+    shifts = {"desired": 0.0, "desired_control": shift}
+    if hold is not None:
+        shifts["desired_ahead"] = shift + 0.5 * hold
+    traj = PaperTrajectorySource(builder, s.trajectory, controller_model.home_pose, shifts)
+    controller = builder.AddSystem(
+        SampledMamiController(
+            settings=s.controller,
+            model=controller_model,
+            true_model=plant_model,
+            period=s.control_period,
+            offset=sample_offset,
+            hold=hold,
+            backend="python" if s.controller_backend == "python" else "compiled",
+            # With a sample at every SAP step, the first step is the previous release's
+            # feedthrough evaluation: at the desired motion of t = 0, not of the next step.
+            initial_desired=(
+                s.trajectory.evaluate(0.0, controller_model.home_pose) if s.plant == "sap" and not s.held else None
+            ),
+        )
+    )
+    controller.set_name(f"{s.controller.name}_controller")
+    plant, state_port, actuation_port, sap, exact, extras = _add_plant(
+        builder, s, controller_model, plant_model, meshcat
+    )
+    builder.Connect(traj.outputs["desired_control"], controller.desired_input)
+    if hold is not None:
+        builder.Connect(traj.outputs["desired_ahead"], controller.desired_ahead_input)
+    builder.Connect(state_port, controller.state_input)
+    builder.Connect(controller.actuation_output, actuation_port)
+    period = s.control_period
+    loggers = {
+        "desired": LogVectorOutput(traj.outputs["desired"], builder, period),
+        "state": LogVectorOutput(state_port, builder, period),
+        "diagnostics": LogVectorOutput(controller.diagnostics_output, builder, period),
+    }
+    for name, logger in loggers.items():
+        logger.set_name(f"log_{name}")
+    diagram = builder.Build()
+    diagram.set_name("mami_simulation")
+    built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
+    built.extras.update(extras)
+    built.extras["sampled_controller"] = controller
+    built.extras["early_holds"] = []
+    # On the exact plant the loggers publish at t_k before the update of t_k: the logged
+    # diagnostics of t_k are the evaluation of t_(k-1) (collect_log realigns them).
+    built.extras["diagnostics_lag"] = s.plant == "exact"
     return built
 
 
@@ -524,6 +625,11 @@ def collect_log(built: BuiltDiagram, context) -> dict:
     phidot = np.array([mm.phidot for mm in meas]).reshape(n, model.n_phi)
     desired = data("desired")
     diag = data("diagnostics")
+    if built.extras.get("diagnostics_lag"):
+        # Row k+1 holds the evaluation at t_k; the last instant's is evaluated now.
+        sampled = built.extras["sampled_controller"]
+        _, last, _ = sampled.EvalPeriod(sampled.GetMyContextFromRoot(context))
+        diag = np.vstack([diag[1:], last[None, :]])
     log = {"t": t, "phi": phi, "phidot": phidot, "q": q, "u_d": desired[:, :m]}
     for name, sl in built.controller.diagnostics_slices().items():
         col = diag[:, sl]

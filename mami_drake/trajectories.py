@@ -149,3 +149,42 @@ def check_workspace(
             hint = mechanism.inverse(u, hint=hint)
         except ClosureError as exc:
             raise exc.prefixed(f"the trajectory leaves the workspace at t={t:.4g} s: ") from exc
+
+
+class PaperTrajectorySource:
+    """The desired motion of Eqs. 117-119 built from Drake's C++ systems (no Python call).
+
+    Each output is (u_d, u_d_dot, u_d_ddot) (9) at t + its time shift: a ``Sine`` of the
+    shifted phase gives the motion and its two derivatives exactly,
+    A (1 - cos(w (t + shift))) = A + A sin(w t + w shift - pi / 2), a ``Multiplexer`` stacks
+    them and an ``Adder`` adds the origin. Unlike :class:`PaperTrajectory` the motion is not
+    held after ``duration``; a run never reads it there (a run lasts the planned motion).
+
+    Attributes:
+        outputs: name -> output port (``desired``, and the shifted ones asked for).
+    """
+
+    def __init__(self, builder, parameters: TrajectoryParameters, origin, shifts: dict[str, float]):
+        from pydrake.systems.primitives import Adder, ConstantVectorSource, Multiplexer, Sine
+
+        A, w = parameters.amplitude, 2.0 * math.pi * parameters.frequency
+        x0, y0, th0 = (float(v) for v in origin)
+        offset = ConstantVectorSource(np.array([x0 + A, y0 + A, th0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+        builder.AddSystem(offset)
+        offset.set_name("paper_trajectory_origin")
+        self.outputs = {}
+        for name, shift in shifts.items():
+            if not (math.isfinite(shift) and shift >= 0):
+                raise ValueError(f"the time shift of {name} must be a non-negative finite time [s], got {shift!r}")
+            phase = w * shift - 0.5 * math.pi
+            sine = builder.AddSystem(Sine(np.array([A, A, 0.0]), np.full(3, w), np.full(3, phase)))
+            sine.set_name(f"paper_trajectory_{name}_sine")
+            mux = builder.AddSystem(Multiplexer([3, 3, 3]))
+            mux.set_name(f"paper_trajectory_{name}_stack")
+            add = builder.AddSystem(Adder(2, 9))
+            add.set_name(f"paper_trajectory_{name}")
+            for i in range(3):
+                builder.Connect(sine.get_output_port(i), mux.get_input_port(i))
+            builder.Connect(mux.get_output_port(0), add.get_input_port(0))
+            builder.Connect(offset.get_output_port(0), add.get_input_port(1))
+            self.outputs[name] = add.get_output_port(0)

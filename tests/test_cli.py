@@ -126,18 +126,18 @@ def test_exact_plant_options_reach_the_scenario(tmp_path):
 
 def test_failure_during_the_run_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path):
     """An error raised inside a Calc after t = 0 crosses pybind with its type intact."""
-    from mami_drake.control import system
+    from mami_drake.control import sampled
     from mami_drake.mechanisms.base import ClosureError
 
-    real = system.MamiController.compute
+    real = sampled.SampledMamiController.compute_period
 
-    def failing(self, t, state, desired, **kw):
+    def failing(self, t, state, desired, *args, **kw):
         if t > 0.05:  # a loop that stops closing mid-run
             raise ClosureError(f"at t={t:.4g} s: loop of leg 2 cannot close", loop=2, residual=0.01,
                                phi=np.zeros(6))
-        return real(self, t, state, desired, **kw)
+        return real(self, t, state, desired, *args, **kw)
 
-    monkeypatch.setattr(system.MamiController, "compute", failing)
+    monkeypatch.setattr(sampled.SampledMamiController, "compute_period", failing)
     rc = main(["simulate", "--duration", "0.1", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1

@@ -71,21 +71,23 @@ def test_sap_under_a_held_torque_converges_first_order_in_its_step():
 def test_sap_samples_the_state_of_the_control_instant():
     """Drake steps the SAP plant before the hold's update at the same instant, so the hold
     samples one plant step early: the controller is evaluated once per period, at x(t_k)."""
-    from mami_drake.control import system
+    from mami_drake.control import sampled
 
     calls = []
-    real = system.MamiController.compute
+    real = sampled.SampledMamiController.compute_period
 
     def counting(self, t, xs, *args, **kw):
         calls.append((t, np.asarray(xs).copy()))
         return real(self, t, xs, *args, **kw)
 
-    system.MamiController.compute = counting
+    sampled.SampledMamiController.compute_period = counting
     try:
         r = simulate(Scenario(time_step=5e-4, duration=0.003, controller="stabilizing"))
     finally:
-        system.MamiController.compute = real
-    assert len(calls) == len(r.log["t"])  # once per period (and once at t = 0)
+        sampled.SampledMamiController.compute_period = real
+    # Once per period, and once at initialization (the held value over [0, t_1 - h)); the
+    # last instant's update is not run (the run ends there).
+    assert len(calls) == len(r.log["t"])
     nq = r.log["q"].shape[1]
     for (_, x), q in zip(calls, r.log["q"], strict=False):
         np.testing.assert_array_equal(x[:nq], q)  # the logged state of the control instant

@@ -52,6 +52,7 @@ ALTERED = Scenario(
     ),
     initial_offset=(0.001, -0.002, 0.003),
     seed=42,
+    controller_backend="python",
 )
 
 

@@ -134,11 +134,21 @@ class PayloadEstimator(LeafSystem):
             prerequisites_of_calc={self._estimate.ticket()},
         )
 
-    def _calc_estimate(self, context, abstract_value) -> None:
-        """(new memory but the torque, (m_hat, radius)) with the sample at this time."""
+    @property
+    def memory_size(self) -> int:
+        """Size of the estimator's memory (its discrete state)."""
+        return 5 + 3 * self._n
+
+    def sample(self, memory, plant_state, *, t: float = 0.0, scratch=None) -> tuple[np.ndarray, np.ndarray]:
+        """One sample of the estimator, as a pure function of its memory and the measured state.
+
+        Returns (the new memory, with the torque slot unchanged; (m_hat, radius)) with the
+        newest period's regression included. The torque held over the next period is written
+        into the memory by the caller (:meth:`_update`), once it is known.
+        """
         n, h = self._n, self.period
-        mem = context.get_discrete_state(self._mem).CopyToVector()
-        meas = self.model.measured(self.state_input.Eval(context))
+        mem = np.asarray(memory, dtype=float)
+        meas = self.model.measured(plant_state)
         seen = mem[0] > 0.5
         phi_p, phidot_p, torque_p = mem[1 : 1 + n], mem[1 + n : 1 + 2 * n], mem[1 + 2 * n : 1 + 3 * n]
         S, R, E, n_eff = mem[1 + 3 * n : 5 + 3 * n]
@@ -147,11 +157,10 @@ class PayloadEstimator(LeafSystem):
             a = (meas.phidot - phidot_p) / h
             phi_mid = 0.5 * (meas.phi + phi_p)
             phidot_mid = 0.5 * (meas.phidot + phidot_p)
-            scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
             try:
                 step = self.model.step(phi_mid, phidot_mid, meas.hint, scratch=scratch)
             except ClosureError as exc:
-                raise exc.prefixed(f"payload estimator at t={context.get_time():.4g} s: ") from exc
+                raise exc.prefixed(f"payload estimator at t={t:.4g} s: ") from exc
             I_m, N_m = self.model.payload_sensitivity(step)
             L = np.linalg.cholesky(step.inertia)
             phi_w = np.linalg.solve(L, I_m @ a + N_m)  # regressor, weighted by L^-1
@@ -171,7 +180,15 @@ class PayloadEstimator(LeafSystem):
         new[0] = 1.0
         new[1 : 1 + n], new[1 + n : 1 + 2 * n] = meas.phi, meas.phidot
         new[1 + 3 * n : 5 + 3 * n] = (S, R, E, n_eff)
-        abstract_value.set_value((new, np.array([m_hat, radius])))
+        return new, np.array([m_hat, radius])
+
+    def _calc_estimate(self, context, abstract_value) -> None:
+        """(new memory but the torque, (m_hat, radius)) with the sample at this time."""
+        mem = context.get_discrete_state(self._mem).CopyToVector()
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        abstract_value.set_value(
+            self.sample(mem, self.state_input.Eval(context), t=context.get_time(), scratch=scratch)
+        )
 
     def _update(self, context, discrete_state) -> None:
         new, _ = self._estimate.Eval(context)

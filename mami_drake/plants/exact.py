@@ -25,6 +25,24 @@ from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism, as_vec
 __all__ = ["ReducedPlant"]
 
 
+class _CompiledSolution:
+    """What the plant reads of a closure solution computed by the compiled kernel."""
+
+    __slots__ = ("q",)
+
+    def __init__(self, q):
+        self.q = q
+
+
+class _CompiledReducedState:
+    """The compiled kernel's reduced state (the fields of ReducedState the plant reads)."""
+
+    __slots__ = ("solution", "v", "inertia", "bias")
+
+    def __init__(self, solution, v, inertia, bias):
+        self.solution, self.v, self.inertia, self.bias = solution, v, inertia, bias
+
+
 class ReducedPlant(LeafSystem):
     """A macro-micro mechanism's exact reduced dynamics, with a MultibodyPlant's ports.
 
@@ -69,6 +87,7 @@ class ReducedPlant(LeafSystem):
         name: str = "ReducedPlant",
         default_phi=None,
         default_phidot=None,
+        compiled: bool = False,
     ):
         super().__init__()
         if not isinstance(model, MacroMicroMechanism):
@@ -78,6 +97,14 @@ class ReducedPlant(LeafSystem):
         n = model.n_phi
         self._n = n
         self._actuator_phi = np.asarray(model.actuator_phi_indices, dtype=int)
+        self._kernel = None
+        if compiled and hasattr(model, "compiled_kernel"):
+            from mami_drake.kernels.mechanism import KernelUnavailable
+
+            try:
+                self._kernel = model.compiled_kernel()
+            except KernelUnavailable:
+                self._kernel = None
         if sorted(self._actuator_phi.tolist()) != list(range(n)):
             raise ValueError(f"actuator map {self._actuator_phi} is not a permutation of phi")
         phi0 = model.phi0 if default_phi is None else as_vector("default_phi", default_phi, n)
@@ -159,6 +186,14 @@ class ReducedPlant(LeafSystem):
         previous = context.get_discrete_state(int(self._warm_start)).CopyToVector()
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         model = self._model
+        if self._kernel is not None:
+            k = self._kernel
+            for y0 in (k.y_from_positions(previous), k.y_home()):
+                status, y, q, v, inertia, bias = k.reduced_state(phi, phidot, y0)
+                if status == 0:
+                    abstract_value.set_value(_CompiledReducedState(_CompiledSolution(q), v, inertia, bias))
+                    return
+            # Both guesses failed: the reference below raises the error with its message.
         result = None
         first_error = None
         guesses = [previous, None]

@@ -91,3 +91,8 @@ duration: 2.0
 initial_offset: [0.0, 0.0, 0.0]
 # project: seed of any random choice (Monte Carlo draws); the paper's run is deterministic.
 seed: 0
+# project: how the controller runs: "compiled" (one compiled kernel call per control period,
+# the trajectory in Drake's C++ systems), "python" (the same wiring, the Python law) or
+# "reference" (the previous release's wiring: a feedthrough controller and zero-order holds).
+# The three agree to rounding (tests/test_sampled_controller.py).
+controller_backend: compiled

@@ -157,6 +157,7 @@ class MamiModel:
         self.kinematics = MamiKinematics(self.mami)
         self.dynamics = ReducedDynamics(self.mami, self.kinematics)
         self._plate_gyration = None
+        self._kernel = None
         self._model_path = model_path
         kin = self.kinematics
         self._phi_q = np.concatenate([kin._q_index_l, kin._q_index_s])
@@ -219,6 +220,19 @@ class MamiModel:
         from mami_drake.mechanisms.parallel.inverse import inverse_closure
 
         return inverse_closure(self.kinematics, u, phi_s)
+
+    def compiled_kernel(self):
+        """This mechanism packed for the compiled kernel (:mod:`mami_drake.kernels`), built
+        and checked against this implementation once per model.
+
+        Raises:
+            KernelUnavailable: the kernel cannot reproduce this model (see its message).
+        """
+        if self._kernel is None:
+            from mami_drake.kernels.mechanism import MechanismKernel
+
+            self._kernel = MechanismKernel.from_parallel(self)
+        return self._kernel
 
     def with_payload_mass(self, mass: float) -> MamiModel:
         """The same SDF with the plate's mass (and its inertia, uniform density) set to ``mass``."""

@@ -1,0 +1,234 @@
+"""The sampled controller: one evaluation per control period, its torque held, in one call.
+
+:class:`SampledMamiController` is what a robot's 1 kHz loop runs: at each control instant
+it reads the measured state and the desired motion, runs the payload estimator (when the
+law has one), the law (at the middle of the hold, with hold compensation), and stores the
+torque and every logged quantity in its discrete state, which its output ports read in C++.
+So a period costs one Python call (the update event), and that call is one compiled
+kernel call (:mod:`mami_drake.kernels.compiled`) where the mechanism and the law have one.
+
+The same system runs the Python path (``backend="python"``): the reference
+:class:`~mami_drake.control.system.MamiController` computation and
+:meth:`~mami_drake.control.estimation.PayloadEstimator.sample`, in the same wiring, so the
+two are compared in tests at 1e-12 and a law without a kernel still runs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from mami_drake.control.system import MamiController
+from mami_drake.mechanisms.base import MacroMicroMechanism
+
+__all__ = ["SampledMamiController", "BACKENDS", "KernelFailure"]
+
+BACKENDS = ("compiled", "python")
+
+
+class KernelFailure(RuntimeError):
+    """The compiled kernel reported a failure that the Python reference does not reproduce."""
+
+
+class SampledMamiController(LeafSystem):
+    """A registered law sampled at the control period, with its torque held.
+
+    .. pydrake_system::
+
+        name: SampledMamiController
+        input_ports:
+        - state
+        - desired
+        - desired_ahead (with hold compensation)
+        output_ports:
+        - actuation
+        - diagnostics
+
+    Ports:
+        state: the plant's full state (q, v); only phi, phidot are read (a robot measures its
+            actuated joints); the passive coordinates warm-start the closure.
+        desired: (u_d, u_d_dot, u_d_ddot) at the control instant (3 task_dim).
+        desired_ahead: the same at the middle of the hold (hold compensation only).
+        actuation: the held torque in the plant's actuator order (n_phi).
+        diagnostics: every logged quantity of the last evaluation, in
+            :attr:`diagnostics_layout` order (as MamiController's ``diagnostics``).
+
+    State (discrete, updated once per period at ``offset + k period``): the held actuation,
+    the diagnostics and the estimator's memory (the law's only memory). A result depends on
+    the Context alone; the Python path's plant contexts live in a cache entry per Context.
+
+    Args:
+        settings: the law's settings; model: the controller's model (nominal payload);
+        true_model: the plant's model (oracle bounds only).
+        period: the control period [s]; offset: the first sample time [s].
+        hold: hold compensation's hold duration [s], or None (no compensation).
+        backend: "compiled" (the kernel; the Python path when the mechanism or the law has
+            none, see :attr:`backend`) or "python".
+        initial_desired: the desired motion at which the held value before the first sample
+            is evaluated (at initialization, at the initial state); None: the desired input.
+    """
+
+    def __init__(
+        self,
+        *,
+        settings,
+        model: MacroMicroMechanism,
+        true_model: MacroMicroMechanism | None = None,
+        period: float,
+        offset: float = 0.0,
+        hold: float | None = None,
+        backend: str = "compiled",
+        initial_desired=None,
+    ):
+        super().__init__()
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
+            raise ValueError(f"period must be a positive finite time [s], got {period!r}")
+        if not (isinstance(offset, (int, float)) and math.isfinite(offset) and offset >= 0):
+            raise ValueError(f"offset must be a non-negative finite time [s], got {offset!r}")
+        self.model = model
+        self.settings = settings
+        self.period = float(period)
+        self.hold = hold
+        # The reference computation (not added to any diagram: its compute() is called).
+        self.reference = MamiController(settings=settings, model=model, true_model=true_model, hold=hold)
+        self.diagnostics_layout = self.reference.diagnostics_layout
+        self.estimator = None
+        if hasattr(settings, "make_estimator"):
+            self.estimator = settings.make_estimator(model, period=self.period)
+        n = model.n_phi
+        self._n = n
+        self._actuator_phi = np.asarray(model.actuator_phi_indices)
+        self.kernel = None
+        self.kernel_unavailable_reason = None
+        if backend == "compiled":
+            self._build_kernel(settings, model, true_model, hold)
+        self.backend = "compiled" if self.kernel is not None else "python"
+        """The path actually run: "python" when ``backend="python"`` or no kernel exists
+        (:attr:`kernel_unavailable_reason` says why)."""
+        m = model.task_dim
+        nx = model.num_positions + model.num_velocities
+        self.state_input = self.DeclareVectorInputPort("state", nx)
+        self.desired_input = self.DeclareVectorInputPort("desired", 3 * m)
+        self.desired_ahead_input = None
+        if hold is not None:
+            self.desired_ahead_input = self.DeclareVectorInputPort("desired_ahead", 3 * m)
+        size = sum(s for _, s in self.diagnostics_layout)
+        self.memory_size = self.estimator.memory_size if self.estimator is not None else 1
+        self._actuation_state = self.DeclareDiscreteState(n)
+        self._diagnostics_state = self.DeclareDiscreteState(size)
+        self._memory_state = self.DeclareDiscreteState(self.memory_size)
+        self._scratch = self.DeclareCacheEntry(
+            "model_scratch",
+            ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
+            {self.nothing_ticket()},
+        )
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, float(offset), self._update)
+        # The held value over [0, offset) is the law at the initial state (an initialization
+        # event, so it also holds in contexts that Drake's RandomSimulation resets).
+        self._initial_desired = None if initial_desired is None else np.array(initial_desired, dtype=float)
+        self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
+        self.actuation_output = self.DeclareStateOutputPort("actuation", self._actuation_state)
+        self.diagnostics_output = self.DeclareStateOutputPort("diagnostics", self._diagnostics_state)
+
+    def _build_kernel(self, settings, model, true_model, hold) -> None:
+        from mami_drake.kernels.laws import pack_law
+        from mami_drake.kernels.mechanism import KernelUnavailable
+
+        try:
+            get = getattr(model, "compiled_kernel", None)
+            if get is None:
+                raise KernelUnavailable(f"mechanism {model.name!r} has no compiled kernel")
+            mech = get()
+            LF, LI = pack_law(
+                settings, model, true_model=true_model, law=self.reference.law, hold=hold, period=self.period
+            )
+        except KernelUnavailable as exc:
+            self.kernel_unavailable_reason = str(exc)
+            return
+        self.kernel = (mech.MF, mech.MI, LF, LI)
+
+    def diagnostics_slices(self) -> dict[str, slice]:
+        """Name -> slice of the ``diagnostics`` vector."""
+        return self.reference.diagnostics_slices()
+
+    # ------------------------------------------------------------------ one period
+    def compute_period(self, t, plant_state, desired, desired_ahead=None, memory=None, *, scratch=None):
+        """One control period: (actuation, diagnostics, new memory), by :attr:`backend`.
+
+        Args:
+            memory: the estimator's memory (zeros: nothing seen yet; None: zeros).
+        """
+        memory = np.zeros(self.memory_size) if memory is None else np.asarray(memory, dtype=float)
+        if self.kernel is not None:
+            from mami_drake.kernels import compiled as K
+
+            MF, MI, LF, LI = self.kernel
+            xs = np.asarray(plant_state, dtype=float)
+            d = np.asarray(desired, dtype=float)
+            ahead = d if desired_ahead is None else np.asarray(desired_ahead, dtype=float)
+            status, act, diag, mem = K.control_period(MF, MI, LF, LI, float(t), xs, d, ahead, memory)
+            if status == K.OK:
+                return act, diag, mem
+            # The reference raises the error with its full message.
+            self.python_period(t, plant_state, desired, desired_ahead, memory, scratch=scratch)
+            raise KernelFailure(f"the compiled controller failed at t={t:.4g} s (status {status}); "
+                                "the Python reference did not")
+        return self.python_period(t, plant_state, desired, desired_ahead, memory, scratch=scratch)
+
+    def python_period(self, t, plant_state, desired, desired_ahead=None, memory=None, *, scratch=None):
+        """The Python reference of :meth:`compute_period`."""
+        memory = np.zeros(self.memory_size) if memory is None else np.asarray(memory, dtype=float)
+        law_inputs = {}
+        new_memory = memory.copy()
+        if self.estimator is not None:
+            new_memory, estimate = self.estimator.sample(memory, plant_state, t=t, scratch=scratch)
+            law_inputs["payload_estimate"] = estimate
+        out = self.reference.compute(
+            t, plant_state, desired, desired_ahead=desired_ahead, law_inputs=law_inputs, scratch=scratch
+        )
+        torque = np.asarray(out["torque"], dtype=float)
+        if self.estimator is not None:
+            n = self._n
+            new_memory[1 + 2 * n : 1 + 3 * n] = torque
+        return torque[self._actuator_phi], self.reference._diagnostics_vector(out), new_memory
+
+    def _inputs(self, context):
+        xs = self.state_input.Eval(context)
+        desired = self.desired_input.Eval(context)
+        ahead = None if self.desired_ahead_input is None else self.desired_ahead_input.Eval(context)
+        return xs, desired, ahead
+
+    def _update(self, context, discrete_state) -> None:
+        xs, desired, ahead = self._inputs(context)
+        memory = context.get_discrete_state(self._memory_state).value()
+        scratch = None
+        if self.kernel is None:
+            scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        act, diag, mem = self.compute_period(context.get_time(), xs, desired, ahead, memory, scratch=scratch)
+        discrete_state.get_mutable_vector(self._actuation_state).SetFromVector(act)
+        discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
+        discrete_state.get_mutable_vector(self._memory_state).SetFromVector(mem)
+
+    def EvalPeriod(self, context):
+        """(actuation, diagnostics, new memory) that an update at ``context``'s time would set."""
+        xs, desired, ahead = self._inputs(context)
+        memory = context.get_discrete_state(self._memory_state).CopyToVector()
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        return self.compute_period(context.get_time(), xs, desired, ahead, memory, scratch=scratch)
+
+    def _initialize(self, context, discrete_state) -> None:
+        """The held actuation and diagnostics before the first sample: the law at the initial
+        state (the estimator's memory stays empty: nothing seen)."""
+        xs, d, ahead = self._inputs(context)
+        d = d if self._initial_desired is None else self._initial_desired
+        memory = context.get_discrete_state(self._memory_state).CopyToVector()
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        act, diag, _ = self.compute_period(context.get_time(), xs, d, ahead, memory, scratch=scratch)
+        discrete_state.get_mutable_vector(self._actuation_state).SetFromVector(act)
+        discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
+        discrete_state.get_mutable_vector(self._memory_state).SetFromVector(memory)

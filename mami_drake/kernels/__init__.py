@@ -1,0 +1,1 @@
+"""Compiled kernels: the per-period computation as one numba call (see :mod:`.compiled`)."""

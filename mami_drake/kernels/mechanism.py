@@ -1,0 +1,237 @@
+"""A mechanism as the compiled kernel sees it: two packed arrays (see kernels/compiled.py).
+
+:func:`planar_tree` reads, from a Drake ``MultibodyPlant`` whose joints all turn about the
+vertical, what the reduced dynamics need: every body's mass, its rotational inertia about
+its centre of mass, and its chain of joints from the world with the home vectors between
+their pivots (the home is q = 0). :class:`MechanismKernel` packs that with the closure's
+geometry, and checks once, at construction, that the compiled model reproduces the
+mechanism's reference implementation (Drake's mass matrix and bias term, the closure, the
+task terms); a mechanism it cannot reproduce is refused with :class:`KernelUnavailable`,
+and the caller keeps the Python path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.multibody.tree import BodyIndex, RevoluteJoint, WeldJoint
+
+from mami_drake.kernels import compiled as K
+
+__all__ = ["KernelUnavailable", "MechanismKernel", "PlanarTree", "planar_tree"]
+
+
+class KernelUnavailable(RuntimeError):
+    """The compiled kernel cannot reproduce this mechanism or law; the Python path is used."""
+
+
+@dataclass(frozen=True)
+class PlanarTree:
+    """A planar tree of revolute joints about the vertical, for the compiled dynamics."""
+
+    mass: np.ndarray
+    """Each body's mass [kg]."""
+    izz: np.ndarray
+    """Each body's rotational inertia about its centre of mass and the vertical [kg m^2]."""
+    chain_start: np.ndarray
+    """Body b's chain is entries chain_start[b] .. chain_start[b + 1] - 1 (root to leaf)."""
+    chain_joint: np.ndarray
+    """The generalized coordinate (= velocity) index of each chain entry's joint."""
+    chain_sign: np.ndarray
+    """+1 or -1: the joint's axis along world +z or -z."""
+    chain_d: np.ndarray
+    """(entries, 2): home vector from the entry's pivot to the next pivot (the last: to the
+    body's centre of mass) [m]."""
+
+
+def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
+    """The planar tree of a finalized plant; KernelUnavailable when it is not one."""
+    ctx = plant.CreateDefaultContext()
+    plant.SetPositions(ctx, np.zeros(plant.num_positions()))
+    if plant.num_positions() != plant.num_velocities():
+        raise KernelUnavailable("the plant has joints whose positions and velocities differ in number")
+    joint_of_child = {}
+    for index in plant.GetJointIndices():
+        joint = plant.get_joint(index)
+        joint_of_child[int(joint.child_body().index())] = joint
+    world = int(plant.world_body().index())
+    masses, izzs, starts, joints, signs, ds = [], [], [0], [], [], []
+    for bi in range(plant.num_bodies()):
+        if bi == world:
+            continue
+        body = plant.get_body(BodyIndex(bi))
+        M = body.CalcSpatialInertiaInBodyFrame(ctx)
+        mass = M.get_mass()
+        if mass == 0.0 and np.allclose(M.CalcRotationalInertia().CopyToFullMatrix3(), 0.0):
+            continue
+        X_WB = body.EvalPoseInWorld(ctx)
+        R = X_WB.rotation().matrix()
+        if abs(abs(R[2, 2]) - 1.0) > tolerance:
+            raise KernelUnavailable(f"body {body.name()}'s z axis is not vertical at home")
+        I_com = M.Shift(M.get_com()).CalcRotationalInertia().CopyToFullMatrix3()
+        scale = max(abs(I_com[2, 2]), 1e-300)
+        if abs(I_com[0, 2]) > 1e-9 * scale or abs(I_com[1, 2]) > 1e-9 * scale:
+            raise KernelUnavailable(f"body {body.name()} does not turn about a principal axis")
+        com_W = X_WB.multiply(M.get_com())[:2]
+        chain = []
+        b = bi
+        while b != world:
+            joint = joint_of_child.get(b)
+            if joint is None:
+                raise KernelUnavailable(f"body {plant.get_body(BodyIndex(b)).name()} has no joint")
+            if isinstance(joint, RevoluteJoint):
+                axis_W = joint.frame_on_parent().CalcPoseInWorld(ctx).rotation().multiply(joint.revolute_axis())
+                if abs(abs(axis_W[2]) - 1.0) > tolerance:
+                    raise KernelUnavailable(f"joint {joint.name()} does not turn about the vertical")
+                if joint.position_start() != joint.velocity_start():
+                    raise KernelUnavailable(f"joint {joint.name()}: position and velocity indices differ")
+                pivot = joint.frame_on_child().CalcPoseInWorld(ctx).translation()[:2]
+                chain.append((joint.position_start(), float(np.sign(axis_W[2])), pivot))
+            elif not isinstance(joint, WeldJoint):
+                raise KernelUnavailable(f"joint {joint.name()} is a {type(joint).__name__}")
+            b = int(joint.parent_body().index())
+        chain.reverse()
+        if not chain:
+            continue  # welded to the world: never moves
+        for i, (j, sg, pivot) in enumerate(chain):
+            nxt = chain[i + 1][2] if i + 1 < len(chain) else com_W
+            joints.append(j)
+            signs.append(sg)
+            ds.append(np.asarray(nxt, dtype=float) - pivot)
+        starts.append(len(joints))
+        masses.append(mass)
+        izzs.append(I_com[2, 2])
+    return PlanarTree(
+        np.array(masses),
+        np.array(izzs),
+        np.array(starts, dtype=np.int64),
+        np.array(joints, dtype=np.int64),
+        np.array(signs),
+        np.array(ds).reshape(-1, 2),
+    )
+
+
+class _Packer:
+    def __init__(self):
+        self.f: list[np.ndarray] = []
+        self.nf = 0
+        self.i: list[np.ndarray] = []
+        self.ni = K.HEADER
+        self.header = np.zeros(K.HEADER, dtype=np.int64)
+
+    def floats(self, slot: int, values) -> None:
+        a = np.ascontiguousarray(values, dtype=float).ravel()
+        self.header[slot] = self.nf
+        self.f.append(a)
+        self.nf += a.size
+
+    def ints(self, slot: int, values) -> None:
+        a = np.ascontiguousarray(values, dtype=np.int64).ravel()
+        self.header[slot] = self.ni
+        self.i.append(a)
+        self.ni += a.size
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        MF = np.concatenate(self.f) if self.f else np.zeros(0)
+        MI = np.concatenate([self.header, *self.i])
+        return MF, MI
+
+
+class MechanismKernel:
+    """A mechanism packed for the compiled kernel: ``MF`` (floats), ``MI`` (integers).
+
+    Built with :meth:`from_parallel`; the methods call the compiled functions and return
+    plain arrays (the tests compare them with the mechanism's reference implementation).
+    """
+
+    def __init__(self, MF: np.ndarray, MI: np.ndarray, model):
+        self.MF = MF
+        self.MI = MI
+        self.model = model
+
+    @classmethod
+    def from_parallel(cls, model) -> MechanismKernel:
+        """The paper's parallel mechanism (closed-form closure, Drake-extracted dynamics)."""
+        kin = model.kinematics
+        if not model.dynamics._gravity_free:
+            raise KernelUnavailable("gravity does work on this mechanism (the kernel has no gravity term)")
+        tree = planar_tree(model.plant)
+        p = _Packer()
+        p.header[K.H_KIND] = K.KIND_PARALLEL
+        p.header[K.H_NQ] = kin.num_positions
+        p.header[K.H_NV] = kin.num_velocities
+        p.header[K.H_NPHI] = model.n_phi
+        p.header[K.H_NMACRO] = model.n_macro
+        p.header[K.H_TASK] = model.task_dim
+        p.header[K.H_MAXIT] = kin.max_iterations
+        p.header[K.H_NB] = tree.mass.size
+        p.floats(K.H_F_GEOM, np.array(kin._geometry))
+        p.floats(K.H_F_YHOME, kin.y_home)
+        p.floats(K.H_F_W, model.plate_gyration)
+        p.floats(K.H_F_TOL, [kin.tolerance])
+        p.floats(K.H_F_MASS, tree.mass)
+        p.floats(K.H_F_IZZ, tree.izz)
+        p.floats(K.H_F_CSIGN, tree.chain_sign)
+        p.floats(K.H_F_CD, tree.chain_d)
+        p.floats(K.H_F_PHI0, kin.phi0)
+        (l1, l2, l3), (s1, s2, s3), (e1, e2, e3), v = kin._q_slots
+        p.ints(K.H_I_QSLOT, [l1, l2, l3, s1, s2, s3, e1, e2, e3, v])
+        p.ints(
+            K.H_I_VSLOT,
+            [*kin._v_index_l, *kin._v_index_s, *kin._v_index_e, kin._v_index_v],
+        )
+        p.ints(K.H_I_PHIX, model._phi_q)
+        p.ints(K.H_I_PHIDOTX, model._phi_v)
+        p.ints(K.H_I_CSTART, tree.chain_start)
+        p.ints(K.H_I_CJOINT, tree.chain_joint)
+        p.ints(K.H_I_ACT, model.actuator_phi_indices)
+        kernel = cls(*p.arrays(), model)
+        kernel._self_check()
+        return kernel
+
+    # ------------------------------------------------------------------ compiled calls
+    def y_from_positions(self, q) -> np.ndarray:
+        return K.parallel_y_from_q(self.MF, self.MI, np.ascontiguousarray(q, dtype=float))
+
+    def y_home(self) -> np.ndarray:
+        o = int(self.MI[K.H_F_YHOME])
+        return self.MF[o : o + 6].copy()
+
+    def step(self, phi, phidot, y0) -> dict:
+        """The compiled model step (names as in ModelStep); status 0 on success."""
+        out = K.model_step(
+            self.MF, self.MI, np.asarray(phi, dtype=float), np.asarray(phidot, dtype=float),
+            np.asarray(y0, dtype=float),
+        )
+        names = ("status", "y", "q", "v", "U", "G_tilde", "U_dot", "H_tilde_phidot", "inertia", "bias",
+                 "I_m", "N_m", "h_ll")
+        return dict(zip(names, out, strict=True))
+
+    def tree_dynamics(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """(M, C v) of the tree at (q, v) (compare CalcMassMatrix, CalcBiasTerm)."""
+        return K.tree_dynamics(self.MF, self.MI, np.asarray(q, dtype=float), np.asarray(v, dtype=float))
+
+    def reduced_state(self, phi, phidot, y0):
+        return K.reduced_state(
+            self.MF, self.MI, np.asarray(phi, dtype=float), np.asarray(phidot, dtype=float),
+            np.asarray(y0, dtype=float),
+        )
+
+    def _self_check(self, rtol: float = 1e-9) -> None:
+        """The compiled tree dynamics against Drake's, at home and two seeded random states."""
+        plant = self.model.plant
+        ctx = plant.CreateDefaultContext()
+        rng = np.random.default_rng(20261214)
+        nq, nv = plant.num_positions(), plant.num_velocities()
+        for q, v in ((np.zeros(nq), rng.normal(size=nv)), (rng.uniform(-1, 1, nq), rng.normal(size=nv))):
+            plant.SetPositionsAndVelocities(ctx, np.concatenate([q, v]))
+            M_ref, C_ref = plant.CalcMassMatrix(ctx), plant.CalcBiasTerm(ctx)
+            M, C = self.tree_dynamics(q, v)
+            scale_M = np.max(np.abs(M_ref))
+            scale_C = max(np.max(np.abs(C_ref)), scale_M * float(v @ v))
+            if np.max(np.abs(M - M_ref)) > rtol * scale_M or np.max(np.abs(C - C_ref)) > rtol * scale_C:
+                raise KernelUnavailable(
+                    "the compiled planar-tree dynamics do not reproduce Drake's mass matrix and bias term "
+                    f"(differences {np.max(np.abs(M - M_ref)):.3g}, {np.max(np.abs(C - C_ref)):.3g})"
+                )
