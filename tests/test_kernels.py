@@ -1,0 +1,248 @@
+"""The compiled kernel against the Python reference: the mechanism, every law, the estimator,
+the hold compensation and the exact plant, over seeded random states.
+
+Tolerance: 1e-12 relative to each quantity's size. The kernel repeats the reference's
+operations in the same order, but its small solves (LU with partial pivoting, Cholesky,
+Jacobi for a spectral norm) are not LAPACK's, so results differ by rounding (~1e-16)
+amplified by the conditioning of G~ and I* (cond ~1e3-1e4 here): measured worst 7e-13.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+
+import numpy as np
+import pytest
+
+from mami_drake.control import common
+from mami_drake.control.laws import (
+    Adaptive,
+    MamiDecomposition,
+    MinimumTorque,
+    ResolvedAcceleration,
+    Robust,
+    Stabilizing,
+)
+from mami_drake.control.common import AssumptionViolation
+from mami_drake.control.sampled import SampledMamiController
+from mami_drake.kernels import compiled as K
+from mami_drake.kernels.mechanism import KernelUnavailable, MechanismKernel
+from mami_drake.mechanisms import ClosureError, load_mechanism
+from mami_drake.trajectories import TrajectoryParameters
+
+RTOL = 1e-12
+
+
+def close(a, b, rtol=RTOL, floor=1e-9):
+    """max |a - b| <= rtol max(|b|_max, floor): rounding relative to the quantity's size."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape
+    scale = max(float(np.max(np.abs(b))) if b.size else 0.0, floor)
+    err = float(np.max(np.abs(a - b))) if b.size else 0.0
+    assert err <= rtol * scale, (err, scale)
+
+
+@pytest.fixture(scope="module")
+def models():
+    nominal = load_mechanism("parallel")
+    return nominal, nominal.with_payload_mass(1.2 * nominal.payload_mass)
+
+
+def random_state(model, rng):
+    """A reachable state near the workspace's middle: phi_l within 0.1 rad, phi_s 0.02 rad."""
+    phi = np.concatenate([rng.uniform(-0.1, 0.1, 3), rng.uniform(-0.02, 0.02, 3)])
+    phidot = rng.normal(scale=0.5, size=6)
+    return phi, phidot
+
+
+def plant_state(model, phi, phidot):
+    rs = model.reduced_state(phi, phidot)
+    return np.concatenate([rs.solution.q, rs.v])
+
+
+def test_singularity_ratio_is_the_reference_one():
+    assert K.SINGULARITY_RATIO == common.SINGULARITY_RATIO
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_tree_dynamics_are_drakes_mass_matrix_and_bias_term(models, seed):
+    model = models[0]
+    kernel = model.compiled_kernel()
+    plant = model.plant
+    ctx = plant.CreateDefaultContext()
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-np.pi, np.pi, plant.num_positions())  # any tree configuration, not only closed ones
+    v = rng.normal(size=plant.num_velocities())
+    plant.SetPositionsAndVelocities(ctx, np.concatenate([q, v]))
+    M, Cv = kernel.tree_dynamics(q, v)
+    close(M, plant.CalcMassMatrix(ctx))
+    close(Cv, plant.CalcBiasTerm(ctx))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_model_step_is_the_reference_step(models, seed):
+    model = models[0]
+    kernel = model.compiled_kernel()
+    rng = np.random.default_rng(100 + seed)
+    for _ in range(10):
+        phi, phidot = random_state(model, rng)
+        ref = model.step(phi, phidot)
+        out = kernel.step(phi, phidot, kernel.y_home())
+        assert out["status"] == K.OK
+        I_m, N_m = model.payload_sensitivity(ref)
+        phidot_l = phidot.copy()
+        phidot_l[model.n_macro :] = 0.0
+        for name, want in (
+            ("inertia", ref.inertia),
+            ("bias", ref.bias),
+            ("G_tilde", ref.G_tilde),
+            ("H_tilde_phidot", ref.H_tilde_phidot),
+            ("q", ref.q),
+            ("v", ref.v),
+            ("I_m", I_m),
+            ("N_m", N_m),
+            ("h_ll", model.task_bias(ref, phidot_l)),
+        ):
+            close(out[name], want)
+        close(out["U"], np.concatenate([ref.actual.u, ref.virtual.u]))
+        close(out["U_dot"], np.concatenate([ref.actual.u_dot, ref.virtual.u_dot]))
+
+
+def test_warm_start_from_the_measured_q_is_the_reference_hint(models):
+    model = models[0]
+    kernel = model.compiled_kernel()
+    rng = np.random.default_rng(7)
+    phi, _ = random_state(model, rng)
+    q = model.solve_closure(phi).q
+    close(kernel.y_from_positions(q), model.kinematics.y_from_positions(q))
+
+
+LAW_CASES = {
+    "robust weighted oracle": (Robust(), None),
+    "robust weighted interval": (Robust(bounds="interval"), None),
+    "robust paper oracle": (Robust(form="paper"), None),
+    # r small enough that the paper form's interval bound holds (r m~ ||I~^-1 I_m|| < 1).
+    "robust paper interval": (Robust(form="paper", bounds="interval", relative_mass_uncertainty=0.01), None),
+    "robust, hold compensation": (Robust(), 1e-3),
+    "stabilizing": (Stabilizing(), None),
+    "stabilizing, hold compensation": (Stabilizing(), 1e-3),
+    "adaptive": (Adaptive(), None),
+    "adaptive, hold compensation": (Adaptive(), 1e-3),
+    "resolved acceleration": (ResolvedAcceleration(), None),
+    "minimum torque": (MinimumTorque(), None),
+    "MAMI decomposition": (MamiDecomposition(), None),
+}
+
+
+@pytest.mark.parametrize("case", list(LAW_CASES))
+def test_every_law_compiled_is_its_python_reference(models, case):
+    settings, hold = LAW_CASES[case]
+    nominal, true = models
+    c = SampledMamiController(settings=settings, model=nominal, true_model=true, period=1e-3, hold=hold)
+    assert c.backend == "compiled", c.kernel_unavailable_reason
+    traj = TrajectoryParameters()
+    rng = np.random.default_rng(zlib.crc32(case.encode()))
+    memory = np.zeros(c.memory_size)
+    slices = c.diagnostics_slices()
+    checked = refused = 0
+    for _ in range(15):
+        phi, phidot = random_state(nominal, rng)
+        xs = plant_state(nominal, phi, phidot)
+        t = float(rng.uniform(0.0, 1.9))
+        desired = traj.evaluate(t, nominal.home_pose)
+        ahead = traj.evaluate(t + 5e-4, nominal.home_pose)
+        try:
+            ref = c.python_period(t, xs, desired, ahead, memory)
+        except AssumptionViolation:
+            # The paper form's Assumption 1 fails at some states (docs/paper-errata.md §3.8):
+            # the kernel must refuse them too, with the reference's error.
+            with pytest.raises(AssumptionViolation):
+                c.compute_period(t, xs, desired, ahead, memory)
+            refused += 1
+            continue
+        act, diag, mem = c.compute_period(t, xs, desired, ahead, memory)
+        close(act, ref[0])
+        for name, sl in slices.items():
+            close(diag[sl], ref[1][sl], floor=1e-6)
+        close(mem, ref[2])
+        memory = ref[2]  # the estimator's sums accumulate over the samples
+        checked += 1
+    # The paper form with oracle bounds is refused at every state here (its alpha < 0 on
+    # this mechanism); every other case is compared at most states.
+    assert refused == 15 if case == "robust paper oracle" else checked >= 5
+
+
+def test_estimator_is_excited_in_the_law_comparison(models):
+    """The adaptive cases above compare the estimator's regression, not just its prior."""
+    nominal, true = models
+    c = SampledMamiController(settings=Adaptive(), model=nominal, period=1e-3)
+    rng = np.random.default_rng(3)
+    memory = np.zeros(c.memory_size)
+    traj = TrajectoryParameters()
+    for _ in range(4):
+        phi, phidot = random_state(nominal, rng)
+        xs = plant_state(nominal, phi, phidot)
+        _, diag, memory = c.compute_period(0.5, xs, traj.evaluate(0.5, nominal.home_pose), None, memory)
+    m_hat = diag[c.diagnostics_slices()["m_hat"]][0]
+    assert m_hat != nominal.payload_mass  # the regression moved the estimate
+
+
+def test_kernel_failures_raise_the_reference_errors(models):
+    nominal, true = models
+    c = SampledMamiController(settings=Robust(), model=nominal, true_model=true, period=1e-3)
+    traj = TrajectoryParameters()
+    desired = traj.evaluate(0.1, nominal.home_pose)
+    xs = plant_state(nominal, np.zeros(6), np.zeros(6))
+    bad = xs.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        c.compute_period(0.1, bad, desired)
+    # A configuration whose loops cannot close: leg angles far outside the workspace.
+    far = xs.copy()
+    for i in nominal._phi_q[:3]:
+        far[i] = 2.5
+    with pytest.raises(ClosureError, match="cannot close"):
+        c.compute_period(0.1, far, desired)
+
+
+def test_a_law_without_a_kernel_runs_the_python_path(models):
+    @dataclasses.dataclass(frozen=True)
+    class MyLaw(Stabilizing):  # a user's plug-in: the kernel does not know it
+        pass
+
+    nominal, _ = models
+    c = SampledMamiController(settings=MyLaw(), model=nominal, period=1e-3)
+    assert c.backend == "python" and "no compiled kernel" in c.kernel_unavailable_reason
+
+
+def test_the_self_check_refuses_a_kernel_that_does_not_reproduce_drake(models):
+    model = models[0]
+    k = model.compiled_kernel()
+    MF = k.MF.copy()
+    MF[k.MI[K.H_F_MASS]] *= 2.0  # a wrong mass for the first body
+    with pytest.raises(KernelUnavailable, match="do not reproduce"):
+        MechanismKernel(MF, k.MI, model)._self_check()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_exact_plant_compiled_derivative_is_the_reference(models, seed):
+    from mami_drake.plants.exact import ReducedPlant
+
+    _, true = models
+    rng = np.random.default_rng(200 + seed)
+    phi, phidot = random_state(true, rng)
+    torque = rng.normal(scale=50.0, size=6)
+    out = {}
+    for compiled in (False, True):
+        plant = ReducedPlant(true, compiled=compiled)
+        ctx = plant.CreateDefaultContext()
+        plant.SetPhiState(ctx, phi, phidot)
+        plant.get_actuation_input_port().FixValue(ctx, torque)
+        out[compiled] = (
+            plant.EvalTimeDerivatives(ctx).CopyToVector(),
+            plant.get_state_output_port().Eval(ctx),
+        )
+    assert plant._kernel is not None
+    close(out[True][0], out[False][0])
+    close(out[True][1], out[False][1])
