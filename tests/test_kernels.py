@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from mami_drake.control import common
+from mami_drake.control.common import AssumptionViolation
 from mami_drake.control.laws import (
     Adaptive,
     MamiDecomposition,
@@ -24,7 +25,6 @@ from mami_drake.control.laws import (
     Robust,
     Stabilizing,
 )
-from mami_drake.control.common import AssumptionViolation
 from mami_drake.control.sampled import SampledMamiController
 from mami_drake.kernels import compiled as K
 from mami_drake.kernels.mechanism import KernelUnavailable, MechanismKernel
@@ -163,7 +163,7 @@ def test_every_law_compiled_is_its_python_reference(models, case):
             continue
         act, diag, mem = c.compute_period(t, xs, desired, ahead, memory)
         close(act, ref[0])
-        for name, sl in slices.items():
+        for sl in slices.values():  # each diagnostic at its own scale
             close(diag[sl], ref[1][sl], floor=1e-6)
         close(mem, ref[2])
         memory = ref[2]  # the estimator's sums accumulate over the samples

@@ -122,6 +122,9 @@ class SampledMamiController(LeafSystem):
         self._actuation_state = self.DeclareDiscreteState(n)
         self._diagnostics_state = self.DeclareDiscreteState(size)
         self._memory_state = self.DeclareDiscreteState(self.memory_size)
+        self._actuation_index = int(self._actuation_state)
+        self._diagnostics_index = int(self._diagnostics_state)
+        self._memory_index = int(self._memory_state)
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
@@ -204,12 +207,32 @@ class SampledMamiController(LeafSystem):
         return xs, desired, ahead
 
     def _update(self, context, discrete_state) -> None:
-        xs, desired, ahead = self._inputs(context)
+        xs = self.state_input.Eval(context)
+        desired = self.desired_input.Eval(context)
+        ahead = desired if self.desired_ahead_input is None else self.desired_ahead_input.Eval(context)
+        if self.kernel is not None:
+            # The kernel writes the new state into Drake's (pre-initialized) discrete state.
+            from mami_drake.kernels.compiled import control_period_into
+
+            memory = discrete_state.get_mutable_value(self._memory_index)
+            before = memory.copy()
+            status = control_period_into(
+                *self.kernel,
+                context.get_time(),
+                xs,
+                desired,
+                ahead,
+                discrete_state.get_mutable_value(self._actuation_index),
+                discrete_state.get_mutable_value(self._diagnostics_index),
+                memory,
+            )
+            if status == 0:
+                return
+            self.compute_period(context.get_time(), xs, desired, ahead, before)  # raises
+            return
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         memory = context.get_discrete_state(self._memory_state).value()
-        scratch = None
-        if self.kernel is None:
-            scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
-        act, diag, mem = self.compute_period(context.get_time(), xs, desired, ahead, memory, scratch=scratch)
+        act, diag, mem = self.python_period(context.get_time(), xs, desired, ahead, memory, scratch=scratch)
         discrete_state.get_mutable_vector(self._actuation_state).SetFromVector(act)
         discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
         discrete_state.get_mutable_vector(self._memory_state).SetFromVector(mem)

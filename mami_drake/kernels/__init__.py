@@ -1,1 +1,41 @@
-"""Compiled kernels: the per-period computation as one numba call (see :mod:`.compiled`)."""
+"""Compiled kernels: the per-period computation as one numba call (see :mod:`.compiled`).
+
+The kernels are compiled on first use and cached on disk by numba (``njit(cache=True)``,
+next to the sources, or in ``NUMBA_CACHE_DIR``): the first process on a fresh checkout
+compiles them once (about 35 s on this project's 2-core CI machine), every later process
+loads them (well under a second). :func:`warm_up` does it up front; the study runner calls it
+in the parent before it starts worker processes, so a process tree compiles at most once.
+"""
+
+from __future__ import annotations
+
+import time
+
+__all__ = ["warm_up"]
+
+
+def warm_up() -> float:
+    """Compiles (or loads from numba's cache) every kernel entry point; returns the seconds taken."""
+    import numpy as np
+
+    from mami_drake.control.laws import Adaptive
+    from mami_drake.control.sampled import SampledMamiController
+    from mami_drake.kernels import compiled as K
+    from mami_drake.mechanisms import load_mechanism
+
+    start = time.perf_counter()
+    model = load_mechanism("parallel")
+    kernel = model.compiled_kernel()
+    c = SampledMamiController(settings=Adaptive(), model=model, period=1e-3, hold=1e-3)
+    MF, MI, LF, LI = c.kernel
+    n = model.n_phi
+    xs = np.concatenate([model.solve_closure(model.phi0).q, np.zeros(model.num_velocities)])
+    desired = np.concatenate([model.home_pose, np.zeros(6)])
+    memory = np.zeros(c.memory_size)
+    K.control_period_into(MF, MI, LF, LI, 0.0, xs, desired, desired, np.zeros(n), np.zeros(
+        sum(s for _, s in c.diagnostics_layout)), memory)
+    q0 = xs[: model.num_positions]
+    K.plant_derivative(MF, MI, np.concatenate([model.phi0, np.zeros(n)]), np.zeros(n), q0)
+    K.reduced_state_warm(MF, MI, model.phi0, np.zeros(n), q0)
+    kernel.step(model.phi0, np.zeros(n), kernel.y_home())
+    return time.perf_counter() - start

@@ -154,7 +154,18 @@ def lu_solve_mat(LU, perm, B):
     n, m = B.shape
     X = np.empty((n, m))
     for c in range(m):
-        X[:, c] = lu_solve_vec(LU, perm, np.ascontiguousarray(B[:, c]))
+        for i in range(n):
+            X[i, c] = B[perm[i], c]
+        for i in range(n):
+            s = X[i, c]
+            for j in range(i):
+                s -= LU[i, j] * X[j, c]
+            X[i, c] = s
+        for i in range(n - 1, -1, -1):
+            s = X[i, c]
+            for j in range(i + 1, n):
+                s -= LU[i, j] * X[j, c]
+            X[i, c] = s / LU[i, i]
     return X
 
 
@@ -262,9 +273,14 @@ def lower_solve_vec(L, b):
 
 @njit(cache=True)
 def lower_solve_mat(L, B):
-    X = np.empty(B.shape)
-    for c in range(B.shape[1]):
-        X[:, c] = lower_solve_vec(L, np.ascontiguousarray(B[:, c]))
+    n, m = B.shape
+    X = np.empty((n, m))
+    for c in range(m):
+        for i in range(n):
+            s = B[i, c]
+            for j in range(i):
+                s -= L[i, j] * X[j, c]
+            X[i, c] = s / L[i, i]
     return X
 
 
@@ -478,19 +494,18 @@ def _bias_c(parts, phidot, ydot):
 
 @njit(cache=True)
 def parallel_task(parts, phidot):
-    """(ok, D (6x6), ydot (6), b (6), J_y_inv) at a solved closure (Eqs. 2-3)."""
+    """(ok, D (6x6), ydot (6), b (6), LU, perm) at a solved closure (Eqs. 2-3), with
+    D = -(dr/dy)^-1 dr/dphi and b = -(dr/dy)^-1 c; (LU, perm) factor dr/dy for more biases."""
     J = _jacobian(parts)
-    Jy = np.ascontiguousarray(J[:, :6])
-    LU, perm, ok = lu_factor(Jy)
+    LU, perm, ok = lu_factor(J[:, :6])
     if not ok:
         z = np.zeros((6, 6))
-        return False, z, np.zeros(6), np.zeros(6), z
-    J_y_inv = lu_solve_mat(LU, perm, np.eye(6))
-    D = -mm(J_y_inv, J[:, 6:])
+        return False, z, np.zeros(6), np.zeros(6), LU, perm
+    D = -lu_solve_mat(LU, perm, J[:, 6:])
     ydot = mv(D, phidot)
     c = _bias_c(parts, phidot, ydot)
-    b = -mv(J_y_inv, c)
-    return True, D, ydot, b, J_y_inv
+    b = -lu_solve_vec(LU, perm, c)
+    return True, D, ydot, b, LU, perm
 
 
 @njit(cache=True)
@@ -664,7 +679,7 @@ def model_step(MF, MI, phi, phidot, y0):
     status, y, r, parts, it = parallel_solve(geom, phi, y0, tol, maxit)
     if status != OK:
         return status, y, np.zeros(MI[H_NQ]), np.zeros(MI[H_NV]), U, Gt, Ud, H, z, zn, z, zn, np.zeros(m)
-    ok, D, ydot, b, J_y_inv = parallel_task(parts, phidot)
+    ok, D, ydot, b, LU, perm = parallel_task(parts, phidot)
     if not ok:
         return CLOSURE_SINGULAR, y, np.zeros(MI[H_NQ]), np.zeros(MI[H_NV]), U, Gt, Ud, H, z, zn, z, zn, np.zeros(m)
     q = parallel_q(MI, phi, y)
@@ -678,7 +693,7 @@ def model_step(MF, MI, phi, phidot, y0):
     pl = phidot.copy()
     pl[nm:] = 0.0
     ydot_l = mv(D, pl)
-    b_l = -mv(J_y_inv, _bias_c(parts, pl, ydot_l))
+    b_l = -lu_solve_vec(LU, perm, _bias_c(parts, pl, ydot_l))
     h_ll = b_l[3 : 3 + m].copy()
     # The virtual closure at (phi_l, phi_s0), phidot_s = 0, from the actual solution.
     phi0 = MF[MI[H_F_PHI0] : MI[H_F_PHI0] + n]
@@ -689,7 +704,7 @@ def model_step(MF, MI, phi, phidot, y0):
     status, yv, rv, parts_v, itv = parallel_solve(geom, phi_v, y, tol, maxit)
     if status != OK:
         return status, y, q, np.zeros(MI[H_NV]), U, Gt, Ud, H, z, zn, z, zn, h_ll
-    ok, Dv, ydotv, bv, _ = parallel_task(parts_v, phidot_v)
+    ok, Dv, ydotv, bv, _, _ = parallel_task(parts_v, phidot_v)
     if not ok:
         return CLOSURE_SINGULAR, y, q, np.zeros(MI[H_NV]), U, Gt, Ud, H, z, zn, z, zn, h_ll
     for i in range(m):
@@ -721,7 +736,7 @@ def reduced_state(MF, MI, phi, phidot, y0):
     z = np.zeros((n, n))
     if status != OK:
         return status, y, np.zeros(MI[H_NQ]), np.zeros(MI[H_NV]), z, np.zeros(n)
-    ok, D, ydot, b, _ = parallel_task(parts, phidot)
+    ok, D, ydot, b, _, _ = parallel_task(parts, phidot)
     if not ok:
         return CLOSURE_SINGULAR, y, np.zeros(MI[H_NQ]), np.zeros(MI[H_NV]), z, np.zeros(n)
     q = parallel_q(MI, phi, y)
@@ -731,27 +746,39 @@ def reduced_state(MF, MI, phi, phidot, y0):
 
 
 @njit(cache=True)
-def plant_derivative(MF, MI, x, actuation, y0):
-    """The exact plant's (phidot, phiddot) at x = (phi, phidot): phiddot = I*^-1 (T - N).
+def reduced_state_warm(MF, MI, phi, phidot, q_warm):
+    """:func:`reduced_state` from the plant configuration ``q_warm`` (the exact plant's warm
+    start), retried from the home closure when Newton fails from it (as ReducedPlant does)."""
+    status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, parallel_y_from_q(MF, MI, q_warm))
+    if status != OK:
+        o = MI[H_F_YHOME]
+        status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, MF[o : o + 6].copy())
+    return status, q, v, inertia, bias
 
-    ``actuation`` is in the plant's actuator order. Returns (status, xdot, y, q, v)."""
+
+@njit(cache=True)
+def plant_derivative(MF, MI, x, actuation, q_warm):
+    """The exact plant's xdot = (phidot, I*^-1 (T - N)) at x = (phi, phidot) (Eq. 1), in one
+    call; ``actuation`` in the plant's actuator order. Returns (status, xdot)."""
     n = MI[H_NPHI]
+    xdot = np.zeros(2 * n)
+    if not all_finite(actuation):
+        return NON_FINITE, xdot
     phi = x[:n].copy()
     phidot = x[n:].copy()
-    status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, y0)
-    xdot = np.zeros(2 * n)
+    status, q, v, inertia, bias = reduced_state_warm(MF, MI, phi, phidot, q_warm)
     if status != OK:
-        return status, xdot, y, q, v
+        return status, xdot
     act = MI[MI[H_I_ACT] : MI[H_I_ACT] + n]
     torque = np.empty(n)
     for i in range(n):
         torque[act[i]] = actuation[i]
     a, ok = solve_vec(inertia, torque - bias)
     if not ok:
-        return CLOSURE_SINGULAR, xdot, y, q, v
+        return CLOSURE_SINGULAR, xdot
     xdot[:n] = phidot
     xdot[n:] = a
-    return OK, xdot, y, q, v
+    return OK, xdot
 
 
 # ------------------------------------------------------------------------------ the laws
@@ -1073,3 +1100,16 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem):
     if LI[L_ESTIMATOR] == 1:
         new_mem[1 + 2 * n : 1 + 3 * n] = torque
     return OK, act, diag, new_mem
+
+
+@njit(cache=True)
+def control_period_into(MF, MI, LF, LI, t, xs, desired, ahead, actuation, diagnostics, memory):
+    """:func:`control_period` writing into the given arrays (the controller's discrete state,
+    so a period costs no copy in Python); ``memory`` is read, then overwritten. Nothing is
+    written when the status is not OK."""
+    status, act, diag, mem = control_period(MF, MI, LF, LI, t, xs, desired, ahead, memory.copy())
+    if status == OK:
+        actuation[:] = act
+        diagnostics[:] = diag
+        memory[:] = mem
+    return status

@@ -114,6 +114,7 @@ class ReducedPlant(LeafSystem):
         # it leaves the continuous-state cache below valid).
         q0 = model.reduced_state(model.phi0, np.zeros(n)).solution.q
         self._warm_start = self.DeclareDiscreteState(q0)
+        self._warm_start_index = int(self._warm_start)
         self.DeclarePerStepDiscreteUpdateEvent(self._update_warm_start)
         self._actuation = self.DeclareVectorInputPort("actuation", n)
         self._scratch = self.DeclareCacheEntry(
@@ -187,12 +188,12 @@ class ReducedPlant(LeafSystem):
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         model = self._model
         if self._kernel is not None:
-            k = self._kernel
-            for y0 in (k.y_from_positions(previous), k.y_home()):
-                status, y, q, v, inertia, bias = k.reduced_state(phi, phidot, y0)
-                if status == 0:
-                    abstract_value.set_value(_CompiledReducedState(_CompiledSolution(q), v, inertia, bias))
-                    return
+            from mami_drake.kernels.compiled import reduced_state_warm
+
+            status, q, v, inertia, bias = reduced_state_warm(self._kernel.MF, self._kernel.MI, phi, phidot, previous)
+            if status == 0:
+                abstract_value.set_value(_CompiledReducedState(_CompiledSolution(q), v, inertia, bias))
+                return
             # Both guesses failed: the reference below raises the error with its message.
         result = None
         first_error = None
@@ -230,6 +231,19 @@ class ReducedPlant(LeafSystem):
         return torque
 
     def DoCalcTimeDerivatives(self, context, derivatives) -> None:
+        if self._kernel is not None:
+            # One compiled call (closure, I*, N, solve); the cached closure is left to the
+            # state output, which the integrator's trial stages never read.
+            from mami_drake.kernels.compiled import plant_derivative
+
+            x = context.get_continuous_state_vector().CopyToVector()
+            u = self._actuation.Eval(context) if self._actuation.HasValue(context) else np.zeros(self._n)
+            warm = context.get_discrete_state(self._warm_start_index).value()
+            status, xdot = plant_derivative(self._kernel.MF, self._kernel.MI, x, u, warm)
+            if status == 0:
+                derivatives.get_mutable_vector().SetFromVector(xdot)
+                return
+            # A failure: the reference path below raises the error with its message.
         _, phidot = self._phi_phidot(context)
         r = self._closure.Eval(context)
         phiddot = np.linalg.solve(r.inertia, self._torque(context) - r.bias)

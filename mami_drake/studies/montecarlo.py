@@ -143,13 +143,23 @@ def _run_chunk(base: Scenario, seed: int, indices: list[int], payload_range: flo
     pending = list(indices)
     current: dict = {}
     results: dict[int, dict] = {}
+    # Every run of the study plans the same motion for the same nominal model: one
+    # workspace check serves them all.
+    try:
+        check_workspace(base.models()[0], base.trajectory)
+    except RUN_ERRORS as exc:
+        return [
+            dict(index=i, seed=run_seed(seed, i), payload_error=p, initial_offset=list(o), inside=False,
+                 failed=failure_text(exc))
+            for i in indices
+            for p, o in [draw_run(seed, i, payload_range, max_offset)]
+        ]
 
     def make_simulator(generator):
         i = pending.pop(0)
         payload, offset = draw_run(seed, i, payload_range, max_offset)
         s = base.replace(payload_error=payload, initial_offset=offset, seed=run_seed(seed, i))
         built = build_diagram(s)
-        check_workspace(built.controller_model, s.trajectory)
         _set_initial_state_as_default(built, s)
         current.update(index=i, scenario=s, built=built, payload=payload, offset=offset)
         return make_sim(built, s)

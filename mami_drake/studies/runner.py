@@ -91,6 +91,11 @@ def map_runs(
                 results[i] = fn(tasks[i])
                 bar.update()
         else:
+            # Compile (or load) the kernels here, so the workers load them from numba's
+            # cache instead of each compiling them.
+            from mami_drake.kernels import warm_up
+
+            warm_up()
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
                 futures = {pool.submit(fn, tasks[i]): i for i in order}
