@@ -153,7 +153,10 @@ class SampledMamiController(LeafSystem):
         except KernelUnavailable as exc:
             self.kernel_unavailable_reason = str(exc)
             return
+        from mami_drake.kernels.compiled import control_period_into
+
         self.kernel = (mech.MF, mech.MI, LF, LI)
+        self._control_period_into = control_period_into
 
     def diagnostics_slices(self) -> dict[str, slice]:
         """Name -> slice of the ``diagnostics`` vector."""
@@ -211,14 +214,13 @@ class SampledMamiController(LeafSystem):
         desired = self.desired_input.Eval(context)
         ahead = desired if self.desired_ahead_input is None else self.desired_ahead_input.Eval(context)
         if self.kernel is not None:
-            # The kernel writes the new state into Drake's (pre-initialized) discrete state.
-            from mami_drake.kernels.compiled import control_period_into
-
+            # The kernel writes the new state into Drake's discrete state (pre-initialized
+            # with the current one), and writes nothing when it fails.
+            t = context.get_time()
             memory = discrete_state.get_mutable_value(self._memory_index)
-            before = memory.copy()
-            status = control_period_into(
+            status = self._control_period_into(
                 *self.kernel,
-                context.get_time(),
+                t,
                 xs,
                 desired,
                 ahead,
@@ -226,9 +228,8 @@ class SampledMamiController(LeafSystem):
                 discrete_state.get_mutable_value(self._diagnostics_index),
                 memory,
             )
-            if status == 0:
-                return
-            self.compute_period(context.get_time(), xs, desired, ahead, before)  # raises
+            if status != 0:
+                self.compute_period(t, xs, desired, ahead, memory.copy())  # raises the reference's error
             return
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         memory = context.get_discrete_state(self._memory_state).value()

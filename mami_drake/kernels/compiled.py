@@ -24,7 +24,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit as _njit
+
+
+def njit(*args, **kwargs):
+    """numba's njit with numpy's error model: a division by zero gives inf or NaN (caught by
+    the status checks) instead of raising inside compiled code, and loops need no checks."""
+    kwargs.setdefault("error_model", "numpy")
+    return _njit(*args, **kwargs)
 
 # Status codes (0: success).
 OK = 0
@@ -656,6 +663,15 @@ def reduced_dynamics(MF, MI, q, S, s, phidot):
 
 # ------------------------------------------------------------------------- the model step
 @njit(cache=True)
+def _failed_step(MI, status, y):
+    """model_step's return on a failure (zeros; the caller reads only the status)."""
+    n, m = MI[H_NPHI], MI[H_TASK]
+    z, zn = np.zeros((n, n)), np.zeros(n)
+    return (status, y, np.zeros(MI[H_NQ]), np.zeros(MI[H_NV]), np.zeros(2 * m), np.zeros((2 * m, n)),
+            np.zeros(2 * m), np.zeros(2 * m), z, zn, z.copy(), zn.copy(), np.zeros(m))
+
+
+@njit(cache=True)
 def model_step(MF, MI, phi, phidot, y0):
     """All of one step's model work (mechanism.step): returns (status, y, q, v, A, I*, N, I_m,
     N_m, h_ll) with A = (u, G, u_dot, Gdot phidot, u_hat, G_hat, u_hat_dot, G_hat_dot phidot)
@@ -674,14 +690,12 @@ def model_step(MF, MI, phi, phidot, y0):
     Gt = np.zeros((2 * m, n))
     Ud = np.zeros(2 * m)
     H = np.zeros(2 * m)
-    z = np.zeros((n, n))
-    zn = np.zeros(n)
     status, y, r, parts, it = parallel_solve(geom, phi, y0, tol, maxit)
     if status != OK:
-        return status, y, np.zeros(MI[H_NQ]), np.zeros(MI[H_NV]), U, Gt, Ud, H, z, zn, z, zn, np.zeros(m)
+        return _failed_step(MI, status, y)
     ok, D, ydot, b, LU, perm = parallel_task(parts, phidot)
     if not ok:
-        return CLOSURE_SINGULAR, y, np.zeros(MI[H_NQ]), np.zeros(MI[H_NV]), U, Gt, Ud, H, z, zn, z, zn, np.zeros(m)
+        return _failed_step(MI, CLOSURE_SINGULAR, y)
     q = parallel_q(MI, phi, y)
     for i in range(m):
         U[i] = y[3 + i]
@@ -703,10 +717,10 @@ def model_step(MF, MI, phi, phidot, y0):
     phidot_v[nm:] = 0.0
     status, yv, rv, parts_v, itv = parallel_solve(geom, phi_v, y, tol, maxit)
     if status != OK:
-        return status, y, q, np.zeros(MI[H_NV]), U, Gt, Ud, H, z, zn, z, zn, h_ll
+        return _failed_step(MI, status, y)
     ok, Dv, ydotv, bv, _, _ = parallel_task(parts_v, phidot_v)
     if not ok:
-        return CLOSURE_SINGULAR, y, q, np.zeros(MI[H_NV]), U, Gt, Ud, H, z, zn, z, zn, h_ll
+        return _failed_step(MI, CLOSURE_SINGULAR, y)
     for i in range(m):
         U[m + i] = yv[3 + i]
         Ud[m + i] = ydotv[3 + i]
