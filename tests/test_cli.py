@@ -129,15 +129,16 @@ def test_failure_during_the_run_is_one_line_and_exit_2(monkeypatch, capsys, tmp_
     from mami_drake.control import sampled
     from mami_drake.mechanisms.base import ClosureError
 
-    real = sampled.SampledMamiController.compute_period
+    real = sampled.SampledMamiController._update
 
-    def failing(self, t, state, desired, *args, **kw):
+    def failing(self, context, state):
+        t = context.get_time()
         if t > 0.05:  # a loop that stops closing mid-run
             raise ClosureError(f"at t={t:.4g} s: loop of leg 2 cannot close", loop=2, residual=0.01,
                                phi=np.zeros(6))
-        return real(self, t, state, desired, *args, **kw)
+        return real(self, context, state)
 
-    monkeypatch.setattr(sampled.SampledMamiController, "compute_period", failing)
+    monkeypatch.setattr(sampled.SampledMamiController, "_update", failing)
     rc = main(["simulate", "--duration", "0.1", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1

@@ -74,17 +74,23 @@ def test_sap_samples_the_state_of_the_control_instant():
     from mami_drake.control import sampled
 
     calls = []
-    real = sampled.SampledMamiController.compute_period
+    real_update = sampled.SampledMamiController._update
+    real_init = sampled.SampledMamiController._initialize
 
-    def counting(self, t, xs, *args, **kw):
-        calls.append((t, np.asarray(xs).copy()))
-        return real(self, t, xs, *args, **kw)
+    def counting(real):
+        def wrapped(self, context, state):
+            calls.append((context.get_time(), np.asarray(self.state_input.Eval(context)).copy()))
+            return real(self, context, state)
 
-    sampled.SampledMamiController.compute_period = counting
+        return wrapped
+
+    sampled.SampledMamiController._update = counting(real_update)
+    sampled.SampledMamiController._initialize = counting(real_init)
     try:
         r = simulate(Scenario(time_step=5e-4, duration=0.003, controller="stabilizing"))
     finally:
-        sampled.SampledMamiController.compute_period = real
+        sampled.SampledMamiController._update = real_update
+        sampled.SampledMamiController._initialize = real_init
     # Once per period, and once at initialization (the held value over [0, t_1 - h)); the
     # last instant's update is not run (the run ends there).
     assert len(calls) == len(r.log["t"])

@@ -109,6 +109,66 @@ def test_model_step_is_the_reference_step(models, seed):
         close(out["U_dot"], np.concatenate([ref.actual.u_dot, ref.virtual.u_dot]))
 
 
+@pytest.mark.parametrize("name", ["serial", "parallel-drake"])
+def test_generic_mechanism_step_compiled_is_the_reference(name):
+    """The planar kind: any planar tree of vertical revolute joints with point loops."""
+    model = load_mechanism(name)
+    kernel = model.compiled_kernel()
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    for _ in range(8):
+        phi = model.phi0 + np.concatenate(
+            [rng.uniform(-0.1, 0.1, model.n_macro), rng.uniform(-0.02, 0.02, model.n_micro)]
+        )
+        phidot = rng.normal(scale=0.5, size=model.n_phi)
+        ref = model.step(phi, phidot)
+        out = kernel.step(phi, phidot, kernel.home_hint())
+        assert out["status"] == K.OK
+        I_m, N_m = model.payload_sensitivity(ref)
+        phidot_l = phidot.copy()
+        phidot_l[model.n_macro :] = 0.0
+        for key, want in (
+            ("inertia", ref.inertia),
+            ("bias", ref.bias),
+            ("G_tilde", ref.G_tilde),
+            ("H_tilde_phidot", ref.H_tilde_phidot),
+            ("q", ref.q),
+            ("v", ref.v),
+            ("I_m", I_m),
+            ("N_m", N_m),
+            ("h_ll", model.task_bias(ref, phidot_l)),
+            ("U", np.concatenate([ref.actual.u, ref.virtual.u])),
+            ("U_dot", np.concatenate([ref.actual.u_dot, ref.virtual.u_dot])),
+        ):
+            close(out[key], want)
+
+
+@pytest.mark.parametrize("law", ["robust", "adaptive"])
+def test_serial_laws_compiled_are_their_python_reference(law):
+    from mami_drake.control.laws import law_settings_class
+
+    nominal = load_mechanism("serial")
+    true = nominal.with_payload_mass(1.2 * nominal.payload_mass)
+    c = SampledMamiController(settings=law_settings_class(law)(), model=nominal, true_model=true, period=1e-3,
+                              hold=1e-3 if law == "adaptive" else None)
+    assert c.backend == "compiled", c.kernel_unavailable_reason
+    rng = np.random.default_rng(11)
+    memory = np.zeros(c.memory_size)
+    traj = TrajectoryParameters(amplitude=0.05)
+    for _ in range(8):
+        phi = nominal.phi0 + np.concatenate([rng.uniform(-0.1, 0.1, 3), rng.uniform(-0.02, 0.02, 3)])
+        phidot = rng.normal(scale=0.5, size=6)
+        xs = plant_state(nominal, phi, phidot)
+        desired = traj.evaluate(0.4, nominal.home_pose)
+        ahead = traj.evaluate(0.4005, nominal.home_pose)
+        ref = c.python_period(0.4, xs, desired, ahead, memory)
+        act, diag, mem = c.compute_period(0.4, xs, desired, ahead, memory)
+        close(act, ref[0])
+        for sl in c.diagnostics_slices().values():
+            close(diag[sl], ref[1][sl], floor=1e-6)
+        close(mem, ref[2])
+        memory = ref[2]
+
+
 def test_warm_start_from_the_measured_q_is_the_reference_hint(models):
     model = models[0]
     kernel = model.compiled_kernel()
@@ -116,6 +176,7 @@ def test_warm_start_from_the_measured_q_is_the_reference_hint(models):
     phi, _ = random_state(model, rng)
     q = model.solve_closure(phi).q
     close(kernel.y_from_positions(q), model.kinematics.y_from_positions(q))
+    close(kernel.hint_from_positions(q), model.kinematics.y_from_positions(q))
 
 
 LAW_CASES = {

@@ -84,11 +84,22 @@ def test_one_python_call_per_control_period():
     np.testing.assert_allclose(calls, r.log["t"][:-1], atol=1e-12)
 
 
-def test_compiled_is_the_default_and_falls_back_to_python_where_no_kernel_exists():
+def test_compiled_is_the_default_on_every_builtin_mechanism():
     assert Scenario().controller_backend == "compiled"
-    built = build_diagram(Scenario(mechanism="serial", duration=0.1))
-    c = built.extras["sampled_controller"]
-    assert c.backend == "python" and c.kernel_unavailable_reason
+    for mechanism in ("parallel", "parallel-drake", "serial"):
+        built = build_diagram(Scenario(mechanism=mechanism, duration=0.1))
+        c = built.extras["sampled_controller"]
+        assert c.backend == "compiled", (mechanism, c.kernel_unavailable_reason)
+
+
+def test_serial_run_compiled_is_the_reference_run():
+    s = Scenario(mechanism="serial", plant="exact", controller="adaptive", amplitude=0.05, duration=0.2)
+    ref = simulate(s.replace(controller_backend="reference")).log
+    log = simulate(s).log
+    np.testing.assert_allclose(log["phi"], ref["phi"], rtol=0, atol=1e-10)
+    scale = np.max(np.abs(ref["torque"]))
+    # The last row's mid-hold desired motion lies past the run's end (see above).
+    np.testing.assert_allclose(log["torque"][:-1], ref["torque"][:-1], rtol=0, atol=1e-10 * scale)
 
 
 def test_unknown_backend_is_refused():

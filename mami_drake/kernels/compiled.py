@@ -51,9 +51,18 @@ H_KIND, H_NQ, H_NV, H_NPHI, H_NMACRO, H_TASK, H_MAXIT, H_NB = 0, 1, 2, 3, 4, 5, 
 H_F_GEOM, H_F_YHOME, H_F_W, H_F_TOL, H_F_MASS, H_F_IZZ, H_F_CSIGN, H_F_CD = 8, 9, 10, 11, 12, 13, 14, 15
 H_I_QSLOT, H_I_VSLOT, H_I_PHIX, H_I_PHIDOTX, H_I_CSTART, H_I_CJOINT, H_I_ACT = 16, 17, 18, 19, 20, 21, 22
 H_F_PHI0 = 23
-HEADER = 24
+# The planar kind (any planar tree with point-to-point loop closures, e.g. a generic
+# mechanism description): unit-payload masses, reflected rotor inertias, the points
+# (end-effector origin, then P_k, Q_k of each loop) with their chains, the passive
+# coordinates, the home closure, the home yaw.
+H_F_MASSU, H_F_IZZU, H_F_ROTOR = 24, 25, 26
+H_NPOINTS, H_NLOOPS, H_NPAS = 27, 28, 29
+H_I_PSTART, H_I_PJOINT, H_F_PSIGN, H_F_PD, H_F_PBASE = 30, 31, 32, 33, 34
+H_I_PASQ, H_I_PASV, H_F_QHOME, H_F_THETA0 = 35, 36, 37, 38
+HEADER = 39
 
 KIND_PARALLEL = 0
+KIND_PLANAR = 1
 
 # Law ids and the law header LI[0:LAW_HEADER].
 LAW_STABILIZING, LAW_ROBUST, LAW_ADAPTIVE, LAW_RESOLVED, LAW_MINTORQUE, LAW_DECOMPOSITION = 0, 1, 2, 3, 4, 5
@@ -577,7 +586,7 @@ def parallel_velocity_map(MI, D, b):
 
 # ------------------------------------------------------------------- planar tree dynamics
 @njit(cache=True)
-def tree_dynamics(MF, MI, q, v):
+def tree_dynamics_of(MF, MI, mass, izz, q, v):
     """(M, C v) of a planar tree of revolute joints about the vertical, gravity-free.
 
     Body b's centre of mass is reached from the world by the chain of joints c_1..c_k
@@ -591,8 +600,6 @@ def tree_dynamics(MF, MI, q, v):
     """
     nv = MI[H_NV]
     nb = MI[H_NB]
-    mass = MF[MI[H_F_MASS] : MI[H_F_MASS] + nb]
-    izz = MF[MI[H_F_IZZ] : MI[H_F_IZZ] + nb]
     o_start = MI[H_I_CSTART]
     o_joint = MI[H_I_CJOINT]
     o_sign = MI[H_F_CSIGN]
@@ -651,6 +658,29 @@ def tree_dynamics(MF, MI, q, v):
 
 
 @njit(cache=True)
+def tree_dynamics(MF, MI, q, v):
+    """(M, C v) of the mechanism's tree (the reflected rotor inertias on M's diagonal)."""
+    nb = MI[H_NB]
+    M, Cv = tree_dynamics_of(
+        MF, MI, MF[MI[H_F_MASS] : MI[H_F_MASS] + nb], MF[MI[H_F_IZZ] : MI[H_F_IZZ] + nb], q, v
+    )
+    if MI[H_KIND] == KIND_PLANAR:
+        rotor = MF[MI[H_F_ROTOR] : MI[H_F_ROTOR] + MI[H_NV]]
+        for j in range(MI[H_NV]):
+            M[j, j] += rotor[j]
+    return M, Cv
+
+
+@njit(cache=True)
+def payload_tree_dynamics(MF, MI, q, v):
+    """d(M, C v)/dm: the tree with the payload at unit mass and every other body massless."""
+    nb = MI[H_NB]
+    return tree_dynamics_of(
+        MF, MI, MF[MI[H_F_MASSU] : MI[H_F_MASSU] + nb], MF[MI[H_F_IZZU] : MI[H_F_IZZU] + nb], q, v
+    )
+
+
+@njit(cache=True)
 def reduced_dynamics(MF, MI, q, S, s, phidot):
     """(I*, N, v): I* = S^T M S (symmetrized), N = S^T (C v + M s), v = S phidot (Eq. 1)."""
     v = mv(S, phidot)
@@ -672,7 +702,7 @@ def _failed_step(MI, status, y):
 
 
 @njit(cache=True)
-def model_step(MF, MI, phi, phidot, y0):
+def parallel_model_step(MF, MI, phi, phidot, y0):
     """All of one step's model work (mechanism.step): returns (status, y, q, v, A, I*, N, I_m,
     N_m, h_ll) with A = (u, G, u_dot, Gdot phidot, u_hat, G_hat, u_hat_dot, G_hat_dot phidot)
     packed as the augmented rows: U (2m), Gt (2m x n) = G~, Ud (2m), H (2m) = H~ phidot.
@@ -742,7 +772,7 @@ def model_step(MF, MI, phi, phidot, y0):
 
 
 @njit(cache=True)
-def reduced_state(MF, MI, phi, phidot, y0):
+def parallel_reduced_state(MF, MI, phi, phidot, y0):
     """What the exact plant needs (mechanism.reduced_state): (status, y, q, v, I*, N)."""
     geom = MF[MI[H_F_GEOM] : MI[H_F_GEOM] + 30].reshape(3, 10)
     n = MI[H_NPHI]
@@ -759,14 +789,347 @@ def reduced_state(MF, MI, phi, phidot, y0):
     return OK, y, q, v, inertia, bias
 
 
+# ---------------------------------------------------------- planar tree with loop closures
+@njit(cache=True)
+def point_kinematics(MF, MI, k, q, v):
+    """Point k's world position p (2), Jacobian J (2 x nv), bias acceleration a (2) and its
+    body's yaw Theta and angular-velocity row w (nv), on the chain machinery of tree_dynamics."""
+    nv = MI[H_NV]
+    k0, k1 = MI[MI[H_I_PSTART] + k], MI[MI[H_I_PSTART] + k + 1]
+    o_joint, o_sign, o_d = MI[H_I_PJOINT], MI[H_F_PSIGN], MI[H_F_PD]
+    px, py = MF[MI[H_F_PBASE] + 2 * k], MF[MI[H_F_PBASE] + 2 * k + 1]
+    J = np.zeros((2, nv))
+    w = np.zeros(nv)
+    theta = 0.0
+    thetadot = 0.0
+    ax = 0.0
+    ay = 0.0
+    segx = np.empty(k1 - k0)
+    segy = np.empty(k1 - k0)
+    for i in range(k0, k1):
+        j = MI[o_joint + i]
+        sg = MF[o_sign + i]
+        theta += sg * q[j]
+        thetadot += sg * v[j]
+        c, sn = math.cos(theta), math.sin(theta)
+        dx, dy = MF[o_d + 2 * i], MF[o_d + 2 * i + 1]
+        sx = c * dx - sn * dy
+        sy = sn * dx + c * dy
+        segx[i - k0] = sx
+        segy[i - k0] = sy
+        px += sx
+        py += sy
+        w2 = thetadot * thetadot
+        ax -= w2 * sx
+        ay -= w2 * sy
+    cx = 0.0
+    cy = 0.0
+    for i in range(k1 - 1, k0 - 1, -1):
+        cx += -segy[i - k0]
+        cy += segx[i - k0]
+        j = MI[o_joint + i]
+        sg = MF[o_sign + i]
+        J[0, j] += sg * cx
+        J[1, j] += sg * cy
+        w[j] += sg
+    p = np.empty(2)
+    p[0], p[1] = px, py
+    a = np.empty(2)
+    a[0], a[1] = ax, ay
+    return p, J, a, theta, w
+
+
+@njit(cache=True)
+def planar_residual(MF, MI, q):
+    """r (2K): p_W(P_k) - p_W(Q_k), loop by loop, and max_k |r_k| (NaN-safe)."""
+    K = MI[H_NLOOPS]
+    nv = MI[H_NV]
+    r = np.empty(2 * K)
+    zero = np.zeros(nv)
+    err = 0.0
+    for k in range(K):
+        pP, _, _, _, _ = point_kinematics(MF, MI, 1 + 2 * k, q, zero)
+        pQ, _, _, _, _ = point_kinematics(MF, MI, 2 + 2 * k, q, zero)
+        r[2 * k] = pP[0] - pQ[0]
+        r[2 * k + 1] = pP[1] - pQ[1]
+        e = math.sqrt(r[2 * k] * r[2 * k] + r[2 * k + 1] * r[2 * k + 1])
+        if e != e:
+            err = np.nan
+        elif e > err:
+            err = e
+    return r, err
+
+
+@njit(cache=True)
+def planar_constraint(MF, MI, q, v):
+    """J = dr/dv (2K x nv) and its bias Jdot v (2K) at (q, v)."""
+    K = MI[H_NLOOPS]
+    nv = MI[H_NV]
+    J = np.empty((2 * K, nv))
+    bias = np.empty(2 * K)
+    for k in range(K):
+        _, JP, aP, _, _ = point_kinematics(MF, MI, 1 + 2 * k, q, v)
+        _, JQ, aQ, _, _ = point_kinematics(MF, MI, 2 + 2 * k, q, v)
+        for j in range(nv):
+            J[2 * k, j] = JP[0, j] - JQ[0, j]
+            J[2 * k + 1, j] = JP[1, j] - JQ[1, j]
+        bias[2 * k] = aP[0] - aQ[0]
+        bias[2 * k + 1] = aP[1] - aQ[1]
+    return J, bias
+
+
+@njit(cache=True)
+def planar_solve(MF, MI, phi, q_start):
+    """generic._closure: Newton on r(q) = 0 over the passive coordinates. (status, q, iterations)."""
+    n = MI[H_NPHI]
+    npas = MI[H_NPAS]
+    q = q_start.copy()
+    phi_q = MI[MI[H_I_PHIX] : MI[H_I_PHIX] + n]
+    pas_q = MI[MI[H_I_PASQ] : MI[H_I_PASQ] + npas]
+    pas_v = MI[MI[H_I_PASV] : MI[H_I_PASV] + npas]
+    for i in range(n):
+        q[phi_q[i]] = phi[i]
+    if MI[H_NLOOPS] == 0:
+        return OK, q, 0
+    tol = MF[MI[H_F_TOL]]
+    r, err = planar_residual(MF, MI, q)
+    it = 0
+    zero = np.zeros(MI[H_NV])
+    while not err <= tol:
+        if it >= MI[H_MAXIT]:
+            return CLOSURE_NO_CONVERGENCE, q, it
+        J, _ = planar_constraint(MF, MI, q, zero)
+        Jp = np.empty((2 * MI[H_NLOOPS], npas))
+        for a in range(Jp.shape[0]):
+            for b in range(npas):
+                Jp[a, b] = J[a, pas_v[b]]
+        step, ok = solve_vec(Jp, r)
+        if not ok:
+            return CLOSURE_SINGULAR, q, it
+        t = 1.0
+        while True:
+            q_new = q.copy()
+            for b in range(npas):
+                q_new[pas_q[b]] -= t * step[b]
+            r_new, err_new = planar_residual(MF, MI, q_new)
+            if err_new < err or t < 1e-4:
+                break
+            t *= 0.5
+        it += 1
+        if not err_new < err:
+            if err_new <= 10 * tol:
+                q, r, err = q_new, r_new, err_new
+                break
+            return CLOSURE_STALLED, q, it
+        q, r, err = q_new, r_new, err_new
+    return OK, q, it
+
+
+@njit(cache=True)
+def planar_velocity_map(MF, MI, q):
+    """(ok, S (nv x n), LU, perm of J_p): v = S phidot on the closure (generic._velocity_map)."""
+    n = MI[H_NPHI]
+    nv = MI[H_NV]
+    npas = MI[H_NPAS]
+    phi_v = MI[MI[H_I_PHIDOTX] : MI[H_I_PHIDOTX] + n]
+    pas_v = MI[MI[H_I_PASV] : MI[H_I_PASV] + npas]
+    nq = MI[H_NQ]
+    S = np.zeros((nv, n))
+    for i in range(n):
+        S[phi_v[i] - nq, i] = 1.0
+    Jp = np.zeros((2 * MI[H_NLOOPS], npas))
+    LU, perm, ok = lu_factor(Jp)
+    if npas == 0:
+        return True, S, LU, perm
+    J, _ = planar_constraint(MF, MI, q, np.zeros(nv))
+    Ja = np.empty((2 * MI[H_NLOOPS], n))
+    for a in range(Jp.shape[0]):
+        for b in range(npas):
+            Jp[a, b] = J[a, pas_v[b]]
+        for b in range(n):
+            Ja[a, b] = J[a, phi_v[b] - nq]
+    LU, perm, ok = lu_factor(Jp)
+    if not ok:
+        return False, S, LU, perm
+    X = lu_solve_mat(LU, perm, Ja)
+    for b in range(npas):
+        for i in range(n):
+            S[pas_v[b], i] = -X[b, i]
+    return True, S, LU, perm
+
+
+@njit(cache=True)
+def planar_acceleration(MF, MI, q, S, LU, perm, phidot):
+    """(v, s, Gdot phidot): v = S phidot, s_p = -J_p^-1 (Jdot v), Gdot phidot = J_E s + a_E."""
+    nv = MI[H_NV]
+    npas = MI[H_NPAS]
+    m = MI[H_TASK]
+    pas_v = MI[MI[H_I_PASV] : MI[H_I_PASV] + npas]
+    v = mv(S, phidot)
+    s = np.zeros(nv)
+    if npas > 0:
+        _, bias = planar_constraint(MF, MI, q, v)
+        sp = lu_solve_vec(LU, perm, bias)
+        for b in range(npas):
+            s[pas_v[b]] = -sp[b]
+    _, JE, aE, _, wE = point_kinematics(MF, MI, 0, q, v)
+    gdp = np.zeros(m)
+    for j in range(nv):
+        gdp[0] += JE[0, j] * s[j]
+        gdp[1] += JE[1, j] * s[j]
+        gdp[2] += wE[j] * s[j]
+    gdp[0] += aE[0]
+    gdp[1] += aE[1]
+    return v, s, gdp
+
+
+@njit(cache=True)
+def planar_task(MF, MI, q, S):
+    """(u, G) of the end-effector frame: its origin and yaw from home (Eq. 2)."""
+    n = MI[H_NPHI]
+    nv = MI[H_NV]
+    pE, JE, _, thE, wE = point_kinematics(MF, MI, 0, q, np.zeros(nv))
+    u = np.empty(3)
+    u[0], u[1] = pE[0], pE[1]
+    d = thE - MF[MI[H_F_THETA0]]
+    u[2] = d - 2.0 * math.pi * np.round(d / (2.0 * math.pi))  # math.remainder(d, 2 pi)
+    G = np.zeros((3, n))
+    for i in range(n):
+        for j in range(nv):
+            G[0, i] += JE[0, j] * S[j, i]
+            G[1, i] += JE[1, j] * S[j, i]
+            G[2, i] += wE[j] * S[j, i]
+    return u, G
+
+
+@njit(cache=True)
+def planar_dynamics(MF, MI, q, S, s, v):
+    """(I*, N, I_m, N_m) (Eq. 1 and the payload sensitivity), S^T M S symmetrized."""
+    M, Cv = tree_dynamics(MF, MI, q, v)
+    inertia = mm(S.T, mm(M, S))
+    inertia = 0.5 * (inertia + inertia.T)
+    bias = mv(S.T, Cv + mv(M, s))
+    Mm, Cm = payload_tree_dynamics(MF, MI, q, v)
+    I_m = mm(S.T, mm(Mm, S))
+    I_m = 0.5 * (I_m + I_m.T)
+    N_m = mv(S.T, Cm + mv(Mm, s))
+    return inertia, bias, I_m, N_m
+
+
+@njit(cache=True)
+def planar_model_step(MF, MI, phi, phidot, q_start):
+    """generic.DrakeMechanism.step compiled; returns as parallel_model_step (y = q)."""
+    n = MI[H_NPHI]
+    m = MI[H_TASK]
+    nm = MI[H_NMACRO]
+    status, q, it = planar_solve(MF, MI, phi, q_start)
+    if status != OK:
+        return _failed_step(MI, status, q)
+    ok, S, LU, perm = planar_velocity_map(MF, MI, q)
+    if not ok:
+        return _failed_step(MI, CLOSURE_SINGULAR, q)
+    v, s, gdp = planar_acceleration(MF, MI, q, S, LU, perm, phidot)
+    u, G = planar_task(MF, MI, q, S)
+    inertia, bias, I_m, N_m = planar_dynamics(MF, MI, q, S, s, v)
+    pl = phidot.copy()
+    pl[nm:] = 0.0
+    _, _, h_ll = planar_acceleration(MF, MI, q, S, LU, perm, pl)
+    # The virtual closure from the actual one moved to second order along phi_v - phi.
+    phi0 = MF[MI[H_F_PHI0] : MI[H_F_PHI0] + n]
+    phi_v = phi.copy()
+    phi_v[nm:] = phi0[nm:]
+    phidot_v = phidot.copy()
+    phidot_v[nm:] = 0.0
+    dphi = phi_v - phi
+    _, s_dphi, _ = planar_acceleration(MF, MI, q, S, LU, perm, dphi)
+    q_v = q + mv(S, dphi) + 0.5 * s_dphi
+    status, qv, itv = planar_solve(MF, MI, phi_v, q_v)
+    if status != OK:
+        return _failed_step(MI, status, q)
+    ok, Sv, LUv, permv = planar_velocity_map(MF, MI, qv)
+    if not ok:
+        return _failed_step(MI, CLOSURE_SINGULAR, q)
+    _, _, gdpv = planar_acceleration(MF, MI, qv, Sv, LUv, permv, phidot_v)
+    uv, Gv = planar_task(MF, MI, qv, Sv)
+    U = np.empty(2 * m)
+    Ud = np.empty(2 * m)
+    H = np.empty(2 * m)
+    Gt = np.zeros((2 * m, n))
+    udot = mv(G, phidot)
+    for i in range(nm, n):
+        for r in range(m):
+            Gv[r, i] = 0.0
+    udotv = mv(Gv, phidot)
+    for i in range(m):
+        U[i], U[m + i] = u[i], uv[i]
+        Ud[i], Ud[m + i] = udot[i], udotv[i]
+        H[i], H[m + i] = gdp[i], gdpv[i]
+        for j in range(n):
+            Gt[i, j] = G[i, j]
+            Gt[m + i, j] = Gv[i, j]
+    return OK, q, q, v, U, Gt, Ud, H, inertia, bias, I_m, N_m, h_ll
+
+
+@njit(cache=True)
+def planar_reduced_state(MF, MI, phi, phidot, q_start):
+    """generic.DrakeMechanism.reduced_state compiled: (status, q, q, v, I*, N)."""
+    n = MI[H_NPHI]
+    status, q, it = planar_solve(MF, MI, phi, q_start)
+    z = np.zeros((n, n))
+    if status != OK:
+        return status, q, q, np.zeros(MI[H_NV]), z, np.zeros(n)
+    ok, S, LU, perm = planar_velocity_map(MF, MI, q)
+    if not ok:
+        return CLOSURE_SINGULAR, q, q, np.zeros(MI[H_NV]), z, np.zeros(n)
+    v, s, _ = planar_acceleration(MF, MI, q, S, LU, perm, phidot)
+    M, Cv = tree_dynamics(MF, MI, q, v)
+    inertia = mm(S.T, mm(M, S))
+    inertia = 0.5 * (inertia + inertia.T)
+    bias = mv(S.T, Cv + mv(M, s))
+    return OK, q, q, v, inertia, bias
+
+
+# ------------------------------------------------------------------- the kind dispatchers
+@njit(cache=True)
+def hint_from_q(MF, MI, q):
+    """The closure's warm start from a measured plant q (y for the parallel kind, q itself)."""
+    if MI[H_KIND] == KIND_PARALLEL:
+        return parallel_y_from_q(MF, MI, q)
+    return q.copy()
+
+
+@njit(cache=True)
+def home_hint(MF, MI):
+    if MI[H_KIND] == KIND_PARALLEL:
+        o = MI[H_F_YHOME]
+        return MF[o : o + 6].copy()
+    o = MI[H_F_QHOME]
+    return MF[o : o + MI[H_NQ]].copy()
+
+
+@njit(cache=True)
+def model_step(MF, MI, phi, phidot, hint):
+    """All of one step's model work (mechanism.step), for either kind."""
+    if MI[H_KIND] == KIND_PARALLEL:
+        return parallel_model_step(MF, MI, phi, phidot, hint)
+    return planar_model_step(MF, MI, phi, phidot, hint)
+
+
+@njit(cache=True)
+def reduced_state(MF, MI, phi, phidot, hint):
+    """What the exact plant needs (mechanism.reduced_state): (status, hint', q, v, I*, N)."""
+    if MI[H_KIND] == KIND_PARALLEL:
+        return parallel_reduced_state(MF, MI, phi, phidot, hint)
+    return planar_reduced_state(MF, MI, phi, phidot, hint)
+
+
 @njit(cache=True)
 def reduced_state_warm(MF, MI, phi, phidot, q_warm):
     """:func:`reduced_state` from the plant configuration ``q_warm`` (the exact plant's warm
     start), retried from the home closure when Newton fails from it (as ReducedPlant does)."""
-    status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, parallel_y_from_q(MF, MI, q_warm))
+    status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, hint_from_q(MF, MI, q_warm))
     if status != OK:
-        o = MI[H_F_YHOME]
-        status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, MF[o : o + 6].copy())
+        status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, home_hint(MF, MI))
     return status, q, v, inertia, bias
 
 
@@ -1071,7 +1434,7 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem):
         phi[i] = xs[MI[MI[H_I_PHIX] + i]]
         phidot[i] = xs[MI[MI[H_I_PHIDOTX] + i]]
     q_meas = np.ascontiguousarray(xs[:nq])
-    y_hint = parallel_y_from_q(MF, MI, q_meas)
+    y_hint = hint_from_q(MF, MI, q_meas)
     m_hat, radius = 0.0, 0.0
     new_mem = mem.copy()
     if LI[L_ESTIMATOR] == 1:

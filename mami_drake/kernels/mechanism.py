@@ -12,6 +12,7 @@ and the caller keeps the Python path.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,16 +46,52 @@ class PlanarTree:
     body's centre of mass) [m]."""
 
 
-def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
-    """The planar tree of a finalized plant; KernelUnavailable when it is not one."""
-    ctx = plant.CreateDefaultContext()
-    plant.SetPositions(ctx, np.zeros(plant.num_positions()))
+def _joint_of_child(plant) -> dict:
+    return {int(plant.get_joint(i).child_body().index()): plant.get_joint(i) for i in plant.GetJointIndices()}
+
+
+def _chain(plant, ctx, joint_of_child, body, point_W, tolerance: float = 1e-12):
+    """The chain of ``body`` from the world to the home world point ``point_W`` (2):
+    (entries [(q index, sign, d)], the first pivot's home position), at ctx (q = 0)."""
+    world = int(plant.world_body().index())
+    chain = []
+    b = int(body.index())
+    while b != world:
+        joint = joint_of_child.get(b)
+        if joint is None:
+            raise KernelUnavailable(f"body {plant.get_body(BodyIndex(b)).name()} has no joint")
+        if isinstance(joint, RevoluteJoint):
+            axis_W = joint.frame_on_parent().CalcPoseInWorld(ctx).rotation().multiply(joint.revolute_axis())
+            if abs(abs(axis_W[2]) - 1.0) > tolerance:
+                raise KernelUnavailable(f"joint {joint.name()} does not turn about the vertical")
+            if joint.position_start() != joint.velocity_start():
+                raise KernelUnavailable(f"joint {joint.name()}: position and velocity indices differ")
+            pivot = joint.frame_on_child().CalcPoseInWorld(ctx).translation()[:2]
+            chain.append((joint.position_start(), float(np.sign(axis_W[2])), pivot))
+        elif not isinstance(joint, WeldJoint):
+            raise KernelUnavailable(f"joint {joint.name()} is a {type(joint).__name__}")
+        b = int(joint.parent_body().index())
+    chain.reverse()
+    entries = []
+    for i, (j, sg, pivot) in enumerate(chain):
+        nxt = chain[i + 1][2] if i + 1 < len(chain) else np.asarray(point_W, dtype=float)[:2]
+        entries.append((j, sg, np.asarray(nxt, dtype=float) - pivot))
+    base = chain[0][2] if chain else np.asarray(point_W, dtype=float)[:2]
+    return entries, np.asarray(base, dtype=float)
+
+
+def _zero_context(plant):
     if plant.num_positions() != plant.num_velocities():
         raise KernelUnavailable("the plant has joints whose positions and velocities differ in number")
-    joint_of_child = {}
-    for index in plant.GetJointIndices():
-        joint = plant.get_joint(index)
-        joint_of_child[int(joint.child_body().index())] = joint
+    ctx = plant.CreateDefaultContext()
+    plant.SetPositions(ctx, np.zeros(plant.num_positions()))
+    return ctx
+
+
+def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
+    """The planar tree of a finalized plant; KernelUnavailable when it is not one."""
+    ctx = _zero_context(plant)
+    joint_of_child = _joint_of_child(plant)
     world = int(plant.world_body().index())
     masses, izzs, starts, joints, signs, ds = [], [], [0], [], [], []
     for bi in range(plant.num_bodies()):
@@ -73,32 +110,13 @@ def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
         scale = max(abs(I_com[2, 2]), 1e-300)
         if abs(I_com[0, 2]) > 1e-9 * scale or abs(I_com[1, 2]) > 1e-9 * scale:
             raise KernelUnavailable(f"body {body.name()} does not turn about a principal axis")
-        com_W = X_WB.multiply(M.get_com())[:2]
-        chain = []
-        b = bi
-        while b != world:
-            joint = joint_of_child.get(b)
-            if joint is None:
-                raise KernelUnavailable(f"body {plant.get_body(BodyIndex(b)).name()} has no joint")
-            if isinstance(joint, RevoluteJoint):
-                axis_W = joint.frame_on_parent().CalcPoseInWorld(ctx).rotation().multiply(joint.revolute_axis())
-                if abs(abs(axis_W[2]) - 1.0) > tolerance:
-                    raise KernelUnavailable(f"joint {joint.name()} does not turn about the vertical")
-                if joint.position_start() != joint.velocity_start():
-                    raise KernelUnavailable(f"joint {joint.name()}: position and velocity indices differ")
-                pivot = joint.frame_on_child().CalcPoseInWorld(ctx).translation()[:2]
-                chain.append((joint.position_start(), float(np.sign(axis_W[2])), pivot))
-            elif not isinstance(joint, WeldJoint):
-                raise KernelUnavailable(f"joint {joint.name()} is a {type(joint).__name__}")
-            b = int(joint.parent_body().index())
-        chain.reverse()
-        if not chain:
+        entries, _ = _chain(plant, ctx, joint_of_child, body, X_WB.multiply(M.get_com()), tolerance)
+        if not entries:
             continue  # welded to the world: never moves
-        for i, (j, sg, pivot) in enumerate(chain):
-            nxt = chain[i + 1][2] if i + 1 < len(chain) else com_W
+        for j, sg, d in entries:
             joints.append(j)
             signs.append(sg)
-            ds.append(np.asarray(nxt, dtype=float) - pivot)
+            ds.append(d)
         starts.append(len(joints))
         masses.append(mass)
         izzs.append(I_com[2, 2])
@@ -110,6 +128,26 @@ def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
         np.array(signs),
         np.array(ds).reshape(-1, 2),
     )
+
+
+def _bodies_of(plant, tree_mass_count: int) -> list:
+    """The moving, massive bodies in planar_tree's order."""
+    ctx = _zero_context(plant)
+    world = int(plant.world_body().index())
+    joint_of_child = _joint_of_child(plant)
+    out = []
+    for bi in range(plant.num_bodies()):
+        if bi == world:
+            continue
+        body = plant.get_body(BodyIndex(bi))
+        M = body.CalcSpatialInertiaInBodyFrame(ctx)
+        if M.get_mass() == 0.0 and np.allclose(M.CalcRotationalInertia().CopyToFullMatrix3(), 0.0):
+            continue
+        entries, _ = _chain(plant, ctx, joint_of_child, body, body.EvalPoseInWorld(ctx).translation())
+        if entries:
+            out.append(body)
+    assert len(out) == tree_mass_count
+    return out
 
 
 class _Packer:
@@ -190,7 +228,111 @@ class MechanismKernel:
         kernel._self_check()
         return kernel
 
+    @classmethod
+    def from_drake(cls, mech) -> MechanismKernel:
+        """A generic mechanism (:class:`~mami_drake.mechanisms.generic.DrakeMechanism`) whose
+        plant is a planar tree of revolute joints about the vertical, its loops closed by
+        point (ball) constraints with as many planar rows as passive coordinates."""
+        plant = mech.plant
+        g = plant.gravity_field().gravity_vector()
+        if np.linalg.norm(g[:2]) > 1e-12 * max(1.0, float(np.linalg.norm(g))):
+            raise KernelUnavailable("gravity has a component in the plane of motion")
+        n_loops = mech._n_loops
+        if 2 * n_loops != mech._pas_v.size:
+            raise KernelUnavailable(
+                f"{n_loops} planar loops give {2 * n_loops} rows for {mech._pas_v.size} passive coordinates"
+            )
+        tree = planar_tree(plant)
+        ctx = _zero_context(plant)
+        joint_of_child = _joint_of_child(plant)
+        # Points: the end-effector frame's origin, then P_k (on A_k) and Q_k (on B_k) per loop.
+        points = [(mech._ee.body(), mech._ee.CalcPoseInWorld(ctx).translation())]
+        for frame_A, p_AP, frame_B, p_BQ in mech._loops:
+            points.append((frame_A.body(), frame_A.CalcPoseInWorld(ctx).multiply(np.ravel(p_AP))))
+            points.append((frame_B.body(), frame_B.CalcPoseInWorld(ctx).multiply(np.ravel(p_BQ))))
+        R_E = mech._ee.CalcPoseInWorld(ctx).rotation().matrix()
+        if abs(R_E[2, 2] - 1.0) > 1e-12:
+            raise KernelUnavailable("the end-effector frame's z axis is not world +z at home")
+        pstart, pjoint, psign, pd, pbase = [0], [], [], [], []
+        for body, p_W in points:
+            entries, base = _chain(plant, ctx, joint_of_child, body, p_W)
+            for j, sg, d in entries:
+                pjoint.append(j)
+                psign.append(sg)
+                pd.append(d)
+            pstart.append(len(pjoint))
+            pbase.append(base)
+        # The unit-payload tree: the payload at unit mass (its unit inertia fixed), nothing else.
+        bodies = _bodies_of(plant, tree.mass.size)
+        mass_u = np.array([1.0 if b.index() == mech._payload.index() else 0.0 for b in bodies])
+        izz_u = np.where(mass_u > 0, tree.izz / np.where(tree.mass > 0, tree.mass, 1.0), 0.0)
+        rotor = np.zeros(plant.num_velocities())
+        for a in plant.GetJointActuatorIndices():
+            act = plant.get_joint_actuator(a)
+            rotor[act.joint().velocity_start()] += act.default_reflected_inertia()
+        yaw_q0 = math.atan2(R_E[1, 0], R_E[0, 0])
+        p = _Packer()
+        p.header[K.H_KIND] = K.KIND_PLANAR
+        p.header[K.H_NQ] = mech.num_positions
+        p.header[K.H_NV] = mech.num_velocities
+        p.header[K.H_NPHI] = mech.n_phi
+        p.header[K.H_NMACRO] = mech.n_macro
+        p.header[K.H_TASK] = mech.task_dim
+        p.header[K.H_MAXIT] = mech.max_iterations
+        p.header[K.H_NB] = tree.mass.size
+        p.header[K.H_NPOINTS] = len(points)
+        p.header[K.H_NLOOPS] = n_loops
+        p.header[K.H_NPAS] = mech._pas_v.size
+        p.floats(K.H_F_TOL, [mech.tolerance])
+        p.floats(K.H_F_MASS, tree.mass)
+        p.floats(K.H_F_IZZ, tree.izz)
+        p.floats(K.H_F_MASSU, mass_u)
+        p.floats(K.H_F_IZZU, izz_u)
+        p.floats(K.H_F_ROTOR, rotor)
+        p.floats(K.H_F_CSIGN, tree.chain_sign)
+        p.floats(K.H_F_CD, tree.chain_d)
+        p.floats(K.H_F_PHI0, mech.phi0)
+        p.floats(K.H_F_PSIGN, psign)
+        p.floats(K.H_F_PD, np.array(pd).reshape(-1, 2))
+        p.floats(K.H_F_PBASE, np.array(pbase))
+        p.floats(K.H_F_QHOME, mech.home.q)
+        p.floats(K.H_F_THETA0, [mech._yaw0 - yaw_q0])
+        p.ints(K.H_I_PHIX, mech._phi_q)
+        p.ints(K.H_I_PHIDOTX, mech.num_positions + mech._phi_v)
+        p.ints(K.H_I_CSTART, tree.chain_start)
+        p.ints(K.H_I_CJOINT, tree.chain_joint)
+        p.ints(K.H_I_ACT, mech.actuator_phi_indices)
+        p.ints(K.H_I_PSTART, pstart)
+        p.ints(K.H_I_PJOINT, pjoint)
+        p.ints(K.H_I_PASQ, mech._pas_q)
+        p.ints(K.H_I_PASV, mech._pas_v)
+        kernel = cls(*p.arrays(), mech)
+        kernel._self_check()
+        kernel._step_check()
+        return kernel
+
+    def _step_check(self, rtol: float = 1e-9) -> None:
+        """The compiled step against the mechanism's at home with a seeded velocity."""
+        model = self.model
+        rng = np.random.default_rng(20261214)
+        phidot = rng.normal(scale=0.3, size=model.n_phi)
+        ref = model.step(model.phi0, phidot)
+        out = self.step(model.phi0, phidot, self.home_hint())
+        if out["status"] != K.OK:
+            raise KernelUnavailable(f"the compiled step fails at home (status {out['status']})")
+        for name, want in (("inertia", ref.inertia), ("bias", ref.bias), ("G_tilde", ref.G_tilde),
+                           ("H_tilde_phidot", ref.H_tilde_phidot)):
+            got = out[name]
+            if np.max(np.abs(got - want)) > rtol * max(1.0, float(np.max(np.abs(want)))):
+                raise KernelUnavailable(f"the compiled step does not reproduce the mechanism's {name} at home")
+
     # ------------------------------------------------------------------ compiled calls
+    def home_hint(self) -> np.ndarray:
+        return K.home_hint(self.MF, self.MI)
+
+    def hint_from_positions(self, q) -> np.ndarray:
+        return K.hint_from_q(self.MF, self.MI, np.ascontiguousarray(q, dtype=float))
+
     def y_from_positions(self, q) -> np.ndarray:
         return K.parallel_y_from_q(self.MF, self.MI, np.ascontiguousarray(q, dtype=float))
 

@@ -1185,6 +1185,20 @@ class DrakeMechanism:
             sol, e, err = best
         return sol
 
+    def compiled_kernel(self):
+        """This mechanism packed for the compiled kernel (:mod:`mami_drake.kernels`): a planar
+        tree of revolute joints about the vertical with planar point loops; built and checked
+        against this implementation once per object.
+
+        Raises:
+            KernelUnavailable: the mechanism is not of that kind (the message says why).
+        """
+        if getattr(self, "_kernel", None) is None:
+            from mami_drake.kernels.mechanism import MechanismKernel
+
+            self._kernel = MechanismKernel.from_drake(self)
+        return self._kernel
+
     def with_payload_mass(self, mass: float) -> DrakeMechanism:
         """The same mechanism with the payload body's mass (inertia scaled with it) set to ``mass``."""
         return DrakeMechanism(
