@@ -35,6 +35,7 @@ from mami_drake.control.laws import Adaptive, Robust
 from mami_drake.control.sampled import SampledMamiController
 from mami_drake.kernels import compiled as K
 from mami_drake.kernels import warm_up
+from mami_drake.mechanisms import load_mechanism
 from mami_drake.simulation import Scenario, initial_closure, simulate
 from mami_drake.trajectories import TrajectoryParameters
 
@@ -82,6 +83,13 @@ def stages() -> list[tuple[str, float, float]]:
     adaptive = SampledMamiController(settings=Adaptive(), model=nominal, period=1e-3, hold=1e-3)
     mem = np.zeros(adaptive.memory_size)
     _, _, mem = adaptive.python_period(0.3, xs, desired, ahead, mem)  # a seen sample: the regression runs
+    serial = load_mechanism("serial")
+    skernel = serial.compiled_kernel()
+    sphi = serial.phi0 + np.array([0.05, -0.03, 0.02, 0.01, -0.01, 0.005])
+    shint = skernel.home_hint()
+    rows.append(("serial type (generic, Drake-computed) model step",
+                 per_call(lambda: serial.step(sphi, phidot), block=300),
+                 per_call(lambda: K.model_step(skernel.MF, skernel.MI, sphi, phidot, shint))))
     rows.append(("adaptive + estimator + hold compensation, period",
                  per_call(lambda: adaptive.python_period(0.3, xs, desired, ahead, mem), block=200),
                  per_call(lambda: adaptive.compute_period(0.3, xs, desired, ahead, mem))))

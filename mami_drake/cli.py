@@ -407,6 +407,11 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         args = build_parser().parse_args(argv)
+        if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff):
+            from mami_drake.kernels import warm_up
+
+            # A fresh checkout compiles the kernels once; on a terminal, it says so first.
+            warm_up(announce=sys.stderr if sys.stderr.isatty() else None)
         return args.func(args)
     except (
         CliError,

@@ -11,12 +11,30 @@ from __future__ import annotations
 
 import time
 
-__all__ = ["warm_up"]
+__all__ = ["cache_is_warm", "warm_up"]
 
 
-def warm_up() -> float:
-    """Compiles (or loads from numba's cache) every kernel entry point; returns the seconds taken."""
+def cache_is_warm() -> bool | None:
+    """Whether numba's cache holds the kernels for the current sources (None: cannot tell)."""
+    try:
+        from mami_drake.kernels import compiled as K
+
+        return bool(K.control_period_into._cache._cache_file._load_index())  # numba internals
+    except Exception:  # noqa: BLE001 - an unknown numba layout: no answer, not an error
+        return None
+
+
+def warm_up(*, announce=None) -> float:
+    """Compiles (or loads from numba's cache) every kernel entry point; returns the seconds taken.
+
+    Args:
+        announce: a file (e.g. ``sys.stderr``) to which one line is written before compiling
+            when the cache is cold; None: silent.
+    """
     import numpy as np
+
+    if announce is not None and cache_is_warm() is False:
+        print("compiling the controller kernels (first run only; about a minute on 2 cores)...", file=announce)
 
     from mami_drake.control.laws import Adaptive
     from mami_drake.control.sampled import SampledMamiController

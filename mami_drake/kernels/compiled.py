@@ -76,7 +76,7 @@ N_LAW_SCALARS = 14
 
 # ----------------------------------------------------------------------- small linear algebra
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def mm(A, B):
     """A B (no BLAS: numba's matmul needs SciPy, and at these sizes loops are as fast)."""
     n, k = A.shape
@@ -90,7 +90,7 @@ def mm(A, B):
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def mv(A, x):
     n, k = A.shape
     y = np.zeros(n)
@@ -102,7 +102,7 @@ def mv(A, x):
     return y
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def dot(x, y):
     s = 0.0
     for i in range(x.size):
@@ -110,7 +110,7 @@ def dot(x, y):
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def lu_factor(A):
     """LU with partial pivoting of a copy of A: (LU, perm, ok)."""
     n = A.shape[0]
@@ -146,7 +146,7 @@ def lu_factor(A):
     return LU, perm, ok
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def lu_solve_vec(LU, perm, b):
     n = LU.shape[0]
     x = np.empty(n)
@@ -165,7 +165,7 @@ def lu_solve_vec(LU, perm, b):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def lu_solve_mat(LU, perm, B):
     n, m = B.shape
     X = np.empty((n, m))
@@ -185,7 +185,7 @@ def lu_solve_mat(LU, perm, B):
     return X
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def lu_det(LU, perm):
     n = LU.shape[0]
     d = 1.0
@@ -207,7 +207,7 @@ def lu_det(LU, perm):
     return sign * d
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def solve_vec(A, b):
     """(x, ok): A^-1 b by LU with partial pivoting."""
     LU, perm, ok = lu_factor(A)
@@ -216,7 +216,7 @@ def solve_vec(A, b):
     return lu_solve_vec(LU, perm, b), True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def solve_mat(A, B):
     LU, perm, ok = lu_factor(A)
     if not ok:
@@ -224,7 +224,7 @@ def solve_mat(A, B):
     return lu_solve_mat(LU, perm, B), True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def solve_checked_vec(A, b):
     """As control.common.solve_checked: (x, ok) with Hadamard's ratio test."""
     n = A.shape[0]
@@ -243,7 +243,7 @@ def solve_checked_vec(A, b):
     return lu_solve_vec(LU, perm, b), True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def solve_checked_mat(A, B):
     X = np.empty(B.shape)
     ok = True
@@ -254,7 +254,7 @@ def solve_checked_mat(A, B):
     return X, ok
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def cholesky(A):
     """(L, ok): lower-triangular L with L L^T = A."""
     n = A.shape[0]
@@ -275,7 +275,7 @@ def cholesky(A):
     return L, True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def lower_solve_vec(L, b):
     n = L.shape[0]
     x = np.empty(n)
@@ -287,7 +287,7 @@ def lower_solve_vec(L, b):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def lower_solve_mat(L, B):
     n, m = B.shape
     X = np.empty((n, m))
@@ -300,7 +300,7 @@ def lower_solve_mat(L, B):
     return X
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def norm2(x):
     s = 0.0
     for v in x.ravel():
@@ -308,7 +308,7 @@ def norm2(x):
     return math.sqrt(s)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def sym_max_eigenvalue(A):
     """Largest eigenvalue of a symmetric matrix (cyclic Jacobi)."""
     n = A.shape[0]
@@ -343,7 +343,7 @@ def sym_max_eigenvalue(A):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def gerschgorin_lower(A):
     n = A.shape[0]
     m = np.inf
@@ -367,7 +367,7 @@ def all_finite(x):
 
 
 # ------------------------------------------------------------------------ parallel closure
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _terms(geom, phi, y):
     """kinematics._terms: the residual r (6) and the per-leg parts (3 x 8)."""
     r = np.empty(6)
@@ -393,7 +393,7 @@ def _terms(geom, phi, y):
     return r, parts
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _max_abs(r):
     m = 0.0
     for v in r:
@@ -405,7 +405,7 @@ def _max_abs(r):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _jacobian(parts):
     J = np.zeros((6, 12))
     for k in range(3):
@@ -425,7 +425,7 @@ def _jacobian(parts):
     return J
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _newton_step(parts, r):
     """kinematics._newton_step: (step, ok)."""
     A = np.empty((3, 3))
@@ -457,7 +457,7 @@ def _newton_step(parts, r):
     return step, True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def parallel_solve(geom, phi, y0, tol, max_iterations):
     """kinematics._solve: (status, y, r, parts, iterations)."""
     y = y0.copy()
@@ -490,7 +490,7 @@ def parallel_solve(geom, phi, y0, tol, max_iterations):
     return OK, y, r, parts, it
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _bias_c(parts, phidot, ydot):
     """r's acceleration at zero angular accelerations (kinematics._task_from_solution)."""
     c = np.empty(6)
@@ -508,7 +508,7 @@ def _bias_c(parts, phidot, ydot):
     return c
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def parallel_task(parts, phidot):
     """(ok, D (6x6), ydot (6), b (6), LU, perm) at a solved closure (Eqs. 2-3), with
     D = -(dr/dy)^-1 dr/dphi and b = -(dr/dy)^-1 c; (LU, perm) factor dr/dy for more biases."""
@@ -524,7 +524,7 @@ def parallel_task(parts, phidot):
     return True, D, ydot, b, LU, perm
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def parallel_q(MI, phi, y):
     """kinematics._q_from."""
     nq = MI[H_NQ]
@@ -561,7 +561,7 @@ def parallel_y_from_q(MF, MI, q):
     return y
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def parallel_velocity_map(MI, D, b):
     """S (nv x 6), s (nv): kinematics.generalized_velocity_map."""
     nv = MI[H_NV]
@@ -585,7 +585,7 @@ def parallel_velocity_map(MI, D, b):
 
 
 # ------------------------------------------------------------------- planar tree dynamics
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def tree_dynamics_of(MF, MI, mass, izz, q, v):
     """(M, C v) of a planar tree of revolute joints about the vertical, gravity-free.
 
@@ -671,7 +671,7 @@ def tree_dynamics(MF, MI, q, v):
     return M, Cv
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def payload_tree_dynamics(MF, MI, q, v):
     """d(M, C v)/dm: the tree with the payload at unit mass and every other body massless."""
     nb = MI[H_NB]
@@ -680,7 +680,7 @@ def payload_tree_dynamics(MF, MI, q, v):
     )
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def reduced_dynamics(MF, MI, q, S, s, phidot):
     """(I*, N, v): I* = S^T M S (symmetrized), N = S^T (C v + M s), v = S phidot (Eq. 1)."""
     v = mv(S, phidot)
@@ -692,7 +692,7 @@ def reduced_dynamics(MF, MI, q, S, s, phidot):
 
 
 # ------------------------------------------------------------------------- the model step
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _failed_step(MI, status, y):
     """model_step's return on a failure (zeros; the caller reads only the status)."""
     n, m = MI[H_NPHI], MI[H_TASK]
@@ -701,7 +701,7 @@ def _failed_step(MI, status, y):
             np.zeros(2 * m), np.zeros(2 * m), z, zn, z.copy(), zn.copy(), np.zeros(m))
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def parallel_model_step(MF, MI, phi, phidot, y0):
     """All of one step's model work (mechanism.step): returns (status, y, q, v, A, I*, N, I_m,
     N_m, h_ll) with A = (u, G, u_dot, Gdot phidot, u_hat, G_hat, u_hat_dot, G_hat_dot phidot)
@@ -771,7 +771,7 @@ def parallel_model_step(MF, MI, phi, phidot, y0):
     return OK, y, q, v, U, Gt, Ud, H, inertia, bias, I_m, N_m, h_ll
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def parallel_reduced_state(MF, MI, phi, phidot, y0):
     """What the exact plant needs (mechanism.reduced_state): (status, y, q, v, I*, N)."""
     geom = MF[MI[H_F_GEOM] : MI[H_F_GEOM] + 30].reshape(3, 10)
@@ -790,7 +790,7 @@ def parallel_reduced_state(MF, MI, phi, phidot, y0):
 
 
 # ---------------------------------------------------------- planar tree with loop closures
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def point_kinematics(MF, MI, k, q, v):
     """Point k's world position p (2), Jacobian J (2 x nv), bias acceleration a (2) and its
     body's yaw Theta and angular-velocity row w (nv), on the chain machinery of tree_dynamics."""
@@ -839,7 +839,7 @@ def point_kinematics(MF, MI, k, q, v):
     return p, J, a, theta, w
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_residual(MF, MI, q):
     """r (2K): p_W(P_k) - p_W(Q_k), loop by loop, and max_k |r_k| (NaN-safe)."""
     K = MI[H_NLOOPS]
@@ -860,7 +860,7 @@ def planar_residual(MF, MI, q):
     return r, err
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_constraint(MF, MI, q, v):
     """J = dr/dv (2K x nv) and its bias Jdot v (2K) at (q, v)."""
     K = MI[H_NLOOPS]
@@ -878,7 +878,7 @@ def planar_constraint(MF, MI, q, v):
     return J, bias
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_solve(MF, MI, phi, q_start):
     """generic._closure: Newton on r(q) = 0 over the passive coordinates. (status, q, iterations)."""
     n = MI[H_NPHI]
@@ -925,7 +925,7 @@ def planar_solve(MF, MI, phi, q_start):
     return OK, q, it
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_velocity_map(MF, MI, q):
     """(ok, S (nv x n), LU, perm of J_p): v = S phidot on the closure (generic._velocity_map)."""
     n = MI[H_NPHI]
@@ -958,7 +958,7 @@ def planar_velocity_map(MF, MI, q):
     return True, S, LU, perm
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_acceleration(MF, MI, q, S, LU, perm, phidot):
     """(v, s, Gdot phidot): v = S phidot, s_p = -J_p^-1 (Jdot v), Gdot phidot = J_E s + a_E."""
     nv = MI[H_NV]
@@ -983,7 +983,7 @@ def planar_acceleration(MF, MI, q, S, LU, perm, phidot):
     return v, s, gdp
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_task(MF, MI, q, S):
     """(u, G) of the end-effector frame: its origin and yaw from home (Eq. 2)."""
     n = MI[H_NPHI]
@@ -1002,7 +1002,7 @@ def planar_task(MF, MI, q, S):
     return u, G
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_dynamics(MF, MI, q, S, s, v):
     """(I*, N, I_m, N_m) (Eq. 1 and the payload sensitivity), S^T M S symmetrized."""
     M, Cv = tree_dynamics(MF, MI, q, v)
@@ -1016,7 +1016,7 @@ def planar_dynamics(MF, MI, q, S, s, v):
     return inertia, bias, I_m, N_m
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_model_step(MF, MI, phi, phidot, q_start):
     """generic.DrakeMechanism.step compiled; returns as parallel_model_step (y = q)."""
     n = MI[H_NPHI]
@@ -1070,7 +1070,7 @@ def planar_model_step(MF, MI, phi, phidot, q_start):
     return OK, q, q, v, U, Gt, Ud, H, inertia, bias, I_m, N_m, h_ll
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def planar_reduced_state(MF, MI, phi, phidot, q_start):
     """generic.DrakeMechanism.reduced_state compiled: (status, q, q, v, I*, N)."""
     n = MI[H_NPHI]
@@ -1159,24 +1159,24 @@ def plant_derivative(MF, MI, x, actuation, q_warm):
 
 
 # ------------------------------------------------------------------------------ the laws
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _lambdas(LF, m):
     return LF[0 : 2 * m]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _P(LF, m):
     k = 4 * m
     return LF[2 * m : 2 * m + k * k].reshape(k, k)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _scalar(LF, m, i):
     k = 4 * m
     return LF[2 * m + k * k + i]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def augmented(U, Ud, desired, m):
     """(x = (eps, eps_dot)) (Eqs. 33, 35)."""
     x = np.empty(4 * m)
@@ -1188,7 +1188,7 @@ def augmented(U, Ud, desired, m):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def stabilizing(LF, Gt, H, inertia, bias, x, desired, m):
     """(ok, T^s, sigma) (Eqs. 74, 86-87)."""
     lam = _lambdas(LF, m)
@@ -1203,7 +1203,7 @@ def stabilizing(LF, Gt, H, inertia, bias, x, desired, m):
     return ok, bias + mv(inertia, sigma), sigma
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def robust_term(inertia, bias, Gt, P, x, sigma, form, bounds, r, m_nom, I_true, N_true, I_m, N_m):
     """laws.robust.robust_torque: (status, T^r, alpha, beta, gamma, delta, z_norm)."""
     n = inertia.shape[0]
@@ -1362,7 +1362,7 @@ def law(LF, LI, MI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, desired, m_hat,
 
 
 # ------------------------------------------------------------------------------ estimator
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint):
     """control.estimation.estimator_sample: (status, new memory (torque slot kept), m_hat, radius).
 
