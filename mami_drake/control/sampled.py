@@ -130,6 +130,7 @@ class SampledMamiController(LeafSystem):
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
             {self.nothing_ticket()},
         )
+        self._fast_update = None if self.kernel is None else self._compiled_update()
         self.DeclarePeriodicDiscreteUpdateEvent(self.period, float(offset), self._update)
         # The held value over [0, offset) is the law at the initial state (an initialization
         # event, so it also holds in contexts that Drake's RandomSimulation resets).
@@ -209,28 +210,35 @@ class SampledMamiController(LeafSystem):
         ahead = None if self.desired_ahead_input is None else self.desired_ahead_input.Eval(context)
         return xs, desired, ahead
 
-    def _update(self, context, discrete_state) -> None:
-        xs = self.state_input.Eval(context)
-        desired = self.desired_input.Eval(context)
-        ahead = desired if self.desired_ahead_input is None else self.desired_ahead_input.Eval(context)
-        if self.kernel is not None:
-            # The kernel writes the new state into Drake's discrete state (pre-initialized
-            # with the current one), and writes nothing when it fails.
+    def _compiled_update(self):
+        """The update event's callback on the compiled path, with everything it touches bound
+        to locals (the loop's one Python call stays short): the kernel writes the new state
+        into Drake's discrete state (pre-initialized with the current one), and writes
+        nothing when it fails, in which case the reference raises the error."""
+        kernel = self._control_period_into
+        MF, MI, LF, LI = self.kernel
+        state_eval = self.state_input.Eval
+        desired_eval = self.desired_input.Eval
+        ahead_eval = None if self.desired_ahead_input is None else self.desired_ahead_input.Eval
+        i_act, i_diag, i_mem = self._actuation_index, self._diagnostics_index, self._memory_index
+
+        def update(context, discrete_state) -> None:
+            xs = state_eval(context)
+            desired = desired_eval(context)
+            ahead = desired if ahead_eval is None else ahead_eval(context)
+            value = discrete_state.get_mutable_value
+            memory = value(i_mem)
             t = context.get_time()
-            memory = discrete_state.get_mutable_value(self._memory_index)
-            status = self._control_period_into(
-                *self.kernel,
-                t,
-                xs,
-                desired,
-                ahead,
-                discrete_state.get_mutable_value(self._actuation_index),
-                discrete_state.get_mutable_value(self._diagnostics_index),
-                memory,
-            )
-            if status != 0:
-                self.compute_period(t, xs, desired, ahead, memory.copy())  # raises the reference's error
+            if kernel(MF, MI, LF, LI, t, xs, desired, ahead, value(i_act), value(i_diag), memory) != 0:
+                self.compute_period(t, xs, desired, ahead, memory.copy())
+
+        return update
+
+    def _update(self, context, discrete_state) -> None:
+        if self._fast_update is not None:
+            self._fast_update(context, discrete_state)
             return
+        xs, desired, ahead = self._inputs(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         memory = context.get_discrete_state(self._memory_state).value()
         act, diag, mem = self.python_period(context.get_time(), xs, desired, ahead, memory, scratch=scratch)
