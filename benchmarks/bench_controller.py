@@ -10,10 +10,11 @@ Reported:
 1. Per stage, one call at a mid-motion state (median of timed blocks, hot caches): the model
    step (both closures, task terms, I*, N), the law with its bounds, and the whole period
    (estimator, hold compensation where the law has them), Python vs compiled.
-2. Inside the loop: the wall time of the controller's one Python call per period (the update
-   event: port reads, the kernel, the state writes) over whole paper runs, median, p99 and
-   p99.9; beside it the same percentiles of a fixed 20 us busy-wait on the same host (its
-   noise floor: a percentile of the controller cannot be told apart below it).
+2. Inside the loop, over whole runs: the controller's computation per period (the kernel
+   call, which writes the new discrete state in place) and the whole Python callback (the
+   port reads and the kernel), median, p99 and p99.9; beside them the same percentiles of a
+   fixed 20 us busy-wait on the same host (its noise floor: a tail percentile of the
+   controller cannot be told apart below it).
 3. The paper run (SAP at 1 ms, weighted robust controller, +20 % payload, every logger)
    against the same SAP plant driven open loop by that run's logged torques through a C++
    ``TrajectorySource`` (the replay baseline: same motion, so the same plant cost). Runs are
@@ -96,23 +97,41 @@ def stages() -> list[tuple[str, float, float]]:
     return rows
 
 
-def in_loop(scenario: Scenario, runs: int) -> np.ndarray:
-    """Durations [us] of every update call over ``runs`` runs of ``scenario``."""
-    times = []
-    real = SampledMamiController._update
+def in_loop(scenario: Scenario, runs: int) -> tuple[np.ndarray, np.ndarray]:
+    """Over ``runs`` runs of ``scenario``, for every update call: the controller's computation
+    (the kernel call, which writes the new discrete state) and the whole callback (the port
+    reads and the kernel) [us]."""
+    kernel_times, update_times = [], []
+    original = SampledMamiController._compiled_update
 
-    def timed(self, context, state):
-        start = time.perf_counter()
-        real(self, context, state)
-        times.append(time.perf_counter() - start)
+    def instrumented(self):
+        kernel = self._control_period_into
+        MF, MI, LF, LI = self.kernel
+        state_eval, desired_eval = self.state_input.Eval, self.desired_input.Eval
+        ahead_eval = None if self.desired_ahead_input is None else self.desired_ahead_input.Eval
+        i_act, i_diag, i_mem = self._actuation_index, self._diagnostics_index, self._memory_index
+        clock = time.perf_counter
 
-    SampledMamiController._update = timed
+        def update(context, discrete_state):
+            t0 = clock()
+            xs, desired = state_eval(context), desired_eval(context)
+            ahead = desired if ahead_eval is None else ahead_eval(context)
+            value = discrete_state.get_mutable_value
+            t1 = clock()
+            kernel(MF, MI, LF, LI, context.get_time(), xs, desired, ahead, value(i_act), value(i_diag), value(i_mem))
+            t2 = clock()
+            kernel_times.append(t2 - t1)
+            update_times.append(t2 - t0)
+
+        return update
+
+    SampledMamiController._compiled_update = instrumented
     try:
         for _ in range(runs):
             simulate(scenario)
     finally:
-        SampledMamiController._update = real
-    return 1e6 * np.array(times)
+        SampledMamiController._compiled_update = original
+    return 1e6 * np.array(kernel_times), 1e6 * np.array(update_times)
 
 
 def spin_floor(samples: int = 20000, us: float = 20.0) -> np.ndarray:
@@ -165,11 +184,14 @@ def main() -> None:
     for label, before, after in stages():
         print(f"   {label:48s} {before:8.1f}      {after:7.1f}   {before / after:6.1f}x")
     paper = Scenario(duration=args.duration)
-    print("\n2. inside the loop (the one Python call per period), paper run and adaptive:")
-    print(f"   robust, SAP 1 ms:                     {pct(in_loop(paper, 3))}")
+    print("\n2. inside the loop, every period of 3 runs: the controller's computation (the kernel call)")
+    print("   and the whole Python callback (port reads + kernel):")
     adaptive = paper.replace(controller="adaptive", time_step=5e-4)
-    print(f"   adaptive, hold comp., SAP 0.5 ms:     {pct(in_loop(adaptive, 3))}")
-    print(f"   host floor, a fixed 20 us busy-wait:  {pct(spin_floor())}")
+    for label, s in (("robust, SAP 1 ms", paper), ("adaptive + hold comp., SAP 0.5 ms", adaptive)):
+        computation, callback = in_loop(s, 3)
+        print(f"   {label:34s} computation {pct(computation)}")
+        print(f"   {'':34s} callback    {pct(callback)}")
+    print(f"   {'host floor, a fixed 20 us busy-wait':34s}             {pct(spin_floor())}")
     print("\n3. paper run / replay of its own torques (interleaved pairs, median ratio):")
     for backend in ("reference", "python", "compiled"):
         s = paper.replace(controller_backend=backend)

@@ -20,11 +20,13 @@ Targets (issue "A controller fast enough for a real 1 kHz loop"): >= 300 runs/mi
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
+from bench_controller import replay_time
 from bench_model_step import machine_info  # benchmarks/ is on sys.path when run as a script
 
-from mami_drake.simulation import Scenario
+from mami_drake.simulation import Scenario, simulate
 from mami_drake.studies.montecarlo import run_montecarlo
 
 STUDIES = {
@@ -54,6 +56,12 @@ def main() -> None:
         failed = sum(1 for r in result.runs if r.get("failed"))
         print(f"{label:20s} {runs[label]:4d} runs in {wall:6.1f} s: {60 * runs[label] / wall:6.0f} runs/min "
               f"(inside the envelope: {result.fraction_inside:.3f}, failed: {failed})")
+        if base.plant == "sap":
+            # The plant alone bounds the rate: one run's SAP plant driven by its own torques.
+            log = simulate(base).log
+            replay = statistics.median(replay_time(base, log) for _ in range(3))
+            print(f"{'':20s} the SAP plant alone, replaying a run: {replay:.2f} s, so at most "
+                  f"{args.processes * 60 / replay:.0f} runs/min on {args.processes} processes")
 
 
 if __name__ == "__main__":
