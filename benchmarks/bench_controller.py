@@ -166,6 +166,40 @@ def replay_time(scenario: Scenario, log: dict) -> float:
     return time.perf_counter() - start
 
 
+def framework_floor(scenario: Scenario, log: dict, repeats: int) -> float:
+    """Median ratio to the replay of the same wiring with the law replaced by a table lookup of
+    the run's own torques (so the motion, hence the plant's cost, is the same): what the Python
+    controller system, its ports, the C++ trajectory and the loggers cost without the law."""
+    from numba import njit
+
+    nominal = scenario.models()[0]
+    table = np.ascontiguousarray(log["torque"][:, nominal.actuator_phi_indices])
+    period = scenario.control_period
+
+    @njit
+    def lookup(MF, MI, LF, LI, t, xs, desired, ahead, actuation, diagnostics, memory):
+        k = min(int(round(t / period)) + 1, table.shape[0] - 1)  # the run's torque of this step
+        actuation[:] = table[k]
+        return 0
+
+    original = SampledMamiController._build_kernel
+
+    def patched(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        self._control_period_into = lookup
+
+    ratios = []
+    SampledMamiController._build_kernel = patched
+    try:
+        check = simulate(scenario).log
+        assert np.max(np.abs(check["phi"] - log["phi"])) < 1e-9, "the lookup does not replay the run"
+        for _ in range(repeats):
+            ratios.append(simulate(scenario).wall_time / replay_time(scenario, log))
+    finally:
+        SampledMamiController._build_kernel = original
+    return statistics.median(ratios)
+
+
 def pct(v: np.ndarray) -> str:
     return (f"median {np.median(v):6.1f}  p99 {np.percentile(v, 99):6.1f}  "
             f"p99.9 {np.percentile(v, 99.9):6.1f} us")
@@ -206,6 +240,8 @@ def main() -> None:
         steps = args.duration / s.time_step
         print(f"   {backend:9s}: run {1e6 * statistics.median(runs) / steps:6.1f} us/step, replay "
               f"{1e6 * statistics.median(replays) / steps:6.1f} us/step, ratio {statistics.median(ratios):.2f}")
+    print(f"   the same wiring, the law replaced by a lookup of the run's torques: ratio "
+          f"{framework_floor(paper, simulate(paper).log, args.repeats):.2f}")
     print("\n4. exact plant, 2 s paper run (RK3, accuracy 1e-8), wall time per backend:")
     exact = paper.replace(plant="exact")
     for backend in ("reference", "compiled"):

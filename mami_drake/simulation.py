@@ -19,6 +19,7 @@ same scenario gives identical logs.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -290,10 +291,24 @@ class Scenario:
         return TrajectoryParameters(self.amplitude, self.frequency, self.duration)
 
     def models(self):
-        """(controller's model, plant's model): the nominal and the true payload."""
-        nominal = load_mechanism(self.mechanism, payload_mass=self.nominal_payload_mass)
+        """(controller's model, plant's model): the nominal and the true payload.
+
+        A built-in mechanism's nominal model is loaded once per process and shared (a study's
+        runs differ in the true payload only): a model keeps no state between evaluations,
+        and every system gives each Context its own scratch."""
+        from mami_drake.mechanisms import BUILTIN_MECHANISMS
+
+        if self.mechanism in BUILTIN_MECHANISMS:
+            nominal = _builtin_mechanism(self.mechanism, self.nominal_payload_mass)
+        else:
+            nominal = load_mechanism(self.mechanism, payload_mass=self.nominal_payload_mass)
         true = nominal.with_payload_mass(nominal.payload_mass * (1.0 + self.payload_error))
         return nominal, true
+
+
+@functools.lru_cache(maxsize=16)
+def _builtin_mechanism(name: str, payload_mass: float | None):
+    return load_mechanism(name, payload_mass=payload_mass)
 
 
 @dataclass
