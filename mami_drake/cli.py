@@ -65,6 +65,7 @@ _SCENARIO_OPTIONS = {
     "initial_offset": "initial_offset",
     "relative_mass_uncertainty": "relative_mass_uncertainty",
     "controller_sampling": "controller_sampling",
+    "controller_backend": "controller_backend",
     "mechanism": "mechanism",
     "hold_compensation": "hold_compensation",
 }
@@ -350,6 +351,9 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--plant", choices=("sap", "exact"), default=None)
     p.add_argument("--controller-sampling", dest="controller_sampling", choices=("sampled", "continuous"),
                    default=None, help="exact plant: zero-order hold at --control-period, or continuous")
+    p.add_argument("--controller-backend", dest="controller_backend", choices=("compiled", "python", "reference"),
+                   default=None, help="the compiled kernel (default), the Python law in the same wiring, or the "
+                   "previous release's wiring (docs/compiled_kernels.md)")
     p.add_argument("--integrator-accuracy", dest="integrator_accuracy", type=float, default=None,
                    help="exact plant: target accuracy of Drake's error-controlled integrator")
     p.add_argument(

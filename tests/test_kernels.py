@@ -307,3 +307,30 @@ def test_exact_plant_compiled_derivative_is_the_reference(models, seed):
     assert plant._kernel is not None
     close(out[True][0], out[False][0])
     close(out[True][1], out[False][1])
+
+
+def test_the_runner_loads_the_kernels_before_it_starts_workers(monkeypatch):
+    """A process tree compiles the kernels at most once: the parent, before any worker."""
+    import mami_drake.kernels as kernels
+    from mami_drake.studies.runner import map_runs
+
+    calls = []
+    monkeypatch.setattr(kernels, "warm_up", lambda **kw: calls.append(kw) or 0.0)
+    assert map_runs(abs, [-1, -2], processes=2) == [1, 2]
+    assert len(calls) == 1
+    assert map_runs(abs, [-3], processes=1) == [3] and len(calls) == 1  # no workers: nothing to load
+
+
+def test_warm_up_says_when_it_compiles(monkeypatch):
+    import io
+
+    import mami_drake.kernels as kernels
+
+    out = io.StringIO()
+    monkeypatch.setattr(kernels, "cache_is_warm", lambda: False)
+    kernels.warm_up(announce=out)
+    assert "compiling the controller kernels" in out.getvalue()
+    out = io.StringIO()
+    monkeypatch.setattr(kernels, "cache_is_warm", lambda: True)
+    kernels.warm_up(announce=out)
+    assert out.getvalue() == ""
