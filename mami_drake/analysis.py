@@ -370,6 +370,23 @@ class LyapunovCheck:
     v_log_mismatch: float | None
     rtol: float
     holds: bool
+    saturated_from: float | None = None
+    """The first logged time at which a commanded torque exceeded its actuator's limit (the
+    plant then received less than the law asked for), or None."""
+
+    @property
+    def assumptions_hold(self) -> bool:
+        """Whether Theorem 1's setting held: the commanded torque reached the plant at every
+        sample. A saturated run voids the theorem from ``saturated_from`` on; ``holds`` then
+        only reports what V did."""
+        return self.saturated_from is None
+
+    @property
+    def verdict(self) -> str:
+        """"holds", "violated", or "void (saturated from t = ... s)"."""
+        if not self.assumptions_hold:
+            return f"void (saturated from t = {self.saturated_from:.4g} s)"
+        return "holds" if self.holds else "violated"
 
     def as_dict(self) -> dict:
         """Plain Python scalars (JSON-serializable) for metrics.json."""
@@ -379,6 +396,8 @@ class LyapunovCheck:
                 out[k] = v
             else:
                 out[k] = float(v)
+        out["assumptions_hold"] = self.assumptions_hold
+        out["verdict"] = self.verdict
         return out
 
 
@@ -473,7 +492,18 @@ def check_lyapunov_log(log: Mapping, gains: FeedbackGains, rtol: float = 0.0) ->
         v_log_mismatch=mismatch,
         rtol=float(rtol),
         holds=bool(worst <= rtol),
+        saturated_from=_saturated_from(log, t),
     )
+
+
+def _saturated_from(log: Mapping, t: np.ndarray) -> float | None:
+    """The first time the log marks as saturated (its ``saturated`` field), or None."""
+    if "saturated" not in log:
+        return None
+    sat = np.asarray(log["saturated"], dtype=bool)
+    if sat.shape != t.shape:
+        raise ValueError(f"log field 'saturated' must have shape {t.shape}, got {sat.shape}")
+    return float(t[np.argmax(sat)]) if sat.any() else None
 
 
 ESTIMATE_TOLERANCE = 5e-3

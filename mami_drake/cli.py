@@ -66,6 +66,8 @@ _SCENARIO_OPTIONS = {
     "relative_mass_uncertainty": "relative_mass_uncertainty",
     "controller_sampling": "controller_sampling",
     "controller_backend": "controller_backend",
+    "torque_limit_macro": "torque_limit_macro",
+    "torque_limit_micro": "torque_limit_micro",
     "mechanism": "mechanism",
     "hold_compensation": "hold_compensation",
 }
@@ -120,10 +122,13 @@ def _cmd_simulate(args) -> int:
         from mami_drake.viz.animation import write_html
 
         write_html(meshcat, args.html)
+    saturation = ""
+    if metrics.get("time_in_saturation_s"):
+        saturation = f", torque saturated for {metrics['time_in_saturation_s']:.4g} s"
     print(
         f"{scenario.controller.name}: peak position error {1e3 * metrics['peak_position_error']:.4g} mm, "
         f"peak small-joint excursion {metrics['peak_small_joint_excursion']:.4g} rad, "
-        f"peak torque {metrics['peak_torque_norm']:.4g} N m; wrote {args.out}"
+        f"peak torque {metrics['peak_torque_norm']:.4g} N m{saturation}; wrote {args.out}"
     )
     return 0
 
@@ -228,6 +233,8 @@ def _cmd_check(args) -> int:
           f"fraction of samples {d['dvdt_fraction']:.4g}")
     if d["v_log_mismatch"] is not None:
         print(f"  logged V vs V(eps):    {d['v_log_mismatch']:.3g} relative")
+    if not d["assumptions_hold"]:
+        print(f"  torque saturated from t = {d['saturated_from']:.6g} s: Theorem 1 does not apply from there")
     print(f"  Theorem 1 V bound: {'holds' if d['holds'] else 'VIOLATED'} (rtol {d['rtol']:g})")
     return 0 if d["holds"] else CHECK_VIOLATED_EXIT
 
@@ -351,6 +358,10 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--plant", choices=("sap", "exact"), default=None)
     p.add_argument("--controller-sampling", dest="controller_sampling", choices=("sampled", "continuous"),
                    default=None, help="exact plant: zero-order hold at --control-period, or continuous")
+    p.add_argument("--torque-limit-macro", dest="torque_limit_macro", type=float, default=None,
+                   help="each macro actuator's torque limit [N m] (default: the mechanism's; inf: none)")
+    p.add_argument("--torque-limit-micro", dest="torque_limit_micro", type=float, default=None,
+                   help="each micro actuator's torque limit [N m] (default: the mechanism's; inf: none)")
     p.add_argument("--controller-backend", dest="controller_backend", choices=("compiled", "python", "reference"),
                    default=None, help="the compiled kernel (default), the Python law in the same wiring, or the "
                    "previous release's wiring (docs/compiled_kernels.md)")

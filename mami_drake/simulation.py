@@ -67,6 +67,8 @@ LOG_FIELDS = (
     "phi_labels",
     "payload_mass_nominal",
     "payload_mass_true",
+    "torque_limit",
+    "saturated",
 )
 """Named arrays every run's log (``log.npz``) has; each time series has one row per sample
 time ``t``. ``n_macro`` (a scalar) splits phi's columns; ``phi_labels`` names them;
@@ -165,6 +167,12 @@ class Scenario:
     """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
     seed: int = 0
     """Seed of any random choice of the run (Monte Carlo draws use it)."""
+    torque_limit_macro: float | None = None
+    """Largest |torque| of each macro joint's actuator [N m], applied at the plant's input
+    (a saturation); None: the mechanism's default (the parallel mechanism: 250 N m, argued in
+    ParallelMechanism.default_torque_limits; a model file: its effort limits); .inf: none."""
+    torque_limit_micro: float | None = None
+    """The same for each micro joint (the parallel mechanism: 8 N m)."""
     controller_backend: str = "compiled"
     """How the controller runs: "compiled" (one compiled kernel call per control period,
     in :class:`~mami_drake.control.sampled.SampledMamiController`, with the trajectory in
@@ -212,6 +220,10 @@ class Scenario:
                     f"control_period {self.control_period} must be a whole number of SAP plant steps "
                     f"(time_step {self.time_step})"
                 )
+        for name in ("torque_limit_macro", "torque_limit_micro"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
+                raise ValueError(f"{name} must be a positive number of N m (.inf: unlimited) or null, got {v!r}")
         if self.controller_backend not in CONTROLLER_BACKENDS:
             raise ValueError(
                 f"controller_backend must be one of {CONTROLLER_BACKENDS}, got {self.controller_backend!r}"
@@ -280,6 +292,15 @@ class Scenario:
         if on is None:
             on = bool(getattr(self.controller, "hold_compensation_default", False))
         return on and self.held
+
+    def torque_limits(self, model) -> np.ndarray:
+        """Each actuated joint's torque limit [N m] in phi's order (inf: unlimited)."""
+        macro, micro = getattr(model, "default_torque_limits", (math.inf, math.inf))
+        if self.torque_limit_macro is not None:
+            macro = self.torque_limit_macro
+        if self.torque_limit_micro is not None:
+            micro = self.torque_limit_micro
+        return np.concatenate([np.full(model.n_macro, float(macro)), np.full(model.n_micro, float(micro))])
 
     @property
     def gains(self):
@@ -380,6 +401,18 @@ def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat):
     return plant, state_port, actuation_port, sap, exact, extras
 
 
+def _saturated(builder, port, limits: np.ndarray, name: str):
+    """``port`` through Drake's Saturation at +-limits (C++), or ``port`` when none is finite."""
+    if not np.any(np.isfinite(limits)):
+        return port
+    from pydrake.systems.primitives import Saturation
+
+    sat = builder.AddSystem(Saturation(-limits, limits))
+    sat.set_name(name)
+    builder.Connect(port, sat.get_input_port())
+    return sat.get_output_port()
+
+
 def _sampler_timing(s: Scenario) -> tuple[float, float]:
     """(shift, sample offset) of the control samplers.
 
@@ -400,6 +433,8 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     s = scenario
     builder = DiagramBuilder()
     controller_model, plant_model = s.models()
+    limits = s.torque_limits(controller_model)
+    limits_act = limits[np.asarray(controller_model.actuator_phi_indices)]
     hold = s.control_period if s.compensates_hold else None
     shift, sample_offset = _sampler_timing(s)
     traj = builder.AddSystem(
@@ -432,7 +467,11 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         )
         estimator.set_name("payload_estimator")
         builder.Connect(state_port, estimator.state_input)
-        builder.Connect(controller.torque_output, estimator.torque_input)
+        # Anti-windup: the estimator regresses on the torque the plant receives.
+        builder.Connect(
+            _saturated(builder, controller.torque_output, limits, "estimator_torque_saturation"),
+            estimator.torque_input,
+        )
         builder.Connect(estimator.estimate_output, controller.law_inputs["payload_estimate"])
     if hold is not None:
         builder.Connect(traj.desired_ahead_output, controller.desired_ahead_input)
@@ -443,10 +482,10 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         zoh = builder.AddSystem(ZeroOrderHold(s.control_period, controller_model.n_phi, sample_offset))
         zoh.set_name("control_sample_and_hold")
         builder.Connect(controller.actuation_output, zoh.get_input_port())
-        builder.Connect(zoh.get_output_port(), actuation_port)
+        builder.Connect(_saturated(builder, zoh.get_output_port(), limits_act, "torque_limits"), actuation_port)
         holds = [zoh]
     else:
-        builder.Connect(controller.actuation_output, actuation_port)
+        builder.Connect(_saturated(builder, controller.actuation_output, limits_act, "torque_limits"), actuation_port)
         holds = []
     period = s.control_period
     diagnostics_port = controller.diagnostics_output
@@ -470,6 +509,7 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     diagram.set_name("mami_simulation")
     built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
     built.extras.update(extras)
+    built.extras["torque_limits"] = limits
     # The holds that sample before the first control instant start from the controller's
     # output at t = 0 (set_initial_state), not from Drake's default zeros.
     built.extras["early_holds"] = holds if shift else []
@@ -484,6 +524,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
 
     builder = DiagramBuilder()
     controller_model, plant_model = s.models()
+    limits = s.torque_limits(controller_model)
     hold = s.control_period if s.compensates_hold else None
     shift, sample_offset = _sampler_timing(s)
     shifts = {"desired": 0.0, "desired_control": shift}
@@ -498,6 +539,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
             period=s.control_period,
             offset=sample_offset,
             hold=hold,
+            torque_limits=limits,
             backend="python" if s.controller_backend == "python" else "compiled",
             # With a sample at every SAP step, the first step is the previous release's
             # feedthrough evaluation: at the desired motion of t = 0, not of the next step.
@@ -514,7 +556,8 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
     if hold is not None:
         builder.Connect(traj.outputs["desired_ahead"], controller.desired_ahead_input)
     builder.Connect(state_port, controller.state_input)
-    builder.Connect(controller.actuation_output, actuation_port)
+    limits_act = limits[np.asarray(controller_model.actuator_phi_indices)]
+    builder.Connect(_saturated(builder, controller.actuation_output, limits_act, "torque_limits"), actuation_port)
     period = s.control_period
     loggers = {
         "desired": LogVectorOutput(traj.outputs["desired"], builder, period),
@@ -528,6 +571,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
     built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
     built.extras.update(extras)
     built.extras["sampled_controller"] = controller
+    built.extras["torque_limits"] = limits
     built.extras["early_holds"] = []
     # On the exact plant the loggers publish at t_k before the update of t_k: the logged
     # diagnostics of t_k are the evaluation of t_(k-1) (collect_log realigns them).
@@ -649,6 +693,9 @@ def collect_log(built: BuiltDiagram, context) -> dict:
     for name, sl in built.controller.diagnostics_slices().items():
         col = diag[:, sl]
         log[name] = col[:, 0] if sl.stop - sl.start == 1 else col
+    limits = built.extras.get("torque_limits", np.full(model.n_phi, np.inf))
+    log["torque_limit"] = np.asarray(limits, dtype=float)
+    log["saturated"] = np.any(np.abs(log["torque"]) > log["torque_limit"], axis=1)
     log["e"] = log["eps"][:, 0:m]
     log["e_bar"] = log["eps"][:, m : 2 * m]
     log["n_macro"] = np.array(model.n_macro)
@@ -676,6 +723,15 @@ def compute_metrics(log: dict, *, wall_time: float | None = None) -> dict:
     m["peak_torque_norm"] = float(np.max(tn))
     m["rms_torque_norm"] = float(np.sqrt(np.mean(tn**2)))
     m["torque_total_variation"] = float(np.sum(np.linalg.norm(np.diff(torque, axis=0), axis=1)))
+    if "torque_limit" in log:
+        # The commanded torque is held over each period: a sample beyond a limit saturates the
+        # plant's input for that period.
+        limit = np.asarray(log["torque_limit"], dtype=float)
+        period = float(np.median(np.diff(log["t"]))) if len(log["t"]) > 1 else 0.0
+        over = np.abs(torque) > limit
+        m["time_in_saturation_s"] = float(np.count_nonzero(np.any(over, axis=1)) * period)
+        m["time_in_saturation_macro_s"] = float(np.count_nonzero(np.any(over[:, :n_macro], axis=1)) * period)
+        m["time_in_saturation_micro_s"] = float(np.count_nonzero(np.any(over[:, n_macro:], axis=1)) * period)
     m["samples"] = int(len(log["t"]))
     if wall_time is not None:
         m["wall_time_s"] = float(wall_time)

@@ -52,6 +52,8 @@ ALTERED = Scenario(
     ),
     initial_offset=(0.001, -0.002, 0.003),
     seed=42,
+    torque_limit_macro=300.0,
+    torque_limit_micro=float("inf"),
     controller_backend="python",
 )
 

@@ -82,6 +82,7 @@ class SampledMamiController(LeafSystem):
         hold: float | None = None,
         backend: str = "compiled",
         initial_desired=None,
+        torque_limits=None,
     ):
         super().__init__()
         if backend not in BACKENDS:
@@ -103,6 +104,14 @@ class SampledMamiController(LeafSystem):
         n = model.n_phi
         self._n = n
         self._actuator_phi = np.asarray(model.actuator_phi_indices)
+        limits = np.full(n, np.inf) if torque_limits is None else np.asarray(torque_limits, dtype=float)
+        if limits.shape != (n,) or np.any(np.isnan(limits)) or np.any(limits <= 0):
+            raise ValueError(f"torque_limits must be {n} positive numbers (inf: none), got {torque_limits!r}")
+        self.torque_limits = limits
+        """Each actuator's limit in phi's order: the plant receives the torque clipped to it
+        (a Saturation after this system), so the estimator regresses on the clipped torque
+        (anti-windup). The law itself commands unclipped; the hold compensation's prediction
+        uses the commanded torque."""
         self.kernel = None
         self.kernel_unavailable_reason = None
         if backend == "compiled":
@@ -149,7 +158,8 @@ class SampledMamiController(LeafSystem):
                 raise KernelUnavailable(f"mechanism {model.name!r} has no compiled kernel")
             mech = get()
             LF, LI = pack_law(
-                settings, model, true_model=true_model, law=self.reference.law, hold=hold, period=self.period
+                settings, model, true_model=true_model, law=self.reference.law, hold=hold, period=self.period,
+                torque_limits=self.torque_limits,
             )
         except KernelUnavailable as exc:
             self.kernel_unavailable_reason = str(exc)
@@ -201,7 +211,7 @@ class SampledMamiController(LeafSystem):
         torque = np.asarray(out["torque"], dtype=float)
         if self.estimator is not None:
             n = self._n
-            new_memory[1 + 2 * n : 1 + 3 * n] = torque
+            new_memory[1 + 2 * n : 1 + 3 * n] = np.clip(torque, -self.torque_limits, self.torque_limits)
         return torque[self._actuator_phi], self.reference._diagnostics_vector(out), new_memory
 
     def _inputs(self, context):

@@ -70,7 +70,7 @@ L_ID, L_FORM, L_BOUNDS, L_HOLD, L_ESTIMATOR, L_NDIAG = 0, 1, 2, 3, 4, 5
 LAW_HEADER = 6
 # LF layout: [lambdas (2m), P (4m x 4m), r, m_nom, oracle_dm, lambda_e, lambda_virtual, tau,
 #             est: forgetting, min_excitation, confidence, radius_floor*m_nom, m_low, m_high,
-#             declared_radius, period]
+#             declared_radius, period, torque limits (n, phi's order; inf: none)]
 N_LAW_SCALARS = 14
 
 
@@ -1475,7 +1475,10 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem):
     for i in range(n):
         act[i] = torque[amap[i]]
     if LI[L_ESTIMATOR] == 1:
-        new_mem[1 + 2 * n : 1 + 3 * n] = torque
+        # Anti-windup: the estimator regresses on the torque the plant receives.
+        limits = LF[2 * m + 16 * m * m + N_LAW_SCALARS : 2 * m + 16 * m * m + N_LAW_SCALARS + n]
+        for i in range(n):
+            new_mem[1 + 2 * n + i] = min(max(torque[i], -limits[i]), limits[i])
     return OK, act, diag, new_mem
 
 

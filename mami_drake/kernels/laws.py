@@ -42,7 +42,9 @@ _LAW_DIAGNOSTICS = {
 }
 
 
-def pack_law(settings, model, *, true_model=None, law=None, hold: float | None = None, period: float):
+def pack_law(
+    settings, model, *, true_model=None, law=None, hold: float | None = None, period: float, torque_limits=None
+):
     """(LF, LI) of ``settings`` on ``model`` (the controller's), with the control period and
     the hold compensation (``hold``: the hold's duration, or None).
 
@@ -81,7 +83,10 @@ def pack_law(settings, model, *, true_model=None, law=None, hold: float | None =
         )
     scalars = np.array([r, m_nom, oracle_dm, lam_e, lam_v, tau, *est])
     assert scalars.size == K.N_LAW_SCALARS
-    LF = np.concatenate([np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(), scalars])
+    limits = np.full(model.n_phi, np.inf) if torque_limits is None else np.asarray(torque_limits, dtype=float)
+    LF = np.concatenate(
+        [np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(), scalars, limits]
+    )
     LI = np.zeros(K.LAW_HEADER, dtype=np.int64)
     LI[K.L_ID] = lid
     LI[K.L_FORM] = 0 if getattr(settings, "form", "weighted") == "weighted" else 1

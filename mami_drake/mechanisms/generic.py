@@ -632,6 +632,14 @@ class DrakeMechanism:
             [self._q_default[self._phi_q[: self.n_macro]], np.array(desc.micro_nominal)]
         )
         self.payload_mass = float(mass)
+        # The model file's actuator effort limits (<limit><effort>), inf where it gives none.
+        effort = {plant.get_joint_actuator(a).joint().index(): plant.get_joint_actuator(a).effort_limit()
+                  for a in plant.GetJointActuatorIndices()}
+        macro = [effort[j.index()] for j in joints[: desc.n_macro]]
+        micro = [effort[j.index()] for j in joints[desc.n_macro :]]
+        self.default_torque_limits = (float(max(macro)), float(max(micro)))
+        """Largest |torque| of each (macro, micro) actuator [N m] when a scenario sets none:
+        the largest effort limit the model file gives each group (inf: unlimited)."""
 
     def _make_contexts(self) -> None:
         plant = self.plant

@@ -91,6 +91,13 @@ duration: 2.0
 initial_offset: [0.0, 0.0, 0.0]
 # project: seed of any random choice (Monte Carlo draws); the paper's run is deterministic.
 seed: 0
+# project: each macro actuator's torque limit [N m], a saturation at the plant's input; null:
+# the mechanism's default (the parallel mechanism: 250 N m, about twice the paper motion's
+# peak of 126-137 N m); .inf: unlimited.
+torque_limit_macro: null
+# project: the same for each micro actuator (the parallel mechanism: 8 N m, about twice the
+# paper motion's peak of 3.7-3.9 N m).
+torque_limit_micro: null
 # project: how the controller runs: "compiled" (one compiled kernel call per control period,
 # the trajectory in Drake's C++ systems), "python" (the same wiring, the Python law) or
 # "reference" (the previous release's wiring: a feedthrough controller and zero-order holds).

@@ -181,6 +181,17 @@ class MamiModel:
     task_dim = 3
     n_phi = 2 * NUM_LEGS
 
+    default_torque_limits = (250.0, 8.0)
+    """Largest |torque| of each (macro, micro) actuator [N m], when a scenario sets none.
+
+    Sized for the paper's motion with a 100 % margin. In the horizontal plane gravity does no
+    work, so the torques are those that accelerate the links and the plate: over the paper's
+    comparison (every controller but Prop. 2, both plants, +-20 % payload) the macro joints
+    peak at 126-137 N m (a 20 kg, 1 m proximal and distal link pair carrying a third of the
+    30 kg plate through 1.5 m/s^2) and the micro joints at 3.7-3.9 N m (a 5 kg, 5 cm link
+    correcting the plate's error); 250 and 8 N m leave the paper's controllers unsaturated and
+    stop a law that asks for much more (Prop. 2 asks its micro joints for 71 N m)."""
+
     @property
     def payload_mass(self) -> float:
         """The plate's mass with its payload [kg] (the payload body is the plate)."""
