@@ -125,6 +125,9 @@ def _cmd_simulate(args) -> int:
     saturation = ""
     if metrics.get("time_in_saturation_s"):
         saturation = f", torque saturated for {metrics['time_in_saturation_s']:.4g} s"
+    if metrics.get("payload_within_declared_set") is False:
+        saturation += (f"; the true payload (error {scenario.payload_error:+g}) is outside the declared set "
+                       f"(+-{scenario.controller.relative_mass_uncertainty:g}): Theorem 1 does not apply")
     print(
         f"{scenario.controller.name}: peak position error {1e3 * metrics['peak_position_error']:.4g} mm, "
         f"peak small-joint excursion {metrics['peak_small_joint_excursion']:.4g} rad, "

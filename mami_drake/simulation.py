@@ -32,7 +32,7 @@ from pydrake.systems.primitives import LogVectorOutput
 from mami_drake.control.laws import LAWS, ControllerSettings, Robust, law_settings_class
 from mami_drake.control.system import MamiController
 from mami_drake.mechanisms import PLANAR_TASK_DIM, ClosureError, ClosureSolution, load_mechanism
-from mami_drake.trajectories import PaperTrajectory, TrajectoryParameters, check_workspace
+from mami_drake.trajectories import PaperTrajectory, TrajectoryParameters, check_planned_torque, check_workspace
 
 __all__ = [
     "Scenario",
@@ -47,6 +47,9 @@ __all__ = [
 ]
 
 PLANTS = ("sap", "exact")
+MAX_DURATION = 600.0
+"""The longest run accepted [s]: at 1 kHz its log holds 600 000 samples (about 0.3 GB for the
+parallel mechanism's robust law); a longer one is refused up front, not by a MemoryError."""
 CONTROLLER_BACKENDS = ("compiled", "python", "reference")
 
 LOG_FIELDS = (
@@ -240,6 +243,11 @@ class Scenario:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         TrajectoryParameters(self.amplitude, self.frequency, self.duration)
+        if self.duration > MAX_DURATION:
+            raise ValueError(
+                f"duration {self.duration:g} s is longer than the limit of {MAX_DURATION:g} s (a run keeps "
+                "every sample of its log in memory; split a longer study into runs)"
+            )
 
     def replace(self, **changes) -> Scenario:
         """A copy with ``changes``. Fields of the controller's settings may be given flat
@@ -292,6 +300,18 @@ class Scenario:
         if on is None:
             on = bool(getattr(self.controller, "hold_compensation_default", False))
         return on and self.held
+
+    @property
+    def payload_within_declared_set(self) -> bool | None:
+        """Whether the true payload lies in the set the law declares (|payload_error| <= r for
+        the robust law with interval bounds and the adaptive law); None for a law that declares
+        none. Outside it, Theorem 1's bounds do not cover the plant: the run is an experiment,
+        not a verification."""
+        c = self.controller
+        declares = getattr(c, "bounds", None) == "interval" or hasattr(c, "make_estimator")
+        if not declares:
+            return None
+        return abs(self.payload_error) <= c.relative_mass_uncertainty * (1.0 + 1e-12)
 
     def torque_limits(self, model) -> np.ndarray:
         """Each actuated joint's torque limit [N m] in phi's order (inf: unlimited)."""
@@ -637,6 +657,7 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
     s = scenario
     built = build_diagram(s, meshcat=meshcat)
     check_workspace(built.controller_model, s.trajectory)
+    check_planned_torque(built.controller_model, s.trajectory, s.torque_limits(built.controller_model))
     simulator = make_simulator(built, s)
     context = simulator.get_mutable_context()
     set_initial_state(built, context, s)
@@ -662,6 +683,8 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
         visualizer.PublishRecording()
     log = collect_log(built, context)
     metrics = compute_metrics(log, wall_time=wall)
+    if s.payload_within_declared_set is not None:
+        metrics["payload_within_declared_set"] = s.payload_within_declared_set
     return SimulationResult(s, log, metrics, wall, built if keep_diagram else None)
 
 

@@ -22,6 +22,8 @@ from pydrake.systems.framework import LeafSystem
 from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
 
 __all__ = [
+    "InfeasibleMotion",
+    "check_planned_torque",
     "TrajectoryParameters",
     "PaperTrajectory",
     "check_workspace",
@@ -123,6 +125,63 @@ class PaperTrajectory(LeafSystem):
                 ),
                 prerequisites_of_calc={self.time_ticket()},
             )
+
+
+class InfeasibleMotion(ValueError):
+    """The planned motion needs more torque than the actuators have."""
+
+
+def planned_torque(mechanism: MacroMicroMechanism, trajectory: TrajectoryParameters, *, origin=None,
+                   samples_per_second: float = 50.0) -> tuple[np.ndarray, np.ndarray]:
+    """(t, T_ff): the torque the planned motion needs with the small joints held at nominal.
+
+    At each sample the inverse kinematics gives phi; with phi_s fixed, u_dot = G_l phidot_l and
+    u_ddot = G_l phiddot_l + Gdot phidot (Eqs. 2-3), so phidot_l, phiddot_l follow from two
+    solves, and T_ff = I* phiddot + N (Eq. 1). It is what any exact tracking law must apply
+    along the plan, before feedback.
+    """
+    origin = mechanism.home_pose if origin is None else origin
+    n = max(2, int(math.ceil(trajectory.duration * samples_per_second)) + 1)
+    ts = np.linspace(0.0, trajectory.duration, n)
+    m, n_macro = mechanism.task_dim, mechanism.n_macro
+    torques = np.empty((n, mechanism.n_phi))
+    hint = None
+    for k, t in enumerate(ts):
+        d = trajectory.evaluate(float(t), origin)
+        hint = mechanism.inverse(d[:m], hint=hint)
+        zero = np.zeros(mechanism.n_phi)
+        G_l = mechanism.step(hint.phi, zero, hint).actual.G_l
+        phidot = zero.copy()
+        phidot[:n_macro] = np.linalg.solve(G_l, d[m : 2 * m])
+        step = mechanism.step(hint.phi, phidot, hint)
+        phiddot = zero.copy()
+        phiddot[:n_macro] = np.linalg.solve(G_l, d[2 * m : 3 * m] - step.actual.Gdot_phidot)
+        torques[k] = step.inertia @ phiddot + step.bias
+    return ts, torques
+
+
+def check_planned_torque(mechanism: MacroMicroMechanism, trajectory: TrajectoryParameters, limits, *,
+                         origin=None) -> None:
+    """Refuses a planned motion whose feedforward torque (:func:`planned_torque`) exceeds an
+    actuator's limit anywhere: no controller could track it.
+
+    Raises:
+        InfeasibleMotion: naming the joint, the torque needed, its limit and the time.
+    """
+    limits = np.asarray(limits, dtype=float)
+    if not np.any(np.isfinite(limits)):
+        return
+    ts, torques = planned_torque(mechanism, trajectory, origin=origin)
+    ratio = np.abs(torques) / limits
+    k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+    if ratio[k, j] > 1.0:
+        names = getattr(mechanism, "actuator_names", None)
+        joint = names[j] if names else f"phi[{j}]"
+        raise InfeasibleMotion(
+            f"the planned motion needs {abs(torques[k, j]):.4g} N m at {joint} (limit {limits[j]:.4g} N m) at "
+            f"t={ts[k]:.4g} s (amplitude {trajectory.amplitude:g} m, frequency {trajectory.frequency:g} Hz): "
+            "lower them, or raise the limit"
+        )
 
 
 def check_workspace(

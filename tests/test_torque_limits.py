@@ -47,15 +47,18 @@ def test_minimum_torque_law_saturates_its_micro_joints_and_voids_theorem_1():
 
 @pytest.mark.parametrize("backend", ["compiled", "python", "reference"])
 def test_estimator_regresses_on_the_applied_torque(backend):
-    """Anti-windup: with the macro joints saturated for a third of the run, the estimate still
-    converges to the true payload (36 kg): it is fitted to the torque the plant received."""
-    s = Scenario(controller="adaptive", plant="exact", torque_limit_macro=100.0, duration=0.5,
+    """Anti-windup: 122 N m is above the plan's feedforward (119 N m) and below what the law
+    commands at the start (126 N m), so the macro joints saturate for ~0.1 s; the estimate
+    still converges to the true payload, being fitted to the torque the plant received."""
+    s = Scenario(controller="adaptive", plant="exact", torque_limit_macro=122.0, duration=0.5,
                  controller_backend=backend)
     r = simulate(s)
-    assert r.metrics["time_in_saturation_macro_s"] > 0.2
+    assert r.metrics["time_in_saturation_macro_s"] > 0.05
     true = float(r.log["payload_mass_true"])
-    # 0.5 %: the estimator's convergence criterion (analysis.ESTIMATE_TOLERANCE)
-    assert abs(r.log["m_hat"][-1] - true) / true < 5e-3
+    late = r.log["t"] > 0.1
+    # On the exact plant the regression is exact to the hold's O(h^2) (3e-7 relative unsaturated,
+    # docs/adaptive.md); fitting the commanded torque instead biases it by 2e-3 (measured).
+    assert np.max(np.abs(r.log["m_hat"][late] - true)) / true < 1e-4
 
 
 def test_the_saturation_sits_between_controller_and_plant():
@@ -68,7 +71,7 @@ def test_the_saturation_sits_between_controller_and_plant():
 def test_a_limit_changes_the_motion_it_binds():
     base = Scenario(plant="exact", duration=0.2)
     free = simulate(base).log
-    tight = simulate(base.replace(torque_limit_macro=60.0)).log
+    tight = simulate(base.replace(torque_limit_macro=122.0)).log  # above the plan's 119 N m
     assert np.max(np.abs(free["phi"] - tight["phi"])) > 1e-4
 
 
@@ -83,3 +86,46 @@ def test_cli_limit_options(tmp_path, capsys):
     assert "torque_limit_micro must be a positive number" in capsys.readouterr().err
     rc = main(["simulate", "--controller", "minimum_torque", "--duration", "0.2", "--out", str(tmp_path / "r")])
     assert rc == 0 and "torque saturated for" in capsys.readouterr().out
+
+
+def test_a_motion_the_actuators_cannot_follow_is_refused_up_front(tmp_path, capsys):
+    from mami_drake.trajectories import InfeasibleMotion
+
+    with pytest.raises(InfeasibleMotion, match=r"needs .* N m at leg1_large_joint \(limit 250 N m\)"):
+        simulate(Scenario(frequency=20.0, duration=0.2))
+    assert main(["simulate", "--frequency", "20", "--duration", "0.2", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "the planned motion needs" in err
+
+
+def test_the_paper_motion_needs_half_the_default_limits():
+    from mami_drake.trajectories import planned_torque
+
+    s = Scenario()
+    model = s.models()[0]
+    _, torque = planned_torque(model, s.trajectory)
+    peak = np.max(np.abs(torque), axis=0)
+    # The feedforward peaks (119 N m macro, 3.4 N m micro) against the 250 / 8 N m defaults.
+    assert np.all(peak < 0.5 * s.torque_limits(model)), peak
+
+
+def test_a_run_longer_than_the_limit_is_refused_up_front(capsys):
+    from mami_drake.simulation import MAX_DURATION
+
+    with pytest.raises(ValueError, match="is longer than the limit"):
+        Scenario(duration=2 * MAX_DURATION)
+    assert main(["simulate", "--duration", "1e9", "--time-step", "1", "--out", "x"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_a_payload_outside_the_declared_set_is_said(tmp_path, capsys):
+    out = tmp_path / "r"
+    rc = main(["simulate", "--bounds", "interval", "--relative-uncertainty", "0.1", "--payload-error", "0.3",
+               "--duration", "0.1", "--out", str(out)])
+    assert rc == 0 and "outside the declared set" in capsys.readouterr().out
+    import json
+
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["payload_within_declared_set"] is False
+    assert m["lyapunov_check"]["verdict"].startswith("void") and not m["lyapunov_check"]["assumptions_hold"]
+    assert Scenario(controller="robust").payload_within_declared_set is None  # oracle: no declared set

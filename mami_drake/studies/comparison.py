@@ -28,6 +28,10 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
         # against the envelope, dV/dt against -delta_m V + 1/4 (Eq. 161).
         check = check_lyapunov_log(result.log, result.scenario.gains)
         metrics["lyapunov_check"] = check.as_dict()
+        if result.scenario.payload_within_declared_set is False:
+            # The law's bounds cover the declared payload set only: the theorem does not apply.
+            metrics["lyapunov_check"]["assumptions_hold"] = False
+            metrics["lyapunov_check"]["verdict"] = "void (the true payload is outside the declared set)"
     if "m_hat" in result.log:
         # The estimate against the truth, and whether the robust term's interval held it.
         metrics["estimate_check"] = check_estimate_log(
