@@ -523,7 +523,10 @@ def check_estimate_log(log, *, relative_uncertainty: float, at: float = 0.1) -> 
     t = np.asarray(log["t"], dtype=float)
     m_hat = np.asarray(log["m_hat"], dtype=float)
     radius = np.asarray(log["radius"], dtype=float)
-    m = float(log["payload_mass_true"])
+    # The truth at every sample (a payload step changes it); older logs hold one value.
+    m = np.asarray(log["payload_mass_true_at"], dtype=float) if "payload_mass_true_at" in log else (
+        np.full(t.shape, float(log["payload_mass_true"]))
+    )
     m_nom = float(log["payload_mass_nominal"])
     rel = np.abs(m_hat - m) / m
     k = min(int(np.searchsorted(t, at - 1e-12)), t.size - 1)
@@ -534,14 +537,14 @@ def check_estimate_log(log, *, relative_uncertainty: float, at: float = 0.1) -> 
     lo, hi = m_nom * (1.0 - relative_uncertainty), m_nom * (1.0 + relative_uncertainty)
     outside = np.flatnonzero(~inside)
     return {
-        "true_mass": m,
+        "true_mass": float(m[-1]),
         "relative_error_at": float(at),
         "relative_error": float(rel[k]),
         "converged_within_0.5%_from": converged_at,
         "inside_fraction": float(np.mean(inside)),
         "interval_holds": bool(inside.all()),
         "first_outside_time": None if outside.size == 0 else float(t[outside[0]]),
-        "true_mass_in_declared_set": bool(lo <= m <= hi),
+        "true_mass_in_declared_set": bool(np.all((lo <= m) & (m <= hi))),
         "projection_active": bool(np.any((m_hat <= lo * (1 + 1e-12)) | (m_hat >= hi * (1 - 1e-12)))),
         "final_m_hat": float(m_hat[-1]),
         "final_radius": float(radius[-1]),

@@ -66,6 +66,8 @@ _SCENARIO_OPTIONS = {
     "relative_mass_uncertainty": "relative_mass_uncertainty",
     "controller_sampling": "controller_sampling",
     "controller_backend": "controller_backend",
+    "payload_step_time": "payload_step_time",
+    "payload_step": "payload_step",
     "torque_limit_macro": "torque_limit_macro",
     "torque_limit_micro": "torque_limit_micro",
     "mechanism": "mechanism",
@@ -361,6 +363,10 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--plant", choices=("sap", "exact"), default=None)
     p.add_argument("--controller-sampling", dest="controller_sampling", choices=("sampled", "continuous"),
                    default=None, help="exact plant: zero-order hold at --control-period, or continuous")
+    p.add_argument("--payload-step-time", dest="payload_step_time", type=float, default=None,
+                   help="when the plant's payload changes in one step [s] (a payload picked up or dropped)")
+    p.add_argument("--payload-step", dest="payload_step", type=float, default=None,
+                   help="that step's relative size: the payload becomes (1 + this) times what it was")
     p.add_argument("--torque-limit-macro", dest="torque_limit_macro", type=float, default=None,
                    help="each macro actuator's torque limit [N m] (default: the mechanism's; inf: none)")
     p.add_argument("--torque-limit-micro", dest="torque_limit_micro", type=float, default=None,

@@ -70,6 +70,7 @@ LOG_FIELDS = (
     "phi_labels",
     "payload_mass_nominal",
     "payload_mass_true",
+    "payload_mass_true_at",
     "torque_limit",
     "saturated",
 )
@@ -170,6 +171,12 @@ class Scenario:
     """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
     seed: int = 0
     """Seed of any random choice of the run (Monte Carlo draws use it)."""
+    payload_step_time: float | None = None
+    """When the plant's payload changes in one step [s] (a payload picked up or dropped), on
+    either plant (a parameter of the plant's Context); None: never."""
+    payload_step: float = 0.0
+    """The step's relative size: the plant's payload mass becomes (1 + this) times what it was
+    (+0.2: a payload of a fifth of the plate's mass picked up; -0.2: dropped)."""
     torque_limit_macro: float | None = None
     """Largest |torque| of each macro joint's actuator [N m], applied at the plant's input
     (a saturation); None: the mechanism's default (the parallel mechanism: 250 N m, argued in
@@ -223,6 +230,16 @@ class Scenario:
                     f"control_period {self.control_period} must be a whole number of SAP plant steps "
                     f"(time_step {self.time_step})"
                 )
+        st, step = self.payload_step_time, self.payload_step
+        if isinstance(step, bool) or not (isinstance(step, (int, float)) and math.isfinite(step) and step > -1.0):
+            raise ValueError(f"payload_step must be a finite number > -1 (a relative change), got {step!r}")
+        if st is not None:
+            if isinstance(st, bool) or not (isinstance(st, (int, float)) and math.isfinite(st)) or not (
+                0.0 < st < self.duration
+            ):
+                raise ValueError(f"payload_step_time must be inside the run (0, {self.duration:g}) s, got {st!r}")
+        elif step != 0.0:
+            raise ValueError("payload_step needs a payload_step_time")
         for name in ("torque_limit_macro", "torque_limit_micro"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
@@ -530,6 +547,7 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
     built.extras.update(extras)
     built.extras["torque_limits"] = limits
+    built.extras["payload_step_time"], built.extras["payload_step"] = s.payload_step_time, s.payload_step
     # The holds that sample before the first control instant start from the controller's
     # output at t = 0 (set_initial_state), not from Drake's default zeros.
     built.extras["early_holds"] = holds if shift else []
@@ -592,6 +610,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
     built.extras.update(extras)
     built.extras["sampled_controller"] = controller
     built.extras["torque_limits"] = limits
+    built.extras["payload_step_time"], built.extras["payload_step"] = s.payload_step_time, s.payload_step
     built.extras["early_holds"] = []
     # On the exact plant the loggers publish at t_k before the update of t_k: the logged
     # diagnostics of t_k are the evaluation of t_(k-1) (collect_log realigns them).
@@ -640,6 +659,23 @@ def set_initial_state(built: BuiltDiagram, context, scenario: Scenario) -> None:
         hold.SetVectorState(hold.GetMyMutableContextFromRoot(context), value)
 
 
+def set_payload_mass(built: BuiltDiagram, context, mass: float) -> None:
+    """Sets the plant's payload mass [kg] in a diagram context (its centre of mass and unit
+    inertia kept: a uniformly denser plate): a parameter of the SAP plant's body, or the exact
+    plant's numeric parameter. The controller's model is not told."""
+    if built.exact_plant is not None:
+        built.exact_plant.SetPayloadMass(built.exact_plant.GetMyMutableContextFromRoot(context), mass)
+        return
+    from pydrake.multibody.tree import SpatialInertia
+
+    plant = built.plant
+    body = plant.GetBodyByName(built.plant_model.payload_body_name, built.sap.model_instance)
+    M = body.default_spatial_inertia()
+    body.SetSpatialInertiaInBodyFrame(
+        plant.GetMyMutableContextFromRoot(context), SpatialInertia(mass, M.get_com(), M.get_unit_inertia())
+    )
+
+
 def make_simulator(built: BuiltDiagram, scenario: Scenario, context=None) -> Simulator:
     """A Simulator of the diagram with the scenario's integrator settings applied."""
     simulator = Simulator(built.diagram) if context is None else Simulator(built.diagram, context)
@@ -669,6 +705,9 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
     # Errors raised inside a Calc method (ClosureError, AssumptionViolation,
     # SingularJacobianError, ...) reach here with their own type through pybind.
     try:
+        if s.payload_step_time is not None:
+            simulator.AdvanceTo(s.payload_step_time)
+            set_payload_mass(built, context, built.plant_model.payload_mass * (1.0 + s.payload_step))
         simulator.AdvanceTo(s.duration)
     except RuntimeError as exc:
         if "smaller than minimum allowed" not in str(exc):
@@ -724,6 +763,11 @@ def collect_log(built: BuiltDiagram, context) -> dict:
     log["n_macro"] = np.array(model.n_macro)
     log["payload_mass_nominal"] = np.array(model.payload_mass)
     log["payload_mass_true"] = np.array(built.plant_model.payload_mass)
+    step_time = built.extras.get("payload_step_time")
+    truth = np.full(n, float(built.plant_model.payload_mass))
+    if step_time is not None:
+        truth[t >= step_time - 1e-12] *= 1.0 + built.extras["payload_step"]
+    log["payload_mass_true_at"] = truth
     log["phi_labels"] = np.array(getattr(model, "phi_labels", model.actuator_names))
     return log
 

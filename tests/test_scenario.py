@@ -52,6 +52,8 @@ ALTERED = Scenario(
     ),
     initial_offset=(0.001, -0.002, 0.003),
     seed=42,
+    payload_step_time=0.4,
+    payload_step=0.1,
     torque_limit_macro=300.0,
     torque_limit_micro=float("inf"),
     controller_backend="python",

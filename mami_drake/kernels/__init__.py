@@ -53,7 +53,7 @@ def warm_up(*, announce=None) -> float:
     K.control_period_into(MF, MI, LF, LI, 0.0, xs, desired, desired, np.zeros(n), np.zeros(
         sum(s for _, s in c.diagnostics_layout)), memory)
     q0 = xs[: model.num_positions]
-    K.plant_derivative(MF, MI, np.concatenate([model.phi0, np.zeros(n)]), np.zeros(n), q0)
-    K.reduced_state_warm(MF, MI, model.phi0, np.zeros(n), q0)
+    K.plant_derivative(MF, MI, np.concatenate([model.phi0, np.zeros(n)]), np.zeros(n), q0, 0.0)
+    K.reduced_state_warm(MF, MI, model.phi0, np.zeros(n), q0, 0.0)
     kernel.step(model.phi0, np.zeros(n), kernel.y_home())
     return time.perf_counter() - start

@@ -772,10 +772,13 @@ def parallel_model_step(MF, MI, phi, phidot, y0):
 
 
 @njit(cache=True, no_cpython_wrapper=True)
-def parallel_reduced_state(MF, MI, phi, phidot, y0):
-    """What the exact plant needs (mechanism.reduced_state): (status, y, q, v, I*, N)."""
+def parallel_reduced_state(MF, MI, phi, phidot, y0, dm):
+    """What the exact plant needs (mechanism.reduced_state): (status, y, q, v, I*, N), with the
+    payload dm [kg] heavier than the model's: I* + dm I_m, N + dm N_m (I_m = G^T W G, N_m =
+    G^T W Gdot phidot, mechanism.mass_derivative)."""
     geom = MF[MI[H_F_GEOM] : MI[H_F_GEOM] + 30].reshape(3, 10)
     n = MI[H_NPHI]
+    m = MI[H_TASK]
     status, y, r, parts, it = parallel_solve(geom, phi, y0, MF[MI[H_F_TOL]], MI[H_MAXIT])
     z = np.zeros((n, n))
     if status != OK:
@@ -786,10 +789,18 @@ def parallel_reduced_state(MF, MI, phi, phidot, y0):
     q = parallel_q(MI, phi, y)
     S, s = parallel_velocity_map(MI, D, b)
     inertia, bias, v = reduced_dynamics(MF, MI, q, S, s, phidot)
+    if dm != 0.0:
+        Wd = MF[MI[H_F_W] : MI[H_F_W] + m]
+        G = np.ascontiguousarray(D[3 : 3 + m])
+        WG = np.empty((m, n))
+        for i in range(m):
+            for j in range(n):
+                WG[i, j] = Wd[i] * G[i, j]
+        inertia = inertia + dm * mm(G.T, WG)
+        bias = bias + dm * mv(WG.T, b[3 : 3 + m].copy())
     return OK, y, q, v, inertia, bias
 
 
-# ---------------------------------------------------------- planar tree with loop closures
 @njit(cache=True, no_cpython_wrapper=True)
 def point_kinematics(MF, MI, k, q, v):
     """Point k's world position p (2), Jacobian J (2 x nv), bias acceleration a (2) and its
@@ -1071,8 +1082,9 @@ def planar_model_step(MF, MI, phi, phidot, q_start):
 
 
 @njit(cache=True, no_cpython_wrapper=True)
-def planar_reduced_state(MF, MI, phi, phidot, q_start):
-    """generic.DrakeMechanism.reduced_state compiled: (status, q, q, v, I*, N)."""
+def planar_reduced_state(MF, MI, phi, phidot, q_start, dm):
+    """generic.DrakeMechanism.reduced_state compiled: (status, q, q, v, I*, N), the payload dm
+    [kg] heavier than the model's (I* + dm I_m, N + dm N_m)."""
     n = MI[H_NPHI]
     status, q, it = planar_solve(MF, MI, phi, q_start)
     z = np.zeros((n, n))
@@ -1086,6 +1098,11 @@ def planar_reduced_state(MF, MI, phi, phidot, q_start):
     inertia = mm(S.T, mm(M, S))
     inertia = 0.5 * (inertia + inertia.T)
     bias = mv(S.T, Cv + mv(M, s))
+    if dm != 0.0:
+        Mm, Cm = payload_tree_dynamics(MF, MI, q, v)
+        I_m = mm(S.T, mm(Mm, S))
+        inertia = inertia + dm * (0.5 * (I_m + I_m.T))
+        bias = bias + dm * mv(S.T, Cm + mv(Mm, s))
     return OK, q, q, v, inertia, bias
 
 
@@ -1116,25 +1133,26 @@ def model_step(MF, MI, phi, phidot, hint):
 
 
 @njit(cache=True)
-def reduced_state(MF, MI, phi, phidot, hint):
-    """What the exact plant needs (mechanism.reduced_state): (status, hint', q, v, I*, N)."""
+def reduced_state(MF, MI, phi, phidot, hint, dm=0.0):
+    """What the exact plant needs (mechanism.reduced_state): (status, hint', q, v, I*, N), with
+    the payload dm [kg] heavier than the model's."""
     if MI[H_KIND] == KIND_PARALLEL:
-        return parallel_reduced_state(MF, MI, phi, phidot, hint)
-    return planar_reduced_state(MF, MI, phi, phidot, hint)
+        return parallel_reduced_state(MF, MI, phi, phidot, hint, dm)
+    return planar_reduced_state(MF, MI, phi, phidot, hint, dm)
 
 
 @njit(cache=True)
-def reduced_state_warm(MF, MI, phi, phidot, q_warm):
+def reduced_state_warm(MF, MI, phi, phidot, q_warm, dm):
     """:func:`reduced_state` from the plant configuration ``q_warm`` (the exact plant's warm
     start), retried from the home closure when Newton fails from it (as ReducedPlant does)."""
-    status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, hint_from_q(MF, MI, q_warm))
+    status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, hint_from_q(MF, MI, q_warm), dm)
     if status != OK:
-        status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, home_hint(MF, MI))
+        status, y, q, v, inertia, bias = reduced_state(MF, MI, phi, phidot, home_hint(MF, MI), dm)
     return status, q, v, inertia, bias
 
 
 @njit(cache=True)
-def plant_derivative(MF, MI, x, actuation, q_warm):
+def plant_derivative(MF, MI, x, actuation, q_warm, dm):
     """The exact plant's xdot = (phidot, I*^-1 (T - N)) at x = (phi, phidot) (Eq. 1), in one
     call; ``actuation`` in the plant's actuator order. Returns (status, xdot)."""
     n = MI[H_NPHI]
@@ -1143,7 +1161,7 @@ def plant_derivative(MF, MI, x, actuation, q_warm):
         return NON_FINITE, xdot
     phi = x[:n].copy()
     phidot = x[n:].copy()
-    status, q, v, inertia, bias = reduced_state_warm(MF, MI, phi, phidot, q_warm)
+    status, q, v, inertia, bias = reduced_state_warm(MF, MI, phi, phidot, q_warm, dm)
     if status != OK:
         return status, xdot
     act = MI[MI[H_I_ACT] : MI[H_I_ACT] + n]

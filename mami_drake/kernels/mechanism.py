@@ -354,10 +354,10 @@ class MechanismKernel:
         """(M, C v) of the tree at (q, v) (compare CalcMassMatrix, CalcBiasTerm)."""
         return K.tree_dynamics(self.MF, self.MI, np.asarray(q, dtype=float), np.asarray(v, dtype=float))
 
-    def reduced_state(self, phi, phidot, y0):
+    def reduced_state(self, phi, phidot, y0, dm: float = 0.0):
         return K.reduced_state(
             self.MF, self.MI, np.asarray(phi, dtype=float), np.asarray(phidot, dtype=float),
-            np.asarray(y0, dtype=float),
+            np.asarray(y0, dtype=float), float(dm),
         )
 
     def _self_check(self, rtol: float = 1e-9) -> None:

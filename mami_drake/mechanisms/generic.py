@@ -632,6 +632,7 @@ class DrakeMechanism:
             [self._q_default[self._phi_q[: self.n_macro]], np.array(desc.micro_nominal)]
         )
         self.payload_mass = float(mass)
+        self.payload_body_name = desc.payload_body
         # The model file's actuator effort limits (<limit><effort>), inf where it gives none.
         effort = {plant.get_joint_actuator(a).joint().index(): plant.get_joint_actuator(a).effort_limit()
                   for a in plant.GetJointActuatorIndices()}

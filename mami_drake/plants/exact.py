@@ -16,11 +16,13 @@ wired to either plant unchanged.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
-from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism, as_vector
+from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism, ReducedState, as_vector
 
 __all__ = ["ReducedPlant"]
 
@@ -122,10 +124,13 @@ class ReducedPlant(LeafSystem):
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
             {self.nothing_ticket()},
         )
+        # The payload's mass, a numeric parameter (the model's by default): a payload picked up
+        # or dropped mid-run is a parameter change in the Context.
+        self._payload_index = self.DeclareNumericParameter(BasicVector([float(model.payload_mass)]))
         self._closure = self.DeclareCacheEntry(
             "reduced state at (phi, phidot)",
             ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self._calc_reduced),
-            {self.xc_ticket()},
+            {self.xc_ticket(), self.all_parameters_ticket()},
         )
         self.DeclareVectorOutputPort(
             "state",
@@ -190,7 +195,9 @@ class ReducedPlant(LeafSystem):
         if self._kernel is not None:
             from mami_drake.kernels.compiled import reduced_state_warm
 
-            status, q, v, inertia, bias = reduced_state_warm(self._kernel.MF, self._kernel.MI, phi, phidot, previous)
+            status, q, v, inertia, bias = reduced_state_warm(
+                self._kernel.MF, self._kernel.MI, phi, phidot, previous, self._payload_change(context)
+            )
             if status == 0:
                 abstract_value.set_value(_CompiledReducedState(_CompiledSolution(q), v, inertia, bias))
                 return
@@ -209,7 +216,27 @@ class ReducedPlant(LeafSystem):
             raise exc.prefixed(
                 f"{self.get_name()}: loop closure failed at t = {context.get_time():.9g} s: "
             ) from exc
+        dm = self._payload_change(context)
+        if dm != 0.0:
+            # I* and N are affine in the payload mass (the mechanism's payload sensitivity).
+            step = model.step(phi, phidot, result.solution, scratch=scratch)
+            I_m, N_m = model.payload_sensitivity(step)
+            result = ReducedState(result.solution, result.v, result.inertia + dm * I_m, result.bias + dm * N_m)
         abstract_value.set_value(result)
+
+    def _payload_change(self, context) -> float:
+        """The payload's mass in ``context`` (a numeric parameter) less the model's [kg]."""
+        return float(context.get_numeric_parameter(self._payload_index).GetAtIndex(0)) - self._model.payload_mass
+
+    def SetPayloadMass(self, context, mass: float) -> None:
+        """Sets the plant's payload mass [kg] in ``context`` (e.g. a payload picked up mid-run)."""
+        if isinstance(mass, bool) or not (isinstance(mass, (int, float)) and math.isfinite(mass) and mass > 0):
+            raise ValueError(f"payload mass must be a positive finite number of kg, got {mass!r}")
+        self.ValidateContext(context)
+        context.get_mutable_numeric_parameter(self._payload_index).SetAtIndex(0, float(mass))
+
+    def GetPayloadMass(self, context) -> float:
+        return float(context.get_numeric_parameter(self._payload_index).GetAtIndex(0))
 
     def _calc_state(self, context, output) -> None:
         r = self._closure.Eval(context)
@@ -239,7 +266,7 @@ class ReducedPlant(LeafSystem):
             x = context.get_continuous_state_vector().CopyToVector()
             u = self._actuation.Eval(context) if self._actuation.HasValue(context) else np.zeros(self._n)
             warm = context.get_discrete_state(self._warm_start_index).value()
-            status, xdot = plant_derivative(self._kernel.MF, self._kernel.MI, x, u, warm)
+            status, xdot = plant_derivative(self._kernel.MF, self._kernel.MI, x, u, warm, self._payload_change(context))
             if status == 0:
                 derivatives.get_mutable_vector().SetFromVector(xdot)
                 return

@@ -91,6 +91,11 @@ duration: 2.0
 initial_offset: [0.0, 0.0, 0.0]
 # project: seed of any random choice (Monte Carlo draws); the paper's run is deterministic.
 seed: 0
+# project: a step in the plant's payload mid-run (a payload picked up or dropped): when [s]
+# (null: never) ...
+payload_step_time: null
+# project: ... and its relative size: the payload mass becomes (1 + this) times what it was.
+payload_step: 0.0
 # project: each macro actuator's torque limit [N m], a saturation at the plant's input; null:
 # the mechanism's default (the parallel mechanism: 250 N m, about twice the paper motion's
 # peak of 126-137 N m); .inf: unlimited.

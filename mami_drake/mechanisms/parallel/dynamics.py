@@ -181,6 +181,11 @@ class MamiModel:
     task_dim = 3
     n_phi = 2 * NUM_LEGS
 
+    @property
+    def payload_body_name(self) -> str:
+        """The name of the body whose mass is the payload (the plate)."""
+        return self.mami.plate.name()
+
     default_torque_limits = (250.0, 8.0)
     """Largest |torque| of each (macro, micro) actuator [N m], when a scenario sets none.
 

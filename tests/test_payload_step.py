@@ -1,0 +1,85 @@
+"""A payload picked up or dropped mid-run: a parameter of the plant's Context on both plants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mami_drake.cli import main
+from mami_drake.simulation import Scenario, build_diagram, simulate
+
+
+@pytest.mark.parametrize("plant", ["exact", "sap"])
+def test_the_plant_changes_at_the_step_and_only_then(plant):
+    base = Scenario(controller="adaptive", plant=plant, payload_error=0.0, duration=0.6)
+    steady = simulate(base).log
+    stepped = simulate(base.replace(payload_step_time=0.3, payload_step=0.2)).log
+    before = steady["t"] < 0.3 - 1e-9
+    np.testing.assert_array_equal(stepped["phi"][before], steady["phi"][before])
+    assert np.max(np.abs(stepped["phi"][~before] - steady["phi"][~before])) > 1e-6
+    truth = stepped["payload_mass_true_at"]
+    np.testing.assert_allclose(truth[before], 30.0)
+    np.testing.assert_allclose(truth[~before], 36.0)
+
+
+@pytest.mark.parametrize("plant", ["exact", "sap"])
+def test_the_estimator_follows_a_picked_up_payload(plant):
+    s = Scenario(controller="adaptive", plant=plant, payload_error=0.0, duration=1.0,
+                 payload_step_time=0.5, payload_step=0.2)
+    log = simulate(s).log
+    m_hat = log["m_hat"]
+    k = np.searchsorted(log["t"], 0.5)
+    assert abs(m_hat[k - 1] - 30.0) < 0.1  # before: the nominal (SAP's own bias ~0.1 %)
+    # After: moving to 36 kg at the rate its 1 s forgetting allows (exp(-t/1 s) of the old data).
+    assert m_hat[-1] > 32.0 and np.all(np.diff(m_hat[k:]) > -1e-9)
+
+
+def test_the_exact_plant_payload_is_a_context_parameter():
+    built = build_diagram(Scenario(plant="exact"))
+    plant = built.exact_plant
+    ctx = plant.CreateDefaultContext()
+    assert plant.GetPayloadMass(ctx) == built.plant_model.payload_mass
+    plant.SetPayloadMass(ctx, 40.0)
+    assert plant.GetPayloadMass(ctx) == 40.0
+    with pytest.raises(ValueError, match="payload mass must be a positive finite number"):
+        plant.SetPayloadMass(ctx, float("nan"))
+
+
+def test_compiled_and_python_exact_plants_agree_with_a_changed_payload():
+    from mami_drake.plants.exact import ReducedPlant
+
+    model = Scenario().models()[1]
+    out = {}
+    for compiled in (False, True):
+        plant = ReducedPlant(model, compiled=compiled)
+        ctx = plant.CreateDefaultContext()
+        plant.SetPhiState(ctx, np.array([0.05, -0.03, 0.02, 0.01, -0.01, 0.005]), np.full(6, 0.3))
+        plant.get_actuation_input_port().FixValue(ctx, np.full(6, 10.0))
+        plant.SetPayloadMass(ctx, 45.0)
+        out[compiled] = plant.EvalTimeDerivatives(ctx).CopyToVector()
+    scale = np.max(np.abs(out[False]))
+    assert np.max(np.abs(out[True] - out[False])) <= 1e-12 * scale  # rounding (tests/test_kernels.py)
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        (dict(payload_step_time=0.0), "payload_step_time must be inside the run"),
+        (dict(payload_step_time=5.0), "payload_step_time must be inside the run"),
+        (dict(payload_step_time=float("nan")), "payload_step_time must be inside the run"),
+        (dict(payload_step=0.2), "payload_step needs a payload_step_time"),
+        (dict(payload_step_time=1.0, payload_step=-1.0), "payload_step must be a finite number > -1"),
+        (dict(payload_step_time=1.0, payload_step=float("inf")), "payload_step must be a finite number > -1"),
+    ],
+)
+def test_bad_steps_are_refused(changes, match):
+    with pytest.raises(ValueError, match=match):
+        Scenario(**changes)
+
+
+def test_cli_payload_step(tmp_path, capsys):
+    rc = main(["simulate", "--controller", "adaptive", "--plant", "exact", "--payload-error", "0",
+               "--payload-step-time", "0.1", "--payload-step", "0.2", "--duration", "0.2", "--out", str(tmp_path)])
+    assert rc == 0
+    assert main(["simulate", "--payload-step", "0.2", "--duration", "0.2", "--out", str(tmp_path)]) == 2
+    assert "payload_step needs a payload_step_time" in capsys.readouterr().err
