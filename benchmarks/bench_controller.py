@@ -111,6 +111,7 @@ def in_loop(scenario: Scenario, runs: int) -> tuple[np.ndarray, np.ndarray]:
         ahead_eval = None if self.desired_ahead_input is None else self.desired_ahead_input.Eval
         i_act, i_diag, i_mem = self._actuation_index, self._diagnostics_index, self._memory_index
         clock = time.perf_counter
+        zero = np.zeros(self._n)
 
         def update(context, discrete_state):
             t0 = clock()
@@ -118,7 +119,8 @@ def in_loop(scenario: Scenario, runs: int) -> tuple[np.ndarray, np.ndarray]:
             ahead = desired if ahead_eval is None else ahead_eval(context)
             value = discrete_state.get_mutable_value
             t1 = clock()
-            kernel(MF, MI, LF, LI, context.get_time(), xs, desired, ahead, value(i_act), value(i_diag), value(i_mem))
+            kernel(MF, MI, LF, LI, context.get_time(), xs, desired, ahead, zero, value(i_act), value(i_diag),
+                   value(i_mem))
             t2 = clock()
             kernel_times.append(t2 - t1)
             update_times.append(t2 - t0)
@@ -177,7 +179,7 @@ def framework_floor(scenario: Scenario, log: dict, repeats: int) -> float:
     period = scenario.control_period
 
     @njit
-    def lookup(MF, MI, LF, LI, t, xs, desired, ahead, actuation, diagnostics, memory):
+    def lookup(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation, diagnostics, memory):
         k = min(int(round(t / period)) + 1, table.shape[0] - 1)  # the run's torque of this step
         actuation[:] = table[k]
         return 0

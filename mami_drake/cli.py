@@ -89,6 +89,16 @@ def _scenario_from_args(args):
         value = getattr(args, opt, None)
         if value is not None:
             changes[field] = value
+    sensor_changes = {
+        field: getattr(args, opt)
+        for opt, field in (("encoder_counts", "counts_per_revolution"), ("encoder_noise", "noise"),
+                           ("velocity_estimate", "velocity"))
+        if getattr(args, opt, None) is not None
+    }
+    if sensor_changes:
+        import dataclasses
+
+        changes["sensors"] = dataclasses.replace(base.sensors, **sensor_changes)
     if getattr(args, "integrator_accuracy", None) is not None:
         import dataclasses
 
@@ -363,6 +373,12 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--plant", choices=("sap", "exact"), default=None)
     p.add_argument("--controller-sampling", dest="controller_sampling", choices=("sampled", "continuous"),
                    default=None, help="exact plant: zero-order hold at --control-period, or continuous")
+    p.add_argument("--encoder-counts", dest="encoder_counts", type=int, default=None,
+                   help="encoder counts per revolution of every actuated joint (e.g. 1048576)")
+    p.add_argument("--encoder-noise", dest="encoder_noise", type=float, default=None,
+                   help="standard deviation of the encoders' angle noise [rad] (seeded by --seed)")
+    p.add_argument("--velocity-estimate", dest="velocity_estimate", choices=("plant", "difference", "filtered"),
+                   default=None, help="the controller's velocity: the plant's, or from the measured angles")
     p.add_argument("--payload-step-time", dest="payload_step_time", type=float, default=None,
                    help="when the plant's payload changes in one step [s] (a payload picked up or dropped)")
     p.add_argument("--payload-step", dest="payload_step", type=float, default=None,

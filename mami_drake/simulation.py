@@ -30,6 +30,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
 from mami_drake.control.laws import LAWS, ControllerSettings, Robust, law_settings_class
+from mami_drake.control.sensors import Sensors
 from mami_drake.control.system import MamiController
 from mami_drake.mechanisms import PLANAR_TASK_DIM, ClosureError, ClosureSolution, load_mechanism
 from mami_drake.trajectories import PaperTrajectory, TrajectoryParameters, check_planned_torque, check_workspace
@@ -171,6 +172,9 @@ class Scenario:
     """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
     seed: int = 0
     """Seed of any random choice of the run (Monte Carlo draws use it)."""
+    sensors: Sensors = Sensors()
+    """The encoders the controller reads (quantization, noise, the velocity estimate); the
+    defaults: the plant's own state (docs: mami_drake.control.sensors)."""
     payload_step_time: float | None = None
     """When the plant's payload changes in one step [s] (a payload picked up or dropped), on
     either plant (a parameter of the plant's Context); None: never."""
@@ -250,6 +254,13 @@ class Scenario:
             )
         if self.hold_compensation is not None and not isinstance(self.hold_compensation, bool):
             raise ValueError(f"hold_compensation must be true, false or null, got {self.hold_compensation!r}")
+        if not isinstance(self.sensors, Sensors):
+            raise ValueError(f"sensors must be Sensors, got {self.sensors!r}")
+        if self.sensors.active and not self.sampled_wiring:
+            raise ValueError(
+                "encoder models need the sampled controller (controller_backend compiled or python, and a "
+                "sampled controller on the exact plant)"
+            )
         if not isinstance(self.simulator, SimulatorSettings):
             raise ValueError(f"simulator must be SimulatorSettings, got {self.simulator!r}")
         offset = np.asarray(self.initial_offset, dtype=float)
@@ -578,6 +589,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
             offset=sample_offset,
             hold=hold,
             torque_limits=limits,
+            sensors=s.sensors,
             backend="python" if s.controller_backend == "python" else "compiled",
             # With a sample at every SAP step, the first step is the previous release's
             # feedthrough evaluation: at the desired motion of t = 0, not of the next step.
@@ -594,6 +606,18 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
     if hold is not None:
         builder.Connect(traj.outputs["desired_ahead"], controller.desired_ahead_input)
     builder.Connect(state_port, controller.state_input)
+    if controller.encoder_noise_input is not None:
+        # The encoders' noise: a seeded Gaussian source sampled at the control period (C++).
+        from pydrake.common import RandomDistribution
+        from pydrake.systems.primitives import Gain, RandomSource
+
+        n = controller_model.n_phi
+        source = builder.AddSystem(RandomSource(RandomDistribution.kGaussian, n, s.control_period))
+        source.set_name("encoder_noise_source")
+        gain = builder.AddSystem(Gain(s.sensors.noise, n))
+        gain.set_name("encoder_noise")
+        builder.Connect(source.get_output_port(0), gain.get_input_port())
+        builder.Connect(gain.get_output_port(), controller.encoder_noise_input)
     limits_act = limits[np.asarray(controller_model.actuator_phi_indices)]
     builder.Connect(_saturated(builder, controller.actuation_output, limits_act, "torque_limits"), actuation_port)
     period = s.control_period
@@ -696,6 +720,11 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
     check_planned_torque(built.controller_model, s.trajectory, s.torque_limits(built.controller_model))
     simulator = make_simulator(built, s)
     context = simulator.get_mutable_context()
+    if s.sensors.noise > 0:
+        # The noise sources draw from a generator seeded by the scenario (reproducible).
+        from pydrake.common import RandomGenerator
+
+        built.diagram.SetRandomContext(context, RandomGenerator(s.seed))
     set_initial_state(built, context, s)
     visualizer = built.extras.get("visualizer")
     if visualizer is not None:

@@ -14,6 +14,7 @@ import pytest
 from mami_drake import models_dir
 from mami_drake.cli import main
 from mami_drake.control.laws import LAWS, MamiDecomposition, Robust, Stabilizing
+from mami_drake.control.sensors import Sensors
 from mami_drake.scenario import ScenarioError, dump_scenario, load_scenario, paper_scenario_path
 from mami_drake.simulation import Scenario, SimulatorSettings
 
@@ -52,6 +53,8 @@ ALTERED = Scenario(
     ),
     initial_offset=(0.001, -0.002, 0.003),
     seed=42,
+    # An inactive change (encoders need the sampled controller; this scenario's is continuous).
+    sensors=Sensors(filter_time=0.01),
     payload_step_time=0.4,
     payload_step=0.1,
     torque_limit_macro=300.0,
@@ -216,3 +219,9 @@ def test_cli_runs_a_scenario_file_and_options_override_it(tmp_path, capsys):
     assert saved["payload_error"] == -0.1 and saved["seed"] == 7
     assert saved["duration"] == 0.05  # the option wins over the file's 0.3
     assert saved["controller"]["q_scale"] == Stabilizing().q_scale
+
+
+def test_sensors_round_trip_through_yaml(tmp_path):
+    s = Scenario(plant="exact", sensors=Sensors(counts_per_revolution=4096, noise=1e-6, velocity="filtered",
+                                                filter_time=0.01))
+    assert load_scenario(_write(tmp_path, dump_scenario(s))) == s

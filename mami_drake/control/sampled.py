@@ -83,6 +83,7 @@ class SampledMamiController(LeafSystem):
         backend: str = "compiled",
         initial_desired=None,
         torque_limits=None,
+        sensors=None,
     ):
         super().__init__()
         if backend not in BACKENDS:
@@ -112,6 +113,16 @@ class SampledMamiController(LeafSystem):
         (a Saturation after this system), so the estimator regresses on the clipped torque
         (anti-windup). The law itself commands unclipped; the hold compensation's prediction
         uses the commanded torque."""
+        from mami_drake.control.sensors import Sensors
+
+        self.sensors = Sensors() if sensors is None else sensors
+        if not isinstance(self.sensors, Sensors):
+            raise ValueError(f"sensors must be Sensors, got {sensors!r}")
+        # Memory: [the estimator's (5 + 3 n)] [the sensors' (1 + 2 n)], at least one entry.
+        self._estimator_size = 0 if self.estimator is None else self.estimator.memory_size
+        self._sensor_at = self._estimator_size
+        sensor_size = Sensors.MEMORY(n) if self.sensors.active else 0
+        self.memory_size = max(1, self._estimator_size + sensor_size)
         self.kernel = None
         self.kernel_unavailable_reason = None
         if backend == "compiled":
@@ -127,7 +138,9 @@ class SampledMamiController(LeafSystem):
         if hold is not None:
             self.desired_ahead_input = self.DeclareVectorInputPort("desired_ahead", 3 * m)
         size = sum(s for _, s in self.diagnostics_layout)
-        self.memory_size = self.estimator.memory_size if self.estimator is not None else 1
+        self.encoder_noise_input = None
+        if self.sensors.noise > 0:
+            self.encoder_noise_input = self.DeclareVectorInputPort("encoder_noise", n)
         self._actuation_state = self.DeclareDiscreteState(n)
         self._diagnostics_state = self.DeclareDiscreteState(size)
         self._memory_state = self.DeclareDiscreteState(self.memory_size)
@@ -159,7 +172,7 @@ class SampledMamiController(LeafSystem):
             mech = get()
             LF, LI = pack_law(
                 settings, model, true_model=true_model, law=self.reference.law, hold=hold, period=self.period,
-                torque_limits=self.torque_limits,
+                torque_limits=self.torque_limits, sensors=self.sensors, sensor_at=self._sensor_at,
             )
         except KernelUnavailable as exc:
             self.kernel_unavailable_reason = str(exc)
@@ -174,7 +187,7 @@ class SampledMamiController(LeafSystem):
         return self.reference.diagnostics_slices()
 
     # ------------------------------------------------------------------ one period
-    def compute_period(self, t, plant_state, desired, desired_ahead=None, memory=None, *, scratch=None):
+    def compute_period(self, t, plant_state, desired, desired_ahead=None, memory=None, *, scratch=None, noise=None):
         """One control period: (actuation, diagnostics, new memory), by :attr:`backend`.
 
         Args:
@@ -188,23 +201,44 @@ class SampledMamiController(LeafSystem):
             xs = np.asarray(plant_state, dtype=float)
             d = np.asarray(desired, dtype=float)
             ahead = d if desired_ahead is None else np.asarray(desired_ahead, dtype=float)
-            status, act, diag, mem = K.control_period(MF, MI, LF, LI, float(t), xs, d, ahead, memory)
+            w = np.zeros(self._n) if noise is None else np.asarray(noise, dtype=float)
+            status, act, diag, mem = K.control_period(MF, MI, LF, LI, float(t), xs, d, ahead, memory, w)
             if status == K.OK:
                 return act, diag, mem
             # The reference raises the error with its full message.
-            self.python_period(t, plant_state, desired, desired_ahead, memory, scratch=scratch)
+            self.python_period(t, plant_state, desired, desired_ahead, memory, scratch=scratch, noise=noise)
             raise KernelFailure(f"the compiled controller failed at t={t:.4g} s (status {status}); "
                                 "the Python reference did not")
-        return self.python_period(t, plant_state, desired, desired_ahead, memory, scratch=scratch)
+        return self.python_period(t, plant_state, desired, desired_ahead, memory, scratch=scratch, noise=noise)
 
-    def python_period(self, t, plant_state, desired, desired_ahead=None, memory=None, *, scratch=None):
+    def python_period(self, t, plant_state, desired, desired_ahead=None, memory=None, *, scratch=None, noise=None):
         """The Python reference of :meth:`compute_period`."""
         memory = np.zeros(self.memory_size) if memory is None else np.asarray(memory, dtype=float)
         law_inputs = {}
         new_memory = memory.copy()
+        sensor = None
+        if self.sensors.active:
+            from mami_drake.control.sensors import Sensors, measure
+
+            xs = np.array(plant_state, dtype=float)
+            w = np.zeros(self._n) if noise is None else np.asarray(noise, dtype=float)
+            if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(w))):
+                raise ValueError(f"non-finite state or encoder noise at t={t:.4g} s")
+            meas = self.model.measured(xs)
+            at = self._sensor_at
+            phi_m, phidot_m, sensor = measure(
+                self.sensors, self.period, memory[at : at + Sensors.MEMORY(self._n)], meas.phi, meas.phidot, w
+            )
+            # The controller reads the measured angles and rates in place of the plant's.
+            plant_state = self._with_measured(xs, phi_m, phidot_m)
         if self.estimator is not None:
-            new_memory, estimate = self.estimator.sample(memory, plant_state, t=t, scratch=scratch)
+            new_est, estimate = self.estimator.sample(
+                memory[: self._estimator_size], plant_state, t=t, scratch=scratch
+            )
+            new_memory[: self._estimator_size] = new_est
             law_inputs["payload_estimate"] = estimate
+        if sensor is not None:
+            new_memory[self._sensor_at : self._sensor_at + sensor.size] = sensor
         out = self.reference.compute(
             t, plant_state, desired, desired_ahead=desired_ahead, law_inputs=law_inputs, scratch=scratch
         )
@@ -213,6 +247,24 @@ class SampledMamiController(LeafSystem):
             n = self._n
             new_memory[1 + 2 * n : 1 + 3 * n] = np.clip(torque, -self.torque_limits, self.torque_limits)
         return torque[self._actuator_phi], self.reference._diagnostics_vector(out), new_memory
+
+    def _with_measured(self, xs, phi, phidot):
+        """The plant state with the actuated angles and rates replaced by the measured ones."""
+        out = np.array(xs, dtype=float)
+        model = self.model
+        phi_q = getattr(model, "_phi_q", None)
+        phi_v = getattr(model, "_phi_v", None)
+        if phi_q is None or phi_v is None:
+            raise ValueError(f"mechanism {model.name!r} does not expose its actuated coordinates' indices")
+        out[np.asarray(phi_q)] = phi
+        nq = model.num_positions
+        v_index = np.asarray(phi_v)
+        # ParallelMechanism's _phi_v indexes the state vector; DrakeMechanism's the velocities.
+        out[v_index if v_index.min() >= nq else nq + v_index] = phidot
+        return out
+
+    def _noise(self, context):
+        return None if self.encoder_noise_input is None else self.encoder_noise_input.Eval(context)
 
     def _inputs(self, context):
         xs = self.state_input.Eval(context)
@@ -231,16 +283,19 @@ class SampledMamiController(LeafSystem):
         desired_eval = self.desired_input.Eval
         ahead_eval = None if self.desired_ahead_input is None else self.desired_ahead_input.Eval
         i_act, i_diag, i_mem = self._actuation_index, self._diagnostics_index, self._memory_index
+        noise_eval = None if self.encoder_noise_input is None else self.encoder_noise_input.Eval
+        zero = np.zeros(self._n)
 
         def update(context, discrete_state) -> None:
             xs = state_eval(context)
             desired = desired_eval(context)
             ahead = desired if ahead_eval is None else ahead_eval(context)
+            noise = zero if noise_eval is None else noise_eval(context)
             value = discrete_state.get_mutable_value
             memory = value(i_mem)
             t = context.get_time()
-            if kernel(MF, MI, LF, LI, t, xs, desired, ahead, value(i_act), value(i_diag), memory) != 0:
-                self.compute_period(t, xs, desired, ahead, memory.copy())
+            if kernel(MF, MI, LF, LI, t, xs, desired, ahead, noise, value(i_act), value(i_diag), memory) != 0:
+                self.compute_period(t, xs, desired, ahead, memory.copy(), noise=noise)
 
         return update
 
@@ -251,7 +306,9 @@ class SampledMamiController(LeafSystem):
         xs, desired, ahead = self._inputs(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         memory = context.get_discrete_state(self._memory_state).value()
-        act, diag, mem = self.python_period(context.get_time(), xs, desired, ahead, memory, scratch=scratch)
+        act, diag, mem = self.python_period(
+            context.get_time(), xs, desired, ahead, memory, scratch=scratch, noise=self._noise(context)
+        )
         discrete_state.get_mutable_vector(self._actuation_state).SetFromVector(act)
         discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
         discrete_state.get_mutable_vector(self._memory_state).SetFromVector(mem)
@@ -261,7 +318,9 @@ class SampledMamiController(LeafSystem):
         xs, desired, ahead = self._inputs(context)
         memory = context.get_discrete_state(self._memory_state).CopyToVector()
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
-        return self.compute_period(context.get_time(), xs, desired, ahead, memory, scratch=scratch)
+        return self.compute_period(
+            context.get_time(), xs, desired, ahead, memory, scratch=scratch, noise=self._noise(context)
+        )
 
     def _initialize(self, context, discrete_state) -> None:
         """The held actuation and diagnostics before the first sample: the law at the initial
@@ -270,7 +329,9 @@ class SampledMamiController(LeafSystem):
         d = d if self._initial_desired is None else self._initial_desired
         memory = context.get_discrete_state(self._memory_state).CopyToVector()
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
-        act, diag, _ = self.compute_period(context.get_time(), xs, d, ahead, memory, scratch=scratch)
+        act, diag, _ = self.compute_period(
+            context.get_time(), xs, d, ahead, memory, scratch=scratch, noise=self._noise(context)
+        )
         discrete_state.get_mutable_vector(self._actuation_state).SetFromVector(act)
         discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
         discrete_state.get_mutable_vector(self._memory_state).SetFromVector(memory)

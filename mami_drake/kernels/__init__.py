@@ -50,7 +50,7 @@ def warm_up(*, announce=None) -> float:
     xs = np.concatenate([model.solve_closure(model.phi0).q, np.zeros(model.num_velocities)])
     desired = np.concatenate([model.home_pose, np.zeros(6)])
     memory = np.zeros(c.memory_size)
-    K.control_period_into(MF, MI, LF, LI, 0.0, xs, desired, desired, np.zeros(n), np.zeros(
+    K.control_period_into(MF, MI, LF, LI, 0.0, xs, desired, desired, np.zeros(n), np.zeros(n), np.zeros(
         sum(s for _, s in c.diagnostics_layout)), memory)
     q0 = xs[: model.num_positions]
     K.plant_derivative(MF, MI, np.concatenate([model.phi0, np.zeros(n)]), np.zeros(n), q0, 0.0)

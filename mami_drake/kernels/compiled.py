@@ -67,10 +67,16 @@ KIND_PLANAR = 1
 # Law ids and the law header LI[0:LAW_HEADER].
 LAW_STABILIZING, LAW_ROBUST, LAW_ADAPTIVE, LAW_RESOLVED, LAW_MINTORQUE, LAW_DECOMPOSITION = 0, 1, 2, 3, 4, 5
 L_ID, L_FORM, L_BOUNDS, L_HOLD, L_ESTIMATOR, L_NDIAG = 0, 1, 2, 3, 4, 5
-LAW_HEADER = 6
+# The sensors: L_SENSOR 0 (the plant's state), 1 (encoders, true velocity), 2 (encoders,
+# velocity by finite difference), 3 (encoders, filtered difference); their memory
+# [seen, phi_prev (n), velocity (n)] starts at LI[L_SENSOR_AT] in the memory.
+L_SENSOR, L_SENSOR_AT = 6, 7
+SENSOR_TRUE_VELOCITY, SENSOR_DIFFERENCE, SENSOR_FILTERED = 1, 2, 3
+LAW_HEADER = 8
 # LF layout: [lambdas (2m), P (4m x 4m), r, m_nom, oracle_dm, lambda_e, lambda_virtual, tau,
 #             est: forgetting, min_excitation, confidence, radius_floor*m_nom, m_low, m_high,
-#             declared_radius, period, torque limits (n, phi's order; inf: none)]
+#             declared_radius, period, torque limits (n, phi's order; inf: none),
+#             sensors: quantum [rad] (0: none), filter coefficient, control period]
 N_LAW_SCALARS = 14
 
 
@@ -1432,10 +1438,43 @@ def estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint):
 
 
 # ----------------------------------------------------------------------- one control period
+@njit(cache=True, no_cpython_wrapper=True)
+def measure(LF, LI, MI, mem, phi, phidot, noise):
+    """The encoders: (phi_m, phidot_m, sensor memory) (control.sampled.measure, Python).
+
+    phi_m = the angles plus noise, quantized to the encoder's count; phidot_m the plant's
+    velocity, or the finite difference of phi_m over the control period, or that difference
+    low-passed (v = a v + (1 - a) difference); zero at the first sample."""
+    n = MI[H_NPHI]
+    m = MI[H_TASK]
+    o = 2 * m + 16 * m * m + N_LAW_SCALARS + n
+    quantum, a, h = LF[o], LF[o + 1], LF[o + 2]
+    so = LI[L_SENSOR_AT]
+    phi_m = phi + noise
+    if quantum > 0.0:
+        for i in range(n):
+            phi_m[i] = np.round(phi_m[i] / quantum) * quantum
+    mode = LI[L_SENSOR]
+    seen = mem[so] > 0.5
+    if mode == SENSOR_TRUE_VELOCITY:
+        phidot_m = phidot.copy()
+    elif not seen:
+        phidot_m = np.zeros(n)
+    else:
+        diff = (phi_m - mem[so + 1 : so + 1 + n]) / h
+        phidot_m = diff if mode == SENSOR_DIFFERENCE else a * mem[so + 1 + n : so + 1 + 2 * n] + (1.0 - a) * diff
+    sensor = np.empty(1 + 2 * n)
+    sensor[0] = 1.0
+    sensor[1 : 1 + n] = phi_m
+    sensor[1 + n :] = phidot_m
+    return phi_m, phidot_m, sensor
+
+
 @njit(cache=True)
-def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem):
+def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem, noise):
     """Everything of one control period in one call (MamiController.compute, with the
-    payload estimator when the law has one, and the hold compensation when on).
+    encoders when on, the payload estimator when the law has one, and the hold compensation
+    when on); ``noise``: the encoders' noise sample (n) [rad].
 
     Returns (status, actuation (plant order), diagnostics, new memory)."""
     n = MI[H_NPHI]
@@ -1444,7 +1483,7 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem):
     ndiag = 6 * m + n + 1 + LI[L_NDIAG]
     diag = np.zeros(ndiag)
     act = np.zeros(n)
-    if not (all_finite(xs) and all_finite(desired)):
+    if not (all_finite(xs) and all_finite(desired) and all_finite(noise)):
         return NON_FINITE, act, diag, mem
     phi = np.empty(n)
     phidot = np.empty(n)
@@ -1452,6 +1491,11 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem):
         phi[i] = xs[MI[MI[H_I_PHIX] + i]]
         phidot[i] = xs[MI[MI[H_I_PHIDOTX] + i]]
     q_meas = np.ascontiguousarray(xs[:nq])
+    sensor = np.zeros(0)
+    if LI[L_SENSOR] > 0:
+        phi, phidot, sensor = measure(LF, LI, MI, mem, phi, phidot, noise)
+        for i in range(n):
+            q_meas[MI[MI[H_I_PHIX] + i]] = phi[i]  # the measured angles; passive ones warm-start
     y_hint = hint_from_q(MF, MI, q_meas)
     m_hat, radius = 0.0, 0.0
     new_mem = mem.copy()
@@ -1459,6 +1503,9 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem):
         status, new_mem, m_hat, radius = estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint)
         if status != OK:
             return status, act, diag, mem
+    if LI[L_SENSOR] > 0:
+        so = LI[L_SENSOR_AT]
+        new_mem[so : so + 1 + 2 * n] = sensor
     status, y, q, v, U, Gt, Ud, H, inertia, bias, I_m, N_m, h_ll = model_step(MF, MI, phi, phidot, y_hint)
     if status != OK:
         return status, act, diag, mem
@@ -1501,11 +1548,11 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem):
 
 
 @njit(cache=True)
-def control_period_into(MF, MI, LF, LI, t, xs, desired, ahead, actuation, diagnostics, memory):
+def control_period_into(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation, diagnostics, memory):
     """:func:`control_period` writing into the given arrays (the controller's discrete state,
     so a period costs no copy in Python); ``memory`` is read, then overwritten. Nothing is
     written when the status is not OK."""
-    status, act, diag, mem = control_period(MF, MI, LF, LI, t, xs, desired, ahead, memory.copy())
+    status, act, diag, mem = control_period(MF, MI, LF, LI, t, xs, desired, ahead, memory.copy(), noise)
     if status == OK:
         actuation[:] = act
         diagnostics[:] = diag

@@ -43,7 +43,8 @@ _LAW_DIAGNOSTICS = {
 
 
 def pack_law(
-    settings, model, *, true_model=None, law=None, hold: float | None = None, period: float, torque_limits=None
+    settings, model, *, true_model=None, law=None, hold: float | None = None, period: float, torque_limits=None,
+    sensors=None, sensor_at: int = 0,
 ):
     """(LF, LI) of ``settings`` on ``model`` (the controller's), with the control period and
     the hold compensation (``hold``: the hold's duration, or None).
@@ -84,8 +85,14 @@ def pack_law(
     scalars = np.array([r, m_nom, oracle_dm, lam_e, lam_v, tau, *est])
     assert scalars.size == K.N_LAW_SCALARS
     limits = np.full(model.n_phi, np.inf) if torque_limits is None else np.asarray(torque_limits, dtype=float)
+    sensor = np.zeros(3)
+    mode = 0
+    if sensors is not None and sensors.active:
+        sensor[:] = (sensors.quantum, sensors.filter_coefficient(period), period)
+        mode = {"plant": K.SENSOR_TRUE_VELOCITY, "difference": K.SENSOR_DIFFERENCE,
+                "filtered": K.SENSOR_FILTERED}[sensors.velocity]
     LF = np.concatenate(
-        [np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(), scalars, limits]
+        [np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(), scalars, limits, sensor]
     )
     LI = np.zeros(K.LAW_HEADER, dtype=np.int64)
     LI[K.L_ID] = lid
@@ -94,4 +101,6 @@ def pack_law(
     LI[K.L_HOLD] = 0 if hold is None else 1
     LI[K.L_ESTIMATOR] = 1 if has_estimator else 0
     LI[K.L_NDIAG] = ndiag
+    LI[K.L_SENSOR] = mode
+    LI[K.L_SENSOR_AT] = sensor_at
     return LF, LI

@@ -91,6 +91,9 @@ duration: 2.0
 initial_offset: [0.0, 0.0, 0.0]
 # project: seed of any random choice (Monte Carlo draws); the paper's run is deterministic.
 seed: 0
+# project: the encoders the controller reads: {counts_per_revolution, noise [rad], velocity:
+# plant | difference | filtered, filter_time [s]}; {} is the plant's own state (the paper's).
+sensors: {}
 # project: a step in the plant's payload mid-run (a payload picked up or dropped): when [s]
 # (null: never) ...
 payload_step_time: null

@@ -1,0 +1,91 @@
+"""The joint encoders a real controller reads: quantized, noisy angles and an estimated velocity.
+
+With :class:`Sensors` active, the sampled controller no longer reads the plant's actuated
+angles and rates: it reads phi_m = quantize(phi + noise) (the noise from a seeded Drake
+``RandomSource``, one sample per control period) and, for the velocity, either the plant's
+(``velocity="plant"``: a separate velocity sensor), the finite difference of phi_m over the
+control period (``"difference"``), or that difference low-passed with a first-order filter
+(``"filtered"``, time constant ``filter_time``). The passive coordinates of the plant state
+only warm-start the closure solve (Newton converges from them to the closure at phi_m).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Sensors", "VELOCITY_ESTIMATES", "measure"]
+
+VELOCITY_ESTIMATES = ("plant", "difference", "filtered")
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """The encoders of every actuated joint (the defaults: perfect sensors)."""
+
+    counts_per_revolution: int | None = None
+    """Encoder resolution (e.g. 2**20); None: no quantization."""
+    noise: float = 0.0
+    """Standard deviation of the angle noise [rad] (Gaussian, seeded by the scenario's seed)."""
+    velocity: str = "plant"
+    """"plant" (the plant's rates), "difference" or "filtered" (of the measured angles)."""
+    filter_time: float = 0.002
+    """Time constant of the "filtered" estimate's first-order low-pass [s]."""
+
+    def __post_init__(self):
+        c = self.counts_per_revolution
+        if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
+            raise ValueError(f"sensors.counts_per_revolution must be a positive integer or null, got {c!r}")
+        v = self.noise
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"sensors.noise must be a non-negative finite angle [rad], got {v!r}")
+        if self.velocity not in VELOCITY_ESTIMATES:
+            raise ValueError(f"sensors.velocity must be one of {VELOCITY_ESTIMATES}, got {self.velocity!r}")
+        f = self.filter_time
+        if isinstance(f, bool) or not (isinstance(f, (int, float)) and math.isfinite(f) and f > 0):
+            raise ValueError(f"sensors.filter_time must be a positive finite time [s], got {f!r}")
+
+    @property
+    def active(self) -> bool:
+        """Whether the controller reads anything but the plant's own state."""
+        return self.counts_per_revolution is not None or self.noise > 0 or self.velocity != "plant"
+
+    @property
+    def quantum(self) -> float:
+        """One encoder count [rad] (0: none)."""
+        c = self.counts_per_revolution
+        return 0.0 if c is None else 2.0 * math.pi / c
+
+    def filter_coefficient(self, period: float) -> float:
+        """a = exp(-period / filter_time) of v_k = a v_(k-1) + (1 - a) difference_k."""
+        return math.exp(-period / self.filter_time)
+
+    MEMORY = staticmethod(lambda n: 1 + 2 * n)
+    """The sensor memory's size: [seen, phi_prev (n), velocity (n)]."""
+
+
+def measure(sensors: Sensors, period: float, memory: np.ndarray, phi, phidot, noise):
+    """(phi_m, phidot_m, new sensor memory) for one sample (kernels/compiled.measure's reference).
+
+    ``memory`` is the sensor memory ([seen, phi_prev, velocity]); at the first sample the
+    difference estimates are zero."""
+    n = len(phi)
+    phi_m = np.asarray(phi, dtype=float) + np.asarray(noise, dtype=float)
+    q = sensors.quantum
+    if q > 0:
+        phi_m = np.round(phi_m / q) * q
+    seen = memory[0] > 0.5
+    if sensors.velocity == "plant":
+        phidot_m = np.asarray(phidot, dtype=float).copy()
+    elif not seen:
+        phidot_m = np.zeros(n)
+    else:
+        diff = (phi_m - memory[1 : 1 + n]) / period
+        if sensors.velocity == "difference":
+            phidot_m = diff
+        else:
+            a = sensors.filter_coefficient(period)
+            phidot_m = a * memory[1 + n : 1 + 2 * n] + (1.0 - a) * diff
+    return phi_m, phidot_m, np.concatenate([[1.0], phi_m, phidot_m])
