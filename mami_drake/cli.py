@@ -377,8 +377,9 @@ def _add_scenario_options(p, *, with_controller: bool):
                    help="encoder counts per revolution of every actuated joint (e.g. 1048576)")
     p.add_argument("--encoder-noise", dest="encoder_noise", type=float, default=None,
                    help="standard deviation of the encoders' angle noise [rad] (seeded by --seed)")
-    p.add_argument("--velocity-estimate", dest="velocity_estimate", choices=("plant", "difference", "filtered"),
-                   default=None, help="the controller's velocity: the plant's, or from the measured angles")
+    p.add_argument("--velocity-estimate", dest="velocity_estimate",
+                   choices=("plant", "difference", "difference2", "filtered"), default=None,
+                   help="the controller's velocity: the plant's, or from the measured angles")
     p.add_argument("--payload-step-time", dest="payload_step_time", type=float, default=None,
                    help="when the plant's payload changes in one step [s] (a payload picked up or dropped)")
     p.add_argument("--payload-step", dest="payload_step", type=float, default=None,

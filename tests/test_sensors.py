@@ -16,7 +16,7 @@ def test_measure_quantizes_and_differences():
     s = Sensors(counts_per_revolution=RES, velocity="difference")
     q = 2 * np.pi / RES
     phi = np.array([0.1, -0.2])
-    phi_m, v, mem = measure(s, 1e-3, np.zeros(5), phi, np.ones(2), np.zeros(2))
+    phi_m, v, mem = measure(s, 1e-3, np.zeros(7), phi, np.ones(2), np.zeros(2))
     np.testing.assert_allclose(phi_m / q, np.round(phi / q))  # whole counts
     assert np.all(np.abs(phi_m - phi) <= q / 2)
     np.testing.assert_array_equal(v, 0.0)  # the first sample has no difference
@@ -24,11 +24,17 @@ def test_measure_quantizes_and_differences():
     np.testing.assert_allclose(v2, (phi_m2 - phi_m) / 1e-3)
     f = Sensors(velocity="filtered", filter_time=0.01)
     a = f.filter_coefficient(1e-3)
-    _, vf, _ = measure(f, 1e-3, np.array([1.0, 0.0, 0.0, 2.0, 2.0]), np.array([1e-3, 1e-3]), np.zeros(2), np.zeros(2))
+    memory = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 2.0, 2.0])  # seen, phi_prev, phi_prev2, velocity
+    _, vf, _ = measure(f, 1e-3, memory, np.array([1e-3, 1e-3]), np.zeros(2), np.zeros(2))
     np.testing.assert_allclose(vf, a * 2.0 + (1 - a) * 1.0)
+    # The second-order difference is exact on a quadratic: phi = t^2 at t = 0, 1, 2 ms -> 2 t = 4e-3.
+    d2 = Sensors(velocity="difference2")
+    memory = np.array([2.0, 1e-6, 1e-6, 0.0, 0.0, 0.0, 0.0])
+    _, v2, _ = measure(d2, 1e-3, memory, np.array([4e-6, 4e-6]), np.zeros(2), np.zeros(2))
+    np.testing.assert_allclose(v2, 4e-3, rtol=1e-9)
 
 
-@pytest.mark.parametrize("velocity", ["plant", "difference", "filtered"])
+@pytest.mark.parametrize("velocity", ["plant", "difference", "difference2", "filtered"])
 @pytest.mark.parametrize("controller", ["robust", "adaptive"])
 def test_compiled_and_python_sensor_paths_agree(velocity, controller):
     sensors = Sensors(counts_per_revolution=RES, noise=1e-6, velocity=velocity)

@@ -4,8 +4,10 @@ With :class:`Sensors` active, the sampled controller no longer reads the plant's
 angles and rates: it reads phi_m = quantize(phi + noise) (the noise from a seeded Drake
 ``RandomSource``, one sample per control period) and, for the velocity, either the plant's
 (``velocity="plant"``: a separate velocity sensor), the finite difference of phi_m over the
-control period (``"difference"``), or that difference low-passed with a first-order filter
-(``"filtered"``, time constant ``filter_time``). The passive coordinates of the plant state
+control period (``"difference"``: the rate at the middle of the period, so half a period
+late), the second-order backward difference (3 phi_k - 4 phi_(k-1) + phi_(k-2)) / (2 h)
+(``"difference2"``: no lag to first order, more noise), or the first difference low-passed with
+a first-order filter (``"filtered"``, time constant ``filter_time``). The passive coordinates of the plant state
 only warm-start the closure solve (Newton converges from them to the closure at phi_m).
 """
 
@@ -18,7 +20,7 @@ import numpy as np
 
 __all__ = ["Sensors", "VELOCITY_ESTIMATES", "measure"]
 
-VELOCITY_ESTIMATES = ("plant", "difference", "filtered")
+VELOCITY_ESTIMATES = ("plant", "difference", "difference2", "filtered")
 
 
 @dataclass(frozen=True)
@@ -30,7 +32,7 @@ class Sensors:
     noise: float = 0.0
     """Standard deviation of the angle noise [rad] (Gaussian, seeded by the scenario's seed)."""
     velocity: str = "plant"
-    """"plant" (the plant's rates), "difference" or "filtered" (of the measured angles)."""
+    """"plant" (the plant's rates), "difference", "difference2" or "filtered" (of the measured angles)."""
     filter_time: float = 0.002
     """Time constant of the "filtered" estimate's first-order low-pass [s]."""
 
@@ -62,30 +64,34 @@ class Sensors:
         """a = exp(-period / filter_time) of v_k = a v_(k-1) + (1 - a) difference_k."""
         return math.exp(-period / self.filter_time)
 
-    MEMORY = staticmethod(lambda n: 1 + 2 * n)
-    """The sensor memory's size: [seen, phi_prev (n), velocity (n)]."""
+    MEMORY = staticmethod(lambda n: 1 + 3 * n)
+    """The sensor memory's size: [samples seen (up to 2), phi_prev (n), phi_prev2 (n), velocity (n)]."""
 
 
 def measure(sensors: Sensors, period: float, memory: np.ndarray, phi, phidot, noise):
     """(phi_m, phidot_m, new sensor memory) for one sample (kernels/compiled.measure's reference).
 
-    ``memory`` is the sensor memory ([seen, phi_prev, velocity]); at the first sample the
-    difference estimates are zero."""
+    ``memory`` is the sensor memory ([seen, phi_prev, phi_prev2, velocity]); at the first
+    sample the difference estimates are zero, at the second "difference2" is the first
+    difference."""
     n = len(phi)
     phi_m = np.asarray(phi, dtype=float) + np.asarray(noise, dtype=float)
     q = sensors.quantum
     if q > 0:
         phi_m = np.round(phi_m / q) * q
-    seen = memory[0] > 0.5
+    seen = memory[0]
+    prev, prev2, velocity = memory[1 : 1 + n], memory[1 + n : 1 + 2 * n], memory[1 + 2 * n : 1 + 3 * n]
     if sensors.velocity == "plant":
         phidot_m = np.asarray(phidot, dtype=float).copy()
-    elif not seen:
+    elif seen < 0.5:
         phidot_m = np.zeros(n)
     else:
-        diff = (phi_m - memory[1 : 1 + n]) / period
-        if sensors.velocity == "difference":
+        diff = (phi_m - prev) / period
+        if sensors.velocity == "difference" or (sensors.velocity == "difference2" and seen < 1.5):
             phidot_m = diff
+        elif sensors.velocity == "difference2":
+            phidot_m = (3.0 * phi_m - 4.0 * prev + prev2) / (2.0 * period)
         else:
             a = sensors.filter_coefficient(period)
-            phidot_m = a * memory[1 + n : 1 + 2 * n] + (1.0 - a) * diff
-    return phi_m, phidot_m, np.concatenate([[1.0], phi_m, phidot_m])
+            phidot_m = a * velocity + (1.0 - a) * diff
+    return phi_m, phidot_m, np.concatenate([[min(seen + 1.0, 2.0)], phi_m, prev, phidot_m])

@@ -68,10 +68,10 @@ KIND_PLANAR = 1
 LAW_STABILIZING, LAW_ROBUST, LAW_ADAPTIVE, LAW_RESOLVED, LAW_MINTORQUE, LAW_DECOMPOSITION = 0, 1, 2, 3, 4, 5
 L_ID, L_FORM, L_BOUNDS, L_HOLD, L_ESTIMATOR, L_NDIAG = 0, 1, 2, 3, 4, 5
 # The sensors: L_SENSOR 0 (the plant's state), 1 (encoders, true velocity), 2 (encoders,
-# velocity by finite difference), 3 (encoders, filtered difference); their memory
-# [seen, phi_prev (n), velocity (n)] starts at LI[L_SENSOR_AT] in the memory.
+# velocity by finite difference), 3 (filtered difference), 4 (second-order difference);
+# their memory [seen, phi_prev (n), phi_prev2 (n), velocity (n)] starts at LI[L_SENSOR_AT].
 L_SENSOR, L_SENSOR_AT = 6, 7
-SENSOR_TRUE_VELOCITY, SENSOR_DIFFERENCE, SENSOR_FILTERED = 1, 2, 3
+SENSOR_TRUE_VELOCITY, SENSOR_DIFFERENCE, SENSOR_FILTERED, SENSOR_DIFFERENCE2 = 1, 2, 3, 4
 LAW_HEADER = 8
 # LF layout: [lambdas (2m), P (4m x 4m), r, m_nom, oracle_dm, lambda_e, lambda_virtual, tau,
 #             est: forgetting, min_excitation, confidence, radius_floor*m_nom, m_low, m_high,
@@ -1440,11 +1440,11 @@ def estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint):
 # ----------------------------------------------------------------------- one control period
 @njit(cache=True, no_cpython_wrapper=True)
 def measure(LF, LI, MI, mem, phi, phidot, noise):
-    """The encoders: (phi_m, phidot_m, sensor memory) (control.sampled.measure, Python).
+    """The encoders: (phi_m, phidot_m, sensor memory) (control.sensors.measure, the reference).
 
     phi_m = the angles plus noise, quantized to the encoder's count; phidot_m the plant's
-    velocity, or the finite difference of phi_m over the control period, or that difference
-    low-passed (v = a v + (1 - a) difference); zero at the first sample."""
+    velocity, the first or second-order backward difference of phi_m, or the first difference
+    low-passed (v = a v + (1 - a) difference). Memory [seen, phi_prev, phi_prev2, velocity]."""
     n = MI[H_NPHI]
     m = MI[H_TASK]
     o = 2 * m + 16 * m * m + N_LAW_SCALARS + n
@@ -1455,18 +1455,27 @@ def measure(LF, LI, MI, mem, phi, phidot, noise):
         for i in range(n):
             phi_m[i] = np.round(phi_m[i] / quantum) * quantum
     mode = LI[L_SENSOR]
-    seen = mem[so] > 0.5
+    seen = mem[so]
+    prev = mem[so + 1 : so + 1 + n]
+    prev2 = mem[so + 1 + n : so + 1 + 2 * n]
+    velocity = mem[so + 1 + 2 * n : so + 1 + 3 * n]
     if mode == SENSOR_TRUE_VELOCITY:
         phidot_m = phidot.copy()
-    elif not seen:
+    elif seen < 0.5:
         phidot_m = np.zeros(n)
     else:
-        diff = (phi_m - mem[so + 1 : so + 1 + n]) / h
-        phidot_m = diff if mode == SENSOR_DIFFERENCE else a * mem[so + 1 + n : so + 1 + 2 * n] + (1.0 - a) * diff
-    sensor = np.empty(1 + 2 * n)
-    sensor[0] = 1.0
+        diff = (phi_m - prev) / h
+        if mode == SENSOR_DIFFERENCE or (mode == SENSOR_DIFFERENCE2 and seen < 1.5):
+            phidot_m = diff
+        elif mode == SENSOR_DIFFERENCE2:
+            phidot_m = (3.0 * phi_m - 4.0 * prev + prev2) / (2.0 * h)
+        else:
+            phidot_m = a * velocity + (1.0 - a) * diff
+    sensor = np.empty(1 + 3 * n)
+    sensor[0] = min(seen + 1.0, 2.0)
     sensor[1 : 1 + n] = phi_m
-    sensor[1 + n :] = phidot_m
+    sensor[1 + n : 1 + 2 * n] = prev
+    sensor[1 + 2 * n :] = phidot_m
     return phi_m, phidot_m, sensor
 
 
@@ -1505,7 +1514,7 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem, noise):
             return status, act, diag, mem
     if LI[L_SENSOR] > 0:
         so = LI[L_SENSOR_AT]
-        new_mem[so : so + 1 + 2 * n] = sensor
+        new_mem[so : so + 1 + 3 * n] = sensor
     status, y, q, v, U, Gt, Ud, H, inertia, bias, I_m, N_m, h_ll = model_step(MF, MI, phi, phidot, y_hint)
     if status != OK:
         return status, act, diag, mem

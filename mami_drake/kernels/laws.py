@@ -90,7 +90,7 @@ def pack_law(
     if sensors is not None and sensors.active:
         sensor[:] = (sensors.quantum, sensors.filter_coefficient(period), period)
         mode = {"plant": K.SENSOR_TRUE_VELOCITY, "difference": K.SENSOR_DIFFERENCE,
-                "filtered": K.SENSOR_FILTERED}[sensors.velocity]
+                "difference2": K.SENSOR_DIFFERENCE2, "filtered": K.SENSOR_FILTERED}[sensors.velocity]
     LF = np.concatenate(
         [np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(), scalars, limits, sensor]
     )
