@@ -21,6 +21,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
+from mami_drake.control.callbacks import weak
 from mami_drake.control.system import MamiController
 from mami_drake.mechanisms.base import MacroMicroMechanism
 
@@ -153,11 +154,11 @@ class SampledMamiController(LeafSystem):
             {self.nothing_ticket()},
         )
         self._fast_update = None if self.kernel is None else self._compiled_update()
-        self.DeclarePeriodicDiscreteUpdateEvent(self.period, float(offset), self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, float(offset), weak(self._update))
         # The held value over [0, offset) is the law at the initial state (an initialization
         # event, so it also holds in contexts that Drake's RandomSimulation resets).
         self._initial_desired = None if initial_desired is None else np.array(initial_desired, dtype=float)
-        self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
+        self.DeclareInitializationDiscreteUpdateEvent(weak(self._initialize))
         self.actuation_output = self.DeclareStateOutputPort("actuation", self._actuation_state)
         self.diagnostics_output = self.DeclareStateOutputPort("diagnostics", self._diagnostics_state)
 

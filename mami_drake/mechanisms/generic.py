@@ -1194,6 +1194,12 @@ class DrakeMechanism:
             sol, e, err = best
         return sol
 
+    def closure_residual(self, q) -> float:
+        """The largest loop opening [m] of a plant configuration q (0 for a tree)."""
+        if not self._n_loops:
+            return 0.0
+        return float(np.max(self._loop_norms(self._residual(self._scratch, np.asarray(q, dtype=float)))))
+
     def compiled_kernel(self):
         """This mechanism packed for the compiled kernel (:mod:`mami_drake.kernels`): a planar
         tree of revolute joints about the vertical with planar point loops; built and checked

@@ -237,6 +237,14 @@ class MamiModel:
 
         return inverse_closure(self.kinematics, u, phi_s)
 
+    def closure_residual(self, q) -> float:
+        """The largest loop opening [m] of a plant configuration q (e.g. SAP's, whose loops
+        close only to its compliance): legs 2 and 3's tips against the plate that leg 1 places."""
+        q = np.asarray(q, dtype=float)
+        kin = self.kinematics
+        r = kin.residual(kin.phi_from_positions(q), kin.y_from_positions(q)).reshape(NUM_LEGS, 2)
+        return float(np.max(np.linalg.norm(r, axis=1)))
+
     def compiled_kernel(self):
         """This mechanism packed for the compiled kernel (:mod:`mami_drake.kernels`), built
         and checked against this implementation once per model.
