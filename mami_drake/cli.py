@@ -444,6 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     from mami_drake.control.common import AssumptionViolation, SingularJacobianError
     from mami_drake.mechanisms.base import ClosureError
     from mami_drake.mechanisms.base import MechanismError as ModelError
+    from mami_drake.plants.exact import JointLimitExceeded
     from mami_drake.simulation import SimulationDiverged
 
     try:
@@ -461,6 +462,7 @@ def main(argv: list[str] | None = None) -> int:
         AssumptionViolation,
         SingularJacobianError,
         SimulationDiverged,
+        JointLimitExceeded,
         ValueError,
         FileNotFoundError,
     ) as exc:

@@ -161,7 +161,7 @@ def test_energy_conserved_under_error_controlled_integration(model, reachable):
     rng = np.random.default_rng(13)
     phidot = 0.5 * rng.normal(size=6)
     builder = DiagramBuilder()
-    plant = builder.AddSystem(ReducedPlant(model))
+    plant = builder.AddSystem(ReducedPlant(model, joint_ranges=False))  # free motion: no stops to hit
     diagram = builder.Build()
     simulator = Simulator(diagram)
     # The simulator's default integrator is the error-controlled RK3.

@@ -129,3 +129,18 @@ def test_a_payload_outside_the_declared_set_is_said(tmp_path, capsys):
     assert m["payload_within_declared_set"] is False
     assert m["lyapunov_check"]["verdict"].startswith("void") and not m["lyapunov_check"]["assumptions_hold"]
     assert Scenario(controller="robust").payload_within_declared_set is None  # oracle: no declared set
+
+
+def test_the_exact_plant_refuses_a_joint_past_its_range(tmp_path, capsys):
+    """A 5 cm, 0.1 rad initial error drives the adaptive law's small joints into their stops:
+    SAP holds them there; the exact plant, which has none, stops the run naming the joint."""
+    from mami_drake.plants.exact import JointLimitExceeded
+
+    s = Scenario(controller="adaptive", plant="exact", initial_offset=(0.05, 0.0, 0.1), duration=0.5)
+    with pytest.raises(JointLimitExceeded, match=r"small_joint reached .* outside its range \[-0.5, 0.5\] rad"):
+        simulate(s)
+    sap = simulate(s.replace(plant="sap"))
+    assert sap.metrics["peak_small_joint_excursion"] <= 0.5 + 1e-3  # SAP's stop (its compliance)
+    assert main(["simulate", "--controller", "adaptive", "--plant", "exact", "--initial-offset", "0.05,0,0.1",
+                 "--duration", "0.5", "--out", str(tmp_path)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

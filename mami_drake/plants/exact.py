@@ -24,7 +24,12 @@ from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
 from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism, ReducedState, as_vector
 
-__all__ = ["ReducedPlant"]
+__all__ = ["JointLimitExceeded", "ReducedPlant"]
+
+
+class JointLimitExceeded(RuntimeError):
+    """An actuated joint left its position range on the exact plant, which has no joint stops
+    (the SAP plant models them): the motion from there on is not the mechanism's."""
 
 
 class _CompiledSolution:
@@ -80,6 +85,8 @@ class ReducedPlant(LeafSystem):
     Raises (during simulation):
         ClosureError: the loop closure cannot be solved at the current phi; the message
             names the simulation time, the loop and its residual.
+        JointLimitExceeded: an actuated joint left its position range at an accepted step
+            (the plant has no stops; ``joint_ranges=False`` lifts the check, for free dynamics).
     """
 
     def __init__(
@@ -90,6 +97,7 @@ class ReducedPlant(LeafSystem):
         default_phi=None,
         default_phidot=None,
         compiled: bool = False,
+        joint_ranges: bool = True,
     ):
         super().__init__()
         if not isinstance(model, MacroMicroMechanism):
@@ -117,6 +125,13 @@ class ReducedPlant(LeafSystem):
         q0 = model.reduced_state(model.phi0, np.zeros(n)).solution.q
         self._warm_start = self.DeclareDiscreteState(q0)
         self._warm_start_index = int(self._warm_start)
+        # The joint ranges, checked once per accepted step (the plant has no stops to enforce them).
+        self._phi_lower = np.asarray(getattr(model, "phi_lower", np.full(n, -np.inf)), dtype=float)
+        self._phi_upper = np.asarray(getattr(model, "phi_upper", np.full(n, np.inf)), dtype=float)
+        self._joint_names = tuple(getattr(model, "actuator_names", ()))
+        if not joint_ranges:  # free dynamics (checks of the equations themselves): no ranges
+            self._phi_lower = np.full(n, -np.inf)
+            self._phi_upper = np.full(n, np.inf)
         self.DeclarePerStepDiscreteUpdateEvent(self._update_warm_start)
         self._actuation = self.DeclareVectorInputPort("actuation", n)
         self._scratch = self.DeclareCacheEntry(
@@ -183,6 +198,16 @@ class ReducedPlant(LeafSystem):
         return x[: self._n], x[self._n :]
 
     def _update_warm_start(self, context, discrete_state) -> None:
+        phi, _ = self._phi_phidot(context)
+        outside = (phi < self._phi_lower) | (phi > self._phi_upper)
+        if outside.any():
+            j = int(np.flatnonzero(outside)[0])
+            name = self._joint_names[j] if self._joint_names else f"phi[{j}]"
+            raise JointLimitExceeded(
+                f"{self.get_name()}: {name} reached {phi[j]:.4g} rad at t = {context.get_time():.6g} s, outside its "
+                f"range [{self._phi_lower[j]:.4g}, {self._phi_upper[j]:.4g}] rad; the exact plant has no joint stops "
+                "(the SAP plant models them)"
+            )
         discrete_state.get_mutable_vector(int(self._warm_start)).SetFromVector(
             self._closure.Eval(context).solution.q
         )

@@ -16,11 +16,19 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from mami_drake.control.common import AssumptionViolation, SingularJacobianError
 from mami_drake.mechanisms.base import ClosureError, MechanismError
+from mami_drake.plants.exact import JointLimitExceeded
 from mami_drake.simulation import SimulationDiverged
 
 __all__ = ["RUN_ERRORS", "failure_text", "map_runs"]
 
-RUN_ERRORS = (ClosureError, AssumptionViolation, SingularJacobianError, MechanismError, SimulationDiverged)
+RUN_ERRORS = (
+    ClosureError,
+    AssumptionViolation,
+    SingularJacobianError,
+    MechanismError,
+    SimulationDiverged,
+    JointLimitExceeded,
+)
 """The errors a run may legitimately end with: the project's own, each with a message."""
 
 
