@@ -254,6 +254,19 @@ def _cmd_check(args) -> int:
     return 0 if d["holds"] else CHECK_VIOLATED_EXIT
 
 
+def _cmd_faults(args) -> int:
+    from mami_drake.studies.faults import run_faults, write_faults
+
+    base = _scenario_from_args(args)
+    if not args.plant:
+        base = base.replace(plant="exact")
+    results = run_faults(base=base, processes=args.processes, progress=sys.stderr.isatty())
+    paths = write_faults(results, args.out)
+    refused = sum(1 for d in results if not d["survived"])
+    print(f"fault catalogue: {len(results)} runs, {refused} refused; wrote {paths[-1]}")
+    return 0
+
+
 def _cmd_montecarlo(args) -> int:
     from mami_drake.studies.montecarlo import run_montecarlo, write_montecarlo
 
@@ -319,6 +332,12 @@ def _add_verification_commands(sub) -> None:
                     metavar="DX,DY,DTHETA", help="initial offsets drawn uniformly in [-max, max] per axis")
     mc.add_argument("--out", required=True, help="output directory")
     mc.set_defaults(func=_cmd_montecarlo)
+
+    fl = sub.add_parser("faults", help="the fault catalogue: fault x controller on the exact plant (DIR/faults.md)")
+    _add_scenario_options(fl, with_controller=False)
+    fl.add_argument("--processes", type=int, default=2, help="worker processes (results do not depend on it)")
+    fl.add_argument("--out", required=True, help="output directory")
+    fl.set_defaults(func=_cmd_faults)
 
     tr = sub.add_parser("tradeoff", help="the scale s of Q against bound, error, torque and chattering")
     _add_scenario_options(tr, with_controller=False)
@@ -449,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         args = build_parser().parse_args(argv)
-        if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff):
+        if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults):
             from mami_drake.kernels import warm_up
 
             # A fresh checkout compiles the kernels once; on a terminal, it says so first.
