@@ -80,42 +80,14 @@ def test_tree_dynamics_are_drakes_mass_matrix_and_bias_term(models, seed):
     close(Cv, plant.CalcBiasTerm(ctx))
 
 
-@pytest.mark.parametrize("seed", range(5))
-def test_model_step_is_the_reference_step(models, seed):
-    model = models[0]
-    kernel = model.compiled_kernel()
-    rng = np.random.default_rng(100 + seed)
-    for _ in range(10):
-        phi, phidot = random_state(model, rng)
-        ref = model.step(phi, phidot)
-        out = kernel.step(phi, phidot, kernel.y_home())
-        assert out["status"] == K.OK
-        I_m, N_m = model.payload_sensitivity(ref)
-        phidot_l = phidot.copy()
-        phidot_l[model.n_macro :] = 0.0
-        for name, want in (
-            ("inertia", ref.inertia),
-            ("bias", ref.bias),
-            ("G_tilde", ref.G_tilde),
-            ("H_tilde_phidot", ref.H_tilde_phidot),
-            ("q", ref.q),
-            ("v", ref.v),
-            ("I_m", I_m),
-            ("N_m", N_m),
-            ("h_ll", model.task_bias(ref, phidot_l)),
-        ):
-            close(out[name], want)
-        close(out["U"], np.concatenate([ref.actual.u, ref.virtual.u]))
-        close(out["U_dot"], np.concatenate([ref.actual.u_dot, ref.virtual.u_dot]))
-
-
-@pytest.mark.parametrize("name", ["serial", "parallel-drake"])
-def test_generic_mechanism_step_compiled_is_the_reference(name):
-    """The planar kind: any planar tree of vertical revolute joints with point loops."""
+@pytest.mark.parametrize("name", ["parallel", "serial", "parallel-drake"])
+def test_model_step_is_the_reference_step(name):
+    """Both kinds: the parallel closed form, and the planar kind (any planar tree of vertical
+    revolute joints with point loops)."""
     model = load_mechanism(name)
     kernel = model.compiled_kernel()
     rng = np.random.default_rng(zlib.crc32(name.encode()))
-    for _ in range(8):
+    for _ in range(16):
         phi = model.phi0 + np.concatenate(
             [rng.uniform(-0.1, 0.1, model.n_macro), rng.uniform(-0.02, 0.02, model.n_micro)]
         )

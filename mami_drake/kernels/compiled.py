@@ -955,9 +955,8 @@ def planar_velocity_map(MF, MI, q):
     for i in range(n):
         S[phi_v[i] - nq, i] = 1.0
     Jp = np.zeros((2 * MI[H_NLOOPS], npas))
-    LU, perm, ok = lu_factor(Jp)
-    if npas == 0:
-        return True, S, LU, perm
+    if npas == 0:  # a tree: S is the identity's columns, and there is no J_p to factor
+        return True, S, np.zeros((0, 0)), np.arange(0)
     J, _ = planar_constraint(MF, MI, q, np.zeros(nv))
     Ja = np.empty((2 * MI[H_NLOOPS], n))
     for a in range(Jp.shape[0]):
@@ -1499,7 +1498,7 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem, noise):
     for i in range(n):
         phi[i] = xs[MI[MI[H_I_PHIX] + i]]
         phidot[i] = xs[MI[MI[H_I_PHIDOTX] + i]]
-    q_meas = np.ascontiguousarray(xs[:nq])
+    q_meas = xs[:nq].copy()  # a copy: the measured angles go in below, not into the caller's state
     sensor = np.zeros(0)
     if LI[L_SENSOR] > 0:
         phi, phidot, sensor = measure(LF, LI, MI, mem, phi, phidot, noise)

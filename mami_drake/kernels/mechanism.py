@@ -44,6 +44,8 @@ class PlanarTree:
     chain_d: np.ndarray
     """(entries, 2): home vector from the entry's pivot to the next pivot (the last: to the
     body's centre of mass) [m]."""
+    body_index: np.ndarray
+    """Each listed body's BodyIndex in the plant."""
 
 
 def _joint_of_child(plant) -> dict:
@@ -93,7 +95,7 @@ def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
     ctx = _zero_context(plant)
     joint_of_child = _joint_of_child(plant)
     world = int(plant.world_body().index())
-    masses, izzs, starts, joints, signs, ds = [], [], [0], [], [], []
+    masses, izzs, starts, joints, signs, ds, indices = [], [], [0], [], [], [], []
     for bi in range(plant.num_bodies()):
         if bi == world:
             continue
@@ -120,6 +122,7 @@ def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
         starts.append(len(joints))
         masses.append(mass)
         izzs.append(I_com[2, 2])
+        indices.append(bi)
     return PlanarTree(
         np.array(masses),
         np.array(izzs),
@@ -127,27 +130,8 @@ def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
         np.array(joints, dtype=np.int64),
         np.array(signs),
         np.array(ds).reshape(-1, 2),
+        np.array(indices, dtype=np.int64),
     )
-
-
-def _bodies_of(plant, tree_mass_count: int) -> list:
-    """The moving, massive bodies in planar_tree's order."""
-    ctx = _zero_context(plant)
-    world = int(plant.world_body().index())
-    joint_of_child = _joint_of_child(plant)
-    out = []
-    for bi in range(plant.num_bodies()):
-        if bi == world:
-            continue
-        body = plant.get_body(BodyIndex(bi))
-        M = body.CalcSpatialInertiaInBodyFrame(ctx)
-        if M.get_mass() == 0.0 and np.allclose(M.CalcRotationalInertia().CopyToFullMatrix3(), 0.0):
-            continue
-        entries, _ = _chain(plant, ctx, joint_of_child, body, body.EvalPoseInWorld(ctx).translation())
-        if entries:
-            out.append(body)
-    assert len(out) == tree_mass_count
-    return out
 
 
 class _Packer:
@@ -176,6 +160,28 @@ class _Packer:
         return MF, MI
 
 
+def _pack_sizes_and_tree(p: _Packer, kind: int, model, tree: PlanarTree, *, max_iterations: int,
+                         tolerance: float) -> None:
+    """The header sizes, the tree's dynamics arrays, phi0 and the index maps both kinds share."""
+    p.header[K.H_KIND] = kind
+    p.header[K.H_NQ] = model.num_positions
+    p.header[K.H_NV] = model.num_velocities
+    p.header[K.H_NPHI] = model.n_phi
+    p.header[K.H_NMACRO] = model.n_macro
+    p.header[K.H_TASK] = model.task_dim
+    p.header[K.H_MAXIT] = max_iterations
+    p.header[K.H_NB] = tree.mass.size
+    p.floats(K.H_F_TOL, [tolerance])
+    p.floats(K.H_F_MASS, tree.mass)
+    p.floats(K.H_F_IZZ, tree.izz)
+    p.floats(K.H_F_CSIGN, tree.chain_sign)
+    p.floats(K.H_F_CD, tree.chain_d)
+    p.floats(K.H_F_PHI0, model.phi0)
+    p.ints(K.H_I_CSTART, tree.chain_start)
+    p.ints(K.H_I_CJOINT, tree.chain_joint)
+    p.ints(K.H_I_ACT, model.actuator_phi_indices)
+
+
 class MechanismKernel:
     """A mechanism packed for the compiled kernel: ``MF`` (floats), ``MI`` (integers).
 
@@ -196,23 +202,11 @@ class MechanismKernel:
             raise KernelUnavailable("gravity does work on this mechanism (the kernel has no gravity term)")
         tree = planar_tree(model.plant)
         p = _Packer()
-        p.header[K.H_KIND] = K.KIND_PARALLEL
-        p.header[K.H_NQ] = kin.num_positions
-        p.header[K.H_NV] = kin.num_velocities
-        p.header[K.H_NPHI] = model.n_phi
-        p.header[K.H_NMACRO] = model.n_macro
-        p.header[K.H_TASK] = model.task_dim
-        p.header[K.H_MAXIT] = kin.max_iterations
-        p.header[K.H_NB] = tree.mass.size
+        _pack_sizes_and_tree(p, K.KIND_PARALLEL, model, tree, max_iterations=kin.max_iterations,
+                             tolerance=kin.tolerance)
         p.floats(K.H_F_GEOM, np.array(kin._geometry))
         p.floats(K.H_F_YHOME, kin.y_home)
         p.floats(K.H_F_W, model.plate_gyration)
-        p.floats(K.H_F_TOL, [kin.tolerance])
-        p.floats(K.H_F_MASS, tree.mass)
-        p.floats(K.H_F_IZZ, tree.izz)
-        p.floats(K.H_F_CSIGN, tree.chain_sign)
-        p.floats(K.H_F_CD, tree.chain_d)
-        p.floats(K.H_F_PHI0, kin.phi0)
         (l1, l2, l3), (s1, s2, s3), (e1, e2, e3), v = kin._q_slots
         p.ints(K.H_I_QSLOT, [l1, l2, l3, s1, s2, s3, e1, e2, e3, v])
         p.ints(
@@ -221,9 +215,6 @@ class MechanismKernel:
         )
         p.ints(K.H_I_PHIX, model._phi_q)
         p.ints(K.H_I_PHIDOTX, model._phi_v)
-        p.ints(K.H_I_CSTART, tree.chain_start)
-        p.ints(K.H_I_CJOINT, tree.chain_joint)
-        p.ints(K.H_I_ACT, model.actuator_phi_indices)
         kernel = cls(*p.arrays(), model)
         kernel._self_check()
         return kernel
@@ -263,8 +254,7 @@ class MechanismKernel:
             pstart.append(len(pjoint))
             pbase.append(base)
         # The unit-payload tree: the payload at unit mass (its unit inertia fixed), nothing else.
-        bodies = _bodies_of(plant, tree.mass.size)
-        mass_u = np.array([1.0 if b.index() == mech._payload.index() else 0.0 for b in bodies])
+        mass_u = (tree.body_index == int(mech._payload.index())).astype(float)
         izz_u = np.where(mass_u > 0, tree.izz / np.where(tree.mass > 0, tree.mass, 1.0), 0.0)
         rotor = np.zeros(plant.num_velocities())
         for a in plant.GetJointActuatorIndices():
@@ -272,26 +262,14 @@ class MechanismKernel:
             rotor[act.joint().velocity_start()] += act.default_reflected_inertia()
         yaw_q0 = math.atan2(R_E[1, 0], R_E[0, 0])
         p = _Packer()
-        p.header[K.H_KIND] = K.KIND_PLANAR
-        p.header[K.H_NQ] = mech.num_positions
-        p.header[K.H_NV] = mech.num_velocities
-        p.header[K.H_NPHI] = mech.n_phi
-        p.header[K.H_NMACRO] = mech.n_macro
-        p.header[K.H_TASK] = mech.task_dim
-        p.header[K.H_MAXIT] = mech.max_iterations
-        p.header[K.H_NB] = tree.mass.size
+        _pack_sizes_and_tree(p, K.KIND_PLANAR, mech, tree, max_iterations=mech.max_iterations,
+                             tolerance=mech.tolerance)
         p.header[K.H_NPOINTS] = len(points)
         p.header[K.H_NLOOPS] = n_loops
         p.header[K.H_NPAS] = mech._pas_v.size
-        p.floats(K.H_F_TOL, [mech.tolerance])
-        p.floats(K.H_F_MASS, tree.mass)
-        p.floats(K.H_F_IZZ, tree.izz)
         p.floats(K.H_F_MASSU, mass_u)
         p.floats(K.H_F_IZZU, izz_u)
         p.floats(K.H_F_ROTOR, rotor)
-        p.floats(K.H_F_CSIGN, tree.chain_sign)
-        p.floats(K.H_F_CD, tree.chain_d)
-        p.floats(K.H_F_PHI0, mech.phi0)
         p.floats(K.H_F_PSIGN, psign)
         p.floats(K.H_F_PD, np.array(pd).reshape(-1, 2))
         p.floats(K.H_F_PBASE, np.array(pbase))
@@ -299,9 +277,6 @@ class MechanismKernel:
         p.floats(K.H_F_THETA0, [mech._yaw0 - yaw_q0])
         p.ints(K.H_I_PHIX, mech._phi_q)
         p.ints(K.H_I_PHIDOTX, mech.num_positions + mech._phi_v)
-        p.ints(K.H_I_CSTART, tree.chain_start)
-        p.ints(K.H_I_CJOINT, tree.chain_joint)
-        p.ints(K.H_I_ACT, mech.actuator_phi_indices)
         p.ints(K.H_I_PSTART, pstart)
         p.ints(K.H_I_PJOINT, pjoint)
         p.ints(K.H_I_PASQ, mech._pas_q)
