@@ -353,6 +353,7 @@ def _add_verification_commands(sub) -> None:
 
 def _add_scenario_options(p, *, with_controller: bool):
     from mami_drake.control.laws import LAWS
+    from mami_drake.control.sensors import VELOCITY_ESTIMATES
 
     if with_controller:
         p.add_argument("--controller", choices=tuple(LAWS), default=None)
@@ -397,8 +398,9 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--encoder-noise", dest="encoder_noise", type=float, default=None,
                    help="standard deviation of the encoders' angle noise [rad] (seeded by --seed)")
     p.add_argument("--velocity-estimate", dest="velocity_estimate",
-                   choices=("plant", "difference", "difference2", "filtered"), default=None,
-                   help="the controller's velocity: the plant's, or from the measured angles")
+                   choices=VELOCITY_ESTIMATES, default=None,
+                   help="the controller's velocity: the plant's, from the measured angles, or the model-based "
+                        "observer (which also estimates the payload)")
     p.add_argument("--payload-step-time", dest="payload_step_time", type=float, default=None,
                    help="when the plant's payload changes in one step [s] (a payload picked up or dropped)")
     p.add_argument("--payload-step", dest="payload_step", type=float, default=None,

@@ -30,8 +30,12 @@ def test_the_estimator_follows_a_picked_up_payload(plant):
     m_hat = log["m_hat"]
     k = np.searchsorted(log["t"], 0.5)
     assert abs(m_hat[k - 1] - 30.0) < 0.1  # before: the nominal (SAP's own bias ~0.1 %)
-    # After: moving to 36 kg at the rate its 1 s forgetting allows (exp(-t/1 s) of the old data).
-    assert m_hat[-1] > 32.0 and np.all(np.diff(m_hat[k:]) > -1e-9)
+    # After: the change test restarts the regression at the step (its 1 s forgetting alone took
+    # seconds); once re-excited (measured 7 ms on SAP, 34 ms on the exact plant) the estimate
+    # is the new mass within its radius for good.
+    after = log["t"] >= 0.5 + 0.05
+    assert np.all(np.abs(m_hat[after] - 36.0) <= log["radius"][after])
+    assert np.all(log["radius"][after] < 0.1 * 6.0)  # and the radius has shrunk back
 
 
 def test_the_exact_plant_payload_is_a_context_parameter():
@@ -83,3 +87,12 @@ def test_cli_payload_step(tmp_path, capsys):
     assert rc == 0
     assert main(["simulate", "--payload-step", "0.2", "--duration", "0.2", "--out", str(tmp_path)]) == 2
     assert "payload_step needs a payload_step_time" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("plant", ["exact", "sap"])
+def test_the_change_test_does_not_fire_without_a_change(plant):
+    """A restart sends m_hat back to the nominal 30 kg until the motion re-excites it, so an
+    estimate that stays at the true 36 kg from 0.1 s on saw no false alarm."""
+    log = simulate(Scenario(controller="adaptive", plant=plant, payload_error=0.2, duration=2.0)).log
+    later = log["t"] >= 0.1
+    assert np.all(np.abs(log["m_hat"][later] - 36.0) <= log["radius"][later])

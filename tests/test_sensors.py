@@ -34,7 +34,7 @@ def test_measure_quantizes_and_differences():
     np.testing.assert_allclose(v2, 4e-3, rtol=1e-9)
 
 
-@pytest.mark.parametrize("velocity", ["plant", "difference", "difference2", "filtered"])
+@pytest.mark.parametrize("velocity", ["plant", "difference", "difference2", "filtered", "observer"])
 @pytest.mark.parametrize("controller", ["robust", "adaptive"])
 def test_compiled_and_python_sensor_paths_agree(velocity, controller):
     sensors = Sensors(counts_per_revolution=RES, noise=1e-6, velocity=velocity)

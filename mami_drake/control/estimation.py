@@ -20,6 +20,16 @@ uncertainty the robust term must still cover, is the declared one, r m~, until t
 excited the regressor (S_k >= ``min_excitation``), and then the least-squares standard error
 times ``confidence``, confidence sqrt(E_k / (n_eff n_phi) / S_k), plus a floor, never more than the
 declared set allows (docs/adaptive.md).
+
+A payload picked up or dropped mid-run would take the forgetting time (1 s) to forget. A change
+test catches it instead: the newest residual |L^-1 (y_k - dm_hat phi_k)|^2 over its running
+mean E_{k-1} / n_eff is about chi^2 with n_phi degrees of freedom while the payload is the
+one fitted; its exponential average (time constant ``change_time``) has mean n_phi and
+standard deviation sqrt(2 n_phi (1 - c) / (1 + c)), c = exp(-h / change_time). Above
+``change_sigmas`` of those, the regression restarts from the newest sample; the test resumes
+once the regression holds the average's window again, 1 / (1 - c) samples (measured: the
+paper's motion on the exact plant with a 20 % step detects it at the first period after, and
+never fires without one, on the exact plant or on SAP).
 """
 
 from __future__ import annotations
@@ -33,7 +43,7 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
 
-__all__ = ["EstimatorSettings", "PayloadEstimator", "ESTIMATE_SIZE"]
+__all__ = ["EstimatorSettings", "PayloadEstimator", "ESTIMATE_SIZE", "change_test"]
 
 ESTIMATE_SIZE = 2
 """The estimator's output: (m_hat [kg], radius [kg])."""
@@ -52,12 +62,25 @@ class EstimatorSettings:
     """Multiple of the least-squares standard error taken as the radius (three sigma)."""
     radius_floor: float = 1e-3
     """Smallest radius, relative to m~ (0.1 %): what the O(h^2) regression error can hide."""
+    change_time: float = 0.005
+    """Time constant of the change test's exponential average of the normalized residual [s]."""
+    change_sigmas: float = 8.0
+    """The change test's threshold in standard deviations of that average (see the module)."""
 
     def __post_init__(self):
-        for name in ("forgetting_time", "min_excitation", "confidence", "radius_floor"):
+        for name in ("forgetting_time", "min_excitation", "confidence", "radius_floor", "change_time",
+                     "change_sigmas"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"EstimatorSettings.{name} must be a positive finite number, got {v!r}")
+
+
+def change_test(settings: EstimatorSettings, period: float, n: int) -> tuple[float, float]:
+    """(c, threshold) of the change test: the average's coefficient exp(-h / change_time) and
+    n + change_sigmas sd, sd = sqrt(2 n (1 - c) / (1 + c)) the standard deviation of an
+    exponential average of chi^2(n) samples."""
+    c = math.exp(-period / settings.change_time)
+    return c, n + settings.change_sigmas * math.sqrt(2.0 * n * (1.0 - c) / (1.0 + c))
 
 
 class PayloadEstimator(LeafSystem):
@@ -109,8 +132,10 @@ class PayloadEstimator(LeafSystem):
         self.forgetting = math.exp(-self.period / settings.forgetting_time)
         n = model.n_phi
         self._n = n
-        # Layout of the memory: [seen, phi_prev (n), phidot_prev (n), torque_prev (n), S, R, E, n_eff]
-        self._mem = self.DeclareDiscreteState(np.zeros(4 + 3 * n + 1))
+        self.change_coefficient, self.change_threshold = change_test(settings, self.period, n)
+        # Layout of the memory: [seen, phi_prev (n), phidot_prev (n), torque_prev (n), S, R, E, n_eff,
+        # the change test's average]
+        self._mem = self.DeclareDiscreteState(np.zeros(self.memory_size))
         self.state_input = self.DeclareVectorInputPort("state", model.num_positions + model.num_velocities)
         self.torque_input = self.DeclareVectorInputPort("torque", n)
         self._scratch = self.DeclareCacheEntry(
@@ -137,7 +162,7 @@ class PayloadEstimator(LeafSystem):
     @property
     def memory_size(self) -> int:
         """Size of the estimator's memory (its discrete state)."""
-        return 5 + 3 * self._n
+        return 6 + 3 * self._n
 
     def sample(self, memory, plant_state, *, t: float = 0.0, scratch=None) -> tuple[np.ndarray, np.ndarray]:
         """One sample of the estimator, as a pure function of its memory and the measured state.
@@ -151,7 +176,7 @@ class PayloadEstimator(LeafSystem):
         meas = self.model.measured(plant_state)
         seen = mem[0] > 0.5
         phi_p, phidot_p, torque_p = mem[1 : 1 + n], mem[1 + n : 1 + 2 * n], mem[1 + 2 * n : 1 + 3 * n]
-        S, R, E, n_eff = mem[1 + 3 * n : 5 + 3 * n]
+        S, R, E, n_eff, change = mem[1 + 3 * n : 6 + 3 * n]
         m_hat, radius = self.m_nominal, self.declared_radius
         if seen:
             a = (meas.phidot - phidot_p) / h
@@ -171,7 +196,19 @@ class PayloadEstimator(LeafSystem):
             n_eff = lam * n_eff + 1.0
             if S >= self.settings.min_excitation:
                 dm = R / S
-                E = lam * E + float(np.sum((y_w - dm * phi_w) ** 2))
+                residual = float(np.sum((y_w - dm * phi_w) ** 2))
+                if E > 0.0 and n_eff * (1.0 - self.change_coefficient) >= 1.0:
+                    # The change test: |residual|^2 over its running mean E / n_eff is ~chi^2(n)
+                    # (tested once the regression holds the average's window, change_time / h).
+                    change = self.change_coefficient * change + (1.0 - self.change_coefficient) * (
+                        residual * n_eff / E)
+                    if change > self.change_threshold:
+                        # The payload changed: restart the regression from this sample.
+                        S, R, E, n_eff = float(phi_w @ phi_w), float(phi_w @ y_w), 0.0, 1.0
+                        dm = R / S
+                        residual = float(np.sum((y_w - dm * phi_w) ** 2))
+                        change = 0.0
+                E = lam * E + residual
                 m_hat = min(max(self.m_nominal + dm, self.m_low), self.m_high)
                 stderr = math.sqrt(E / (S * max(n_eff, 1.0) * n))  # sigma^2 = E / (n_eff n)
                 radius = self.settings.confidence * stderr + self.settings.radius_floor * self.m_nominal
@@ -179,7 +216,7 @@ class PayloadEstimator(LeafSystem):
         new = mem.copy()
         new[0] = 1.0
         new[1 : 1 + n], new[1 + n : 1 + 2 * n] = meas.phi, meas.phidot
-        new[1 + 3 * n : 5 + 3 * n] = (S, R, E, n_eff)
+        new[1 + 3 * n : 6 + 3 * n] = (S, R, E, n_eff, change)
         return new, np.array([m_hat, radius])
 
     def _calc_estimate(self, context, abstract_value) -> None:

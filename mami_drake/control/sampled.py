@@ -23,7 +23,7 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from mami_drake.control.callbacks import weak
 from mami_drake.control.system import MamiController
-from mami_drake.mechanisms.base import MacroMicroMechanism
+from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
 
 __all__ = ["SampledMamiController", "BACKENDS", "KernelFailure"]
 
@@ -122,7 +122,14 @@ class SampledMamiController(LeafSystem):
         # Memory: [the estimator's (5 + 3 n)] [the sensors' (1 + 2 n)], at least one entry.
         self._estimator_size = 0 if self.estimator is None else self.estimator.memory_size
         self._sensor_at = self._estimator_size
-        sensor_size = Sensors.MEMORY(n) if self.sensors.active else 0
+        sensor_size = self.sensors.memory_size(n) if self.sensors.active else 0
+        self._observer = None
+        """The observer's constants (control.observer.observer_constants), or None."""
+        if self.sensors.velocity == "observer":
+            from mami_drake.control.observer import observer_constants
+
+            self._observer = observer_constants(self.sensors.observer, self.sensors.quantum, self.sensors.noise,
+                                                self.period, float(model.payload_mass), n)
         self.memory_size = max(1, self._estimator_size + sensor_size)
         self.kernel = None
         self.kernel_unavailable_reason = None
@@ -219,7 +226,7 @@ class SampledMamiController(LeafSystem):
         new_memory = memory.copy()
         sensor = None
         if self.sensors.active:
-            from mami_drake.control.sensors import Sensors, measure
+            from mami_drake.control.sensors import measure
 
             xs = np.array(plant_state, dtype=float)
             w = np.zeros(self._n) if noise is None else np.asarray(noise, dtype=float)
@@ -227,12 +234,18 @@ class SampledMamiController(LeafSystem):
                 raise ValueError(f"non-finite state or encoder noise at t={t:.4g} s")
             meas = self.model.measured(xs)
             at = self._sensor_at
-            phi_m, phidot_m, sensor = measure(
-                self.sensors, self.period, memory[at : at + Sensors.MEMORY(self._n)], meas.phi, meas.phidot, w
-            )
+            sensor_memory = memory[at : at + self.sensors.memory_size(self._n)]
+            if self._observer is None:
+                phi_m, phidot_m, sensor = measure(self.sensors, self.period, sensor_memory, meas.phi, meas.phidot, w)
+            else:
+                phi_m, phidot_m, observed = self._observe(t, sensor_memory, meas, w, scratch)
+                sensor = observed[-1]
             # The controller reads the measured angles and rates in place of the plant's.
             plant_state = self._with_measured(xs, phi_m, phidot_m)
-        if self.estimator is not None:
+        if self.estimator is not None and self._observer is not None:
+            # The observer estimates the payload with the rates (docs/sensors.md).
+            law_inputs["payload_estimate"] = self._observer_estimate(observed)
+        elif self.estimator is not None:
             new_est, estimate = self.estimator.sample(
                 memory[: self._estimator_size], plant_state, t=t, scratch=scratch
             )
@@ -244,10 +257,47 @@ class SampledMamiController(LeafSystem):
             t, plant_state, desired, desired_ahead=desired_ahead, law_inputs=law_inputs, scratch=scratch
         )
         torque = np.asarray(out["torque"], dtype=float)
+        applied = np.clip(torque, -self.torque_limits, self.torque_limits)  # what the plant receives
         if self.estimator is not None:
             n = self._n
-            new_memory[1 + 2 * n : 1 + 3 * n] = np.clip(torque, -self.torque_limits, self.torque_limits)
+            new_memory[1 + 2 * n : 1 + 3 * n] = applied
+        if self._observer is not None:
+            from mami_drake.control.observer import observer_torque_slot
+
+            slot = observer_torque_slot(self._n)
+            at = self._sensor_at
+            new_memory[at + slot.start : at + slot.stop] = applied  # the observer's next prediction's torque
         return torque[self._actuator_phi], self.reference._diagnostics_vector(out), new_memory
+
+    def _observe(self, t, sensor_memory, meas, noise, scratch):
+        """The observer's sample (control.observer.observe) at the encoders' phi_m."""
+        from mami_drake.control.observer import observe
+
+        phi_m = np.asarray(meas.phi, dtype=float) + noise
+        quantum = self.sensors.quantum
+        if quantum > 0:
+            phi_m = np.round(phi_m / quantum) * quantum
+
+        def model_terms(phi, phidot, torque, dm):
+            try:
+                step = self.model.step(phi, phidot, meas.hint, scratch=scratch)
+            except ClosureError as exc:
+                raise exc.prefixed(f"velocity observer at t={t:.4g} s: ") from exc
+            I_m, N_m = self.model.payload_sensitivity(step)
+            inertia = step.inertia + dm * I_m
+            a = np.linalg.solve(inertia, np.asarray(torque, dtype=float) - step.bias - dm * N_m)
+            return a, -np.linalg.solve(inertia, I_m @ a + N_m)
+
+        out = observe(self._observer, self.period, sensor_memory, phi_m, model_terms)
+        return out[0], out[1], out
+
+    def _observer_estimate(self, observed) -> np.ndarray:
+        """(m_hat, radius) for the adaptive law from the observer's dm and its variance."""
+        est = self.estimator
+        _, _, dm, P_mm, _ = observed
+        m_hat = min(max(est.m_nominal + dm, est.m_low), est.m_high)
+        radius = est.settings.confidence * math.sqrt(max(P_mm, 0.0)) + est.settings.radius_floor * est.m_nominal
+        return np.array([m_hat, min(radius, est.declared_radius)])
 
     def _with_measured(self, xs, phi, phidot):
         """The plant state with the actuated angles and rates replaced by the measured ones."""

@@ -7,7 +7,10 @@ angles and rates: it reads phi_m = quantize(phi + noise) (the noise from a seede
 control period (``"difference"``: the rate at the middle of the period, so half a period
 late), the second-order backward difference (3 phi_k - 4 phi_(k-1) + phi_(k-2)) / (2 h)
 (``"difference2"``: no lag to first order, more noise), or the first difference low-passed with
-a first-order filter (``"filtered"``, time constant ``filter_time``). The passive coordinates of the plant state
+a first-order filter (``"filtered"``, time constant ``filter_time``), or the model-based observer of
+:mod:`mami_drake.control.observer` (``"observer"``: an extended Kalman filter of the angles, the
+rates and the payload, predicting with the controller's model under the torque the plant
+received; it also gives the adaptive law its payload estimate). The passive coordinates of the plant state
 only warm-start the closure solve (Newton converges from them to the closure at phi_m).
 """
 
@@ -18,9 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mami_drake.control.observer import ObserverSettings, observer_memory_size
+
 __all__ = ["Sensors", "VELOCITY_ESTIMATES", "measure"]
 
-VELOCITY_ESTIMATES = ("plant", "difference", "difference2", "filtered")
+VELOCITY_ESTIMATES = ("plant", "difference", "difference2", "filtered", "observer")
 
 
 @dataclass(frozen=True)
@@ -32,9 +37,12 @@ class Sensors:
     noise: float = 0.0
     """Standard deviation of the angle noise [rad] (Gaussian, seeded by the scenario's seed)."""
     velocity: str = "plant"
-    """"plant" (the plant's rates), "difference", "difference2" or "filtered" (of the measured angles)."""
+    """"plant" (the plant's rates), "difference", "difference2", "filtered" (of the measured angles)
+    or "observer" (the model-based observer; needs a quantum or a noise)."""
     filter_time: float = 0.002
     """Time constant of the "filtered" estimate's first-order low-pass [s]."""
+    observer: ObserverSettings = ObserverSettings()
+    """The "observer"'s settings."""
 
     def __post_init__(self):
         c = self.counts_per_revolution
@@ -48,6 +56,10 @@ class Sensors:
         f = self.filter_time
         if isinstance(f, bool) or not (isinstance(f, (int, float)) and math.isfinite(f) and f > 0):
             raise ValueError(f"sensors.filter_time must be a positive finite time [s], got {f!r}")
+        if not isinstance(self.observer, ObserverSettings):
+            raise ValueError(f"sensors.observer must be observer settings, got {self.observer!r}")
+        if self.velocity == "observer" and c is None and not v > 0:
+            raise ValueError("sensors.velocity 'observer' needs encoders: set counts_per_revolution or noise")
 
     @property
     def active(self) -> bool:
@@ -64,8 +76,10 @@ class Sensors:
         """a = exp(-period / filter_time) of v_k = a v_(k-1) + (1 - a) difference_k."""
         return math.exp(-period / self.filter_time)
 
-    MEMORY = staticmethod(lambda n: 1 + 3 * n)
-    """The sensor memory's size: [samples seen (up to 2), phi_prev (n), phi_prev2 (n), velocity (n)]."""
+    def memory_size(self, n: int) -> int:
+        """The sensor memory's size: [samples seen (up to 2), phi_prev (n), phi_prev2 (n), velocity (n)],
+        or the observer's (:func:`~mami_drake.control.observer.observer_memory_size`)."""
+        return observer_memory_size(n) if self.velocity == "observer" else 1 + 3 * n
 
 
 def measure(sensors: Sensors, period: float, memory: np.ndarray, phi, phidot, noise):

@@ -68,16 +68,21 @@ KIND_PLANAR = 1
 LAW_STABILIZING, LAW_ROBUST, LAW_ADAPTIVE, LAW_RESOLVED, LAW_MINTORQUE, LAW_DECOMPOSITION = 0, 1, 2, 3, 4, 5
 L_ID, L_FORM, L_BOUNDS, L_HOLD, L_ESTIMATOR, L_NDIAG = 0, 1, 2, 3, 4, 5
 # The sensors: L_SENSOR 0 (the plant's state), 1 (encoders, true velocity), 2 (encoders,
-# velocity by finite difference), 3 (filtered difference), 4 (second-order difference);
-# their memory [seen, phi_prev (n), phi_prev2 (n), velocity (n)] starts at LI[L_SENSOR_AT].
+# velocity by finite difference), 3 (filtered difference), 4 (second-order difference), 5 (the
+# observer); their memory [seen, phi_prev (n), phi_prev2 (n), velocity (n)] (the observer's:
+# control.observer.observer_memory_size) starts at LI[L_SENSOR_AT].
 L_SENSOR, L_SENSOR_AT = 6, 7
-SENSOR_TRUE_VELOCITY, SENSOR_DIFFERENCE, SENSOR_FILTERED, SENSOR_DIFFERENCE2 = 1, 2, 3, 4
+SENSOR_TRUE_VELOCITY, SENSOR_DIFFERENCE, SENSOR_FILTERED, SENSOR_DIFFERENCE2, SENSOR_OBSERVER = 1, 2, 3, 4, 5
 LAW_HEADER = 8
 # LF layout: [lambdas (2m), P (4m x 4m), r, m_nom, oracle_dm, lambda_e, lambda_virtual, tau,
 #             est: forgetting, min_excitation, confidence, radius_floor*m_nom, m_low, m_high,
-#             declared_radius, period, torque limits (n, phi's order; inf: none),
-#             sensors: quantum [rad] (0: none), filter coefficient, control period]
-N_LAW_SCALARS = 14
+#             declared_radius, period, change coefficient, change threshold,
+#             torque limits (n, phi's order; inf: none),
+#             sensors: quantum [rad] (0: none), filter coefficient, control period,
+#             observer: R_enc, q, initial rate variance, payload prior variance, payload bound
+#             |dm|, payload drift variance rate, innovation average coefficient, its threshold]
+N_LAW_SCALARS = 16
+N_SENSOR = 11
 
 
 # ----------------------------------------------------------------------- small linear algebra
@@ -302,6 +307,20 @@ def lower_solve_mat(L, B):
             s = B[i, c]
             for j in range(i):
                 s -= L[i, j] * X[j, c]
+            X[i, c] = s / L[i, i]
+    return X
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def upper_solve_mat(L, B):
+    """X with L^T X = B (L lower-triangular)."""
+    n, m = B.shape
+    X = np.empty((n, m))
+    for c in range(m):
+        for i in range(n - 1, -1, -1):
+            s = B[i, c]
+            for j in range(i + 1, n):
+                s -= L[j, i] * X[j, c]
             X[i, c] = s / L[i, i]
     return X
 
@@ -1389,7 +1408,7 @@ def law(LF, LI, MI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, desired, m_hat,
 def estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint):
     """control.estimation.estimator_sample: (status, new memory (torque slot kept), m_hat, radius).
 
-    Memory: [seen, phi_prev (n), phidot_prev (n), torque_prev (n), S, R, E, n_eff]."""
+    Memory: [seen, phi_prev (n), phidot_prev (n), torque_prev (n), S, R, E, n_eff, change]."""
     n = MI[H_NPHI]
     m = MI[H_TASK]
     lam = _scalar(LF, m, 6)
@@ -1401,7 +1420,8 @@ def estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint):
     h = _scalar(LF, m, 13)
     m_nom = _scalar(LF, m, 1)
     new = mem.copy()
-    S, R, E, n_eff = mem[1 + 3 * n], mem[2 + 3 * n], mem[3 + 3 * n], mem[4 + 3 * n]
+    S, R, E, n_eff, change = mem[1 + 3 * n], mem[2 + 3 * n], mem[3 + 3 * n], mem[4 + 3 * n], mem[5 + 3 * n]
+    c, threshold = _scalar(LF, m, 14), _scalar(LF, m, 15)
     m_hat, radius = m_nom, declared
     if mem[0] > 0.5:
         phi_p = mem[1 : 1 + n]
@@ -1424,7 +1444,16 @@ def estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint):
         if S >= min_exc:
             dm = R / S
             res = y_w - dm * phi_w
-            E = lam * E + dot(res, res)
+            residual = dot(res, res)
+            if E > 0.0 and n_eff * (1.0 - c) >= 1.0:
+                change = c * change + (1.0 - c) * (residual * n_eff / E)
+                if change > threshold:
+                    S, R, E, n_eff = dot(phi_w, phi_w), dot(phi_w, y_w), 0.0, 1.0
+                    dm = R / S
+                    res = y_w - dm * phi_w
+                    residual = dot(res, res)
+                    change = 0.0
+            E = lam * E + residual
             m_hat = min(max(m_nom + dm, m_low), m_high)
             stderr = math.sqrt(E / (S * max(n_eff, 1.0) * n))
             radius = conf * stderr + floor
@@ -1432,8 +1461,107 @@ def estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint):
     new[0] = 1.0
     new[1 : 1 + n] = phi
     new[1 + n : 1 + 2 * n] = phidot
-    new[1 + 3 * n], new[2 + 3 * n], new[3 + 3 * n], new[4 + 3 * n] = S, R, E, n_eff
+    new[1 + 3 * n], new[2 + 3 * n], new[3 + 3 * n], new[4 + 3 * n], new[5 + 3 * n] = S, R, E, n_eff, change
     return OK, new, m_hat, radius
+
+
+# ------------------------------------------------------------------------------- observer
+@njit(cache=True, no_cpython_wrapper=True)
+def observer_sample(MF, MI, LF, mem, so, phi_m, y_hint):
+    """control.observer.observe: (status, phi_hat, phidot_hat, dm_hat, P_mm, the new sensor block).
+
+    Block at mem[so:]: [seen, phi (n), phidot (n), dm, P ((2n+1)^2), torque (n), nu average]."""
+    n = MI[H_NPHI]
+    m = MI[H_TASK]
+    N = 2 * n + 1
+    o = 2 * m + 16 * m * m + N_LAW_SCALARS + n
+    h = LF[o + 2]
+    R, q, v0, prior_mm, dm_bound, drift, c, threshold = (
+        LF[o + 3], LF[o + 4], LF[o + 5], LF[o + 6], LF[o + 7], LF[o + 8], LF[o + 9], LF[o + 10])
+    size = 3 + 3 * n + N * N
+    new = mem[so : so + size].copy()
+    at_P = 2 + 2 * n
+    at_T = at_P + N * N
+    if mem[so] < 0.5:
+        for i in range(N * N):
+            new[at_P + i] = 0.0
+        for i in range(n):
+            new[at_P + i * N + i] = R
+            new[at_P + (n + i) * N + n + i] = v0
+            new[1 + i] = phi_m[i]
+            new[1 + n + i] = 0.0
+        new[at_P + 2 * n * N + 2 * n] = prior_mm
+        new[0] = 1.0
+        new[1 + 2 * n] = 0.0
+        new[at_T + n] = n
+        return OK, phi_m.copy(), np.zeros(n), 0.0, prior_mm, new
+    phi = mem[so + 1 : so + 1 + n].copy()
+    phidot = mem[so + 1 + n : so + 1 + 2 * n].copy()
+    dm = mem[so + 1 + 2 * n]
+    P = mem[so + at_P : so + at_T].copy().reshape((N, N))
+    torque = mem[so + at_T : so + at_T + n]
+    nu_avg = mem[so + at_T + n]
+    dmc = min(max(dm, -dm_bound), dm_bound)
+    status, y, qq, v, U, Gt, Ud, H, inertia, bias, I_m, N_m, h_ll = model_step(MF, MI, phi, phidot, y_hint)
+    if status != OK:
+        return status, phi, phidot, dm, 0.0, new
+    LU, perm, ok = lu_factor(inertia + dmc * I_m)
+    if not ok:
+        return NOT_POSITIVE_DEFINITE, phi, phidot, dm, 0.0, new
+    a = lu_solve_vec(LU, perm, torque - bias - dmc * N_m)
+    g = lu_solve_vec(LU, perm, mv(I_m, a) + N_m)
+    x = np.empty(N)
+    for i in range(n):
+        x[i] = phi[i] + h * phidot[i] + (0.5 * h * h) * a[i]
+        x[n + i] = phidot[i] + h * a[i]
+    x[2 * n] = dm
+    F = np.eye(N)
+    for i in range(n):
+        F[i, n + i] = h
+        F[i, 2 * n] = (0.5 * h * h) * -g[i]
+        F[n + i, 2 * n] = h * -g[i]
+    P = mm(mm(F, P), F.T.copy())
+    for i in range(n):
+        P[i, i] += q * h**3 / 3.0
+        P[i, n + i] += q * h * h / 2.0
+        P[n + i, i] += q * h * h / 2.0
+        P[n + i, n + i] += q * h
+    P[2 * n, 2 * n] += drift * h
+    r = phi_m - x[:n]
+    S = P[:n, :n].copy()
+    for i in range(n):
+        S[i, i] += R
+    L, ok = cholesky(S)
+    if not ok:
+        return NOT_POSITIVE_DEFINITE, phi, phidot, dm, 0.0, new
+    w = lower_solve_vec(L, r)
+    nu = dot(w, w)
+    nu_avg = c * nu_avg + (1.0 - c) * nu
+    if nu_avg > threshold:
+        for i in range(N):
+            P[2 * n, i] = 0.0
+            P[i, 2 * n] = 0.0
+        P[2 * n, 2 * n] = prior_mm
+        S = P[:n, :n].copy()
+        for i in range(n):
+            S[i, i] += R
+        L, ok = cholesky(S)
+        if not ok:
+            return NOT_POSITIVE_DEFINITE, phi, phidot, dm, 0.0, new
+        nu_avg = float(n)
+    K = upper_solve_mat(L, lower_solve_mat(L, P[:n, :].copy())).T.copy()
+    x = x + mv(K, r)
+    A = np.eye(N)
+    for i in range(N):
+        for j in range(n):
+            A[i, j] -= K[i, j]
+    P = mm(mm(A, P), A.T.copy()) + R * mm(K, K.T.copy())
+    for i in range(2 * n + 1):
+        new[1 + i] = x[i]
+    for i in range(N * N):
+        new[at_P + i] = P.ravel()[i]
+    new[at_T + n] = nu_avg
+    return OK, x[:n].copy(), x[n : 2 * n].copy(), x[2 * n], P[2 * n, 2 * n], new
 
 
 # ----------------------------------------------------------------------- one control period
@@ -1500,20 +1628,39 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem, noise):
         phidot[i] = xs[MI[MI[H_I_PHIDOTX] + i]]
     q_meas = xs[:nq].copy()  # a copy: the measured angles go in below, not into the caller's state
     sensor = np.zeros(0)
-    if LI[L_SENSOR] > 0:
+    observed_dm, observed_Pmm = 0.0, 0.0
+    if LI[L_SENSOR] == SENSOR_OBSERVER:
+        o = 2 * m + 16 * m * m + N_LAW_SCALARS + n
+        quantum = LF[o]
+        phi_m = phi + noise
+        if quantum > 0.0:
+            for i in range(n):
+                phi_m[i] = np.round(phi_m[i] / quantum) * quantum
+        status, phi, phidot, observed_dm, observed_Pmm, sensor = observer_sample(
+            MF, MI, LF, mem, LI[L_SENSOR_AT], phi_m, hint_from_q(MF, MI, q_meas))
+        if status != OK:
+            return status, act, diag, mem
+    elif LI[L_SENSOR] > 0:
         phi, phidot, sensor = measure(LF, LI, MI, mem, phi, phidot, noise)
+    if LI[L_SENSOR] > 0:
         for i in range(n):
             q_meas[MI[MI[H_I_PHIX] + i]] = phi[i]  # the measured angles; passive ones warm-start
     y_hint = hint_from_q(MF, MI, q_meas)
     m_hat, radius = 0.0, 0.0
     new_mem = mem.copy()
-    if LI[L_ESTIMATOR] == 1:
+    if LI[L_ESTIMATOR] == 1 and LI[L_SENSOR] == SENSOR_OBSERVER:
+        # The observer's payload estimate (SampledMamiController._observer_estimate).
+        m_nom = _scalar(LF, m, 1)
+        m_hat = min(max(m_nom + observed_dm, _scalar(LF, m, 10)), _scalar(LF, m, 11))
+        radius = _scalar(LF, m, 8) * math.sqrt(max(observed_Pmm, 0.0)) + _scalar(LF, m, 9)
+        radius = min(radius, _scalar(LF, m, 12))
+    elif LI[L_ESTIMATOR] == 1:
         status, new_mem, m_hat, radius = estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint)
         if status != OK:
             return status, act, diag, mem
     if LI[L_SENSOR] > 0:
         so = LI[L_SENSOR_AT]
-        new_mem[so : so + 1 + 3 * n] = sensor
+        new_mem[so : so + sensor.size] = sensor
     status, y, q, v, U, Gt, Ud, H, inertia, bias, I_m, N_m, h_ll = model_step(MF, MI, phi, phidot, y_hint)
     if status != OK:
         return status, act, diag, mem
@@ -1547,11 +1694,16 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem, noise):
     amap = MI[MI[H_I_ACT] : MI[H_I_ACT] + n]
     for i in range(n):
         act[i] = torque[amap[i]]
+    limits = LF[2 * m + 16 * m * m + N_LAW_SCALARS : 2 * m + 16 * m * m + N_LAW_SCALARS + n]
     if LI[L_ESTIMATOR] == 1:
         # Anti-windup: the estimator regresses on the torque the plant receives.
-        limits = LF[2 * m + 16 * m * m + N_LAW_SCALARS : 2 * m + 16 * m * m + N_LAW_SCALARS + n]
         for i in range(n):
             new_mem[1 + 2 * n + i] = min(max(torque[i], -limits[i]), limits[i])
+    if LI[L_SENSOR] == SENSOR_OBSERVER:
+        # The observer's next prediction's torque: what the plant receives.
+        at = LI[L_SENSOR_AT] + 2 + 2 * n + (2 * n + 1) * (2 * n + 1)
+        for i in range(n):
+            new_mem[at + i] = min(max(torque[i], -limits[i]), limits[i])
     return OK, act, diag, new_mem
 
 

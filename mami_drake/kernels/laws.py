@@ -68,9 +68,11 @@ def pack_law(
     lam_e = getattr(settings, "lambda_e", 0.0)
     lam_v = getattr(settings, "lambda_virtual", 0.0)
     tau = 0.0 if hold is None else 0.5 * hold
-    est = np.zeros(8)
+    est = np.zeros(10)
     has_estimator = hasattr(settings, "make_estimator")
     if has_estimator:
+        from mami_drake.control.estimation import change_test
+
         e = settings.estimator
         est[:] = (
             math.exp(-period / e.forgetting_time),
@@ -81,16 +83,23 @@ def pack_law(
             m_nom * (1.0 + r),
             r * m_nom,
             period,
+            *change_test(e, period, model.n_phi),
         )
     scalars = np.array([r, m_nom, oracle_dm, lam_e, lam_v, tau, *est])
     assert scalars.size == K.N_LAW_SCALARS
     limits = np.full(model.n_phi, np.inf) if torque_limits is None else np.asarray(torque_limits, dtype=float)
-    sensor = np.zeros(3)
+    sensor = np.zeros(K.N_SENSOR)
     mode = 0
     if sensors is not None and sensors.active:
-        sensor[:] = (sensors.quantum, sensors.filter_coefficient(period), period)
+        sensor[:3] = (sensors.quantum, sensors.filter_coefficient(period), period)
         mode = {"plant": K.SENSOR_TRUE_VELOCITY, "difference": K.SENSOR_DIFFERENCE,
-                "difference2": K.SENSOR_DIFFERENCE2, "filtered": K.SENSOR_FILTERED}[sensors.velocity]
+                "difference2": K.SENSOR_DIFFERENCE2, "filtered": K.SENSOR_FILTERED,
+                "observer": K.SENSOR_OBSERVER}[sensors.velocity]
+    if mode == K.SENSOR_OBSERVER:
+        from mami_drake.control.observer import observer_constants
+
+        sensor[3:] = observer_constants(sensors.observer, sensors.quantum, sensors.noise, period,
+                                        float(model.payload_mass), model.n_phi)
     LF = np.concatenate(
         [np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(), scalars, limits, sensor]
     )

@@ -31,14 +31,21 @@ CONTROLLERS = {
 }
 """The catalogue's controllers (label -> settings)."""
 
+_OBSERVED = Sensors(counts_per_revolution=2**20, velocity="observer")
+
 FAULTS = {
     "none (+20 % payload)": (dict(), 0.0),
     "macro torque limit 122 N m": (dict(torque_limit_macro=122.0), 0.0),
     "encoders 2^20, plant velocity": (dict(sensors=Sensors(counts_per_revolution=2**20)), 0.0),
     "encoders 2^20, differenced velocity": (
         dict(sensors=Sensors(counts_per_revolution=2**20, velocity="difference")), 0.0),
+    "encoders 2^20, observer": (dict(sensors=_OBSERVED), 0.0),
     "payload picked up at 1 s (+20 %)": (dict(payload_error=0.0, payload_step_time=1.0, payload_step=0.2), 1.0),
     "payload dropped at 1 s (-20 %)": (dict(payload_error=0.0, payload_step_time=1.0, payload_step=-0.2), 1.0),
+    "payload picked up at 1 s, encoders + observer": (
+        dict(payload_error=0.0, payload_step_time=1.0, payload_step=0.2, sensors=_OBSERVED), 1.0),
+    "payload dropped at 1 s, encoders + observer": (
+        dict(payload_error=0.0, payload_step_time=1.0, payload_step=-0.2, sensors=_OBSERVED), 1.0),
     "initial error 5 cm, 0.1 rad": (dict(initial_offset=(0.05, 0.0, 0.1)), 0.0),
 }
 """fault label -> (scenario changes, the fault's time [s])."""

@@ -1,0 +1,181 @@
+"""The joint velocity and payload observer: what a controller reading encoders needs.
+
+An encoder gives angles, not rates. Differencing 2^20-count angles at 1 kHz leaves a rate noise
+of one count per period, 6e-3 rad/s, and the payload estimator of the adaptive law, which
+regresses the torque on the acceleration, would difference it again. This observer instead
+estimates the state x = (phi, phidot, dm) (dm = m - m~, the payload's offset from the model's)
+with an extended Kalman filter whose prediction is the controller's own model, Eq. 1 with its
+payload terms (I* = I~ + dm I_m, N = N~ + dm N_m), under the torque the plant received over the
+period, and whose measurement is the encoders' phi_m:
+
+    a = (I~ + dm I_m)^-1 (T - N~ - dm N_m),   g = da/d(dm) = -(I~ + dm I_m)^-1 (I_m a + N_m),
+    phi- = phi + h phidot + h^2/2 a,   phidot- = phidot + h a,   dm- = dm,
+    F = [[1, h, h^2/2 g], [0, 1, h g], [0, 0, 1]],   P- = F P F^T + Q,
+    r = phi_m - phi-,   S = P-_pp + R_enc,   K = P- C^T S^-1,   x = x- + K r,
+    P = (1 - K C) P- (1 - K C)^T + K R_enc K^T   (Joseph form).
+
+The covariance propagation keeps only the double integrator and the payload column of the
+Jacobian (the acceleration's dependence on phi and phidot over one millisecond is far below
+what the process noise covers). The process noise is white acceleration noise of spectral
+density q per joint (Q_pp = q h^3/3, Q_pv = q h^2/2, Q_vv = q h), set by the observer's
+bandwidth omega_o as q = R_enc h omega_o^4 (the bandwidth of the continuous double-integrator
+filter with these noises), and a payload random walk. R_enc is an encoder count's uniform
+quantization variance, quantum^2 / 12, plus the angle noise's variance.
+
+A payload that changes (picked up or dropped) makes the innovations too large for the
+covariance: the normalized innovation squared nu = r^T S^-1 r (chi^2 with n_phi degrees of
+freedom when the model holds) is averaged with exponential forgetting; when the average exceeds
+its mean n_phi by ``change_sigmas`` standard deviations, the payload's variance is reset to its
+prior (and its correlations to zero) so the filter re-learns it within a few periods.
+
+The adaptive law reads m_hat = m~ + dm projected on its declared set, with the radius
+confidence sqrt(P_mm) + floor (its estimator's settings), never more than the declared radius.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ObserverSettings", "observer_constants", "observer_memory_size", "observer_torque_slot", "observe"]
+
+
+@dataclass(frozen=True)
+class ObserverSettings:
+    """The velocity and payload observer's settings (sensors.velocity = "observer")."""
+
+    bandwidth: float = 300.0
+    """omega_o [rad/s]: sets the acceleration process noise q = R_enc h omega_o^4; below the
+    Nyquist rate pi / h. Lower: less encoder noise in the rate, more lag on what the model misses."""
+    initial_velocity_std: float = 0.01
+    """Standard deviation of the rate at the first sample [rad/s] (the estimate starts at 0)."""
+    payload_uncertainty: float = 0.2
+    """The payload's prior: uniform on m~ (1 +- this) (section 3.4: 20 %), so its standard
+    deviation is this m~ / sqrt(3); the prediction's payload is kept in that set."""
+    payload_drift: float = 0.3
+    """The payload's random walk, relative to m~ per sqrt(second) [1 / sqrt(s)]: lets the filter
+    follow a payload picked up or dropped within a few periods (a 20 % step is 0.3 sqrt(h) = 1 %
+    of m~ per 1 ms period away: reached in ~20 periods); the cost is a steady radius of ~1.7 kg."""
+    change_time: float = 0.005
+    """Time constant of the innovation test's exponential average [s]."""
+    change_sigmas: float = 8.0
+    """The innovation test's threshold in standard deviations of its average (8: a false alarm
+    has a probability below 1e-9 per period for Gaussian innovations)."""
+
+    def __post_init__(self):
+        for name in ("bandwidth", "initial_velocity_std", "payload_uncertainty", "payload_drift",
+                     "change_time", "change_sigmas"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"sensors.observer.{name} must be a positive finite number, got {v!r}")
+        if self.payload_uncertainty >= 1.0:
+            raise ValueError(f"sensors.observer.payload_uncertainty must be below 1 (a payload of "
+                             f"zero mass or less), got {self.payload_uncertainty!r}")
+
+
+def observer_memory_size(n: int) -> int:
+    """[seen, phi (n), phidot (n), dm, P ((2n+1)^2), the torque held (n), nu average]."""
+    return 3 + 3 * n + (2 * n + 1) ** 2
+
+
+def observer_torque_slot(n: int) -> slice:
+    """Where the caller writes the torque held over the next period in the observer's memory."""
+    at = 2 + 2 * n + (2 * n + 1) ** 2
+    return slice(at, at + n)
+
+
+def observer_constants(settings: ObserverSettings, quantum: float, noise: float, period: float,
+                       m_nominal: float, n: int) -> np.ndarray:
+    """The filter's constants, as the kernel reads them: [R_enc [rad^2], q [rad^2/s^3], the rate's
+    prior variance, the payload's prior variance, the payload bound |dm|, the payload's variance
+    rate, the innovation average's coefficient exp(-h / change_time), its threshold].
+
+    Raises:
+        ValueError: no encoder quantum nor noise (R_enc = 0: nothing to filter), or a bandwidth
+            at or above the Nyquist rate pi / h (the poles would alias).
+    """
+    R = quantum**2 / 12.0 + noise**2
+    if not R > 0:
+        raise ValueError("the velocity observer needs encoders with a quantum or a noise (R_enc = 0)")
+    h = float(period)
+    if settings.bandwidth * h >= math.pi:
+        raise ValueError(f"sensors.observer.bandwidth {settings.bandwidth:g} rad/s is at or above the "
+                         f"Nyquist rate pi / h = {math.pi / h:.4g} rad/s of the {h:g} s control period")
+    bound = settings.payload_uncertainty * m_nominal
+    c = math.exp(-h / settings.change_time)
+    threshold = n + settings.change_sigmas * math.sqrt(2.0 * n * (1.0 - c) / (1.0 + c))
+    return np.array([R, R * h * settings.bandwidth**4, settings.initial_velocity_std**2, bound**2 / 3.0, bound,
+                     (settings.payload_drift * m_nominal) ** 2, c, threshold])
+
+
+def observe(constants, period: float, memory, phi_m, model_terms):
+    """One sample: (phi_hat, phidot_hat, dm_hat, P_mm, new memory).
+
+    ``constants``: :func:`observer_constants`. ``model_terms(phi, phidot, torque, dm)`` returns
+    (a, g) of the controller's model (see the module). The torque slot of the new memory is
+    left for the caller (the torque the plant receives over the next period, written once
+    known). The first sample starts the filter at (phi_m, 0, 0) with the prior covariance."""
+    R, q, v0, prior_mm, bound, drift, c, threshold = (float(v) for v in constants)
+    n = len(phi_m)
+    N = 2 * n + 1
+    h = float(period)
+    mem = np.asarray(memory, dtype=float)
+    new = mem.copy()
+    at_P = 2 + 2 * n
+    at_T = at_P + N * N
+    if mem[0] < 0.5:
+        P = np.zeros((N, N))
+        P[np.arange(n), np.arange(n)] = R
+        P[np.arange(n, 2 * n), np.arange(n, 2 * n)] = v0
+        P[2 * n, 2 * n] = prior_mm
+        new[0] = 1.0
+        new[1 : 1 + n] = phi_m
+        new[1 + n : 1 + 2 * n] = 0.0
+        new[1 + 2 * n] = 0.0
+        new[at_P:at_T] = P.ravel()
+        new[at_T + n] = n  # the innovation average starts at its mean
+        return np.array(phi_m, dtype=float), np.zeros(n), 0.0, prior_mm, new
+    phi, phidot, dm = mem[1 : 1 + n], mem[1 + n : 1 + 2 * n], mem[1 + 2 * n]
+    P = mem[at_P:at_T].reshape(N, N)
+    torque = mem[at_T : at_T + n]
+    nu_avg = mem[at_T + n]
+    a, g = model_terms(phi, phidot, torque, min(max(dm, -bound), bound))
+    a = np.asarray(a, dtype=float)
+    g = np.asarray(g, dtype=float)
+    x = np.concatenate([phi + h * phidot + (0.5 * h * h) * a, phidot + h * a, [dm]])
+    F = np.eye(N)
+    F[np.arange(n), np.arange(n, 2 * n)] = h
+    F[:n, 2 * n] = (0.5 * h * h) * g
+    F[n : 2 * n, 2 * n] = h * g
+    P = F @ P @ F.T
+    i, v = np.arange(n), np.arange(n, 2 * n)
+    P[i, i] += q * h**3 / 3.0
+    P[i, v] += q * h * h / 2.0
+    P[v, i] += q * h * h / 2.0
+    P[v, v] += q * h
+    P[2 * n, 2 * n] += drift * h
+    r = np.asarray(phi_m, dtype=float) - x[:n]
+    S = P[:n, :n] + R * np.eye(n)
+    L = np.linalg.cholesky(S)
+    w = np.linalg.solve(L, r)
+    nu = float(w @ w)
+    nu_avg = c * nu_avg + (1.0 - c) * nu
+    if nu_avg > threshold:
+        # The payload changed: forget what the filter knew of it.
+        P[2 * n, :] = 0.0
+        P[:, 2 * n] = 0.0
+        P[2 * n, 2 * n] = prior_mm
+        S = P[:n, :n] + R * np.eye(n)
+        L = np.linalg.cholesky(S)
+        nu_avg = float(n)
+    K = np.linalg.solve(L.T, np.linalg.solve(L, P[:n, :])).T  # P C^T S^-1
+    x = x + K @ r
+    A = np.eye(N)
+    A[:, :n] -= K
+    P = A @ P @ A.T + R * (K @ K.T)
+    new[1 : 1 + N] = x
+    new[at_P:at_T] = P.ravel()
+    new[at_T + n] = nu_avg
+    return x[:n].copy(), x[n : 2 * n].copy(), float(x[2 * n]), float(P[2 * n, 2 * n]), new
