@@ -374,18 +374,25 @@ class LyapunovCheck:
     """The first logged time at which a commanded torque exceeded its actuator's limit (the
     plant then received less than the law asked for), or None."""
 
+    state_from_sensors: bool = False
+    """Whether the controller read encoders (or an observer's estimate) instead of the plant's
+    state: Theorem 1 assumes the state is known."""
+
     @property
     def assumptions_hold(self) -> bool:
-        """Whether Theorem 1's setting held: the commanded torque reached the plant at every
-        sample. A saturated run voids the theorem from ``saturated_from`` on; ``holds`` then
-        only reports what V did."""
-        return self.saturated_from is None
+        """Whether Theorem 1's setting held: the controller knew the state, and the commanded
+        torque reached the plant at every sample. A saturated run voids the theorem from
+        ``saturated_from`` on; ``holds`` then only reports what V did."""
+        return self.saturated_from is None and not self.state_from_sensors
 
     @property
     def verdict(self) -> str:
-        """"holds", "violated", or "void (saturated from t = ... s)"."""
-        if not self.assumptions_hold:
+        """"holds", "violated", "void (saturated from t = ... s)" or "void (measured state; V
+        held|violated)"."""
+        if self.saturated_from is not None:
             return f"void (saturated from t = {self.saturated_from:.4g} s)"
+        if self.state_from_sensors:
+            return f"void (measured state; V {'held' if self.holds else 'violated'})"
         return "holds" if self.holds else "violated"
 
     def as_dict(self) -> dict:
@@ -493,6 +500,7 @@ def check_lyapunov_log(log: Mapping, gains: FeedbackGains, rtol: float = 0.0) ->
         rtol=float(rtol),
         holds=bool(worst <= rtol),
         saturated_from=_saturated_from(log, t),
+        state_from_sensors=bool(log["state_from_sensors"]) if "state_from_sensors" in log else False,
     )
 
 

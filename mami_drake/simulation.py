@@ -74,10 +74,13 @@ LOG_FIELDS = (
     "payload_mass_true_at",
     "torque_limit",
     "saturated",
+    "state_from_sensors",
 )
 """Named arrays every run's log (``log.npz``) has; each time series has one row per sample
 time ``t``. ``n_macro`` (a scalar) splits phi's columns; ``phi_labels`` names them;
-``payload_mass_nominal`` and ``payload_mass_true`` are the controller's and the plant's. A log
+``payload_mass_nominal`` and ``payload_mass_true`` are the controller's and the plant's;
+``state_from_sensors`` (a scalar) whether the controller read encoders (or an observer) instead
+of the plant's state. A log
 also holds every diagnostic the run's law declares (the robust law: ``torque_robust``,
 ``alpha``, ``beta``, ``gamma``, ``delta``, ``z_norm``)."""
 
@@ -559,6 +562,7 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     built.extras.update(extras)
     built.extras["torque_limits"] = limits
     built.extras["payload_step_time"], built.extras["payload_step"] = s.payload_step_time, s.payload_step
+    built.extras["state_from_sensors"] = s.sensors.active
     # The holds that sample before the first control instant start from the controller's
     # output at t = 0 (set_initial_state), not from Drake's default zeros.
     built.extras["early_holds"] = holds if shift else []
@@ -635,6 +639,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
     built.extras["sampled_controller"] = controller
     built.extras["torque_limits"] = limits
     built.extras["payload_step_time"], built.extras["payload_step"] = s.payload_step_time, s.payload_step
+    built.extras["state_from_sensors"] = s.sensors.active
     built.extras["early_holds"] = []
     # On the exact plant the loggers publish at t_k before the update of t_k: the logged
     # diagnostics of t_k are the evaluation of t_(k-1) (collect_log realigns them).
@@ -787,6 +792,7 @@ def collect_log(built: BuiltDiagram, context) -> dict:
     limits = built.extras.get("torque_limits", np.full(model.n_phi, np.inf))
     log["torque_limit"] = np.asarray(limits, dtype=float)
     log["saturated"] = np.any(np.abs(log["torque"]) > log["torque_limit"], axis=1)
+    log["state_from_sensors"] = np.array(bool(built.extras.get("state_from_sensors", False)))
     log["e"] = log["eps"][:, 0:m]
     log["e_bar"] = log["eps"][:, m : 2 * m]
     log["n_macro"] = np.array(model.n_macro)

@@ -139,3 +139,15 @@ def test_the_compiled_observer_matches_the_reference_on_generic_mechanisms(mecha
     # filter carries from period to period).
     np.testing.assert_allclose(a["torque"], b["torque"], rtol=0, atol=1e-9 * np.max(np.abs(b["torque"])))
     np.testing.assert_allclose(a["m_hat"], b["m_hat"], rtol=0, atol=1e-9 * b["m_hat"][0])
+
+
+def test_theorem_1_is_void_when_the_controller_reads_sensors():
+    from mami_drake.analysis import check_lyapunov_log
+
+    s = Scenario(plant="exact", controller=Adaptive(), sensors=OBSERVED, duration=0.3)
+    log = simulate(s).log
+    assert bool(log["state_from_sensors"])
+    check = check_lyapunov_log(log, s.gains)
+    assert not check.assumptions_hold and check.verdict.startswith("void (measured state; V ")
+    perfect = simulate(s.replace(sensors=Sensors())).log
+    assert check_lyapunov_log(perfect, s.gains).assumptions_hold
