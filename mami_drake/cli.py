@@ -54,6 +54,7 @@ _SCENARIO_OPTIONS = {
     "payload_error": "payload_error",
     "frequency": "frequency",
     "amplitude": "amplitude",
+    "path_direction": "path_direction",
     "duration": "duration",
     "time_step": "time_step",
     "control_period": "control_period",
@@ -371,6 +372,8 @@ def _add_scenario_options(p, *, with_controller: bool):
     )
     p.add_argument("--frequency", type=float, default=None, help="f of Eqs. 117-118 [Hz]")
     p.add_argument("--amplitude", type=float, default=None, help="A of Eqs. 117-118 [m]")
+    p.add_argument("--path-direction", dest="path_direction", type=_floats(3), default=None, metavar="DX,DY,DTHETA",
+                   help="direction d of the planned motion u_0 + A d (1 - cos 2 pi f t) (default 1,1,0: Eqs. 117-119)")
     p.add_argument("--duration", type=float, default=None, help="simulated time [s]")
     p.add_argument("--time-step", dest="time_step", type=float, default=None, help="SAP plant step [s]")
     p.add_argument("--control-period", dest="control_period", type=float, default=None,

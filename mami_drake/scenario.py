@@ -148,6 +148,10 @@ def scenario_from_text(text: str, *, where: str = "<scenario>") -> Scenario:
     """The Scenario in YAML text (see :func:`load_scenario`)."""
     if _is_blank(text):  # an empty file (or only comments) is the default scenario
         return Scenario()
+    data = _parse(text, where)
+    problem = _structure_problem(data)
+    if problem:
+        raise ScenarioError(f"{where}: {problem}")
     try:
         text = _tag_plain_controller(text)
     except ScenarioError as exc:
@@ -155,11 +159,16 @@ def scenario_from_text(text: str, *, where: str = "<scenario>") -> Scenario:
     try:
         raw = yaml_load_typed(schema=_ScenarioYaml, data=text)
     except Exception as exc:  # yaml's, ValueError or RuntimeError: find the field
-        raise ScenarioError(f"{where}: {_explain(text, exc)}") from None
+        raise ScenarioError(f"{where}: {_explain(data, exc)}") from None
     try:
         return _from_twin(raw, Scenario)
-    except (ValueError, TypeError) as exc:
-        raise ScenarioError(f"{where}: {exc}") from None
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise ScenarioError(f"{where}: {_first_line(exc)}") from None
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 _PLAIN_CONTROLLER = re.compile(r"^controller:[ \t]*([A-Za-z_][A-Za-z0-9_]*)[ \t]*(#.*)?$", re.MULTILINE)
@@ -187,11 +196,6 @@ def _is_blank(text: str) -> bool:
     return all(not line.strip() or line.lstrip().startswith("#") for line in text.splitlines())
 
 
-def _list_fields() -> set[str]:
-    hints = typing.get_type_hints(Scenario)
-    return {f.name for f in dataclasses.fields(Scenario) if typing.get_origin(hints[f.name]) is tuple}
-
-
 def _as_number(value):
     """PyYAML reads ``1e-3`` (no dot) as a string; Drake's loader reads it as a float."""
     if isinstance(value, str):
@@ -203,57 +207,156 @@ def _as_number(value):
 
 
 def _tagged_loader():
-    """A PyYAML SafeLoader that keeps ``!Tag`` mappings as (tag, mapping) pairs."""
+    """A PyYAML SafeLoader that keeps ``!Tag`` nodes as (tag, value) pairs and refuses a
+    mapping that repeats a key (PyYAML and Drake would keep the last one silently)."""
     import yaml
 
     class Loader(yaml.SafeLoader):
-        pass
+        def construct_mapping(self, node, deep=False):
+            if isinstance(node, yaml.MappingNode):
+                keys = [self.construct_object(k, deep=True) for k, _ in node.value]
+                repeated = sorted({str(k) for k in keys if keys.count(k) > 1})
+                if repeated:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"field(s) {repeated} given more than once", node.start_mark
+                    )
+            return super().construct_mapping(node, deep=deep)
 
     def tagged(loader, suffix, node):
-        return ("!" + suffix, loader.construct_mapping(node) if isinstance(node, yaml.MappingNode) else None)
+        if isinstance(node, yaml.MappingNode):
+            value = loader.construct_mapping(node, deep=True)
+        elif isinstance(node, yaml.SequenceNode):
+            value = loader.construct_sequence(node, deep=True)
+        else:
+            value = loader.construct_scalar(node)
+        return ("!" + suffix, value)
 
     Loader.add_multi_constructor("!", tagged)
     return Loader
 
 
-def _explain(text: str, exc: Exception) -> str:
-    """Names the offending field: each top-level entry is loaded on its own."""
+def _parse(text: str, where: str):
+    """The YAML text as plain Python data (tags kept), or a ScenarioError for bad YAML."""
     import yaml
 
     try:
-        data = yaml.load(text, Loader=_tagged_loader())  # noqa: S506 (a SafeLoader subclass)
-    except yaml.YAMLError as yexc:
-        first = str(yexc).splitlines()
-        return "not valid YAML: " + " ".join(s.strip() for s in first[:3])
+        return yaml.load(text, Loader=_tagged_loader())  # noqa: S506 (a SafeLoader subclass)
+    except yaml.YAMLError as exc:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        raise ScenarioError(f"{where}: not valid YAML: " + " ".join(lines[:3])) from None
+
+
+def _law_names() -> tuple[str, str]:
+    from mami_drake.control.laws import LAWS
+
+    return ", ".join(LAWS), ", ".join(f"!{cls.__name__}" for cls in LAWS.values())
+
+
+def _controller_mapping(value):
+    """(settings class, mapping) of a controller entry, or an error message."""
+    from mami_drake.control.laws import LAWS, Robust
+
+    names, tags = _law_names()
+    if isinstance(value, str):
+        if value not in LAWS:
+            return f"field 'controller': unknown controller {value!r}; choose from {names}"
+        return LAWS[value], {}
+    if isinstance(value, dict):  # untagged: the union's first member
+        return Robust, value
+    if isinstance(value, tuple):
+        tag, mapping = value
+        by_tag = {cls.__name__: cls for cls in LAWS.values()}
+        if tag[1:] not in by_tag:
+            return f"field 'controller' has an unknown tag {tag}; choose from {tags}"
+        if mapping in ("", None):
+            mapping = {}
+        if not isinstance(mapping, dict):
+            return f"field 'controller' ({tag}) must be a mapping of the law's settings, got {mapping!r}"
+        return by_tag[tag[1:]], mapping
+    return f"field 'controller' must be a law's name ({names}) or a tagged mapping ({tags}), got {value!r}"
+
+
+def _structure_problem(data) -> str | None:
+    """What is wrong with the shape of the file (before any value is read), or None: not a
+    mapping, an unknown field, a nested settings field that is not a mapping, a list field
+    that is not a list, a single-value field given a list or a mapping."""
     if not isinstance(data, dict):
         return f"expected a mapping of scenario fields, got {type(data).__name__}"
-    known = {f.name for f in dataclasses.fields(Scenario)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        return f"unknown field(s) {unknown}; known fields: {sorted(known)}"
-    lists = _list_fields()
-    first_line = str(exc).splitlines()[0]
-    for key, value in data.items():
-        if key in lists and not isinstance(value, list):
-            return f"field '{key}' must be a list of numbers, got {value!r}"
-        if key == "controller":
-            from mami_drake.control.laws import LAWS
+    return _mapping_problem(data, Scenario, "", "")
 
-            tags = ", ".join(f"!{cls.__name__}" for cls in LAWS.values())
-            if not isinstance(value, tuple):
+
+def _mapping_problem(data: dict, cls, prefix: str, note: str) -> str | None:
+    hints = typing.get_type_hints(cls)
+    known = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(str(k) for k in data if k not in known)
+    if unknown:
+        where = f"field '{prefix[:-1]}'{note} has " if prefix else ""
+        return f"{where}unknown field(s) {unknown}; known fields: {sorted(known)}"
+    for key, value in data.items():
+        name, tp = prefix + key, hints[key]
+        if cls is Scenario and key == "controller":
+            found = _controller_mapping(value)
+            if isinstance(found, str):
+                return found
+            law, mapping = found
+            problem = _mapping_problem(mapping, law, "controller.", f" (!{law.__name__})")
+        elif dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
                 return (
-                    f"field 'controller' must be a law's name ({', '.join(LAWS)}) or a tagged mapping "
-                    f"({tags}), got {value!r}"
+                    f"field '{name}'{note} must be a mapping of {tp.__name__} fields "
+                    f"({', '.join(f.name for f in dataclasses.fields(tp))}), got {value!r}"
                 )
-            if value[0][1:] not in {cls.__name__ for cls in LAWS.values()}:
-                return f"field 'controller' has an unknown tag {value[0]}; choose from {tags}"
-            return f"field 'controller' ({value[0]}) has a bad value: {first_line}"
-        value = [_as_number(v) for v in value] if isinstance(value, list) else _as_number(value)
+            problem = _mapping_problem(value, tp, name + ".", note)
+        elif typing.get_origin(tp) is tuple:
+            problem = None
+            if not isinstance(value, list):
+                problem = f"field '{name}'{note} must be a list of numbers, got {value!r}"
+        else:
+            problem = None
+            if isinstance(value, (list, dict, tuple)):
+                problem = f"field '{name}'{note} must be a single value, got {value!r}"
+        if problem:
+            return problem
+    return None
+
+
+def _leaves(data: dict, cls, path: tuple):
+    """(path, value, tag) of every value in the (well-shaped) data, depth first."""
+    hints = typing.get_type_hints(cls)
+    for key, value in data.items():
+        tp = hints[key]
+        if cls is Scenario and key == "controller":
+            law, mapping = _controller_mapping(value)
+            for sub, v, _ in _leaves(mapping, law, ("controller",)):
+                yield sub, v, f"!{law.__name__}"
+        elif dataclasses.is_dataclass(tp):
+            yield from _leaves(value, tp, (*path, key))
+        else:
+            yield (*path, key), value, None
+
+
+def _single_entry(path: tuple, value, tag: str | None) -> str:
+    """The YAML text that sets only ``path`` (nested mappings, the controller's tag)."""
+    import yaml
+
+    value = [_as_number(v) for v in value] if isinstance(value, list) else _as_number(value)
+    text = yaml.safe_dump({path[-1]: value}, default_flow_style=True).strip()
+    for i, key in reversed(list(enumerate(path[:-1]))):
+        if i == 0 and tag is not None:
+            text = f"{tag} {text}"
+        text = f"{{{key}: {text}}}"
+    return text[1:-1] + "\n"
+
+
+def _explain(data: dict, exc: Exception) -> str:
+    """Names the offending field: each value is loaded on its own."""
+    for path, value, tag in _leaves(data, Scenario, ()):
         try:
-            yaml_load_typed(schema=_ScenarioYaml, data=yaml.safe_dump({key: value}))
+            yaml_load_typed(schema=_ScenarioYaml, data=_single_entry(path, value, tag))
         except Exception as fexc:
-            return f"field '{key}' has a bad value {value!r}: {str(fexc).splitlines()[0]}"
-    return first_line
+            note = f" ({tag})" if tag else ""
+            return f"field '{'.'.join(path)}'{note} has a bad value {value!r}: {_first_line(fexc)}"
+    return _first_line(exc)
 
 
 def dump_scenario(scenario: Scenario) -> str:

@@ -33,7 +33,13 @@ from mami_drake.control.laws import LAWS, ControllerSettings, Robust, law_settin
 from mami_drake.control.sensors import Sensors
 from mami_drake.control.system import MamiController
 from mami_drake.mechanisms import PLANAR_TASK_DIM, ClosureError, ClosureSolution, load_mechanism
-from mami_drake.trajectories import PaperTrajectory, TrajectoryParameters, check_planned_torque, check_workspace
+from mami_drake.trajectories import (
+    PaperTrajectory,
+    TrajectoryParameters,
+    check_conditioning,
+    check_planned_torque,
+    check_workspace,
+)
 
 __all__ = [
     "Scenario",
@@ -44,6 +50,7 @@ __all__ = [
     "simulate",
     "compute_metrics",
     "make_simulator",
+    "check_before_run",
     "LOG_FIELDS",
 ]
 
@@ -52,6 +59,11 @@ MAX_DURATION = 600.0
 """The longest run accepted [s]: at 1 kHz its log holds 600 000 samples (about 0.3 GB for the
 parallel mechanism's robust law); a longer one is refused up front, not by a MemoryError."""
 CONTROLLER_BACKENDS = ("compiled", "python", "reference")
+MAX_SEED = 2**32 - 1
+"""The largest seed: Drake's RandomGenerator takes a 32-bit seed."""
+MAX_ENCODER_COUNTS = 2**53
+"""The finest encoder accepted: beyond 2**53 counts per revolution one count (2 pi / counts) is
+below the spacing of doubles near 1 rad, so the quantization would do nothing."""
 
 LOG_FIELDS = (
     "t",
@@ -104,9 +116,13 @@ class SimulatorSettings:
     """Whether the integrator controls its error (else fixed steps of max_step_size)."""
 
     def __post_init__(self):
-        if not isinstance(self.integration_scheme, str) or not self.integration_scheme:
+        from pydrake.systems.analysis import GetIntegrationSchemes
+
+        schemes = GetIntegrationSchemes()
+        if not isinstance(self.integration_scheme, str) or self.integration_scheme not in schemes:
             raise ValueError(
-                f"simulator.integration_scheme must be an integrator name, got {self.integration_scheme!r}"
+                f"simulator.integration_scheme must be one of Drake's integrators ({', '.join(schemes)}), "
+                f"got {self.integration_scheme!r}"
             )
         _positive("simulator.accuracy", self.accuracy)
         if self.max_step_size is not None:
@@ -148,7 +164,11 @@ class Scenario:
     amplitude: float = 0.15
     """A of Eqs. 117-118 [m]."""
     frequency: float = 0.5
-    """f of Eqs. 117-118 [Hz]."""
+    """f of Eqs. 117-118 [Hz] (at most half the control rate, 1 / (2 control_period))."""
+    path_direction: tuple[float, ...] = (1.0, 1.0, 0.0)
+    """d of the planned motion u_d = u_0 + A d (1 - cos 2 pi f t) (dx, dy per metre of A, dtheta
+    [rad] per metre of A): the paper's (1, 1, 0) (Eqs. 117-119); (0, 1, 0) moves the plate along
+    y, toward the pose where leg 1 stretches straight (a singular pose of G_l; README hard cases)."""
     duration: float = 2.0
     """Simulated time [s]; the planned motion of Eqs. 117-119 lasts this long too."""
     time_step: float = 1e-3
@@ -217,6 +237,12 @@ class Scenario:
             )
         for name in ("time_step", "control_period", "duration"):
             _positive(name, getattr(self, name))
+        f = self.frequency
+        if not isinstance(f, bool) and isinstance(f, (int, float)) and f > 0.5 / self.control_period:
+            raise ValueError(
+                f"frequency {f:g} Hz is above half the control rate (1 / (2 control_period) = "
+                f"{0.5 / self.control_period:g} Hz): the sampled controller cannot follow it"
+            )
         if self.nominal_payload_mass is not None:
             _positive("nominal_payload_mass", self.nominal_payload_mass)
         pe = self.payload_error
@@ -268,13 +294,62 @@ class Scenario:
             raise ValueError(
                 f"initial_offset must be 3 finite numbers (dx, dy, dtheta), got {self.initial_offset!r}"
             )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        TrajectoryParameters(self.amplitude, self.frequency, self.duration)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
+            seed = f"{self.seed:.3g}" if isinstance(self.seed, int) and abs(self.seed) > MAX_SEED else repr(self.seed)
+            raise ValueError(f"seed must be an integer in [0, 2**32 - 1] (Drake's 32-bit seed), got {seed}")
+        self._check_gains()
+        self._check_sensors()
+        mss = self.simulator.max_step_size
+        if mss is not None and mss > self.control_period:
+            raise ValueError(
+                f"simulator.max_step_size {mss:g} s is longer than the control period {self.control_period:g} s "
+                "(null: the control period)"
+            )
+        _ = self.trajectory  # validates amplitude, frequency and path_direction
         if self.duration > MAX_DURATION:
             raise ValueError(
                 f"duration {self.duration:g} s is longer than the limit of {MAX_DURATION:g} s (a run keeps "
                 "every sample of its log in memory; split a longer study into runs)"
+            )
+
+    def _check_gains(self) -> None:
+        """The law's lambdas: 2 task_dim of them, each below the control rate 1 / control_period
+        (a sampled loop cannot place a closed-loop eigenvalue -lambda faster than it samples)."""
+        c = self.controller
+        rate = 1.0 / self.control_period
+        if hasattr(c, "lambdas"):
+            values = {"lambdas": max(c.lambdas)}
+            if len(c.lambdas) != 2 * PLANAR_TASK_DIM:
+                raise ValueError(
+                    f"controller.lambdas must be {2 * PLANAR_TASK_DIM} numbers (one per component of the "
+                    f"augmented error (e, e_bar)), got {len(c.lambdas)}: {c.lambdas!r}"
+                )
+        else:
+            values = {f.name: getattr(c, f.name) for f in dataclasses.fields(c) if f.name.startswith("lambda")}
+        for name, v in values.items():
+            if v >= rate:
+                raise ValueError(
+                    f"controller.{name} {v:g} 1/s is not below the control rate 1 / control_period = {rate:g} 1/s "
+                    "(a sampled loop cannot place an eigenvalue that fast)"
+                )
+
+    def _check_sensors(self) -> None:
+        """Bounds the encoders need beyond their own (:class:`Sensors`) checks."""
+        s = self.sensors
+        c = s.counts_per_revolution
+        if c is not None and c > MAX_ENCODER_COUNTS:
+            raise ValueError(
+                f"sensors.counts_per_revolution {c:.3g} is above 2**53 (one count would be below a double's "
+                "resolution of an angle; null: no quantization)"
+            )
+        if not s.noise < math.pi:
+            raise ValueError(
+                f"sensors.noise {s.noise:g} rad is not below pi (an encoder that noisy measures nothing)"
+            )
+        if s.filter_time > self.duration:
+            raise ValueError(
+                f"sensors.filter_time {s.filter_time:g} s is longer than the duration {self.duration:g} s "
+                "(the filtered velocity would never settle)"
             )
 
     def replace(self, **changes) -> Scenario:
@@ -357,7 +432,7 @@ class Scenario:
 
     @property
     def trajectory(self) -> TrajectoryParameters:
-        return TrajectoryParameters(self.amplitude, self.frequency, self.duration)
+        return TrajectoryParameters(self.amplitude, self.frequency, self.duration, tuple(self.path_direction))
 
     def models(self):
         """(controller's model, plant's model): the nominal and the true payload.
@@ -366,12 +441,29 @@ class Scenario:
         runs differ in the true payload only): a model keeps no state between evaluations,
         and every system gives each Context its own scratch."""
         from mami_drake.mechanisms import BUILTIN_MECHANISMS
+        from mami_drake.mechanisms.base import MechanismError
 
-        if self.mechanism in BUILTIN_MECHANISMS:
-            nominal = _builtin_mechanism(self.mechanism, self.nominal_payload_mass)
-        else:
-            nominal = load_mechanism(self.mechanism, payload_mass=self.nominal_payload_mass)
-        true = nominal.with_payload_mass(nominal.payload_mass * (1.0 + self.payload_error))
+        try:
+            if self.mechanism in BUILTIN_MECHANISMS:
+                nominal = _builtin_mechanism(self.mechanism, self.nominal_payload_mass)
+            else:
+                nominal = load_mechanism(self.mechanism, payload_mass=self.nominal_payload_mass)
+        except MechanismError as exc:
+            if self.nominal_payload_mass is None:
+                raise
+            first = str(exc).strip().splitlines()[0]
+            raise MechanismError(
+                f"nominal_payload_mass {self.nominal_payload_mass:g} kg is refused by the model: {first}"
+            ) from exc
+        mass = nominal.payload_mass * (1.0 + self.payload_error)
+        try:
+            true = nominal.with_payload_mass(mass)
+        except MechanismError as exc:
+            first = str(exc).strip().splitlines()[0]
+            raise MechanismError(
+                f"payload_error {self.payload_error:g} makes the plant's payload mass {mass:g} kg, which the "
+                f"model refuses: {first}"
+            ) from exc
         return nominal, true
 
 
@@ -707,17 +799,38 @@ def make_simulator(built: BuiltDiagram, scenario: Scenario, context=None) -> Sim
     return simulator
 
 
+def check_before_run(scenario: Scenario, model=None) -> None:
+    """What a run refuses up front, before it builds anything: an initial offset outside the
+    workspace, a planned motion that leaves the workspace, passes near a singular pose of G_l
+    (:func:`~mami_drake.trajectories.check_conditioning`) or needs more torque than the limits
+    allow (:func:`~mami_drake.trajectories.check_planned_torque`).
+
+    Args:
+        model: the controller's model (default: the scenario's).
+
+    Raises:
+        ClosureError, NearSingularMotion, InfeasibleMotion, MechanismError: naming the cause.
+    """
+    s = scenario
+    model = s.models()[0] if model is None else model
+    initial_closure(s, model)
+    check_workspace(model, s.trajectory)
+    check_conditioning(model, s.trajectory)
+    check_planned_torque(model, s.trajectory, s.torque_limits(model))
+
+
 def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) -> SimulationResult:
     """Runs a scenario; returns its log (LOG_FIELDS and the law's diagnostics), metrics and wall time.
 
     Raises:
         ClosureError: the trajectory leaves the workspace (found before the run) or a
             loop cannot close during it (the message names the time and the loop).
+        NearSingularMotion, InfeasibleMotion: the planned motion passes near a singular pose
+            or needs more torque than the limits allow (found before the run).
     """
     s = scenario
+    check_before_run(s)
     built = build_diagram(s, meshcat=meshcat)
-    check_workspace(built.controller_model, s.trajectory)
-    check_planned_torque(built.controller_model, s.trajectory, s.torque_limits(built.controller_model))
     simulator = make_simulator(built, s)
     context = simulator.get_mutable_context()
     if s.sensors.noise > 0:

@@ -5,10 +5,12 @@
     x_d(t) = x_0 + A (1 - cos(2 pi f t)),   y_d(t) = y_0 + A (1 - cos(2 pi f t)),
     theta_d(t) = theta_0                                          (Eqs. 117-119)
 
-with exact derivatives, about an origin (a mechanism's home pose).
-:func:`check_workspace` checks before a run, through the mechanism's inverse
-kinematics, that the planned motion stays in the workspace with the small joints at
-nominal.
+with exact derivatives, about an origin (a mechanism's home pose); more generally
+u_d = u_0 + A d (1 - cos(2 pi f t)) along a direction d (the paper's d = (1, 1, 0)).
+Before a run, :func:`check_workspace` checks through the mechanism's inverse kinematics that
+the planned motion stays in the workspace with the small joints at nominal,
+:func:`check_conditioning` that it keeps away from a singular pose of G_l, and
+:func:`check_planned_torque` that its feedforward torque is within the actuators' limits.
 """
 
 from __future__ import annotations
@@ -23,6 +25,10 @@ from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
 
 __all__ = [
     "InfeasibleMotion",
+    "NearSingularMotion",
+    "MIN_INVERSE_CONDITION",
+    "check_conditioning",
+    "planned_conditioning",
     "check_planned_torque",
     "TrajectoryParameters",
     "PaperTrajectory",
@@ -40,12 +46,25 @@ class TrajectoryParameters:
     """f [Hz] (section 3.4: 0.5 Hz)."""
     duration: float = 2.0
     """Length of the planned motion [s] (0 <= t <= 2); the pose is held afterwards."""
+    direction: tuple[float, float, float] = (1.0, 1.0, 0.0)
+    """d of u_d = u_0 + A d (1 - cos 2 pi f t) (x, y per metre of A; theta [rad] per metre of
+    A): the paper's (1, 1, 0), x and y alike with theta held (Eqs. 117-119)."""
 
     def __post_init__(self):
         for name in ("amplitude", "frequency", "duration"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ValueError(f"trajectory {name} must be a finite number, got {v!r}")
+        try:
+            d = np.asarray(self.direction, dtype=float)
+        except (TypeError, ValueError):
+            d = np.full(1, np.nan)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.any(d != 0.0):
+            raise ValueError(
+                f"path_direction must be 3 finite numbers, not all zero (dx, dy, dtheta per metre of the "
+                f"amplitude), got {self.direction!r}"
+            )
+        object.__setattr__(self, "direction", tuple(float(v) for v in d))
         if self.frequency <= 0:
             raise ValueError(f"trajectory frequency must be positive, got {self.frequency!r}")
         if self.duration <= 0:
@@ -59,8 +78,13 @@ class TrajectoryParameters:
         p = A * (1.0 - math.cos(w * tt))
         v = A * w * math.sin(w * tt) if moving else 0.0
         a = A * w * w * math.cos(w * tt) if moving else 0.0
-        x0, y0, th0 = origin
-        return np.array([x0 + p, y0 + p, th0, v, v, 0.0, a, a, 0.0])
+        d = np.asarray(self.direction)
+        return np.concatenate([np.asarray(origin, dtype=float) + p * d, v * d, a * d])
+
+    def describe(self) -> str:
+        """The plan's parameters, as a message names them."""
+        d = "" if self.direction == (1.0, 1.0, 0.0) else f", path_direction {self.direction}"
+        return f"amplitude {self.amplitude:g} m, frequency {self.frequency:g} Hz{d}"
 
 
 class PaperTrajectory(LeafSystem):
@@ -172,6 +196,11 @@ def check_planned_torque(mechanism: MacroMicroMechanism, trajectory: TrajectoryP
     if not np.any(np.isfinite(limits)):
         return
     ts, torques = planned_torque(mechanism, trajectory, origin=origin)
+    if not np.all(np.isfinite(torques)):
+        k = int(np.argmax(~np.all(np.isfinite(torques), axis=1)))
+        raise InfeasibleMotion(
+            f"the planned motion's torque is not finite at t={ts[k]:.4g} s ({trajectory.describe()})"
+        )
     ratio = np.abs(torques) / limits
     k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
     if ratio[k, j] > 1.0:
@@ -179,8 +208,7 @@ def check_planned_torque(mechanism: MacroMicroMechanism, trajectory: TrajectoryP
         joint = names[j] if names else f"phi[{j}]"
         raise InfeasibleMotion(
             f"the planned motion needs {abs(torques[k, j]):.4g} N m at {joint} (limit {limits[j]:.4g} N m) at "
-            f"t={ts[k]:.4g} s (amplitude {trajectory.amplitude:g} m, frequency {trajectory.frequency:g} Hz): "
-            "lower them, or raise the limit"
+            f"t={ts[k]:.4g} s ({trajectory.describe()}): lower them, or raise the limit"
         )
 
 
@@ -207,7 +235,68 @@ def check_workspace(
         try:
             hint = mechanism.inverse(u, hint=hint)
         except ClosureError as exc:
-            raise exc.prefixed(f"the trajectory leaves the workspace at t={t:.4g} s: ") from exc
+            raise exc.prefixed(
+                f"the trajectory ({trajectory.describe()}) leaves the workspace at t={t:.4g} s: "
+            ) from exc
+
+
+class NearSingularMotion(ValueError):
+    """The planned motion passes closer to a singular pose of the macro Jacobian G_l than
+    :data:`MIN_INVERSE_CONDITION` allows."""
+
+
+MIN_INVERSE_CONDITION = 0.06
+"""The smallest inverse condition number 1/kappa(G_l) = sigma_min / sigma_max of the macro
+Jacobian G_l (u_dot = G_l phidot_l with the small joints at nominal, Eqs. 2-3; task rates in
+m/s and rad/s) a planned motion may pass through. At the parallel mechanism's home it is 0.70.
+
+Why 0.06: near a singular pose, accelerating the plate in the weak direction needs joint
+accelerations, and so torques, that grow as 1/sigma_min, whatever the plan asks there: the
+controller loses the authority to correct an error in that direction. Scanned along eight
+straight lines from home (+-x, +-y, +-(x + y), +-(x - y)) to the workspace's edge, the macro
+torque that accelerates the plate at the paper's peak acceleration (A (2 pi f)^2 = 1.48 m/s^2)
+in its weakest direction rises from 87 N m at home to the macro limit (250 N m) where 1/kappa
+is between 0.018 (along +y: leg 1 stretching straight) and 0.051 (along +x); above 0.06 it stays
+below the limit on every line (tests/test_singular_path.py checks both). There kappa > 17, 12
+times its home value 1.43: a task error in the weak direction costs 12 times the joint motion."""
+
+
+def planned_conditioning(mechanism: MacroMicroMechanism, trajectory: TrajectoryParameters, *, origin=None,
+                         samples_per_second: float = 200.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, u_d, 1/kappa(G_l)) along the planned motion, the small joints at nominal."""
+    origin = mechanism.home_pose if origin is None else origin
+    n = max(2, int(math.ceil(trajectory.duration * samples_per_second)) + 1)
+    ts = np.linspace(0.0, trajectory.duration, n)
+    m = mechanism.task_dim
+    poses = np.empty((n, m))
+    inverse_condition = np.empty(n)
+    hint = None
+    zero = np.zeros(mechanism.n_phi)
+    for k, t in enumerate(ts):
+        poses[k] = trajectory.evaluate(float(t), origin)[:m]
+        hint = mechanism.inverse(poses[k], hint=hint)
+        s = np.linalg.svd(mechanism.step(hint.phi, zero, hint).actual.G_l, compute_uv=False)
+        inverse_condition[k] = s[-1] / s[0] if s[0] > 0 else 0.0
+    return ts, poses, inverse_condition
+
+
+def check_conditioning(mechanism: MacroMicroMechanism, trajectory: TrajectoryParameters, *, origin=None,
+                       threshold: float = MIN_INVERSE_CONDITION) -> None:
+    """Refuses a planned motion that passes closer to a singular pose of G_l than ``threshold``
+    (the inverse condition number, :data:`MIN_INVERSE_CONDITION`).
+
+    Raises:
+        NearSingularMotion: naming the time, the pose, 1/kappa there and the threshold.
+    """
+    ts, poses, inverse_condition = planned_conditioning(mechanism, trajectory, origin=origin)
+    k = int(np.argmin(inverse_condition))
+    if not inverse_condition[k] >= threshold:
+        raise NearSingularMotion(
+            f"the planned motion ({trajectory.describe()}) passes near a singular pose at t={ts[k]:.4g} s: "
+            f"pose {np.array2string(poses[k], precision=4)}, inverse condition number of G_l "
+            f"{inverse_condition[k]:.3g} (home {inverse_condition[0]:.3g}) is below {threshold:g}: lower the "
+            "amplitude or change path_direction"
+        )
 
 
 class PaperTrajectorySource:
@@ -227,8 +316,8 @@ class PaperTrajectorySource:
         from pydrake.systems.primitives import Adder, ConstantVectorSource, Multiplexer, Sine
 
         A, w = parameters.amplitude, 2.0 * math.pi * parameters.frequency
-        x0, y0, th0 = (float(v) for v in origin)
-        offset = ConstantVectorSource(np.array([x0 + A, y0 + A, th0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+        Ad = A * np.asarray(parameters.direction)
+        offset = ConstantVectorSource(np.concatenate([np.asarray(origin, dtype=float) + Ad, np.zeros(6)]))
         builder.AddSystem(offset)
         offset.set_name("paper_trajectory_origin")
         self.outputs = {}
@@ -236,7 +325,7 @@ class PaperTrajectorySource:
             if not (math.isfinite(shift) and shift >= 0):
                 raise ValueError(f"the time shift of {name} must be a non-negative finite time [s], got {shift!r}")
             phase = w * shift - 0.5 * math.pi
-            sine = builder.AddSystem(Sine(np.array([A, A, 0.0]), np.full(3, w), np.full(3, phase)))
+            sine = builder.AddSystem(Sine(Ad, np.full(3, w), np.full(3, phase)))
             sine.set_name(f"paper_trajectory_{name}_sine")
             mux = builder.AddSystem(Multiplexer([3, 3, 3]))
             mux.set_name(f"paper_trajectory_{name}_stack")

@@ -12,12 +12,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["DEFAULT_Q_SCALE", "FeedbackGains", "TaskGains"]
+__all__ = ["DEFAULT_Q_SCALE", "MAX_Q_SCALE", "FeedbackGains", "TaskGains"]
 
 DEFAULT_Q_SCALE = 2e4
 """The default scale s of Q (Eq. 113): the largest scale at which, at 1 kHz and +-20 %
 payload error on the parallel mechanism, ||z|| never saturates (no chattering); see the
 README's trade-off. The laws without a robust term use it only for the logged V."""
+
+MAX_Q_SCALE = 1e12
+"""The largest scale s of Q accepted: a bound on nonsense, not a tuning limit. The robust term
+saturates z, proportional to s (z = alpha_o beta L^-1 G~^T B^T P x, P proportional to s), so its
+linear zone in the error shrinks as 1/s; ||z|| already saturates (chatters) above the default
+2e4 (README trade-off), and at 1e12 the zone is 5e7 times narrower still."""
 
 
 @dataclass(frozen=True)
@@ -48,8 +54,9 @@ class FeedbackGains:
                 "lambdas must be 2 task_dim positive finite numbers (one per component of the "
                 f"augmented error), got {self.lambdas!r}"
             )
-        if not (math.isfinite(self.q_scale) and self.q_scale > 0):
-            raise ValueError(f"q_scale must be positive and finite, got {self.q_scale!r}")
+        q = self.q_scale
+        if isinstance(q, bool) or not (isinstance(q, (int, float)) and math.isfinite(q) and 0 < q <= MAX_Q_SCALE):
+            raise ValueError(f"q_scale must be positive and finite, at most {MAX_Q_SCALE:g} (Eq. 113's s), got {q!r}")
 
     @functools.cached_property
     def kp_diagonal(self) -> np.ndarray:
