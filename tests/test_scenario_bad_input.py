@@ -1,0 +1,179 @@
+"""Every field of a scenario file (Scenario, its nested settings and every law's settings, found
+through dataclasses.fields, so a new field is catalogued the day it is added) with non-finite,
+negative, zero, huge and wrong-type values, and for a list field a wrong length and a scalar:
+a one-line error naming the field with exit code 2, or (listed below with the reason) a run.
+Malformed files (bad YAML, unknown fields, wrong shapes) get the same one-line error."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import typing
+
+import pytest
+
+from mami_drake.cli import main
+from mami_drake.control.laws import LAWS
+from mami_drake.simulation import Scenario
+
+VALUES = [".nan", "-1", "0", "1.0e+300", "abc", ".inf"]
+RUN = "duration: 0.02\n"  # a case that runs lasts 20 control periods
+
+
+def _leaves(cls=Scenario, path=(), tag=None):
+    """(path, type, default, law tag) of every scalar or list field, nested settings opened."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+        if cls is Scenario and f.name == "controller":
+            for law in LAWS.values():
+                yield from _leaves(law, ("controller",), f"!{law.__name__}")
+        elif dataclasses.is_dataclass(tp):
+            yield from _leaves(tp, (*path, f.name), tag)
+        else:
+            yield (*path, f.name), tp, default, tag
+
+
+LEAVES = list(_leaves())
+
+
+def _entry(path, tag, value: str) -> str:
+    text = f"{{{path[-1]}: {value}}}"
+    for i, key in reversed(list(enumerate(path[:-1]))):
+        text = f"{{{key}: {tag + ' ' if i == 0 and tag else ''}{text}}}"
+    return text[1:-1] + "\n"
+
+
+def _cases():
+    for path, tp, default, tag in LEAVES:
+        name = ".".join(path) + (f"[{tag}]" if tag else "")
+        if typing.get_origin(tp) is tuple:
+            rest = ", ".join(repr(float(v)) for v in default[1:])
+            values = [f"[{v}, {rest}]" for v in VALUES] + [f"[{rest}]", "1.0"]  # + wrong length, a scalar
+        else:
+            values = VALUES
+        for v in values:
+            yield pytest.param(path, tag, v, id=f"{name}={v}")
+
+
+CASES = list(_cases())
+
+MEANINGFUL = {
+    ("payload_error", "0"): "the exact payload",
+    ("amplitude", "0"): "no motion: the plate held at home",
+    ("seed", "0"): "a seed like any other",
+    ("sensors.noise", "0"): "noiseless encoders",
+    ("payload_step", "0"): "no step",
+    ("torque_limit_macro", "1.0e+300"): "no limit", ("torque_limit_macro", ".inf"): "no limit",
+    ("torque_limit_micro", "1.0e+300"): "no limit", ("torque_limit_micro", ".inf"): "no limit",
+    ("simulator.accuracy", "1.0e+300"): "the integrator's coarsest setting (its step limit still holds)",
+    ("initial_offset", "[0, 0.0, 0.0]"): "no offset: the default",
+    ("initial_offset", "[-1, 0.0, 0.0]"): "a pose 1 m off in -x, still reachable (a large initial error)",
+    ("path_direction", "[0, 1.0, 0.0]"): "a motion along y",
+    ("path_direction", "[-1, 1.0, 0.0]"): "the paper's motion mirrored in x",
+    ("controller.estimator.forgetting_time", "1.0e+300"): "no forgetting: plain least squares",
+    ("controller.estimator.min_excitation", "1.0e+300"): "never excited: the declared set's radius throughout",
+    ("controller.estimator.confidence", "1.0e+300"): "the radius capped at the declared set's",
+    ("controller.estimator.radius_floor", "1.0e+300"): "the radius capped at the declared set's",
+}
+"""(field, value) -> why it is a run, not an error."""
+
+NAMED_AS = {
+    "initial_offset": "initial offset",  # the workspace check's message
+    "amplitude": "amplitude",
+}
+"""How a refusal names a field when not by its own name."""
+
+
+def test_every_field_is_catalogued_and_no_entry_is_stale():
+    names = {".".join(p) for p, *_ in LEAVES}
+    # The walk finds the nested settings and every law's (not only the top level).
+    assert {"sensors.noise", "simulator.accuracy", "controller.q_scale", "controller.estimator.confidence",
+            "controller.lambda_e", "path_direction"} <= names
+    assert {f for f, _ in MEANINGFUL} <= names
+    assert len(CASES) >= 6 * len(LEAVES)
+
+
+def _run(tmp_path, text, capsys):
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    rc = main(["simulate", "--scenario", str(path), "--out", str(tmp_path / "out")])
+    return rc, capsys.readouterr().err.strip()
+
+
+@pytest.mark.parametrize("path, tag, value", CASES)
+def test_each_field_value_is_a_run_or_a_one_line_error_naming_it(path, tag, value, tmp_path, capsys):
+    field = ".".join(path)
+    rc, err = _run(tmp_path, (RUN if field != "duration" else "") + _entry(path, tag, value), capsys)
+    if (field, value) in MEANINGFUL:
+        assert rc == 0, err
+        return
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1 and err.startswith("mami-drake: error: "), err
+    leaf = path[-1]
+    assert any(n in err for n in (leaf, leaf.replace("_", " "), NAMED_AS.get(leaf, leaf))), err
+
+
+MALFORMED = [
+    ("syntax", "controller: [robust\n", "not valid YAML"),
+    ("bad_indentation", "duration: 1\n  seed: 2\n", "not valid YAML"),
+    ("repeated_key", "duration: 1.0\nduration: 2.0\n", "duration"),
+    ("not_a_mapping", "- 1\n- 2\n", "mapping"),
+    ("a_scalar_file", "42\n", "mapping"),
+    ("unknown_field", "bogus: 1\n", "bogus"),
+    ("unknown_nested_field", "sensors: {bogus: 1}\n", "bogus"),
+    ("unknown_law_field", "controller: !Robust {bogus: 1}\n", "bogus"),
+    ("unknown_estimator_field", "controller: !Adaptive {estimator: {bogus: 1}}\n", "bogus"),
+    ("settings_not_a_mapping", "sensors: 3\n", "sensors"),
+    ("simulator_a_list", "simulator: [1, 2]\n", "simulator"),
+    ("estimator_a_scalar", "controller: !Adaptive {estimator: 3}\n", "estimator"),
+    ("controller_a_number", "controller: 5\n", "controller"),
+    ("controller_a_list", "controller: !Robust [1, 2]\n", "controller"),
+    ("controller_unknown_tag", "controller: !Pid {}\n", "!Pid"),
+    ("scalar_field_a_list", "duration: [1, 2]\n", "duration"),
+    ("scalar_field_a_mapping", "mechanism: {a: 1}\n", "mechanism"),
+    ("list_field_a_mapping", "initial_offset: {a: 1}\n", "initial_offset"),
+    ("list_of_lists", "initial_offset: [[0], [0], [0]]\n", "initial_offset"),
+]
+
+
+@pytest.mark.parametrize("text, names", [m[1:] for m in MALFORMED], ids=[m[0] for m in MALFORMED])
+def test_malformed_file_is_a_one_line_error(text, names, tmp_path, capsys):
+    rc, err = _run(tmp_path, text, capsys)
+    assert rc == 2 and len(err.splitlines()) == 1 and err.startswith("mami-drake: error: "), err
+    assert names in err
+
+
+# One case per kind of field (a float, an optional float, an int, a string, a bool, a list, a
+# nested settings field, a law's field, a nested law field) and a malformed file, through a real
+# process: exit 2, one line naming the field, no traceback.
+SUBPROCESS = [
+    ("duration: -1\n", "duration"),
+    ("torque_limit_macro: .nan\n", "torque_limit_macro"),
+    ("seed: 1.0e+300\n", "seed"),
+    ("plant: abc\n", "plant"),
+    ("hold_compensation: abc\n", "hold_compensation"),
+    ("initial_offset: [.inf, 0, 0]\n", "initial_offset"),
+    ("sensors: {filter_time: 0}\n", "filter_time"),
+    ("controller: !Robust {q_scale: abc}\n", "q_scale"),
+    ("controller: !Adaptive {estimator: {confidence: -1}}\n", "confidence"),
+    ("controller: !Robust {lambdas: 10}\n", "lambdas"),
+    ("duration: 1.0\nduration: 2.0\n", "duration"),
+]
+
+
+@pytest.mark.parametrize("text, names", SUBPROCESS, ids=[s[1] for s in SUBPROCESS])
+def test_a_real_process_exits_2_with_one_line(text, names, tmp_path):
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    proc = subprocess.run(
+        [sys.executable, "-m", "mami_drake.cli", "simulate", "--scenario", str(path), "--out", str(tmp_path / "o")],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mami-drake: error: ") and names in lines[0], proc.stderr
+    assert not (tmp_path / "o").exists()
