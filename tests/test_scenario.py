@@ -42,6 +42,7 @@ ALTERED = Scenario(
     nominal_payload_mass=25.0,
     amplitude=0.05,
     frequency=0.25,
+    path_direction=(1.0, 0.5, 0.1),
     duration=0.7,
     time_step=5e-4,
     control_period=2e-3,

@@ -82,6 +82,10 @@ simulator:
 amplitude: 0.15
 # paper (section 3.4): f [Hz].
 frequency: 0.5
+# paper (Eqs. 117-119): the direction d of u_d = u_0 + A d (1 - cos 2 pi f t), x and y alike,
+# theta held. Others move the plate elsewhere: (0, 1, 0) along y, toward leg 1's stretched pose
+# (the near-singular hard case; a plan that passes too near a singular pose is refused).
+path_direction: [1.0, 1.0, 0.0]
 # paper (section 3.4: 0 <= t <= 2 s): simulated time [s], and the length of the motion.
 duration: 2.0
 
