@@ -292,10 +292,10 @@ def check_conditioning(mechanism: MacroMicroMechanism, trajectory: TrajectoryPar
     k = int(np.argmin(inverse_condition))
     if not inverse_condition[k] >= threshold:
         raise NearSingularMotion(
-            f"the planned motion ({trajectory.describe()}) passes near a singular pose at t={ts[k]:.4g} s: "
-            f"pose {np.array2string(poses[k], precision=4)}, inverse condition number of G_l "
-            f"{inverse_condition[k]:.3g} (home {inverse_condition[0]:.3g}) is below {threshold:g}: lower the "
-            "amplitude or change path_direction"
+            f"the planned motion passes near a singular pose at t={ts[k]:.4g} s: pose "
+            f"{np.array2string(poses[k], precision=4, suppress_small=True)}, inverse condition number of G_l "
+            f"{inverse_condition[k]:.3g} below {threshold:g} (home {inverse_condition[0]:.3g}); "
+            f"{trajectory.describe()}: lower the amplitude or change path_direction"
         )
 
 

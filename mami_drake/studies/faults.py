@@ -40,6 +40,10 @@ FAULTS = {
     "payload picked up at 1 s (+20 %)": (dict(payload_error=0.0, payload_step_time=1.0, payload_step=0.2), 1.0),
     "payload dropped at 1 s (-20 %)": (dict(payload_error=0.0, payload_step_time=1.0, payload_step=-0.2), 1.0),
     "initial error 5 cm, 0.1 rad": (dict(initial_offset=(0.05, 0.0, 0.1)), 0.0),
+    "near-singular path (+y to 0.8 m, 1/kappa(G_l) 0.075)": (
+        dict(path_direction=(0.0, 1.0, 0.0), amplitude=0.4, frequency=0.35), 0.0),
+    "path past the singularity threshold (+y to 0.92 m, 1/kappa 0.025)": (
+        dict(path_direction=(0.0, 1.0, 0.0), amplitude=0.46, frequency=0.25), 0.0),
 }
 """fault label -> (scenario changes, the fault's time [s])."""
 
