@@ -354,6 +354,12 @@ class Scenario:
                 f"sensors.filter_time {s.filter_time:g} s is longer than the duration {self.duration:g} s "
                 "(the filtered velocity would never settle)"
             )
+        w = s.observer.bandwidth
+        if w * self.control_period >= math.pi:
+            raise ValueError(
+                f"sensors.observer.bandwidth {w:g} rad/s is at or above the Nyquist rate pi / h = "
+                f"{math.pi / self.control_period:.4g} rad/s of the {self.control_period:g} s control period"
+            )
 
     def replace(self, **changes) -> Scenario:
         """A copy with ``changes``. Fields of the controller's settings may be given flat

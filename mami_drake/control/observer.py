@@ -42,6 +42,11 @@ import numpy as np
 __all__ = ["ObserverSettings", "observer_constants", "observer_memory_size", "observer_torque_slot", "observe"]
 
 
+MAX_RATE = 1e3
+"""Bound of the observer's rate prior [rad/s] and payload drift [1 / sqrt(s)]: beyond it the
+filter's variances would overflow, and no manipulator joint turns at 1000 rad/s."""
+
+
 @dataclass(frozen=True)
 class ObserverSettings:
     """The velocity and payload observer's settings (sensors.velocity = "observer")."""
@@ -70,6 +75,12 @@ class ObserverSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"sensors.observer.{name} must be a positive finite number, got {v!r}")
+        if self.initial_velocity_std > MAX_RATE:
+            raise ValueError(f"sensors.observer.initial_velocity_std {self.initial_velocity_std:g} rad/s is above "
+                             f"{MAX_RATE:g} rad/s (no joint of a manipulator turns that fast)")
+        if self.payload_drift > MAX_RATE:
+            raise ValueError(f"sensors.observer.payload_drift {self.payload_drift:g} / sqrt(s) is above {MAX_RATE:g} "
+                             "(a payload changing by its own mass many times a millisecond)")
         if self.payload_uncertainty >= 1.0:
             raise ValueError(f"sensors.observer.payload_uncertainty must be below 1 (a payload of "
                              f"zero mass or less), got {self.payload_uncertainty!r}")
