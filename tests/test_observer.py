@@ -77,7 +77,8 @@ def test_a_payload_step_is_followed_within_a_tenth_of_a_second():
         (dict(bandwidth=0.0), "observer.bandwidth must be a positive finite number"),
         (dict(bandwidth=float("nan")), "observer.bandwidth must be a positive finite number"),
         (dict(payload_uncertainty=1.0), "payload_uncertainty must be below 1"),
-        (dict(change_sigmas=-1.0), "change_sigmas must be a positive finite number"),
+        (dict(payload_drift=-1.0), "payload_drift must be a positive finite number"),
+        (dict(payload_drift=1e4), "payload_drift 10000 / sqrt"),
         (dict(initial_velocity_std=True), "initial_velocity_std must be a positive finite number"),
     ],
 )
@@ -109,7 +110,7 @@ OBSERVED = Sensors(counts_per_revolution=RES, velocity="observer")
 def test_adaptive_with_encoders_and_the_observer_stays_within_50_um(fault, changes, fault_time):
     """The fault catalogue's target: exact plant, 1 kHz, 2^20 encoders and their velocity
     estimate; the adaptive controller's peak plate error from 0.2 s after the fault on is at
-    most 50 um (measured 18, 27 and 19 um; the differenced rate gave 4.7 mm)."""
+    most 50 um (measured 18, 27 and 23 um; the differenced rate gave 4.7 mm)."""
     r = simulate(Scenario(plant="exact", controller=Adaptive(), sensors=OBSERVED, **changes))
     e = np.linalg.norm(r.log["e"][:, :2], axis=1)
     assert np.max(e[r.log["t"] >= fault_time + 0.2]) <= 50e-6, fault

@@ -79,8 +79,6 @@ MEANINGFUL = {
     ("controller.estimator.radius_floor", "1.0e+300"): "the radius capped at the declared set's",
     ("controller.estimator.change_time", "1.0e+300"): "no change test: its average never moves",
     ("controller.estimator.change_sigmas", "1.0e+300"): "no change test: a threshold never reached",
-    ("sensors.observer.change_time", "1.0e+300"): "no change test: its average never moves",
-    ("sensors.observer.change_sigmas", "1.0e+300"): "no change test: a threshold never reached",
 }
 """(field, value) -> why it is a run, not an error."""
 

@@ -26,10 +26,11 @@ test catches it instead: the newest residual |L^-1 (y_k - dm_hat phi_k)|^2 over 
 mean E_{k-1} / n_eff is about chi^2 with n_phi degrees of freedom while the payload is the
 one fitted; its exponential average (time constant ``change_time``) has mean n_phi and
 standard deviation sqrt(2 n_phi (1 - c) / (1 + c)), c = exp(-h / change_time). Above
-``change_sigmas`` of those, the regression restarts from the newest sample; the test resumes
+``change_sigmas`` (100) of those, the regression restarts from the newest sample; the test resumes
 once the regression holds the average's window again, 1 / (1 - c) samples (measured: the
 paper's motion on the exact plant with a 20 % step detects it at the first period after, and
-never fires without one, on the exact plant or on SAP).
+it never fires without one, on the exact plant or on SAP at 1 ms and 0.1 ms; on SAP a step is
+caught only where it stands out of the model's mismatch, see ``change_sigmas``).
 """
 
 from __future__ import annotations
@@ -64,8 +65,14 @@ class EstimatorSettings:
     """Smallest radius, relative to m~ (0.1 %): what the O(h^2) regression error can hide."""
     change_time: float = 0.005
     """Time constant of the change test's exponential average of the normalized residual [s]."""
-    change_sigmas: float = 8.0
-    """The change test's threshold in standard deviations of that average (see the module)."""
+    change_sigmas: float = 100.0
+    """The change test's threshold in standard deviations of that average (see the module):
+    the residuals are not Gaussian (on SAP at 0.1 ms the average reached 17.9, 11 standard
+    deviations, with no change), while a 20 % payload step on the exact plant drives it to
+    4e4 - 1e11; 100 standard deviations (a threshold of 115 for six joints at 1 kHz) lies 6x
+    above the largest excursion seen without a change. On SAP the residual is the model's
+    mismatch more than the payload's: a step at 1 s reached 4e4 (caught), one at 0.5 s only 57
+    at 1 ms and 12 at 0.1 ms (not caught: the forgetting follows it)."""
 
     def __post_init__(self):
         for name in ("forgetting_time", "min_excitation", "confidence", "radius_floor", "change_time",

@@ -22,11 +22,11 @@ bandwidth omega_o as q = R_enc h omega_o^4 (the bandwidth of the continuous doub
 filter with these noises), and a payload random walk. R_enc is an encoder count's uniform
 quantization variance, quantum^2 / 12, plus the angle noise's variance.
 
-A payload that changes (picked up or dropped) makes the innovations too large for the
-covariance: the normalized innovation squared nu = r^T S^-1 r (chi^2 with n_phi degrees of
-freedom when the model holds) is averaged with exponential forgetting; when the average exceeds
-its mean n_phi by ``change_sigmas`` standard deviations, the payload's variance is reset to its
-prior (and its correlations to zero) so the filter re-learns it within a few periods.
+A payload that changes (picked up or dropped) is followed through the payload's random walk
+(``payload_drift``). An innovation test (reset the payload's variance when the normalized
+innovations grow) was tried and left out: on the exact plant a 20 % step moved its average
+only to 15-18 (threshold 14.7), while on SAP at 0.1 ms, whose contact dynamics the model does
+not have, it reached 589 with no change at all.
 
 The adaptive law reads m_hat = m~ + dm projected on its declared set, with the radius
 confidence sqrt(P_mm) + floor (its estimator's settings), never more than the declared radius.
@@ -63,15 +63,9 @@ class ObserverSettings:
     """The payload's random walk, relative to m~ per sqrt(second) [1 / sqrt(s)]: lets the filter
     follow a payload picked up or dropped within a few periods (a 20 % step is 0.3 sqrt(h) = 1 %
     of m~ per 1 ms period away: reached in ~20 periods); the cost is a steady radius of ~1.7 kg."""
-    change_time: float = 0.005
-    """Time constant of the innovation test's exponential average [s]."""
-    change_sigmas: float = 8.0
-    """The innovation test's threshold in standard deviations of its average (8: a false alarm
-    has a probability below 1e-9 per period for Gaussian innovations)."""
 
     def __post_init__(self):
-        for name in ("bandwidth", "initial_velocity_std", "payload_uncertainty", "payload_drift",
-                     "change_time", "change_sigmas"):
+        for name in ("bandwidth", "initial_velocity_std", "payload_uncertainty", "payload_drift"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"sensors.observer.{name} must be a positive finite number, got {v!r}")
@@ -87,8 +81,8 @@ class ObserverSettings:
 
 
 def observer_memory_size(n: int) -> int:
-    """[seen, phi (n), phidot (n), dm, P ((2n+1)^2), the torque held (n), nu average]."""
-    return 3 + 3 * n + (2 * n + 1) ** 2
+    """[seen, phi (n), phidot (n), dm, P ((2n+1)^2), the torque held (n)]."""
+    return 2 + 3 * n + (2 * n + 1) ** 2
 
 
 def observer_torque_slot(n: int) -> slice:
@@ -101,7 +95,7 @@ def observer_constants(settings: ObserverSettings, quantum: float, noise: float,
                        m_nominal: float, n: int) -> np.ndarray:
     """The filter's constants, as the kernel reads them: [R_enc [rad^2], q [rad^2/s^3], the rate's
     prior variance, the payload's prior variance, the payload bound |dm|, the payload's variance
-    rate, the innovation average's coefficient exp(-h / change_time), its threshold].
+    rate].
 
     Raises:
         ValueError: no encoder quantum nor noise (R_enc = 0: nothing to filter), or a bandwidth
@@ -115,10 +109,8 @@ def observer_constants(settings: ObserverSettings, quantum: float, noise: float,
         raise ValueError(f"sensors.observer.bandwidth {settings.bandwidth:g} rad/s is at or above the "
                          f"Nyquist rate pi / h = {math.pi / h:.4g} rad/s of the {h:g} s control period")
     bound = settings.payload_uncertainty * m_nominal
-    c = math.exp(-h / settings.change_time)
-    threshold = n + settings.change_sigmas * math.sqrt(2.0 * n * (1.0 - c) / (1.0 + c))
     return np.array([R, R * h * settings.bandwidth**4, settings.initial_velocity_std**2, bound**2 / 3.0, bound,
-                     (settings.payload_drift * m_nominal) ** 2, c, threshold])
+                     (settings.payload_drift * m_nominal) ** 2])
 
 
 def observe(constants, period: float, memory, phi_m, model_terms):
@@ -128,7 +120,7 @@ def observe(constants, period: float, memory, phi_m, model_terms):
     (a, g) of the controller's model (see the module). The torque slot of the new memory is
     left for the caller (the torque the plant receives over the next period, written once
     known). The first sample starts the filter at (phi_m, 0, 0) with the prior covariance."""
-    R, q, v0, prior_mm, bound, drift, c, threshold = (float(v) for v in constants)
+    R, q, v0, prior_mm, bound, drift = (float(v) for v in constants)
     n = len(phi_m)
     N = 2 * n + 1
     h = float(period)
@@ -146,12 +138,10 @@ def observe(constants, period: float, memory, phi_m, model_terms):
         new[1 + n : 1 + 2 * n] = 0.0
         new[1 + 2 * n] = 0.0
         new[at_P:at_T] = P.ravel()
-        new[at_T + n] = n  # the innovation average starts at its mean
         return np.array(phi_m, dtype=float), np.zeros(n), 0.0, prior_mm, new
     phi, phidot, dm = mem[1 : 1 + n], mem[1 + n : 1 + 2 * n], mem[1 + 2 * n]
     P = mem[at_P:at_T].reshape(N, N)
     torque = mem[at_T : at_T + n]
-    nu_avg = mem[at_T + n]
     a, g = model_terms(phi, phidot, torque, min(max(dm, -bound), bound))
     a = np.asarray(a, dtype=float)
     g = np.asarray(g, dtype=float)
@@ -170,17 +160,6 @@ def observe(constants, period: float, memory, phi_m, model_terms):
     r = np.asarray(phi_m, dtype=float) - x[:n]
     S = P[:n, :n] + R * np.eye(n)
     L = np.linalg.cholesky(S)
-    w = np.linalg.solve(L, r)
-    nu = float(w @ w)
-    nu_avg = c * nu_avg + (1.0 - c) * nu
-    if nu_avg > threshold:
-        # The payload changed: forget what the filter knew of it.
-        P[2 * n, :] = 0.0
-        P[:, 2 * n] = 0.0
-        P[2 * n, 2 * n] = prior_mm
-        S = P[:n, :n] + R * np.eye(n)
-        L = np.linalg.cholesky(S)
-        nu_avg = float(n)
     K = np.linalg.solve(L.T, np.linalg.solve(L, P[:n, :])).T  # P C^T S^-1
     x = x + K @ r
     A = np.eye(N)
@@ -188,5 +167,4 @@ def observe(constants, period: float, memory, phi_m, model_terms):
     P = A @ P @ A.T + R * (K @ K.T)
     new[1 : 1 + N] = x
     new[at_P:at_T] = P.ravel()
-    new[at_T + n] = nu_avg
     return x[:n].copy(), x[n : 2 * n].copy(), float(x[2 * n]), float(P[2 * n, 2 * n]), new

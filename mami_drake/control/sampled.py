@@ -243,7 +243,7 @@ class SampledMamiController(LeafSystem):
             # The controller reads the measured angles and rates in place of the plant's.
             plant_state = self._with_measured(xs, phi_m, phidot_m)
         if self.estimator is not None and self._observer is not None:
-            # The observer estimates the payload with the rates (docs/sensors.md).
+            # The observer estimates the payload with the rates (docs/observer.md).
             law_inputs["payload_estimate"] = self._observer_estimate(observed)
         elif self.estimator is not None:
             new_est, estimate = self.estimator.sample(

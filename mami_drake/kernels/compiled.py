@@ -80,9 +80,9 @@ LAW_HEADER = 8
 #             torque limits (n, phi's order; inf: none),
 #             sensors: quantum [rad] (0: none), filter coefficient, control period,
 #             observer: R_enc, q, initial rate variance, payload prior variance, payload bound
-#             |dm|, payload drift variance rate, innovation average coefficient, its threshold]
+#             |dm|, payload drift variance rate]
 N_LAW_SCALARS = 16
-N_SENSOR = 11
+N_SENSOR = 9
 
 
 # ----------------------------------------------------------------------- small linear algebra
@@ -1470,15 +1470,14 @@ def estimator_sample(MF, MI, LF, mem, phi, phidot, y_hint):
 def observer_sample(MF, MI, LF, mem, so, phi_m, y_hint):
     """control.observer.observe: (status, phi_hat, phidot_hat, dm_hat, P_mm, the new sensor block).
 
-    Block at mem[so:]: [seen, phi (n), phidot (n), dm, P ((2n+1)^2), torque (n), nu average]."""
+    Block at mem[so:]: [seen, phi (n), phidot (n), dm, P ((2n+1)^2), torque (n)]."""
     n = MI[H_NPHI]
     m = MI[H_TASK]
     N = 2 * n + 1
     o = 2 * m + 16 * m * m + N_LAW_SCALARS + n
     h = LF[o + 2]
-    R, q, v0, prior_mm, dm_bound, drift, c, threshold = (
-        LF[o + 3], LF[o + 4], LF[o + 5], LF[o + 6], LF[o + 7], LF[o + 8], LF[o + 9], LF[o + 10])
-    size = 3 + 3 * n + N * N
+    R, q, v0, prior_mm, dm_bound, drift = LF[o + 3], LF[o + 4], LF[o + 5], LF[o + 6], LF[o + 7], LF[o + 8]
+    size = 2 + 3 * n + N * N
     new = mem[so : so + size].copy()
     at_P = 2 + 2 * n
     at_T = at_P + N * N
@@ -1493,14 +1492,12 @@ def observer_sample(MF, MI, LF, mem, so, phi_m, y_hint):
         new[at_P + 2 * n * N + 2 * n] = prior_mm
         new[0] = 1.0
         new[1 + 2 * n] = 0.0
-        new[at_T + n] = n
         return OK, phi_m.copy(), np.zeros(n), 0.0, prior_mm, new
     phi = mem[so + 1 : so + 1 + n].copy()
     phidot = mem[so + 1 + n : so + 1 + 2 * n].copy()
     dm = mem[so + 1 + 2 * n]
     P = mem[so + at_P : so + at_T].copy().reshape((N, N))
     torque = mem[so + at_T : so + at_T + n]
-    nu_avg = mem[so + at_T + n]
     dmc = min(max(dm, -dm_bound), dm_bound)
     status, y, qq, v, U, Gt, Ud, H, inertia, bias, I_m, N_m, h_ll = model_step(MF, MI, phi, phidot, y_hint)
     if status != OK:
@@ -1534,21 +1531,6 @@ def observer_sample(MF, MI, LF, mem, so, phi_m, y_hint):
     L, ok = cholesky(S)
     if not ok:
         return NOT_POSITIVE_DEFINITE, phi, phidot, dm, 0.0, new
-    w = lower_solve_vec(L, r)
-    nu = dot(w, w)
-    nu_avg = c * nu_avg + (1.0 - c) * nu
-    if nu_avg > threshold:
-        for i in range(N):
-            P[2 * n, i] = 0.0
-            P[i, 2 * n] = 0.0
-        P[2 * n, 2 * n] = prior_mm
-        S = P[:n, :n].copy()
-        for i in range(n):
-            S[i, i] += R
-        L, ok = cholesky(S)
-        if not ok:
-            return NOT_POSITIVE_DEFINITE, phi, phidot, dm, 0.0, new
-        nu_avg = float(n)
     K = upper_solve_mat(L, lower_solve_mat(L, P[:n, :].copy())).T.copy()
     x = x + mv(K, r)
     A = np.eye(N)
@@ -1560,7 +1542,6 @@ def observer_sample(MF, MI, LF, mem, so, phi_m, y_hint):
         new[1 + i] = x[i]
     for i in range(N * N):
         new[at_P + i] = P.ravel()[i]
-    new[at_T + n] = nu_avg
     return OK, x[:n].copy(), x[n : 2 * n].copy(), x[2 * n], P[2 * n, 2 * n], new
 
 
