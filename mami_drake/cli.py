@@ -154,9 +154,9 @@ def _cmd_reproduce(args) -> int:
     base = _scenario_from_args(args)
     print(f"reproducing the paper's comparison into {args.out}")
     if any(getattr(args, o, None) is not None for o in ("plant", "time_step", "control_period")):
-        reproduce(args.out, base, processes=args.processes)  # on the plant the options name
+        reproduce(args.out, base, processes=args.processes, scheduler=args.scheduler)  # on the plant named
     else:
-        reproduce_on_judges(args.out, base, processes=args.processes)
+        reproduce_on_judges(args.out, base, processes=args.processes, scheduler=args.scheduler)
     print(f"wrote {Path(args.out) / 'metrics.md'}")
     return 0
 
@@ -260,7 +260,8 @@ def _cmd_faults(args) -> int:
     base = _scenario_from_args(args)
     if not args.plant:
         base = base.replace(plant="exact")
-    results = run_faults(base=base, processes=args.processes, progress=sys.stderr.isatty())
+    results = run_faults(base=base, processes=args.processes, scheduler=args.scheduler, progress=sys.stderr.isatty(),
+                         journal=Path(args.out) / "faults.jsonl", resume=args.resume)
     paths = write_faults(results, args.out)
     refused = sum(1 for d in results if not d["survived"])
     print(f"fault catalogue: {len(results)} runs, {refused} refused; wrote {paths[-1]}")
@@ -276,8 +277,12 @@ def _cmd_montecarlo(args) -> int:
         runs=args.runs,
         seed=args.seed if args.seed is not None else 0,
         processes=args.processes,
+        scheduler=args.scheduler,
         payload_range=args.payload_range,
         max_offset=args.max_offset,
+        progress=sys.stderr.isatty(),
+        journal=Path(args.out) / "montecarlo.jsonl",
+        resume=args.resume,
     )
     write_montecarlo(result, args.out)
     print(
@@ -298,6 +303,10 @@ def _cmd_tradeoff(args) -> int:
         time_steps=args.time_steps,
         payload_errors=args.payload_errors,
         processes=args.processes,
+        scheduler=args.scheduler,
+        progress=sys.stderr.isatty(),
+        journal=Path(args.out) / "tradeoff.jsonl",
+        resume=args.resume,
     )
     paths = write_tradeoff(rows, args.out, base=base)
     print(f"{len(rows)} runs; wrote {', '.join(str(p) for p in paths)}")
@@ -323,9 +332,9 @@ def _add_verification_commands(sub) -> None:
         "montecarlo",
         help="Monte Carlo over payload error and initial offset: fraction inside the envelope",
     )
-    _add_scenario_options(mc, with_controller=False)
+    _add_scenario_options(mc, with_controller=True)
     mc.add_argument("--runs", type=int, required=True, help="number of runs")
-    mc.add_argument("--processes", type=int, default=1, help="worker processes (results do not depend on it)")
+    _add_engine_options(mc, resume="DIR/montecarlo.jsonl")
     mc.add_argument("--payload-range", dest="payload_range", type=float, default=0.2,
                     help="payload error drawn uniformly in [-R, R] (default 0.2)")
     mc.add_argument("--max-offset", dest="max_offset", type=_floats(3), default=(0.005, 0.005, 0.01),
@@ -335,7 +344,7 @@ def _add_verification_commands(sub) -> None:
 
     fl = sub.add_parser("faults", help="the fault catalogue: fault x controller on the exact plant (DIR/faults.md)")
     _add_scenario_options(fl, with_controller=False)
-    fl.add_argument("--processes", type=int, default=2, help="worker processes (results do not depend on it)")
+    _add_engine_options(fl, resume="DIR/faults.jsonl")
     fl.add_argument("--out", required=True, help="output directory")
     fl.set_defaults(func=_cmd_faults)
 
@@ -346,9 +355,23 @@ def _add_verification_commands(sub) -> None:
                     help="control periods [s] (comma-separated; default 1e-3,1e-4)")
     tr.add_argument("--payload-errors", dest="payload_errors", type=_floats(None), default=None,
                     help="payload errors (comma-separated; default 0.2,-0.2)")
-    tr.add_argument("--processes", type=int, default=2, help="worker processes")
+    _add_engine_options(tr, resume="DIR/tradeoff.jsonl")
     tr.add_argument("--out", required=True, help="output directory")
     tr.set_defaults(func=_cmd_tradeoff)
+
+
+def _add_engine_options(p, *, resume: str | None) -> None:
+    """--processes and --scheduler (where the study's runs go), and --resume for a journaled study."""
+    p.add_argument("--processes", type=int, default=None,
+                   help="local Dask worker processes (default: one per core; 1: in this process); "
+                   "results do not depend on it")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on the existing Dask cluster whose scheduler is ADDRESS (e.g. tcp://host:8786) "
+                   "instead of local workers (docs/cluster.md)")
+    if resume:
+        p.add_argument("--resume", action="store_true",
+                       help=f"keep the runs that {resume} holds (from an interrupted run of the same study) "
+                       "and run only the others")
 
 
 def _add_scenario_options(p, *, with_controller: bool):
@@ -441,8 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_scenario_options(repro, with_controller=False)
     repro.add_argument("--out", required=True, help="output directory")
-    repro.add_argument("--processes", type=int, default=2,
-                       help="worker processes (default 2; results do not depend on it)")
+    _add_engine_options(repro, resume=None)
     repro.set_defaults(func=_cmd_reproduce)
     diag = sub.add_parser("diagram", help="draw the simulation diagram (Graphviz dot) to FILE")
     _add_scenario_options(diag, with_controller=True)
@@ -465,6 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     from mami_drake.mechanisms.base import MechanismError as ModelError
     from mami_drake.plants.exact import JointLimitExceeded
     from mami_drake.simulation import SimulationDiverged
+    from mami_drake.studies.runner import SchedulerUnreachable
 
     try:
         args = build_parser().parse_args(argv)
@@ -482,6 +505,7 @@ def main(argv: list[str] | None = None) -> int:
         SingularJacobianError,
         SimulationDiverged,
         JointLimitExceeded,
+        SchedulerUnreachable,
         ValueError,
         FileNotFoundError,
     ) as exc:

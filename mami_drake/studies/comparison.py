@@ -11,7 +11,7 @@ import numpy as np
 from mami_drake.analysis import check_estimate_log, check_lyapunov_log
 from mami_drake.control.laws import Robust
 from mami_drake.simulation import Scenario, SimulationResult, simulate
-from mami_drake.studies.runner import RUN_ERRORS, failure_text, map_runs
+from mami_drake.studies.runner import RUN_ERRORS, engine, failure_text
 from mami_drake.viz.plotting import label_of, paper_figures, run_figure
 
 __all__ = ["write_run", "comparison_runs", "reproduce", "metrics_table"]
@@ -137,26 +137,41 @@ def reproduce(
     *,
     payload_errors=(0.2, -0.2),
     progress=print,
-    processes: int = 1,
+    processes: int | None = 1,
+    scheduler: str | None = None,
     exclude=(),
+    _engine=None,
 ):
-    """Runs the comparison at each payload error (on the study runner, in ``processes``
-    worker processes); writes figures, logs and a table. ``exclude``: law names left out.
+    """Runs the comparison at each payload error on the study runner; writes figures, logs
+    and a table. ``exclude``: law names left out.
+
+    Args:
+        processes: local Dask workers (None: one per core; 1 without ``scheduler``: in this
+            process); ignored with ``scheduler``.
+        scheduler: the address of an existing Dask scheduler (``tcp://host:8786``).
 
     Returns ``{payload_error: {key: metrics or failure text}}``.
     """
+    if _engine is None:
+        with engine(processes=processes, scheduler=scheduler) as eng:
+            return reproduce(out_dir, base, payload_errors=payload_errors, progress=progress, exclude=exclude,
+                             _engine=eng)
     base = base or Scenario()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     results: dict = {}
     rows = []
+    # Every run of every payload error in one map: the workers never wait for a payload's last run.
+    plan = [(pe, key, sc) for pe in payload_errors
+            for key, sc in comparison_runs(base.replace(payload_error=pe), exclude=exclude).items()]
+    outcomes = _engine.map(_comparison_run, [sc for _, _, sc in plan], desc="comparison")
     for pe in payload_errors:
         tag = f"payload_{'plus' if pe >= 0 else 'minus'}{abs(round(pe * 100)):02d}"
         logs = {}
         results[pe] = {}
-        runs = comparison_runs(base.replace(payload_error=pe), exclude=exclude)
-        outcomes = map_runs(_comparison_run, list(runs.values()), processes=processes, desc=tag)
-        for key, res in zip(runs, outcomes, strict=True):
+        for (p, key, _), res in zip(plan, outcomes, strict=True):
+            if p != pe:
+                continue
             if isinstance(res, str):
                 text = res
                 results[pe][key] = text
@@ -215,7 +230,8 @@ def reproduce_on_judges(
     judges=tuple(JUDGES),
     payload_errors=(0.2, -0.2),
     progress=print,
-    processes: int = 1,
+    processes: int | None = 1,
+    scheduler: str | None = None,
 ) -> dict:
     """:func:`reproduce` on each plant of :data:`JUDGES`, into ``DIR/<judge>/``, and a headline
     table of every controller's peak position error on every plant (``DIR/metrics.md``), with
@@ -232,11 +248,13 @@ def reproduce_on_judges(
     for judge in judges:
         if judge not in JUDGES:
             raise ValueError(f"unknown judge {judge!r}; choose from {', '.join(JUDGES)}")
-        progress(f"{JUDGE_LABELS[judge]}:")
-        results[judge] = reproduce(
-            out / judge, base.replace(**JUDGES[judge]), payload_errors=payload_errors, progress=progress,
-            processes=processes, exclude=JUDGE_EXCLUDES.get(judge, ()),
-        )
+    with engine(processes=processes, scheduler=scheduler) as eng:  # one cluster for every plant
+        for judge in judges:
+            progress(f"{JUDGE_LABELS[judge]}:")
+            results[judge] = reproduce(
+                out / judge, base.replace(**JUDGES[judge]), payload_errors=payload_errors, progress=progress,
+                exclude=JUDGE_EXCLUDES.get(judge, ()), _engine=eng,
+            )
     keys = []
     for j in judges:
         for key in next(iter(results[j].values())):

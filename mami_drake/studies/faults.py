@@ -19,7 +19,7 @@ import numpy as np
 from mami_drake.control.laws import Adaptive, ResolvedAcceleration, Robust, Stabilizing
 from mami_drake.control.sensors import Sensors
 from mami_drake.simulation import Scenario
-from mami_drake.studies.runner import RUN_ERRORS, failure_text, map_runs
+from mami_drake.studies.runner import RUN_ERRORS, Journal, failure_text, map_journaled
 
 __all__ = ["CONTROLLERS", "FAULTS", "run_faults", "write_faults"]
 
@@ -83,9 +83,22 @@ class _Cell:
         return out
 
 
-def run_faults(*, base: Scenario | None = None, processes: int = 2, faults=None, controllers=None,
-               progress: bool = False) -> list[dict]:
-    """Every fault x controller cell (see the module docstring), in the tables' order."""
+def run_faults(*, base: Scenario | None = None, processes: int | None = None, scheduler: str | None = None,
+               faults=None, controllers=None, progress: bool = False, journal: str | Path | None = None,
+               resume: bool = False) -> list[dict]:
+    """Every fault x controller cell (see the module docstring), in the tables' order.
+
+    Args:
+        processes: local Dask workers (None: one per core; 1 without ``scheduler``: in this
+            process); ignored with ``scheduler``.
+        scheduler: the address of an existing Dask scheduler (``tcp://host:8786``).
+        journal: a JSON-lines file that receives every cell as it finishes
+            (:class:`~mami_drake.studies.runner.Journal`).
+        resume: keep the cells ``journal`` holds (it must hold this catalogue: the same cells,
+            each with the same scenario) and run the others.
+    """
+    from mami_drake.studies.comparison import scenario_dict
+
     base = Scenario(plant="exact") if base is None else base
     faults = FAULTS if faults is None else faults
     controllers = CONTROLLERS if controllers is None else controllers
@@ -94,7 +107,15 @@ def run_faults(*, base: Scenario | None = None, processes: int = 2, faults=None,
         for f, (changes, t) in faults.items()
         for c, settings in controllers.items()
     ]
-    return map_runs(_run_cell, cells, processes=processes, progress=progress, desc="faults", unit="run")
+    params = dict(cells=[dict(fault=c.fault, controller=c.controller, fault_time=c.fault_time,
+                              scenario=scenario_dict(c.scenario)) for c in cells])
+    book = Journal(journal, "faults", params, resume=resume) if journal is not None else None
+    try:
+        return map_journaled(_run_cell, cells, book, processes=processes, scheduler=scheduler, progress=progress,
+                             desc="faults", unit="run")
+    finally:
+        if book:
+            book.close()
 
 
 def _run_cell(cell: _Cell) -> dict:

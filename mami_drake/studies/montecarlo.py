@@ -7,13 +7,17 @@ V under its bound (Eq. 94) and ||eps|| under its envelope (Corollary 1).
 
 Drake's :func:`~pydrake.systems.analysis.MonteCarloSimulation` runs the samples (its Python
 binding runs them serially), so the runs are split into chunks and each chunk is one
-``MonteCarloSimulation`` call, mapped over worker processes by the study runner
-(:func:`~mami_drake.studies.runner.map_runs`).
+``MonteCarloSimulation`` call, a task of the study runner (:mod:`mami_drake.studies.runner`:
+in this process, on an embedded Dask ``LocalCluster``, or on the cluster at ``scheduler``).
 
 Reproducibility: run i draws from ``np.random.default_rng(SeedSequence(seed, spawn_key=(i,)))``,
 a stream fixed by (master seed, run index) alone; Drake's generator of each chunk is seeded
-from the same pair for its first run. So a seed gives identical results whatever the number
-of processes or the chunking.
+from the same pair for its first run. So a seed gives identical results whatever the engine,
+the number of workers or the chunking.
+
+Partial results: with ``journal=PATH`` every finished run is one line of PATH (JSON lines, see
+:class:`~mami_drake.studies.runner.Journal`), written as its chunk finishes; ``resume=True``
+keeps the runs PATH holds and runs only the others (the result is the uninterrupted run's).
 
 Drake's ``RandomSimulation`` resets the context with ``SetRandomContext`` after
 ``make_simulator``; the initial configuration is therefore installed as the plant's
@@ -32,7 +36,7 @@ import numpy as np
 
 from mami_drake.simulation import Scenario
 from mami_drake.studies.comparison import scenario_dict
-from mami_drake.studies.runner import RUN_ERRORS, failure_text, map_runs
+from mami_drake.studies.runner import RUN_ERRORS, Journal, default_processes, failure_text, map_runs
 
 __all__ = ["MonteCarloResult", "draw_run", "run_montecarlo", "run_seed", "write_montecarlo"]
 
@@ -213,40 +217,71 @@ def run_montecarlo(
     *,
     runs: int,
     seed: int = 0,
-    processes: int = 1,
+    processes: int | None = None,
+    scheduler: str | None = None,
     payload_range: float = 0.2,
     max_offset=DEFAULT_MAX_OFFSET,
     chunk_size: int | None = None,
     progress: bool = True,
+    journal: str | Path | None = None,
+    resume: bool = False,
 ) -> MonteCarloResult:
     """``runs`` random runs of ``base`` (payload error and initial offset drawn per run).
 
+    Args:
+        processes: local Dask workers (None: one per core; 1 without ``scheduler``: in this
+            process); ignored with ``scheduler``.
+        scheduler: the address of an existing Dask scheduler (``tcp://host:8786``).
+        chunk_size: runs per task (one ``MonteCarloSimulation`` each; default: up to 8, four
+            tasks per worker at least). Results do not depend on it.
+        journal: a JSON-lines file that receives every run as it finishes.
+        resume: keep the runs ``journal`` already holds (it must hold this study: same scenario,
+            seed, runs, payload range and offsets) and run the others.
+
     Raises:
         ValueError: runs < 1, processes < 1, payload_range outside [0, 1), a negative or
-            non-finite max_offset.
+            non-finite max_offset, a law without Theorem 1's augmented error, a resume of
+            another study.
     """
     base = base or Scenario()
     if not (isinstance(runs, int) and runs >= 1):
         raise ValueError(f"runs must be a positive integer, got {runs!r}")
-    if isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1):
+    if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
         raise ValueError(f"processes must be a positive integer, got {processes!r}")
     if not (0.0 <= payload_range < 1.0):
         raise ValueError(f"payload_range must be in [0, 1), got {payload_range!r}")
     mo = np.asarray(max_offset, dtype=float)
     if mo.shape != (3,) or not np.all(np.isfinite(mo)) or np.any(mo < 0):
         raise ValueError(f"max_offset must be 3 finite non-negative numbers, got {max_offset!r}")
+    if not base.controller.augmented_error_law:
+        raise ValueError(f"the Monte Carlo checks Theorem 1, which the {base.controller.name} law does not claim")
     max_offset = tuple(float(v) for v in mo)
-    if chunk_size is None:
-        chunk_size = max(1, min(8, -(-runs // (4 * processes))))
-    indices = list(range(runs))
-    chunks = [indices[k : k + chunk_size] for k in range(0, runs, chunk_size)]
+    params = dict(scenario=scenario_dict(base), seed=int(seed), runs=runs, payload_range=float(payload_range),
+                  max_offset=list(max_offset))
     start = time.perf_counter()
-    chunk_results = map_runs(
-        _ChunkTask(base, seed, payload_range, max_offset), chunks, processes=processes, progress=progress,
-        desc="monte carlo", unit="chunk",
-    )
-    done = {d["index"]: d for ch in chunk_results for d in ch}
-    ordered = [done[i] for i in indices]
+    book = Journal(journal, "montecarlo", params, resume=resume) if journal is not None else None
+    try:
+        done: dict[int, dict] = dict(book.done) if book else {}
+        todo = [i for i in range(runs) if i not in done]
+        workers = processes or default_processes()
+        if chunk_size is None:
+            chunk_size = max(1, min(8, -(-len(todo) // (4 * workers)))) if todo else 1
+        chunks = [todo[k : k + chunk_size] for k in range(0, len(todo), chunk_size)]
+
+        def finished(_k, chunk):
+            for d in chunk:
+                done[d["index"]] = d
+                if book:
+                    book.record(d["index"], d)
+
+        map_runs(
+            _ChunkTask(base, seed, payload_range, max_offset), chunks, processes=processes, scheduler=scheduler,
+            progress=progress, desc="monte carlo", unit="run", count=len, initial=len(done), on_result=finished,
+        )
+    finally:
+        if book:
+            book.close()
+    ordered = [done[i] for i in range(runs)]
     ok = [r for r in ordered if not r.get("failed")]
 
     def worst(key):

@@ -1,25 +1,73 @@
-"""The one study runner: many runs, in order, in worker processes, with progress.
+"""The one study runner: many runs on Dask (``dask.distributed``), with progress and a journal.
 
-Every study (the comparison, the Monte Carlo, the trade-off) maps a picklable function
-over its tasks with :func:`map_runs`. A run that fails with one of the project's own
-errors (:data:`RUN_ERRORS`: a loop that cannot close, a refused assumption, a singular
-Jacobian, an impossible model or scenario) is a data point, recorded with its one-line
-reason by :func:`failure_text`; any other exception is a bug and propagates.
+Every study (the comparison, the Monte Carlo, the trade-off, the fault catalogue) maps a
+picklable function over its tasks with :func:`map_runs` (or several maps on one
+:func:`engine`). A run that fails with one of the project's own errors (:data:`RUN_ERRORS`:
+a loop that cannot close, a refused assumption, a singular Jacobian, an impossible model or
+scenario) is a data point, recorded with its one-line reason by :func:`failure_text`; any
+other exception is a bug: it propagates from the worker with its traceback and the study's
+remaining tasks are cancelled.
+
+Where the tasks run:
+
+- ``scheduler="tcp://host:8786"``: on an existing Dask cluster, reached with
+  ``distributed.Client(address, timeout=CONNECT_TIMEOUT_S)``; an address that does not answer
+  in time is a :class:`SchedulerUnreachable` (the CLI prints one line and exits 2).
+- otherwise, ``processes > 1`` (default: one per core): an embedded
+  ``distributed.LocalCluster`` of that many worker processes, one thread each (Drake and the
+  numba kernels hold the GIL; real processes are what parallelizes them).
+- ``processes=1`` and no scheduler: in this process, in order. This stays as the trivial path
+  on purpose: no cluster start-up (2-3 s) for a one-core run, tracebacks and debuggers work
+  in-process, and it is the reference the Dask path is tested against bit for bit
+  (``tests/test_dask.py``). It builds every diagram in this process, so it leaks as below.
+
+Workers are recycled: drake 1.51.1 never frees a Diagram that holds a Python LeafSystem
+(about 2 MB per diagram built; drake issues #22515, #23161, #23930), so a worker that runs
+thousands of simulations grows by gigabytes. ``RecycleWorker``, a worker plugin
+(:mod:`mami_drake.studies.workers`) registered on every cluster the runner uses (embedded
+or not), makes a worker whose resident
+memory has passed ``rss_limit`` after a task retire gracefully (its results are moved to
+another worker first) and its nanny start a fresh process in its place.
+
+The kernels are compiled once per machine: before it starts an embedded cluster the runner
+calls :func:`mami_drake.kernels.warm_up` here, so that the workers load numba's on-disk cache
+instead of each compiling. A worker of an external cluster with a cold cache compiles the
+kernels on its first task (about a minute) and caches them for its machine.
+
+Results can be journaled (:class:`Journal`): one JSON line per finished task, flushed as it
+finishes, so a killed study keeps what finished and ``resume=True`` runs only the rest.
 """
 
 from __future__ import annotations
 
-import multiprocessing
+import asyncio
+import base64
+import json
+import os
 import sys
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
 
 from mami_drake.control.common import AssumptionViolation, SingularJacobianError
 from mami_drake.mechanisms.base import ClosureError, MechanismError
 from mami_drake.plants.exact import JointLimitExceeded
 from mami_drake.simulation import SimulationDiverged
 
-__all__ = ["RUN_ERRORS", "failure_text", "map_runs"]
+__all__ = [
+    "CONNECT_TIMEOUT_S",
+    "RUN_ERRORS",
+    "WORKER_RSS_LIMIT",
+    "Journal",
+    "SchedulerUnreachable",
+    "default_processes",
+    "engine",
+    "failure_text",
+    "map_journaled",
+    "map_runs",
+]
 
 RUN_ERRORS = (
     ClosureError,
@@ -31,6 +79,17 @@ RUN_ERRORS = (
 )
 """The errors a run may legitimately end with: the project's own, each with a message."""
 
+CONNECT_TIMEOUT_S = 10.0
+"""How long :func:`engine` waits for a ``scheduler`` address to answer [s]."""
+
+WORKER_RSS_LIMIT = 2 * 1024**3
+"""A worker whose resident memory exceeds this after a task is recycled [bytes]
+(:class:`~mami_drake.studies.workers.RecycleWorker`)."""
+
+
+class SchedulerUnreachable(Exception):
+    """The Dask scheduler named by ``scheduler`` did not answer (a one-line message)."""
+
 
 def failure_text(exc: BaseException) -> str:
     """The first line of an error's message (its type's name when it has none)."""
@@ -38,12 +97,20 @@ def failure_text(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+def default_processes() -> int:
+    """The number of cores this process may run on (the default number of local workers)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 class Progress:
     """tqdm on stderr when enabled (a counter if tqdm is missing)."""
 
-    def __init__(self, total: int, *, enabled: bool, desc: str, unit: str = "run"):
+    def __init__(self, total: int, *, enabled: bool, desc: str, unit: str = "run", initial: int = 0):
         self._bar = None
-        self._n = 0
+        self._n = initial
         self._total = total
         self._enabled = enabled
         self._desc = desc
@@ -52,7 +119,7 @@ class Progress:
             try:
                 from tqdm import tqdm
 
-                self._bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr)
+                self._bar = tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stderr)
             except ImportError:
                 self._bar = None
 
@@ -70,46 +137,289 @@ class Progress:
             print(file=sys.stderr)
 
 
+@contextmanager
+def engine(*, processes: int | None = None, scheduler: str | None = None,
+           rss_limit: int = WORKER_RSS_LIMIT) -> Iterator[_Engine]:
+    """Where a study's tasks run (see the module docstring): an :class:`_Engine` to ``map`` on.
+
+    Args:
+        processes: local worker processes (None: :func:`default_processes`); ignored with
+            ``scheduler``.
+        scheduler: the address of an existing Dask scheduler (``tcp://host:8786``), or None.
+        rss_limit: the workers' recycling threshold [bytes] (``RecycleWorker``).
+
+    Raises:
+        ValueError: processes not a positive integer.
+        SchedulerUnreachable: ``scheduler`` did not answer within :data:`CONNECT_TIMEOUT_S`.
+    """
+    processes = _check_processes(processes)
+    if scheduler is None and processes == 1:
+        yield _Engine(None)
+        return
+    from distributed import Client
+
+    from mami_drake.studies.workers import RecycleWorker
+
+    if scheduler is not None:
+        try:
+            # A bare connection first: a Client whose constructor failed complains again when
+            # it is collected at exit.
+            asyncio.run(_probe(str(scheduler)))
+            client = Client(str(scheduler), timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            raise SchedulerUnreachable(
+                f"cannot reach the Dask scheduler at {scheduler!r} within {CONNECT_TIMEOUT_S:g} s: "
+                f"{failure_text(exc)}"
+            ) from None
+        with client:
+            client.register_plugin(RecycleWorker(rss_limit), name=RecycleWorker.name)
+            yield _Engine(client)
+        return
+    from distributed import LocalCluster
+
+    # Compile (or load) the kernels here, so the workers load them from numba's cache
+    # instead of each compiling them.
+    from mami_drake.kernels import warm_up
+
+    warm_up()
+    with (
+        LocalCluster(n_workers=processes, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        Client(cluster, set_as_default=False) as client,
+    ):
+        client.register_plugin(RecycleWorker(rss_limit), name=RecycleWorker.name)
+        yield _Engine(client)
+
+
+async def _probe(address: str) -> None:
+    from distributed.comm import connect
+
+    comm = await connect(address, timeout=CONNECT_TIMEOUT_S)
+    await comm.close()
+
+
+def _check_processes(processes) -> int:
+    if processes is None:
+        return default_processes()
+    if isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1):
+        raise ValueError(f"processes must be a positive integer, got {processes!r}")
+    return processes
+
+
+class _Engine:
+    """A Dask client, or None for the in-process path; :meth:`map` runs tasks on it."""
+
+    def __init__(self, client):
+        self.client = client
+
+    def map(
+        self,
+        fn: Callable,
+        tasks: Sequence,
+        *,
+        progress: bool = False,
+        desc: str = "runs",
+        unit: str = "run",
+        weight: Callable | None = None,
+        count: Callable | None = None,
+        on_result: Callable | None = None,
+        total: int | None = None,
+        initial: int = 0,
+    ) -> list:
+        """``[fn(task) for task in tasks]``, in the tasks' order whatever finishes first.
+
+        ``weight`` (task -> number) orders the submissions, heaviest first, so the workers
+        finish together; ``count`` (task -> runs) is what the progress bar advances by (over
+        ``total`` runs, ``initial`` of them already done); ``on_result(i, result)`` is called
+        here as each task finishes (the journal's hook).
+        """
+        order = list(range(len(tasks)))
+        if weight is not None:
+            order.sort(key=lambda i: -weight(tasks[i]))
+        count = count or (lambda _task: 1)
+        if total is None:
+            total = initial + sum(count(t) for t in tasks)
+        results: dict[int, object] = {}
+        bar = Progress(total, enabled=progress, desc=desc, unit=unit, initial=initial)
+
+        def finished(i, res):
+            results[i] = res
+            if on_result is not None:
+                on_result(i, res)
+            bar.update(count(tasks[i]))
+
+        try:
+            if self.client is None or not tasks:
+                for i in order:
+                    finished(i, fn(tasks[i]))
+            else:
+                self._map_on_dask(fn, tasks, order, finished)
+        finally:
+            bar.close()
+        return [results[i] for i in range(len(tasks))]
+
+    def _map_on_dask(self, fn, tasks, order, finished) -> None:
+        from distributed import as_completed
+
+        futures = {}
+        for rank, i in enumerate(order):
+            # pure=False: every task is its own key; priority keeps the submission order
+            fut = self.client.submit(fn, tasks[i], pure=False, priority=len(order) - rank)
+            futures[fut] = i
+        try:
+            for fut in as_completed(list(futures), loop=self.client.loop):
+                i = futures.pop(fut)
+                res = fut.result()  # a worker's exception is raised here, with its traceback
+                fut.release()
+                finished(i, res)
+        finally:
+            if futures:
+                self.client.cancel(list(futures))
+
+
 def map_runs(
     fn: Callable,
     tasks: Sequence,
     *,
-    processes: int = 1,
+    processes: int | None = 1,
+    scheduler: str | None = None,
     progress: bool = False,
     desc: str = "runs",
     unit: str = "run",
     weight: Callable | None = None,
+    count: Callable | None = None,
+    initial: int = 0,
+    on_result: Callable | None = None,
 ) -> list:
-    """``[fn(task) for task in tasks]``, in worker processes (spawn) when processes > 1.
+    """``[fn(task) for task in tasks]`` on one :func:`engine` (see there and :meth:`_Engine.map`).
 
-    The results are in the tasks' order whatever the number of processes. ``weight``
-    (task -> number) orders the submissions, heaviest first, so the workers finish together.
-    ``fn`` must catch the run errors it wants as data (see :data:`RUN_ERRORS`).
+    The results are in the tasks' order whatever the engine and number of workers. ``fn``
+    must catch the run errors it wants as data (see :data:`RUN_ERRORS`). Without a scheduler,
+    at most one task runs in this process (no cluster is started for it).
     """
-    if isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1):
-        raise ValueError(f"processes must be a positive integer, got {processes!r}")
-    order = list(range(len(tasks)))
-    if weight is not None:
-        order.sort(key=lambda i: -weight(tasks[i]))
-    results: dict[int, object] = {}
-    bar = Progress(len(tasks), enabled=progress, desc=desc, unit=unit)
-    try:
-        if processes == 1 or len(tasks) <= 1:
-            for i in order:
-                results[i] = fn(tasks[i])
-                bar.update()
-        else:
-            # Compile (or load) the kernels here, so the workers load them from numba's
-            # cache instead of each compiling them.
-            from mami_drake.kernels import warm_up
+    processes = _check_processes(processes)
+    if scheduler is None and len(tasks) <= 1:
+        processes = 1
+    with engine(processes=processes, scheduler=scheduler) as eng:
+        return eng.map(fn, tasks, progress=progress, desc=desc, unit=unit, weight=weight, count=count,
+                       initial=initial, on_result=on_result)
 
-            warm_up()
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
-                futures = {pool.submit(fn, tasks[i]): i for i in order}
-                for fut in as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    bar.update()
-    finally:
-        bar.close()
-    return [results[i] for i in range(len(tasks))]
+
+# ----------------------------------------------------------------------------- journal
+
+
+def _encode(obj):
+    """JSON-ready data with numpy arrays kept bit-exact (base64 of their bytes)."""
+    if isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        return {"__ndarray__": base64.b64encode(a.tobytes()).decode("ascii"), "dtype": a.dtype.str,
+                "shape": list(a.shape)}
+    if isinstance(obj, dict):
+        return {str(k): _encode(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_encode(v) for v in obj]
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    return obj
+
+
+def _decode(obj):
+    if isinstance(obj, dict):
+        if "__ndarray__" in obj:
+            raw = base64.b64decode(obj["__ndarray__"])
+            return np.frombuffer(raw, dtype=np.dtype(obj["dtype"])).reshape(obj["shape"]).copy()
+        return {k: _decode(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_decode(v) for v in obj]
+    return obj
+
+
+def _canonical(params) -> str:
+    return json.dumps(_encode(params), sort_keys=True, default=str)
+
+
+class Journal:
+    """A study's finished tasks on disk: ``PATH`` is JSON lines, flushed as each task finishes.
+
+    The first line is ``{"study": ..., "params": ...}``; every other line is
+    ``{"index": i, "result": ...}`` (numpy arrays stored bit-exact). A study killed part-way
+    keeps every line written; ``resume=True`` reads them into :attr:`done` (a last line cut
+    by the kill is dropped) after checking that the stored parameters are the requested ones.
+
+    Raises:
+        ValueError: a resume whose stored study or parameters differ (one line), or a file
+            that is not a journal.
+    """
+
+    def __init__(self, path: str | Path, study: str, params: dict, *, resume: bool = False):
+        self.path = Path(path)
+        self.study = study
+        self.params = json.loads(_canonical(params))
+        self.done: dict[int, object] = {}
+        header = json.dumps({"study": study, "params": self.params}, sort_keys=True)
+        lines: list[str] = []
+        if resume and self.path.is_file():
+            lines = self._read(header)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text("".join(line + "\n" for line in [header, *lines]))
+        tmp.replace(self.path)
+        self._fh = open(self.path, "a")  # noqa: SIM115 - closed by close()
+
+    def _read(self, header: str) -> list[str]:
+        raw = self.path.read_text().splitlines()
+        try:
+            stored = json.loads(raw[0]) if raw else None
+        except json.JSONDecodeError:
+            stored = None
+        if not isinstance(stored, dict) or "params" not in stored:
+            raise ValueError(f"{self.path}: not a study journal; cannot resume from it")
+        if stored.get("study") != self.study:
+            raise ValueError(f"{self.path}: a {stored.get('study')} journal, not a {self.study} one; cannot resume")
+        if _canonical(stored["params"]) != _canonical(self.params):
+            old, new = stored["params"], self.params
+            keys = sorted(k for k in set(old) | set(new) if _canonical(old.get(k)) != _canonical(new.get(k)))
+            raise ValueError(
+                f"{self.path}: cannot resume: the stored study has other parameters ({', '.join(keys)} differ); "
+                "drop --resume to start again or use another --out"
+            )
+        kept = []
+        for line in raw[1:]:
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                break  # the line being written when the study was killed
+            self.done[int(rec["index"])] = _decode(rec["result"])
+            kept.append(line)
+        return kept
+
+    def record(self, index: int, result) -> None:
+        """Appends one finished task and flushes it to the file."""
+        self.done[int(index)] = result
+        self._fh.write(json.dumps({"index": int(index), "result": _encode(result)}) + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def __enter__(self) -> Journal:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def map_journaled(fn: Callable, tasks: Sequence, journal: Journal | None, **kwargs) -> list:
+    """:func:`map_runs` of the tasks the journal does not hold yet; every result in order.
+
+    Each finished task is recorded under its index in ``tasks`` as it finishes.
+    """
+    if journal is None:
+        return map_runs(fn, tasks, **kwargs)
+    todo = [i for i in range(len(tasks)) if i not in journal.done]
+    map_runs(fn, [tasks[i] for i in todo], on_result=lambda k, res: journal.record(todo[k], res),
+             initial=len(tasks) - len(todo), **kwargs)
+    return [journal.done[i] for i in range(len(tasks))]

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mami_drake.simulation import Scenario
-from mami_drake.studies.runner import RUN_ERRORS, failure_text, map_runs
+from mami_drake.studies.runner import RUN_ERRORS, Journal, failure_text, map_journaled
 
 __all__ = ["DEFAULT_SCALES", "run_tradeoff", "tradeoff_row", "tradeoff_table", "write_tradeoff"]
 
@@ -75,13 +75,28 @@ def run_tradeoff(
     scales=None,
     time_steps=None,
     payload_errors=None,
-    processes: int = 2,
+    processes: int | None = None,
+    scheduler: str | None = None,
     progress: bool = True,
+    journal: str | Path | None = None,
+    resume: bool = False,
 ) -> list[dict]:
-    """Rows of :func:`tradeoff_row` over scales x time_steps x payload_errors (SAP plant by default)."""
+    """Rows of :func:`tradeoff_row` over scales x time_steps x payload_errors (SAP plant by default).
+
+    Args:
+        processes: local Dask workers (None: one per core; 1 without ``scheduler``: in this
+            process); ignored with ``scheduler``.
+        scheduler: the address of an existing Dask scheduler (``tcp://host:8786``).
+        journal: a JSON-lines file that receives every row as its run finishes
+            (:class:`~mami_drake.studies.runner.Journal`).
+        resume: keep the rows ``journal`` holds (it must hold this study: same scenario,
+            scales, steps and payload errors) and run the others.
+    """
     base = base or Scenario()
     if base.controller.name != "robust":
         raise ValueError(f"the trade-off of s needs the robust controller, got {base.controller.name!r}")
+    if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
+        raise ValueError(f"processes must be a positive integer, got {processes!r}")
     scales = tuple(scales or DEFAULT_SCALES)
     time_steps = tuple(time_steps or DEFAULT_TIME_STEPS)
     payload_errors = tuple(payload_errors or DEFAULT_PAYLOAD_ERRORS)
@@ -91,11 +106,21 @@ def run_tradeoff(
         for pe in payload_errors
         for s in scales
     ]  # Scenario validates every value here, before any run
-    # the slow (fine-step) runs first, so that the workers finish together
-    out = map_runs(
-        tradeoff_row, scenarios, processes=processes, progress=progress, desc="tradeoff",
-        weight=lambda s: 1.0 / s.time_step,
-    )
+    from mami_drake.studies.comparison import scenario_dict
+
+    params = dict(scenario=scenario_dict(base), scales=list(scales), time_steps=list(time_steps),
+                  payload_errors=list(payload_errors))
+    book = Journal(journal, "tradeoff", params, resume=resume) if journal is not None else None
+    try:
+        # the slow (fine-step) runs first, so that the workers finish together
+        out = map_journaled(
+            tradeoff_row, scenarios, book, processes=processes, scheduler=scheduler, progress=progress,
+            desc="tradeoff", weight=lambda s: 1.0 / s.time_step,
+        )
+    finally:
+        if book:
+            book.close()
+    out = [dict(r) for r in out]
     _flag_chattering(out)
     return out
 

@@ -1,0 +1,53 @@
+"""What the study runner installs on Dask workers (imported on the workers, and only where
+Dask is used, so that ``import mami_drake`` does not import ``distributed``)."""
+
+from __future__ import annotations
+
+from distributed.diagnostics.plugin import WorkerPlugin
+
+from mami_drake.studies.runner import WORKER_RSS_LIMIT
+
+__all__ = ["RecycleWorker", "worker_rss"]
+
+
+def worker_rss() -> int:
+    """This process's resident memory [bytes] (run on a worker with ``Client.run``)."""
+    import psutil
+
+    return int(psutil.Process().memory_info().rss)
+
+
+class RecycleWorker(WorkerPlugin):
+    """Retires and restarts a worker whose RSS passed ``rss_limit`` after a task.
+
+    drake 1.51.1 never frees a Diagram that holds a Python LeafSystem (about 2 MB per diagram
+    built; drake issues #22515, #23161, #23930), so a worker's memory grows with every run.
+    The check runs when a task leaves the ``executing`` state (one ``psutil`` call). Past the
+    limit the worker is closed with ``close_gracefully(restart=True)``: the scheduler stops
+    sending it tasks and moves the results it holds to another worker, then its nanny starts
+    a fresh process in its place (the mechanism of ``dask worker --lifetime ...
+    --lifetime-restart``, triggered by memory instead of time). Tasks are pure, so a task
+    caught on the worker as it closes is run again elsewhere, with the same result.
+    """
+
+    name = "mami-drake-recycle"
+
+    def __init__(self, rss_limit: int = WORKER_RSS_LIMIT):
+        self.rss_limit = int(rss_limit)
+        self.worker = None
+        self.closing = False
+
+    def setup(self, worker) -> None:
+        self.worker = worker
+        self.closing = False
+
+    def transition(self, key, start, finish, **kwargs) -> None:
+        if start != "executing" or self.closing or self.worker is None:
+            return
+        rss = worker_rss()
+        if rss > self.rss_limit:
+            self.closing = True
+            self.worker.loop.add_callback(
+                self.worker.close_gracefully, restart=True,
+                reason=f"mami-drake: worker RSS {rss / 2**20:.0f} MiB > {self.rss_limit / 2**20:.0f} MiB",
+            )
