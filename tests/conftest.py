@@ -174,3 +174,19 @@ def constant_torque(torque_phi):
         return src.get_output_port()
 
     return add
+
+
+# ------------------------------------------------------------------ Dask
+@pytest.fixture(scope="session")
+def dask_cluster():
+    """A two-worker Dask cluster of real processes for the whole session, reached by its address.
+
+    The kernels are loaded here first, so its workers load numba's cache instead of compiling.
+    """
+    from distributed import LocalCluster
+
+    from mami_drake.kernels import warm_up
+
+    warm_up()
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        yield cluster

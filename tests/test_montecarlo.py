@@ -17,8 +17,9 @@ SEED = 1234
 
 
 @pytest.fixture(scope="module")
-def two_processes():
-    return run_montecarlo(BASE, runs=RUNS, seed=SEED, processes=2, progress=False)
+def two_processes(dask_cluster):
+    """The study on a two-worker Dask cluster, reached through its scheduler's address."""
+    return run_montecarlo(BASE, runs=RUNS, seed=SEED, scheduler=dask_cluster.scheduler_address, progress=False)
 
 
 def test_draws_depend_on_seed_and_index_only():
@@ -33,7 +34,8 @@ def test_draws_depend_on_seed_and_index_only():
 
 
 @pytest.mark.slow
-def test_same_seed_same_results_whatever_the_processes(two_processes):
+def test_same_seed_same_results_whatever_the_engine_and_chunking(two_processes):
+    # serial, in this process, two runs per MonteCarloSimulation; the cluster's used one per worker task
     one = run_montecarlo(BASE, runs=RUNS, seed=SEED, processes=1, chunk_size=2, progress=False)
     assert [r["index"] for r in two_processes.runs] == list(range(RUNS))
     for a, b in zip(two_processes.runs, one.runs, strict=True):
