@@ -188,5 +188,5 @@ def dask_cluster():
     from mami_drake.kernels import warm_up
 
     warm_up()
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         yield cluster

@@ -36,7 +36,7 @@ import numpy as np
 
 from mami_drake.simulation import Scenario
 from mami_drake.studies.comparison import scenario_dict
-from mami_drake.studies.runner import RUN_ERRORS, Journal, default_processes, failure_text, map_runs
+from mami_drake.studies.runner import RUN_ERRORS, Journal, engine, failure_text
 
 __all__ = ["MonteCarloResult", "draw_run", "run_montecarlo", "run_seed", "write_montecarlo"]
 
@@ -232,8 +232,8 @@ def run_montecarlo(
         processes: local Dask workers (None: one per core; 1 without ``scheduler``: in this
             process); ignored with ``scheduler``.
         scheduler: the address of an existing Dask scheduler (``tcp://host:8786``).
-        chunk_size: runs per task (one ``MonteCarloSimulation`` each; default: up to 8, four
-            tasks per worker at least). Results do not depend on it.
+        chunk_size: runs per task (one ``MonteCarloSimulation`` each; default: up to 8, with at
+            least four tasks per worker of the cluster). Results do not depend on it.
         journal: a JSON-lines file that receives every run as it finishes.
         resume: keep the runs ``journal`` already holds (it must hold this study: same scenario,
             seed, runs, payload range and offsets) and run the others.
@@ -263,10 +263,6 @@ def run_montecarlo(
     try:
         done: dict[int, dict] = dict(book.done) if book else {}
         todo = [i for i in range(runs) if i not in done]
-        workers = processes or default_processes()
-        if chunk_size is None:
-            chunk_size = max(1, min(8, -(-len(todo) // (4 * workers)))) if todo else 1
-        chunks = [todo[k : k + chunk_size] for k in range(0, len(todo), chunk_size)]
 
         def finished(_k, chunk):
             for d in chunk:
@@ -274,10 +270,15 @@ def run_montecarlo(
                 if book:
                     book.record(d["index"], d)
 
-        map_runs(
-            _ChunkTask(base, seed, payload_range, max_offset), chunks, processes=processes, scheduler=scheduler,
-            progress=progress, desc="monte carlo", unit="run", count=len, initial=len(done), on_result=finished,
-        )
+        # no cluster for a study that has at most one run left
+        with engine(processes=1 if len(todo) <= 1 and scheduler is None else processes,
+                    scheduler=scheduler) as eng:
+            size = chunk_size or max(1, min(8, -(-len(todo) // (4 * eng.workers))))
+            chunks = [todo[k : k + size] for k in range(0, len(todo), size)]
+            eng.map(
+                _ChunkTask(base, seed, payload_range, max_offset), chunks, progress=progress, desc="monte carlo",
+                unit="run", count=len, initial=len(done), on_result=finished,
+            )
     finally:
         if book:
             book.close()
@@ -302,6 +303,27 @@ def run_montecarlo(
     )
 
 
+def _controller_text(scenario: dict) -> str:
+    c = scenario["controller"]
+    text = {"robust": "robust controller", "adaptive": "adaptive controller"}.get(c["law"], f"{c['law']} controller")
+    if c.get("form") == "paper":
+        text += " (paper's form)"
+    if c.get("bounds"):
+        text += f", {c['bounds']} bounds"
+    return text
+
+
+def _plant_text(scenario: dict) -> str:
+    if scenario["plant"] == "exact":
+        return f"exact plant, {1.0 / scenario['control_period']:g} Hz controller"
+    return f"SAP plant h = {scenario['time_step']:g} s, {1.0 / scenario['control_period']:g} Hz controller"
+
+
+def _offset_text(max_offset) -> str:
+    dx, dy, dth = max_offset
+    return f"{1e3 * dx:g} mm, {1e3 * dy:g} mm, {dth:g} rad"
+
+
 def write_montecarlo(result: MonteCarloResult, out_dir: str | Path) -> list[Path]:
     """DIR/montecarlo.json (summary), DIR/montecarlo.md and DIR/montecarlo_envelopes.png."""
     from mami_drake.viz.plotting import envelope_ensemble_figure
@@ -315,8 +337,9 @@ def write_montecarlo(result: MonteCarloResult, out_dir: str | Path) -> list[Path
         [dict(t=r["t"], eps_norm=r["eps_norm"], envelope=r["envelope"], inside=r["inside"]) for r in ok],
         out / "montecarlo_envelopes.png",
         title=(
-            f"{result.n_runs} runs, payload error U(+-{result.payload_range:.0%}), "
-            f"offsets U(+-{result.max_offset}), "
+            f"{_controller_text(result.scenario)}, {_plant_text(result.scenario)}\n"
+            f"{result.n_runs} runs, payload error U(±{result.payload_range:.0%}), "
+            f"offsets U(±{_offset_text(result.max_offset)}), "
             f"seed {result.seed}: {result.fraction_inside:.1%} inside"
         ),
     )

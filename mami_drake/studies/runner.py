@@ -183,7 +183,8 @@ def engine(*, processes: int | None = None, scheduler: str | None = None,
 
     warm_up()
     with (
-        LocalCluster(n_workers=processes, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        LocalCluster(n_workers=processes, threads_per_worker=1, processes=True,
+                     dashboard_address=":0") as cluster,  # ":0": its HTTP server on a free port
         Client(cluster, set_as_default=False) as client,
     ):
         client.register_plugin(RecycleWorker(rss_limit), name=RecycleWorker.name)
@@ -210,6 +211,13 @@ class _Engine:
 
     def __init__(self, client):
         self.client = client
+
+    @property
+    def workers(self) -> int:
+        """How many tasks run at once: the cluster's worker threads now (1 in-process)."""
+        if self.client is None:
+            return 1
+        return max(1, sum(self.client.nthreads().values()))
 
     def map(
         self,
