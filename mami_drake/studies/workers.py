@@ -24,9 +24,9 @@ class RecycleWorker(WorkerPlugin):
     built; drake issues #22515, #23161, #23930), so a worker's memory grows with every run.
     The check runs when a task leaves the ``executing`` state (one ``psutil`` call). Past the
     limit the worker is closed with ``close_gracefully(restart=True)``: the scheduler stops
-    sending it tasks and moves the results it holds to another worker, then its nanny starts
-    a fresh process in its place (the mechanism of ``dask worker --lifetime ...
-    --lifetime-restart``, triggered by memory instead of time). Tasks are pure, so a task
+    sending it tasks and moves (or, measured, recomputes elsewhere) the results it holds, then
+    its nanny starts a fresh process in its place (the mechanism of ``dask worker --lifetime
+    ... --lifetime-restart``, triggered by memory instead of time). Tasks are pure, so a task
     caught on the worker as it closes is run again elsewhere, with the same result.
     """
 
