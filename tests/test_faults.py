@@ -39,6 +39,8 @@ def test_cli_faults_is_one_command(tmp_path, capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("argv", [["faults"], ["faults", "--out", "x", "--processes", "0"]])
-def test_cli_faults_bad_input_is_one_line(argv, capsys):
+def test_cli_faults_bad_input_is_one_line(argv, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     rc = main(argv)
     assert rc == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()  # refused before anything (the journal) is written

@@ -99,6 +99,8 @@ def run_faults(*, base: Scenario | None = None, processes: int | None = None, sc
     """
     from mami_drake.studies.comparison import scenario_dict
 
+    if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
+        raise ValueError(f"processes must be a positive integer, got {processes!r}")  # before the journal is made
     base = Scenario(plant="exact") if base is None else base
     faults = FAULTS if faults is None else faults
     controllers = CONTROLLERS if controllers is None else controllers
