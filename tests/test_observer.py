@@ -99,19 +99,26 @@ def test_the_observer_needs_encoders_and_a_bandwidth_below_nyquist():
 OBSERVED = Sensors(counts_per_revolution=RES, velocity="observer")
 
 
+PICK_UP = dict(payload_error=0.0, payload_step_time=1.0, payload_step=0.2)
+DROP = dict(payload_error=0.0, payload_step_time=1.0, payload_step=-0.2)
+
+
 @pytest.mark.parametrize(
-    "fault, changes, fault_time",
+    "fault, changes, sensors, fault_time",
     [
-        ("encoders only (+20 % payload)", dict(), 0.0),
-        ("payload picked up at 1 s", dict(payload_error=0.0, payload_step_time=1.0, payload_step=0.2), 1.0),
-        ("payload dropped at 1 s", dict(payload_error=0.0, payload_step_time=1.0, payload_step=-0.2), 1.0),
+        ("encoders and the observer (+20 % payload)", dict(), OBSERVED, 0.0),
+        ("payload picked up at 1 s, encoders and the observer", PICK_UP, OBSERVED, 1.0),
+        ("payload dropped at 1 s, encoders and the observer", DROP, OBSERVED, 1.0),
+        ("payload picked up at 1 s, perfect sensors", PICK_UP, Sensors(), 1.0),
+        ("payload dropped at 1 s, perfect sensors", DROP, Sensors(), 1.0),
     ],
 )
-def test_adaptive_with_encoders_and_the_observer_stays_within_50_um(fault, changes, fault_time):
+def test_adaptive_stays_within_50_um_after_each_fault(fault, changes, sensors, fault_time):
     """The fault catalogue's target: exact plant, 1 kHz, 2^20 encoders and their velocity
-    estimate; the adaptive controller's peak plate error from 0.2 s after the fault on is at
-    most 50 um (measured 18, 27 and 23 um; the differenced rate gave 4.7 mm)."""
-    r = simulate(Scenario(plant="exact", controller=Adaptive(), sensors=OBSERVED, **changes))
+    estimate, and the payload steps; the adaptive controller's peak plate error from 0.2 s
+    after the fault on is at most 50 um (measured 18, 27, 23, 7.3 and 9.7 um; the differenced
+    rate gave 4.7 mm, the steps without the change test 1.44 and 1.5 mm)."""
+    r = simulate(Scenario(plant="exact", controller=Adaptive(), sensors=sensors, **changes))
     e = np.linalg.norm(r.log["e"][:, :2], axis=1)
     assert np.max(e[r.log["t"] >= fault_time + 0.2]) <= 50e-6, fault
     # The estimate the law read ends at the true payload, within its radius.
