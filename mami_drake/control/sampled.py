@@ -119,7 +119,7 @@ class SampledMamiController(LeafSystem):
         self.sensors = Sensors() if sensors is None else sensors
         if not isinstance(self.sensors, Sensors):
             raise ValueError(f"sensors must be Sensors, got {sensors!r}")
-        # Memory: [the estimator's (5 + 3 n)] [the sensors' (1 + 2 n)], at least one entry.
+        # Memory: [the estimator's (6 + 3 n)] [the sensors' (Sensors.memory_size)], at least one entry.
         self._estimator_size = 0 if self.estimator is None else self.estimator.memory_size
         self._sensor_at = self._estimator_size
         sensor_size = self.sensors.memory_size(n) if self.sensors.active else 0
@@ -273,10 +273,7 @@ class SampledMamiController(LeafSystem):
         """The observer's sample (control.observer.observe) at the encoders' phi_m."""
         from mami_drake.control.observer import observe
 
-        phi_m = np.asarray(meas.phi, dtype=float) + noise
-        quantum = self.sensors.quantum
-        if quantum > 0:
-            phi_m = np.round(phi_m / quantum) * quantum
+        phi_m = self.sensors.angles(meas.phi, noise)
 
         def model_terms(phi, phidot, torque, dm):
             try:

@@ -72,6 +72,12 @@ class Sensors:
         c = self.counts_per_revolution
         return 0.0 if c is None else 2.0 * math.pi / c
 
+    def angles(self, phi, noise) -> np.ndarray:
+        """phi_m: the angles plus the noise, rounded to whole counts."""
+        phi_m = np.asarray(phi, dtype=float) + np.asarray(noise, dtype=float)
+        q = self.quantum
+        return np.round(phi_m / q) * q if q > 0 else phi_m
+
     def filter_coefficient(self, period: float) -> float:
         """a = exp(-period / filter_time) of v_k = a v_(k-1) + (1 - a) difference_k."""
         return math.exp(-period / self.filter_time)
@@ -89,10 +95,7 @@ def measure(sensors: Sensors, period: float, memory: np.ndarray, phi, phidot, no
     sample the difference estimates are zero, at the second "difference2" is the first
     difference."""
     n = len(phi)
-    phi_m = np.asarray(phi, dtype=float) + np.asarray(noise, dtype=float)
-    q = sensors.quantum
-    if q > 0:
-        phi_m = np.round(phi_m / q) * q
+    phi_m = sensors.angles(phi, noise)
     seen = memory[0]
     prev, prev2, velocity = memory[1 : 1 + n], memory[1 + n : 1 + 2 * n], memory[1 + 2 * n : 1 + 3 * n]
     if sensors.velocity == "plant":
