@@ -79,6 +79,7 @@ from mami_drake.mechanisms.base import (
     TaskKinematics,
     as_vector,
 )
+from mami_drake.mechanisms.inertia_xml import set_link_mass
 
 __all__ = [
     "BallConstraint",
@@ -348,53 +349,17 @@ def _ball_constraints(
     return tuple(out)
 
 
-def _number(desc: MechanismDescription, text, what: str) -> float:
-    try:
-        value = float((text or "").strip())
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value):
-        raise desc.error("payload_body", f"{what} must be a finite number, got {text!r}")
-    return value
-
-
 def _override_payload(desc: MechanismDescription, root: ET.Element, file_type: str, mass: float) -> None:
-    """Sets the payload link's mass to ``mass`` in the XML, scaling its inertia with it.
-
-    Uniform density, centre of mass fixed: the whole spatial inertia scales by
-    mass / old mass (SDF ``<inertial><mass>``/``<inertia>`` elements, URDF ``value`` /
-    ``ixx``... attributes).
-    """
+    """Sets the payload link's mass to ``mass`` in the XML, scaling its inertia with it
+    (:func:`~mami_drake.mechanisms.inertia_xml.set_link_mass`)."""
     name = desc.payload_body
     links = [el for el in root.iter("link") if el.get("name") == name]
     if len(links) != 1:
         raise desc.error(
             "payload_body", f"the model has {len(links)} links named '{name}' (need exactly one)"
         )
-    inertial = links[0].find("inertial")
-    mass_el = None if inertial is None else inertial.find("mass")
-    if mass_el is None:
-        raise desc.error("payload_body", f"link '{name}' has no <inertial><mass> to override")
-    urdf = file_type == "urdf"
-    old = _number(desc, mass_el.get("value") if urdf else mass_el.text, f"link '{name}' mass")
-    if not old > 0:
-        raise desc.error("payload_body", f"link '{name}' has non-positive mass {old}")
-    scale = mass / old
-    inertia_el = inertial.find("inertia")
-    if urdf:
-        mass_el.set("value", repr(float(mass)))
-        if inertia_el is None:
-            raise desc.error("payload_body", f"link '{name}' has no <inertial><inertia>")
-        for key, text in list(inertia_el.attrib.items()):
-            inertia_el.set(key, repr(_number(desc, text, f"link '{name}' inertia {key}") * scale))
-    else:
-        mass_el.text = repr(float(mass))
-        if inertia_el is None:  # SDF's default inertia: ixx = iyy = izz = 1
-            inertia_el = ET.SubElement(inertial, "inertia")
-            for key in ("ixx", "iyy", "izz"):
-                ET.SubElement(inertia_el, key).text = "1"
-        for el in inertia_el:
-            el.text = repr(_number(desc, el.text, f"link '{name}' inertia <{el.tag}>") * scale)
+    set_link_mass(links[0], mass, urdf=file_type == "urdf", what=f"link '{name}'",
+                  error=lambda msg: desc.error("payload_body", msg))
 
 
 def _absolute_uris(root: ET.Element, folder: Path) -> None:

@@ -22,6 +22,7 @@ from pydrake.multibody.tree import JointIndex, ModelInstanceIndex, RevoluteJoint
 from pydrake.systems.framework import DiagramBuilder
 
 from mami_drake.mechanisms.base import MechanismError
+from mami_drake.mechanisms.inertia_xml import set_link_mass
 from mami_drake.mechanisms.parallel.geometry import ModelParameters
 from mami_drake.resources import models_dir
 
@@ -154,17 +155,7 @@ def _set_link_mass(model: ET.Element, link_name: str, mass: float, path: Path) -
     link = model.find(f"link[@name='{link_name}']")
     if link is None:
         raise ModelError(f"{path}: no link named '{link_name}'")
-    mass_el = link.find("inertial/mass")
-    inertia_el = link.find("inertial/inertia")
-    if mass_el is None or inertia_el is None:
-        raise ModelError(f"{path}: link '{link_name}' has no <inertial><mass>/<inertia>")
-    old = _read_number(mass_el, f"{path}: link '{link_name}'")
-    if not old > 0:
-        raise ModelError(f"{path}: link '{link_name}' has non-positive mass {old}")
-    scale = mass / old
-    mass_el.text = repr(float(mass))
-    for el in inertia_el:
-        el.text = repr(_read_number(el, f"{path}: link '{link_name}'") * scale)
+    set_link_mass(link, mass, urdf=False, what=f"link '{link_name}'", error=lambda msg: ModelError(f"{path}: {msg}"))
 
 
 def _read_number(el: ET.Element, what: str) -> float:
