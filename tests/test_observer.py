@@ -78,6 +78,7 @@ def test_a_payload_step_is_followed_within_a_tenth_of_a_second():
         (dict(bandwidth=float("nan")), "observer.bandwidth must be a positive finite number"),
         (dict(payload_uncertainty=1.0), "payload_uncertainty must be below 1"),
         (dict(payload_drift=-1.0), "payload_drift must be a positive finite number"),
+        (dict(angle_std_floor=0.1), "angle_std_floor 0.1 rad is above"),
         (dict(payload_drift=1e4), "payload_drift 10000 / sqrt"),
         (dict(initial_velocity_std=True), "initial_velocity_std must be a positive finite number"),
     ],
@@ -87,13 +88,16 @@ def test_bad_observer_settings_are_refused(kwargs, match):
         ObserverSettings(**kwargs)
 
 
-def test_the_observer_needs_encoders_and_a_bandwidth_below_nyquist():
-    with pytest.raises(ValueError, match="'observer' needs encoders"):
-        Sensors(velocity="observer")
+def test_the_observer_floors_its_angle_noise_and_needs_a_bandwidth_below_nyquist(tmp_path):
+    # Perfect angles: the filter still assumes angle_std_floor (R_enc > 0).
+    R = observer_constants(ObserverSettings(), 0.0, 0.0, H, 1.0, 1)[0]
+    assert R == pytest.approx(ObserverSettings().angle_std_floor ** 2)
+    assert observer_constants(ObserverSettings(), QUANTUM, 0.0, H, 1.0, 1)[0] == pytest.approx(QUANTUM**2 / 12)
     with pytest.raises(ValueError, match="at or above the Nyquist rate"):
         observer_constants(ObserverSettings(bandwidth=4000.0), QUANTUM, 0.0, H, 1.0, 1)
-    rc = main(["simulate", "--plant", "exact", "--velocity-estimate", "observer", "--duration", "0.05"])
-    assert rc == 2
+    rc = main(["simulate", "--plant", "exact", "--velocity-estimate", "observer", "--duration", "0.05",
+               "--out", str(tmp_path)])
+    assert rc == 0  # perfect angles, model-based rates
 
 
 OBSERVED = Sensors(counts_per_revolution=RES, velocity="observer")
@@ -159,3 +163,13 @@ def test_theorem_1_is_void_when_the_controller_reads_sensors():
     assert not check.assumptions_hold and check.verdict.startswith("void (measured state; V ")
     perfect = simulate(s.replace(sensors=Sensors())).log
     assert check_lyapunov_log(perfect, s.gains).assumptions_hold
+
+
+def test_finer_angles_than_the_floor_do_not_make_the_filter_overconfident_on_sap():
+    """SAP at 1 ms is not the model's dynamics exactly; without the angle floor, angles with
+    1e-9 rad noise made the filter trust its model and the adaptive law peaked at 911 um
+    (8 um at 1e-7 rad). With it: 9.5 um."""
+    s = Scenario(controller=Adaptive(), plant="sap", payload_error=0.2, seed=1,
+                 sensors=Sensors(noise=1e-9, velocity="observer"))
+    e = np.linalg.norm(simulate(s).log["e"][:, :2], axis=1)
+    assert np.max(e) <= 50e-6

@@ -20,7 +20,8 @@ what the process noise covers). The process noise is white acceleration noise of
 density q per joint (Q_pp = q h^3/3, Q_pv = q h^2/2, Q_vv = q h), set by the observer's
 bandwidth omega_o as q = R_enc h omega_o^4 (the bandwidth of the continuous double-integrator
 filter with these noises), and a payload random walk. R_enc is an encoder count's uniform
-quantization variance, quantum^2 / 12, plus the angle noise's variance.
+quantization variance, quantum^2 / 12, plus the angle noise's variance, floored at
+``angle_std_floor``^2.
 
 A payload that changes (picked up or dropped) is followed through the payload's random walk
 (``payload_drift``). An innovation test (reset the payload's variance when the normalized
@@ -47,6 +48,10 @@ MAX_RATE = 1e3
 filter's variances would overflow, and no manipulator joint turns at 1000 rad/s."""
 
 
+MAX_ANGLE_FLOOR = 1e-2
+"""Bound of ``angle_std_floor`` [rad] (0.6 degrees: coarser than any encoder)."""
+
+
 @dataclass(frozen=True)
 class ObserverSettings:
     """The velocity and payload observer's settings (sensors.velocity = "observer")."""
@@ -59,19 +64,29 @@ class ObserverSettings:
     payload_uncertainty: float = 0.2
     """The payload's prior: uniform on m~ (1 +- this) (section 3.4: 20 %), so its standard
     deviation is this m~ / sqrt(3); the prediction's payload is kept in that set."""
+    angle_std_floor: float = 1e-7
+    """The smallest angle standard deviation [rad] the filter assumes, whatever the encoders:
+    R_enc = max(quantum^2 / 12 + noise^2, this^2). Finer encoders make the filter trust its
+    model more (q scales with R_enc); on SAP at 1 ms, whose dynamics the model does not have
+    exactly, angles of 1e-9 rad noise gave 911 um against 8 um at 1e-7 (the exact plant: 17.5
+    and 18.6 um). Also lets the observer run on perfect angles."""
     payload_drift: float = 0.3
     """The payload's random walk, relative to m~ per sqrt(second) [1 / sqrt(s)]: lets the filter
     follow a payload picked up or dropped within a few periods (a 20 % step is 0.3 sqrt(h) = 1 %
     of m~ per 1 ms period away: reached in ~20 periods); the cost is a steady radius of ~1.7 kg."""
 
     def __post_init__(self):
-        for name in ("bandwidth", "initial_velocity_std", "payload_uncertainty", "payload_drift"):
+        for name in ("bandwidth", "initial_velocity_std", "angle_std_floor", "payload_uncertainty",
+                     "payload_drift"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"sensors.observer.{name} must be a positive finite number, got {v!r}")
         if self.initial_velocity_std > MAX_RATE:
             raise ValueError(f"sensors.observer.initial_velocity_std {self.initial_velocity_std:g} rad/s is above "
                              f"{MAX_RATE:g} rad/s (no joint of a manipulator turns that fast)")
+        if self.angle_std_floor > MAX_ANGLE_FLOOR:
+            raise ValueError(f"sensors.observer.angle_std_floor {self.angle_std_floor:g} rad is above "
+                             f"{MAX_ANGLE_FLOOR:g} rad (the filter would ignore any encoder)")
         if self.payload_drift > MAX_RATE:
             raise ValueError(f"sensors.observer.payload_drift {self.payload_drift:g} / sqrt(s) is above {MAX_RATE:g} "
                              "(a payload changing by its own mass many times a millisecond)")
@@ -98,12 +113,9 @@ def observer_constants(settings: ObserverSettings, quantum: float, noise: float,
     rate].
 
     Raises:
-        ValueError: no encoder quantum nor noise (R_enc = 0: nothing to filter), or a bandwidth
-            at or above the Nyquist rate pi / h (the poles would alias).
+        ValueError: a bandwidth at or above the Nyquist rate pi / h (the poles would alias).
     """
-    R = quantum**2 / 12.0 + noise**2
-    if not R > 0:
-        raise ValueError("the velocity observer needs encoders with a quantum or a noise (R_enc = 0)")
+    R = max(quantum**2 / 12.0 + noise**2, settings.angle_std_floor**2)
     h = float(period)
     if settings.bandwidth * h >= math.pi:
         raise ValueError(f"sensors.observer.bandwidth {settings.bandwidth:g} rad/s is at or above the "

@@ -38,7 +38,7 @@ class Sensors:
     """Standard deviation of the angle noise [rad] (Gaussian, seeded by the scenario's seed)."""
     velocity: str = "plant"
     """"plant" (the plant's rates), "difference", "difference2", "filtered" (of the measured angles)
-    or "observer" (the model-based observer; needs a quantum or a noise)."""
+    or "observer" (the model-based observer)."""
     filter_time: float = 0.002
     """Time constant of the "filtered" estimate's first-order low-pass [s]."""
     observer: ObserverSettings = ObserverSettings()
@@ -58,8 +58,6 @@ class Sensors:
             raise ValueError(f"sensors.filter_time must be a positive finite time [s], got {f!r}")
         if not isinstance(self.observer, ObserverSettings):
             raise ValueError(f"sensors.observer must be observer settings, got {self.observer!r}")
-        if self.velocity == "observer" and c is None and not v > 0:
-            raise ValueError("sensors.velocity 'observer' needs encoders: set counts_per_revolution or noise")
 
     @property
     def active(self) -> bool:
