@@ -150,3 +150,25 @@ def test_sap_closure_error_shrinks_as_h_squared(closure_errors):
     # Measured orders 1.91 and 1.95.
     for o in orders:
         assert 1.7 < o < 2.3, f"closure error is not O(h^2): {table}; orders {orders}"
+
+
+@pytest.mark.parametrize("time_step", [1e-3, 1e-4])
+def test_sap_reports_the_mean_rate_of_the_step_before_the_sample(time_step):
+    """SAP's step q_(k+1) = q_k + h v_(k+1): the logged rate is (phi_k - phi_(k-1)) / h, half a
+    step older than the angles (README: why SAP at 1 ms adds 0.19-0.27 mm). The exact plant's
+    rate is the one at the sample, and differs from that difference by the acceleration's h/2."""
+    from mami_drake.simulation import Scenario, simulate
+
+    log = simulate(Scenario(plant="sap", controller="stabilizing", payload_error=0.0, time_step=time_step,
+                            duration=0.3)).log
+    phi, phidot, t = log["phi"], log["phidot"], log["t"]
+    mean_rate = (phi[1:] - phi[:-1]) / (t[1] - t[0])
+    if time_step == 1e-3:
+        # Logged at every plant step: equal to rounding (q's magnitude 0.1 rad over h = 1e-3).
+        np.testing.assert_allclose(phidot[1:], mean_rate, rtol=0, atol=1e-12)
+    else:
+        # Logged every 10th step: the rate is the last 0.1 ms step's, not the 1 ms mean.
+        assert np.max(np.abs(phidot[1:] - mean_rate)) > 1e-4
+    exact = simulate(Scenario(plant="exact", controller="stabilizing", payload_error=0.0, duration=0.3)).log
+    exact_mean = (exact["phi"][1:] - exact["phi"][:-1]) / 1e-3
+    assert np.max(np.abs(exact["phidot"][1:] - exact_mean)) > 1e-4
