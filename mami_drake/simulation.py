@@ -647,23 +647,33 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
         builder.Connect(controller.diagnostics_output, diag_hold.get_input_port())
         diagnostics_port = diag_hold.get_output_port()
         holds.append(diag_hold)
+    built = _finish_diagram(
+        builder, s, (traj.desired_output, state_port, diagnostics_port), period, limits, extras,
+        (plant, controller, traj, controller_model, plant_model, sap, exact),
+    )
+    # The holds that sample before the first control instant start from the controller's
+    # output at t = 0 (set_initial_state), not from Drake's default zeros.
+    built.extras["early_holds"] = holds if shift else []
+    return built
+
+
+def _finish_diagram(builder, s: Scenario, logged_ports, period, limits, extras, parts) -> BuiltDiagram:
+    """Both wirings' last steps: log (desired, state, diagnostics) at ``period``, build, and
+    record the run's settings the log needs (torque limits, payload step, sensors)."""
     loggers = {
-        "desired": LogVectorOutput(traj.desired_output, builder, period),
-        "state": LogVectorOutput(state_port, builder, period),
-        "diagnostics": LogVectorOutput(diagnostics_port, builder, period),
+        name: LogVectorOutput(port, builder, period)
+        for name, port in zip(("desired", "state", "diagnostics"), logged_ports, strict=True)
     }
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
     diagram = builder.Build()
     diagram.set_name("mami_simulation")
+    plant, controller, traj, controller_model, plant_model, sap, exact = parts
     built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
     built.extras.update(extras)
     built.extras["torque_limits"] = limits
     built.extras["payload_step_time"], built.extras["payload_step"] = s.payload_step_time, s.payload_step
     built.extras["state_from_sensors"] = s.sensors.active
-    # The holds that sample before the first control instant start from the controller's
-    # output at t = 0 (set_initial_state), not from Drake's default zeros.
-    built.extras["early_holds"] = holds if shift else []
     return built
 
 
@@ -723,21 +733,11 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
     limits_act = limits[np.asarray(controller_model.actuator_phi_indices)]
     builder.Connect(_saturated(builder, controller.actuation_output, limits_act, "torque_limits"), actuation_port)
     period = s.control_period
-    loggers = {
-        "desired": LogVectorOutput(traj.outputs["desired"], builder, period),
-        "state": LogVectorOutput(state_port, builder, period),
-        "diagnostics": LogVectorOutput(controller.diagnostics_output, builder, period),
-    }
-    for name, logger in loggers.items():
-        logger.set_name(f"log_{name}")
-    diagram = builder.Build()
-    diagram.set_name("mami_simulation")
-    built = BuiltDiagram(diagram, plant, controller, traj, loggers, controller_model, plant_model, sap, exact)
-    built.extras.update(extras)
+    built = _finish_diagram(
+        builder, s, (traj.outputs["desired"], state_port, controller.diagnostics_output), period, limits, extras,
+        (plant, controller, traj, controller_model, plant_model, sap, exact),
+    )
     built.extras["sampled_controller"] = controller
-    built.extras["torque_limits"] = limits
-    built.extras["payload_step_time"], built.extras["payload_step"] = s.payload_step_time, s.payload_step
-    built.extras["state_from_sensors"] = s.sensors.active
     built.extras["early_holds"] = []
     # On the exact plant the loggers publish at t_k before the update of t_k: the logged
     # diagnostics of t_k are the evaluation of t_(k-1) (collect_log realigns them).

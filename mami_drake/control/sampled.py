@@ -22,6 +22,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from mami_drake.control.callbacks import weak
+from mami_drake.control.observer import observe, observer_constants, observer_torque_slot
 from mami_drake.control.system import MamiController
 from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
 
@@ -126,8 +127,6 @@ class SampledMamiController(LeafSystem):
         self._observer = None
         """The observer's constants (control.observer.observer_constants), or None."""
         if self.sensors.velocity == "observer":
-            from mami_drake.control.observer import observer_constants
-
             self._observer = observer_constants(self.sensors.observer, self.sensors.quantum, self.sensors.noise,
                                                 self.period, float(model.payload_mass), n)
         self.memory_size = max(1, self._estimator_size + sensor_size)
@@ -262,8 +261,6 @@ class SampledMamiController(LeafSystem):
             n = self._n
             new_memory[1 + 2 * n : 1 + 3 * n] = applied
         if self._observer is not None:
-            from mami_drake.control.observer import observer_torque_slot
-
             slot = observer_torque_slot(self._n)
             at = self._sensor_at
             new_memory[at + slot.start : at + slot.stop] = applied  # the observer's next prediction's torque
@@ -271,8 +268,6 @@ class SampledMamiController(LeafSystem):
 
     def _observe(self, t, sensor_memory, meas, noise, scratch):
         """The observer's sample (control.observer.observe) at the encoders' phi_m."""
-        from mami_drake.control.observer import observe
-
         phi_m = self.sensors.angles(meas.phi, noise)
 
         def model_terms(phi, phidot, torque, dm):

@@ -1219,6 +1219,19 @@ def _scalar(LF, m, i):
 
 
 @njit(cache=True, no_cpython_wrapper=True)
+def _torque_limits(LF, m, n):
+    """The actuators' limits in phi's order (after the law's scalars)."""
+    o = 2 * m + 16 * m * m + N_LAW_SCALARS
+    return LF[o : o + n]
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _sensor_at(m, n):
+    """Where the sensors' block starts in LF (after the torque limits)."""
+    return 2 * m + 16 * m * m + N_LAW_SCALARS + n
+
+
+@njit(cache=True, no_cpython_wrapper=True)
 def augmented(U, Ud, desired, m):
     """(x = (eps, eps_dot)) (Eqs. 33, 35)."""
     x = np.empty(4 * m)
@@ -1474,7 +1487,7 @@ def observer_sample(MF, MI, LF, mem, so, phi_m, y_hint):
     n = MI[H_NPHI]
     m = MI[H_TASK]
     N = 2 * n + 1
-    o = 2 * m + 16 * m * m + N_LAW_SCALARS + n
+    o = _sensor_at(m, n)
     h = LF[o + 2]
     R, q, v0, prior_mm, dm_bound, drift = LF[o + 3], LF[o + 4], LF[o + 5], LF[o + 6], LF[o + 7], LF[o + 8]
     size = 2 + 3 * n + N * N
@@ -1540,8 +1553,7 @@ def observer_sample(MF, MI, LF, mem, so, phi_m, y_hint):
     P = mm(mm(A, P), A.T.copy()) + R * mm(K, K.T.copy())
     for i in range(2 * n + 1):
         new[1 + i] = x[i]
-    for i in range(N * N):
-        new[at_P + i] = P.ravel()[i]
+    new[at_P:at_T] = P.ravel()
     return OK, x[:n].copy(), x[n : 2 * n].copy(), x[2 * n], P[2 * n, 2 * n], new
 
 
@@ -1555,7 +1567,7 @@ def measure(LF, LI, MI, mem, phi, phidot, noise):
     low-passed (v = a v + (1 - a) difference). Memory [seen, phi_prev, phi_prev2, velocity]."""
     n = MI[H_NPHI]
     m = MI[H_TASK]
-    o = 2 * m + 16 * m * m + N_LAW_SCALARS + n
+    o = _sensor_at(m, n)
     quantum, a, h = LF[o], LF[o + 1], LF[o + 2]
     so = LI[L_SENSOR_AT]
     phi_m = phi + noise
@@ -1611,7 +1623,7 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem, noise):
     sensor = np.zeros(0)
     observed_dm, observed_Pmm = 0.0, 0.0
     if LI[L_SENSOR] == SENSOR_OBSERVER:
-        o = 2 * m + 16 * m * m + N_LAW_SCALARS + n
+        o = _sensor_at(m, n)
         quantum = LF[o]
         phi_m = phi + noise
         if quantum > 0.0:
@@ -1675,7 +1687,7 @@ def control_period(MF, MI, LF, LI, t, xs, desired, ahead, mem, noise):
     amap = MI[MI[H_I_ACT] : MI[H_I_ACT] + n]
     for i in range(n):
         act[i] = torque[amap[i]]
-    limits = LF[2 * m + 16 * m * m + N_LAW_SCALARS : 2 * m + 16 * m * m + N_LAW_SCALARS + n]
+    limits = _torque_limits(LF, m, n)
     if LI[L_ESTIMATOR] == 1:
         # Anti-windup: the estimator regresses on the torque the plant receives.
         for i in range(n):
