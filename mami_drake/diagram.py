@@ -220,7 +220,7 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     state_port, actuation_port = parts.state_port, parts.actuation_port
     builder.Connect(traj.desired_control_output, controller.desired_input)
     estimator = None
-    if hasattr(s.controller, "make_estimator"):
+    if s.controller.estimates_payload:
         # The law's payload estimator, sampled at the control period beside it.
         estimator = builder.AddSystem(
             s.controller.make_estimator(controller_model, period=s.control_period, offset=sample_offset)

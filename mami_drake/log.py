@@ -81,7 +81,7 @@ def collect_log(built: BuiltDiagram, context) -> dict:
     if step_time is not None:
         truth[t >= step_time - 1e-12] *= 1.0 + built.scenario.payload_step
     log["payload_mass_true_at"] = truth
-    log["phi_labels"] = np.array(getattr(model, "phi_labels", model.actuator_names))
+    log["phi_labels"] = np.array(model.phi_labels)
     if built.motor_logger is not None:
         from mami_drake.plants.actuated import motor_log
 

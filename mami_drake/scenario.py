@@ -387,14 +387,14 @@ class Scenario:
         none. Outside it, Theorem 1's bounds do not cover the plant: the run is an experiment,
         not a verification."""
         c = self.controller
-        declares = getattr(c, "bounds", None) == "interval" or hasattr(c, "make_estimator")
+        declares = c.bounds == "interval" or c.estimates_payload
         if not declares:
             return None
         return abs(self.payload_error) <= c.relative_mass_uncertainty * (1.0 + 1e-12)
 
     def torque_limits(self, model) -> np.ndarray:
         """Each actuated joint's torque limit [N m] in phi's order (inf: unlimited)."""
-        macro, micro = getattr(model, "default_torque_limits", (math.inf, math.inf))
+        macro, micro = model.default_torque_limits
         if self.torque_limit_macro is not None:
             macro = self.torque_limit_macro
         if self.torque_limit_micro is not None:

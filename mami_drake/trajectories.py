@@ -211,8 +211,7 @@ def check_planned_torque(mechanism: MacroMicroMechanism, trajectory: TrajectoryP
     ratio = np.abs(torques) / limits
     k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
     if ratio[k, j] > 1.0:
-        names = getattr(mechanism, "actuator_names", None)
-        joint = names[j] if names else f"phi[{j}]"
+        joint = mechanism.actuator_names[j]
         raise InfeasibleMotion(
             f"the planned motion needs {abs(torques[k, j]):.4g} N m at {joint} (limit {limits[j]:.4g} N m) at "
             f"t={ts[k]:.4g} s ({trajectory.describe()}): lower them, or raise the limit"

@@ -233,7 +233,7 @@ def test_kernel_failures_raise_the_reference_errors(models):
         c.compute_period(0.1, bad, desired)
     # A configuration whose loops cannot close: leg angles far outside the workspace.
     far = xs.copy()
-    for i in nominal._phi_q[:3]:
+    for i in nominal.phi_position_indices[:3]:
         far[i] = 2.5
     with pytest.raises(ClosureError, match="cannot close"):
         c.compute_period(0.1, far, desired)
@@ -267,7 +267,7 @@ def test_the_self_check_refuses_a_kernel_that_does_not_reproduce_drake(models):
     MF = k.MF.copy()
     MF[k.MI[K.H_F_MASS]] *= 2.0  # a wrong mass for the first body
     with pytest.raises(KernelUnavailable, match="do not reproduce"):
-        MechanismKernel(MF, k.MI, model)._self_check()
+        MechanismKernel(MF, k.MI, model).check_tree()
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -1,7 +1,8 @@
 """The mechanism interface as one contract, checked on every mechanism the library ships.
 
-Each test reads only the interface (``step``, ``payload_sensitivity``, ``with_payload_mass``,
-the sizes) and Drake's own tree quantities, so a new mechanism passes or fails the same
+Each test reads only the interface (the members of the ``MacroMicroMechanism`` Protocol:
+``step``, ``payload_sensitivity``, ``with_payload_mass``, the sizes, ``plant`` and
+``ball_constraints``) and Drake's own tree quantities, so a new mechanism passes or fails the same
 checks: G and Gdot phidot against finite differences through the closure, the closure's
 velocity in the null space of the constraint Jacobian, I* symmetric positive definite,
 the kinetic energy equal to Drake's, the reduced accelerations equal to the constrained
@@ -44,13 +45,10 @@ def _closure(mech, phi):
 
 def _constraints(mech):
     """(body_A, p_AP, body_B, p_BQ) of each loop closure, from the mechanism's model."""
-    specs = getattr(mech, "ball_constraints", None)
-    if specs is None:
-        specs = mech.mami.ball_constraints
     plant = mech.plant
     return [
         (plant.GetBodyByName(c.body_A), np.asarray(c.p_AP), plant.GetBodyByName(c.body_B), np.asarray(c.p_BQ))
-        for c in specs
+        for c in mech.ball_constraints
     ]
 
 
@@ -77,6 +75,87 @@ def _drake_context(mech, step):
     mech.plant.SetPositions(ctx, step.q)
     mech.plant.SetVelocities(ctx, step.v)
     return ctx
+
+
+def _protocol_members() -> tuple[set[str], set[str]]:
+    """(data members, methods) the Protocol declares (annotations, and functions and properties)."""
+    data = set(MacroMicroMechanism.__annotations__)
+    methods = {
+        name for name, value in vars(MacroMicroMechanism).items()
+        if not name.startswith("_") and (callable(value) or isinstance(value, property))
+    }
+    return data, methods
+
+
+def test_the_protocol_is_the_whole_contract():
+    """The members every consumer reads are declared (a missing declaration would let a probe back in)."""
+    data, methods = _protocol_members()
+    for name in ("payload_body_name", "default_torque_limits", "phi_labels", "actuator_names", "phi_lower",
+                 "phi_upper", "phi_position_indices", "phi_velocity_indices", "prismatic_joints",
+                 "has_joint_forces", "source", "plant", "ball_constraints"):
+        assert name in data, name
+    for name in ("n_phi", "measured", "step", "reduced_state", "compiled_kernel", "joint_spring_force",
+                 "solve_closure", "closure_residual", "inverse", "with_payload_mass", "AddToBuilder"):
+        assert name in methods, name
+
+
+def test_a_class_missing_a_member_is_not_a_mechanism(mechanism):
+    """runtime_checkable isinstance sees every member: the same object without one is refused."""
+    assert isinstance(mechanism, MacroMicroMechanism)
+    data, methods = _protocol_members()
+
+    members = sorted(data | methods)
+    values = {name: getattr(mechanism, name) for name in members}
+    assert isinstance(type("Whole", (), values)(), MacroMicroMechanism)  # the copy itself passes
+    for missing in members:
+        without = type("Without", (), {k: v for k, v in values.items() if k != missing})()
+        assert not isinstance(without, MacroMicroMechanism), missing
+
+
+def test_every_member_answers(mechanism):
+    """Each data member has its declared shape and meaning; each method runs on this mechanism."""
+    m = mechanism
+    n = m.n_phi
+    assert len(m.actuator_names) == len(m.phi_labels) == n
+    assert all(isinstance(x, str) and x for x in (*m.actuator_names, *m.phi_labels))
+    assert m.plant.HasBodyNamed(m.payload_body_name)
+    assert m.plant.GetBodyByName(m.payload_body_name).default_mass() == pytest.approx(m.payload_mass, rel=1e-12)
+    macro, micro = m.default_torque_limits
+    assert macro > 0 and micro > 0
+    assert set(m.prismatic_joints) <= set(m.actuator_names)
+    assert isinstance(m.has_joint_forces, bool)
+    assert m.source is None or m.source.is_file()
+    # The measured-state mapping has one meaning: phi = q[phi_position_indices], phidot = v[phi_velocity_indices].
+    plant = m.plant
+    q_index = np.array([plant.GetJointByName(j).position_start() for j in m.actuator_names])
+    v_index = np.array([plant.GetJointByName(j).velocity_start() for j in m.actuator_names])
+    np.testing.assert_array_equal(m.phi_position_indices, q_index)
+    np.testing.assert_array_equal(m.phi_velocity_indices, v_index)
+    assert m.num_positions == plant.num_positions() and m.num_velocities == plant.num_velocities()
+    x = np.arange(m.num_positions + m.num_velocities, dtype=float)
+    meas = m.measured(x)
+    np.testing.assert_array_equal(meas.phi, x[m.phi_position_indices])
+    np.testing.assert_array_equal(meas.phidot, x[m.num_positions + m.phi_velocity_indices])
+    # The closure and its residual; the joint forces (zero unless declared).
+    (phi, phidot), = _states(m, seed=8, n=1)
+    hint = _closure(m, phi)
+    sol = m.solve_closure(phi, hint)
+    np.testing.assert_array_equal(sol.q[m.phi_position_indices], phi)
+    assert m.closure_residual(sol.q) <= 1e-12  # the Newton tolerance (1e-13 m) with rounding
+    force = m.joint_spring_force(phi, phidot, hint)
+    assert force.shape == (n,)
+    if not m.has_joint_forces:
+        np.testing.assert_array_equal(force, np.zeros(n))
+    # The compiled kernel: a packed kernel, or KernelUnavailable naming why.
+    from mami_drake.kernels.mechanism import KernelUnavailable, MechanismKernel
+
+    try:
+        kernel = m.compiled_kernel()
+    except KernelUnavailable as exc:
+        assert m.prismatic_joints or m.has_joint_forces, exc
+        assert str(exc)
+    else:
+        assert isinstance(kernel, MechanismKernel) and kernel is m.compiled_kernel()
 
 
 def test_sizes_and_limits(mechanism):

@@ -49,7 +49,7 @@ def _home_state(model, dphi=None):
     phi = model.phi0.copy() if dphi is None else model.phi0 + dphi
     sol = model.inverse(model.home_pose)
     q = sol.q.copy()
-    meas_q = np.asarray(model._phi_q)
+    meas_q = np.asarray(model.phi_position_indices)
     q[meas_q] = phi
     return np.concatenate([q, np.zeros(model.num_velocities)])
 

@@ -140,15 +140,12 @@ class PoseKinematics:
 
     def __init__(self, model: MacroMicroMechanism):
         self.model = model
-        self.kernel = None
-        get = getattr(model, "compiled_kernel", None)
-        if get is not None:
-            from mami_drake.kernels.mechanism import KernelUnavailable
+        from mami_drake.kernels.mechanism import KernelUnavailable
 
-            try:
-                self.kernel = get()
-            except KernelUnavailable:
-                self.kernel = None
+        try:
+            self.kernel = model.compiled_kernel()
+        except KernelUnavailable:
+            self.kernel = None
 
     def evaluate(self, plant_state, *, phi=None, phidot=None, scratch=None):
         """(u, G, I*) at the plant state (phi, phidot from it unless given; the state's passive

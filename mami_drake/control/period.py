@@ -80,7 +80,7 @@ def pack_controller(settings, model, *, true_model=None, hold: float | None, per
     LF_law, LI_law = pack_law_block(settings, model, true_model=true_model)
     n = model.n_phi
     m_nom = float(model.payload_mass)
-    has_estimator = hasattr(settings, "make_estimator")
+    has_estimator = settings.estimates_payload
     EF = np.zeros(N_EF)
     if has_estimator:
         EF = estimator_constants(settings.estimator, period, n, m_nom, settings.relative_mass_uncertainty)

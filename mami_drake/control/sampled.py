@@ -59,7 +59,7 @@ _WARNED: set = set()
 
 
 def _warn_not_compiled(settings) -> None:
-    name = getattr(settings, "name", type(settings).__name__)
+    name = settings.name
     if name not in _WARNED:
         _WARNED.add(name)
         warnings.warn(f"the {name!r} law has no compiled kernel (its settings class has no `kernel`); its "
@@ -150,7 +150,7 @@ class SampledMamiController(LeafSystem):
         self.reference = MamiController(settings=settings, model=model, true_model=true_model, hold=hold)
         self.diagnostics_layout = self.reference.diagnostics_layout
         self.estimator = None
-        if hasattr(settings, "make_estimator"):
+        if settings.estimates_payload:
             self.estimator = settings.make_estimator(model, period=self.period)
         n = model.n_phi
         self._n = n
@@ -232,7 +232,7 @@ class SampledMamiController(LeafSystem):
         from mami_drake.control.period import compiled_period, pack_controller
         from mami_drake.kernels.mechanism import KernelUnavailable
 
-        spec = getattr(type(settings), "kernel", None)
+        spec = type(settings).kernel
         law = self.reference.law
         if spec is None or not (isinstance(law, KernelLaw) and law.function is spec.function):
             # No kernel, or a law built otherwise (e.g. a plug-in subclass with its own build).
@@ -240,10 +240,7 @@ class SampledMamiController(LeafSystem):
             _warn_not_compiled(settings)
             return
         try:
-            get = getattr(model, "compiled_kernel", None)
-            if get is None:
-                raise KernelUnavailable(f"mechanism {model.name!r} has no compiled kernel")
-            mech = get()
+            mech = model.compiled_kernel()
         except KernelUnavailable as exc:
             self.kernel_unavailable_reason = str(exc)
             return
@@ -365,15 +362,8 @@ class SampledMamiController(LeafSystem):
         """The plant state with the actuated angles and rates replaced by the measured ones."""
         out = np.array(xs, dtype=float)
         model = self.model
-        phi_q = getattr(model, "_phi_q", None)
-        phi_v = getattr(model, "_phi_v", None)
-        if phi_q is None or phi_v is None:
-            raise ValueError(f"mechanism {model.name!r} does not expose its actuated coordinates' indices")
-        out[np.asarray(phi_q)] = phi
-        nq = model.num_positions
-        v_index = np.asarray(phi_v)
-        # ParallelMechanism's _phi_v indexes the state vector; DrakeMechanism's the velocities.
-        out[v_index if v_index.min() >= nq else nq + v_index] = phidot
+        out[np.asarray(model.phi_position_indices)] = phi
+        out[model.num_positions + np.asarray(model.phi_velocity_indices)] = phidot
         return out
 
     def _noise(self, context):

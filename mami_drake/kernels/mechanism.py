@@ -4,15 +4,16 @@
 vertical, what the reduced dynamics need: every body's mass, its rotational inertia about
 its centre of mass, and its chain of joints from the world with the home vectors between
 their pivots (the home is q = 0). :class:`MechanismKernel` packs that with the closure's
-geometry, and checks once, at construction, that the compiled model reproduces the
-mechanism's reference implementation (Drake's mass matrix and bias term, the closure, the
-task terms); a mechanism it cannot reproduce is refused with :class:`KernelUnavailable`,
-and the caller keeps the Python path.
+geometry, and :class:`Packer` the header layout; a mechanism packs itself with them (its
+``compiled_kernel``: this layer never reads a mechanism's internals) and checks once that the
+compiled model reproduces its reference implementation (:meth:`MechanismKernel.check_tree`:
+Drake's mass matrix and bias term; :meth:`MechanismKernel.check_step`: the closure and the task
+terms); a mechanism it cannot reproduce is refused with :class:`KernelUnavailable`, and the
+caller keeps the Python path.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +21,9 @@ from pydrake.multibody.tree import BodyIndex, RevoluteJoint, WeldJoint
 
 from mami_drake.kernels import compiled as K
 
-__all__ = ["KernelUnavailable", "MechanismKernel", "PlanarTree", "planar_tree"]
+__all__ = [
+    "KernelUnavailable", "MechanismKernel", "Packer", "PlanarTree", "home_context", "planar_tree", "point_chains",
+]
 
 
 class KernelUnavailable(RuntimeError):
@@ -134,7 +137,36 @@ def planar_tree(plant, *, tolerance: float = 1e-12) -> PlanarTree:
     )
 
 
-class _Packer:
+def point_chains(plant, points) -> dict:
+    """The chains of planar points for the compiled point kinematics: for each (body, home world
+    position p_W) of ``points``, the joints from the world to the body and the home vectors between
+    their pivots (the home is q = 0). Returns the packed arrays (``start``, ``joint``, ``sign``,
+    ``d``, ``base``); KernelUnavailable when a chain is not planar."""
+    ctx = _zero_context(plant)
+    joint_of_child = _joint_of_child(plant)
+    pstart, pjoint, psign, pd, pbase = [0], [], [], [], []
+    for body, p_W in points:
+        entries, base = _chain(plant, ctx, joint_of_child, body, p_W)
+        for j, sg, d in entries:
+            pjoint.append(j)
+            psign.append(sg)
+            pd.append(d)
+        pstart.append(len(pjoint))
+        pbase.append(base)
+    return {"start": pstart, "joint": pjoint, "sign": psign, "d": np.array(pd).reshape(-1, 2),
+            "base": np.array(pbase)}
+
+
+def home_context(plant):
+    """A context of ``plant`` at q = 0 (the home of :func:`planar_tree` and :func:`point_chains`)."""
+    return _zero_context(plant)
+
+
+class Packer:
+    """Builds a mechanism's packed arrays: header slots (``K.H_*``) pointing into ``MF``
+    (floats) and ``MI`` (integers). A mechanism packs itself with it (its
+    ``compiled_kernel``); this layer knows the layout, not the mechanism."""
+
     def __init__(self):
         self.f: list[np.ndarray] = []
         self.nf = 0
@@ -159,34 +191,36 @@ class _Packer:
         MI = np.concatenate([self.header, *self.i])
         return MF, MI
 
-
-def _pack_sizes_and_tree(p: _Packer, kind: int, model, tree: PlanarTree, *, max_iterations: int,
-                         tolerance: float) -> None:
-    """The header sizes, the tree's dynamics arrays, phi0 and the index maps both kinds share."""
-    p.header[K.H_KIND] = kind
-    p.header[K.H_NQ] = model.num_positions
-    p.header[K.H_NV] = model.num_velocities
-    p.header[K.H_NPHI] = model.n_phi
-    p.header[K.H_NMACRO] = model.n_macro
-    p.header[K.H_TASK] = model.task_dim
-    p.header[K.H_MAXIT] = max_iterations
-    p.header[K.H_NB] = tree.mass.size
-    p.floats(K.H_F_TOL, [tolerance])
-    p.floats(K.H_F_MASS, tree.mass)
-    p.floats(K.H_F_IZZ, tree.izz)
-    p.floats(K.H_F_CSIGN, tree.chain_sign)
-    p.floats(K.H_F_CD, tree.chain_d)
-    p.floats(K.H_F_PHI0, model.phi0)
-    p.ints(K.H_I_CSTART, tree.chain_start)
-    p.ints(K.H_I_CJOINT, tree.chain_joint)
-    p.ints(K.H_I_ACT, model.actuator_phi_indices)
+    def sizes_and_tree(self, kind: int, model, tree: PlanarTree, *, max_iterations: int,
+                       tolerance: float) -> None:
+        """The header sizes, the tree's dynamics arrays, phi0 and the actuator map every kind
+        shares (``model``: read through the mechanism interface)."""
+        self.header[K.H_KIND] = kind
+        self.header[K.H_NQ] = model.num_positions
+        self.header[K.H_NV] = model.num_velocities
+        self.header[K.H_NPHI] = model.n_phi
+        self.header[K.H_NMACRO] = model.n_macro
+        self.header[K.H_TASK] = model.task_dim
+        self.header[K.H_MAXIT] = max_iterations
+        self.header[K.H_NB] = tree.mass.size
+        self.floats(K.H_F_TOL, [tolerance])
+        self.floats(K.H_F_MASS, tree.mass)
+        self.floats(K.H_F_IZZ, tree.izz)
+        self.floats(K.H_F_CSIGN, tree.chain_sign)
+        self.floats(K.H_F_CD, tree.chain_d)
+        self.floats(K.H_F_PHI0, model.phi0)
+        self.ints(K.H_I_CSTART, tree.chain_start)
+        self.ints(K.H_I_CJOINT, tree.chain_joint)
+        self.ints(K.H_I_ACT, model.actuator_phi_indices)
 
 
 class MechanismKernel:
     """A mechanism packed for the compiled kernel: ``MF`` (floats), ``MI`` (integers).
 
-    Built with :meth:`from_parallel`; the methods call the compiled functions and return
-    plain arrays (the tests compare them with the mechanism's reference implementation).
+    A mechanism builds it in its ``compiled_kernel`` (with :class:`Packer`) and checks it
+    (:meth:`check_tree`, :meth:`check_step`); the methods call the compiled functions and
+    return plain arrays (the tests compare them with the mechanism's reference
+    implementation). ``model`` is read through the mechanism interface only.
     """
 
     def __init__(self, MF: np.ndarray, MI: np.ndarray, model):
@@ -194,99 +228,7 @@ class MechanismKernel:
         self.MI = MI
         self.model = model
 
-    @classmethod
-    def from_parallel(cls, model) -> MechanismKernel:
-        """The paper's parallel mechanism (closed-form closure, Drake-extracted dynamics)."""
-        kin = model.kinematics
-        if not model.dynamics._gravity_free:
-            raise KernelUnavailable("gravity does work on this mechanism (the kernel has no gravity term)")
-        tree = planar_tree(model.plant)
-        p = _Packer()
-        _pack_sizes_and_tree(p, K.KIND_PARALLEL, model, tree, max_iterations=kin.max_iterations,
-                             tolerance=kin.tolerance)
-        p.floats(K.H_F_GEOM, np.array(kin._geometry))
-        p.floats(K.H_F_YHOME, kin.y_home)
-        p.floats(K.H_F_W, model.plate_gyration)
-        (l1, l2, l3), (s1, s2, s3), (e1, e2, e3), v = kin._q_slots
-        p.ints(K.H_I_QSLOT, [l1, l2, l3, s1, s2, s3, e1, e2, e3, v])
-        p.ints(
-            K.H_I_VSLOT,
-            [*kin._v_index_l, *kin._v_index_s, *kin._v_index_e, kin._v_index_v],
-        )
-        p.ints(K.H_I_PHIX, model._phi_q)
-        p.ints(K.H_I_PHIDOTX, model._phi_v)
-        kernel = cls(*p.arrays(), model)
-        kernel._self_check()
-        return kernel
-
-    @classmethod
-    def from_drake(cls, mech) -> MechanismKernel:
-        """A generic mechanism (:class:`~mami_drake.mechanisms.generic.DrakeMechanism`) whose
-        plant is a planar tree of revolute joints about the vertical, its loops closed by
-        point (ball) constraints with as many planar rows as passive coordinates."""
-        plant = mech.plant
-        g = plant.gravity_field().gravity_vector()
-        if np.linalg.norm(g[:2]) > 1e-12 * max(1.0, float(np.linalg.norm(g))):
-            raise KernelUnavailable("gravity has a component in the plane of motion")
-        n_loops = mech._n_loops
-        if 2 * n_loops != mech._pas_v.size:
-            raise KernelUnavailable(
-                f"{n_loops} planar loops give {2 * n_loops} rows for {mech._pas_v.size} passive coordinates"
-            )
-        tree = planar_tree(plant)
-        ctx = _zero_context(plant)
-        joint_of_child = _joint_of_child(plant)
-        # Points: the end-effector frame's origin, then P_k (on A_k) and Q_k (on B_k) per loop.
-        points = [(mech._ee.body(), mech._ee.CalcPoseInWorld(ctx).translation())]
-        for frame_A, p_AP, frame_B, p_BQ in mech._loops:
-            points.append((frame_A.body(), frame_A.CalcPoseInWorld(ctx).multiply(np.ravel(p_AP))))
-            points.append((frame_B.body(), frame_B.CalcPoseInWorld(ctx).multiply(np.ravel(p_BQ))))
-        R_E = mech._ee.CalcPoseInWorld(ctx).rotation().matrix()
-        if abs(R_E[2, 2] - 1.0) > 1e-12:
-            raise KernelUnavailable("the end-effector frame's z axis is not world +z at home")
-        pstart, pjoint, psign, pd, pbase = [0], [], [], [], []
-        for body, p_W in points:
-            entries, base = _chain(plant, ctx, joint_of_child, body, p_W)
-            for j, sg, d in entries:
-                pjoint.append(j)
-                psign.append(sg)
-                pd.append(d)
-            pstart.append(len(pjoint))
-            pbase.append(base)
-        # The unit-payload tree: the payload at unit mass (its unit inertia fixed), nothing else.
-        mass_u = (tree.body_index == int(mech._payload.index())).astype(float)
-        izz_u = np.where(mass_u > 0, tree.izz / np.where(tree.mass > 0, tree.mass, 1.0), 0.0)
-        rotor = np.zeros(plant.num_velocities())
-        for a in plant.GetJointActuatorIndices():
-            act = plant.get_joint_actuator(a)
-            rotor[act.joint().velocity_start()] += act.default_reflected_inertia()
-        yaw_q0 = math.atan2(R_E[1, 0], R_E[0, 0])
-        p = _Packer()
-        _pack_sizes_and_tree(p, K.KIND_PLANAR, mech, tree, max_iterations=mech.max_iterations,
-                             tolerance=mech.tolerance)
-        p.header[K.H_NPOINTS] = len(points)
-        p.header[K.H_NLOOPS] = n_loops
-        p.header[K.H_NPAS] = mech._pas_v.size
-        p.floats(K.H_F_MASSU, mass_u)
-        p.floats(K.H_F_IZZU, izz_u)
-        p.floats(K.H_F_ROTOR, rotor)
-        p.floats(K.H_F_PSIGN, psign)
-        p.floats(K.H_F_PD, np.array(pd).reshape(-1, 2))
-        p.floats(K.H_F_PBASE, np.array(pbase))
-        p.floats(K.H_F_QHOME, mech.home.q)
-        p.floats(K.H_F_THETA0, [mech._yaw0 - yaw_q0])
-        p.ints(K.H_I_PHIX, mech._phi_q)
-        p.ints(K.H_I_PHIDOTX, mech.num_positions + mech._phi_v)
-        p.ints(K.H_I_PSTART, pstart)
-        p.ints(K.H_I_PJOINT, pjoint)
-        p.ints(K.H_I_PASQ, mech._pas_q)
-        p.ints(K.H_I_PASV, mech._pas_v)
-        kernel = cls(*p.arrays(), mech)
-        kernel._self_check()
-        kernel._step_check()
-        return kernel
-
-    def _step_check(self, rtol: float = 1e-9) -> None:
+    def check_step(self, rtol: float = 1e-9) -> None:
         """The compiled step against the mechanism's at home with a seeded velocity."""
         model = self.model
         rng = np.random.default_rng(20261214)
@@ -335,7 +277,7 @@ class MechanismKernel:
             np.asarray(y0, dtype=float), float(dm),
         )
 
-    def _self_check(self, rtol: float = 1e-9) -> None:
+    def check_tree(self, rtol: float = 1e-9) -> None:
         """The compiled tree dynamics against Drake's, at home and two seeded random states."""
         plant = self.model.plant
         ctx = plant.CreateDefaultContext()

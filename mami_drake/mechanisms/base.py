@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -259,9 +260,29 @@ class MacroMicroMechanism(Protocol):
         actuator_names: the actuated joints' names in phi's order.
         actuator_phi_indices: for each plant actuator (in the plant's order), its index in
             phi: ``u_plant = T_phi[actuator_phi_indices]``.
+        phi_labels: how tables and figures name phi's entries, in phi's order (the paper's
+            phi_1 .. phi_6 for its mechanism; the joint names otherwise).
         phi_lower, phi_upper: joint position limits in phi's order (+-inf where none).
+        phi_position_indices: phi's entries in the plant's q: ``phi = q[phi_position_indices]``.
+        phi_velocity_indices: phidot's entries in the plant's v (not in the state x = (q, v)):
+            ``phidot = v[phi_velocity_indices]``, so ``x[num_positions + phi_velocity_indices]``.
         payload_mass: the payload body's mass in this model [kg].
+        payload_body_name: the name of the plant body whose mass is the payload.
+        default_torque_limits: (macro, micro): the largest |torque| of each group's actuators
+            [N m] (N for a prismatic joint) when a scenario sets none; inf: unlimited.
+        prismatic_joints: the names of the actuated joints that slide (their phi in m, their
+            effort in N); the others turn. Empty for a mechanism of revolute joints.
+        has_joint_forces: whether N (Eq. 1) holds joint springs or joint damping
+            (:meth:`joint_spring_force`).
+        source: the mechanism description file (YAML) the mechanism was read from, which may
+            hold its ``actuation:`` section; None for a mechanism built in code.
         num_positions, num_velocities: sizes of the plant's q and v (its state layout).
+        plant: a finalized, continuous, query-only Drake ``MultibodyPlant`` of the mechanism
+            (the tree the reduced dynamics are projected from; checks read Drake's quantities
+            from it). Nothing may change it.
+        ball_constraints: the loop closures as written in the model: each has ``body_A``,
+            ``p_AP`` (point P in body A), ``body_B``, ``p_BQ``; P and Q coincide on the closure.
+            Empty for a tree.
     """
 
     name: str
@@ -272,17 +293,51 @@ class MacroMicroMechanism(Protocol):
     home_pose: np.ndarray
     actuator_names: tuple[str, ...]
     actuator_phi_indices: np.ndarray
+    phi_labels: tuple[str, ...]
     phi_lower: np.ndarray
     phi_upper: np.ndarray
+    phi_position_indices: np.ndarray
+    phi_velocity_indices: np.ndarray
     payload_mass: float
+    payload_body_name: str
+    default_torque_limits: tuple[float, float]
+    prismatic_joints: tuple[str, ...]
+    has_joint_forces: bool
+    source: Path | None
     num_positions: int
     num_velocities: int
+    plant: Any
+    ball_constraints: tuple[Any, ...]
 
     @property
     def n_phi(self) -> int: ...
 
     def measured(self, plant_state) -> Measurement:
-        """phi, phidot (and a warm start) from the plant's state (q, v)."""
+        """phi, phidot (and a warm start) from the plant's state (q, v): phi =
+        q[phi_position_indices], phidot = v[phi_velocity_indices]."""
+
+    def solve_closure(self, phi, hint=None) -> ClosureSolution:
+        """The assembled configuration at phi (Newton warm-started from ``hint``, a nearby
+        ClosureSolution, else from the home closure). Raises ClosureError when it cannot close."""
+
+    def closure_residual(self, q) -> float:
+        """The largest loop opening [m] of a plant configuration q (0 for a tree)."""
+
+    def joint_spring_force(self, phi, phidot, hint=None, *, scratch=None) -> np.ndarray:
+        """T_k (n_phi): the joint springs' and dampers' generalized force in phi's coordinates
+        at (phi, phidot) on the closure; N (Eq. 1) already holds -T_k. Zero when
+        :attr:`has_joint_forces` is False."""
+
+    def compiled_kernel(self) -> Any:
+        """This mechanism packed for the compiled kernel (a
+        :class:`~mami_drake.kernels.mechanism.MechanismKernel`), built and checked against
+        the mechanism once per object.
+
+        Raises:
+            KernelUnavailable (:mod:`mami_drake.kernels.mechanism`): the kernel cannot
+                reproduce this mechanism (the message says why); callers then run the
+                Python path.
+        """
 
     def make_scratch(self) -> Any:
         """A new scratch object (e.g. Drake plant contexts) for :meth:`step` and

@@ -162,6 +162,7 @@ class DrakeMechanism(DrakeSolvers):
         self.tolerance = float(tolerance)
         self.max_iterations = int(max_iterations)
         self._payload_override = None if payload_mass is None else float(payload_mass)
+        self._kernel = None  # compiled_kernel(), packed on first use
         root, self._file_type = parse_xml(desc)
         self.ball_constraints = ball_constraints(desc, root, self._file_type)
         if self._payload_override is not None:
@@ -325,6 +326,14 @@ class DrakeMechanism(DrakeSolvers):
         self.phi_upper = np.array([j.position_upper_limits()[0] for j in joints])
         self._phi_q = np.array([j.position_start() for j in joints], dtype=int)
         self._phi_v = np.array([j.velocity_start() for j in joints], dtype=int)
+        self.phi_position_indices = self._phi_q.copy()
+        """phi's entries in the plant's q: phi = q[phi_position_indices]."""
+        self.phi_velocity_indices = self._phi_v.copy()
+        """phidot's entries in the plant's v: phidot = v[phi_velocity_indices]."""
+        self.phi_labels = self.actuator_names
+        """The joints' names (a generic mechanism has no paper numbering)."""
+        self.source = desc.source
+        """The description file this mechanism was read from (None when built in code)."""
         self._pas_q = np.setdiff1d(np.arange(self.num_positions), self._phi_q)
         self._pas_v = np.setdiff1d(np.arange(self.num_velocities), self._phi_v)
         self._q_default = plant.GetDefaultPositions()
@@ -752,7 +761,7 @@ class DrakeMechanism(DrakeSolvers):
         Raises:
             KernelUnavailable: the mechanism is not of that kind (the message says why).
         """
-        if getattr(self, "_kernel", None) is None:
+        if self._kernel is None:
             from mami_drake.kernels.mechanism import KernelUnavailable, MechanismKernel
 
             if self.prismatic_joints or self.has_joint_forces:
@@ -766,8 +775,66 @@ class DrakeMechanism(DrakeSolvers):
                     "of revolute joints without joint forces, so this mechanism runs on the Python path"
                 )
 
-            self._kernel = MechanismKernel.from_drake(self)
+            self._kernel = self._pack_kernel(MechanismKernel)
         return self._kernel
+
+    def _pack_kernel(self, kernel_class):
+        """The packed planar tree with its point loops, the end-effector point and the
+        unit-payload tree, checked against this implementation (tree dynamics and the step)."""
+        from mami_drake.kernels import compiled as K
+        from mami_drake.kernels.mechanism import KernelUnavailable, Packer, home_context, planar_tree, point_chains
+
+        plant = self.plant
+        g = plant.gravity_field().gravity_vector()
+        if np.linalg.norm(g[:2]) > 1e-12 * max(1.0, float(np.linalg.norm(g))):
+            raise KernelUnavailable("gravity has a component in the plane of motion")
+        n_loops = self._n_loops
+        if 2 * n_loops != self._pas_v.size:
+            raise KernelUnavailable(
+                f"{n_loops} planar loops give {2 * n_loops} rows for {self._pas_v.size} passive coordinates"
+            )
+        tree = planar_tree(plant)
+        ctx = home_context(plant)
+        # Points: the end-effector frame's origin, then P_k (on A_k) and Q_k (on B_k) per loop.
+        points = [(self._ee.body(), self._ee.CalcPoseInWorld(ctx).translation())]
+        for frame_A, p_AP, frame_B, p_BQ in self._loops:
+            points.append((frame_A.body(), frame_A.CalcPoseInWorld(ctx).multiply(np.ravel(p_AP))))
+            points.append((frame_B.body(), frame_B.CalcPoseInWorld(ctx).multiply(np.ravel(p_BQ))))
+        R_E = self._ee.CalcPoseInWorld(ctx).rotation().matrix()
+        if abs(R_E[2, 2] - 1.0) > 1e-12:
+            raise KernelUnavailable("the end-effector frame's z axis is not world +z at home")
+        chains = point_chains(plant, points)
+        # The unit-payload tree: the payload at unit mass (its unit inertia fixed), nothing else.
+        mass_u = (tree.body_index == int(self._payload.index())).astype(float)
+        izz_u = np.where(mass_u > 0, tree.izz / np.where(tree.mass > 0, tree.mass, 1.0), 0.0)
+        rotor = np.zeros(plant.num_velocities())
+        for a in plant.GetJointActuatorIndices():
+            act = plant.get_joint_actuator(a)
+            rotor[act.joint().velocity_start()] += act.default_reflected_inertia()
+        yaw_q0 = math.atan2(R_E[1, 0], R_E[0, 0])
+        p = Packer()
+        p.sizes_and_tree(K.KIND_PLANAR, self, tree, max_iterations=self.max_iterations, tolerance=self.tolerance)
+        p.header[K.H_NPOINTS] = len(points)
+        p.header[K.H_NLOOPS] = n_loops
+        p.header[K.H_NPAS] = self._pas_v.size
+        p.floats(K.H_F_MASSU, mass_u)
+        p.floats(K.H_F_IZZU, izz_u)
+        p.floats(K.H_F_ROTOR, rotor)
+        p.floats(K.H_F_PSIGN, chains["sign"])
+        p.floats(K.H_F_PD, chains["d"])
+        p.floats(K.H_F_PBASE, chains["base"])
+        p.floats(K.H_F_QHOME, self.home.q)
+        p.floats(K.H_F_THETA0, [self._yaw0 - yaw_q0])
+        p.ints(K.H_I_PHIX, self._phi_q)
+        p.ints(K.H_I_PHIDOTX, self.num_positions + self._phi_v)
+        p.ints(K.H_I_PSTART, chains["start"])
+        p.ints(K.H_I_PJOINT, chains["joint"])
+        p.ints(K.H_I_PASQ, self._pas_q)
+        p.ints(K.H_I_PASV, self._pas_v)
+        kernel = kernel_class(*p.arrays(), self)
+        kernel.check_tree()
+        kernel.check_step()
+        return kernel
 
     def with_payload_mass(self, mass: float) -> DrakeMechanism:
         """The same mechanism with the payload body's mass (inertia scaled with it) set to ``mass``."""

@@ -175,14 +175,13 @@ P_DAMP, P_FC, P_FS, P_VS, P_VISC, P_VREG = P["D"], P["Fc"], P["Fs"], P["vs"], P[
 
 
 def state_indices(model: MacroMicroMechanism) -> tuple[np.ndarray, np.ndarray]:
-    """(phi's indices in the plant's q, phidot's in its v), read through ``model.measured``
-    (which selects phi and phidot out of a plant state): the actuated coordinates' places."""
+    """(phi's indices in the plant's q, phidot's in its v): the mechanism's
+    ``phi_position_indices`` and ``phi_velocity_indices``."""
     nq, nv = model.num_positions, model.num_velocities
-    probe = model.measured(np.arange(nq + nv, dtype=float))
-    iq = np.asarray(np.rint(probe.phi), dtype=int)
-    iv = np.asarray(np.rint(probe.phidot), dtype=int) - nq
+    iq = np.asarray(model.phi_position_indices, dtype=int)
+    iv = np.asarray(model.phi_velocity_indices, dtype=int)
     if not (np.all((iq >= 0) & (iq < nq)) and np.all((iv >= 0) & (iv < nv))):
-        raise ValueError(f"{model.name}: measured() is not a selection of the plant state")
+        raise ValueError(f"{model.name}: phi_position_indices / phi_velocity_indices are not in the plant's q / v")
     return iq, iv
 
 
@@ -431,7 +430,7 @@ def scenario_actuation(scenario, model) -> Actuation:
     if a == "ideal":
         return Actuation.ideal_for(model)
     if a is None:
-        source = getattr(getattr(model, "description", None), "source", None)
+        source = model.source
         return load_actuation(source, model) if source is not None else Actuation.ideal_for(model)
     return load_actuation(a, model)
 

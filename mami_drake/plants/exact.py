@@ -109,7 +109,7 @@ class ReducedPlant(LeafSystem):
         self._n = n
         self._actuator_phi = np.asarray(model.actuator_phi_indices, dtype=int)
         self._kernel = None
-        if compiled and hasattr(model, "compiled_kernel"):
+        if compiled:
             from mami_drake.kernels.mechanism import KernelUnavailable
 
             try:
@@ -131,9 +131,9 @@ class ReducedPlant(LeafSystem):
         self._warm_start = self.DeclareDiscreteState(q0)
         self._warm_start_index = int(self._warm_start)
         # The joint ranges, checked once per accepted step (the plant has no stops to enforce them).
-        self._phi_lower = np.asarray(getattr(model, "phi_lower", np.full(n, -np.inf)), dtype=float)
-        self._phi_upper = np.asarray(getattr(model, "phi_upper", np.full(n, np.inf)), dtype=float)
-        self._joint_names = tuple(getattr(model, "actuator_names", ()))
+        self._phi_lower = np.asarray(model.phi_lower, dtype=float)
+        self._phi_upper = np.asarray(model.phi_upper, dtype=float)
+        self._joint_names = tuple(model.actuator_names)
         if not joint_ranges:  # free dynamics (checks of the equations themselves): no ranges
             self._phi_lower = np.full(n, -np.inf)
             self._phi_upper = np.full(n, np.inf)

@@ -92,7 +92,7 @@ def settings_from_scenario(s) -> CertificateSettings:
     c = s.controller
     lambdas = tuple(getattr(c, "lambdas", (10.0, 10.0)))
     return CertificateSettings(
-        law=_law_key(c.name, getattr(c, "bounds", None), getattr(c, "form", None)),
+        law=_law_key(c.name, c.bounds, c.form),
         lambdas=lambdas, period=float(s.control_period), compensated=bool(s.compensates_hold),
         relative_mass_uncertainty=float(getattr(c, "relative_mass_uncertainty", 0.2)),
         amplitude=float(s.amplitude), frequency=float(s.frequency),

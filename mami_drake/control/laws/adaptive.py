@@ -27,7 +27,7 @@ import numpy as np
 from mami_drake.control.common import augmented, stabilizing
 from mami_drake.control.estimation import EstimatorSettings, PayloadEstimator
 from mami_drake.control.gains import DEFAULT_Q_SCALE, FeedbackGains
-from mami_drake.control.laws.base import KernelLaw, register_law
+from mami_drake.control.laws.base import KernelLaw, LawSettingsBase, register_law
 from mami_drake.control.laws.params import LAW_M_NOMINAL, LI_NDIAG, LawKernel, law_lambdas, law_P, law_scalar
 from mami_drake.control.laws.robust import Robust, robust_term
 from mami_drake.kernels.jit import BAD_ESTIMATE, SINGULAR_JACOBIAN, njit
@@ -38,13 +38,14 @@ __all__ = ["Adaptive", "adaptive_kernel"]
 
 @register_law
 @dataclass(frozen=True)
-class Adaptive:
+class Adaptive(LawSettingsBase):
     """Settings of the adaptive controller (docs/adaptive.md)."""
 
     name: ClassVar[str] = "adaptive"
     label: ClassVar[str] = "adaptive (estimate + robust)"
     augmented_error_law: ClassVar[bool] = True
     hold_compensation_default: ClassVar[bool] = True
+    estimates_payload: ClassVar[bool] = True
     kernel: ClassVar[LawKernel]
 
     lambdas: tuple[float, ...] = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)

@@ -29,7 +29,16 @@ import numpy as np
 from mami_drake.control.gains import FeedbackGains
 from mami_drake.mechanisms.base import MacroMicroMechanism, ModelStep
 
-__all__ = ["ControlLaw", "KernelLaw", "LawOutput", "LawSettings", "LAWS", "register_law", "law_settings_class"]
+__all__ = [
+    "ControlLaw",
+    "KernelLaw",
+    "LawOutput",
+    "LawSettings",
+    "LawSettingsBase",
+    "LAWS",
+    "register_law",
+    "law_settings_class",
+]
 
 
 @dataclass
@@ -63,7 +72,8 @@ class ControlLaw(Protocol):
 
 
 class LawSettings(Protocol):
-    """The settings of one law: a frozen dataclass, one member of the tagged union."""
+    """The settings of one law: a frozen dataclass, one member of the tagged union, deriving
+    from :class:`LawSettingsBase` (the optional members' neutral defaults)."""
 
     name: ClassVar[str]
     """The law's name on the command line and in the registry."""
@@ -79,12 +89,38 @@ class LawSettings(Protocol):
         """The law on the controller's model (``true_model``: the plant's, for oracles)."""
 
 
+class LawSettingsBase:
+    """The neutral defaults of the optional members of :class:`LawSettings`, so that code
+    reading a law's settings asks them instead of probing with ``getattr``/``hasattr``.
+
+    Every shipped settings class derives from it (a frozen dataclass may: these are class
+    attributes, not fields); a law overrides what it has (e.g. ``bounds`` as a field).
+    """
+
+    kernel: ClassVar = None
+    """The law's :class:`~mami_drake.control.laws.params.LawKernel`; None: the law runs on the
+    Python path only (and says so once)."""
+    bounds: ClassVar[str | None] = None
+    """"oracle" or "interval" for a law with uncertainty bounds (Theorem 1); None: none."""
+    form: ClassVar[str | None] = None
+    """"weighted" or "paper" for a law with both forms of Theorem 1; None: one form."""
+    estimates_payload: ClassVar[bool] = False
+    """True for a law with a payload estimator (then it has ``make_estimator``)."""
+
+
 LAWS: dict[str, type] = {}
 """name -> settings class of every registered law, in registration order."""
 
 
 def register_law(cls):
-    """Class decorator: registers a law's settings class under ``cls.name``."""
+    """Class decorator: registers a law's settings class under ``cls.name``.
+
+    Raises:
+        TypeError: the class does not derive from :class:`LawSettingsBase` (whose members
+            the controllers, the scenario and the certificate read).
+    """
+    if not (isinstance(cls, type) and issubclass(cls, LawSettingsBase)):
+        raise TypeError(f"a law's settings class must derive from LawSettingsBase, got {cls!r}")
     name = cls.name
     if name in LAWS and LAWS[name] is not cls:
         raise ValueError(f"a control law named {name!r} is already registered ({LAWS[name].__name__})")

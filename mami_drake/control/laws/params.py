@@ -103,8 +103,8 @@ def pack_law_block(settings, model, *, true_model=None) -> tuple[np.ndarray, np.
     LF = np.concatenate([np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(), scalars])
     assert LF.size == law_block_size(m)
     LI = np.zeros(N_LAW_INTS, dtype=np.int64)
-    LI[LI_FORM] = 0 if getattr(settings, "form", "weighted") == "weighted" else 1
-    LI[LI_BOUNDS] = 0 if getattr(settings, "bounds", "interval") == "oracle" else 1
+    LI[LI_FORM] = 1 if settings.form == "paper" else 0  # a law with one form: the weighted one
+    LI[LI_BOUNDS] = 0 if settings.bounds == "oracle" else 1
     LI[LI_NDIAG] = sum(size for _, size in type(settings).kernel.diagnostics_layout(model.n_phi))
     LI[LI_NMACRO] = model.n_macro
     return LF, LI
@@ -119,7 +119,7 @@ def failure(kernel: LawKernel, settings, status: int, info: float, diag, t: floa
         what = kernel.singular[int(info)] if 0 <= int(info) < len(kernel.singular) else "a Jacobian"
         return SingularJacobianError(f"{what} is singular{when}")
     if status == ASSUMPTION_VIOLATION:
-        form, bounds = getattr(settings, "form", "weighted"), getattr(settings, "bounds", "interval")
+        form, bounds = settings.form or "weighted", settings.bounds or "interval"
         if math.isfinite(info) and info >= 1.0 and form == "paper":
             return AssumptionViolation(
                 f"Assumption 1 of Theorem 1 fails{when}: no positive alpha holds for the whole set "

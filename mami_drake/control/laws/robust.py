@@ -29,7 +29,7 @@ import numpy as np
 
 from mami_drake.control.common import augmented, stabilizing
 from mami_drake.control.gains import DEFAULT_Q_SCALE, FeedbackGains
-from mami_drake.control.laws.base import KernelLaw, register_law
+from mami_drake.control.laws.base import KernelLaw, LawSettingsBase, register_law
 from mami_drake.control.laws.params import (
     LAW_M_NOMINAL,
     LAW_ORACLE_DM,
@@ -64,7 +64,7 @@ BOUND_MODES = ("oracle", "interval")
 
 @register_law
 @dataclass(frozen=True)
-class Robust:
+class Robust(LawSettingsBase):
     """Settings of Theorem 1's controller T^s + T^r.
 
     Attributes:

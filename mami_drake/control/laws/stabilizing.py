@@ -14,7 +14,7 @@ import numpy as np
 
 from mami_drake.control.common import augmented, stabilizing
 from mami_drake.control.gains import DEFAULT_Q_SCALE, FeedbackGains
-from mami_drake.control.laws.base import KernelLaw, register_law
+from mami_drake.control.laws.base import KernelLaw, LawSettingsBase, register_law
 from mami_drake.control.laws.params import LI_NDIAG, LawKernel, law_lambdas
 from mami_drake.kernels.jit import OK, SINGULAR_JACOBIAN, njit
 
@@ -23,7 +23,7 @@ __all__ = ["Stabilizing", "stabilizing_kernel"]
 
 @register_law
 @dataclass(frozen=True)
-class Stabilizing:
+class Stabilizing(LawSettingsBase):
     """Settings of T^s alone (Eq. 86)."""
 
     name: ClassVar[str] = "stabilizing"

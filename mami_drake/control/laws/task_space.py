@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 from mami_drake.control.gains import DEFAULT_Q_SCALE, FeedbackGains
-from mami_drake.control.laws.base import LawOutput
+from mami_drake.control.laws.base import LawOutput, LawSettingsBase
 from mami_drake.kernels.jit import njit
 
 __all__ = ["TaskSpaceSettings", "FunctionLaw", "task_error_law"]
@@ -28,7 +28,7 @@ def task_error_law(U, Ud, desired, lambda_e, m):
 
 
 @dataclass(frozen=True)
-class TaskSpaceSettings:
+class TaskSpaceSettings(LawSettingsBase):
     """The gains of a task-space law (a base of its frozen settings class)."""
 
     lambda_e: float = 10.0

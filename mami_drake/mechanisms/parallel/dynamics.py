@@ -59,6 +59,11 @@ class ReducedDynamics:
         self._x = np.zeros(self._nq + self.plant.num_velocities())
         self._gravity_free = self._tau_g_vanishes()
 
+    @property
+    def gravity_free(self) -> bool:
+        """Whether tau_g vanishes identically on this plant (so N omits it; see :meth:`_tau_g_vanishes`)."""
+        return self._gravity_free
+
     def _tau_g_vanishes(self, samples: int = 5, atol: float = 1e-12) -> bool:
         """Whether tau_g(q) = 0 for every q, so that N may omit it (checked once, at construction).
 
@@ -160,8 +165,9 @@ class MamiModel:
         self._kernel = None
         self._model_path = model_path
         kin = self.kinematics
-        self._phi_q = np.concatenate([kin._q_index_l, kin._q_index_s])
-        self._phi_v = kin.num_positions + np.concatenate([kin._v_index_l, kin._v_index_s])
+        self.phi_position_indices, self.phi_velocity_indices = kin.phi_indices()
+        # phidot's entries in the plant state x = (q, v), for measured().
+        self._phidot_x = kin.num_positions + self.phi_velocity_indices
         joints = self.mami.actuated_joints
         self.actuator_names = tuple(j.name() for j in joints)
         self.actuator_phi_indices = self.mami.actuator_phi_indices()
@@ -186,6 +192,24 @@ class MamiModel:
         """The name of the body whose mass is the payload (the plate)."""
         return self.mami.plate.name()
 
+    prismatic_joints: tuple[str, ...] = ()
+    """Every actuated joint of the paper's mechanism turns."""
+    has_joint_forces = False
+    """The SDF has no joint springs or damping."""
+    source = None
+    """Built in code from its SDF: no mechanism description file (so no ``actuation:`` section)."""
+
+    @property
+    def ball_constraints(self) -> tuple:
+        """The loop closures of legs 2 and 3 as written in the SDF."""
+        return self.mami.ball_constraints
+
+    def joint_spring_force(self, phi, phidot, hint=None, *, scratch=None) -> np.ndarray:
+        """T_k = 0: the paper's mechanism has no joint springs or damping (validates its arguments)."""
+        as_vector("phi", phi, self.n_phi)
+        as_vector("phidot", phidot, self.n_phi)
+        return np.zeros(self.n_phi)
+
     default_torque_limits = (250.0, 8.0)
     """Largest |torque| of each (macro, micro) actuator [N m], when a scenario sets none.
 
@@ -208,7 +232,7 @@ class MamiModel:
         n = self.num_positions + self.num_velocities
         if xs.shape != (n,):
             raise ValueError(f"plant state must have shape ({n},), got {xs.shape}")
-        return Measurement(xs[self._phi_q], xs[self._phi_v], xs[: self.num_positions])
+        return Measurement(xs[self.phi_position_indices], xs[self._phidot_x], xs[: self.num_positions])
 
     def make_scratch(self):
         """A plant context of this model's plant (overwritten whole by each evaluation)."""
@@ -253,9 +277,7 @@ class MamiModel:
             KernelUnavailable: the kernel cannot reproduce this model (see its message).
         """
         if self._kernel is None:
-            from mami_drake.kernels.mechanism import MechanismKernel
-
-            self._kernel = MechanismKernel.from_parallel(self)
+            self._kernel = _pack_kernel(self)
         return self._kernel
 
     def with_payload_mass(self, mass: float) -> MamiModel:
@@ -371,6 +393,31 @@ class MamiModel:
         """phiddot = I*^-1 (T - N)."""
         inertia, bias = self.reduced_dynamics(phi, phidot, guess)
         return np.linalg.solve(inertia, np.asarray(torque, dtype=float) - bias)
+
+
+def _pack_kernel(model: MamiModel):
+    """The parallel mechanism for the compiled kernel: its closed-form closure (the legs'
+    geometry and the configuration's slots in q and v) and the tree's dynamics read from Drake."""
+    from mami_drake.kernels import compiled as K
+    from mami_drake.kernels.mechanism import KernelUnavailable, MechanismKernel, Packer, planar_tree
+
+    if not model.dynamics.gravity_free:
+        raise KernelUnavailable("gravity does work on this mechanism (the kernel has no gravity term)")
+    kin = model.kinematics
+    layout = kin.kernel_layout()
+    p = Packer()
+    p.sizes_and_tree(K.KIND_PARALLEL, model, planar_tree(model.plant), max_iterations=kin.max_iterations,
+                     tolerance=kin.tolerance)
+    p.floats(K.H_F_GEOM, layout["geometry"])
+    p.floats(K.H_F_YHOME, kin.y_home)
+    p.floats(K.H_F_W, model.plate_gyration)
+    p.ints(K.H_I_QSLOT, layout["q_slots"])
+    p.ints(K.H_I_VSLOT, layout["v_slots"])
+    p.ints(K.H_I_PHIX, model.phi_position_indices)
+    p.ints(K.H_I_PHIDOTX, model.num_positions + model.phi_velocity_indices)
+    kernel = MechanismKernel(*p.arrays(), model)
+    kernel.check_tree()
+    return kernel
 
 
 ParallelMechanism = MamiModel

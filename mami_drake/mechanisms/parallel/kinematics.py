@@ -465,6 +465,23 @@ class MamiKinematics:
         """Elbows and plate pose of a plant configuration q (by leg 1's chain)."""
         return np.array(self._y_list_from_positions(np.asarray(q, dtype=float).tolist()))
 
+    def phi_indices(self) -> tuple[np.ndarray, np.ndarray]:
+        """(phi's entries in q, phidot's entries in v), phi = (phi_l, phi_s)."""
+        return (np.concatenate([self._q_index_l, self._q_index_s]),
+                np.concatenate([self._v_index_l, self._v_index_s]))
+
+    def kernel_layout(self) -> dict:
+        """What the compiled closure reads: the legs' geometry (per leg bx, by, L1, L2, L3, h1,
+        h2, h3, vx, vy), the q slots (large, small, elbow joints, the vertex joint) and the v
+        slots (the same order)."""
+        (l1, l2, l3), (s1, s2, s3), (e1, e2, e3), v = self._q_slots
+        return {
+            "geometry": np.array(self._geometry),
+            "q_slots": np.array([l1, l2, l3, s1, s2, s3, e1, e2, e3, v], dtype=np.int64),
+            "v_slots": np.array([*self._v_index_l, *self._v_index_s, *self._v_index_e, self._v_index_v],
+                                dtype=np.int64),
+        }
+
     def phi_from_positions(self, q) -> np.ndarray:
         """The actuated angles phi = (phi_l, phi_s) in a plant configuration q."""
         q = np.asarray(q, dtype=float)
