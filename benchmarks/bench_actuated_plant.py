@@ -23,9 +23,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from mami_drake.kernels import warm_up
 from mami_drake.simulation import Scenario, build_diagram, make_simulator, set_initial_state
 from mami_drake.studies.macro import MacroCase, write_actuation
+from mami_drake.warmup import warm_up
 
 PARTS = ("motor", "compliance", "friction", "transmission_error", "current_loop")
 CASES = (

@@ -35,10 +35,10 @@ from bench_model_step import machine_info  # benchmarks/ is on sys.path when run
 from mami_drake.control.laws import Adaptive, Robust
 from mami_drake.control.sampled import SampledMamiController
 from mami_drake.kernels import compiled as K
-from mami_drake.kernels import warm_up
 from mami_drake.mechanisms import load_mechanism
 from mami_drake.simulation import Scenario, initial_closure, simulate
 from mami_drake.trajectories import TrajectoryParameters
+from mami_drake.warmup import warm_up
 
 
 def per_call(fn, *, block: int = 2000, blocks: int = 7) -> float:

@@ -25,8 +25,8 @@ from bench_model_step import machine_info  # benchmarks/ is on sys.path when run
 
 from mami_drake.control.laws import Adaptive
 from mami_drake.control.sensors import Sensors
-from mami_drake.kernels import warm_up
 from mami_drake.simulation import Scenario, build_diagram, simulate
+from mami_drake.warmup import warm_up
 
 MODES = {
     "plant state": Sensors(),

@@ -4,7 +4,7 @@ Run by hand::
 
     .venv/bin/python benchmarks/bench_startup.py
 
-Each measurement is a fresh interpreter running ``mami_drake.kernels.warm_up()`` (every kernel
+Each measurement is a fresh interpreter running ``mami_drake.warmup.warm_up()`` (every kernel
 entry point compiled, or loaded from numba's cache), with ``NUMBA_CACHE_DIR`` pointed at an
 empty temporary folder for the first ("cold": compiles and writes the cache) and kept for the
 next two ("cached": load). Reported: warm_up's own time and the interpreter's total.
@@ -20,7 +20,7 @@ import time
 
 from bench_model_step import machine_info  # benchmarks/ is on sys.path when run as a script
 
-CODE = "from mami_drake.kernels import warm_up; print(warm_up())"
+CODE = "from mami_drake.warmup import warm_up; print(warm_up())"
 
 
 def run(cache: str) -> tuple[float, float]:

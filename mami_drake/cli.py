@@ -605,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults) or (
             args.command == "microstage"
         ):
-            from mami_drake.kernels import warm_up
+            from mami_drake.warmup import warm_up
 
             # A fresh checkout compiles the kernels once; it says so first (piped output too).
             warm_up(announce=sys.stderr)

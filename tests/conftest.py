@@ -183,8 +183,8 @@ def dask_cluster():
 
     The kernels are loaded here first, so its workers load numba's cache instead of compiling.
     """
-    from mami_drake.kernels import warm_up
     from mami_drake.studies.runner import local_cluster
+    from mami_drake.warmup import warm_up
 
     warm_up()
     with local_cluster(2) as cluster:

@@ -295,11 +295,11 @@ def test_exact_plant_compiled_derivative_is_the_reference(models, seed):
 
 def test_the_runner_loads_the_kernels_before_it_starts_workers(monkeypatch):
     """A process tree compiles the kernels at most once: the parent, before any worker."""
-    import mami_drake.kernels as kernels
+    import mami_drake.warmup as warmup
     from mami_drake.studies.runner import map_runs
 
     calls = []
-    monkeypatch.setattr(kernels, "warm_up", lambda **kw: calls.append(kw) or 0.0)
+    monkeypatch.setattr(warmup, "warm_up", lambda **kw: calls.append(kw) or 0.0)
     assert map_runs(abs, [-1, -2], processes=2) == [1, 2]
     assert len(calls) == 1
     assert map_runs(abs, [-3], processes=1) == [3] and len(calls) == 1  # no workers: nothing to load
@@ -309,12 +309,13 @@ def test_warm_up_says_when_it_compiles(monkeypatch):
     import io
 
     import mami_drake.kernels as kernels
+    from mami_drake.warmup import warm_up
 
     out = io.StringIO()
     monkeypatch.setattr(kernels, "cache_is_warm", lambda: False)
-    kernels.warm_up(announce=out)
+    warm_up(announce=out)
     assert "compiling the controller kernels" in out.getvalue()
     out = io.StringIO()
     monkeypatch.setattr(kernels, "cache_is_warm", lambda: True)
-    kernels.warm_up(announce=out)
+    warm_up(announce=out)
     assert out.getvalue() == ""

@@ -5,16 +5,14 @@ The kernels are compiled on first use and cached on disk by numba (``njit(cache=
 directory of their own, keyed on the package's sources (:func:`.jit.cache_directory`): the
 first process after an install or an edit compiles them once (the period once per law:
 several minutes of CPU on a 2-core machine, docs/compiled_kernels.md), every later process
-loads them (a few seconds). :func:`warm_up` does it up front,
-with a line on ``announce`` when the cache is cold; the study runner calls it in the parent
-before it starts worker processes, so a process tree compiles at most once.
+loads them (a few seconds). :func:`mami_drake.warmup.warm_up` (a layer above: it builds a
+controller of every law) does it up front; :func:`cache_is_warm` tells whether it will compile.
+This package imports nothing of the layers above it (tests/test_layers.py).
 """
 
 from __future__ import annotations
 
-import time
-
-__all__ = ["cache_is_warm", "warm_up"]
+__all__ = ["cache_is_warm"]
 
 
 def cache_is_warm() -> bool | None:
@@ -26,46 +24,3 @@ def cache_is_warm() -> bool | None:
         return directory.is_dir() and any(directory.rglob("*.nbi"))
     except Exception:  # noqa: BLE001 - an unknown layout: no answer, not an error
         return None
-
-
-def warm_up(*, announce=None) -> float:
-    """Compiles (or loads from numba's cache) every kernel entry point; returns the seconds taken.
-
-    Args:
-        announce: a file (e.g. ``sys.stderr``) to which one line is written before compiling
-            when the cache is cold; None: silent.
-    """
-    import numpy as np
-
-    if announce is not None and cache_is_warm() is False:
-        print("compiling the controller kernels (first run after an install or an edit; a few minutes "
-              "on 2 cores)...", file=announce, flush=True)
-
-    # The layer above registers the laws; this function-local import is the one way up (docs/compiled_kernels.md).
-    from mami_drake.control.laws import LAWS
-    from mami_drake.control.period import compiled_period
-    from mami_drake.control.sampled import SampledMamiController
-    from mami_drake.kernels import compiled as K
-    from mami_drake.mechanisms import load_mechanism
-
-    start = time.perf_counter()
-    model = load_mechanism("parallel")
-    kernel = model.compiled_kernel()
-    n = model.n_phi
-    xs = np.concatenate([model.solve_closure(model.phi0).q, np.zeros(model.num_velocities)])
-    desired = np.concatenate([model.home_pose, np.zeros(6)])
-    for settings_class in LAWS.values():
-        if getattr(settings_class, "kernel", None) is None:
-            continue
-        settings = settings_class()
-        true_model = model if getattr(settings, "bounds", None) == "oracle" else None
-        c = SampledMamiController(settings=settings, model=model, true_model=true_model, period=1e-3, hold=1e-3)
-        MF, MI, LF, LI = c.kernel
-        period_into = compiled_period(settings_class)
-        period_into(MF, MI, LF, LI, 0.0, xs, desired, desired, np.zeros(n), np.zeros(n), np.zeros(
-            sum(s for _, s in c.diagnostics_layout)), np.zeros(c.memory_size))
-    q0 = xs[: model.num_positions]
-    K.plant_derivative(MF, MI, np.concatenate([model.phi0, np.zeros(n)]), np.zeros(n), q0, 0.0)
-    K.reduced_state_warm(MF, MI, model.phi0, np.zeros(n), q0, 0.0)
-    kernel.step(model.phi0, np.zeros(n), kernel.home_hint())
-    return time.perf_counter() - start

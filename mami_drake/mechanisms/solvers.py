@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mami_drake.kernels.jit import CLOSURE_NO_CONVERGENCE, CLOSURE_SINGULAR, CLOSURE_STALLED, NON_FINITE, OK
+from mami_drake.kernels.newton import python_newton
 from mami_drake.mechanisms.base import ClosureError, ClosureSolution, TaskKinematics
 
 __all__ = ["DrakeSolvers", "Scratch", "StepCache"]
@@ -53,6 +55,40 @@ class Scratch:
         unit = None if self.unit is None else self.unit.__deepcopy__(memo)
         return Scratch(self.context.Clone(), self.x.size, unit)
 
+
+
+def _newton_residual(mech: DrakeSolvers, scr: Scratch, phi, q):
+    """(max_k |r_k|, r, that size again): the size rides as the iterate's aux, so the caller
+    gets the accepted iterate's without recomputing it."""
+    r = mech._residual(scr, q)
+    err = mech._max_loop_norm(r)
+    return err, r, err
+
+
+def _newton_direction(mech: DrakeSolvers, scr: Scratch, phi, q, r, _):
+    """The Gauss-Newton step J_p^+ r on the active rows at the context's q (the residual
+    evaluation left it there); (None, False) when J_p is singular."""
+    J_p = mech._constraint_jacobian(scr)[mech._rows][:, mech._pas_v]
+    try:
+        return mech._passive_step(J_p, r[mech._rows]), True
+    except np.linalg.LinAlgError:
+        return None, False
+
+
+def _newton_retract(mech: DrakeSolvers, scr: Scratch, q, t, step):
+    """A copy of q with its passive coordinates moved by -t step."""
+    q_new = q.copy()
+    q_new[mech._pas_q] -= t * step
+    return q_new
+
+
+_NEWTON = python_newton(_newton_residual, _newton_direction, _newton_retract)
+_FAILURE = {
+    CLOSURE_NO_CONVERGENCE: "no convergence",
+    CLOSURE_SINGULAR: "singular closure Jacobian",
+    CLOSURE_STALLED: "residual stopped decreasing",
+    NON_FINITE: "non-finite residual",
+}
 
 
 class DrakeSolvers:
@@ -186,44 +222,23 @@ class DrakeSolvers:
         return q
 
     def _closure(self, scr: Scratch, phi, q) -> ClosureSolution:
-        """Gauss-Newton on r(q) = 0 over the passive coordinates from q (phi already in it).
+        """Gauss-Newton on r(q) = 0 over the passive coordinates from q (phi already in it):
+        the damped Newton iteration of :mod:`mami_drake.kernels.newton` (the one text the
+        parallel kinematics and the compiled kernel run too).
 
         Backtracking keeps Newton from jumping to another assembly mode; no iteration is
         made when q already meets the tolerance. Leaves the context at (q, 0). The pose of
         the returned solution is left empty (the callers fill it in).
         """
-        r = self._residual(scr, q)
         it = 0
         residual = 0.0
         if self._n_loops:
-            rows, pas_q, pas_v = self._rows, self._pas_q, self._pas_v
-            err = self._max_loop_norm(r)
-            tol = self.tolerance
-            while not err <= tol:  # NaN-safe
-                if it >= self.max_iterations:
-                    self._fail(phi, r, it, "no convergence")
-                J_p = self._constraint_jacobian(scr)[rows][:, pas_v]
-                try:
-                    step = self._passive_step(J_p, r[rows])
-                except np.linalg.LinAlgError:
-                    self._fail(phi, r, it, "singular closure Jacobian")
-                t = 1.0
-                while True:
-                    q_new = q.copy()
-                    q_new[pas_q] -= t * step
-                    r_new = self._residual(scr, q_new)
-                    err_new = self._max_loop_norm(r_new)
-                    if err_new < err or t < 1e-4:
-                        break
-                    t *= 0.5
-                it += 1
-                if not err_new < err:
-                    if err_new <= 10 * tol:
-                        q, r, err = q_new, r_new, err_new
-                        break
-                    self._fail(phi, r, it, "residual stopped decreasing")
-                q, r, err = q_new, r_new, err_new
+            status, q, r, err, it = _NEWTON(self, scr, phi, q, self.tolerance, self.max_iterations)
+            if status != OK:
+                self._fail(phi, r, it, _FAILURE[status])
             residual = err
+        else:
+            self._set_state(scr, q)
         return ClosureSolution(
             np.array(phi, dtype=float), q[self._pas_q].copy(), q, residual, it, np.zeros(0)
         )

@@ -30,7 +30,7 @@ memory has passed ``rss_limit`` after a task retire gracefully (its results are 
 another worker first) and its nanny start a fresh process in its place.
 
 The kernels are compiled once per machine: before it starts an embedded cluster the runner
-calls :func:`mami_drake.kernels.warm_up` here, so that the workers load numba's on-disk cache
+calls :func:`mami_drake.warmup.warm_up` here, so that the workers load numba's on-disk cache
 instead of each compiling. A worker of an external cluster with a cold cache compiles the
 kernels on its first task (about a minute) and caches them for its machine.
 
@@ -188,7 +188,7 @@ def engine(*, processes: int | None = None, scheduler: str | None = None,
         return
     # Compile (or load) the kernels here, so the workers load them from numba's cache
     # instead of each compiling them.
-    from mami_drake.kernels import warm_up
+    from mami_drake.warmup import warm_up
 
     warm_up()
     with (

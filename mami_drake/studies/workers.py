@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from mami_drake.studies.runner import WORKER_RSS_LIMIT
-
 __all__ = ["IgnoreInterrupt", "RecycleWorker", "worker_rss"]
 
 
@@ -18,7 +16,10 @@ def worker_rss() -> int:
 
 
 class RecycleWorker(WorkerPlugin):
-    """Retires and restarts a worker whose RSS passed ``rss_limit`` after a task.
+    """Retires and restarts a worker whose RSS passed ``rss_limit`` [bytes] after a task.
+
+    The runner passes its limit (``studies.runner.WORKER_RSS_LIMIT`` by default): this module
+    does not import the runner, which imports it.
 
     drake 1.51.1 never frees a Diagram that holds a Python LeafSystem (about 2 MB per diagram
     built; drake issues #22515, #23161, #23930), so a worker's memory grows with every run.
@@ -32,7 +33,7 @@ class RecycleWorker(WorkerPlugin):
 
     name = "mami-drake-recycle"
 
-    def __init__(self, rss_limit: int = WORKER_RSS_LIMIT):
+    def __init__(self, rss_limit: int):
         self.rss_limit = int(rss_limit)
         self.worker = None
         self.closing = False
