@@ -189,3 +189,27 @@ def dask_cluster():
     warm_up()
     with local_cluster(2) as cluster:
         yield cluster
+
+
+# ---------------------------------------------------------------- compiled == reference
+RTOL = 1e-12
+"""Compiled against interpreted (or against Drake): rounding only, relative to each quantity's size."""
+
+
+def close(a, b, rtol=RTOL, floor=1e-9):
+    """max |a - b| <= rtol max(|b|_max, floor): rounding relative to the quantity's size (the
+    floor keeps a quantity that is zero by construction from demanding an absolute 0)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape
+    scale = max(float(np.max(np.abs(b))) if b.size else 0.0, floor)
+    err = float(np.max(np.abs(a - b))) if b.size else 0.0
+    assert err <= rtol * scale, (err, scale)
+
+
+@pytest.fixture(scope="module")
+def models():
+    """(the paper's mechanism at its nominal payload, the same with a 20 % heavier payload)."""
+    from mami_drake.mechanisms import load_mechanism
+
+    nominal = load_mechanism("parallel")
+    return nominal, nominal.with_payload_mass(1.2 * nominal.payload_mass)

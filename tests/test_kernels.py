@@ -14,6 +14,7 @@ import zlib
 
 import numpy as np
 import pytest
+from conftest import close
 
 from mami_drake.control import common
 from mami_drake.control.common import AssumptionViolation
@@ -30,23 +31,6 @@ from mami_drake.kernels import compiled as K
 from mami_drake.kernels.mechanism import KernelUnavailable, MechanismKernel
 from mami_drake.mechanisms import ClosureError, load_mechanism
 from mami_drake.trajectories import TrajectoryParameters
-
-RTOL = 1e-12
-
-
-def close(a, b, rtol=RTOL, floor=1e-9):
-    """max |a - b| <= rtol max(|b|_max, floor): rounding relative to the quantity's size."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    assert a.shape == b.shape
-    scale = max(float(np.max(np.abs(b))) if b.size else 0.0, floor)
-    err = float(np.max(np.abs(a - b))) if b.size else 0.0
-    assert err <= rtol * scale, (err, scale)
-
-
-@pytest.fixture(scope="module")
-def models():
-    nominal = load_mechanism("parallel")
-    return nominal, nominal.with_payload_mass(1.2 * nominal.payload_mass)
 
 
 def random_state(model, rng):

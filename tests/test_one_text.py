@@ -14,6 +14,7 @@ import zlib
 
 import numpy as np
 import pytest
+from conftest import close
 
 from mami_drake.control.laws import LAWS, Adaptive, Robust
 from mami_drake.control.laws.params import law_block_size
@@ -21,24 +22,7 @@ from mami_drake.control.period import compiled_period, control_period
 from mami_drake.control.sampled import SampledMamiController
 from mami_drake.control.sensors import Sensors
 from mami_drake.kernels.jit import OK, interpreted
-from mami_drake.mechanisms import load_mechanism
 from mami_drake.trajectories import TrajectoryParameters
-
-RTOL = 1e-12
-
-
-def close(a, b, rtol=RTOL, floor=1e-9):
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    assert a.shape == b.shape
-    scale = max(float(np.max(np.abs(b))) if b.size else 0.0, floor)
-    err = float(np.max(np.abs(a - b))) if b.size else 0.0
-    assert err <= rtol * scale, (err, scale)
-
-
-@pytest.fixture(scope="module")
-def models():
-    nominal = load_mechanism("parallel")
-    return nominal, nominal.with_payload_mass(1.2 * nominal.payload_mass)
 
 
 def states(model, rng, count):

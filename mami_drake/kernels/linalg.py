@@ -19,6 +19,7 @@ __all__ = [
     "SINGULARITY_RATIO", "all_finite", "cholesky", "dot", "gerschgorin_lower", "lower_solve_mat", "lower_solve_vec",
     "lu_det", "lu_factor", "lu_solve_mat", "lu_solve_vec", "mm", "mv", "norm2", "solve_checked_mat",
     "solve_checked_vec", "solve_mat", "solve_vec", "sym_max_eigenvalue", "upper_solve_mat",
+    "upper_solve_vec",
 ]
 
 SINGULARITY_RATIO = 1e-12  # = mami_drake.control.common.SINGULARITY_RATIO (tested)
@@ -247,6 +248,19 @@ def lower_solve_mat(L, B):
                 s -= L[i, j] * X[j, c]
             X[i, c] = s / L[i, i]
     return X
+
+
+@njit(cache=True)
+def upper_solve_vec(L, b):
+    """x with L^T x = b (L lower-triangular): the back substitution after :func:`lower_solve_vec`."""
+    n = L.shape[0]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for j in range(i + 1, n):
+            s -= L[j, i] * x[j]
+        x[i] = s / L[i, i]
+    return x
 
 
 @njit(cache=True)

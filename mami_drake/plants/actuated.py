@@ -48,6 +48,7 @@ import numpy as np
 from numba import njit
 from pydrake.systems.framework import BasicVector
 
+from mami_drake.kernels.linalg import cholesky, lower_solve_vec, upper_solve_vec
 from mami_drake.mechanisms.base import MacroMicroMechanism, as_vector
 from mami_drake.plants.exact import ReducedPlant
 from mami_drake.plants.transmission import Actuation, ActuationError, P, actuation_tables
@@ -93,37 +94,6 @@ def _transmission_error(theta_m, te_row):
 
 
 @njit(cache=True)
-def _solve_spd(M, b):
-    """x of M x = b by Cholesky (M symmetric positive definite); ok False when it is not."""
-    n = M.shape[0]
-    L = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1):
-            s = M[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if not s > 0.0:
-                    return False, np.zeros(n)
-                L[i, i] = math.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    y = np.zeros(n)
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    x = np.zeros(n)
-    for i in range(n - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, n):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-    return True, x
-
-
-@njit(cache=True)
 def actuated_xdot(x, tau_a, inertia, bias, params, te, ci):
     """xdot of the actuated plant at x = (phi, phidot, theta_c, theta_dot_c).
 
@@ -162,9 +132,10 @@ def actuated_xdot(x, tau_a, inertia, bias, params, te, ci):
     for j in range(n):
         if not (math.isfinite(M[j, j]) and math.isfinite(rhs[j])):
             return False, xdot
-    ok, a = _solve_spd(M, rhs)
+    L, ok = cholesky(M)  # I* + reflected inertia: symmetric positive definite, else a failure
     if not ok:
         return False, xdot
+    a = upper_solve_vec(L, lower_solve_vec(L, rhs))
     xdot[:n] = phidot
     xdot[n : 2 * n] = a
     return True, xdot
