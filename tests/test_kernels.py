@@ -14,6 +14,7 @@ import zlib
 
 import numpy as np
 import pytest
+from conftest import close
 
 from mami_drake.control import common
 from mami_drake.control.common import AssumptionViolation
@@ -30,23 +31,6 @@ from mami_drake.kernels import compiled as K
 from mami_drake.kernels.mechanism import KernelUnavailable, MechanismKernel
 from mami_drake.mechanisms import ClosureError, load_mechanism
 from mami_drake.trajectories import TrajectoryParameters
-
-RTOL = 1e-12
-
-
-def close(a, b, rtol=RTOL, floor=1e-9):
-    """max |a - b| <= rtol max(|b|_max, floor): rounding relative to the quantity's size."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    assert a.shape == b.shape
-    scale = max(float(np.max(np.abs(b))) if b.size else 0.0, floor)
-    err = float(np.max(np.abs(a - b))) if b.size else 0.0
-    assert err <= rtol * scale, (err, scale)
-
-
-@pytest.fixture(scope="module")
-def models():
-    nominal = load_mechanism("parallel")
-    return nominal, nominal.with_payload_mass(1.2 * nominal.payload_mass)
 
 
 def random_state(model, rng):
@@ -233,7 +217,7 @@ def test_kernel_failures_raise_the_reference_errors(models):
         c.compute_period(0.1, bad, desired)
     # A configuration whose loops cannot close: leg angles far outside the workspace.
     far = xs.copy()
-    for i in nominal._phi_q[:3]:
+    for i in nominal.phi_position_indices[:3]:
         far[i] = 2.5
     with pytest.raises(ClosureError, match="cannot close"):
         c.compute_period(0.1, far, desired)
@@ -267,7 +251,7 @@ def test_the_self_check_refuses_a_kernel_that_does_not_reproduce_drake(models):
     MF = k.MF.copy()
     MF[k.MI[K.H_F_MASS]] *= 2.0  # a wrong mass for the first body
     with pytest.raises(KernelUnavailable, match="do not reproduce"):
-        MechanismKernel(MF, k.MI, model)._self_check()
+        MechanismKernel(MF, k.MI, model).check_tree()
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -295,11 +279,11 @@ def test_exact_plant_compiled_derivative_is_the_reference(models, seed):
 
 def test_the_runner_loads_the_kernels_before_it_starts_workers(monkeypatch):
     """A process tree compiles the kernels at most once: the parent, before any worker."""
-    import mami_drake.kernels as kernels
+    import mami_drake.warmup as warmup
     from mami_drake.studies.runner import map_runs
 
     calls = []
-    monkeypatch.setattr(kernels, "warm_up", lambda **kw: calls.append(kw) or 0.0)
+    monkeypatch.setattr(warmup, "warm_up", lambda **kw: calls.append(kw) or 0.0)
     assert map_runs(abs, [-1, -2], processes=2) == [1, 2]
     assert len(calls) == 1
     assert map_runs(abs, [-3], processes=1) == [3] and len(calls) == 1  # no workers: nothing to load
@@ -309,12 +293,13 @@ def test_warm_up_says_when_it_compiles(monkeypatch):
     import io
 
     import mami_drake.kernels as kernels
+    from mami_drake.warmup import warm_up
 
     out = io.StringIO()
     monkeypatch.setattr(kernels, "cache_is_warm", lambda: False)
-    kernels.warm_up(announce=out)
+    warm_up(announce=out)
     assert "compiling the controller kernels" in out.getvalue()
     out = io.StringIO()
     monkeypatch.setattr(kernels, "cache_is_warm", lambda: True)
-    kernels.warm_up(announce=out)
+    warm_up(announce=out)
     assert out.getvalue() == ""

@@ -48,6 +48,7 @@ import numpy as np
 from numba import njit
 from pydrake.systems.framework import BasicVector
 
+from mami_drake.kernels.linalg import cholesky, lower_solve_vec, upper_solve_vec
 from mami_drake.mechanisms.base import MacroMicroMechanism, as_vector
 from mami_drake.plants.exact import ReducedPlant
 from mami_drake.plants.transmission import Actuation, ActuationError, P, actuation_tables
@@ -93,37 +94,6 @@ def _transmission_error(theta_m, te_row):
 
 
 @njit(cache=True)
-def _solve_spd(M, b):
-    """x of M x = b by Cholesky (M symmetric positive definite); ok False when it is not."""
-    n = M.shape[0]
-    L = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1):
-            s = M[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if not s > 0.0:
-                    return False, np.zeros(n)
-                L[i, i] = math.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    y = np.zeros(n)
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    x = np.zeros(n)
-    for i in range(n - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, n):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-    return True, x
-
-
-@njit(cache=True)
 def actuated_xdot(x, tau_a, inertia, bias, params, te, ci):
     """xdot of the actuated plant at x = (phi, phidot, theta_c, theta_dot_c).
 
@@ -162,9 +132,10 @@ def actuated_xdot(x, tau_a, inertia, bias, params, te, ci):
     for j in range(n):
         if not (math.isfinite(M[j, j]) and math.isfinite(rhs[j])):
             return False, xdot
-    ok, a = _solve_spd(M, rhs)
+    L, ok = cholesky(M)  # I* + reflected inertia: symmetric positive definite, else a failure
     if not ok:
         return False, xdot
+    a = upper_solve_vec(L, lower_solve_vec(L, rhs))
     xdot[:n] = phidot
     xdot[n : 2 * n] = a
     return True, xdot
@@ -175,14 +146,13 @@ P_DAMP, P_FC, P_FS, P_VS, P_VISC, P_VREG = P["D"], P["Fc"], P["Fs"], P["vs"], P[
 
 
 def state_indices(model: MacroMicroMechanism) -> tuple[np.ndarray, np.ndarray]:
-    """(phi's indices in the plant's q, phidot's in its v), read through ``model.measured``
-    (which selects phi and phidot out of a plant state): the actuated coordinates' places."""
+    """(phi's indices in the plant's q, phidot's in its v): the mechanism's
+    ``phi_position_indices`` and ``phi_velocity_indices``."""
     nq, nv = model.num_positions, model.num_velocities
-    probe = model.measured(np.arange(nq + nv, dtype=float))
-    iq = np.asarray(np.rint(probe.phi), dtype=int)
-    iv = np.asarray(np.rint(probe.phidot), dtype=int) - nq
+    iq = np.asarray(model.phi_position_indices, dtype=int)
+    iv = np.asarray(model.phi_velocity_indices, dtype=int)
     if not (np.all((iq >= 0) & (iq < nq)) and np.all((iv >= 0) & (iv < nv))):
-        raise ValueError(f"{model.name}: measured() is not a selection of the plant state")
+        raise ValueError(f"{model.name}: phi_position_indices / phi_velocity_indices are not in the plant's q / v")
     return iq, iv
 
 
@@ -431,7 +401,7 @@ def scenario_actuation(scenario, model) -> Actuation:
     if a == "ideal":
         return Actuation.ideal_for(model)
     if a is None:
-        source = getattr(getattr(model, "description", None), "source", None)
+        source = model.source
         return load_actuation(source, model) if source is not None else Actuation.ideal_for(model)
     return load_actuation(a, model)
 
