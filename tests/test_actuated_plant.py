@@ -302,3 +302,35 @@ def test_cli_refuses_a_missing_actuation_file_with_one_line(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "actuation file not found" in err[0]
+
+
+def test_locked_micro_joints_are_welded(model, datasheet):
+    """The macro-alone baseline's plant: the micro joints held by a mechanical lock."""
+    from mami_drake.mechanisms.base import joint_group
+
+    micro, macro = joint_group(model, "micro"), joint_group(model, "macro")
+    plant = ActuatedPlant(model, datasheet, locked_joints=micro)
+    np.testing.assert_array_equal(plant.locked_joints, micro)
+    phi, phidot, u = _random_state(model, 3)
+    phidot[micro] = 0.0
+    u[micro] = 50.0  # taken by the lock, whatever it is
+    xdot = plant.EvalTimeDerivatives(_context(plant, phi, phidot, u)).CopyToVector()
+    n = model.n_phi
+    # Exactly held: the lock is not a stiff servo, nothing moves it.
+    assert np.all(xdot[micro] == 0.0) and np.all(xdot[n + micro] == 0.0)
+    # The free joints move as the robot with those joints welded: I*_ll phiddot_l + N_l =
+    # tau_t (the gears unloaded at SetPhiState, so tau_t = D (0 - phidot), the gear's damping).
+    r = model.reduced_state(phi, phidot)
+    tau_t = plant.transmission_torque(_context(plant, phi, phidot, u).get_continuous_state_vector().CopyToVector())
+    a_l = np.linalg.solve(r.inertia[np.ix_(macro, macro)], tau_t[macro] - r.bias[macro])
+    # Cholesky of the bordered matrix against LU of the block: rounding only.
+    np.testing.assert_allclose(xdot[n + macro], a_l, rtol=0, atol=1e-12 * np.max(np.abs(a_l)))
+    with pytest.raises(ValueError, match="locked joints"):
+        plant.SetPhiState(plant.CreateDefaultContext(), phi, np.ones(n))
+
+
+@pytest.mark.parametrize("bad, match", [([7], r"in \[0, 6\)"), ([3, 3], "repeated"), ([0], "rigid transmission"),
+                                        (["a"], "phi indices")])
+def test_bad_locked_joints_are_refused(model, datasheet, bad, match):
+    with pytest.raises(ActuationError, match=match):
+        ActuatedPlant(model, datasheet, locked_joints=bad)

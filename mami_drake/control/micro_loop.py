@@ -102,6 +102,9 @@ class EndpointLoopSettings:
     """Hold the micro joints at nominal with a stiff joint servo (the macro-alone baseline)."""
     lock_bandwidth: float = 200.0
     """omega_l / 2 pi [Hz] of that servo (critically damped, on each joint's own inertia)."""
+    lock_servo: bool = True
+    """With ``lock_micro``: hold the micro joints by that servo; False: the plant holds them
+    by a mechanical lock (ActuatedPlant's ``locked_joints``) and the loop adds no torque there."""
     offset_filter_time: float = 5e-3
     """Time constant [s] of the low-pass on the offset (reading - encoder pose) kept for a dropout."""
     enabled: bool = True
@@ -130,7 +133,7 @@ class EndpointLoopSettings:
                 f"endpoint_loop: the fastest pole ({fastest:g} Hz) must satisfy omega h < 1 at the "
                 f"{1 / self.period:g} Hz rate (Nyquist {nyquist:g} Hz): the sampled loop cannot place it"
             )
-        for name in ("lock_micro", "enabled"):
+        for name in ("lock_micro", "lock_servo", "enabled"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"endpoint_loop.{name} must be true or false, got {getattr(self, name)!r}")
 
@@ -418,11 +421,11 @@ class EndpointLoop(LeafSystem):
         at_limit = 0.0
         phi_s = meas.phi[self._micro]
         phidot_s = meas.phidot[self._micro]
-        if s.lock_micro:
+        if s.lock_micro and s.lock_servo:
             wl = 2.0 * math.pi * s.lock_bandwidth
             err = phi_s - self._phi0[self._micro]
             correction[self._micro] += -inertia_diag[self._micro] * (wl * wl * err + 2.0 * wl * phidot_s)
-        elif s.joints == "micro":
+        elif s.joints == "micro" and not s.lock_micro:
             over = np.clip(phi_s, self.stroke_lower, self.stroke_upper)
             pen = phi_s - over
             if np.any(pen != 0.0):

@@ -32,6 +32,7 @@ import numpy as np
 
 __all__ = [
     "PLANAR_TASK_DIM",
+    "joint_group",
     "ClosureError",
     "ClosureSolution",
     "MacroMicroMechanism",
@@ -235,6 +236,14 @@ class Measurement:
     phi: np.ndarray
     phidot: np.ndarray
     hint: Any = None
+
+
+def joint_group(model, group: str) -> np.ndarray:
+    """phi indices of a mechanism's joint group: "macro" (phi's first n_macro) or "micro" (the
+    rest): what a study locks or drives without knowing the mechanism's parts."""
+    if group not in ("macro", "micro"):
+        raise ValueError(f"joint group must be 'macro' or 'micro', got {group!r}")
+    return np.arange(model.n_macro) if group == "macro" else np.arange(model.n_macro, model.n_phi)
 
 
 @dataclass

@@ -216,8 +216,15 @@ class ActuatedPlant(ReducedPlant):
     unloaded and every drive at zero torque. A current loop needs a command held between
     discrete events (a sampled controller), which the exact lag assumes.
 
+    ``locked_joints`` (phi indices): joints held by a mechanical lock at their initial angle
+    (a brake or a weld, not a servo): their acceleration and rate are exactly 0, the other
+    joints move as the robot with those joints welded, and the torque commanded to a locked
+    joint is taken by the lock (the macro-alone baseline: a macro robot with its micro joints
+    welded at nominal, docs/micro_stage.md). A locked joint must have a rigid transmission.
+
     Raises (construction):
-        ActuationError: ``actuation`` is not one JointActuation per actuated joint.
+        ActuationError: ``actuation`` is not one JointActuation per actuated joint, or
+            ``locked_joints`` is not a set of rigid joints' phi indices.
     Raises (simulation): as ReducedPlant; and RuntimeError naming the time when I* + diag(B)
         is singular.
     """
@@ -232,6 +239,7 @@ class ActuatedPlant(ReducedPlant):
         default_phidot=None,
         compiled: bool = False,
         joint_ranges: bool = True,
+        locked_joints=(),
     ):
         if not isinstance(actuation, Actuation):
             raise ActuationError(f"actuation must be an Actuation, got {type(actuation).__name__}")
@@ -243,8 +251,17 @@ class ActuatedPlant(ReducedPlant):
         tables = actuation_tables(actuation)
         comp = np.flatnonzero(tables.compliant_index >= 0)
         loops = np.flatnonzero(tables.loop_index >= 0)
+        locked = self._locked_indices(locked_joints, n)
+        if set(locked) & set(comp.tolist()):
+            raise ActuationError(
+                f"locked_joints {locked}: a locked joint must have a rigid transmission (compliant: {comp.tolist()}); "
+                "the lock holds the link side"
+            )
         phi0 = model.phi0 if default_phi is None else as_vector("default_phi", default_phi, n)
         phidot0 = np.zeros(n) if default_phidot is None else as_vector("default_phidot", default_phidot, n)
+        if len(locked):
+            phidot0 = phidot0.copy()
+            phidot0[locked] = 0.0
         extra = np.concatenate(self._unloaded(tables, phi0, phidot0, comp))
         super().__init__(
             model,
@@ -261,6 +278,7 @@ class ActuatedPlant(ReducedPlant):
         self._loops = loops
         self._nc, self._nl = len(comp), len(loops)
         self._iq, self._iv = state_indices(model)
+        self._locked = locked
         self._xdot = actuated_xdot if compiled else actuated_xdot.py_func
         self._rates = tables.params[loops, P["rate"]]
         # The drives' lag, integrated exactly over each step: (t_s, tau_s) at the step's start.
@@ -288,6 +306,24 @@ class ActuatedPlant(ReducedPlant):
     @property
     def current_loop_joints(self) -> np.ndarray:
         return self._loops.copy()
+
+    @property
+    def locked_joints(self) -> np.ndarray:
+        """phi indices of the joints held by the mechanical lock (empty: none)."""
+        return self._locked.copy()
+
+    @staticmethod
+    def _locked_indices(locked_joints, n: int) -> np.ndarray:
+        try:
+            idx = np.asarray(locked_joints, dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise ActuationError(f"locked_joints must be phi indices, got {locked_joints!r}") from None
+        if np.any(~np.isfinite(idx)) or np.any(idx != np.round(idx)) or np.any((idx < 0) | (idx >= n)):
+            raise ActuationError(f"locked_joints must be phi indices in [0, {n}), got {locked_joints!r}")
+        out = np.unique(idx.astype(int))
+        if len(out) != len(idx):
+            raise ActuationError(f"locked_joints has a repeated index: {locked_joints!r}")
+        return out
 
     def get_motor_state_output_port(self):
         return self.GetOutputPort("motor_state")
@@ -318,6 +354,11 @@ class ActuatedPlant(ReducedPlant):
         n = self._n
         phi = as_vector("phi", phi, n)
         phidot = np.zeros(n) if phidot is None else as_vector("phidot", phidot, n)
+        if len(self._locked) and np.any(phidot[self._locked] != 0.0):
+            raise ValueError(
+                f"{self.get_name()}: the locked joints {self._locked.tolist()} cannot move (phidot "
+                f"{phidot[self._locked].tolist()})"
+            )
         theta, thetadot = self._unloaded(self._tables, phi, phidot, self._comp)
         self.ValidateContext(context)
         context.SetContinuousState(np.concatenate([phi, phidot, theta, thetadot]))
@@ -373,6 +414,24 @@ class ActuatedPlant(ReducedPlant):
         return out
 
     # ------------------------------------------------------------------ internals
+    def _lock(self, inertia, bias, tau_a):
+        """The locked joints' rows and columns of (I*, N, tau_a) replaced so that their
+        acceleration is exactly 0: the free joints then solve I*_ff phiddot_f + N_f = tau_f,
+        the dynamics of the robot with the locked joints welded (their rates are 0 in the
+        state, so N is already that of the welded robot; a rigid gear's rotor and friction
+        act at phidot = 0, i.e. not at all). The lock's reaction takes whatever torque is
+        commanded there."""
+        k = self._locked
+        M = np.array(inertia, dtype=float)
+        M[k, :] = 0.0
+        M[:, k] = 0.0
+        M[k, k] = 1.0
+        b = np.array(bias, dtype=float)
+        b[k] = 0.0
+        tau = np.array(tau_a, dtype=float)
+        tau[k] = 0.0
+        return M, b, tau
+
     def _update_drive(self, context, discrete_state) -> None:
         # At a step's start every discrete update reads the inputs as they were over the step
         # before (Drake's simultaneous updates), so this is tau_a at the end of that step.
@@ -411,6 +470,8 @@ class ActuatedPlant(ReducedPlant):
         if inertia is None:
             r = self._closure.Eval(context)
             inertia, bias = r.inertia, r.bias
+        if len(self._locked):
+            inertia, bias, tau_a = self._lock(inertia, bias, tau_a)
         t = self._tables
         ok, xdot = self._xdot(x, tau_a, inertia, bias, t.params, t.te, t.compliant_index)
         if not ok:

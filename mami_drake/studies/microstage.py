@@ -65,6 +65,9 @@ class MicrostageCase:
     """The compensation's stiffness over the plant's (fault: +-30 % off)."""
     plant_friction_scale: float = 1.0
     """The plant's friction over the compensation's nominal (fault: doubled)."""
+    lock_micro: bool = False
+    """The micro joints welded at nominal in the plant (ActuatedPlant's ``locked_joints``: a
+    mechanical lock, not a servo): the macro robot alone, a 3-DOF robot with 3 actuators."""
     actuation: str | None = None
     """The macro robot as it is built: an actuation file (e.g. the size-32 strain-wave gear
     defaults, :func:`~mami_drake.plants.transmission.strain_wave_32_path`) for the exact
@@ -138,19 +141,23 @@ def build_microstage_diagram(case: MicrostageCase) -> BuiltMicrostage:
         )
     )
     controller.set_name(f"{s.controller.name}_controller")
-    if case.actuation is None:
+    if case.actuation is None and not case.lock_micro:
         parts = _add_plant(builder, s, controller_model, plant_model, None)
         plant, state_port, actuation_port, extras = parts.plant, parts.state_port, parts.actuation_port, {}
     else:
+        from mami_drake.mechanisms.base import joint_group
         from mami_drake.plants.actuated import ActuatedPlant
-        from mami_drake.plants.transmission import load_actuation
+        from mami_drake.plants.transmission import Actuation, load_actuation
         from mami_drake.simulation import initial_phi
 
+        actuation = (Actuation.ideal_for(plant_model) if case.actuation is None
+                     else scaled_actuation(load_actuation(case.actuation, plant_model),
+                                           friction=case.plant_friction_scale))
         plant = builder.AddSystem(
             ActuatedPlant(
-                plant_model,
-                scaled_actuation(load_actuation(case.actuation, plant_model), friction=case.plant_friction_scale),
+                plant_model, actuation,
                 default_phi=initial_phi(s, controller_model), compiled=s.controller_backend == "compiled",
+                locked_joints=joint_group(plant_model, "micro") if case.lock_micro else (),
             )
         )
         plant.set_name("actuated_plant")
@@ -381,13 +388,7 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
                                None, actuation=act, label="(c) robust law, interval bounds (Thm. 1)"),
             ]
         cases += [
-            MicrostageCase(
-                f"macro_alone{tag}", base,
-                EndpointLoopSettings(joints="macro", lock_micro=True, bandwidth=macro_bandwidth, lock_bandwidth=50.0),
-                actuation=act, compensation=comp,
-                label=f"(a) macro alone: micro locked, adaptive + deflection/friction FF + {macro_bandwidth:g} Hz "
-                      "end-point loop",
-            ),
+            macro_alone_case(base, macro_bandwidth, actuation=act, compensation=comp, name=f"macro_alone{tag}"),
             MicrostageCase(
                 f"macro_micro{tag}", base, EndpointLoopSettings(bandwidth=micro_bandwidth),
                 actuation=act, compensation=comp,
@@ -395,6 +396,33 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
             ),
         ]
     return cases
+
+
+def macro_alone_case(base: Scenario, bandwidth: float, *, actuation, compensation: bool, name: str) -> MicrostageCase:
+    """(a) the macro robot alone: its micro joints welded at nominal in the plant, the adaptive
+    law (computed torque with the payload estimate) on the encoders with the deflection and
+    friction feed-forward, and an end-point loop of ``bandwidth`` [Hz] on the macro joints."""
+    return MicrostageCase(
+        name, base,
+        EndpointLoopSettings(joints="macro", lock_micro=True, lock_servo=False, bandwidth=bandwidth),
+        actuation=actuation, compensation=compensation, lock_micro=True,
+        label=f"(a) macro alone: micro welded, adaptive + deflection/friction FF + {bandwidth:g} Hz end-point loop",
+    )
+
+
+MACRO_SWEEP_BANDWIDTHS = (2.0, 5.0, 10.0, 14.0, 20.0, 30.0)
+"""The macro-alone end-point loop's bandwidths swept [Hz] (``microstage --macro-sweep``)."""
+
+
+def macro_sweep_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2,
+                      bandwidths=MACRO_SWEEP_BANDWIDTHS, actuation=None) -> list[MicrostageCase]:
+    """(a) at each end-point loop bandwidth, on the compliant macro (the sweep that picks its best)."""
+    from mami_drake.plants.transmission import strain_wave_32_path
+
+    act = str(strain_wave_32_path() if actuation is None else actuation)
+    base = Scenario(plant="exact", controller="adaptive", payload_error=payload_error, duration=duration)
+    return [macro_alone_case(base, float(b), actuation=act, compensation=True, name=f"macro_alone_{float(b):g}Hz")
+            for b in bandwidths]
 
 
 def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2,
