@@ -45,7 +45,8 @@ from __future__ import annotations
 __all__ = ["make_controller"]
 
 
-def make_controller(scenario, *, models=None, offset: float = 0.0, initial_desired=None):
+def make_controller(scenario, *, models=None, offset: float = 0.0, initial_desired=None,
+                    applied_torque_input: bool = False):
     """The sampled controller system of ``scenario`` (see the module docstring for its ports).
 
     Args:
@@ -58,6 +59,8 @@ def make_controller(scenario, *, models=None, offset: float = 0.0, initial_desir
             robot).
         initial_desired: the desired motion at which the held value before the first sample is
             evaluated (at initialization); None: the ``desired`` input.
+        applied_torque_input: declare the ``applied_torque`` input (the payload estimator
+            regresses on it, e.g. an end-point loop's period torque, instead of its own torque).
 
     Raises:
         ValueError: the scenario's controller is not a sampled one (the "reference" backend or
@@ -84,6 +87,7 @@ def make_controller(scenario, *, models=None, offset: float = 0.0, initial_desir
         sensors=s.sensors,
         backend="python" if s.controller_backend == "python" else "compiled",
         initial_desired=initial_desired,
+        applied_torque_input=applied_torque_input,
     )
     controller.set_name(f"{s.controller.name}_controller")
     return controller

@@ -90,6 +90,9 @@ class BuiltDiagram:
     compliant transmissions, else the plant's ``state`` (plants/actuated.py)."""
     motor_logger: object = None
     """The logger of the exact actuated plant's motor sides (plants/actuated.py), else None."""
+    endpoint: object = None
+    """The end-point stage's parts (:class:`~mami_drake.control.endpoint_stage.EndpointParts`)
+    when build_diagram was given one, else None."""
 
 
 @dataclass
@@ -106,14 +109,19 @@ class _PlantParts:
     motor_logger: object = None
 
 
-def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat) -> _PlantParts:
-    """The run's plant (SAP or exact) and, with ``meshcat``, its visualizer."""
+def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat, endpoint=None) -> _PlantParts:
+    """The run's plant (SAP or exact) and, with ``meshcat``, its visualizer; an end-point stage's
+    ``plant_actuation`` and ``locked_group`` change the exact plant."""
     sap = None
     exact = None
     geometry_plant = visualizer = None
     sap_actuation = motor_logger = None
     if s.plant == "sap":
         from mami_drake.plants.sap_actuation import add_sap_plant
+
+        if endpoint is not None and (endpoint.plant_actuation is not None or endpoint.locked_group is not None):
+            raise ValueError("an end-point stage's plant_actuation and locked_group change the exact plant only "
+                             f"(plant {s.plant!r})")
 
         # The mechanism's MultibodyPlant; with a non-ideal actuation (plants/sap_actuation.py) its
         # rotors and the actuation system, whose ports are in the mechanism's layout.
@@ -129,7 +137,13 @@ def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat) -> 
         # The run's initial configuration is the plant's default state too (a context reset
         # to defaults, e.g. by SetRandomContext, starts there). ReducedPlant with ideal
         # actuators, ActuatedPlant with the run's actuation (plants/actuated.py).
-        exact = builder.AddSystem(make_exact_plant(s, plant_model, initial_phi(s, controller_model)))
+        plant_options = {}
+        if endpoint is not None:
+            from mami_drake.mechanisms.base import joint_group
+
+            plant_options = {"actuation": endpoint.plant_actuation, "locked_joints": () if endpoint.locked_group is None
+                             else joint_group(plant_model, endpoint.locked_group)}
+        exact = builder.AddSystem(make_exact_plant(s, plant_model, initial_phi(s, controller_model), **plant_options))
         exact.set_name("exact_plant")
         plant = exact
         state_port = exact.GetOutputPort("state")
@@ -187,10 +201,18 @@ def _sampler_timing(s: Scenario) -> tuple[float, float]:
     return shift, (s.control_period - shift if shift else 0.0)
 
 
-def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
-    """The simulation diagram of a scenario (plant, controller, trajectory, loggers)."""
+def build_diagram(scenario: Scenario, *, meshcat=None, endpoint=None) -> BuiltDiagram:
+    """The simulation diagram of a scenario (plant, controller, trajectory, loggers).
+
+    Args:
+        endpoint: an :class:`~mami_drake.control.endpoint_stage.EndpointStage` (an end-point
+            sensor and loop between the controller and the plant; the sampled wiring only), or None.
+    """
     if scenario.sampled_wiring:
-        return _build_sampled_diagram(scenario, meshcat=meshcat)
+        return _build_sampled_diagram(scenario, meshcat=meshcat, endpoint=endpoint)
+    if endpoint is not None:
+        raise ValueError("an end-point stage needs the sampled wiring (controller_backend 'compiled' or 'python', "
+                         f"controller_sampling 'sampled'); got controller_backend {scenario.controller_backend!r}")
     s = scenario
     builder = DiagramBuilder()
     controller_model, plant_model = s.models()
@@ -286,7 +308,7 @@ def _finish_diagram(builder, s: Scenario, logged_ports, period, limits, parts: _
     )
 
 
-def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
+def _build_sampled_diagram(s: Scenario, *, meshcat=None, endpoint=None) -> BuiltDiagram:
     """The diagram with :class:`~mami_drake.control.sampled.SampledMamiController`
     (:func:`~mami_drake.controller.make_controller`): one Python call per control period,
     everything else Drake's C++ systems. The controller clips its own torque (no Saturation
@@ -312,13 +334,17 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
             initial_desired=(
                 s.trajectory.evaluate(0.0, controller_model.home_pose) if s.plant == "sap" and not s.held else None
             ),
+            # The payload estimator regresses on the torque the end-point loop really applied.
+            applied_torque_input=endpoint is not None and endpoint.loop is not None,
         )
     )
-    parts = _add_plant(builder, s, controller_model, plant_model, meshcat)
+    parts = _add_plant(builder, s, controller_model, plant_model, meshcat, endpoint)
     builder.Connect(traj.outputs["desired_control"], controller.desired_input)
     if controller.desired_ahead_input is not None:
         builder.Connect(traj.outputs["desired_ahead"], controller.desired_ahead_input)
-    builder.Connect(parts.sensed_state_port, controller.state_input)
+    stage = None
+    if endpoint is None:
+        builder.Connect(parts.sensed_state_port, controller.state_input)
     if controller.encoder_noise_input is not None:
         # The encoders' noise: a seeded Gaussian source sampled at the control period (C++).
         from pydrake.common import RandomDistribution
@@ -331,13 +357,22 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
         gain.set_name("encoder_noise")
         builder.Connect(source.get_output_port(0), gain.get_input_port())
         builder.Connect(gain.get_output_port(), controller.encoder_noise_input)
-    builder.Connect(controller.actuation_output, parts.actuation_port)
+    if endpoint is None:
+        builder.Connect(controller.actuation_output, parts.actuation_port)
+    else:
+        from mami_drake.control.endpoint_stage import add_endpoint_stage
+
+        stage = add_endpoint_stage(
+            builder, endpoint, scenario=s, controller=controller, desired_port=traj.outputs["desired"],
+            state_port=parts.state_port, encoder_port=parts.sensed_state_port, actuation_port=parts.actuation_port,
+            controller_model=controller_model, plant_model=plant_model, torque_limits=limits,
+        )
     # On the exact plant the loggers publish at t_k before the update of t_k: the logged
     # diagnostics of t_k are the evaluation of t_(k-1) (collect_log realigns them).
     return _finish_diagram(
         builder, s, (traj.outputs["desired"], parts.state_port, controller.diagnostics_output), s.control_period,
         limits, parts, controller=controller, trajectory=traj, models=(controller_model, plant_model),
-        sampled_controller=controller, diagnostics_lag=s.plant == "exact",
+        sampled_controller=controller, diagnostics_lag=s.plant == "exact", endpoint=stage,
     )
 
 

@@ -86,6 +86,10 @@ def collect_log(built: BuiltDiagram, context) -> dict:
         from mami_drake.plants.actuated import motor_log
 
         log.update(motor_log(built, context, n))
+    if built.endpoint is not None:
+        from mami_drake.control.endpoint_stage import endpoint_log
+
+        log.update(endpoint_log(built.endpoint, context))  # the end-point stage's rows (its own period)
     return log
 
 

@@ -131,8 +131,11 @@ _PASSED_MOTIONS: dict = {}
 every planned motion that passed :func:`check_motion` in this process."""
 
 
-def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) -> SimulationResult:
+def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False, endpoint=None) -> SimulationResult:
     """Runs a scenario; returns its log (LOG_FIELDS and the law's diagnostics), metrics and wall time.
+
+    ``endpoint``: an end-point stage between the controller and the plant
+    (:class:`~mami_drake.control.endpoint_stage.EndpointStage`; its rows in the log as ``endpoint_*``).
 
     Raises:
         ClosureError: the trajectory leaves the workspace (found before the run) or a
@@ -142,7 +145,7 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
     """
     s = scenario
     check_before_run(s)
-    built = build_diagram(s, meshcat=meshcat)
+    built = build_diagram(s, meshcat=meshcat, endpoint=endpoint)
     simulator = make_simulator(built, s)
     context = simulator.get_mutable_context()
     if s.sensors.noise > 0:

@@ -101,3 +101,25 @@ def test_a_dropout_holds_the_last_reading_and_says_so(model):
     for i in (5, 6, 7):
         np.testing.assert_array_equal(seen[i][1], seen[4][1])
     assert not np.array_equal(seen[8][1], seen[4][1])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"sensor": 1}, "endpoint.sensor"),
+    ({"loop": "micro"}, "endpoint.loop"),
+    ({"locked_group": "arm"}, "locked_group"),
+    ({"plant_actuation": 3}, "plant_actuation"),
+])
+def test_a_bad_endpoint_stage_is_refused(kwargs, match):
+    from mami_drake.control.endpoint_stage import EndpointStage
+
+    with pytest.raises(ValueError, match=match):
+        EndpointStage(**kwargs)
+
+
+def test_an_endpoint_stage_needs_the_sampled_wiring():
+    from mami_drake.control.endpoint_stage import EndpointStage
+    from mami_drake.diagram import build_diagram
+    from mami_drake.simulation import Scenario
+
+    with pytest.raises(ValueError, match="sampled wiring"):
+        build_diagram(Scenario(plant="exact", controller_backend="reference", duration=0.3), endpoint=EndpointStage())

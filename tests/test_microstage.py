@@ -80,6 +80,34 @@ def test_the_study_has_the_four_cases_per_payload():
         "paper_adaptive-20%", "paper_robust_interval-20%", "macro_alone-20%", "macro_micro-20%",
     ]
     assert all(c.actuation is None and not c.compensation for c in cases)
+    alone = [c for c in cases if c.name.startswith("macro_alone")]
+    # The baseline's micro joints are welded in the plant, not held by a servo fighting the law.
+    assert all(c.lock_micro and c.loop.lock_micro and not c.loop.lock_servo for c in alone)
+    assert all(not c.lock_micro for c in cases if c not in alone)
+
+
+def test_the_macro_sweep_is_the_baseline_at_each_bandwidth():
+    from mami_drake.studies.microstage import macro_sweep_cases
+
+    cases = macro_sweep_cases(duration=0.3, bandwidths=(2.0, 14.0))
+    assert [c.name for c in cases] == ["macro_alone_2Hz", "macro_alone_14Hz"]
+    assert [c.loop.bandwidth for c in cases] == [2.0, 14.0]
+    assert all(c.lock_micro and c.compensation and c.actuation is not None for c in cases)
+
+
+def test_a_case_becomes_a_scenario_and_an_endpoint_stage():
+    """The study runs on the pipeline: a case is the scenario (its actuation file) and a stage
+    (the plant's actuation with the fault's friction, the compensation's with its stiffness)."""
+    from mami_drake.studies.microstage import case_stage, fault_cases
+
+    rows = {c.name: c for c in fault_cases(duration=0.4)}
+    s, stage = case_stage(rows["fault_friction_x2"])
+    assert s.actuation == rows["fault_friction_x2"].actuation and stage.locked_group is None
+    j0 = stage.plant_actuation.joints[0]
+    assert j0.friction.coulomb == 2.0 * stage.compensation.joints[0].friction.coulomb
+    s, stage = case_stage(rows["fault_stiffness+30%"])
+    k_model, k_plant = (a.joints[0].compliance.stiffness[0] for a in (stage.compensation, stage.plant_actuation))
+    assert k_model == 1.3 * k_plant
 
 
 def test_fault_rows_scale_the_models_they_name():
@@ -110,6 +138,10 @@ def test_fault_rows_scale_the_models_they_name():
 @pytest.mark.parametrize("argv, match", [
     (["--duration", "0.1"], "longer than the 0.2 s"),
     (["--payload-errors", "a,b"], "payload-errors"),
+    (["--macro-sweep", "2,x"], "macro-sweep"),
+    (["--macro-sweep", "2000"], "cannot place it"),
+    (["--faults", "--macro-sweep", "2"], "two different studies"),
+    (["--cases", "nope"], "unknown case"),
 ])
 def test_cli_refuses_bad_options_with_one_line(argv, match, tmp_path, capsys):
     from mami_drake.cli import main

@@ -497,19 +497,21 @@ def scenario_actuation(scenario, model) -> Actuation:
     return load_actuation(a, model)
 
 
-def make_exact_plant(scenario, plant_model, default_phi):
+def make_exact_plant(scenario, plant_model, default_phi, *, actuation=None, locked_joints=()):
     """The exact plant of a run: :class:`ReducedPlant` with ideal actuators (the paper's), else
-    :class:`ActuatedPlant` with the run's actuation."""
-    actuation = scenario_actuation(scenario, plant_model)
+    :class:`ActuatedPlant` with the run's actuation (``actuation``: in place of the scenario's),
+    and with ``locked_joints`` (phi indices) welded (ActuatedPlant, whatever the actuation)."""
+    actuation = scenario_actuation(scenario, plant_model) if actuation is None else actuation
     compiled = scenario.controller_backend == "compiled"
     if actuation.current_loop_joints and not (scenario.held and scenario.plant == "exact"):
         raise ActuationError(
             f"{actuation.source}: a current loop on the exact plant needs a sampled controller (controller_sampling "
             "sampled): its lag is integrated exactly for a command held between samples"
         )
-    if actuation.ideal:
+    if actuation.ideal and not len(locked_joints):
         return ReducedPlant(plant_model, default_phi=default_phi, compiled=compiled)
-    return ActuatedPlant(plant_model, actuation, default_phi=default_phi, compiled=compiled)
+    return ActuatedPlant(plant_model, actuation, default_phi=default_phi, compiled=compiled,
+                         locked_joints=locked_joints)
 
 
 def sensed_state_port(scenario, plant):

@@ -134,6 +134,9 @@ class ReducedPlant(LeafSystem):
         self._phi_lower = np.asarray(getattr(model, "phi_lower", np.full(n, -np.inf)), dtype=float)
         self._phi_upper = np.asarray(getattr(model, "phi_upper", np.full(n, np.inf)), dtype=float)
         self._joint_names = tuple(getattr(model, "actuator_names", ()))
+        # phi of a prismatic joint is a length [m], of a revolute one an angle [rad].
+        prismatic = set(getattr(model, "prismatic_joints", ()))
+        self._units = tuple("m" if name in prismatic else "rad" for name in self._joint_names) or ("rad",) * n
         if not joint_ranges:  # free dynamics (checks of the equations themselves): no ranges
             self._phi_lower = np.full(n, -np.inf)
             self._phi_upper = np.full(n, np.inf)
@@ -208,10 +211,11 @@ class ReducedPlant(LeafSystem):
         if outside.any():
             j = int(np.flatnonzero(outside)[0])
             name = self._joint_names[j] if self._joint_names else f"phi[{j}]"
+            unit = self._units[j]
             raise JointLimitExceeded(
-                f"{self.get_name()}: {name} reached {phi[j]:.4g} rad at t = {context.get_time():.6g} s, outside its "
-                f"range [{self._phi_lower[j]:.4g}, {self._phi_upper[j]:.4g}] rad; the exact plant has no joint stops "
-                "(the SAP plant models them)"
+                f"{self.get_name()}: {name} reached {phi[j]:.4g} {unit} at t = {context.get_time():.6g} s, outside "
+                f"its range [{self._phi_lower[j]:.4g}, {self._phi_upper[j]:.4g}] {unit}; the exact plant has no "
+                "joint stops (the SAP plant models them)"
             )
         discrete_state.get_mutable_vector(int(self._warm_start)).SetFromVector(
             self._closure.Eval(context).solution.q

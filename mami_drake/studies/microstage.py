@@ -4,13 +4,17 @@ Every case runs the paper's motion on the same plant, with the same sensors (joi
 for the 1 kHz law, the end-point sensor for the fast loop), the same torque limits and the
 same control-rate budget (a 1 kHz law and a 10 kHz end-point loop):
 
-- ``macro_alone``: the micro joints held at nominal by a stiff joint servo, the 1 kHz law on
-  the encoders, and an end-point loop on the macro joints at its best stable bandwidth;
+- ``macro_alone``: the micro joints welded at nominal in the plant (a mechanical lock:
+  the macro robot is a 3-DOF robot with 3 actuators), the 1 kHz law on the encoders with the
+  deflection and friction feed-forward, and an end-point loop on the macro joints at its best
+  stable bandwidth (:func:`macro_sweep_cases` sweeps it);
 - ``macro_micro``: the same 1 kHz law, and the 10 kHz micro loop on the end-point sensor
   driving the micro joints (:class:`~mami_drake.control.micro_loop.EndpointLoop`);
 - the paper's laws alone (no end-point loop) on the same wiring.
 
-:func:`build_microstage_diagram` wires one case; :func:`run_case` runs it and measures it;
+:func:`case_stage` turns a case into the pipeline's inputs (its scenario and an
+:class:`~mami_drake.control.endpoint_stage.EndpointStage`); :func:`run_case` runs it through
+:func:`~mami_drake.run.simulate` (every up-front check, the scenario's diagram) and measures it;
 :func:`run_study` (``mami-drake microstage --out DIR``) writes the table, the logs' summaries
 and the figures that the README section "What the micro stage buys" quotes.
 """
@@ -20,19 +24,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import LogVectorOutput
 
-from mami_drake.control.endpoint_sensor import EndpointSensor, EndpointSensorSettings
-from mami_drake.control.micro_loop import EndpointLoop, EndpointLoopSettings
-from mami_drake.simulation import Scenario, check_before_run, make_simulator
+from mami_drake.control.endpoint_sensor import EndpointSensorSettings
+from mami_drake.control.micro_loop import EndpointLoopSettings
+from mami_drake.simulation import Scenario
 
-__all__ = ["MicrostageCase", "CaseResult", "build_microstage_diagram", "run_case", "run_study", "study_cases"]
+__all__ = ["MicrostageCase", "CaseResult", "case_stage", "run_case", "run_study", "study_cases"]
 
 SETTLE_TIME = 0.2
 """The targets count the error after the first 0.2 s (issue: Deliver 6 (b))."""
@@ -75,31 +76,9 @@ class MicrostageCase:
     actuators (ReducedPlant)."""
 
 
-@dataclass
-class BuiltMicrostage:
-    diagram: object
-    plant: object
-    controller: object
-    sensor: object
-    loop: object
-    loggers: dict
-    controller_model: object
-    plant_model: object
-    extras: dict = field(default_factory=dict)
-
-
-def _encoder_port(plant, state_port):
-    """The plant's motor-side state where it has one (compliant macro joints), else its state."""
-    if plant.HasOutputPort("motor_state"):
-        return plant.GetOutputPort("motor_state")
-    return state_port
-
-
 def scaled_actuation(actuation, *, stiffness: float = 1.0, friction: float = 1.0):
     """``actuation`` with every compliance ``stiffness`` times stiffer (slopes and limit torques
     scaled: the same deflection breakpoints) and every friction torque ``friction`` times larger."""
-    import dataclasses
-
     if stiffness == 1.0 and friction == 1.0:
         return actuation
     joints = []
@@ -116,117 +95,31 @@ def scaled_actuation(actuation, *, stiffness: float = 1.0, friction: float = 1.0
     return dataclasses.replace(actuation, joints=tuple(joints))
 
 
-def build_microstage_diagram(case: MicrostageCase) -> BuiltMicrostage:
-    """The diagram of one case: trajectory, the 1 kHz law, the end-point sensor and loop, the plant."""
-    from mami_drake.control.sampled import SampledMamiController
-    from mami_drake.diagram import _add_plant
-    from mami_drake.trajectories import PaperTrajectorySource
+def case_stage(case: MicrostageCase):
+    """The scenario and the end-point stage of one case (the pipeline's inputs): the plant's
+    actuation (friction scaled for a fault row), the compensation's nominal one (stiffness
+    scaled for a fault row), the lock of the macro robot alone."""
+    from mami_drake.control.endpoint_stage import EndpointStage
+    from mami_drake.plants.transmission import load_actuation
 
     s = case.scenario
     if s.plant != "exact":
         raise ValueError(f"the micro-stage study runs on the exact plant, got plant={s.plant!r}")
-    builder = DiagramBuilder()
-    controller_model, plant_model = s.models()
-    limits = s.torque_limits(controller_model)
-    hold = s.control_period if s.compensates_hold else None
-    shifts = {"desired": 0.0}
-    if hold is not None:
-        shifts["desired_ahead"] = 0.5 * hold
-    traj = PaperTrajectorySource(builder, s.trajectory, controller_model.home_pose, shifts)
-    controller = builder.AddSystem(
-        SampledMamiController(
-            settings=s.controller, model=controller_model, true_model=plant_model, period=s.control_period,
-            hold=hold, torque_limits=limits, sensors=s.sensors, applied_torque_input=case.loop is not None,
-            backend="python" if s.controller_backend == "python" else "compiled",
-        )
-    )
-    controller.set_name(f"{s.controller.name}_controller")
-    if case.actuation is None and not case.lock_micro:
-        parts = _add_plant(builder, s, controller_model, plant_model, None)
-        plant, state_port, actuation_port, extras = parts.plant, parts.state_port, parts.actuation_port, {}
+    if case.compensation and (case.actuation is None or case.loop is None):
+        raise ValueError("compensation needs an actuation file and an end-point loop")
+    model = s.models()[0]
+    plant_actuation = compensation = None
+    if case.actuation is not None:
+        s = s.replace(actuation=str(case.actuation))
+        nominal = load_actuation(case.actuation, model)
+        plant_actuation = scaled_actuation(nominal, friction=case.plant_friction_scale)
+        if case.compensation:
+            compensation = scaled_actuation(nominal, stiffness=case.controller_stiffness_scale)
     else:
-        from mami_drake.mechanisms.base import joint_group
-        from mami_drake.plants.actuated import ActuatedPlant
-        from mami_drake.plants.transmission import Actuation, load_actuation
-        from mami_drake.simulation import initial_phi
-
-        actuation = (Actuation.ideal_for(plant_model) if case.actuation is None
-                     else scaled_actuation(load_actuation(case.actuation, plant_model),
-                                           friction=case.plant_friction_scale))
-        plant = builder.AddSystem(
-            ActuatedPlant(
-                plant_model, actuation,
-                default_phi=initial_phi(s, controller_model), compiled=s.controller_backend == "compiled",
-                locked_joints=joint_group(plant_model, "micro") if case.lock_micro else (),
-            )
-        )
-        plant.set_name("actuated_plant")
-        state_port, actuation_port, extras = plant.GetOutputPort("state"), plant.GetInputPort("actuation"), {}
-    encoders = _encoder_port(plant, state_port)
-    compensation = None
-    if case.compensation:
-        from mami_drake.control.macro_compensation import MacroCompensation
-        from mami_drake.plants.transmission import load_actuation
-
-        if case.actuation is None or case.loop is None:
-            raise ValueError("compensation needs an actuation file and an end-point loop")
-        nominal = scaled_actuation(load_actuation(case.actuation, controller_model),
-                                   stiffness=case.controller_stiffness_scale)
-        compensation = builder.AddSystem(MacroCompensation(model=controller_model, actuation=nominal))
-        compensation.set_name("macro_compensation")
-        builder.Connect(encoders, compensation.motor_state_input)
-        encoders_raw, encoders = encoders, compensation.link_state_output
-    builder.Connect(traj.outputs["desired"], controller.desired_input)
-    if hold is not None:
-        builder.Connect(traj.outputs["desired_ahead"], controller.desired_ahead_input)
-    builder.Connect(encoders, controller.state_input)
-    sensor = builder.AddSystem(EndpointSensor(settings=case.sensor, model=plant_model, seed=s.seed))
-    sensor.set_name("endpoint_sensor")
-    builder.Connect(state_port, sensor.state_input)
-    loop = None
-    loggers = {}
-    period = case.sensor.period
-    if case.loop is not None:
-        loop = builder.AddSystem(
-            EndpointLoop(settings=case.loop, sensor=case.sensor, model=controller_model, torque_limits=limits)
-        )
-        loop.set_name(f"endpoint_loop_{case.loop.joints}")
-        builder.Connect(encoders, loop.state_input)
-        builder.Connect(controller.actuation_output, loop.law_actuation_input)
-        builder.Connect(traj.outputs["desired"], loop.desired_input)
-        builder.Connect(sensor.pose_output, loop.pose_input)
-        builder.Connect(sensor.valid_output, loop.valid_input)
-        builder.Connect(loop.actuation_output, actuation_port)
-        if compensation is not None:
-            builder.Connect(loop.actuation_output, compensation.applied_input)
-            builder.Connect(compensation.friction_output, loop.feedforward_input)
-        if controller.applied_torque_input is not None:
-            if abs(case.loop.model_period - s.control_period) > 1e-12:
-                raise ValueError(
-                    f"the end-point loop's model_period {case.loop.model_period:g} s must be the law's control "
-                    f"period {s.control_period:g} s (the estimator regresses on the loop's period mean torque)"
-                )
-            builder.Connect(loop.period_torque_output, controller.applied_torque_input)
-        loggers["loop"] = LogVectorOutput(loop.diagnostics_output, builder, period)
-    else:
-        from mami_drake.diagram import _saturated
-
-        limits_act = limits[np.asarray(controller_model.actuator_phi_indices)]
-        builder.Connect(_saturated(builder, controller.actuation_output, limits_act, "torque_limits"), actuation_port)
-        loggers["actuation"] = LogVectorOutput(controller.actuation_output, builder, period)
-    loggers["true_pose"] = LogVectorOutput(sensor.true_pose_output, builder, period)
-    loggers["desired"] = LogVectorOutput(traj.outputs["desired"], builder, period)
-    loggers["state"] = LogVectorOutput(state_port, builder, period)
-    if compensation is not None:
-        loggers["encoders"] = LogVectorOutput(encoders_raw, builder, period)
-    elif encoders is not state_port:
-        loggers["encoders"] = LogVectorOutput(encoders, builder, period)
-    loggers["law"] = LogVectorOutput(controller.diagnostics_output, builder, s.control_period)
-    for name, lg in loggers.items():
-        lg.set_name(f"log_{name}")
-    diagram = builder.Build()
-    diagram.set_name(f"microstage_{case.name}")
-    return BuiltMicrostage(diagram, plant, controller, sensor, loop, loggers, controller_model, plant_model, extras)
+        s = s.replace(actuation="ideal")
+    stage = EndpointStage(sensor=case.sensor, loop=case.loop, compensation=compensation,
+                          plant_actuation=plant_actuation, locked_group="micro" if case.lock_micro else None)
+    return s, stage
 
 
 @dataclass
@@ -238,78 +131,65 @@ class CaseResult:
 
 
 def run_case(case: MicrostageCase) -> CaseResult:
-    """Runs one case; its log (true pose error, stroke, torques) and metrics."""
-    s = case.scenario
-    check_before_run(s)
-    built = build_microstage_diagram(case)
-    simulator = make_simulator(built, s)
-    context = simulator.get_mutable_context()
-    if s.sensors.noise > 0:
-        from pydrake.common import RandomGenerator
+    """Runs one case on the pipeline (:func:`~mami_drake.run.simulate`: every up-front check, the
+    scenario's diagram with the end-point stage); its log (true pose error, stroke, torques) and metrics."""
+    from mami_drake.run import simulate
 
-        built.diagram.SetRandomContext(context, RandomGenerator(s.seed))
-    _set_initial(built, context, s)
-    simulator.Initialize()
-    start = time.perf_counter()
-    simulator.AdvanceTo(s.duration)
-    wall = time.perf_counter() - start
-    log = _collect(built, context, case)
-    return CaseResult(case, log, case_metrics(log, s), wall)
+    s, stage = case_stage(case)
+    r = simulate(s, endpoint=stage)
+    log = _collect(r.log, case)
+    return CaseResult(case, log, case_metrics(log, s), r.wall_time)
 
 
-def _set_initial(built, context, s):
-    from mami_drake.simulation import initial_closure
+def _collect(run_log: dict, case: MicrostageCase) -> dict:
+    """The study's arrays from a pipeline log (its ``endpoint_*`` rows at the sensor's period)."""
+    from mami_drake.control.micro_loop import DIAGNOSTICS
 
-    sol0 = initial_closure(s, built.controller_model)
-    exact = built.plant
-    exact.SetPhiState(exact.GetMyMutableContextFromRoot(context), sol0.phi, np.zeros(built.controller_model.n_phi))
-
-
-def _collect(built: BuiltMicrostage, context, case: MicrostageCase) -> dict:
-    logs = {k: lg.FindLog(context) for k, lg in built.loggers.items()}
-    t = logs["true_pose"].sample_times()
-    model = built.controller_model
+    model = case.scenario.models()[0]
     m = model.task_dim
+    n = model.n_phi
     h = case.sensor.period
+    t = run_log["endpoint_t"]
     # The sensor's true_pose logged at t_k is that of its last sample, t_k - h (the loggers
     # publish before the updates of t_k); the desired motion is compared at the same time.
-    pose = logs["true_pose"].data().T
+    pose = run_log["endpoint_true_pose"]
     t_pose = t - h
     origin = model.home_pose
     traj = case.scenario.trajectory
     u_d = np.array([traj.evaluate(tt, origin)[:m] for tt in t_pose])
     keep = t_pose >= 0.0
     e_true = (pose - u_d)[keep]
-    state = logs["state"].data().T[keep]
-    meas = [model.measured(x) for x in state]
-    phi = np.array([mm.phi for mm in meas])
+    state = run_log["endpoint_state"][keep]
+    phi = np.array([model.measured(x).phi for x in state])
     log = {"t": t[keep], "t_pose": t_pose[keep], "e_true": e_true, "u_d": u_d[keep], "pose": pose[keep], "phi": phi}
-    if "encoders" in logs:
-        enc = logs["encoders"].data().T[keep]
+    if "endpoint_encoders" in run_log:
+        enc = run_log["endpoint_encoders"][keep]
         log["phi_encoders"] = np.array([model.measured(x).phi for x in enc])
-    if built.loop is not None:
-        diag = logs["loop"].data().T[keep]
-        for name, sl in built.loop.diagnostics_slices().items():
-            col = diag[:, sl]
-            log[f"loop_{name}"] = col[:, 0] if sl.stop - sl.start == 1 else col
-        log["stroke_lower"] = built.loop.stroke_lower
-        log["stroke_upper"] = built.loop.stroke_upper
+    if "endpoint_loop" in run_log:
+        diag = run_log["endpoint_loop"][keep]
+        at = 0
+        for name, size in DIAGNOSTICS:
+            size = n if size is None else size
+            col = diag[:, at:at + size]
+            log[f"loop_{name}"] = col[:, 0] if size == 1 else col
+            at += size
+        f = case.loop.stroke_fraction
+        nm = model.n_macro
+        lo, hi, s0 = (np.asarray(v, dtype=float)[nm:] for v in (model.phi_lower, model.phi_upper, model.phi0))
+        log["stroke_lower"] = np.where(np.isfinite(lo), s0 + f * (lo - s0), -np.inf)
+        log["stroke_upper"] = np.where(np.isfinite(hi), s0 + f * (hi - s0), np.inf)
     log["n_macro"] = np.array(model.n_macro)
     log["phi0"] = np.asarray(model.phi0)
     log["phi_lower"] = np.asarray(model.phi_lower)
     log["phi_upper"] = np.asarray(model.phi_upper)
-    # The 1 kHz law's own diagnostics: the loggers publish at t_k before its update, so row
-    # k holds the evaluation of t_(k-1) (row 0: the initialization's).
-    law = logs["law"]
-    t_law = law.sample_times()[1:] - case.scenario.control_period
-    data = law.data().T[1:]
-    sl = built.controller.diagnostics_slices()
-    log["law_t"] = t_law
+    # The 1 kHz law's own diagnostics, realigned by collect_log (row k: its evaluation at t_k).
+    log["law_t"] = run_log["t"]
     for name in ("eps", "eps_dot", "V", "torque"):
-        if name in sl:
-            log[f"law_{name}"] = data[:, sl[name]] if sl[name].stop - sl[name].start > 1 else data[:, sl[name]][:, 0]
-    if "m_hat" in sl:
-        log["law_m_hat"] = data[:, sl["m_hat"]][:, 0]
+        if name in run_log:
+            log[f"law_{name}"] = run_log[name]
+    if "m_hat" in run_log:
+        mh = np.asarray(run_log["m_hat"])
+        log["law_m_hat"] = mh[:, 0] if mh.ndim == 2 else mh
     return log
 
 
@@ -468,6 +348,8 @@ def run_study(out_dir, *, short: bool = False, cases=None, progress=None) -> dic
             "label": case.label, "payload_error": case.scenario.payload_error,
             "duration": case.scenario.duration, "wall_time_s": r.wall_time, **r.metrics,
         }
+        if case.lock_micro and case.loop is not None:
+            summary[case.name]["macro_bandwidth_hz"] = case.loop.bandwidth
         logs[case.name] = r.log
         np.savez_compressed(out / f"{case.name}.npz", **{k: v for k, v in r.log.items()})
     _ratios(summary)
@@ -510,70 +392,78 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_figures(logs: dict, summary: dict, out: Path) -> list[Path]:
-    """||e_xy(t)|| macro alone vs macro-micro (log scale), micro stroke used vs available, and
-    the deflection the motor encoders cannot see."""
+def _figure(path: Path, panels, *, xlabel: str = "t [s]", logy: bool = False) -> Path:
+    """One figure of side-by-side panels; each panel is (title, ylabel, curves, lines): curves
+    (x, y, label, style), lines (axis "h" or "v", value, label or None, colour, style)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    paths = []
-    tags = sorted({n[len("macro_micro"):] for n in logs if n.startswith("macro_micro")})
-    fig, axes = plt.subplots(1, max(1, len(tags)), figsize=(6 * max(1, len(tags)), 4), squeeze=False)
-    for ax, tag in zip(axes[0], tags, strict=False):
-        for name, style in ((f"paper_adaptive{tag}", ":"), (f"macro_alone{tag}", "-"), (f"macro_micro{tag}", "-")):
-            if name in logs:
-                lg = logs[name]
-                ax.semilogy(lg["t_pose"], np.maximum(np.linalg.norm(lg["e_true"][:, :2], axis=1), 1e-10), style,
-                            lw=0.8, label=summary[name]["label"][:48])
-        ax.axhline(2e-6, color="k", lw=0.6, ls="--", label="2 um target")
-        ax.axvline(SETTLE_TIME, color="grey", lw=0.6)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("‖e_xy‖ of the plate [m]")
-        ax.set_title(f"payload {tag}")
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, (title, ylabel, curves, lines) in zip(axes[0], panels, strict=True):
+        for x, y, label, style in curves:
+            (ax.semilogy if logy else ax.plot)(x, y, style, lw=0.8, label=label)
+        for axis, value, label, colour, style in lines:
+            (ax.axhline if axis == "h" else ax.axvline)(value, color=colour, lw=0.6, ls=style, label=label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
         ax.legend(fontsize=6)
     fig.tight_layout()
-    p = out / "error_norm_macro_alone_vs_macro_micro.png"
-    fig.savefig(p, dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    paths.append(p)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name in (n for n in logs if n.startswith("macro_micro")):
-        lg = logs[name]
-        nm = int(lg["n_macro"])
-        used = np.abs(lg["phi"][:, nm:] - lg["phi0"][nm:])
-        for j in range(used.shape[1]):
-            ax.plot(lg["t_pose"], used[:, j], lw=0.8, label=f"{name} micro {j + 1}")
-        if "stroke_upper" in lg:
-            ax.axhline(float(np.min(lg["stroke_upper"] - lg["phi0"][nm:])), color="r", lw=0.6, ls="--",
-                       label="usable stroke")
-        ax.axhline(float(np.min(lg["phi_upper"][nm:] - lg["phi0"][nm:])), color="k", lw=0.6, label="joint range")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("|phi_s - phi_s0| [rad]")
-    ax.set_title("micro stroke used against available")
-    ax.legend(fontsize=6)
-    fig.tight_layout()
-    p = out / "micro_stroke.png"
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    paths.append(p)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, lg in logs.items():
-        if "phi_encoders" in lg and name.startswith("macro_micro"):
+    return path
+
+
+def write_figures(logs: dict, summary: dict, out: Path) -> list[Path]:
+    """||e_xy(t)|| macro alone vs macro-micro (log scale), micro stroke used vs available, and
+    the deflection the motor encoders cannot see; with a macro-alone bandwidth sweep, its figure."""
+    paths = []
+    tags = sorted({n[len("macro_micro"):] for n in logs if n.startswith("macro_micro")})
+    panels = []
+    for tag in tags:
+        names = ((f"paper_adaptive{tag}", ":"), (f"macro_alone{tag}", "-"), (f"macro_micro{tag}", "-"))
+        curves = [(logs[n]["t_pose"], np.maximum(np.linalg.norm(logs[n]["e_true"][:, :2], axis=1), 1e-10),
+                   summary[n]["label"][:48], style) for n, style in names if n in logs]
+        panels.append((f"payload {tag}", "‖e_xy‖ of the plate [m]", curves,
+                       [("h", 2e-6, "2 um target", "k", "--"), ("v", SETTLE_TIME, None, "grey", "-")]))
+    if panels:
+        paths.append(_figure(out / "error_norm_macro_alone_vs_macro_micro.png", panels, logy=True))
+    micro = [n for n in logs if n.startswith("macro_micro")]
+    if micro:
+        curves, lines = [], []
+        for name in micro:
+            lg = logs[name]
             nm = int(lg["n_macro"])
-            d = lg["phi_encoders"][:, :nm] - lg["phi"][:, :nm]
-            for j in range(nm):
-                ax.plot(lg["t_pose"], 1e3 * d[:, j], lw=0.8, label=f"{name} macro {j + 1}")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("encoder - link angle [mrad]")
-    ax.set_title("the deflection the motor encoders cannot see")
-    ax.legend(fontsize=6)
-    fig.tight_layout()
-    p = out / "unseen_deflection.png"
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    paths.append(p)
+            used = np.abs(lg["phi"][:, nm:] - lg["phi0"][nm:])
+            curves += [(lg["t_pose"], used[:, j], f"{name} micro {j + 1}", "-") for j in range(used.shape[1])]
+        lg = logs[micro[0]]
+        nm = int(lg["n_macro"])
+        if "stroke_upper" in lg:
+            lines.append(("h", float(np.min(lg["stroke_upper"] - lg["phi0"][nm:])), "usable stroke", "r", "--"))
+        lines.append(("h", float(np.min(lg["phi_upper"][nm:] - lg["phi0"][nm:])), "joint range", "k", "-"))
+        paths.append(_figure(out / "micro_stroke.png",
+                             [("micro stroke used against available", "|phi_s - phi_s0| [rad]", curves, lines)]))
+        curves = []
+        for name in micro:
+            lg = logs[name]
+            if "phi_encoders" in lg:
+                nm = int(lg["n_macro"])
+                d = lg["phi_encoders"][:, :nm] - lg["phi"][:, :nm]
+                curves += [(lg["t_pose"], 1e3 * d[:, j], f"{name} macro {j + 1}", "-") for j in range(nm)]
+        if curves:
+            paths.append(_figure(out / "unseen_deflection.png", [
+                ("the deflection the motor encoders cannot see", "encoder - link angle [mrad]", curves, [])]))
+    sweep = sorted((summary[n]["macro_bandwidth_hz"], n) for n in summary if "macro_bandwidth_hz" in summary[n])
+    if sweep:
+        bw = np.array([b for b, _ in sweep])
+        curves = [(bw, np.array([summary[n][key] for _, n in sweep]), label, "o-")
+                  for key, label in (("peak_position_error_after_settle", "peak after 0.2 s"),
+                                     ("rms_position_error_after_settle", "RMS after 0.2 s"))]
+        paths.append(_figure(out / "macro_alone_bandwidth_sweep.png", [
+            ("macro alone: end-point loop bandwidth sweep", "‖e_xy‖ [m]", curves,
+             [("h", 2e-6, "2 um target", "k", "--")])], xlabel="end-point loop bandwidth [Hz]", logy=True))
     return paths
 
 
@@ -593,6 +483,11 @@ def add_parser(sub) -> None:
     p.add_argument("--faults", action="store_true",
                    help="the macro-micro controller's fault rows instead (stiffness +-30 %%, friction x2, "
                    "50 ms sensor dropout, stroke limit), at the first payload error")
+    p.add_argument("--macro-sweep", dest="macro_sweep", default=None, metavar="HZ,HZ,...",
+                   help="the macro-alone end-point loop's bandwidth sweep instead (e.g. 2,5,10,14,20,30), at the "
+                   "first payload error (DIR/macro_alone_bandwidth_sweep.png)")
+    p.add_argument("--cases", default=None, metavar="NAME,NAME,...",
+                   help="run only these of the study's cases (e.g. macro_micro+20%%,macro_alone+20%%)")
     p.set_defaults(func=_cmd_microstage)
 
 
@@ -606,10 +501,27 @@ def _cmd_microstage(args) -> int:
     duration = args.duration if args.duration is not None else (SHORT_DURATION if args.short else DEFAULT_DURATION)
     if not (math.isfinite(duration) and duration > SETTLE_TIME):
         raise ValueError(f"--duration must be longer than the {SETTLE_TIME:g} s the targets start at, got {duration:g}")
+    if args.faults and args.macro_sweep is not None:
+        raise ValueError("--faults and --macro-sweep are two different studies: give one")
     if args.faults:
         cases = fault_cases(duration=duration, payload_error=errors[0])
+    elif args.macro_sweep is not None:
+        try:
+            bandwidths = tuple(float(v) for v in args.macro_sweep.split(","))
+        except ValueError:
+            raise ValueError(f"--macro-sweep must be comma-separated bandwidths, got {args.macro_sweep!r}") from None
+        for b in bandwidths:
+            EndpointLoopSettings(joints="macro", bandwidth=b)  # refuses a bandwidth the 10 kHz loop cannot place
+        cases = macro_sweep_cases(duration=duration, payload_error=errors[0], bandwidths=bandwidths)
     else:
         cases = study_cases(duration=duration, payload_errors=errors)
+    if args.cases is not None:
+        wanted = [c for c in args.cases.split(",") if c]
+        known = {c.name: c for c in cases}
+        unknown = [c for c in wanted if c not in known]
+        if unknown:
+            raise ValueError(f"--cases: unknown case(s) {', '.join(unknown)}; the study's are {', '.join(known)}")
+        cases = [known[c] for c in wanted]
     summary = run_study(args.out, cases=cases, progress=sys.stderr if sys.stderr.isatty() else None)
     print(f"microstage: {len(summary)} runs; wrote {Path(args.out) / 'microstage.md'}")
     return 0
