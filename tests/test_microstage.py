@@ -149,3 +149,14 @@ def test_cli_refuses_bad_options_with_one_line(argv, match, tmp_path, capsys):
     assert main(["microstage", "--out", str(tmp_path), *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0]
+
+
+def test_the_macro_alone_baseline_runs_with_its_micro_joints_welded():
+    """(a) on the rigid plant: the micro joints do not move at all (a weld, not a servo: no
+    stroke used, not even rounding), and with ideal actuators the end-point loop on the macro
+    joints tracks the plate to micrometres (nothing compliant between its motors and the plate)."""
+    case = next(c for c in study_cases(duration=0.21, rigid=True, payload_errors=(0.2,))
+                if c.name == "macro_alone+20%")
+    r = run_case(case)
+    assert r.metrics["micro_stroke_used"] == 0.0
+    assert r.metrics["peak_position_error_after_settle"] <= 2e-6
