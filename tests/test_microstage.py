@@ -160,3 +160,37 @@ def test_the_macro_alone_baseline_runs_with_its_micro_joints_welded():
     r = run_case(case)
     assert r.metrics["micro_stroke_used"] == 0.0
     assert r.metrics["peak_position_error_after_settle"] <= 2e-6
+
+
+def test_micro_metrics_report_each_unit_apart():
+    """A stage of two prismatic joints [m, N] and a revolute one [rad, N m]: no max over both."""
+    from mami_drake.studies.microstage import case_metrics
+
+    k = 5
+    phi0 = np.zeros(6)
+    phi = np.zeros((k, 6))
+    phi[:, 3] = 1e-3  # 1 mm on a prismatic joint
+    phi[:, 5] = 2e-3  # 2 mrad on the revolute one
+    tot = np.zeros((k, 6))
+    tot[:, 3], tot[:, 5] = 40.0, 3.0  # 40 N, 3 N m
+    log = {"e_true": np.zeros((k, 3)), "t_pose": np.linspace(0.0, 0.4, k), "n_macro": np.array(3), "phi": phi,
+           "phi0": phi0, "phi_lower": np.array([-9, -9, -9, -1e-3, -1e-3, -5e-3]),
+           "phi_upper": np.array([9, 9, 9, 1e-3, 1e-3, 5e-3]), "prismatic": np.array([0, 0, 0, 1, 1, 0], dtype=bool),
+           "loop_actuation_total": tot, "loop_at_stroke_limit": np.zeros(k), "loop_saturated": np.zeros(k)}
+    m = case_metrics(log, None)
+    assert (m["micro_stroke_used"], m["micro_stroke_available"]) == (2e-3, 5e-3)
+    assert (m["micro_stroke_used_m"], m["micro_stroke_available_m"]) == (1e-3, 1e-3)
+    assert (m["peak_micro_torque"], m["peak_micro_force"]) == (3.0, 40.0)
+
+
+def test_the_sap_case_runs_the_scenarios_actuation_and_refuses_exact_only_changes():
+    import dataclasses
+
+    from mami_drake.studies.microstage import case_stage, sap_cases
+
+    (case,) = sap_cases(duration=0.3, payload_errors=(0.2,))
+    s, stage = case_stage(case)
+    assert s.plant == "sap" and s.time_step == 1e-4 and s.actuation == case.actuation
+    assert stage.plant_actuation is None and stage.compensation is not None  # the SAP plant loads the file
+    with pytest.raises(ValueError, match="exact plant only"):
+        case_stage(dataclasses.replace(case, lock_micro=True))

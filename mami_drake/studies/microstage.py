@@ -103,8 +103,9 @@ def case_stage(case: MicrostageCase):
     from mami_drake.plants.transmission import load_actuation
 
     s = case.scenario
-    if s.plant != "exact":
-        raise ValueError(f"the micro-stage study runs on the exact plant, got plant={s.plant!r}")
+    if s.plant == "sap" and (case.lock_micro or case.plant_friction_scale != 1.0):
+        raise ValueError("on the SAP plant the micro-stage study runs the scenario's actuation as it is (no "
+                         "welded micro joints, no friction fault): those change the exact plant only")
     if case.compensation and (case.actuation is None or case.loop is None):
         raise ValueError("compensation needs an actuation file and an end-point loop")
     model = s.models()[0]
@@ -112,7 +113,8 @@ def case_stage(case: MicrostageCase):
     if case.actuation is not None:
         s = s.replace(actuation=str(case.actuation))
         nominal = load_actuation(case.actuation, model)
-        plant_actuation = scaled_actuation(nominal, friction=case.plant_friction_scale)
+        if s.plant == "exact":
+            plant_actuation = scaled_actuation(nominal, friction=case.plant_friction_scale)
         if case.compensation:
             compensation = scaled_actuation(nominal, stiffness=case.controller_stiffness_scale)
     else:
@@ -179,6 +181,10 @@ def _collect(run_log: dict, case: MicrostageCase) -> dict:
         log["stroke_lower"] = np.where(np.isfinite(lo), s0 + f * (lo - s0), -np.inf)
         log["stroke_upper"] = np.where(np.isfinite(hi), s0 + f * (hi - s0), np.inf)
     log["n_macro"] = np.array(model.n_macro)
+    # Each joint's kind: a prismatic joint's phi is in m and its effort in N, a revolute one's in
+    # rad and N m (the metrics report each unit apart, never a max over both).
+    prismatic = set(getattr(model, "prismatic_joints", ()))
+    log["prismatic"] = np.array([name in prismatic for name in model.actuator_names], dtype=bool)
     log["phi0"] = np.asarray(model.phi0)
     log["phi_lower"] = np.asarray(model.phi_lower)
     log["phi_upper"] = np.asarray(model.phi_upper)
@@ -210,17 +216,23 @@ def case_metrics(log: dict, s: Scenario) -> dict:
     nm = int(log["n_macro"])
     phi_s = log["phi"][:, nm:] - log["phi0"][nm:]
     rng = np.minimum(log["phi0"][nm:] - log["phi_lower"][nm:], log["phi_upper"][nm:] - log["phi0"][nm:])
+    prismatic = np.asarray(log.get("prismatic", np.zeros(len(log["phi0"]), dtype=bool)), dtype=bool)
+    groups = {"": ~prismatic[nm:], "_m": prismatic[nm:]}  # revolute [rad, N m], prismatic [m, N]
     out = {
         "peak_position_error": float(e.max()),
         "peak_position_error_after_settle": float(e[after].max()),
         "rms_position_error_after_settle": float(np.sqrt(np.mean(e[after] ** 2))),
         "peak_theta_error": float(np.abs(log["e_true"][:, 2]).max()),
-        "micro_stroke_used": float(np.max(np.abs(phi_s))),
-        "micro_stroke_available": float(np.min(rng)),
     }
+    for suffix, sel in groups.items():
+        if np.any(sel):
+            out[f"micro_stroke_used{suffix}"] = float(np.max(np.abs(phi_s[:, sel])))
+            out[f"micro_stroke_available{suffix}"] = float(np.min(rng[sel]))
     if "loop_actuation_total" in log:
         tot = log["loop_actuation_total"]
-        out["peak_micro_torque"] = float(np.max(np.abs(tot[:, nm:])))
+        for key, sel in (("peak_micro_torque", groups[""]), ("peak_micro_force", groups["_m"])):
+            if np.any(sel):
+                out[key] = float(np.max(np.abs(tot[:, nm:][:, sel])))
         out["peak_macro_torque"] = float(np.max(np.abs(tot[:, :nm])))
         dt = float(np.median(np.diff(t)))
         out["time_at_stroke_limit_s"] = float(np.count_nonzero(log["loop_at_stroke_limit"] > 0.5) * dt)
@@ -281,16 +293,21 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
 def macro_alone_case(base: Scenario, bandwidth: float, *, actuation, compensation: bool, name: str) -> MicrostageCase:
     """(a) the macro robot alone: its micro joints welded at nominal in the plant, the adaptive
     law (computed torque with the payload estimate) on the encoders with the deflection and
-    friction feed-forward, and an end-point loop of ``bandwidth`` [Hz] on the macro joints."""
+    friction feed-forward, and an end-point loop of ``bandwidth`` [Hz] on the macro joints
+    (0: no end-point correction, the law and the feed-forward alone)."""
+    if bandwidth == 0:
+        loop = EndpointLoopSettings(joints="macro", lock_micro=True, lock_servo=False, enabled=False)
+        what = "no end-point loop"
+    else:
+        loop = EndpointLoopSettings(joints="macro", lock_micro=True, lock_servo=False, bandwidth=bandwidth)
+        what = f"{bandwidth:g} Hz end-point loop"
     return MicrostageCase(
-        name, base,
-        EndpointLoopSettings(joints="macro", lock_micro=True, lock_servo=False, bandwidth=bandwidth),
-        actuation=actuation, compensation=compensation, lock_micro=True,
-        label=f"(a) macro alone: micro welded, adaptive + deflection/friction FF + {bandwidth:g} Hz end-point loop",
+        name, base, loop, actuation=actuation, compensation=compensation, lock_micro=True,
+        label=f"(a) macro alone: micro welded, adaptive + deflection/friction FF + {what}",
     )
 
 
-MACRO_SWEEP_BANDWIDTHS = (2.0, 5.0, 10.0, 14.0, 20.0, 30.0)
+MACRO_SWEEP_BANDWIDTHS = (0.0, 1.0, 2.0, 3.0, 5.0, 10.0)
 """The macro-alone end-point loop's bandwidths swept [Hz] (``microstage --macro-sweep``)."""
 
 
@@ -303,6 +320,23 @@ def macro_sweep_cases(*, duration: float = DEFAULT_DURATION, payload_error: floa
     base = Scenario(plant="exact", controller="adaptive", payload_error=payload_error, duration=duration)
     return [macro_alone_case(base, float(b), actuation=act, compensation=True, name=f"macro_alone_{float(b):g}Hz")
             for b in bandwidths]
+
+
+def sap_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), time_step: float = 1e-4,
+              micro_bandwidth: float = 40.0) -> list[MicrostageCase]:
+    """(d) the macro-micro pair on Drake's SAP plant at ``time_step`` (the compliant SAP plant of
+    plants/sap_actuation.py: rotor bodies on spring-dampers), beside the exact plant's (b)."""
+    from mami_drake.plants.transmission import strain_wave_32_path
+
+    act = str(strain_wave_32_path())
+    out = []
+    for pe in payload_errors:
+        base = Scenario(plant="sap", time_step=time_step, controller="adaptive", payload_error=pe, duration=duration)
+        out.append(MicrostageCase(
+            f"macro_micro_sap{pe:+.0%}", base, EndpointLoopSettings(bandwidth=micro_bandwidth), actuation=act,
+            compensation=True, label=f"(d) macro-micro on SAP at {1e3 * time_step:g} ms",
+        ))
+    return out
 
 
 def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2,
@@ -349,7 +383,7 @@ def run_study(out_dir, *, short: bool = False, cases=None, progress=None) -> dic
             "duration": case.scenario.duration, "wall_time_s": r.wall_time, **r.metrics,
         }
         if case.lock_micro and case.loop is not None:
-            summary[case.name]["macro_bandwidth_hz"] = case.loop.bandwidth
+            summary[case.name]["macro_bandwidth_hz"] = case.loop.bandwidth if case.loop.enabled else 0.0
         logs[case.name] = r.log
         np.savez_compressed(out / f"{case.name}.npz", **{k: v for k, v in r.log.items()})
     _ratios(summary)
@@ -384,7 +418,7 @@ def format_table(summary: dict) -> str:
         lines.append(
             f"| {row['label']} | {row['payload_error']:+.0%} | {um('peak_position_error')} | "
             f"{um('peak_position_error_after_settle')} | {um('rms_position_error_after_settle')} | "
-            f"{row['micro_stroke_used']:.3g} / {row['micro_stroke_available']:.3g} | "
+            f"{row.get('micro_stroke_used', math.nan):.3g} / {row.get('micro_stroke_available', math.nan):.3g} | "
             f"{row.get('peak_micro_torque', float('nan')):.3g} | "
             f"{1e3 * row.get('peak_unseen_deflection', float('nan')):.3g} | "
             f"{'' if ratio is None else f'{ratio:.3g}x'} | {row['wall_time_s']:.0f} |"
@@ -486,6 +520,8 @@ def add_parser(sub) -> None:
     p.add_argument("--macro-sweep", dest="macro_sweep", default=None, metavar="HZ,HZ,...",
                    help="the macro-alone end-point loop's bandwidth sweep instead (e.g. 2,5,10,14,20,30), at the "
                    "first payload error (DIR/macro_alone_bandwidth_sweep.png)")
+    p.add_argument("--sap", action="store_true",
+                   help="add (d): the macro-micro pair on the SAP plant at 0.1 ms beside the exact plant's")
     p.add_argument("--cases", default=None, metavar="NAME,NAME,...",
                    help="run only these of the study's cases (e.g. macro_micro+20%%,macro_alone+20%%)")
     p.set_defaults(func=_cmd_microstage)
@@ -511,10 +547,13 @@ def _cmd_microstage(args) -> int:
         except ValueError:
             raise ValueError(f"--macro-sweep must be comma-separated bandwidths, got {args.macro_sweep!r}") from None
         for b in bandwidths:
-            EndpointLoopSettings(joints="macro", bandwidth=b)  # refuses a bandwidth the 10 kHz loop cannot place
+            if b != 0:  # 0: the law and the feed-forward alone
+                EndpointLoopSettings(joints="macro", bandwidth=b)  # refuses a bandwidth the 10 kHz loop cannot place
         cases = macro_sweep_cases(duration=duration, payload_error=errors[0], bandwidths=bandwidths)
     else:
         cases = study_cases(duration=duration, payload_errors=errors)
+        if args.sap:
+            cases += sap_cases(duration=duration, payload_errors=errors)
     if args.cases is not None:
         wanted = [c for c in args.cases.split(",") if c]
         known = {c.name: c for c in cases}
