@@ -253,7 +253,7 @@ SHORT_DURATION = 0.25
 
 
 def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), actuation=None,
-                macro_bandwidth: float = 10.0, micro_bandwidth: float = 40.0, rigid: bool = False,
+                macro_bandwidth: float = 5.0, micro_bandwidth: float = 40.0, rigid: bool = False,
                 paper_laws: bool = True) -> list[MicrostageCase]:
     """The study's cases on the paper's mechanism and motion, at each payload error.
 
