@@ -7,6 +7,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from mami_drake.control.endpoint_sensor import NOISE_BLOCK, EndpointSensor, EndpointSensorSettings
+from mami_drake.control.micro_loop import EndpointLoopSettings
 from mami_drake.mechanisms import load_mechanism
 
 
@@ -108,6 +109,8 @@ def test_a_dropout_holds_the_last_reading_and_says_so(model):
     ({"loop": "micro"}, "endpoint.loop"),
     ({"locked_group": "arm"}, "locked_group"),
     ({"plant_actuation": 3}, "plant_actuation"),
+    ({"centering": "macro"}, "endpoint.centering"),
+    ({"loop": None, "centering": EndpointLoopSettings(joints="macro")}, "needs the end-point loop"),
 ])
 def test_a_bad_endpoint_stage_is_refused(kwargs, match):
     from mami_drake.control.endpoint_stage import EndpointStage

@@ -33,6 +33,8 @@ def test_observer_poles_are_placed(h, w):
     (dict(model_period=1.5e-4), "whole number"),
     (dict(bandwidth=1000.0), "cannot place"),
     (dict(lock_micro=1), "lock_micro"),
+    (dict(track="tip"), "track"),
+    (dict(lock_servo=0), "lock_servo"),
 ])
 def test_bad_settings_are_refused(bad, match):
     with pytest.raises(ValueError, match=match):

@@ -194,3 +194,17 @@ def test_the_sap_case_runs_the_scenarios_actuation_and_refuses_exact_only_change
     assert stage.plant_actuation is None and stage.compensation is not None  # the SAP plant loads the file
     with pytest.raises(ValueError, match="exact plant only"):
         case_stage(dataclasses.replace(case, lock_micro=True))
+
+
+def test_the_centring_macro_loop_offloads_the_micro_stroke():
+    """(b) on the rigid plant: the macro loop on the virtual end effector keeps the micro
+    joints nearer nominal than the micro loop alone does, at the same plate error (2 um)."""
+    import dataclasses
+
+    case = next(c for c in study_cases(duration=0.21, rigid=True, payload_errors=(0.2,))
+                if c.name == "macro_micro+20%")
+    assert case.centering is not None and case.centering.track == "virtual"
+    with_centring = run_case(case).metrics
+    without = run_case(dataclasses.replace(case, centering=None)).metrics
+    assert with_centring["micro_stroke_used"] < 0.5 * without["micro_stroke_used"]
+    assert with_centring["peak_position_error_after_settle"] <= 2e-6

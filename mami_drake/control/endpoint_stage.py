@@ -44,6 +44,9 @@ class EndpointStage:
     sensor: EndpointSensorSettings = EndpointSensorSettings()
     loop: EndpointLoopSettings | None = EndpointLoopSettings()
     """The end-point loop; None: the law's torque goes to the plant unchanged."""
+    centering: EndpointLoopSettings | None = None
+    """A second end-point loop before ``loop`` (e.g. a slow macro loop on the virtual end
+    effector that keeps the micro joints near nominal); None: none."""
     compensation: object = None
     """The nominal :class:`~mami_drake.plants.transmission.Actuation` of the deflection and
     friction feed-forward (needs a loop); None: none."""
@@ -58,8 +61,12 @@ class EndpointStage:
 
         if not isinstance(self.sensor, EndpointSensorSettings):
             raise ValueError(f"endpoint.sensor must be EndpointSensorSettings, got {self.sensor!r}")
-        if self.loop is not None and not isinstance(self.loop, EndpointLoopSettings):
-            raise ValueError(f"endpoint.loop must be EndpointLoopSettings or None, got {self.loop!r}")
+        for name in ("loop", "centering"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, EndpointLoopSettings):
+                raise ValueError(f"endpoint.{name} must be EndpointLoopSettings or None, got {v!r}")
+        if self.centering is not None and self.loop is None:
+            raise ValueError("endpoint.centering needs the end-point loop it runs before")
         for name in ("compensation", "plant_actuation"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, Actuation):
@@ -116,7 +123,22 @@ def add_endpoint_stage(builder, stage: EndpointStage, *, scenario, controller, d
         )
         loop.set_name(f"endpoint_loop_{stage.loop.joints}")
         builder.Connect(encoders, loop.state_input)
-        builder.Connect(controller.actuation_output, loop.law_actuation_input)
+        law_port = controller.actuation_output
+        if stage.centering is not None:
+            # The first loop adds its correction to the law's torque; the second reads the sum.
+            first = builder.AddSystem(
+                EndpointLoop(settings=stage.centering, sensor=stage.sensor, model=controller_model,
+                             torque_limits=torque_limits)
+            )
+            first.set_name(f"endpoint_centering_{stage.centering.joints}")
+            builder.Connect(encoders, first.state_input)
+            builder.Connect(controller.actuation_output, first.law_actuation_input)
+            builder.Connect(desired_port, first.desired_input)
+            builder.Connect(sensor.pose_output, first.pose_input)
+            builder.Connect(sensor.valid_output, first.valid_input)
+            law_port = first.actuation_output
+            loggers["centering"] = LogVectorOutput(first.diagnostics_output, builder, period)
+        builder.Connect(law_port, loop.law_actuation_input)
         builder.Connect(desired_port, loop.desired_input)
         builder.Connect(sensor.pose_output, loop.pose_input)
         builder.Connect(sensor.valid_output, loop.valid_input)

@@ -107,6 +107,12 @@ class EndpointLoopSettings:
     by a mechanical lock (ActuatedPlant's ``locked_joints``) and the loop adds no torque there."""
     offset_filter_time: float = 5e-3
     """Time constant [s] of the low-pass on the offset (reading - encoder pose) kept for a dropout."""
+    track: str = "plate"
+    """What the loop drives to the desired motion: "plate", the plate's measured pose, or
+    "virtual", the virtual end effector f(phi_l, phi_s0) of the paper's e_bar (Eq. 13), i.e. the
+    reading minus the micro joints' part G_s (phi_s - phi_s0) at the encoders (first order). A
+    macro loop on "virtual" keeps the micro joints near nominal while a micro loop holds the
+    plate: it offloads the micro stroke to the macro robot."""
     enabled: bool = True
     """False: no end-point correction (the loop passes the law's torque through, with the
     micro lock if asked): the laws alone, on the same wiring."""
@@ -114,6 +120,8 @@ class EndpointLoopSettings:
     def __post_init__(self):
         if self.joints not in JOINT_GROUPS:
             raise ValueError(f"endpoint_loop.joints must be one of {JOINT_GROUPS}, got {self.joints!r}")
+        if self.track not in ("plate", "virtual"):
+            raise ValueError(f"endpoint_loop.track must be 'plate' or 'virtual', got {self.track!r}")
         for name in ("period", "bandwidth", "damping", "observer_ratio", "model_period", "barrier_bandwidth",
                      "lock_bandwidth", "offset_filter_time"):
             _positive(f"endpoint_loop.{name}", getattr(self, name))
@@ -399,6 +407,11 @@ class EndpointLoop(LeafSystem):
             y_used = y
         else:
             y_used = u_enc_then + off
+        if s.track == "virtual":
+            # The virtual end effector: the micro joints' part of the pose taken out (G_s at the
+            # model's reference, phi_s from the encoders: the micro joints are rigid).
+            G_s = mem[lay["G_ref"]].reshape(m, n)[:, self._micro]
+            y_used = y_used - G_s @ (meas.phi[self._micro] - self._phi0[self._micro])
         e_meas = y_used - u_d_then
         x = mem[lay["x"]].reshape(3, m)  # rows: e, e_dot, d (per axis), at t - L
         a_ring = mem[lay["a_ring"]].reshape(D + 1, m)  # oldest first: a_(k-1-D) ... a_(k-1)

@@ -66,6 +66,9 @@ class MicrostageCase:
     """The compensation's stiffness over the plant's (fault: +-30 % off)."""
     plant_friction_scale: float = 1.0
     """The plant's friction over the compensation's nominal (fault: doubled)."""
+    centering: EndpointLoopSettings | None = None
+    """A slow macro end-point loop on the virtual end effector before ``loop`` (it keeps the
+    micro joints near nominal, offloading their stroke to the macro robot); None: none."""
     lock_micro: bool = False
     """The micro joints welded at nominal in the plant (ActuatedPlant's ``locked_joints``: a
     mechanical lock, not a servo): the macro robot alone, a 3-DOF robot with 3 actuators."""
@@ -119,7 +122,7 @@ def case_stage(case: MicrostageCase):
             compensation = scaled_actuation(nominal, stiffness=case.controller_stiffness_scale)
     else:
         s = s.replace(actuation="ideal")
-    stage = EndpointStage(sensor=case.sensor, loop=case.loop, compensation=compensation,
+    stage = EndpointStage(sensor=case.sensor, loop=case.loop, centering=case.centering, compensation=compensation,
                           plant_actuation=plant_actuation, locked_group="micro" if case.lock_micro else None)
     return s, stage
 
@@ -283,11 +286,20 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
             macro_alone_case(base, macro_bandwidth, actuation=act, compensation=comp, name=f"macro_alone{tag}"),
             MicrostageCase(
                 f"macro_micro{tag}", base, EndpointLoopSettings(bandwidth=micro_bandwidth),
-                actuation=act, compensation=comp,
-                label=f"(b) macro-micro: the same + {micro_bandwidth:g} Hz micro loop at 10 kHz",
+                actuation=act, compensation=comp, centering=centering_loop(macro_bandwidth),
+                label=f"(b) macro-micro: the same, the {macro_bandwidth:g} Hz macro loop on the virtual end effector "
+                      f"+ {micro_bandwidth:g} Hz micro loop at 10 kHz",
             ),
         ]
     return cases
+
+
+def centering_loop(bandwidth: float) -> EndpointLoopSettings:
+    """The macro-micro pair's macro end-point loop: on the macro joints, tracking the virtual end
+    effector (the reading less the micro joints' part), with the welded robot's mobility
+    G_l (I*_ll)^-1 (the micro loop holds the plate: to the macro loop the micro joints are
+    stiff), at the macro-alone loop's bandwidth. It re-centres the micro stage."""
+    return EndpointLoopSettings(joints="macro", track="virtual", lock_micro=True, lock_servo=False, bandwidth=bandwidth)
 
 
 def macro_alone_case(base: Scenario, bandwidth: float, *, actuation, compensation: bool, name: str) -> MicrostageCase:
@@ -323,7 +335,7 @@ def macro_sweep_cases(*, duration: float = DEFAULT_DURATION, payload_error: floa
 
 
 def sap_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), time_step: float = 1e-4,
-              micro_bandwidth: float = 40.0) -> list[MicrostageCase]:
+              micro_bandwidth: float = 40.0, macro_bandwidth: float = 5.0) -> list[MicrostageCase]:
     """(d) the macro-micro pair on Drake's SAP plant at ``time_step`` (the compliant SAP plant of
     plants/sap_actuation.py: rotor bodies on spring-dampers), beside the exact plant's (b)."""
     from mami_drake.plants.transmission import strain_wave_32_path
@@ -334,7 +346,8 @@ def sap_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2),
         base = Scenario(plant="sap", time_step=time_step, controller="adaptive", payload_error=pe, duration=duration)
         out.append(MicrostageCase(
             f"macro_micro_sap{pe:+.0%}", base, EndpointLoopSettings(bandwidth=micro_bandwidth), actuation=act,
-            compensation=True, label=f"(d) macro-micro on SAP at {1e3 * time_step:g} ms",
+            compensation=True, centering=centering_loop(macro_bandwidth),
+            label=f"(d) macro-micro on SAP at {1e3 * time_step:g} ms",
         ))
     return out
 
