@@ -31,7 +31,7 @@ OUTPUTS = {
     "diagram": "mami-drake diagram --out docs/figures/diagram.png",
     "meshcat": "mami-drake simulate --out run --html run/anim.html",
     "meshcat_serial": "mami-drake simulate --mechanism serial --out run --html run/anim.html",
-    "microstage": "mami-drake microstage --duration 0.3 --out ms",
+    "microstage": "mami-drake microstage --payload-errors 0.2 --cases macro_micro+20%,macro_alone+20% --out ms",
 }
 """The command behind each output directory (the key is its option name here)."""
 
