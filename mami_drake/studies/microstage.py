@@ -499,9 +499,9 @@ def write_figures(logs: dict, summary: dict, out: Path) -> list[Path]:
                 nm = int(lg["n_macro"])
                 d = lg["phi_encoders"][:, :nm] - lg["phi"][:, :nm]
                 curves += [(lg["t_pose"], 1e3 * d[:, j], f"{name} macro {j + 1}", "-") for j in range(nm)]
-        if curves:
-            paths.append(_figure(out / "unseen_deflection.png", [
-                ("the deflection the motor encoders cannot see", "encoder - link angle [mrad]", curves, [])]))
+        # Drawn even when empty (ideal actuators: there are no motor-side encoders to differ).
+        paths.append(_figure(out / "unseen_deflection.png", [
+            ("the deflection the motor encoders cannot see", "encoder - link angle [mrad]", curves, [])]))
     sweep = sorted((summary[n]["macro_bandwidth_hz"], n) for n in summary if "macro_bandwidth_hz" in summary[n])
     if sweep:
         bw = np.array([b for b, _ in sweep])
