@@ -362,7 +362,7 @@ def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.
     act = str(strain_wave_32_path())
     base = Scenario(plant="exact", controller="adaptive", payload_error=payload_error, duration=duration)
     loop = EndpointLoopSettings(bandwidth=micro_bandwidth)
-    common = dict(actuation=act, compensation=True)
+    common = dict(actuation=act, compensation=True, centering=centering_loop(5.0))  # (b) as in study_cases
     return [
         MicrostageCase("fault_stiffness+30%", base, loop, controller_stiffness_scale=1.3,
                        label="fault: stiffness model 30 % high", **common),
