@@ -80,6 +80,34 @@ def test_the_study_has_the_four_cases_per_payload():
         "paper_adaptive-20%", "paper_robust_interval-20%", "macro_alone-20%", "macro_micro-20%",
     ]
     assert all(c.actuation is None and not c.compensation for c in cases)
+    alone = [c for c in cases if c.name.startswith("macro_alone")]
+    # The baseline's micro joints are welded in the plant, not held by a servo fighting the law.
+    assert all(c.lock_micro and c.loop.lock_micro and not c.loop.lock_servo for c in alone)
+    assert all(not c.lock_micro for c in cases if c not in alone)
+
+
+def test_the_macro_sweep_is_the_baseline_at_each_bandwidth():
+    from mami_drake.studies.microstage import macro_sweep_cases
+
+    cases = macro_sweep_cases(duration=0.3, bandwidths=(2.0, 14.0))
+    assert [c.name for c in cases] == ["macro_alone_2Hz", "macro_alone_14Hz"]
+    assert [c.loop.bandwidth for c in cases] == [2.0, 14.0]
+    assert all(c.lock_micro and c.compensation and c.actuation is not None for c in cases)
+
+
+def test_a_case_becomes_a_scenario_and_an_endpoint_stage():
+    """The study runs on the pipeline: a case is the scenario (its actuation file) and a stage
+    (the plant's actuation with the fault's friction, the compensation's with its stiffness)."""
+    from mami_drake.studies.microstage import case_stage, fault_cases
+
+    rows = {c.name: c for c in fault_cases(duration=0.4)}
+    s, stage = case_stage(rows["fault_friction_x2"])
+    assert s.actuation == rows["fault_friction_x2"].actuation and stage.locked_group is None
+    j0 = stage.plant_actuation.joints[0]
+    assert j0.friction.coulomb == 2.0 * stage.compensation.joints[0].friction.coulomb
+    s, stage = case_stage(rows["fault_stiffness+30%"])
+    k_model, k_plant = (a.joints[0].compliance.stiffness[0] for a in (stage.compensation, stage.plant_actuation))
+    assert k_model == 1.3 * k_plant
 
 
 def test_fault_rows_scale_the_models_they_name():
@@ -105,11 +133,16 @@ def test_fault_rows_scale_the_models_they_name():
     assert rows["fault_friction_x2"].plant_friction_scale == 2.0
     assert rows["fault_dropout_50ms"].sensor.dropouts == ((0.25, 0.05),)
     assert rows["fault_stroke_limit"].loop.stroke_fraction == 0.3
+    assert all(c.centering is not None for c in rows.values())  # the controller of (b)
 
 
 @pytest.mark.parametrize("argv, match", [
     (["--duration", "0.1"], "longer than the 0.2 s"),
     (["--payload-errors", "a,b"], "payload-errors"),
+    (["--macro-sweep", "2,x"], "macro-sweep"),
+    (["--macro-sweep", "2000"], "cannot place it"),
+    (["--faults", "--macro-sweep", "2"], "two different studies"),
+    (["--cases", "nope"], "unknown case"),
 ])
 def test_cli_refuses_bad_options_with_one_line(argv, match, tmp_path, capsys):
     from mami_drake.cli import main
@@ -117,3 +150,62 @@ def test_cli_refuses_bad_options_with_one_line(argv, match, tmp_path, capsys):
     assert main(["microstage", "--out", str(tmp_path), *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0]
+
+
+def test_the_macro_alone_baseline_runs_with_its_micro_joints_welded():
+    """(a) on the rigid plant: the micro joints do not move at all (a weld, not a servo: no
+    stroke used, not even rounding), and with ideal actuators the end-point loop on the macro
+    joints tracks the plate to micrometres (nothing compliant between its motors and the plate)."""
+    case = next(c for c in study_cases(duration=0.21, rigid=True, payload_errors=(0.2,))
+                if c.name == "macro_alone+20%")
+    r = run_case(case)
+    assert r.metrics["micro_stroke_used"] == 0.0
+    assert r.metrics["peak_position_error_after_settle"] <= 2e-6
+
+
+def test_micro_metrics_report_each_unit_apart():
+    """A stage of two prismatic joints [m, N] and a revolute one [rad, N m]: no max over both."""
+    from mami_drake.studies.microstage import case_metrics
+
+    k = 5
+    phi0 = np.zeros(6)
+    phi = np.zeros((k, 6))
+    phi[:, 3] = 1e-3  # 1 mm on a prismatic joint
+    phi[:, 5] = 2e-3  # 2 mrad on the revolute one
+    tot = np.zeros((k, 6))
+    tot[:, 3], tot[:, 5] = 40.0, 3.0  # 40 N, 3 N m
+    log = {"e_true": np.zeros((k, 3)), "t_pose": np.linspace(0.0, 0.4, k), "n_macro": np.array(3), "phi": phi,
+           "phi0": phi0, "phi_lower": np.array([-9, -9, -9, -1e-3, -1e-3, -5e-3]),
+           "phi_upper": np.array([9, 9, 9, 1e-3, 1e-3, 5e-3]), "prismatic": np.array([0, 0, 0, 1, 1, 0], dtype=bool),
+           "loop_actuation_total": tot, "loop_at_stroke_limit": np.zeros(k), "loop_saturated": np.zeros(k)}
+    m = case_metrics(log, None)
+    assert (m["micro_stroke_used"], m["micro_stroke_available"]) == (2e-3, 5e-3)
+    assert (m["micro_stroke_used_m"], m["micro_stroke_available_m"]) == (1e-3, 1e-3)
+    assert (m["peak_micro_torque"], m["peak_micro_force"]) == (3.0, 40.0)
+
+
+def test_the_sap_case_runs_the_scenarios_actuation_and_refuses_exact_only_changes():
+    import dataclasses
+
+    from mami_drake.studies.microstage import case_stage, sap_cases
+
+    (case,) = sap_cases(duration=0.3, payload_errors=(0.2,))
+    s, stage = case_stage(case)
+    assert s.plant == "sap" and s.time_step == 1e-4 and s.actuation == case.actuation
+    assert stage.plant_actuation is None and stage.compensation is not None  # the SAP plant loads the file
+    with pytest.raises(ValueError, match="exact plant only"):
+        case_stage(dataclasses.replace(case, lock_micro=True))
+
+
+def test_the_centring_macro_loop_offloads_the_micro_stroke():
+    """(b) on the rigid plant: the macro loop on the virtual end effector keeps the micro
+    joints nearer nominal than the micro loop alone does, at the same plate error (2 um)."""
+    import dataclasses
+
+    case = next(c for c in study_cases(duration=0.21, rigid=True, payload_errors=(0.2,))
+                if c.name == "macro_micro+20%")
+    assert case.centering is not None and case.centering.track == "virtual"
+    with_centring = run_case(case).metrics
+    without = run_case(dataclasses.replace(case, centering=None)).metrics
+    assert with_centring["micro_stroke_used"] < 0.5 * without["micro_stroke_used"]
+    assert with_centring["peak_position_error_after_settle"] <= 2e-6
