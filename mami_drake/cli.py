@@ -110,41 +110,31 @@ def _cmd_report(args) -> int:
 
 def _scenario_from_args(args):
     """The run's scenario: ``--scenario FILE``, then ``--scenario-text YAML`` on top of it, then
-    the shortcut options (:data:`_SHORTCUTS`) on top of both."""
+    ``--controller`` and the shortcut options (:data:`_SHORTCUTS`, each setting one nested field)
+    on top of both, validated once."""
+    import copy
     import dataclasses
 
     from mami_drake.scenario import Scenario, load_scenario, scenario_from_text
 
-    base = load_scenario(args.scenario) if getattr(args, "scenario", None) else Scenario()
+    s = load_scenario(args.scenario) if getattr(args, "scenario", None) else Scenario()
     if getattr(args, "scenario_text", None) is not None:
-        base = scenario_from_text(args.scenario_text, where="--scenario-text", defaults=base)
-    changes, law_changes, nested = {}, {}, {}
+        s = scenario_from_text(args.scenario_text, where="--scenario-text", defaults=s)
+    s = copy.deepcopy(s)
     if getattr(args, "controller", None) is not None:
-        changes["controller"] = args.controller
+        s = s.with_law(args.controller)
     for flag, target, _ in _SHORTCUTS:
         value = getattr(args, _dest(flag), None)
         if value is None:
             continue
-        head, _, name = target.partition(".")
-        if head == "controller":
-            law_changes[name] = (flag, value)
-        elif name:
-            nested.setdefault(head, {})[name] = value
-        else:
-            changes[head] = value
-    for head, values in nested.items():
-        changes[head] = dataclasses.replace(getattr(base, head), **values)
-    if law_changes:
-        from mami_drake.control.laws import law_settings_class
-
-        controller = changes.get("controller", base.controller)
-        cls = law_settings_class(controller) if isinstance(controller, str) else type(controller)
-        names = {f.name for f in dataclasses.fields(cls)}
-        for name, (flag, _) in sorted(law_changes.items()):
-            if name not in names:
-                raise CliError(f"option {flag} does not apply to the {cls.name} controller")
-        changes.update({name: value for name, (_, value) in law_changes.items()})
-    return base.replace(**changes)
+        *parents, leaf = target.split(".")
+        owner = s
+        for name in parents:
+            owner = getattr(owner, name)
+        if dataclasses.is_dataclass(owner) and leaf not in {f.name for f in dataclasses.fields(owner)}:
+            raise CliError(f"option {flag} does not apply to the {owner.name} controller")
+        setattr(owner, leaf, list(value) if isinstance(value, tuple) else value)
+    return s.validate()
 
 
 def _cmd_simulate(args) -> int:
@@ -180,8 +170,8 @@ def _summary(scenario, metrics: dict) -> str:
     if metrics.get("time_in_saturation_s"):
         notes.append(f"torque saturated for {metrics['time_in_saturation_s']:.4g} s")
     if metrics.get("payload_within_declared_set") is False:
-        notes.append(f"the true payload (error {scenario.payload_error:+g}) is outside the declared set "
-                     f"(+-{scenario.controller.relative_mass_uncertainty:g}): Theorem 1 does not apply")
+        notes.append(f"the true payload (error {scenario.payload.error:+g}) is outside the declared set "
+                     f"(+-{scenario.control.law.relative_mass_uncertainty:g}): Theorem 1 does not apply")
     check = metrics.get("lyapunov_check")
     if check is not None and not check["holds"] and metrics.get("payload_within_declared_set") is not False:
         if check["assumptions_hold"]:
@@ -195,7 +185,7 @@ def _summary(scenario, metrics: dict) -> str:
         notes.append(f"the torque chatters (total variation {chatter['torque_total_variation']:.4g} N m, "
                      f"{chatter['ratio']:.3g}x the planned motion's {chatter['planned_total_variation']:.4g} N m)")
     head = (
-        f"{scenario.controller.name}: peak position error {1e3 * metrics['peak_position_error']:.4g} mm, "
+        f"{scenario.control.law.name}: peak position error {1e3 * metrics['peak_position_error']:.4g} mm, "
         f"peak small-joint excursion {metrics['peak_small_joint_excursion']:.4g} rad, "
         f"peak torque {metrics['peak_torque_norm']:.4g} N m"
     )
@@ -342,7 +332,7 @@ def _cmd_faults(args) -> int:
     base = _scenario_from_args(args)
     _writable_place(args.out, what="--out", directory=True)
     if not args.plant:
-        base = base.replace(plant="exact")
+        base = base.replace(plant={"kind": "exact"})
     results = run_faults(base=base, processes=args.processes, scheduler=args.scheduler, progress=sys.stderr.isatty(),
                          journal=Path(args.out) / "faults.jsonl", resume=args.resume)
     paths = write_faults(results, args.out)
@@ -460,40 +450,41 @@ def _add_engine_options(p, *, resume: str | None) -> None:
 
 
 def _shortcuts():
-    """The shortcut options users type most: (flag, target, argparse keywords). The target is a
-    Scenario field, ``controller.<a law's setting>``, ``sensors.<field>`` or ``simulator.<field>``;
-    every other field is set with ``--scenario FILE`` or ``--scenario-text YAML``."""
+    """The shortcut options users type most: (flag, target, argparse keywords). The target is the
+    dotted path of a scenario field (``motion.duration``, ``control.law.q_scale``: a setting of the
+    run's law, ``sensors.noise``, ``simulator.accuracy``); every other field is set with
+    ``--scenario FILE`` or ``--scenario-text YAML`` (docs/scenario.md)."""
     from mami_drake.control.sensors import VELOCITY_ESTIMATES
     from mami_drake.scenario import CONTROLLER_BACKENDS, PLANTS
 
     return (
         ("--mechanism", "mechanism",
          dict(help="parallel (default), parallel-drake, serial, industrial, or a mechanism description *.yaml")),
-        ("--actuation", "actuation",
+        ("--actuation", "plant.actuation",
          dict(help="each joint's motor, gear and drive: 'ideal' or a file with an actuation: section "
                    "(e.g. models/macro_strain_wave_32.actuation.yaml; docs/macro_actuation.md)")),
-        ("--payload-error", "payload_error",
+        ("--payload-error", "payload.error",
          dict(type=float, help="plant plate mass = nominal * (1 + this), e.g. 0.2")),
-        ("--frequency", "frequency", dict(type=float, help="f of Eqs. 117-118 [Hz]")),
-        ("--amplitude", "amplitude", dict(type=float, help="A of Eqs. 117-118 [m]")),
-        ("--path-direction", "path_direction",
+        ("--frequency", "motion.frequency", dict(type=float, help="f of Eqs. 117-118 [Hz]")),
+        ("--amplitude", "motion.amplitude", dict(type=float, help="A of Eqs. 117-118 [m]")),
+        ("--path-direction", "motion.path_direction",
          dict(type=_floats(3), metavar="DX,DY,DTHETA",
               help="direction d of the planned motion u_0 + A d (1 - cos 2 pi f t) (default 1,1,0: Eqs. 117-119)")),
-        ("--duration", "duration", dict(type=float, help="simulated time [s]")),
-        ("--time-step", "time_step", dict(type=float, help="SAP plant step [s]")),
-        ("--control-period", "control_period",
+        ("--duration", "motion.duration", dict(type=float, help="simulated time [s]")),
+        ("--time-step", "plant.time_step", dict(type=float, help="SAP plant step [s]")),
+        ("--control-period", "control.period",
          dict(type=float, help="controller sample period [s] (a whole number of SAP steps; default 1e-3)")),
-        ("--robust-form", "controller.form",
+        ("--robust-form", "control.law.form",
          dict(choices=("weighted", "paper"), help="robust controller: the weighted form or the paper's")),
-        ("--bounds", "controller.bounds", dict(choices=("oracle", "interval"))),
-        ("--q-scale", "controller.q_scale", dict(type=float, help="scale s of Q (Eq. 113)")),
-        ("--relative-uncertainty", "controller.relative_mass_uncertainty",
+        ("--bounds", "control.law.bounds", dict(choices=("oracle", "interval"))),
+        ("--q-scale", "control.law.q_scale", dict(type=float, help="scale s of Q (Eq. 113)")),
+        ("--relative-uncertainty", "control.law.relative_mass_uncertainty",
          dict(type=float, help="r of the interval bounds, |m - m~| <= r m~")),
-        ("--hold-compensation", "hold_compensation",
+        ("--hold-compensation", "control.hold_compensation",
          dict(action="store_true", help="evaluate the law at the middle of each hold (docs/hold_compensation.md)")),
         ("--seed", "seed", dict(type=int)),
-        ("--plant", "plant", dict(choices=PLANTS)),
-        ("--controller-sampling", "controller_sampling",
+        ("--plant", "plant.kind", dict(choices=PLANTS)),
+        ("--controller-sampling", "control.sampling",
          dict(choices=("sampled", "continuous"),
               help="exact plant: zero-order hold at --control-period, or continuous")),
         ("--encoder-counts", "sensors.counts_per_revolution",
@@ -503,20 +494,20 @@ def _shortcuts():
         ("--velocity-estimate", "sensors.velocity",
          dict(choices=VELOCITY_ESTIMATES, help="the controller's velocity: the plant's, from the measured angles, "
               "or the model-based observer (which also estimates the payload)")),
-        ("--payload-step-time", "payload_step_time",
+        ("--payload-step-time", "payload.step_time",
          dict(type=float, help="when the plant's payload changes in one step [s] (a payload picked up or dropped)")),
-        ("--payload-step", "payload_step",
+        ("--payload-step", "payload.step",
          dict(type=float, help="that step's relative size: the payload becomes (1 + this) times what it was")),
-        ("--torque-limit-macro", "torque_limit_macro",
+        ("--torque-limit-macro", "limits.torque_macro",
          dict(type=float, help="each macro actuator's torque limit [N m] (default: the mechanism's; inf: none)")),
-        ("--torque-limit-micro", "torque_limit_micro",
+        ("--torque-limit-micro", "limits.torque_micro",
          dict(type=float, help="each micro actuator's torque limit [N m] (default: the mechanism's; inf: none)")),
-        ("--controller-backend", "controller_backend",
+        ("--controller-backend", "control.backend",
          dict(choices=CONTROLLER_BACKENDS, help="the compiled kernel (default), the Python law in the same wiring, "
               "or the previous release's wiring (docs/compiled_kernels.md)")),
         ("--integrator-accuracy", "simulator.accuracy",
          dict(type=float, help="exact plant: target accuracy of Drake's error-controlled integrator")),
-        ("--initial-offset", "initial_offset",
+        ("--initial-offset", "motion.initial_offset",
          dict(type=_offset, metavar="DX,DY,DTHETA", help="plate pose offset at t = 0 [m, m, rad]")),
     )
 

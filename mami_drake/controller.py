@@ -68,22 +68,22 @@ def make_controller(scenario, *, models=None, offset: float = 0.0, initial_desir
     s = scenario
     if not s.sampled_wiring:
         raise ValueError(
-            "make_controller needs a sampled controller: controller_backend 'compiled' or 'python' and, on the "
-            f"exact plant, controller_sampling 'sampled' (got controller_backend {s.controller_backend!r}, "
-            f"controller_sampling {s.controller_sampling!r})"
+            "make_controller needs a sampled controller: control.backend 'compiled' or 'python' and, on the "
+            f"exact plant, control.sampling 'sampled' (got control.backend {s.control.backend!r}, "
+            f"control.sampling {s.control.sampling!r})"
         )
     controller_model, plant_model = s.models() if models is None else models
     controller = SampledMamiController(
-        settings=s.controller,
+        settings=s.control.law,
         model=controller_model,
         true_model=plant_model,
-        period=s.control_period,
+        period=s.control.period,
         offset=offset,
-        hold=s.control_period if s.compensates_hold else None,
+        hold=s.control.period if s.compensates_hold else None,
         torque_limits=s.torque_limits(controller_model),
         sensors=s.sensors,
-        backend="python" if s.controller_backend == "python" else "compiled",
+        backend="python" if s.control.backend == "python" else "compiled",
         initial_desired=initial_desired,
     )
-    controller.set_name(f"{s.controller.name}_controller")
+    controller.set_name(f"{s.control.law.name}_controller")
     return controller

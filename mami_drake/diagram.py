@@ -35,11 +35,11 @@ __all__ = ["BuiltDiagram", "build_diagram", "initial_closure", "initial_phi"]
 def initial_closure(scenario: Scenario, model) -> ClosureSolution:
     """The assembled configuration at t = 0: the end effector at home plus the initial
     offset, small joints at nominal, at rest (the mechanism's inverse kinematics)."""
-    u0 = model.home_pose + np.asarray(scenario.initial_offset, dtype=float)
+    u0 = model.home_pose + np.asarray(scenario.motion.initial_offset, dtype=float)
     try:
         return model.inverse(u0)
     except ClosureError as exc:
-        where = f"the initial offset {tuple(scenario.initial_offset)} is outside the workspace: "
+        where = f"the initial offset {tuple(scenario.motion.initial_offset)} is outside the workspace: "
         raise exc.prefixed(where) from exc
 
 
@@ -112,7 +112,7 @@ def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat) -> 
     exact = None
     geometry_plant = visualizer = None
     sap_actuation = motor_logger = None
-    if s.plant == "sap":
+    if s.plant.kind == "sap":
         from mami_drake.plants.sap_actuation import add_sap_plant
 
         # The mechanism's MultibodyPlant; with a non-ideal actuation (plants/sap_actuation.py) its
@@ -156,7 +156,7 @@ def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat) -> 
         from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
 
         vis_params = MeshcatVisualizerParams()
-        vis_params.publish_period = max(s.control_period, 1.0 / 60.0)
+        vis_params.publish_period = max(s.control.period, 1.0 / 60.0)
         visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, vis_params)
     return _PlantParts(plant, state_port, actuation_port, sap, exact, visualizer, geometry_plant,
                        sap_actuation, sensed_state_port, motor_logger)
@@ -183,8 +183,8 @@ def _sampler_timing(s: Scenario) -> tuple[float, float]:
     instant t_k, where they see x(t_k), and the controller is given the desired motion of
     the state's time (shifted by one plant step); the torque then acts from t_k exactly.
     """
-    shift = s.time_step if (s.plant == "sap" and (s.held or s.sampled_wiring)) else 0.0
-    return shift, (s.control_period - shift if shift else 0.0)
+    shift = s.plant.time_step if (s.plant.kind == "sap" and (s.held or s.sampled_wiring)) else 0.0
+    return shift, (s.control.period - shift if shift else 0.0)
 
 
 def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
@@ -196,7 +196,7 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     controller_model, plant_model = s.models()
     limits = s.torque_limits(controller_model)
     limits_act = limits[np.asarray(controller_model.actuator_phi_indices)]
-    hold = s.control_period if s.compensates_hold else None
+    hold = s.control.period if s.compensates_hold else None
     shift, sample_offset = _sampler_timing(s)
     traj = builder.AddSystem(
         PaperTrajectory(
@@ -209,21 +209,21 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     traj.set_name("paper_trajectory")
     controller = builder.AddSystem(
         MamiController(
-            settings=s.controller,
+            settings=s.control.law,
             model=controller_model,
             true_model=plant_model,
             hold=hold,
         )
     )
-    controller.set_name(f"{s.controller.name}_controller")
+    controller.set_name(f"{s.control.law.name}_controller")
     parts = _add_plant(builder, s, controller_model, plant_model, meshcat)
     state_port, actuation_port = parts.state_port, parts.actuation_port
     builder.Connect(traj.desired_control_output, controller.desired_input)
     estimator = None
-    if hasattr(s.controller, "make_estimator"):
+    if hasattr(s.control.law, "make_estimator"):
         # The law's payload estimator, sampled at the control period beside it.
         estimator = builder.AddSystem(
-            s.controller.make_estimator(controller_model, period=s.control_period, offset=sample_offset)
+            s.control.law.make_estimator(controller_model, period=s.control.period, offset=sample_offset)
         )
         estimator.set_name("payload_estimator")
         builder.Connect(parts.sensed_state_port, estimator.state_input)
@@ -239,7 +239,7 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     if s.held:
         from pydrake.systems.primitives import ZeroOrderHold
 
-        zoh = builder.AddSystem(ZeroOrderHold(s.control_period, controller_model.n_phi, sample_offset))
+        zoh = builder.AddSystem(ZeroOrderHold(s.control.period, controller_model.n_phi, sample_offset))
         zoh.set_name("control_sample_and_hold")
         builder.Connect(controller.actuation_output, zoh.get_input_port())
         builder.Connect(_saturated(builder, zoh.get_output_port(), limits_act, "torque_limits"), actuation_port)
@@ -247,13 +247,13 @@ def build_diagram(scenario: Scenario, *, meshcat=None) -> BuiltDiagram:
     else:
         builder.Connect(_saturated(builder, controller.actuation_output, limits_act, "torque_limits"), actuation_port)
         holds = []
-    period = s.control_period
+    period = s.control.period
     diagnostics_port = controller.diagnostics_output
     if shift:
         # Log what the hold sampled (the same evaluation as the applied torque), not a
         # second evaluation of the controller at the logging instant.
         size = diagnostics_port.size()
-        diag_hold = builder.AddSystem(ZeroOrderHold(s.control_period, size, sample_offset))
+        diag_hold = builder.AddSystem(ZeroOrderHold(s.control.period, size, sample_offset))
         diag_hold.set_name("diagnostics_sample_and_hold")
         builder.Connect(controller.diagnostics_output, diag_hold.get_input_port())
         diagnostics_port = diag_hold.get_output_port()
@@ -300,7 +300,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
     shift, sample_offset = _sampler_timing(s)
     shifts = {"desired": 0.0, "desired_control": shift}
     if s.compensates_hold:
-        shifts["desired_ahead"] = shift + 0.5 * s.control_period
+        shifts["desired_ahead"] = shift + 0.5 * s.control.period
     traj = PaperTrajectorySource(builder, s.trajectory, controller_model.home_pose, shifts)
     controller = builder.AddSystem(
         make_controller(
@@ -310,7 +310,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
             # With a sample at every SAP step, the first step is the previous release's
             # feedthrough evaluation: at the desired motion of t = 0, not of the next step.
             initial_desired=(
-                s.trajectory.evaluate(0.0, controller_model.home_pose) if s.plant == "sap" and not s.held else None
+                s.trajectory.evaluate(0.0, controller_model.home_pose) if s.plant.kind == "sap" and not s.held else None
             ),
         )
     )
@@ -325,7 +325,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
         from pydrake.systems.primitives import Gain, RandomSource
 
         n = controller_model.n_phi
-        source = builder.AddSystem(RandomSource(RandomDistribution.kGaussian, n, s.control_period))
+        source = builder.AddSystem(RandomSource(RandomDistribution.kGaussian, n, s.control.period))
         source.set_name("encoder_noise_source")
         gain = builder.AddSystem(Gain(s.sensors.noise, n))
         gain.set_name("encoder_noise")
@@ -335,9 +335,9 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None) -> BuiltDiagram:
     # On the exact plant the loggers publish at t_k before the update of t_k: the logged
     # diagnostics of t_k are the evaluation of t_(k-1) (collect_log realigns them).
     return _finish_diagram(
-        builder, s, (traj.outputs["desired"], parts.state_port, controller.diagnostics_output), s.control_period,
+        builder, s, (traj.outputs["desired"], parts.state_port, controller.diagnostics_output), s.control.period,
         limits, parts, controller=controller, trajectory=traj, models=(controller_model, plant_model),
-        sampled_controller=controller, diagnostics_lag=s.plant == "exact",
+        sampled_controller=controller, diagnostics_lag=s.plant.kind == "exact",
     )
 
 

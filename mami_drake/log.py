@@ -76,10 +76,10 @@ def collect_log(built: BuiltDiagram, context) -> dict:
     log["n_macro"] = np.array(model.n_macro)
     log["payload_mass_nominal"] = np.array(model.payload_mass)
     log["payload_mass_true"] = np.array(built.plant_model.payload_mass)
-    step_time = built.scenario.payload_step_time
+    step_time = built.scenario.payload.step_time
     truth = np.full(n, float(built.plant_model.payload_mass))
     if step_time is not None:
-        truth[t >= step_time - 1e-12] *= 1.0 + built.scenario.payload_step
+        truth[t >= step_time - 1e-12] *= 1.0 + built.scenario.payload.step
     log["payload_mass_true_at"] = truth
     log["phi_labels"] = np.array(getattr(model, "phi_labels", model.actuator_names))
     if built.motor_logger is not None:

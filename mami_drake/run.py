@@ -48,7 +48,7 @@ class SimulationResult:
 def set_initial_state(built: BuiltDiagram, context, scenario: Scenario) -> None:
     """Installs the run's initial state (:func:`initial_closure`) in a diagram context."""
     sol0 = initial_closure(scenario, built.controller_model)
-    if scenario.plant == "sap":
+    if scenario.plant.kind == "sap":
         plant_context = built.plant.GetMyMutableContextFromRoot(context)
         actuation = built.sap_actuation  # rotors too (plants/sap_actuation.py)
         built.plant.SetPositions(plant_context, sol0.q if actuation is None else actuation.plant_positions(sol0.q))
@@ -82,7 +82,7 @@ def set_payload_mass(built: BuiltDiagram, context, mass: float) -> None:
 def make_simulator(built: BuiltDiagram, scenario: Scenario, context=None) -> Simulator:
     """A Simulator of the diagram with the scenario's integrator settings applied."""
     simulator = Simulator(built.diagram) if context is None else Simulator(built.diagram, context)
-    ApplySimulatorConfig(scenario.simulator.to_config(scenario.control_period), simulator)
+    ApplySimulatorConfig(scenario.simulator_config, simulator)
     return simulator
 
 
@@ -98,7 +98,7 @@ def check_before_run(scenario: Scenario, model=None) -> None:
     Raises:
         ClosureError, NearSingularMotion, InfeasibleMotion, MechanismError: naming the cause.
     """
-    s = scenario
+    s = scenario.validate()  # the one check of every field (a scenario may be changed by hand)
     model = s.models()[0] if model is None else model
     initial_closure(s, model)
     check_motion(s, model)
@@ -159,15 +159,15 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False) ->
     # Errors raised inside a Calc method (ClosureError, AssumptionViolation,
     # SingularJacobianError, ...) reach here with their own type through pybind.
     try:
-        if s.payload_step_time is not None:
-            simulator.AdvanceTo(s.payload_step_time)
-            set_payload_mass(built, context, built.plant_model.payload_mass * (1.0 + s.payload_step))
-        simulator.AdvanceTo(s.duration)
+        if s.payload.step_time is not None:
+            simulator.AdvanceTo(s.payload.step_time)
+            set_payload_mass(built, context, built.plant_model.payload_mass * (1.0 + s.payload.step))
+        simulator.AdvanceTo(s.motion.duration)
     except RuntimeError as exc:
         if "smaller than minimum allowed" not in str(exc):
             raise
         raise SimulationDiverged(
-            f"the {s.plant} plant's integration diverged at t = {context.get_time():.4g} s "
+            f"the {s.plant.kind} plant's integration diverged at t = {context.get_time():.4g} s "
             "(the error-controlled step fell below Drake's minimum)"
         ) from exc
     wall = time.perf_counter() - start

@@ -1,37 +1,44 @@
-"""The scenario: :class:`Scenario`, everything that defines a run, and its YAML files.
+"""The scenario: :class:`Scenario`, everything that defines a run, in nested typed config groups.
 
-A scenario file, loaded with pydrake's ``yaml_load_typed``, holds any subset of the fields of
-:class:`Scenario` (the rest keep their defaults). The controller
-is a tagged union: its YAML tag names the law's settings class, its mapping any subset
-of that law's settings::
+A scenario is a tree of plain (mutable) config dataclasses, the way Drake's
+``examples/hardware_sim`` and manipulation's station write theirs, with Drake's own
+:class:`~pydrake.systems.analysis.SimulatorConfig` as its ``simulator``; a YAML file holds any
+subset of it (docs/scenario.md)::
 
     mechanism: parallel
-    controller: !Robust
-      q_scale: 1.0e4
-      bounds: interval
-    payload_error: 0.2
+    plant: {kind: exact}
+    motion: {duration: 1.0}
+    control:
+      law: !Robust {q_scale: 1.0e4, bounds: interval}
     simulator: {accuracy: 1.0e-8}
 
-``Scenario`` and the settings are frozen, and ``yaml_load_typed`` fills an object field
-by field, so the file is read into mutable twins (same names, fields, types and defaults;
-nested dataclasses and the union's members are twinned too) and then validated by
-constructing the frozen objects. A bad file gets a ``ScenarioError`` naming the file and
-the field.
+Each field is defined once, in its group below. Files are read with
+``yaml_load_typed(schema=Scenario, data=..., defaults=...)``, which merges the file into the
+defaults field by field. Since the loader fills objects in place, the configs cannot be
+frozen: a scenario is validated at one place, :meth:`Scenario.validate`, which runs when a
+scenario is constructed or loaded and again in :func:`mami_drake.run.check_before_run`, so an
+object changed by hand after construction is checked before it runs.
+
+A bad file gets a one-line :class:`ScenarioError` naming the file and the field by its full
+path (``motion.duration``, ``control.law.q_scale``). The flat form of the previous release
+(``payload_error: 0.2``) is refused with the nested path to write instead.
 """
 
 from __future__ import annotations
 
+import copy
+import copyreg
 import dataclasses
 import functools
 import math
-import re
 import typing
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
-from pydrake.systems.analysis import SimulatorConfig
+from pydrake.systems.analysis import GetIntegrationSchemes, SimulatorConfig
 
 from mami_drake.control.laws import LAWS, ControllerSettings, Robust, law_settings_class
 from mami_drake.control.sensors import Sensors
@@ -40,142 +47,122 @@ from mami_drake.trajectories import TrajectoryParameters
 
 __all__ = [
     "Scenario",
-    "SimulatorSettings",
+    "PlantConfig",
+    "MotionConfig",
+    "PayloadConfig",
+    "LimitsConfig",
+    "ControlConfig",
     "ScenarioError",
+    "default_simulator_config",
     "load_scenario",
     "scenario_from_text",
     "dump_scenario",
     "paper_scenario_path",
+    "FLAT_FIELDS",
 ]
 
-# ----------------------------------------------------------------------------- the scenario
-
 PLANTS = ("sap", "exact")
+SAMPLINGS = ("sampled", "continuous")
+CONTROLLER_BACKENDS = ("compiled", "python", "reference")
 MAX_DURATION = 600.0
 """The longest run accepted [s]: at 1 kHz its log holds 600 000 samples (about 0.3 GB for the
 parallel mechanism's robust law); a longer one is refused up front, not by a MemoryError."""
-CONTROLLER_BACKENDS = ("compiled", "python", "reference")
 MAX_SEED = 2**32 - 1
 """The largest seed: Drake's RandomGenerator takes a 32-bit seed."""
 MAX_ENCODER_COUNTS = 2**53
 """The finest encoder accepted: beyond 2**53 counts per revolution one count (2 pi / counts) is
 below the spacing of doubles near 1 rad, so the quantization would do nothing."""
 
-@dataclass(frozen=True)
-class SimulatorSettings:
-    """The integrator of a run with continuous state (the exact plant), for every study.
 
-    Turned into Drake's ``SimulatorConfig`` and applied with ``ApplySimulatorConfig``
-    (:func:`make_simulator`), so simulate, Monte Carlo and the trade-off integrate alike.
-    """
-
-    integration_scheme: str = "runge_kutta3"
-    """Drake's integrator name (``ResetIntegratorFromFlags``)."""
-    accuracy: float = 1e-8
-    """The error-controlled integrator's target accuracy."""
-    max_step_size: float | None = None
-    """Largest integrator step [s]; None: the control period."""
-    use_error_control: bool = True
-    """Whether the integrator controls its error (else fixed steps of max_step_size)."""
-
-    def __post_init__(self):
-        from pydrake.systems.analysis import GetIntegrationSchemes
-
-        schemes = GetIntegrationSchemes()
-        if not isinstance(self.integration_scheme, str) or self.integration_scheme not in schemes:
-            raise ValueError(
-                f"simulator.integration_scheme must be one of Drake's integrators ({', '.join(schemes)}), "
-                f"got {self.integration_scheme!r}"
-            )
-        _positive("simulator.accuracy", self.accuracy)
-        if self.max_step_size is not None:
-            _positive("simulator.max_step_size", self.max_step_size)
-        if not isinstance(self.use_error_control, bool):
-            raise ValueError(f"simulator.use_error_control must be true or false, got {self.use_error_control!r}")
-
-    def to_config(self, default_max_step: float) -> SimulatorConfig:
-        return SimulatorConfig(
-            integration_scheme=self.integration_scheme,
-            max_step_size=self.max_step_size if self.max_step_size is not None else default_max_step,
-            accuracy=self.accuracy,
-            use_error_control=self.use_error_control,
-        )
+class ScenarioError(ValueError):
+    """A scenario file is missing, malformed, or has a bad field."""
 
 
-def _positive(name: str, v) -> None:
-    if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+# ----------------------------------------------------------------------------- the groups
 
 
-@dataclass(frozen=True)
-class Scenario:
-    """Everything that defines a run (loadable from YAML, see :mod:`mami_drake.scenario`).
+@dataclass
+class PlantConfig:
+    """The simulated plant."""
 
-    ``controller`` is one member of the tagged union of the registered laws' settings
-    (YAML: ``controller: !Robust {bounds: interval}``); a law's name (``"robust"``) is
-    accepted and means its default settings.
-    """
-
-    mechanism: str = "parallel"
-    """A built-in mechanism ("parallel", "parallel-drake", "serial", "industrial") or a description path."""
-    controller: ControllerSettings = Robust()
-    """The law and its settings (Robust: Theorem 1, the weighted form, oracle bounds)."""
-    payload_error: float = 0.2
-    """Plant payload mass = nominal (1 + payload_error) (section 3.4: 20 %)."""
-    nominal_payload_mass: float | None = None
-    """The controller's payload mass m~ [kg]; None: the model file's (the parallel SDF: 30 kg)."""
-    amplitude: float = 0.15
-    """A of Eqs. 117-118 [m]."""
-    frequency: float = 0.5
-    """f of Eqs. 117-118 [Hz] (at most half the control rate, 1 / (2 control_period))."""
-    path_direction: tuple[float, ...] = (1.0, 1.0, 0.0)
-    """d of the planned motion u_d = u_0 + A d (1 - cos 2 pi f t) (dx, dy per metre of A, dtheta
-    [rad] per metre of A): the paper's (1, 1, 0) (Eqs. 117-119); (0, 1, 0) moves the plate along
-    y, toward the pose where leg 1 stretches straight (a singular pose of G_l; README hard cases)."""
-    duration: float = 2.0
-    """Simulated time [s]; the planned motion of Eqs. 117-119 lasts this long too."""
+    kind: str = "sap"
+    """"sap" (the model's discrete MultibodyPlant, SAP loop closures) or "exact" (the reduced
+    dynamics of Eq. 1, integrated by ``simulator``)."""
     time_step: float = 1e-3
     """The SAP plant's period [s] (the exact plant has none: it is integrated)."""
-    control_period: float = 1e-3
-    """The controller's sample period [s] (1 kHz): the law is evaluated once per period and
-    its torque held (a zero-order hold) until the next. On SAP it must be a whole number of
-    plant steps; equal to time_step, the controller is evaluated at every plant step with
-    no hold (the previous release's only setting)."""
-    hold_compensation: bool | None = None
-    """Evaluate the law at the state predicted for the middle of each hold (a sampled
-    controller only; docs/hold_compensation.md). None: the law's default (on for the
-    adaptive law, off for the others)."""
-    plant: str = "sap"
-    """"sap" (the model's discrete MultibodyPlant) or "exact" (reduced dynamics, integrated)."""
-    controller_sampling: str = "sampled"
-    """Exact plant only: "sampled" (zero-order hold at control_period) or "continuous"."""
-    simulator: SimulatorSettings = SimulatorSettings()
-    """Exact plant only: the integrator (one config for every study)."""
-    initial_offset: tuple[float, ...] = (0.0, 0.0, 0.0)
-    """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
-    seed: int = 0
-    """Seed of any random choice of the run (Monte Carlo draws use it)."""
-    sensors: Sensors = Sensors()
-    """The encoders the controller reads (quantization, noise, the velocity estimate); the
-    defaults: the plant's own state (docs: mami_drake.control.sensors)."""
-    payload_step_time: float | None = None
-    """When the plant's payload changes in one step [s] (a payload picked up or dropped), on
-    either plant (a parameter of the plant's Context); None: never."""
-    payload_step: float = 0.0
-    """The step's relative size: the plant's payload mass becomes (1 + this) times what it was
-    (+0.2: a payload of a fifth of the plate's mass picked up; -0.2: dropped)."""
-    torque_limit_macro: float | None = None
-    """Largest |torque| of each macro joint's actuator [N m], applied at the plant's input
-    (a saturation); None: the mechanism's default (the parallel mechanism: 250 N m, argued in
-    ParallelMechanism.default_torque_limits; a model file: its effort limits); .inf: none."""
-    torque_limit_micro: float | None = None
-    """The same for each micro joint (the parallel mechanism: 8 N m)."""
     actuation: str | None = None
     """Each joint's motor, gear and drive (:mod:`mami_drake.plants.transmission`): the path of a
     YAML file with an ``actuation:`` section (e.g. the shipped
     ``models/macro_strain_wave_32.actuation.yaml``), "ideal" (the paper's ideal actuators), or
     None: the mechanism description's own ``actuation:`` section, ideal where it has none."""
-    controller_backend: str = "compiled"
+
+
+@dataclass
+class MotionConfig:
+    """The planned motion u_d = u_0 + A d (1 - cos 2 pi f t) (Eqs. 117-119) and the start."""
+
+    amplitude: float = 0.15
+    """A of Eqs. 117-118 [m]."""
+    frequency: float = 0.5
+    """f of Eqs. 117-118 [Hz] (at most half the control rate, 1 / (2 control.period))."""
+    path_direction: list[float] = field(default_factory=lambda: [1.0, 1.0, 0.0])
+    """d (dx, dy per metre of A, dtheta [rad] per metre of A): the paper's (1, 1, 0) (Eqs.
+    117-119); (0, 1, 0) moves the plate along y, toward the pose where leg 1 stretches straight
+    (a singular pose of G_l; README hard cases)."""
+    duration: float = 2.0
+    """Simulated time [s]; the planned motion lasts this long too (section 3.4: 2 s)."""
+    initial_offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
+
+
+@dataclass
+class PayloadConfig:
+    """The payload: the controller's nominal mass, the plant's error about it, a step mid-run."""
+
+    error: float = 0.2
+    """The plant's payload mass = nominal (1 + error) (section 3.4: 20 %)."""
+    nominal_mass: float | None = None
+    """The controller's payload mass m~ [kg]; None: the model file's (the parallel SDF: 30 kg)."""
+    step_time: float | None = None
+    """When the plant's payload changes in one step [s] (a payload picked up or dropped), on
+    either plant (a parameter of the plant's Context); None: never."""
+    step: float = 0.0
+    """The step's relative size: the plant's payload mass becomes (1 + this) times what it was
+    (+0.2: a payload of a fifth of the plate's mass picked up; -0.2: dropped)."""
+
+
+@dataclass
+class LimitsConfig:
+    """The actuators' torque limits, a saturation at the plant's input."""
+
+    torque_macro: float | None = None
+    """Largest |torque| of each macro joint's actuator [N m]; None: the mechanism's default
+    (the parallel mechanism: 250 N m, argued in ParallelMechanism.default_torque_limits; a
+    model file: its effort limits); .inf: none."""
+    torque_micro: float | None = None
+    """The same for each micro joint (the parallel mechanism: 8 N m)."""
+
+
+@dataclass
+class ControlConfig:
+    """The controller: its law and how it is sampled and run."""
+
+    law: ControllerSettings = field(default_factory=Robust)
+    """The law and its settings, one member of the tagged union of the registered laws
+    (YAML: ``law: !Robust {bounds: interval}``; untagged: Robust, the union's first member).
+    In Python a law's name (``"adaptive"``) means its default settings."""
+    period: float = 1e-3
+    """The controller's sample period [s] (1 kHz): the law is evaluated once per period and
+    its torque held (a zero-order hold) until the next. On SAP it must be a whole number of
+    plant steps; equal to plant.time_step, the controller is evaluated at every plant step
+    with no hold."""
+    sampling: str = "sampled"
+    """Exact plant only: "sampled" (zero-order hold at ``period``) or "continuous"."""
+    hold_compensation: bool | None = None
+    """Evaluate the law at the state predicted for the middle of each hold (a sampled
+    controller only; docs/hold_compensation.md). None: the law's default (on for the
+    adaptive law, off for the others)."""
+    backend: str = "compiled"
     """How the controller runs: "compiled" (one compiled kernel call per control period,
     in :class:`~mami_drake.control.sampled.SampledMamiController`, with the trajectory in
     C++ systems; the Python law where no kernel exists), "python" (the same wiring with the
@@ -183,115 +170,132 @@ class Scenario:
     :class:`~mami_drake.control.system.MamiController`, zero-order holds and the Python
     trajectory source). The exact plant with a continuous controller always runs the last."""
 
-    def __post_init__(self):
-        if isinstance(self.controller, str):
-            object.__setattr__(self, "controller", law_settings_class(self.controller)())
-        if not isinstance(self.controller, tuple(LAWS.values())):
-            raise ValueError(
-                f"controller must be the settings of one of the laws {', '.join(LAWS)}, got {self.controller!r}"
-            )
-        from mami_drake.mechanisms import BUILTIN_MECHANISMS
 
-        m = self.mechanism
-        if not isinstance(m, str) or not (m in BUILTIN_MECHANISMS or m.lower().endswith((".yaml", ".yml"))):
-            raise ValueError(
-                f"mechanism must be one of {', '.join(BUILTIN_MECHANISMS)} or a description *.yaml, got {m!r}"
-            )
-        if self.plant not in PLANTS:
-            raise ValueError(f"plant must be one of {PLANTS}, got {self.plant!r}")
-        if self.controller_sampling not in ("sampled", "continuous"):
-            raise ValueError(
-                f"controller_sampling must be 'sampled' or 'continuous', got {self.controller_sampling!r}"
-            )
-        for name in ("time_step", "control_period", "duration"):
-            _positive(name, getattr(self, name))
-        f = self.frequency
-        if not isinstance(f, bool) and isinstance(f, (int, float)) and f > 0.5 / self.control_period:
-            raise ValueError(
-                f"frequency {f:g} Hz is above half the control rate (1 / (2 control_period) = "
-                f"{0.5 / self.control_period:g} Hz): the sampled controller cannot follow it"
-            )
-        if self.nominal_payload_mass is not None:
-            _positive("nominal_payload_mass", self.nominal_payload_mass)
-        pe = self.payload_error
-        if isinstance(pe, bool) or not (isinstance(pe, (int, float)) and math.isfinite(pe)):
-            raise ValueError(f"payload_error must be a finite number, got {pe!r}")
-        if pe <= -1.0:
-            raise ValueError(f"payload_error {pe!r} makes the plant's payload mass non-positive")
-        for name in ("time_step", "control_period"):
-            if getattr(self, name) > self.duration:
-                raise ValueError(f"{name} {getattr(self, name)} is longer than the duration {self.duration}")
-        if self.plant == "sap":
-            ratio = self.control_period / self.time_step
+def default_simulator_config() -> SimulatorConfig:
+    """The project's integrator: Drake's error-controlled Runge-Kutta 3 at accuracy 1e-8 (far
+    below the micron errors it judges), steps of at most 1 ms (the default control period)."""
+    return SimulatorConfig(integration_scheme="runge_kutta3", max_step_size=1e-3, accuracy=1e-8,
+                           use_error_control=True)
+
+
+_SIMULATOR_FIELDS = ("integration_scheme", "max_step_size", "accuracy", "use_error_control", "start_time",
+                     "target_realtime_rate", "publish_every_time_step")
+
+
+def _simulator_values(config: SimulatorConfig) -> tuple:
+    return tuple(getattr(config, name) for name in _SIMULATOR_FIELDS)
+
+
+def _simulator_from_values(values: tuple) -> SimulatorConfig:
+    return SimulatorConfig(**dict(zip(_SIMULATOR_FIELDS, values, strict=True)))
+
+
+# Drake's SimulatorConfig does not pickle; a scenario goes to Dask workers (and is deep-copied).
+copyreg.pickle(SimulatorConfig, lambda c: (_simulator_from_values, (_simulator_values(c),)))
+
+
+@dataclass(eq=False)
+class Scenario:
+    """Everything that defines a run (loadable from YAML, see :mod:`mami_drake.scenario`).
+
+    Groups may be given as mappings of their fields (``Scenario(plant={"kind": "exact"})``);
+    :meth:`replace` returns a changed copy, :meth:`with_law` one with another law.
+    """
+
+    mechanism: str = "parallel"
+    """A built-in mechanism ("parallel", "parallel-drake", "serial", "industrial") or a description path."""
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    """The simulated plant (SAP or exact), its step and its actuation."""
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    """The desired motion (Eqs. 117-119), its duration and the start."""
+    payload: PayloadConfig = field(default_factory=PayloadConfig)
+    """The payload error and an optional payload step."""
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    """The actuators' torque limits."""
+    control: ControlConfig = field(default_factory=ControlConfig)
+    """The law, its sample period, sampling, hold compensation and backend."""
+    sensors: Sensors = field(default_factory=Sensors)
+    """The encoders the controller reads (quantization, noise, the velocity estimate); the
+    defaults: the plant's own state (:mod:`mami_drake.control.sensors`)."""
+    simulator: SimulatorConfig = field(default_factory=default_simulator_config)
+    """Drake's simulator config, applied with ``ApplySimulatorConfig`` to every run (on the
+    exact plant it is the integrator; ``max_step_size`` is capped at ``control.period``)."""
+    seed: int = 0
+    """Seed of any random choice of the run (encoder noise, Monte Carlo draws)."""
+
+    def __post_init__(self):
+        hints = _hints(Scenario)
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, Mapping) and dataclasses.is_dataclass(hints[f.name]):
+                setattr(self, f.name, _group_from_mapping(hints[f.name], value, f.name))
+        if isinstance(self.control, ControlConfig) and isinstance(self.control.law, str):
+            self.control.law = law_settings_class(self.control.law)()
+        self.validate()
+
+    # ------------------------------------------------------------------- validation
+
+    def validate(self) -> Scenario:
+        """Checks every field, and the fields against each other (the one place a scenario is
+        validated; the nested settings' own checks run here too). Returns the scenario.
+
+        Raises:
+            ValueError: naming the field by its full path (``motion.duration``).
+        """
+        for name, cls in _hints(Scenario).items():
+            value = getattr(self, name)
+            if dataclasses.is_dataclass(cls) and not isinstance(value, cls):
+                raise ValueError(f"{name} must be {cls.__name__} (or a mapping of its fields), got {value!r}")
+        if not isinstance(self.simulator, SimulatorConfig):
+            raise ValueError(f"simulator must be Drake's SimulatorConfig, got {self.simulator!r}")
+        _check_mechanism(self.mechanism)
+        _check_motion(self.motion)
+        _check_plant(self.plant)
+        _check_control(self.control)
+        _check_payload(self.payload, self.motion.duration)
+        _check_limits(self.limits)
+        _revalidate(self.sensors)
+        _check_simulator(self.simulator)
+        p, c = self.plant, self.control
+        for name, value in (("plant.time_step", p.time_step), ("control.period", c.period)):
+            if value > self.motion.duration:
+                raise ValueError(f"{name} {value} is longer than the duration {self.motion.duration}")
+        if p.kind == "sap":
+            ratio = c.period / p.time_step
             if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
                 raise ValueError(
-                    f"control_period {self.control_period} must be a whole number of SAP plant steps "
-                    f"(time_step {self.time_step})"
+                    f"control.period {c.period} must be a whole number of SAP plant steps "
+                    f"(plant.time_step {p.time_step})"
                 )
-        st, step = self.payload_step_time, self.payload_step
-        if isinstance(step, bool) or not (isinstance(step, (int, float)) and math.isfinite(step) and step > -1.0):
-            raise ValueError(f"payload_step must be a finite number > -1 (a relative change), got {step!r}")
-        if st is not None:
-            if isinstance(st, bool) or not (isinstance(st, (int, float)) and math.isfinite(st)) or not (
-                0.0 < st < self.duration
-            ):
-                raise ValueError(f"payload_step_time must be inside the run (0, {self.duration:g}) s, got {st!r}")
-        elif step != 0.0:
-            raise ValueError("payload_step needs a payload_step_time")
-        for name in ("torque_limit_macro", "torque_limit_micro"):
-            v = getattr(self, name)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
-                raise ValueError(f"{name} must be a positive number of N m (.inf: unlimited) or null, got {v!r}")
-        if self.controller_backend not in CONTROLLER_BACKENDS:
+        f = self.motion.frequency
+        if f > 0.5 / c.period:
             raise ValueError(
-                f"controller_backend must be one of {CONTROLLER_BACKENDS}, got {self.controller_backend!r}"
+                f"motion.frequency {f:g} Hz is above half the control rate (1 / (2 control.period) = "
+                f"{0.5 / c.period:g} Hz): the sampled controller cannot follow it"
             )
-        if self.actuation is not None and not (isinstance(self.actuation, str) and self.actuation):
-            raise ValueError(f"actuation must be a file path, 'ideal' or null, got {self.actuation!r}")
-        if self.hold_compensation is not None and not isinstance(self.hold_compensation, bool):
-            raise ValueError(f"hold_compensation must be true, false or null, got {self.hold_compensation!r}")
-        if not isinstance(self.sensors, Sensors):
-            raise ValueError(f"sensors must be Sensors, got {self.sensors!r}")
         if self.sensors.active and not self.sampled_wiring:
             raise ValueError(
-                "encoder models need the sampled controller (controller_backend compiled or python, and a "
+                "encoder models need the sampled controller (control.backend compiled or python, and a "
                 "sampled controller on the exact plant)"
-            )
-        if not isinstance(self.simulator, SimulatorSettings):
-            raise ValueError(f"simulator must be SimulatorSettings, got {self.simulator!r}")
-        offset = np.asarray(self.initial_offset, dtype=float)
-        if offset.shape != (PLANAR_TASK_DIM,) or not np.all(np.isfinite(offset)):
-            raise ValueError(
-                f"initial_offset must be 3 finite numbers (dx, dy, dtheta), got {self.initial_offset!r}"
             )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
             seed = f"{self.seed:.3g}" if isinstance(self.seed, int) and abs(self.seed) > MAX_SEED else repr(self.seed)
             raise ValueError(f"seed must be an integer in [0, 2**32 - 1] (Drake's 32-bit seed), got {seed}")
         self._check_gains()
         self._check_sensors()
-        mss = self.simulator.max_step_size
-        if mss is not None and mss > self.control_period:
-            raise ValueError(
-                f"simulator.max_step_size {mss:g} s is longer than the control period {self.control_period:g} s "
-                "(null: the control period)"
-            )
         _ = self.trajectory  # validates amplitude, frequency and path_direction
-        if self.duration > MAX_DURATION:
-            raise ValueError(
-                f"duration {self.duration:g} s is longer than the limit of {MAX_DURATION:g} s (a run keeps "
-                "every sample of its log in memory; split a longer study into runs)"
-            )
+        return self
 
     def _check_gains(self) -> None:
-        """The law's lambdas: 2 task_dim of them, each below the control rate 1 / control_period
+        """The law's lambdas: 2 task_dim of them, each below the control rate 1 / control.period
         (a sampled loop cannot place a closed-loop eigenvalue -lambda faster than it samples)."""
-        c = self.controller
-        rate = 1.0 / self.control_period
+        c = self.control.law
+        rate = 1.0 / self.control.period
         if hasattr(c, "lambdas"):
             values = {"lambdas": max(c.lambdas)}
             if len(c.lambdas) != 2 * PLANAR_TASK_DIM:
                 raise ValueError(
-                    f"controller.lambdas must be {2 * PLANAR_TASK_DIM} numbers (one per component of the "
+                    f"control.law.lambdas must be {2 * PLANAR_TASK_DIM} numbers (one per component of the "
                     f"augmented error (e, e_bar)), got {len(c.lambdas)}: {c.lambdas!r}"
                 )
         else:
@@ -299,8 +303,8 @@ class Scenario:
         for name, v in values.items():
             if v >= rate:
                 raise ValueError(
-                    f"controller.{name} {v:g} 1/s is not below the control rate 1 / control_period = {rate:g} 1/s "
-                    "(a sampled loop cannot place an eigenvalue that fast)"
+                    f"control.law.{name} {v:g} 1/s is not below the control rate 1 / control.period = "
+                    f"{rate:g} 1/s (a sampled loop cannot place an eigenvalue that fast)"
                 )
 
     def _check_sensors(self) -> None:
@@ -316,99 +320,147 @@ class Scenario:
             raise ValueError(
                 f"sensors.noise {s.noise:g} rad is not below pi (an encoder that noisy measures nothing)"
             )
-        if s.filter_time > self.duration:
+        if s.filter_time > self.motion.duration:
             raise ValueError(
-                f"sensors.filter_time {s.filter_time:g} s is longer than the duration {self.duration:g} s "
+                f"sensors.filter_time {s.filter_time:g} s is longer than the duration {self.motion.duration:g} s "
                 "(the filtered velocity would never settle)"
             )
         w = s.observer.bandwidth
-        if w * self.control_period >= math.pi:
+        if w * self.control.period >= math.pi:
             raise ValueError(
                 f"sensors.observer.bandwidth {w:g} rad/s is at or above the Nyquist rate pi / h = "
-                f"{math.pi / self.control_period:.4g} rad/s of the {self.control_period:g} s control period"
+                f"{math.pi / self.control.period:.4g} rad/s of the {self.control.period:g} s control period"
             )
 
+    # ------------------------------------------------------------------- changed copies
+
     def replace(self, **changes) -> Scenario:
-        """A copy with ``changes``. Fields of the controller's settings may be given flat
-        (``replace(bounds="interval")``); ``controller="name"`` switches the law, keeping the
-        settings the two laws share (e.g. lambdas, q_scale)."""
-        own = {f.name for f in dataclasses.fields(Scenario)}
-        law_changes = {k: v for k, v in changes.items() if k not in own}
-        changes = {k: v for k, v in changes.items() if k in own}
-        controller = changes.pop("controller", self.controller)
-        if isinstance(controller, str):
-            cls = law_settings_class(controller)
+        """A validated copy with ``changes``: a top-level field's new value, where a group may be
+        given as a mapping of the fields it changes (``replace(motion={"duration": 0.5})``).
+        ``control={"law": "name"}`` switches the law, keeping the settings the two laws share
+        (see :meth:`with_law`)."""
+        known = [f.name for f in dataclasses.fields(self)]
+        new = copy.deepcopy(self)
+        for name, value in changes.items():
+            if name not in known:
+                hint = f" (the flat form of the last release: write {FLAT_FIELDS[name]})" if name in FLAT_FIELDS else ""
+                raise ValueError(f"{name!r} is not a Scenario field{hint}; the fields: {', '.join(known)}")
+            current = getattr(new, name)
+            if isinstance(value, Mapping) and dataclasses.is_dataclass(current):
+                value = _updated(current, value, name)
+            setattr(new, name, copy.deepcopy(value))
+        return new.validate()
+
+    def with_law(self, law=None, **settings) -> Scenario:
+        """A copy whose law is ``law`` (a name or settings; None: the current law) with
+        ``settings`` changed. A law given by name keeps the settings it shares with the current
+        one (e.g. lambdas, q_scale)."""
+        current = self.control.law
+        if law is None:
+            law = current
+        elif isinstance(law, str):
+            cls = law_settings_class(law)
             names = {f.name for f in dataclasses.fields(cls)}
-            kept = {
-                f.name: getattr(self.controller, f.name)
-                for f in dataclasses.fields(self.controller)
-                if f.name in names
-            }
-            controller = cls(**kept)
-        if law_changes:
-            names = {f.name for f in dataclasses.fields(controller)}
-            unknown = sorted(set(law_changes) - names)
+            law = cls(**{f.name: copy.deepcopy(getattr(current, f.name))
+                         for f in dataclasses.fields(current) if f.name in names})
+        if settings:
+            names = {f.name for f in dataclasses.fields(law)}
+            unknown = sorted(set(settings) - names)
             if unknown:
                 raise ValueError(
-                    f"{unknown} are neither Scenario fields nor settings of the {controller.name!r} "
-                    f"controller (its settings: {sorted(names)})"
+                    f"{unknown} are not settings of the {law.name!r} controller (its settings: {sorted(names)})"
                 )
-            controller = dataclasses.replace(controller, **law_changes)
-        return dataclasses.replace(self, controller=controller, **changes)
+            law = dataclasses.replace(law, **settings)
+        return self.replace(control={"law": law})
+
+    def to_dict(self) -> dict:
+        """The scenario as JSON-ready data, every field written (None too), the law's settings
+        with its name under ``law`` (a run's metrics.json, a study's journal)."""
+        d = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, SimulatorConfig):
+                value = dict(zip(_SIMULATOR_FIELDS, _simulator_values(value), strict=True))
+            elif dataclasses.is_dataclass(value):
+                value = dataclasses.asdict(value)
+            d[f.name] = value
+        d["control"]["law"] = {"law": self.control.law.name, **dataclasses.asdict(self.control.law)}
+        return d
+
+    def __eq__(self, other):
+        if not isinstance(other, Scenario):
+            return NotImplemented
+        return all(
+            (_simulator_values(a) == _simulator_values(b)) if isinstance(a, SimulatorConfig) else a == b
+            for a, b in ((getattr(self, f.name), getattr(other, f.name)) for f in dataclasses.fields(self))
+        )
+
+    __hash__ = None
+
+    # ------------------------------------------------------------------- derived
 
     @property
     def held(self) -> bool:
         """Whether a zero-order hold sits between controller and plant: a sampled controller
         on the exact plant, or one slower than the SAP plant's step."""
-        if self.plant == "exact":
-            return self.controller_sampling == "sampled"
-        return abs(self.control_period - self.time_step) > 1e-12 * self.control_period
+        if self.plant.kind == "exact":
+            return self.control.sampling == "sampled"
+        return abs(self.control.period - self.plant.time_step) > 1e-12 * self.control.period
 
     @property
     def sampled_wiring(self) -> bool:
         """Whether the run uses the one-call-per-period controller (every backend but
         "reference"; the exact plant's continuous controller is a feedthrough)."""
-        if self.controller_backend == "reference":
+        if self.control.backend == "reference":
             return False
-        return not (self.plant == "exact" and self.controller_sampling == "continuous")
+        return not (self.plant.kind == "exact" and self.control.sampling == "continuous")
 
     @property
     def compensates_hold(self) -> bool:
         """Whether the law is evaluated at the middle of each hold (there must be a hold)."""
-        on = self.hold_compensation
+        on = self.control.hold_compensation
         if on is None:
-            on = bool(getattr(self.controller, "hold_compensation_default", False))
+            on = bool(getattr(self.control.law, "hold_compensation_default", False))
         return on and self.held
 
     @property
     def payload_within_declared_set(self) -> bool | None:
-        """Whether the true payload lies in the set the law declares (|payload_error| <= r for
+        """Whether the true payload lies in the set the law declares (|payload.error| <= r for
         the robust law with interval bounds and the adaptive law); None for a law that declares
         none. Outside it, Theorem 1's bounds do not cover the plant: the run is an experiment,
         not a verification."""
-        c = self.controller
+        c = self.control.law
         declares = getattr(c, "bounds", None) == "interval" or hasattr(c, "make_estimator")
         if not declares:
             return None
-        return abs(self.payload_error) <= c.relative_mass_uncertainty * (1.0 + 1e-12)
+        return abs(self.payload.error) <= c.relative_mass_uncertainty * (1.0 + 1e-12)
 
     def torque_limits(self, model) -> np.ndarray:
         """Each actuated joint's torque limit [N m] in phi's order (inf: unlimited)."""
         macro, micro = getattr(model, "default_torque_limits", (math.inf, math.inf))
-        if self.torque_limit_macro is not None:
-            macro = self.torque_limit_macro
-        if self.torque_limit_micro is not None:
-            micro = self.torque_limit_micro
+        if self.limits.torque_macro is not None:
+            macro = self.limits.torque_macro
+        if self.limits.torque_micro is not None:
+            micro = self.limits.torque_micro
         return np.concatenate([np.full(model.n_macro, float(macro)), np.full(model.n_micro, float(micro))])
+
+    @property
+    def simulator_config(self) -> SimulatorConfig:
+        """The ``simulator`` config a run applies: its max_step_size capped at the control period
+        (an integrator step must not cross a control sample)."""
+        config = copy.deepcopy(self.simulator)
+        config.max_step_size = min(config.max_step_size, self.control.period)
+        return config
 
     @property
     def gains(self):
         """The augmented-error gains of the run's law (its logged V and Theorem 1's check)."""
-        return self.controller.feedback_gains(PLANAR_TASK_DIM)
+        return self.control.law.feedback_gains(PLANAR_TASK_DIM)
 
     @property
     def trajectory(self) -> TrajectoryParameters:
-        return TrajectoryParameters(self.amplitude, self.frequency, self.duration, tuple(self.path_direction))
+        m = self.motion
+        return TrajectoryParameters(m.amplitude, m.frequency, m.duration, tuple(m.path_direction))
 
     def models(self):
         """(controller's model, plant's model): the nominal and the true payload.
@@ -419,25 +471,26 @@ class Scenario:
         from mami_drake.mechanisms import BUILTIN_MECHANISMS
         from mami_drake.mechanisms.base import MechanismError
 
+        nominal_mass, error = self.payload.nominal_mass, self.payload.error
         try:
             if self.mechanism in BUILTIN_MECHANISMS:
-                nominal = _builtin_mechanism(self.mechanism, self.nominal_payload_mass)
+                nominal = _builtin_mechanism(self.mechanism, nominal_mass)
             else:
-                nominal = load_mechanism(self.mechanism, payload_mass=self.nominal_payload_mass)
+                nominal = load_mechanism(self.mechanism, payload_mass=nominal_mass)
         except MechanismError as exc:
-            if self.nominal_payload_mass is None:
+            if nominal_mass is None:
                 raise
             first = str(exc).strip().splitlines()[0]
             raise MechanismError(
-                f"nominal_payload_mass {self.nominal_payload_mass:g} kg is refused by the model: {first}"
+                f"payload.nominal_mass {nominal_mass:g} kg is refused by the model: {first}"
             ) from exc
-        mass = nominal.payload_mass * (1.0 + self.payload_error)
+        mass = nominal.payload_mass * (1.0 + error)
         try:
             true = nominal.with_payload_mass(mass)
         except MechanismError as exc:
             first = str(exc).strip().splitlines()[0]
             raise MechanismError(
-                f"payload_error {self.payload_error:g} makes the plant's payload mass {mass:g} kg, which the "
+                f"payload.error {error:g} makes the plant's payload mass {mass:g} kg, which the "
                 f"model refuses: {first}"
             ) from exc
         return nominal, true
@@ -448,106 +501,198 @@ def _builtin_mechanism(name: str, payload_mass: float | None):
     return load_mechanism(name, payload_mass=payload_mass)
 
 
-
-# ----------------------------------------------------------------------------- YAML files
-
+# ----------------------------------------------------------------------------- the checks
 
 
-class ScenarioError(ValueError):
-    """A scenario file is missing, malformed, or has a bad field."""
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
 
 
-def _twin_type(tp):
-    """The YAML-loadable type of a field type: tuples become lists, frozen dataclasses
-    (also inside a Union) their mutable twins."""
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        (arg, *_) = typing.get_args(tp)
-        return list[arg]
-    if origin is typing.Union:
-        args = typing.get_args(tp)
-        if type(None) in args:  # Optional[x]
-            return tp
-        return typing.Union[tuple(_twin_type(a) for a in args)]  # noqa: UP007
-    if dataclasses.is_dataclass(tp):
-        return _twin(tp)
-    return tp
+def _number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float))
 
 
-@functools.cache
-def _twin(cls):
-    """A mutable dataclass with ``cls``'s name, fields, types and defaults."""
-    hints = typing.get_type_hints(cls)
-    fields = []
-    for f in dataclasses.fields(cls):
-        tp = _twin_type(hints[f.name])
-        default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
-        if dataclasses.is_dataclass(default):
-            fields.append((f.name, tp, dataclasses.field(default_factory=lambda d=default: _to_twin(d))))
-        elif isinstance(default, tuple):
-            fields.append((f.name, tp, dataclasses.field(default_factory=lambda d=default: list(d))))
-        else:
-            fields.append((f.name, tp, dataclasses.field(default=default)))
-    return dataclasses.make_dataclass(cls.__name__, fields)
+def _positive(name: str, v) -> None:
+    if not (_number(v) and math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {v!r}")
 
 
-_ORIGINALS: dict[str, type] = {}
+def _one_of(name: str, v, choices) -> None:
+    if v not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {v!r}")
 
 
-def _to_twin(obj):
-    cls = type(obj)
-    _ORIGINALS[cls.__name__] = cls
-    values = {}
-    for f in dataclasses.fields(obj):
-        v = getattr(obj, f.name)
-        if dataclasses.is_dataclass(v):
-            v = _to_twin(v)
-        elif isinstance(v, tuple):
-            v = list(v)
-        values[f.name] = v
-    return _twin(cls)(**values)
+def _revalidate(settings) -> None:
+    """Runs a settings dataclass's own checks (``__post_init__``), nested settings first: a
+    loaded or hand-changed object was filled field by field, without them."""
+    for f in dataclasses.fields(settings):
+        value = getattr(settings, f.name)
+        if dataclasses.is_dataclass(value):
+            _revalidate(value)
+    check = getattr(settings, "__post_init__", None)
+    if check is not None:
+        check()
 
 
-def _from_twin(raw, cls):
-    """The frozen object of ``cls`` (or of the union member named like ``raw``'s class)."""
-    if not dataclasses.is_dataclass(cls):
-        cls = _ORIGINALS[type(raw).__name__]
-    hints = typing.get_type_hints(cls)
-    values = {}
-    for f in dataclasses.fields(cls):
-        v = getattr(raw, f.name)
-        tp = hints[f.name]
-        if dataclasses.is_dataclass(v):
-            target = tp if dataclasses.is_dataclass(tp) else _member_named(tp, type(v).__name__)
-            v = _from_twin(v, target)
-        elif isinstance(v, list):
-            v = tuple(v)
-        values[f.name] = v
+def _check_mechanism(m) -> None:
+    from mami_drake.mechanisms import BUILTIN_MECHANISMS
+
+    if not isinstance(m, str) or not (m in BUILTIN_MECHANISMS or m.lower().endswith((".yaml", ".yml"))):
+        raise ValueError(
+            f"mechanism must be one of {', '.join(BUILTIN_MECHANISMS)} or a description *.yaml, got {m!r}"
+        )
+
+
+def _check_plant(p: PlantConfig) -> None:
+    _one_of("plant.kind", p.kind, PLANTS)
+    _positive("plant.time_step", p.time_step)
+    if p.actuation is not None and not (isinstance(p.actuation, str) and p.actuation):
+        raise ValueError(f"plant.actuation must be a file path, 'ideal' or null, got {p.actuation!r}")
+
+
+def _check_motion(m: MotionConfig) -> None:
+    _positive("motion.duration", m.duration)
+    if m.duration > MAX_DURATION:
+        raise ValueError(
+            f"motion.duration {m.duration:g} s is longer than the limit of {MAX_DURATION:g} s (a run keeps "
+            "every sample of its log in memory; split a longer study into runs)"
+        )
+    _positive("motion.frequency", m.frequency)
+    for name in ("path_direction", "initial_offset"):
+        v = getattr(m, name)
+        ok = isinstance(v, (list, tuple)) and len(v) == PLANAR_TASK_DIM and all(_number(x) for x in v)
+        if not ok or not np.all(np.isfinite(np.asarray(v, dtype=float))):
+            raise ValueError(f"motion.{name} must be 3 finite numbers (dx, dy, dtheta), got {v!r}")
+
+
+def _check_payload(p: PayloadConfig, duration: float) -> None:
+    if p.nominal_mass is not None:
+        _positive("payload.nominal_mass", p.nominal_mass)
+    if not (_number(p.error) and math.isfinite(p.error)):
+        raise ValueError(f"payload.error must be a finite number, got {p.error!r}")
+    if p.error <= -1.0:
+        raise ValueError(f"payload.error {p.error!r} makes the plant's payload mass non-positive")
+    st, step = p.step_time, p.step
+    if not (_number(step) and math.isfinite(step) and step > -1.0):
+        raise ValueError(f"payload.step must be a finite number > -1 (a relative change), got {step!r}")
+    if st is not None:
+        if not (_number(st) and math.isfinite(st)) or not 0.0 < st < duration:
+            raise ValueError(f"payload.step_time must be inside the run (0, {duration:g}) s, got {st!r}")
+    elif step != 0.0:
+        raise ValueError("payload.step needs a payload.step_time")
+
+
+def _check_limits(limits: LimitsConfig) -> None:
+    for name in ("torque_macro", "torque_micro"):
+        v = getattr(limits, name)
+        if v is not None and not (_number(v) and v > 0):
+            raise ValueError(f"limits.{name} must be a positive number of N m (.inf: unlimited) or null, got {v!r}")
+
+
+def _check_control(c: ControlConfig) -> None:
+    if not isinstance(c.law, tuple(LAWS.values())):
+        raise ValueError(f"control.law must be the settings of one of the laws {', '.join(LAWS)}, got {c.law!r}")
+    try:
+        _revalidate(c.law)
+    except ValueError as exc:
+        text = str(exc).strip().splitlines()[0]
+        raise ValueError(f"control.law (!{type(c.law).__name__}): {text}") from None
+    _positive("control.period", c.period)
+    _one_of("control.sampling", c.sampling, SAMPLINGS)
+    if c.hold_compensation is not None and not isinstance(c.hold_compensation, bool):
+        raise ValueError(f"control.hold_compensation must be true, false or null, got {c.hold_compensation!r}")
+    _one_of("control.backend", c.backend, CONTROLLER_BACKENDS)
+
+
+def _check_simulator(s: SimulatorConfig) -> None:
+    schemes = GetIntegrationSchemes()
+    if s.integration_scheme not in schemes:
+        raise ValueError(
+            f"simulator.integration_scheme must be one of Drake's integrators ({', '.join(schemes)}), "
+            f"got {s.integration_scheme!r}"
+        )
+    _positive("simulator.accuracy", s.accuracy)
+    _positive("simulator.max_step_size", s.max_step_size)
+    if not (math.isfinite(s.target_realtime_rate) and s.target_realtime_rate >= 0):
+        raise ValueError(f"simulator.target_realtime_rate must be >= 0 (0: as fast as possible), "
+                         f"got {s.target_realtime_rate!r}")
+    if s.start_time != 0.0:
+        raise ValueError(f"simulator.start_time must be 0 (a run starts at t = 0), got {s.start_time!r}")
+
+
+def _group_from_mapping(cls, values: Mapping, where: str):
+    known = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(str(k) for k in values if k not in known)
+    if unknown:
+        raise ValueError(f"{where} has unknown field(s) {unknown}; known fields: {known}")
     return cls(**values)
 
 
-def _member_named(tp, name: str):
-    for arg in typing.get_args(tp):
-        if getattr(arg, "__name__", None) == name:
-            return arg
-    raise KeyError(name)
+def _updated(group, values: Mapping, where: str):
+    """A copy of a config group with the fields in ``values`` changed (``law`` by name: that
+    law, keeping the settings it shares with the current one)."""
+    known = [f.name for f in dataclasses.fields(group)]
+    unknown = sorted(str(k) for k in values if k not in known)
+    if unknown:
+        raise ValueError(f"{where} has unknown field(s) {unknown}; known fields: {known}")
+    values = dict(values)
+    if isinstance(group, ControlConfig) and isinstance(values.get("law"), str):
+        cls = law_settings_class(values["law"])
+        names = {f.name for f in dataclasses.fields(cls)}
+        values["law"] = cls(**{f.name: copy.deepcopy(getattr(group.law, f.name))
+                               for f in dataclasses.fields(group.law) if f.name in names})
+    new = copy.deepcopy(group)
+    for name, value in values.items():
+        setattr(new, name, value)
+    return new
 
 
-def _register_union_members():
-    hints = typing.get_type_hints(Scenario)
-    for f in dataclasses.fields(Scenario):
-        tp = hints[f.name]
-        for arg in (typing.get_args(tp) if typing.get_origin(tp) is typing.Union else (tp,)):
-            if dataclasses.is_dataclass(arg):
-                _ORIGINALS[arg.__name__] = arg
+# ----------------------------------------------------------------------------- YAML files
+
+FLAT_FIELDS = {
+    "controller": "control: {law: ...}",
+    "payload_error": "payload: {error: ...}",
+    "nominal_payload_mass": "payload: {nominal_mass: ...}",
+    "payload_step_time": "payload: {step_time: ...}",
+    "payload_step": "payload: {step: ...}",
+    "amplitude": "motion: {amplitude: ...}",
+    "frequency": "motion: {frequency: ...}",
+    "path_direction": "motion: {path_direction: ...}",
+    "duration": "motion: {duration: ...}",
+    "initial_offset": "motion: {initial_offset: ...}",
+    "time_step": "plant: {time_step: ...}",
+    "actuation": "plant: {actuation: ...}",
+    "control_period": "control: {period: ...}",
+    "controller_sampling": "control: {sampling: ...}",
+    "hold_compensation": "control: {hold_compensation: ...}",
+    "controller_backend": "control: {backend: ...}",
+    "torque_limit_macro": "limits: {torque_macro: ...}",
+    "torque_limit_micro": "limits: {torque_micro: ...}",
+}
+"""The previous release's flat fields -> where each lives now (for the refusal of the flat form;
+``plant: sap`` became ``plant: {kind: sap}``)."""
 
 
-_register_union_members()
-_ScenarioYaml = _twin(Scenario)
+def _resolve_field_types(cls) -> None:
+    """Drake's YAML loader and dumper read each dataclass field's ``Field.type`` as it is, and
+    this package's modules postpone annotations (``from __future__ import annotations``), so
+    those are strings: they are replaced by the types they name, once, for every config class
+    in the scenario's tree (the groups, the sensors, every registered law's settings)."""
+    if not dataclasses.is_dataclass(cls) or cls in _RESOLVED:
+        return
+    _RESOLVED.add(cls)
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        f.type = hints[f.name]
+        for tp in (f.type, *typing.get_args(f.type)):
+            _resolve_field_types(tp)
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """The Scenario in a YAML file.
+_RESOLVED: set[type] = set()
+
+
+def load_scenario(path: str | Path, *, defaults: Scenario | None = None) -> Scenario:
+    """The Scenario in a YAML file, on top of ``defaults`` (default: ``Scenario()``).
 
     Raises:
         ScenarioError: the file is missing, is not YAML, has an unknown field, or a
@@ -560,33 +705,45 @@ def load_scenario(path: str | Path) -> Scenario:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"cannot read scenario file {path}: {exc}") from None
-    return scenario_from_text(text, where=str(path))
+    return scenario_from_text(text, where=str(path), defaults=defaults)
 
 
 def scenario_from_text(text: str, *, where: str = "<scenario>", defaults: Scenario | None = None) -> Scenario:
     """The Scenario in YAML text (see :func:`load_scenario`): the fields the text sets, on top
-    of ``defaults`` (default: ``Scenario()``), the way ``yaml_load_typed(defaults=...)`` merges:
-    a nested mapping (``simulator: {accuracy: 1e-9}``) sets only the fields it names, and a
-    controller of the same law keeps the settings the text does not name."""
+    of ``defaults`` (default: ``Scenario()``), merged by ``yaml_load_typed(defaults=...)``: a
+    group (``simulator: {accuracy: 1e-9}``) sets only the fields it names, a law of the same
+    tag keeps the settings the text does not name, a list replaces the whole list."""
     defaults = Scenario() if defaults is None else defaults
-    if _is_blank(text):  # an empty file (or only comments) changes nothing
-        return defaults
+    _resolve_field_types(Scenario)
     data = _parse(text, where)
-    problem = _structure_problem(data)
+    if data is None:  # an empty file (or only comments) changes nothing
+        return copy.deepcopy(defaults)
+    problem = _shape_problem(data, Scenario, ())
     if problem:
         raise ScenarioError(f"{where}: {problem}")
     try:
-        text = _tag_plain_controller(text)
-    except ScenarioError as exc:
-        raise ScenarioError(f"{where}: {exc}") from None
+        scenario = yaml_load_typed(schema=Scenario, data=text, defaults=defaults)
+    except Exception as exc:  # Drake's RuntimeError or a conversion's ValueError: name the field
+        raise ScenarioError(f"{where}: {_loader_message(data, exc)}") from None
     try:
-        raw = yaml_load_typed(schema=_ScenarioYaml, data=text, defaults=_to_twin(defaults))
-    except Exception as exc:  # yaml's, ValueError or RuntimeError: find the field
-        raise ScenarioError(f"{where}: {_explain(data, exc)}") from None
-    try:
-        return _from_twin(raw, Scenario)
+        return scenario.validate()
     except (ValueError, TypeError, OverflowError) as exc:
         raise ScenarioError(f"{where}: {_first_line(exc)}") from None
+
+
+def dump_scenario(scenario: Scenario) -> str:
+    """YAML text of a scenario, every field written (loadable by :func:`load_scenario`; the
+    law's tag is written unless it is Robust, the union's first member, which Drake leaves
+    untagged)."""
+    _resolve_field_types(Scenario)
+    return yaml_dump_typed(scenario)
+
+
+def paper_scenario_path() -> Path:
+    """The shipped scenario of the paper's simulation (section 3.4)."""
+    from mami_drake.resources import models_dir
+
+    return models_dir() / "scenarios" / "paper.yaml"
 
 
 def _first_line(exc: Exception) -> str:
@@ -594,44 +751,10 @@ def _first_line(exc: Exception) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-_PLAIN_CONTROLLER = re.compile(r"^controller:[ \t]*([A-Za-z_][A-Za-z0-9_]*)[ \t]*(#.*)?$", re.MULTILINE)
-
-
-def _tag_plain_controller(text: str) -> str:
-    """``controller: robust`` (a law's name) means that law's default settings: ``!Robust {}``.
-
-    An unknown name is left as it is, for the loader to refuse naming the field.
-    """
-    from mami_drake.control.laws import LAWS
-
-    def tag(match):
-        name = match.group(1)
-        if name not in LAWS:
-            raise ScenarioError(
-                f"field 'controller': unknown controller {name!r}; choose from {', '.join(LAWS)}"
-            )
-        return f"controller: !{LAWS[name].__name__} {{}}"
-
-    return _PLAIN_CONTROLLER.sub(tag, text)
-
-
-def _is_blank(text: str) -> bool:
-    return all(not line.strip() or line.lstrip().startswith("#") for line in text.splitlines())
-
-
-def _as_number(value):
-    """PyYAML reads ``1e-3`` (no dot) as a string; Drake's loader reads it as a float."""
-    if isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            return value
-    return value
-
-
-def _tagged_loader():
-    """A PyYAML SafeLoader that keeps ``!Tag`` nodes as (tag, value) pairs and refuses a
-    mapping that repeats a key (PyYAML and Drake would keep the last one silently)."""
+def _loader():
+    """A PyYAML SafeLoader reading tags the way Drake's does (``!Robust {...}`` becomes the
+    mapping with ``_tag: "!Robust"``) that refuses a mapping repeating a key (PyYAML and Drake
+    would keep the last one silently)."""
     import yaml
 
     class Loader(yaml.SafeLoader):
@@ -648,150 +771,187 @@ def _tagged_loader():
     def tagged(loader, suffix, node):
         if isinstance(node, yaml.MappingNode):
             value = loader.construct_mapping(node, deep=True)
-        elif isinstance(node, yaml.SequenceNode):
-            value = loader.construct_sequence(node, deep=True)
-        else:
-            value = loader.construct_scalar(node)
-        return ("!" + suffix, value)
+            value["_tag"] = "!" + suffix
+            return value
+        if isinstance(node, yaml.SequenceNode):
+            return _Tagged("!" + suffix, loader.construct_sequence(node))
+        return _Tagged("!" + suffix, loader.construct_scalar(node))
 
     Loader.add_multi_constructor("!", tagged)
     return Loader
 
 
+@dataclass(frozen=True)
+class _Tagged:
+    """A tag on a scalar or a list (only a mapping may carry a law's tag)."""
+
+    tag: str
+    value: object
+
+
 def _parse(text: str, where: str):
-    """The YAML text as plain Python data (tags kept), or a ScenarioError for bad YAML."""
+    """The YAML text as plain data, or a ScenarioError for bad YAML."""
     import yaml
 
     try:
-        return yaml.load(text, Loader=_tagged_loader())  # noqa: S506 (a SafeLoader subclass)
+        return yaml.load(text, Loader=_loader())  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as exc:
         lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
         raise ScenarioError(f"{where}: not valid YAML: " + " ".join(lines[:3])) from None
 
 
-def _law_names() -> tuple[str, str]:
-    from mami_drake.control.laws import LAWS
-
-    return ", ".join(LAWS), ", ".join(f"!{cls.__name__}" for cls in LAWS.values())
+def _law_tags() -> str:
+    return ", ".join(f"!{cls.__name__}" for cls in LAWS.values())
 
 
-def _controller_mapping(value):
-    """(settings class, mapping) of a controller entry, or an error message."""
-    from mami_drake.control.laws import LAWS, Robust
-
-    names, tags = _law_names()
-    if isinstance(value, str):
-        if value not in LAWS:
-            return f"field 'controller': unknown controller {value!r}; choose from {names}"
-        return LAWS[value], {}
-    if isinstance(value, dict):  # untagged: the union's first member
-        return Robust, value
-    if isinstance(value, tuple):
-        tag, mapping = value
-        by_tag = {cls.__name__: cls for cls in LAWS.values()}
-        if tag[1:] not in by_tag:
-            return f"field 'controller' has an unknown tag {tag}; choose from {tags}"
-        if mapping in ("", None):
-            mapping = {}
-        if not isinstance(mapping, dict):
-            return f"field 'controller' ({tag}) must be a mapping of the law's settings, got {mapping!r}"
-        return by_tag[tag[1:]], mapping
-    return f"field 'controller' must be a law's name ({names}) or a tagged mapping ({tags}), got {value!r}"
-
-
-def _structure_problem(data) -> str | None:
-    """What is wrong with the shape of the file (before any value is read), or None: not a
-    mapping, an unknown field, a nested settings field that is not a mapping, a list field
-    that is not a list, a single-value field given a list or a mapping."""
+def _shape_problem(data, cls, path: tuple) -> str | None:
+    """What is wrong with the shape of ``data`` for the config class ``cls`` (before any value
+    is converted), naming the field by its full path, or None: not a mapping, an unknown field
+    (a field of the flat form: where it lives now), a group that is not a mapping, a law
+    without a known tag, a list field that is not a list of scalars, a scalar field given a
+    list or a mapping."""
+    name = ".".join(path)
     if not isinstance(data, dict):
-        return f"expected a mapping of scenario fields, got {type(data).__name__}"
-    return _mapping_problem(data, Scenario, "", "")
-
-
-def _mapping_problem(data: dict, cls, prefix: str, note: str) -> str | None:
-    hints = typing.get_type_hints(cls)
-    known = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(str(k) for k in data if k not in known)
+        if not path:
+            return f"expected a mapping of scenario fields, got {type(data).__name__}"
+        fields = ", ".join(_field_names(cls))
+        return f"field '{name}' must be a mapping of {cls.__name__} fields ({fields}), got {_shown(data)}"
+    known = _field_names(cls)
+    unknown = sorted(str(k) for k in data if k not in known and k != "_tag")
+    if not path:
+        flat = [k for k in unknown if k in FLAT_FIELDS]
+        flat += [k for k in ("plant",) if k in data and not isinstance(data[k], dict)]
+        if flat:
+            writes = "; ".join(f"'{k}' as {FLAT_FIELDS.get(k, 'plant: {kind: ...}')}" for k in flat)
+            return (f"the flat scenario form of the previous release is no longer read (docs/scenario.md): "
+                    f"write {writes}")
     if unknown:
-        where = f"field '{prefix[:-1]}'{note} has " if prefix else ""
-        return f"{where}unknown field(s) {unknown}; known fields: {sorted(known)}"
+        where = f"field '{name}' has " if path else ""
+        return f"{where}unknown field(s) {unknown}; known fields: {known}"
+    if "_tag" in data:  # a law's tag is taken off by _law_problem
+        return f"field '{name}' takes no tag, got {data['_tag']}"
+    hints = _hints(cls)
     for key, value in data.items():
-        name, tp = prefix + key, hints[key]
-        if cls is Scenario and key == "controller":
-            found = _controller_mapping(value)
-            if isinstance(found, str):
-                return found
-            law, mapping = found
-            problem = _mapping_problem(mapping, law, "controller.", f" (!{law.__name__})")
+        if key == "_tag":
+            continue
+        sub, tp = (*path, key), hints[key]
+        sub_name = ".".join(sub)
+        if cls is ControlConfig and key == "law":
+            problem = _law_problem(value, sub)
+        elif tp is SimulatorConfig:
+            problem = _simulator_problem(value, sub)
         elif dataclasses.is_dataclass(tp):
-            if not isinstance(value, dict):
-                return (
-                    f"field '{name}'{note} must be a mapping of {tp.__name__} fields "
-                    f"({', '.join(f.name for f in dataclasses.fields(tp))}), got {value!r}"
-                )
-            problem = _mapping_problem(value, tp, name + ".", note)
-        elif typing.get_origin(tp) is tuple:
-            problem = None
-            if not isinstance(value, list):
-                problem = f"field '{name}'{note} must be a list of numbers, got {value!r}"
+            problem = _shape_problem(value, tp, sub)
+        elif typing.get_origin(tp) is list:
+            ok = isinstance(value, list) and not any(isinstance(v, (list, dict, _Tagged)) for v in value)
+            problem = None if ok else f"field '{sub_name}' must be a list of numbers, got {_shown(value)}"
+            if ok:
+                (item,) = typing.get_args(tp)
+                problem = next(filter(None, (_scalar_problem(v, item, sub_name) for v in value)), None)
+        elif isinstance(value, (list, dict, _Tagged)):
+            problem = f"field '{sub_name}' must be a single value, got {_shown(value)}"
         else:
-            problem = None
-            if isinstance(value, (list, dict, tuple)):
-                problem = f"field '{name}'{note} must be a single value, got {value!r}"
+            problem = _scalar_problem(value, tp, sub_name)
         if problem:
             return problem
     return None
 
 
-def _leaves(data: dict, cls, path: tuple):
-    """(path, value, tag) of every value in the (well-shaped) data, depth first."""
-    hints = typing.get_type_hints(cls)
+
+def _law_problem(value, path: tuple) -> str | None:
+    name = ".".join(path)
+    if not isinstance(value, dict):
+        if isinstance(value, str) and value in LAWS:
+            return (f"field '{name}' must be a law's settings, written with its tag: "
+                    f"{name.split('.')[-1]}: !{LAWS[value].__name__} {{}}")
+        return f"field '{name}' must be a tagged mapping of a law's settings ({_law_tags()}), got {_shown(value)}"
+    tag = value.get("_tag", f"!{Robust.__name__}")
+    by_tag = {f"!{cls.__name__}": cls for cls in LAWS.values()}
+    if tag not in by_tag:
+        return f"field '{name}' has an unknown tag {tag}; choose from {_law_tags()}"
+    law = by_tag[tag]
+    mapping = {k: v for k, v in value.items() if k != "_tag"}
+    problem = _shape_problem(mapping, law, path)
+    return None if problem is None else f"{problem} ({tag})"
+
+
+def _simulator_problem(value, path: tuple) -> str | None:
+    name = ".".join(path)
+    if not isinstance(value, dict) or "_tag" in value:
+        return f"field '{name}' must be a mapping of SimulatorConfig fields ({', '.join(_SIMULATOR_FIELDS)}), " \
+               f"got {_shown(value)}"
+    unknown = sorted(str(k) for k in value if k not in _SIMULATOR_FIELDS)
+    if unknown:
+        return f"field '{name}' has unknown field(s) {unknown}; known fields: {list(_SIMULATOR_FIELDS)}"
+    for key, v in value.items():
+        if isinstance(v, (list, dict, _Tagged)):
+            return f"field '{name}.{key}' must be a single value, got {_shown(v)}"
+    return None
+
+
+def _scalar_problem(value, tp, name: str) -> str | None:
+    """Whether Drake's loader takes the YAML scalar ``value`` for a field of type ``tp`` (its
+    rules: an int for a float, a whole float for an int, a number written as a string, the bools
+    true and false; None for an optional field), else the message naming the field."""
+    args = typing.get_args(tp)
+    if type(None) in args:
+        if value is None:
+            return None
+        (tp,) = [a for a in args if a is not type(None)]
+    kinds = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}
+    if tp not in kinds:
+        return None
+    ok = type(value) is tp
+    if tp is float:
+        ok = ok or type(value) is int or (type(value) is str and _parses(float, value))
+    elif tp is int:
+        ok = ok or (type(value) is float and value.is_integer()) or (type(value) is str and _parses(int, value))
+    elif tp is bool:
+        ok = ok or value in ("true", "false")
+    if ok:
+        return None
+    null = " or null" if type(None) in args else ""
+    return f"field '{name}' must be {kinds[tp]}{null}, got {value!r}"
+
+
+def _parses(kind, text: str) -> bool:
+    try:
+        kind(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _field_names(cls) -> list[str]:
+    return [f.name for f in dataclasses.fields(cls)]
+
+
+def _shown(value) -> str:
+    if isinstance(value, _Tagged):
+        return f"{value.tag} {value.value!r}"
+    if isinstance(value, dict) and "_tag" in value:
+        return f"{value['_tag']} {({k: v for k, v in value.items() if k != '_tag'})!r}"
+    return repr(value)
+
+
+def _loader_message(data: dict, exc: Exception) -> str:
+    """Drake's loader names a bad value by its own field name only ("... for 'duration' ..."):
+    the message with the field's full path, found in the (well-shaped) data."""
+    text = _first_line(exc)
+    paths = []
+    for path in _paths(data, ()):
+        if f"'{path[-1]}'" in text:
+            paths.append(".".join(path))
+    if len(paths) == 1:
+        return f"field '{paths[0]}' has a bad value: {text}"
+    return text
+
+
+def _paths(data: dict, path: tuple):
     for key, value in data.items():
-        tp = hints[key]
-        if cls is Scenario and key == "controller":
-            law, mapping = _controller_mapping(value)
-            for sub, v, _ in _leaves(mapping, law, ("controller",)):
-                yield sub, v, f"!{law.__name__}"
-        elif dataclasses.is_dataclass(tp):
-            yield from _leaves(value, tp, (*path, key))
+        if key == "_tag":
+            continue
+        if isinstance(value, dict):
+            yield from _paths(value, (*path, key))
         else:
-            yield (*path, key), value, None
-
-
-def _single_entry(path: tuple, value, tag: str | None) -> str:
-    """The YAML text that sets only ``path`` (nested mappings, the controller's tag)."""
-    import yaml
-
-    value = [_as_number(v) for v in value] if isinstance(value, list) else _as_number(value)
-    text = yaml.safe_dump({path[-1]: value}, default_flow_style=True).strip()
-    for i, key in reversed(list(enumerate(path[:-1]))):
-        if i == 0 and tag is not None:
-            text = f"{tag} {text}"
-        text = f"{{{key}: {text}}}"
-    return text[1:-1] + "\n"
-
-
-def _explain(data: dict, exc: Exception) -> str:
-    """Names the offending field: each value is loaded on its own."""
-    for path, value, tag in _leaves(data, Scenario, ()):
-        try:
-            yaml_load_typed(schema=_ScenarioYaml, data=_single_entry(path, value, tag))
-        except Exception as fexc:
-            note = f" ({tag})" if tag else ""
-            return f"field '{'.'.join(path)}'{note} has a bad value {value!r}: {_first_line(fexc)}"
-    return _first_line(exc)
-
-
-def dump_scenario(scenario: Scenario) -> str:
-    """YAML text of a scenario (loadable by :func:`load_scenario`)."""
-    text = yaml_dump_typed(_to_twin(scenario))
-    # Drake writes no tag for the union's first member; write it always, for the reader.
-    tag = f"controller: !{type(scenario.controller).__name__}"
-    return re.sub(r"^controller:(?=\n)", tag, text, count=1, flags=re.MULTILINE)
-
-
-def paper_scenario_path() -> Path:
-    """The shipped scenario of the paper's simulation (section 3.4)."""
-    from mami_drake.resources import models_dir
-
-    return models_dir() / "scenarios" / "paper.yaml"
+            yield (*path, key)

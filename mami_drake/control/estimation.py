@@ -75,7 +75,7 @@ ESTIMATE_SIZE = 2
 """The estimator's output: (m_hat [kg], radius [kg])."""
 
 
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class EstimatorSettings:
     """Settings of the payload estimator (docs/adaptive.md)."""
 
@@ -241,10 +241,11 @@ class PayloadEstimator(LeafSystem):
         model: MacroMicroMechanism,
         period: float,
         relative_mass_uncertainty: float,
-        settings: EstimatorSettings = EstimatorSettings(),
+        settings: EstimatorSettings | None = None,
         offset: float = 0.0,
     ):
         super().__init__()
+        settings = EstimatorSettings() if settings is None else settings
         if not (math.isfinite(period) and period > 0):
             raise ValueError(f"period must be a positive finite time [s], got {period!r}")
         r = relative_mass_uncertainty

@@ -62,7 +62,7 @@ MAX_ANGLE_FLOOR = 1e-2
 """Bound of ``angle_std_floor`` [rad] (0.6 degrees: coarser than any encoder)."""
 
 
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class ObserverSettings:
     """The velocity and payload observer's settings (sensors.velocity = "observer")."""
 

@@ -17,7 +17,7 @@ only warm-start the closure solve (Newton converges from them to the closure at 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -80,7 +80,7 @@ def measure_kernel(SF, mode, memory, phi, phidot, noise):
     return phi_m, phidot_m, sensor
 
 
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class Sensors:
     """The encoders of every actuated joint (the defaults: perfect sensors)."""
 
@@ -93,7 +93,7 @@ class Sensors:
     or "observer" (the model-based observer)."""
     filter_time: float = 0.002
     """Time constant of the "filtered" estimate's first-order low-pass [s]."""
-    observer: ObserverSettings = ObserverSettings()
+    observer: ObserverSettings = field(default_factory=ObserverSettings)
     """The "observer"'s settings."""
     encoders: str = "motor"
     """Where the encoders of a joint with a compliant transmission sit (plants/actuated.py):

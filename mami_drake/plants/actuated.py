@@ -427,7 +427,7 @@ def scenario_actuation(scenario, model) -> Actuation:
     mechanism description's ``actuation:`` section (ideal for a mechanism without one)."""
     from mami_drake.plants.transmission import load_actuation
 
-    a = scenario.actuation
+    a = scenario.plant.actuation
     if a == "ideal":
         return Actuation.ideal_for(model)
     if a is None:
@@ -440,8 +440,8 @@ def make_exact_plant(scenario, plant_model, default_phi):
     """The exact plant of a run: :class:`ReducedPlant` with ideal actuators (the paper's), else
     :class:`ActuatedPlant` with the run's actuation."""
     actuation = scenario_actuation(scenario, plant_model)
-    compiled = scenario.controller_backend == "compiled"
-    if actuation.current_loop_joints and not (scenario.held and scenario.plant == "exact"):
+    compiled = scenario.control.backend == "compiled"
+    if actuation.current_loop_joints and not (scenario.held and scenario.plant.kind == "exact"):
         raise ActuationError(
             f"{actuation.source}: a current loop on the exact plant needs a sampled controller (controller_sampling "
             "sampled): its lag is integrated exactly for a command held between samples"
@@ -466,7 +466,7 @@ def add_motor_logger(builder, scenario, plant) -> dict:
         return {}
     from pydrake.systems.primitives import LogVectorOutput
 
-    logger = LogVectorOutput(plant.GetOutputPort("motor_phi_state"), builder, scenario.control_period)
+    logger = LogVectorOutput(plant.GetOutputPort("motor_phi_state"), builder, scenario.control.period)
     logger.set_name("log_motor")
     return {"motor_logger": logger}
 

@@ -300,9 +300,9 @@ def add_sap_plant(builder, scenario, plant_model):
 
     actuation = scenario_actuation(scenario, plant_model)
     if actuation.ideal:
-        sap = plant_model.AddToBuilder(builder, time_step=scenario.time_step)
+        sap = plant_model.AddToBuilder(builder, time_step=scenario.plant.time_step)
         return sap, sap.plant.get_state_output_port(), sap.plant.get_actuation_input_port(), {}
-    sap, system = add_actuated_sap_plant(builder, plant_model, actuation, time_step=scenario.time_step)
+    sap, system = add_actuated_sap_plant(builder, plant_model, actuation, time_step=scenario.plant.time_step)
     motor = actuation.compliant_joints and scenario.sensors.encoders == "motor"
     extras = {
         "sap_actuation": system,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +22,7 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "log.npz", **result.log)
     metrics = dict(result.metrics)
-    if result.scenario.controller.augmented_error_law:
+    if result.scenario.control.law.augmented_error_law:
         # Theorem 1 / Corollary 1 on this run: V against its bound (Eq. 94), ||eps||
         # against the envelope, dV/dt against -delta_m V + 1/4 (Eq. 161).
         check = check_lyapunov_log(result.log, result.scenario.gains)
@@ -38,7 +37,7 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
     if "m_hat" in result.log:
         # The estimate against the truth, and whether the robust term's interval held it.
         metrics["estimate_check"] = check_estimate_log(
-            result.log, relative_uncertainty=result.scenario.controller.relative_mass_uncertainty
+            result.log, relative_uncertainty=result.scenario.control.law.relative_mass_uncertainty
         )
     metrics["scenario"] = scenario_dict(result.scenario)
     gains = result.scenario.gains
@@ -57,13 +56,11 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
 
 def scenario_dict(s: Scenario) -> dict:
     """The scenario as JSON-ready data, the controller tagged with its law's name."""
-    d = asdict(s)
-    d["controller"] = {"law": s.controller.name, **asdict(s.controller)}
-    return d
+    return s.to_dict()
 
 
 def _key(s: Scenario) -> str:
-    c = s.controller
+    c = s.control.law
     if not isinstance(c, Robust):
         return c.name
     if c.form == "paper":
@@ -89,14 +86,14 @@ def mechanism_title(mechanism: str) -> str:
 
 def _describe(s: Scenario, payload_errors=None) -> str:
     """One line naming the scenario's settings; ``payload_errors``: the several a table holds."""
-    q = getattr(s.controller, "q_scale", None)
-    payload = (f"payload error {s.payload_error:+.0%}" if payload_errors is None
+    q = getattr(s.control.law, "q_scale", None)
+    payload = (f"payload error {s.payload.error:+.0%}" if payload_errors is None
                else "payload errors " + ", ".join(f"{pe:+.0%}" for pe in payload_errors))
     return (
-        f"{mechanism_title(s.mechanism)} mechanism, {payload}, f = {s.frequency:g} Hz, "
-        f"A = {s.amplitude:g} m, control period {s.control_period:g} s, "
-        + (f"SAP plant h = {s.time_step:g} s" if s.plant == "sap" else f"exact plant ({s.controller_sampling})")
-        + (f", s = {q:g}" if isinstance(s.controller, Robust) else "")
+        f"{mechanism_title(s.mechanism)} mechanism, {payload}, f = {s.motion.frequency:g} Hz, "
+        f"A = {s.motion.amplitude:g} m, control period {s.control.period:g} s, "
+        + (f"SAP plant h = {s.plant.time_step:g} s" if s.plant.kind == "sap" else f"exact plant ({s.control.sampling})")
+        + (f", s = {q:g}" if isinstance(s.control.law, Robust) else "")
     )
 
 
@@ -119,10 +116,10 @@ def comparison_runs(base: Scenario, *, exclude=()) -> dict[str, Scenario]:
     from mami_drake.control.laws import LAWS
 
     names = [n for n in PAPER_ORDER if n in LAWS] + [n for n in LAWS if n not in PAPER_ORDER]
-    runs = {name: base.replace(controller=name) for name in names if name != "robust" and name not in exclude}
-    runs["robust"] = base.replace(controller="robust", form="weighted", bounds="oracle")
-    runs["robust_interval"] = base.replace(controller="robust", form="weighted", bounds="interval")
-    runs["robust_paper"] = base.replace(controller="robust", form="paper", bounds="oracle")
+    runs = {name: base.with_law(name) for name in names if name != "robust" and name not in exclude}
+    runs["robust"] = base.with_law("robust", form="weighted", bounds="oracle")
+    runs["robust_interval"] = base.with_law("robust", form="weighted", bounds="interval")
+    runs["robust_paper"] = base.with_law("robust", form="paper", bounds="oracle")
     return runs
 
 
@@ -185,7 +182,7 @@ def reproduce(
     rows = []
     # Every run of every payload error in one map: the workers never wait for a payload's last run.
     plan = [(pe, key, sc) for pe in payload_errors
-            for key, sc in comparison_runs(base.replace(payload_error=pe), exclude=exclude).items()]
+            for key, sc in comparison_runs(base.replace(payload={"error": pe}), exclude=exclude).items()]
     outcomes = _engine.map(_comparison_run, [sc for _, _, sc in plan], desc="comparison")
     for pe in payload_errors:
         tag = f"payload_{'plus' if pe >= 0 else 'minus'}{abs(round(pe * 100)):02d}"
@@ -213,7 +210,7 @@ def reproduce(
         # Proposition 2 drives its small joints to their limits and loses the task by
         # ~0.4 m; drawn, it would flatten every other curve, so it is in the table only.
         shown = {k: v for k, v in logs.items() if k != "minimum_torque"}
-        paper_figures(shown, out / tag / "figures", subtitle=_describe(base.replace(payload_error=pe)))
+        paper_figures(shown, out / tag / "figures", subtitle=_describe(base.replace(payload={"error": pe})))
     table = metrics_table(rows)
     (out / "metrics.md").write_text(
         "# The paper's comparison (section 3.4)\n\n" + _describe(base, payload_errors) + "\n\n" + table + "\n"
@@ -225,9 +222,9 @@ def reproduce(
 
 
 JUDGES = {
-    "exact": dict(plant="exact", controller_sampling="sampled", control_period=1e-3),
-    "sap_0.1ms": dict(plant="sap", time_step=1e-4, control_period=1e-3),
-    "sap_1ms": dict(plant="sap", time_step=1e-3, control_period=1e-3),
+    "exact": dict(plant={"kind": "exact"}, control={"sampling": "sampled", "period": 1e-3}),
+    "sap_0.1ms": dict(plant={"kind": "sap", "time_step": 1e-4}, control={"period": 1e-3}),
+    "sap_1ms": dict(plant={"kind": "sap", "time_step": 1e-3}, control={"period": 1e-3}),
 }
 """The plants the comparison is judged on, all under a 1 kHz controller: the exact plant (the
 micron judge), SAP at 0.1 ms (Drake's own physics, first order in its step) and SAP at 1 ms
@@ -314,7 +311,7 @@ def reproduce_on_judges(
             figures.append(fig)
     text = (
         "# The paper's comparison on the plants that judge it\n\n"
-        f"Peak plate position error ||e_xy|| over the {base.duration:g} s motion; one folder per plant "
+        f"Peak plate position error ||e_xy|| over the {base.motion.duration:g} s motion; one folder per plant "
         "holds its full table, logs and figures.\n\n" + "\n".join(lines) + "\n"
     )
     (out / "metrics.md").write_text(text)

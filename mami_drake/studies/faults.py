@@ -35,22 +35,22 @@ _OBSERVED = Sensors(counts_per_revolution=2**20, velocity="observer")
 
 FAULTS = {
     "none (+20 % payload)": (dict(), 0.0),
-    "macro torque limit 122 N m": (dict(torque_limit_macro=122.0), 0.0),
+    "macro torque limit 122 N m": (dict(limits={"torque_macro": 122.0}), 0.0),
     "encoders 2^20, plant velocity": (dict(sensors=Sensors(counts_per_revolution=2**20)), 0.0),
     "encoders 2^20, differenced velocity": (
         dict(sensors=Sensors(counts_per_revolution=2**20, velocity="difference")), 0.0),
     "encoders 2^20, observer": (dict(sensors=_OBSERVED), 0.0),
-    "payload picked up at 1 s (+20 %)": (dict(payload_error=0.0, payload_step_time=1.0, payload_step=0.2), 1.0),
-    "payload dropped at 1 s (-20 %)": (dict(payload_error=0.0, payload_step_time=1.0, payload_step=-0.2), 1.0),
+    "payload picked up at 1 s (+20 %)": (dict(payload={"error": 0.0, "step_time": 1.0, "step": 0.2}), 1.0),
+    "payload dropped at 1 s (-20 %)": (dict(payload={"error": 0.0, "step_time": 1.0, "step": -0.2}), 1.0),
     "payload picked up at 1 s, encoders + observer": (
-        dict(payload_error=0.0, payload_step_time=1.0, payload_step=0.2, sensors=_OBSERVED), 1.0),
+        dict(payload={"error": 0.0, "step_time": 1.0, "step": 0.2}, sensors=_OBSERVED), 1.0),
     "payload dropped at 1 s, encoders + observer": (
-        dict(payload_error=0.0, payload_step_time=1.0, payload_step=-0.2, sensors=_OBSERVED), 1.0),
-    "initial error 5 cm, 0.1 rad": (dict(initial_offset=(0.05, 0.0, 0.1)), 0.0),
+        dict(payload={"error": 0.0, "step_time": 1.0, "step": -0.2}, sensors=_OBSERVED), 1.0),
+    "initial error 5 cm, 0.1 rad": (dict(motion={"initial_offset": [0.05, 0.0, 0.1]}), 0.0),
     "near-singular path (+y to 0.8 m, 1/kappa(G_l) 0.075)": (
-        dict(path_direction=(0.0, 1.0, 0.0), amplitude=0.4, frequency=0.35), 0.0),
+        dict(motion={"path_direction": [0.0, 1.0, 0.0], "amplitude": 0.4, "frequency": 0.35}), 0.0),
     "path past the singularity threshold (+y to 0.92 m, 1/kappa 0.025)": (
-        dict(path_direction=(0.0, 1.0, 0.0), amplitude=0.46, frequency=0.25), 0.0),
+        dict(motion={"path_direction": [0.0, 1.0, 0.0], "amplitude": 0.46, "frequency": 0.25}), 0.0),
 }
 """fault label -> (scenario changes, the fault's time [s])."""
 
@@ -77,7 +77,7 @@ class _Cell:
         e = np.linalg.norm(r.log["e"][:, :2], axis=1)
         after = r.log["t"] >= self.fault_time + 0.2
         verdict = None
-        if self.scenario.controller.augmented_error_law:
+        if self.scenario.control.law.augmented_error_law:
             check = check_lyapunov_log(r.log, self.scenario.gains)
             verdict = check.verdict
             if self.scenario.payload_within_declared_set is False:
@@ -112,11 +112,11 @@ def run_faults(*, base: Scenario | None = None, processes: int | None = None, sc
 
     if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
         raise ValueError(f"processes must be a positive integer, got {processes!r}")  # before the journal is made
-    base = Scenario(plant="exact") if base is None else base
+    base = Scenario(plant={"kind": "exact"}) if base is None else base
     faults = FAULTS if faults is None else faults
     controllers = CONTROLLERS if controllers is None else controllers
     cells = [
-        _Cell(f, c, base.replace(controller=settings).replace(**changes), t)
+        _Cell(f, c, base.replace(control={"law": settings}).replace(**changes), t)
         for f, (changes, t) in faults.items()
         for c, settings in controllers.items()
     ]

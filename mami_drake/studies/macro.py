@@ -112,12 +112,10 @@ def run_case(case: MacroCase, law: str, payload_error: float, folder: Path, *, d
     from mami_drake.simulation import Scenario, simulate
 
     actuation = write_actuation(case, folder)
-    s = Scenario(
-        plant="exact", controller=law, actuation=actuation, duration=duration, payload_error=payload_error,
-        sensors=Sensors(encoders=case.encoders),
-    )
+    s = Scenario(plant={"kind": "exact", "actuation": actuation}, control={"law": law}, motion={"duration": duration},
+                 payload={"error": payload_error}, sensors=Sensors(encoders=case.encoders))
     if law == "robust":
-        s = s.replace(bounds="interval")
+        s = s.with_law(bounds="interval")
     row = {"case": case.name, "law": law, "payload_error": payload_error, "encoders": case.encoders}
     cpu0, wall0 = time.process_time(), time.perf_counter()
     try:

@@ -52,9 +52,9 @@ class MicrostageCase:
     def __post_init__(self):
         if not isinstance(self.scenario, Scenario):
             raise ValueError(f"scenario must be a Scenario, got {self.scenario!r}")
-        if self.scenario.duration <= SETTLE_TIME:
+        if self.scenario.motion.duration <= SETTLE_TIME:
             raise ValueError(
-                f"the duration {self.scenario.duration:g} s must be longer than the {SETTLE_TIME:g} s the "
+                f"the duration {self.scenario.motion.duration:g} s must be longer than the {SETTLE_TIME:g} s the "
                 "targets start at"
             )
     compensation: bool = False
@@ -120,24 +120,24 @@ def build_microstage_diagram(case: MicrostageCase) -> BuiltMicrostage:
     from mami_drake.trajectories import PaperTrajectorySource
 
     s = case.scenario
-    if s.plant != "exact":
-        raise ValueError(f"the micro-stage study runs on the exact plant, got plant={s.plant!r}")
+    if s.plant.kind != "exact":
+        raise ValueError(f"the micro-stage study runs on the exact plant, got plant={s.plant.kind!r}")
     builder = DiagramBuilder()
     controller_model, plant_model = s.models()
     limits = s.torque_limits(controller_model)
-    hold = s.control_period if s.compensates_hold else None
+    hold = s.control.period if s.compensates_hold else None
     shifts = {"desired": 0.0}
     if hold is not None:
         shifts["desired_ahead"] = 0.5 * hold
     traj = PaperTrajectorySource(builder, s.trajectory, controller_model.home_pose, shifts)
     controller = builder.AddSystem(
         SampledMamiController(
-            settings=s.controller, model=controller_model, true_model=plant_model, period=s.control_period,
+            settings=s.control.law, model=controller_model, true_model=plant_model, period=s.control.period,
             hold=hold, torque_limits=limits, sensors=s.sensors, applied_torque_input=case.loop is not None,
-            backend="python" if s.controller_backend == "python" else "compiled",
+            backend="python" if s.control.backend == "python" else "compiled",
         )
     )
-    controller.set_name(f"{s.controller.name}_controller")
+    controller.set_name(f"{s.control.law.name}_controller")
     if case.actuation is None:
         parts = _add_plant(builder, s, controller_model, plant_model, None)
         plant, state_port, actuation_port, extras = parts.plant, parts.state_port, parts.actuation_port, {}
@@ -150,7 +150,7 @@ def build_microstage_diagram(case: MicrostageCase) -> BuiltMicrostage:
             ActuatedPlant(
                 plant_model,
                 scaled_actuation(load_actuation(case.actuation, plant_model), friction=case.plant_friction_scale),
-                default_phi=initial_phi(s, controller_model), compiled=s.controller_backend == "compiled",
+                default_phi=initial_phi(s, controller_model), compiled=s.control.backend == "compiled",
             )
         )
         plant.set_name("actuated_plant")
@@ -194,10 +194,10 @@ def build_microstage_diagram(case: MicrostageCase) -> BuiltMicrostage:
             builder.Connect(loop.actuation_output, compensation.applied_input)
             builder.Connect(compensation.friction_output, loop.feedforward_input)
         if controller.applied_torque_input is not None:
-            if abs(case.loop.model_period - s.control_period) > 1e-12:
+            if abs(case.loop.model_period - s.control.period) > 1e-12:
                 raise ValueError(
                     f"the end-point loop's model_period {case.loop.model_period:g} s must be the law's control "
-                    f"period {s.control_period:g} s (the estimator regresses on the loop's period mean torque)"
+                    f"period {s.control.period:g} s (the estimator regresses on the loop's period mean torque)"
                 )
             builder.Connect(loop.period_torque_output, controller.applied_torque_input)
         loggers["loop"] = LogVectorOutput(loop.diagnostics_output, builder, period)
@@ -214,7 +214,7 @@ def build_microstage_diagram(case: MicrostageCase) -> BuiltMicrostage:
         loggers["encoders"] = LogVectorOutput(encoders_raw, builder, period)
     elif encoders is not state_port:
         loggers["encoders"] = LogVectorOutput(encoders, builder, period)
-    loggers["law"] = LogVectorOutput(controller.diagnostics_output, builder, s.control_period)
+    loggers["law"] = LogVectorOutput(controller.diagnostics_output, builder, s.control.period)
     for name, lg in loggers.items():
         lg.set_name(f"log_{name}")
     diagram = builder.Build()
@@ -244,7 +244,7 @@ def run_case(case: MicrostageCase) -> CaseResult:
     _set_initial(built, context, s)
     simulator.Initialize()
     start = time.perf_counter()
-    simulator.AdvanceTo(s.duration)
+    simulator.AdvanceTo(s.motion.duration)
     wall = time.perf_counter() - start
     log = _collect(built, context, case)
     return CaseResult(case, log, case_metrics(log, s), wall)
@@ -294,7 +294,7 @@ def _collect(built: BuiltMicrostage, context, case: MicrostageCase) -> dict:
     # The 1 kHz law's own diagnostics: the loggers publish at t_k before its update, so row
     # k holds the evaluation of t_(k-1) (row 0: the initialization's).
     law = logs["law"]
-    t_law = law.sample_times()[1:] - case.scenario.control_period
+    t_law = law.sample_times()[1:] - case.scenario.control.period
     data = law.data().T[1:]
     sl = built.controller.diagnostics_slices()
     log["law_t"] = t_law
@@ -371,13 +371,14 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
     comp = not rigid
     cases = []
     for pe in payload_errors:
-        base = Scenario(plant="exact", controller="adaptive", payload_error=pe, duration=duration)
+        base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": pe},
+                        motion={"duration": duration})
         tag = f"{pe:+.0%}"
         if paper_laws:
             cases += [
                 MicrostageCase(f"paper_adaptive{tag}", base, None, actuation=act,
                                label="(c) adaptive law alone (the paper's deployable law)"),
-                MicrostageCase(f"paper_robust_interval{tag}", base.replace(controller="robust", bounds="interval"),
+                MicrostageCase(f"paper_robust_interval{tag}", base.with_law("robust", bounds="interval"),
                                None, actuation=act, label="(c) robust law, interval bounds (Thm. 1)"),
             ]
         cases += [
@@ -405,7 +406,8 @@ def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.
     from mami_drake.plants.transmission import strain_wave_32_path
 
     act = str(strain_wave_32_path())
-    base = Scenario(plant="exact", controller="adaptive", payload_error=payload_error, duration=duration)
+    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": payload_error},
+                    motion={"duration": duration})
     loop = EndpointLoopSettings(bandwidth=micro_bandwidth)
     common = dict(actuation=act, compensation=True)
     return [
@@ -437,8 +439,8 @@ def run_study(out_dir, *, short: bool = False, cases=None, progress=None) -> dic
             print(f"microstage: {case.name} ...", file=progress, flush=True)
         r = run_case(case)
         summary[case.name] = {
-            "label": case.label, "payload_error": case.scenario.payload_error,
-            "duration": case.scenario.duration, "wall_time_s": r.wall_time, **r.metrics,
+            "label": case.label, "payload_error": case.scenario.payload.error,
+            "duration": case.scenario.motion.duration, "wall_time_s": r.wall_time, **r.metrics,
         }
         logs[case.name] = r.log
         np.savez_compressed(out / f"{case.name}.npz", **{k: v for k, v in r.log.items()})

@@ -113,7 +113,7 @@ def run_scenario(base: Scenario, seed: int, index: int, payload_range: float, ma
     """The scenario of run ``index``: ``base`` with its drawn payload error and initial offset,
     seeded by :func:`run_seed` (the seed of its encoder noise, if any)."""
     payload, offset = draw_run(seed, index, payload_range, max_offset)
-    return base.replace(payload_error=payload, initial_offset=offset, seed=run_seed(seed, index))
+    return base.replace(payload={"error": payload}, motion={"initial_offset": list(offset)}, seed=run_seed(seed, index))
 
 
 def evaluate_run(log: dict, scenario: Scenario) -> dict:
@@ -148,7 +148,7 @@ def _run_one(base: Scenario, seed: int, index: int, payload_range: float, max_of
     from mami_drake.simulation import simulate
 
     s = run_scenario(base, seed, index, payload_range, max_offset)
-    head = dict(index=index, seed=s.seed, payload_error=s.payload_error, initial_offset=list(s.initial_offset))
+    head = dict(index=index, seed=s.seed, payload_error=s.payload.error, initial_offset=list(s.motion.initial_offset))
     try:
         result = simulate(s)
     except RUN_ERRORS as exc:  # a run that cannot finish is reported, not fatal
@@ -223,8 +223,8 @@ def run_montecarlo(
     mo = np.asarray(max_offset, dtype=float)
     if mo.shape != (3,) or not np.all(np.isfinite(mo)) or np.any(mo < 0):
         raise ValueError(f"max_offset must be 3 finite non-negative numbers, got {max_offset!r}")
-    if not base.controller.augmented_error_law:
-        raise ValueError(f"the Monte Carlo checks Theorem 1, which the {base.controller.name} law does not claim")
+    if not base.control.law.augmented_error_law:
+        raise ValueError(f"the Monte Carlo checks Theorem 1, which the {base.control.law.name} law does not claim")
     max_offset = tuple(float(v) for v in mo)
     from mami_drake.simulation import check_motion
 

@@ -41,9 +41,9 @@ def tradeoff_row(scenario: Scenario) -> dict:
 
     c = lyapunov_constants(scenario.gains)
     row = dict(
-        q_scale=float(scenario.controller.q_scale),
-        time_step=float(scenario.time_step),
-        payload_error=float(scenario.payload_error),
+        q_scale=float(scenario.control.law.q_scale),
+        time_step=float(scenario.plant.time_step),
+        payload_error=float(scenario.payload.error),
         x_ultimate_bound=c.x_ultimate_bound,
         eps_bound_projected=c.eps_ultimate_bound_projected,
         failed=None,
@@ -93,15 +93,16 @@ def run_tradeoff(
             scales, steps and payload errors) and run the others.
     """
     base = base or Scenario()
-    if base.controller.name != "robust":
-        raise ValueError(f"the trade-off of s needs the robust controller, got {base.controller.name!r}")
+    if base.control.law.name != "robust":
+        raise ValueError(f"the trade-off of s needs the robust controller, got {base.control.law.name!r}")
     if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
         raise ValueError(f"processes must be a positive integer, got {processes!r}")
     scales = tuple(scales or DEFAULT_SCALES)
     time_steps = tuple(time_steps or DEFAULT_TIME_STEPS)
     payload_errors = tuple(payload_errors or DEFAULT_PAYLOAD_ERRORS)
     scenarios = [
-        base.replace(q_scale=float(s), time_step=float(h), control_period=float(h), payload_error=float(pe))
+        base.with_law(q_scale=float(s)).replace(plant={"time_step": float(h)}, control={"period": float(h)},
+                                        payload={"error": float(pe)})
         for h in time_steps
         for pe in payload_errors
         for s in scales
@@ -115,7 +116,7 @@ def run_tradeoff(
         # the slow (fine-step) runs first, so that the workers finish together
         out = map_journaled(
             tradeoff_row, scenarios, book, processes=processes, scheduler=scheduler, progress=progress,
-            desc="tradeoff", weight=lambda s: 1.0 / s.time_step,
+            desc="tradeoff", weight=lambda s: 1.0 / s.plant.time_step,
         )
     finally:
         if book:
@@ -191,8 +192,8 @@ def write_tradeoff(rows: list[dict], out_dir: str | Path, *, base: Scenario | No
     from mami_drake.viz.plotting import tradeoff_figure
 
     base = base or Scenario()
-    if base.controller.name != "robust":
-        raise ValueError(f"the trade-off of s needs the robust controller, got {base.controller.name!r}")
+    if base.control.law.name != "robust":
+        raise ValueError(f"the trade-off of s needs the robust controller, got {base.control.law.name!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     js = out / "tradeoff.json"
@@ -202,7 +203,8 @@ def write_tradeoff(rows: list[dict], out_dir: str | Path, *, base: Scenario | No
         ok_rows,
         out / "tradeoff.png",
         title=(
-            f"Scale s of Q: weighted robust, {base.controller.bounds} bounds, SAP plant, {base.duration:g} s of the "
+            f"Scale s of Q: weighted robust, {base.control.law.bounds} bounds, SAP plant, "
+            f"{base.motion.duration:g} s of the "
             f"paper's motion (open circles: V bound violated)"
         ),
     )

@@ -89,41 +89,44 @@ def _law_key(controller_name: str, bounds: str | None, form: str | None) -> str:
 
 def settings_from_scenario(s) -> CertificateSettings:
     """The certificate's settings of a :class:`~mami_drake.simulation.Scenario`."""
-    c = s.controller
+    c, m = s.control.law, s.motion
     lambdas = tuple(getattr(c, "lambdas", (10.0, 10.0)))
     return CertificateSettings(
         law=_law_key(c.name, getattr(c, "bounds", None), getattr(c, "form", None)),
-        lambdas=lambdas, period=float(s.control_period), compensated=bool(s.compensates_hold),
+        lambdas=lambdas, period=float(s.control.period), compensated=bool(s.compensates_hold),
         relative_mass_uncertainty=float(getattr(c, "relative_mass_uncertainty", 0.2)),
-        amplitude=float(s.amplitude), frequency=float(s.frequency),
-        direction=tuple(float(v) for v in s.path_direction), plant=str(s.plant),
-        sampled=bool(s.held), mechanism=str(s.mechanism), nominal_payload_mass=s.nominal_payload_mass,
+        amplitude=float(m.amplitude), frequency=float(m.frequency),
+        direction=tuple(float(v) for v in m.path_direction), plant=str(s.plant.kind),
+        sampled=bool(s.held), mechanism=str(s.mechanism), nominal_payload_mass=s.payload.nominal_mass,
         q_scale=float(getattr(c, "q_scale", 2e4)),
     )
 
 
 def settings_from_metrics(scenario: Mapping) -> CertificateSettings:
-    """The same from the ``scenario`` record of a run's metrics.json (``scenario_dict``)."""
+    """The same from the ``scenario`` record of a run's metrics.json (``Scenario.to_dict``); a
+    group or field it lacks has its default."""
     from mami_drake.simulation import Scenario
 
-    c = scenario["controller"]
-    hold = scenario.get("hold_compensation")
+    base = Scenario().to_dict()
+    control = {**base["control"], **scenario.get("control", {})}
+    motion = {**base["motion"], **scenario.get("motion", {})}
+    c = control["law"]
+    hold = control.get("hold_compensation")
     if hold is None:
         hold = c.get("law") == "adaptive"
-    plant = scenario.get("plant", "sap")
-    held = plant == "sap" or scenario.get("controller_sampling", "sampled") == "sampled"
-    base = Scenario()
+    plant = scenario.get("plant", {}).get("kind", "sap")
+    held = plant == "sap" or control.get("sampling", "sampled") == "sampled"
     return CertificateSettings(
         law=_law_key(c.get("law", ""), c.get("bounds"), c.get("form")),
         lambdas=tuple(float(v) for v in c.get("lambdas", (10.0, 10.0))),
-        period=float(scenario.get("control_period", base.control_period)),
+        period=float(control["period"]),
         compensated=bool(hold) and held,
         relative_mass_uncertainty=float(c.get("relative_mass_uncertainty", 0.2)),
-        amplitude=float(scenario.get("amplitude", base.amplitude)),
-        frequency=float(scenario.get("frequency", base.frequency)),
-        direction=tuple(float(v) for v in scenario.get("path_direction", base.path_direction)),
+        amplitude=float(motion["amplitude"]),
+        frequency=float(motion["frequency"]),
+        direction=tuple(float(v) for v in motion["path_direction"]),
         plant=str(plant), sampled=bool(held), mechanism=str(scenario.get("mechanism", "parallel")),
-        nominal_payload_mass=scenario.get("nominal_payload_mass"), q_scale=float(c.get("q_scale", 2e4)),
+        nominal_payload_mass=scenario.get("payload", {}).get("nominal_mass"), q_scale=float(c.get("q_scale", 2e4)),
     )
 
 
@@ -346,7 +349,8 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
     if model is None:
         from mami_drake.simulation import Scenario
 
-        model = Scenario(mechanism=settings.mechanism, nominal_payload_mass=settings.nominal_payload_mass).models()[0]
+        model = Scenario(mechanism=settings.mechanism,
+                         payload={"nominal_mass": settings.nominal_payload_mass}).models()[0]
     terms = model_terms(model, phi, phidot, np.asarray(log["q"], dtype=float) if "q" in log else None)
     # Hold j = [t_j, t_(j+1)], j = 0..n-2, torque of row j; evaluate p at both ends.
     j = np.arange(n - 1)

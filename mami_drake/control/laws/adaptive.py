@@ -37,7 +37,7 @@ __all__ = ["Adaptive", "adaptive_kernel"]
 
 
 @register_law
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class Adaptive:
     """Settings of the adaptive controller (docs/adaptive.md)."""
 
@@ -47,7 +47,7 @@ class Adaptive:
     hold_compensation_default: ClassVar[bool] = True
     kernel: ClassVar[LawKernel]
 
-    lambdas: tuple[float, ...] = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
+    lambdas: list[float] = field(default_factory=lambda: [10.0, 10.0, 10.0, 5.0, 5.0, 5.0])
     """One per component of eps = (e, e_bar) [1/s] (Eqs. 115-116)."""
     q_scale: float = DEFAULT_Q_SCALE
     """Scale s of Q (Eq. 113) of the robust term and the logged V."""

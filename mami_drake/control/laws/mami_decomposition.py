@@ -70,7 +70,7 @@ def mami_decomposition_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_l
 
 
 @register_law
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class MamiDecomposition(TaskSpaceSettings):
     """Settings of the section-2 decomposition (Propositions 3-4): lambda_e on the actual
     error e, small-joint channel (Eqs. 12, 115); lambda_virtual on the virtual error e_bar,

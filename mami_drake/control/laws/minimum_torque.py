@@ -37,7 +37,7 @@ def minimum_torque_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, d
 
 
 @register_law
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class MinimumTorque(TaskSpaceSettings):
     """Settings of Proposition 2's minimum-norm torque law."""
 

@@ -35,7 +35,7 @@ def resolved_acceleration_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, 
 
 
 @register_law
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class ResolvedAcceleration(TaskSpaceSettings):
     """Settings of the resolved-acceleration baseline (Proposition 1)."""
 

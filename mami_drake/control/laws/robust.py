@@ -22,7 +22,7 @@ and two ways to bound the uncertainty:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -63,7 +63,7 @@ BOUND_MODES = ("oracle", "interval")
 
 
 @register_law
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class Robust:
     """Settings of Theorem 1's controller T^s + T^r.
 
@@ -80,7 +80,7 @@ class Robust:
     augmented_error_law: ClassVar[bool] = True
     kernel: ClassVar[LawKernel]
 
-    lambdas: tuple[float, ...] = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
+    lambdas: list[float] = field(default_factory=lambda: [10.0, 10.0, 10.0, 5.0, 5.0, 5.0])
     """One per component of eps = (e, e_bar) [1/s] (Eqs. 115-116)."""
     q_scale: float = DEFAULT_Q_SCALE
     """Scale s of Q (Eq. 113)."""

@@ -7,7 +7,7 @@ T^s = N~ + I~ Sigma with Sigma = G~^-1 (K_v eps_dot + K_p eps - H~ phidot + (u_d
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -22,7 +22,7 @@ __all__ = ["Stabilizing", "stabilizing_kernel"]
 
 
 @register_law
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class Stabilizing:
     """Settings of T^s alone (Eq. 86)."""
 
@@ -31,7 +31,7 @@ class Stabilizing:
     augmented_error_law: ClassVar[bool] = True
     kernel: ClassVar[LawKernel]
 
-    lambdas: tuple[float, ...] = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
+    lambdas: list[float] = field(default_factory=lambda: [10.0, 10.0, 10.0, 5.0, 5.0, 5.0])
     """One per component of eps = (e, e_bar) [1/s] (Eqs. 115-116)."""
     q_scale: float = DEFAULT_Q_SCALE
     """Scale s of Q (Eq. 113): only the logged V and the Theorem 1 check use it."""

@@ -27,7 +27,7 @@ def task_error_law(U, Ud, desired, lambda_e, m):
     return e, e_dot, eta
 
 
-@dataclass(frozen=True)
+@dataclass  # mutable: a scenario config, loaded by yaml_load_typed (mami_drake/scenario.py)
 class TaskSpaceSettings:
     """The gains of a task-space law (a base of its frozen settings class)."""
 
