@@ -41,7 +41,8 @@ CASES = (
 
 def run(actuation: str, duration: float) -> tuple[float, int, float]:
     """(CPU seconds per simulated second, integrator steps, simulated time reached)."""
-    s = Scenario(plant="exact", controller="adaptive", actuation=actuation, duration=duration)
+    s = Scenario(plant={"kind": "exact", "actuation": actuation}, control={"law": "adaptive"},
+                 motion={"duration": duration})
     built = build_diagram(s)
     sim = make_simulator(built, s)
     ctx = sim.get_mutable_context()

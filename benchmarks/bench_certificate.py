@@ -46,7 +46,7 @@ def main() -> None:
             cached.append(time.perf_counter() - t0)
     print(f"ellipsoid, cold:   median {statistics.median(cold):.3f} s over {args.repeats} (target <= 10 s)")
     print(f"ellipsoid, cached: median {statistics.median(cached) * 1e3:.2f} ms")
-    s = Scenario(plant="exact", controller=Adaptive())
+    s = Scenario(plant={"kind": "exact"}, control={"law": Adaptive()})
     log = simulate(s).log
     settings = settings_from_scenario(s)
     model = s.models()[0]

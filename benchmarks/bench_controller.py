@@ -155,7 +155,7 @@ def replay_time(scenario: Scenario, log: dict) -> float:
     nominal, true = scenario.models()
     actuation = log["torque"][:, nominal.actuator_phi_indices]
     builder = DiagramBuilder()
-    sap = true.AddToBuilder(builder, time_step=scenario.time_step)
+    sap = true.AddToBuilder(builder, time_step=scenario.plant.time_step)
     source = builder.AddSystem(TrajectorySource(PiecewisePolynomial.ZeroOrderHold(log["t"], actuation.T)))
     builder.Connect(source.get_output_port(), sap.plant.get_actuation_input_port())
     simulator = Simulator(builder.Build())
@@ -163,7 +163,7 @@ def replay_time(scenario: Scenario, log: dict) -> float:
     sap.plant.SetPositions(context, initial_closure(scenario, nominal).q)
     simulator.Initialize()
     start = time.perf_counter()
-    simulator.AdvanceTo(scenario.duration)
+    simulator.AdvanceTo(scenario.motion.duration)
     return time.perf_counter() - start
 
 
@@ -175,7 +175,7 @@ def framework_floor(scenario: Scenario, log: dict, repeats: int) -> float:
 
     nominal = scenario.models()[0]
     table = np.ascontiguousarray(log["torque"][:, nominal.actuator_phi_indices])
-    period = scenario.control_period
+    period = scenario.control.period
 
     @njit
     def lookup(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation, diagnostics, memory):
@@ -218,10 +218,10 @@ def main() -> None:
     print("\n1. per stage, one call [us]:          Python reference   compiled   speed-up")
     for label, before, after in stages():
         print(f"   {label:48s} {before:8.1f}      {after:7.1f}   {before / after:6.1f}x")
-    paper = Scenario(duration=args.duration)
+    paper = Scenario(motion={"duration": args.duration})
     print("\n2. inside the loop, every period of 3 runs: the controller's computation (the kernel call)")
     print("   and the whole Python callback (port reads + kernel):")
-    adaptive = paper.replace(controller="adaptive", time_step=5e-4)
+    adaptive = paper.with_law("adaptive").replace(plant={"time_step": 5e-4})
     for label, s in (("robust, SAP 1 ms", paper), ("adaptive + hold comp., SAP 0.5 ms", adaptive)):
         computation, callback = in_loop(s, 3)
         print(f"   {label:34s} computation {pct(computation)}")
@@ -229,7 +229,7 @@ def main() -> None:
     print(f"   {'host floor, a fixed 20 us busy-wait':34s}             {pct(spin_floor())}")
     print("\n3. paper run / replay of its own torques (interleaved pairs, median ratio):")
     for backend in ("reference", "python", "compiled"):
-        s = paper.replace(controller_backend=backend)
+        s = paper.replace(control={"backend": backend})
         log = simulate(s).log
         ratios, runs, replays = [], [], []
         for _ in range(args.repeats):
@@ -238,15 +238,15 @@ def main() -> None:
             runs.append(w)
             replays.append(r)
             ratios.append(w / r)
-        steps = args.duration / s.time_step
+        steps = args.duration / s.plant.time_step
         print(f"   {backend:9s}: run {1e6 * statistics.median(runs) / steps:6.1f} us/step, replay "
               f"{1e6 * statistics.median(replays) / steps:6.1f} us/step, ratio {statistics.median(ratios):.2f}")
     print(f"   the same wiring, the law replaced by a lookup of the run's torques: ratio "
           f"{framework_floor(paper, simulate(paper).log, args.repeats):.2f}")
     print("\n4. exact plant, 2 s paper run (RK3, accuracy 1e-8), wall time per backend:")
-    exact = paper.replace(plant="exact")
+    exact = paper.replace(plant={"kind": "exact"})
     for backend in ("reference", "compiled"):
-        s = exact.replace(controller_backend=backend)
+        s = exact.replace(control={"backend": backend})
         w = statistics.median(simulate(s).wall_time for _ in range(max(3, args.repeats // 2)))
         print(f"   {backend:9s}: {w:.3f} s")
 

@@ -31,8 +31,8 @@ from mami_drake.studies.montecarlo import run_montecarlo
 
 STUDIES = {
     "SAP 1 ms": dict(),
-    "exact plant, 1 kHz": dict(plant="exact"),
-    "SAP 0.1 ms, 1 kHz": dict(time_step=1e-4),
+    "exact plant, 1 kHz": dict(plant={"kind": "exact"}),
+    "SAP 0.1 ms, 1 kHz": dict(plant={"time_step": 1e-4}),
 }
 
 
@@ -49,14 +49,14 @@ def main() -> None:
     print(f"command: python benchmarks/bench_montecarlo.py --processes {args.processes} --runs-sap "
           f"{args.runs_sap} --runs-exact {args.runs_exact} --runs-fine {args.runs_fine} --backend {args.backend}")
     for label, changes in STUDIES.items():
-        base = Scenario(controller_backend=args.backend).replace(**changes)
+        base = Scenario(control={"backend": args.backend}).replace(**changes)
         start = time.perf_counter()
         result = run_montecarlo(base, runs=runs[label], processes=args.processes, progress=False)
         wall = time.perf_counter() - start
         failed = sum(1 for r in result.runs if r.get("failed"))
         print(f"{label:20s} {runs[label]:4d} runs in {wall:6.1f} s: {60 * runs[label] / wall:6.0f} runs/min "
               f"(inside the envelope: {result.fraction_inside:.3f}, failed: {failed})")
-        if base.plant == "sap":
+        if base.plant.kind == "sap":
             # The plant alone bounds the rate: one run's SAP plant driven by its own torques.
             log = simulate(base).log
             replay = statistics.median(replay_time(base, log) for _ in range(3))

@@ -41,7 +41,7 @@ def period_cost(sensors: Sensors, states, desired, calls: int) -> float:
     from mami_drake.control.period import control_period
     from mami_drake.kernels.jit import OK
 
-    s = Scenario(plant="exact", controller=Adaptive(), sensors=sensors, duration=0.1)
+    s = Scenario(plant={"kind": "exact"}, control={"law": Adaptive()}, motion={"duration": 0.1}, sensors=sensors)
     controller = build_diagram(s).sampled_controller
     MF, MI, LF, LI = controller.kernel
     memory = np.zeros(controller.memory_size)
@@ -65,7 +65,7 @@ def main() -> None:
     args = ap.parse_args()
     print(machine_info())
     warm_up()
-    log = simulate(Scenario(plant="exact", controller=Adaptive(), duration=0.5)).log
+    log = simulate(Scenario(plant={"kind": "exact"}, control={"law": Adaptive()}, motion={"duration": 0.5})).log
     rows = np.arange(100, 500, 40)
     states = [np.concatenate([q, v]) for q, v in zip(log["q"][rows], _velocities(log, rows), strict=True)]
     desired = [np.asarray(d, dtype=float) for d in _desired(log, rows)]
@@ -80,9 +80,9 @@ def main() -> None:
         ratios, walls = [], []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            simulate(Scenario(plant="exact", controller=Adaptive()))
+            simulate(Scenario(plant={"kind": "exact"}, control={"law": Adaptive()}))
             t1 = time.perf_counter()
-            simulate(Scenario(plant="exact", controller=Adaptive(), sensors=sensors))
+            simulate(Scenario(plant={"kind": "exact"}, control={"law": Adaptive()}, sensors=sensors))
             t2 = time.perf_counter()
             ratios.append((t2 - t1) / (t1 - t0))
             walls.append(t2 - t1)
@@ -91,13 +91,13 @@ def main() -> None:
 
 def _velocities(log, rows):
     """The plant's generalized velocity at the logged rows (the state's v part)."""
-    model = Scenario(plant="exact").models()[0]
+    model = Scenario(plant={"kind": "exact"}).models()[0]
     return [model.reduced_state(log["phi"][k], log["phidot"][k]).v for k in rows]
 
 
 def _desired(log, rows):
     """(u_d, u_d', u_d'') at the logged rows, from the paper trajectory."""
-    s = Scenario(plant="exact")
+    s = Scenario(plant={"kind": "exact"})
     origin = s.models()[0].home_pose
     return [s.trajectory.evaluate(float(log["t"][k]), origin) for k in rows]
 

@@ -20,7 +20,7 @@ def one_run(i: int) -> tuple[int, int, int]:
     from mami_drake.simulation import Scenario, simulate
     from mami_drake.studies.workers import worker_rss
 
-    simulate(Scenario(plant="exact", duration=0.3, payload_error=0.2 * ((i % 5) - 2) / 2))
+    simulate(Scenario(plant={"kind": "exact"}, motion={"duration": 0.3}, payload={"error": 0.2 * ((i % 5) - 2) / 2}))
     return i, os.getpid(), worker_rss()
 
 

@@ -31,6 +31,7 @@ import copyreg
 import dataclasses
 import functools
 import math
+import re
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -594,9 +595,11 @@ def _check_control(c: ControlConfig) -> None:
         raise ValueError(f"control.law must be the settings of one of the laws {', '.join(LAWS)}, got {c.law!r}")
     try:
         _revalidate(c.law)
-    except ValueError as exc:
+    except ValueError as exc:  # the law's own message: named by the law's field it names
         text = str(exc).strip().splitlines()[0]
-        raise ValueError(f"control.law (!{type(c.law).__name__}): {text}") from None
+        named = [f.name for f in dataclasses.fields(c.law) if re.search(rf"\b{f.name}\b", text)]
+        where = f"control.law.{named[0]}" if named else "control.law"
+        raise ValueError(f"{where} (!{type(c.law).__name__}): {text}") from None
     _positive("control.period", c.period)
     _one_of("control.sampling", c.sampling, SAMPLINGS)
     if c.hold_compensation is not None and not isinstance(c.hold_compensation, bool):

@@ -249,9 +249,8 @@ def test_transmission_error_harmonics():
 def _run(**changes):
     from mami_drake.simulation import Scenario, simulate
 
-    s = Scenario(
-        plant="exact", controller="adaptive", actuation=str(strain_wave_32_path()), duration=0.03, **changes
-    )
+    s = Scenario(plant={"kind": "exact", "actuation": str(strain_wave_32_path())}, control={"law": "adaptive"},
+                 motion={"duration": 0.03}, **changes)
     return s, simulate(s)
 
 
@@ -278,7 +277,8 @@ def test_a_run_reads_the_motor_side_and_logs_the_true_link_side():
 def test_sap_run_with_actuation_logs_the_mechanism_layout():
     from mami_drake.simulation import Scenario, simulate
 
-    s = Scenario(plant="sap", controller="adaptive", actuation=str(strain_wave_32_path()), duration=0.02)
+    s = Scenario(plant={"kind": "sap", "actuation": str(strain_wave_32_path())}, control={"law": "adaptive"},
+                 motion={"duration": 0.02})
     r = simulate(s)
     model = s.models()[0]
     assert r.log["q"].shape == (len(r.log["t"]), model.num_positions)
@@ -288,8 +288,8 @@ def test_sap_run_with_actuation_logs_the_mechanism_layout():
 def test_current_loop_needs_a_sampled_controller():
     from mami_drake.simulation import Scenario, build_diagram
 
-    s = Scenario(plant="exact", controller="adaptive", actuation=str(strain_wave_32_path()),
-                 controller_sampling="continuous", controller_backend="reference", duration=0.01)
+    s = Scenario(plant={"kind": "exact", "actuation": str(strain_wave_32_path())}, control={"law": "adaptive",
+        "sampling": "continuous", "backend": "reference"}, motion={"duration": 0.01})
     with pytest.raises(ActuationError, match="needs a sampled controller"):
         build_diagram(s)
 

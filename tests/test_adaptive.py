@@ -13,16 +13,16 @@ from mami_drake.control.laws import Adaptive
 from mami_drake.mechanisms import load_mechanism
 from mami_drake.simulation import Scenario, simulate
 
-BASE = Scenario(controller="adaptive", plant="exact", duration=1.0)
+BASE = Scenario(control={"law": "adaptive"}, plant={"kind": "exact"}, motion={"duration": 1.0})
 
 
 @pytest.fixture(scope="module")
 def runs():
     """The paper's 2 s run at the set's edges (the issue's targets are for it), and +10 %."""
-    out = {0.1: simulate(BASE.replace(payload_error=0.1, duration=0.3))}
+    out = {0.1: simulate(BASE.replace(payload={"error": 0.1}, motion={"duration": 0.3}))}
     for pe in (0.2, -0.2):
-        out[pe] = simulate(BASE.replace(payload_error=pe, duration=2.0))
-        out["Ts", pe] = simulate(BASE.replace(payload_error=pe, controller="stabilizing", duration=2.0))
+        out[pe] = simulate(BASE.replace(payload={"error": pe}, motion={"duration": 2.0}))
+        out["Ts", pe] = simulate(BASE.with_law("stabilizing").replace(payload={"error": pe}, motion={"duration": 2.0}))
     return out
 
 
@@ -30,8 +30,8 @@ def _first_hold_transient(s: Scenario, m_true: float, m_nominal: float) -> float
     """docs/adaptive.md §3: the first hold, before any data, misses the plate's initial
     acceleration sqrt(2) A (2 pi f)^2 by |m - m~| / m; the velocity error it leaves decays as
     v0 t exp(-lambda t), whose peak is v0 / (lambda e) (lambda = 10: the e channel)."""
-    a0 = math.sqrt(2.0) * s.amplitude * (2 * math.pi * s.frequency) ** 2
-    v0 = abs(m_true - m_nominal) / m_true * a0 * s.control_period
+    a0 = math.sqrt(2.0) * s.motion.amplitude * (2 * math.pi * s.motion.frequency) ** 2
+    v0 = abs(m_true - m_nominal) / m_true * a0 * s.control.period
     return v0 / (10.0 * math.e)
 
 
@@ -67,12 +67,12 @@ def test_theorem1_checks_hold_on_adaptive_runs(runs, pe):
 
 
 def test_exact_model_reaches_the_compensated_hold_floor():
-    r = simulate(BASE.replace(payload_error=0.0))
+    r = simulate(BASE.replace(payload={"error": 0.0}))
     assert r.metrics["peak_position_error"] <= 2e-6  # the hold floor, compensated (0.25 um)
 
 
 def test_a_mass_outside_the_declared_set_is_projected_and_flagged():
-    r = simulate(BASE.replace(payload_error=0.35))
+    r = simulate(BASE.replace(payload={"error": 0.35}))
     c = check_estimate_log(r.log, relative_uncertainty=0.2)
     assert np.max(r.log["m_hat"]) <= 36.0 * (1 + 1e-12)  # projected onto m~ (1 + r)
     assert not c["true_mass_in_declared_set"] and not c["interval_holds"]
@@ -82,7 +82,7 @@ def test_a_mass_outside_the_declared_set_is_projected_and_flagged():
 
 
 def test_identical_logs_for_identical_inputs():
-    s = BASE.replace(duration=0.2, payload_error=-0.15)
+    s = BASE.replace(motion={"duration": 0.2}, payload={"error": -0.15})
     a, b = simulate(s).log, simulate(s).log
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -98,7 +98,7 @@ def test_estimator_settings_and_inputs_are_checked():
 
 
 def test_the_adaptive_law_runs_on_the_serial_type():
-    r = simulate(BASE.replace(mechanism="serial", duration=0.3))
+    r = simulate(BASE.replace(motion={"duration": 0.3}, mechanism="serial"))
     c = check_estimate_log(r.log, relative_uncertainty=0.2)
     assert c["relative_error"] <= 5e-3  # the same estimator, through the mechanism interface
     assert r.metrics["peak_position_error"] < 1e-3
@@ -115,9 +115,10 @@ def test_the_change_test_has_a_switch():
     assert math.isfinite(change_test(EstimatorSettings(), 1e-3, 6)[1])
     with pytest.raises(ValueError, match="change_detection"):
         EstimatorSettings(change_detection="no")
-    base = Scenario(plant="exact", payload_error=0.0, payload_step_time=0.1, payload_step=0.2, duration=0.2)
-    on_log = simulate(base.replace(controller=Adaptive())).log
-    off_log = simulate(base.replace(controller=Adaptive(estimator=off))).log
+    base = Scenario(plant={"kind": "exact"}, payload={"error": 0.0, "step_time": 0.1, "step": 0.2},
+                    motion={"duration": 0.2})
+    on_log = simulate(base.with_law(Adaptive())).log
+    off_log = simulate(base.with_law(Adaptive(estimator=off))).log
     truth = on_log["payload_mass_true_at"][-1]
     err_on, err_off = abs(on_log["m_hat"][-1] - truth), abs(off_log["m_hat"][-1] - truth)
     # after 0.1 s of forgetting at 1 s only ~10 % of the 6 kg step is learnt; the restart learns it

@@ -145,7 +145,7 @@ def test_interval_robust_constant_is_the_worst_mass_of_the_set():
 
 
 def _scenario(**changes):
-    return load_scenario(paper_scenario_path()).replace(plant="exact", **changes)
+    return load_scenario(paper_scenario_path()).replace(plant={"kind": "exact"}, **changes)
 
 
 _RUNS = {
@@ -163,11 +163,11 @@ def runs():
     base = _scenario()
     out = {}
     for kind, spec in _RUNS.items():
-        s = base.replace(payload_error=spec["payload_error"])
+        s = base.replace(payload={"error": spec["payload_error"]})
         if spec.get("controller") == "adaptive":
-            s = s.replace(controller=Adaptive())
+            s = s.with_law(Adaptive())
         else:
-            s = s.replace(controller=Robust(bounds=spec["bounds"]))
+            s = s.with_law(Robust(bounds=spec["bounds"]))
         r = simulate(s)
         out[kind] = (s, r.log, check_certificate_log(r.log, settings_from_scenario(s)))
     return out
@@ -239,7 +239,7 @@ def test_a_true_payload_outside_the_interval_is_caught():
     true mass, and the measured error (1.8 mm) exceeds the envelope the interval claims."""
     from mami_drake.control.laws import Adaptive
 
-    s = _scenario(payload_error=0.35, duration=0.5).replace(controller=Adaptive())
+    s = _scenario(payload={"error": 0.35}, motion={"duration": 0.5}).with_law(Adaptive())
     c = check_certificate_log(simulate(s).log, settings_from_scenario(s))
     assert not c.interval_holds
     assert not c.holds
@@ -253,7 +253,8 @@ def test_a_hold_remainder_past_its_bound_is_caught():
     hold's first-order remainder (h/2 x jerk, 30 um of error) is past the second-order bound."""
     from mami_drake.control.laws import Adaptive
 
-    s = _scenario(payload_error=0.2, duration=1.0, hold_compensation=False).replace(controller=Adaptive())
+    s = _scenario(payload={"error": 0.2}, motion={"duration": 1.0},
+                  control={"hold_compensation": False}).with_law(Adaptive())
     log = simulate(s).log
     honest = check_certificate_log(log, settings_from_scenario(s))
     assert honest.holds  # with the first-order remainder in its bound, the certificate holds
@@ -267,7 +268,7 @@ def test_a_hold_remainder_past_its_bound_is_caught():
 def test_laws_and_plants_without_a_certificate_say_so():
     from mami_drake.control.laws import Stabilizing
 
-    s = _scenario().replace(controller=Stabilizing())
+    s = _scenario().with_law(Stabilizing())
     c = check_certificate_log({}, settings_from_scenario(s))
     assert not c.applicable and "no certificate" in c.verdict
     s = load_scenario(paper_scenario_path())  # the SAP plant
@@ -289,7 +290,7 @@ def test_the_certificate_predicts_itself_for_other_gains(runs):
     s, _, c = runs["adaptive+"]
     settings = settings_from_scenario(s)
     assert predicted_peak(c, settings, 10.0) == pytest.approx(c.peak_envelope_after, rel=1e-9)
-    s20 = s.replace(controller=Adaptive(lambdas=(20.0, 20.0, 20.0, 5.0, 5.0, 5.0)))
+    s20 = s.with_law(Adaptive(lambdas=(20.0, 20.0, 20.0, 5.0, 5.0, 5.0)))
     c20 = check_certificate_log(simulate(s20).log, settings_from_scenario(s20))
     assert c20.holds
     assert predicted_peak(c, settings, 20.0) == pytest.approx(c20.peak_envelope_after, rel=1e-2)

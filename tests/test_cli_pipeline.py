@@ -58,7 +58,7 @@ def test_diagram_and_html_files_are_checked_before_the_run(tmp_path, monkeypatch
 
 VECTOR_OPTIONS = {
     "simulate": (["simulate", "--path-direction", "-1,-1,0", "--initial-offset", "-0.001,0,0", "--out", "X"],
-                 dict(path_direction=(-1.0, -1.0, 0.0), initial_offset=(-0.001, 0.0, 0.0))),
+                 dict(motion={"path_direction": [-1.0, -1.0, 0.0], "initial_offset": [-0.001, 0.0, 0.0]})),
     "montecarlo": (["montecarlo", "--runs", "1", "--max-offset", "-0.001,0,0", "--out", "X"],
                    dict(max_offset=(-0.001, 0.0, 0.0))),
     "tradeoff": (["tradeoff", "--scales", "-1e4,2e4", "--time-steps", "-1e-3", "--payload-errors", "-0.2,0.2",
@@ -75,7 +75,7 @@ def test_negative_numbers_work_in_every_vector_option(command):
         assert getattr(args, name) == value, name
     if command == "simulate":
         s = _scenario_from_args(args)
-        assert s.path_direction == (-1.0, -1.0, 0.0) and s.initial_offset == (-0.001, 0.0, 0.0)
+        assert s.motion.path_direction == (-1.0, -1.0, 0.0) and s.motion.initial_offset == (-0.001, 0.0, 0.0)
     # every option that takes comma-separated numbers is covered here
     covered = {a for argv, _ in VECTOR_OPTIONS.values() for a in argv if a.startswith("--")} - {"--runs", "--out"}
     assert covered == cli._VECTOR_OPTIONS
@@ -107,11 +107,11 @@ def test_scenario_text_goes_on_top_of_the_file_and_under_the_shortcuts(tmp_path,
             "--scenario-text", "{plant: exact, simulator: {accuracy: 1.0e-9}, controller: !Robust {bounds: interval}}",
             "--q-scale", "1e4", "--out", "X"]
     s = _scenario_from_args(build_parser().parse_args(argv))
-    assert s.plant == "exact" and s.simulator.accuracy == 1e-9
+    assert s.plant.kind == "exact" and s.simulator.accuracy == 1e-9
     assert s.simulator.integration_scheme == "runge_kutta3"  # a nested mapping sets only what it names
-    assert s.controller.bounds == "interval" and s.controller.q_scale == 1e4  # the shortcut on top
+    assert s.control.law.bounds == "interval" and s.control.law.q_scale == 1e4  # the shortcut on top
     s = _scenario_from_args(build_parser().parse_args([*argv[:-4], "--plant", "sap", "--out", "X"]))
-    assert s.plant == "sap"
+    assert s.plant.kind == "sap"
     # a bad field: one line naming the option and the field, exit 2, before any run
     assert main(["simulate", "--scenario-text", "{simulator: {acuracy: 1}}", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()

@@ -12,7 +12,7 @@ def test_every_controller_on_every_judge(tmp_path):
     out = tmp_path / "judged"
     judges = ("exact", "sap_1ms")  # SAP at 0.1 ms is the same code path as at 1 ms with a hold
     results = reproduce_on_judges(
-        out, Scenario(duration=0.05), judges=judges, payload_errors=(0.2,), progress=lambda _: None
+        out, Scenario(motion={"duration": 0.05}), judges=judges, payload_errors=(0.2,), progress=lambda _: None
     )
     table = (out / "metrics.md").read_text()
     for label in ("exact plant, 1 kHz hold", "SAP 1 ms (previous release)"):

@@ -21,7 +21,7 @@ def _hand_loop(s: Scenario):
     """The run of ``s`` on SAP with the controller driven by hand: (t, phi, torque, actuation)."""
     controller = make_controller(s)
     model, plant_model = s.models()
-    h = s.time_step
+    h = s.plant.time_step
     builder = DiagramBuilder()
     sap = plant_model.AddToBuilder(builder, time_step=h)
     builder.ExportInput(sap.plant.get_actuation_input_port(), "actuation")
@@ -43,7 +43,7 @@ def _hand_loop(s: Scenario):
     state = controller.AllocateDiscreteVariables()
     slices = controller.diagnostics_slices()
     ts, phi, torque, actuation = [], [], [], []
-    n = round(s.duration / h)
+    n = round(s.motion.duration / h)
     for k in range(n + 1):
         x = measured()
         ts.append(root.get_time())
@@ -65,7 +65,7 @@ def _hand_loop(s: Scenario):
         controller.desired_input.FixValue(context, s.trajectory.evaluate(t_event, model.home_pose, shift=h))
         if controller.desired_ahead_input is not None:
             controller.desired_ahead_input.FixValue(
-                context, s.trajectory.evaluate(t_event, model.home_pose, shift=h + 0.5 * s.control_period))
+                context, s.trajectory.evaluate(t_event, model.home_pose, shift=h + 0.5 * s.control.period))
         controller.CalcForcedDiscreteVariableUpdate(context, state)
         context.SetDiscreteState(state)
     return controller, np.array(ts), np.array(phi), np.array(torque), np.array(actuation)
@@ -73,16 +73,16 @@ def _hand_loop(s: Scenario):
 
 CASES = {
     "robust (the paper run)": dict(),
-    "adaptive": dict(controller="adaptive"),
+    "adaptive": dict(control={"law": "adaptive"}),
     # the macro limit below the feedback's peak (122 N m at 8 ms): the controller clips, and
     # the estimator regresses on the clipped torque
-    "adaptive, macro torque saturated": dict(controller="adaptive", torque_limit_macro=120.5),
+    "adaptive, macro torque saturated": dict(control={"law": "adaptive"}, limits={"torque_macro": 120.5}),
 }
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_a_hand_written_loop_matches_simulate(case):
-    s = Scenario(duration=0.05).replace(**CASES[case])
+    s = Scenario(motion={"duration": 0.05}).replace(**CASES[case])
     controller, t, phi, torque, actuation = _hand_loop(s)
     log = simulate(s).log
     # the plant's simulator adds h per step, Drake's events take k h: rounding of the times

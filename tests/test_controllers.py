@@ -270,12 +270,12 @@ def _peak_speed(traj: TrajectoryParameters) -> float:
     "controller", ["stabilizing", "robust", "resolved_acceleration", "mami_decomposition"]
 )
 def test_exact_model_tracks_to_the_time_step_floor(controller):
-    s = Scenario(controller=controller, payload_error=0.0, duration=1.0)
+    s = Scenario(control={"law": controller}, payload={"error": 0.0}, motion={"duration": 1.0})
     r = simulate(s)
     # The floor: SAP's semi-implicit Euler lags the position by about half a step of
     # motion, so a linearizing law with an exact model keeps ||e_xy|| <= h v_max / 2
     # (h v_max / 2 = 0.33 mm at 1 kHz; measured 0.19 mm, first order in h).
-    floor = 0.5 * s.time_step * _peak_speed(s.trajectory)
+    floor = 0.5 * s.plant.time_step * _peak_speed(s.trajectory)
     assert r.metrics["peak_position_error"] <= floor, r.metrics
     # With an exact model the robust term vanishes (beta = 0, Eq. 79).
     if controller == "robust":
@@ -284,7 +284,8 @@ def test_exact_model_tracks_to_the_time_step_floor(controller):
 
 def test_exact_model_floor_is_first_order_in_the_time_step():
     # The controller at every plant step (control_period = time_step): SAP's own floor.
-    runs = [Scenario(controller="stabilizing", payload_error=0.0, duration=1.0, time_step=h, control_period=h)
+    runs = [Scenario(control={"law": "stabilizing", "period": h}, payload={"error": 0.0}, motion={"duration": 1.0},
+                     plant={"time_step": h})
             for h in (1e-3, 5e-4)]
     errors = [simulate(s).metrics["peak_position_error"] for s in runs]
     ratio = errors[0] / errors[1]
@@ -296,13 +297,13 @@ def test_exact_model_floor_is_first_order_in_the_time_step():
 def payload_runs():
     runs = {}
     for pe in (0.2, -0.2):
-        base = Scenario(payload_error=pe)
+        base = Scenario(payload={"error": pe})
         for key, scenario in {
-            "resolved_acceleration": base.replace(controller="resolved_acceleration"),
-            "stabilizing": base.replace(controller="stabilizing"),
-            "mami_decomposition": base.replace(controller="mami_decomposition"),
-            "robust": base.replace(controller="robust"),
-            "robust_interval": base.replace(controller="robust", bounds="interval"),
+            "resolved_acceleration": base.with_law("resolved_acceleration"),
+            "stabilizing": base.with_law("stabilizing"),
+            "mami_decomposition": base.with_law("mami_decomposition"),
+            "robust": base.with_law("robust"),
+            "robust_interval": base.with_law("robust", bounds="interval"),
         }.items():
             runs[pe, key] = simulate(scenario).metrics
     return runs
@@ -337,11 +338,11 @@ def test_paper_form_refuses_with_assumption_1():
     with pytest.raises(
         AssumptionViolation, match=r"Assumption 1 of Theorem 1 fails at t=0 s: alpha = -0\.\d+"
     ):
-        simulate(Scenario(duration=0.01).replace(form="paper"))
+        simulate(Scenario(motion={"duration": 0.01}).with_law(form="paper"))
 
 
 def test_runs_are_reproducible():
-    s = Scenario(duration=0.2)
+    s = Scenario(motion={"duration": 0.2})
     a, b = simulate(s).log, simulate(s).log
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -352,4 +353,4 @@ def test_paper_form_with_interval_bounds_refuses_naming_the_set():
     # form is void for the +-20 % set (its small-joint rows amplify the payload's share).
     message = r"interval bounds: r m~ \|\|I~\^-1 I_m\|\| = \d+\.\d+ >= 1"
     with pytest.raises(AssumptionViolation, match=message):
-        simulate(Scenario(duration=0.01).replace(form="paper", bounds="interval"))
+        simulate(Scenario(motion={"duration": 0.01}).with_law(form="paper", bounds="interval"))

@@ -89,7 +89,7 @@ def test_a_resumed_tradeoff_keeps_its_rows_and_refuses_other_parameters(tmp_path
     from mami_drake.simulation import Scenario
     from mami_drake.studies.tradeoff import run_tradeoff
 
-    base = Scenario(duration=0.05)
+    base = Scenario(motion={"duration": 0.05})
     kw = dict(scales=(1e3, 1e4), time_steps=(1e-3,), payload_errors=(0.2,), processes=1, progress=False)
     path = tmp_path / "tradeoff.jsonl"
     full = run_tradeoff(base, journal=path, **kw)

@@ -40,7 +40,7 @@ def test_cli_draws_svg_with_every_system(tmp_path, capsys):
 def test_png_is_a_picture_of_reasonable_size(tmp_path):
     import matplotlib.image as mpimg
 
-    path = draw_diagram(tmp_path / "d.png", Scenario(controller="resolved_acceleration"))
+    path = draw_diagram(tmp_path / "d.png", Scenario(control={"law": "resolved_acceleration"}))
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     img = mpimg.imread(path)
     h, w = img.shape[:2]

@@ -61,7 +61,7 @@ def _texts_outside_the_page(fig) -> list[str]:
 
 def test_a_long_two_line_title_stays_on_the_page(figures, tmp_path):
     # the comparison's own subtitle (the longest: SAP plant, robust law's s)
-    subtitle = _describe(Scenario().replace(payload_error=-0.2, plant="sap", time_step=1e-3))
+    subtitle = _describe(Scenario().replace(payload={"error": -0.2}, plant={"kind": "sap", "time_step": 1e-3}))
     assert len(subtitle) > 100
     plotting.paper_figures({"robust": _log(), "stabilizing": _log()}, tmp_path, subtitle=subtitle)
     plotting.run_figure(_log(adaptive=True), tmp_path / "run.png", key="adaptive",

@@ -10,17 +10,18 @@ import pytest
 from mami_drake.cli import main
 from mami_drake.simulation import Scenario, simulate
 
-EXACT_MODEL = Scenario(controller="stabilizing", payload_error=0.0, plant="exact", duration=1.0)
+EXACT_MODEL = Scenario(control={"law": "stabilizing"}, payload={"error": 0.0}, plant={"kind": "exact"},
+                       motion={"duration": 1.0})
 
 
 def _v_max(s: Scenario) -> float:
     """max ||(x_d_dot, y_d_dot)|| of Eqs. 117-118: sqrt(2) A 2 pi f."""
-    return math.sqrt(2.0) * s.amplitude * 2 * math.pi * s.frequency
+    return math.sqrt(2.0) * s.motion.amplitude * 2 * math.pi * s.motion.frequency
 
 
 @pytest.fixture(scope="module")
 def exact_floors():
-    return {hc: simulate(EXACT_MODEL.replace(hold_compensation=hc)) for hc in (False, True)}
+    return {hc: simulate(EXACT_MODEL.replace(control={"hold_compensation": hc})) for hc in (False, True)}
 
 
 def test_the_hold_floor_is_the_half_period_delay(exact_floors):
@@ -29,7 +30,7 @@ def test_the_hold_floor_is_the_half_period_delay(exact_floors):
     # docs/hold_compensation.md §1: ~ h A (2 pi f)^3 / (2 lambda^2) = 23 um for the paper's
     # motion (the estimate leaves out G~'s terms and the e_bar channel); measured 30 um. The
     # factor-2 band is the estimate's, not a fit.
-    estimate = s.control_period * s.amplitude * (2 * math.pi * s.frequency) ** 3 / (2 * 10.0**2)
+    estimate = s.control.period * s.motion.amplitude * (2 * math.pi * s.motion.frequency) ** 3 / (2 * 10.0**2)
     assert 0.5 * estimate < r.metrics["peak_position_error"] < 2.0 * estimate
 
 
@@ -41,7 +42,7 @@ def test_compensation_cuts_the_exact_plant_floor_below_2_um(exact_floors):
 
 def test_compensated_floor_is_second_order_in_the_period():
     errors = [
-        simulate(EXACT_MODEL.replace(control_period=h, hold_compensation=True)).metrics[
+        simulate(EXACT_MODEL.replace(control={"period": h, "hold_compensation": True})).metrics[
             "peak_position_error"
         ]
         for h in (2e-3, 1e-3)
@@ -52,8 +53,8 @@ def test_compensated_floor_is_second_order_in_the_period():
 
 def test_sap_under_a_held_torque_converges_first_order_in_its_step():
     runs = {
-        h: simulate(Scenario(controller="stabilizing", payload_error=0.0, time_step=h, duration=1.0,
-                             hold_compensation=True))
+        h: simulate(Scenario(control={"law": "stabilizing", "hold_compensation": True}, payload={"error": 0.0},
+                             plant={"time_step": h}, motion={"duration": 1.0}))
         for h in (1e-4, 5e-5)
     }
     errors = {h: r.metrics["peak_position_error"] for h, r in runs.items()}
@@ -65,7 +66,7 @@ def test_sap_under_a_held_torque_converges_first_order_in_its_step():
         assert e <= h * _v_max(runs[h].scenario), (h, e)
     # One sample per control period in the log, not one per plant step.
     r = runs[1e-4]
-    assert len(r.log["t"]) == round(r.scenario.duration / r.scenario.control_period) + 1
+    assert len(r.log["t"]) == round(r.scenario.motion.duration / r.scenario.control.period) + 1
 
 
 def test_sap_samples_the_state_of_the_control_instant():
@@ -87,7 +88,7 @@ def test_sap_samples_the_state_of_the_control_instant():
     sampled.SampledMamiController._update = counting(real_update)
     sampled.SampledMamiController._initialize = counting(real_init)
     try:
-        r = simulate(Scenario(time_step=5e-4, duration=0.003, controller="stabilizing"))
+        r = simulate(Scenario(plant={"time_step": 5e-4}, motion={"duration": 0.003}, control={"law": "stabilizing"}))
     finally:
         sampled.SampledMamiController._update = real_update
         sampled.SampledMamiController._initialize = real_init
@@ -100,7 +101,7 @@ def test_sap_samples_the_state_of_the_control_instant():
 
 
 def test_the_hold_is_a_hold():
-    r = simulate(Scenario(time_step=1e-4, duration=0.05))
+    r = simulate(Scenario(plant={"time_step": 1e-4}, motion={"duration": 0.05}))
     # The logged torque is the controller's at each 1 ms sample; the plant's state is
     # logged at the same instants.
     assert np.all(np.diff(r.log["t"]) == pytest.approx(1e-3, abs=1e-12))
@@ -108,10 +109,10 @@ def test_the_hold_is_a_hold():
 
 def test_control_period_must_be_whole_plant_steps():
     with pytest.raises(ValueError, match="whole number of SAP plant steps"):
-        Scenario(time_step=3e-4, control_period=1e-3)
-    with pytest.raises(ValueError, match="control_period must be a positive finite number"):
-        Scenario(control_period=0.0)
-    Scenario(plant="exact", time_step=3e-4, control_period=1e-3)  # the exact plant has no step
+        Scenario(plant={"time_step": 3e-4}, control={"period": 1e-3})
+    with pytest.raises(ValueError, match="control.period must be a positive finite number"):
+        Scenario(control={"period": 0.0})
+    Scenario(plant={"kind": "exact", "time_step": 3e-4}, control={"period": 1e-3})  # the exact plant has no step
 
 
 def test_cli_control_period_and_bad_values(tmp_path, capsys):
@@ -124,7 +125,8 @@ def test_cli_control_period_and_bad_values(tmp_path, capsys):
 
 
 def test_compensated_runs_are_reproducible():
-    s = EXACT_MODEL.replace(hold_compensation=True, duration=0.1, payload_error=0.2, controller="robust")
+    s = EXACT_MODEL.with_law("robust").replace(control={"hold_compensation": True}, motion={"duration": 0.1},
+                                               payload={"error": 0.2})
     a, b = simulate(s).log, simulate(s).log
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -151,9 +151,10 @@ def test_the_industrial_scenario_follows_the_papers_motion():
     from mami_drake.simulation import simulate
 
     scenario = load_scenario(REPO / "models" / "scenarios" / "industrial.yaml")
-    assert (scenario.mechanism, scenario.plant, scenario.controller.name) == ("industrial", "exact", "adaptive")
-    assert (scenario.amplitude, scenario.frequency, scenario.duration) == (0.15, 0.5, 2.0)  # the paper's
-    r = simulate(scenario.replace(duration=0.3))
+    assert (scenario.mechanism, scenario.plant.kind, scenario.control.law.name) == ("industrial", "exact", "adaptive")
+    assert (scenario.motion.amplitude, scenario.motion.frequency, scenario.motion.duration) == (0.15, 0.5,
+        2.0)  # the paper's
+    r = simulate(scenario.replace(motion={"duration": 0.3}))
     m = r.metrics
     # Micron tracking on the rigid exact plant: the same order as the paper's mechanism
     # under the same law (8.4 / 10.7 um over 2 s); 20 um is twice that.

@@ -17,7 +17,8 @@ DURATION = 0.25
 
 @pytest.fixture(scope="module")
 def micro_run():
-    base = Scenario(plant="exact", controller="adaptive", payload_error=0.2, duration=DURATION)
+    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": 0.2},
+                    motion={"duration": DURATION})
     return run_case(MicrostageCase("macro_micro", base, EndpointLoopSettings()))
 
 
@@ -46,7 +47,8 @@ def test_the_micro_loop_meets_two_micrometres_after_settling_with_a_noisy_sensor
 
 def test_runs_are_reproducible():
     """Same case, same seed: identical logs (the sensor's noise is a function of seed and sample)."""
-    base = Scenario(plant="exact", controller="adaptive", payload_error=-0.2, duration=0.21, seed=4)
+    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": -0.2},
+                    motion={"duration": 0.21}, seed=4)
     case = MicrostageCase("m", base, EndpointLoopSettings())
     a, b = run_case(case), run_case(case)
     np.testing.assert_array_equal(a.log["e_true"], b.log["e_true"])
@@ -56,7 +58,8 @@ def test_runs_are_reproducible():
 def test_a_50_ms_dropout_falls_back_to_the_encoders_and_recovers():
     """The sensor blocked over [0.1, 0.15) s: the loop flags every sample of it, falls back to
     the encoders plus the last offset, and is back under 2 um within 50 ms of the return."""
-    base = Scenario(plant="exact", controller="adaptive", payload_error=0.2, duration=0.25)
+    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": 0.2},
+                    motion={"duration": 0.25})
     sensor = EndpointSensorSettings(dropouts=((0.1, 0.05),))
     r = run_case(MicrostageCase("dropout", base, EndpointLoopSettings(), sensor))
     log = r.log

@@ -11,7 +11,7 @@ from mami_drake.analysis import lyapunov_constants
 from mami_drake.simulation import Scenario
 from mami_drake.studies.montecarlo import draw_run, run_montecarlo, run_seed, write_montecarlo
 
-BASE = Scenario(duration=0.3)  # 300 samples per run: the claims here do not need the full motion
+BASE = Scenario(motion={"duration": 0.3})  # 300 samples per run: the claims here do not need the full motion
 RUNS = 5
 SEED = 1234
 
@@ -65,10 +65,10 @@ def test_fraction_and_margins_are_reported(two_processes, tmp_path):
     from mami_drake.simulation import simulate
 
     run = r.runs[int(np.argmax(v0))]
-    alone = BASE.replace(payload_error=run["payload_error"], initial_offset=tuple(run["initial_offset"]),
-                         seed=run["seed"])
+    alone = BASE.replace(payload={"error": run["payload_error"]},
+                         motion={"initial_offset": tuple(run["initial_offset"])}, seed=run["seed"])
     assert check_lyapunov_log(simulate(alone).log, alone.gains).V0 == pytest.approx(run["V0"], rel=1e-12)
-    assert run["V0"] > 1e6 * check_lyapunov_log(simulate(BASE.replace(duration=0.01)).log, BASE.gains).V0
+    assert run["V0"] > 1e6 * check_lyapunov_log(simulate(BASE.replace(motion={"duration": 0.01})).log, BASE.gains).V0
     paths = write_montecarlo(r, tmp_path)
     assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
     summary = json.loads((tmp_path / "montecarlo.json").read_text())
@@ -94,7 +94,7 @@ def test_bad_arguments(kwargs, match):
 def test_exact_plant_runs_start_from_their_drawn_offsets(two_processes):
     # Every run starts at its own drawn offset on either plant: V0 equals the SAP run's V0
     # for the same draw (same closure, at rest).
-    exact = run_montecarlo(BASE.replace(plant="exact"), runs=2, seed=SEED, processes=1, progress=False)
+    exact = run_montecarlo(BASE.replace(plant={"kind": "exact"}), runs=2, seed=SEED, processes=1, progress=False)
     assert exact.fraction_inside == 1.0 and all(not run["failed"] for run in exact.runs)
     for a, b in zip(exact.runs, two_processes.runs[:2], strict=True):
         assert a["initial_offset"] == b["initial_offset"]
@@ -108,13 +108,13 @@ def test_exact_plant_runs_use_the_scenarios_integrator_settings():
 
     from mami_drake.simulation import simulate
 
-    base = BASE.replace(plant="exact", duration=0.1)
+    base = BASE.replace(plant={"kind": "exact"}, motion={"duration": 0.1})
     coarse = base.replace(simulator=dataclasses.replace(base.simulator, accuracy=1e-2))
     fine = run_montecarlo(base, runs=1, seed=SEED, processes=1, progress=False).runs[0]
     rough = run_montecarlo(coarse, runs=1, seed=SEED, processes=1, progress=False).runs[0]
     assert not np.array_equal(fine["eps_norm"], rough["eps_norm"])
     payload, offset = draw_run(SEED, 0, 0.2, (0.005, 0.005, 0.01))
-    ref = simulate(base.replace(payload_error=payload, initial_offset=offset))
+    ref = simulate(base.replace(payload={"error": payload}, motion={"initial_offset": offset}))
     # The same run through simulate(): same integrator, same settings, same samples.
     np.testing.assert_allclose(fine["eps_norm"], np.linalg.norm(ref.log["eps"], axis=1), rtol=1e-9, atol=1e-12)
 
@@ -127,12 +127,13 @@ def test_a_payload_step_is_applied_in_every_run():
     from mami_drake.simulation import simulate
 
     step_time = 0.1
-    base = BASE.replace(duration=0.2)
-    stepped = base.replace(payload_step_time=step_time, payload_step=0.2)
+    base = BASE.replace(motion={"duration": 0.2})
+    stepped = base.replace(payload={"step_time": step_time, "step": 0.2})
     with_step = run_montecarlo(stepped, runs=1, seed=SEED, processes=1, progress=False).runs[0]
     without = run_montecarlo(base, runs=1, seed=SEED, processes=1, progress=False).runs[0]
     payload, offset = draw_run(SEED, 0, 0.2, (0.005, 0.005, 0.01))
-    ref = simulate(stepped.replace(payload_error=payload, initial_offset=offset, seed=run_seed(SEED, 0)))
+    ref = simulate(stepped.replace(payload={"error": payload}, motion={"initial_offset": offset}, seed=run_seed(SEED,
+        0)))
     np.testing.assert_array_equal(with_step["eps_norm"], np.linalg.norm(ref.log["eps"], axis=1))
     # the log's truth steps at step_time, by the drawn payload times (1 + 0.2)
     m0 = ref.log["payload_mass_true"]
@@ -148,4 +149,4 @@ def test_a_motion_no_run_can_follow_is_refused_before_any_run():
     from mami_drake.trajectories import InfeasibleMotion
 
     with pytest.raises(InfeasibleMotion, match="limit 1 N m"):
-        run_montecarlo(BASE.replace(torque_limit_macro=1.0), runs=2, seed=SEED, processes=1, progress=False)
+        run_montecarlo(BASE.replace(limits={"torque_macro": 1.0}), runs=2, seed=SEED, processes=1, progress=False)

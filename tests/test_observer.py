@@ -103,8 +103,8 @@ def test_the_observer_floors_its_angle_noise_and_needs_a_bandwidth_below_nyquist
 OBSERVED = Sensors(counts_per_revolution=RES, velocity="observer")
 
 
-PICK_UP = dict(payload_error=0.0, payload_step_time=1.0, payload_step=0.2)
-DROP = dict(payload_error=0.0, payload_step_time=1.0, payload_step=-0.2)
+PICK_UP = dict(payload={"error": 0.0, "step_time": 1.0, "step": 0.2})
+DROP = dict(payload={"error": 0.0, "step_time": 1.0, "step": -0.2})
 
 
 @pytest.mark.parametrize(
@@ -122,7 +122,7 @@ def test_adaptive_stays_within_50_um_after_each_fault(fault, changes, sensors, f
     estimate, and the payload steps; the adaptive controller's peak plate error from 0.2 s
     after the fault on is at most 50 um (measured 18, 27, 23, 7.3 and 9.7 um; the differenced
     rate gave 4.7 mm, the steps without the change test 1.44 and 1.5 mm)."""
-    r = simulate(Scenario(plant="exact", controller=Adaptive(), sensors=sensors, **changes))
+    r = simulate(Scenario(plant={"kind": "exact"}, control={"law": Adaptive()}, sensors=sensors).replace(**changes))
     e = np.linalg.norm(r.log["e"][:, :2], axis=1)
     assert np.max(e[r.log["t"] >= fault_time + 0.2]) <= 50e-6, fault
     # The estimate the law read ends at the true payload, within its radius.
@@ -133,7 +133,7 @@ def test_adaptive_stays_within_50_um_after_each_fault(fault, changes, sensors, f
 def test_observed_scenarios_round_trip_through_yaml(tmp_path):
     from mami_drake.scenario import dump_scenario, load_scenario
 
-    s = Scenario(plant="exact", sensors=Sensors(counts_per_revolution=RES, velocity="observer",
+    s = Scenario(plant={"kind": "exact"}, sensors=Sensors(counts_per_revolution=RES, velocity="observer",
                                                 observer=ObserverSettings(bandwidth=200.0, payload_drift=0.1)))
     path = tmp_path / "s.yaml"
     path.write_text(dump_scenario(s))
@@ -143,9 +143,10 @@ def test_observed_scenarios_round_trip_through_yaml(tmp_path):
 
 @pytest.mark.parametrize("mechanism", ["serial", "parallel-drake"])
 def test_the_compiled_observer_matches_the_reference_on_generic_mechanisms(mechanism):
-    base = Scenario(mechanism=mechanism, plant="exact", controller="adaptive", duration=0.2, sensors=OBSERVED)
+    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, motion={"duration": 0.2},
+                    mechanism=mechanism, sensors=OBSERVED)
     a = simulate(base).log
-    b = simulate(base.replace(controller_backend="python")).log
+    b = simulate(base.replace(control={"backend": "python"})).log
     # As tests/test_sensors.py: the kernel's rounding against the reference over 200 periods
     # (the generic closure's Newton iterates end at 1e-12-level differences, which the
     # filter carries from period to period).
@@ -156,7 +157,7 @@ def test_the_compiled_observer_matches_the_reference_on_generic_mechanisms(mecha
 def test_theorem_1_is_void_when_the_controller_reads_sensors():
     from mami_drake.analysis import check_lyapunov_log
 
-    s = Scenario(plant="exact", controller=Adaptive(), sensors=OBSERVED, duration=0.3)
+    s = Scenario(plant={"kind": "exact"}, control={"law": Adaptive()}, motion={"duration": 0.3}, sensors=OBSERVED)
     log = simulate(s).log
     assert bool(log["state_from_sensors"])
     check = check_lyapunov_log(log, s.gains)
@@ -169,7 +170,7 @@ def test_finer_angles_than_the_floor_do_not_make_the_filter_overconfident_on_sap
     """SAP at 1 ms is not the model's dynamics exactly; without the angle floor, angles with
     1e-9 rad noise made the filter trust its model and the adaptive law peaked at 911 um
     (8 um at 1e-7 rad). With it: 9.5 um."""
-    s = Scenario(controller=Adaptive(), plant="sap", payload_error=0.2, seed=1,
+    s = Scenario(control={"law": Adaptive()}, plant={"kind": "sap"}, payload={"error": 0.2}, seed=1,
                  sensors=Sensors(noise=1e-9, velocity="observer"))
     e = np.linalg.norm(simulate(s).log["e"][:, :2], axis=1)
     assert np.max(e) <= 50e-6

@@ -11,9 +11,10 @@ from mami_drake.simulation import Scenario, build_diagram, simulate
 
 @pytest.mark.parametrize("plant", ["exact", "sap"])
 def test_the_plant_changes_at_the_step_and_only_then(plant):
-    base = Scenario(controller="adaptive", plant=plant, payload_error=0.0, duration=0.6)
+    base = Scenario(control={"law": "adaptive"}, plant={"kind": plant}, payload={"error": 0.0},
+                    motion={"duration": 0.6})
     steady = simulate(base).log
-    stepped = simulate(base.replace(payload_step_time=0.3, payload_step=0.2)).log
+    stepped = simulate(base.replace(payload={"step_time": 0.3, "step": 0.2})).log
     before = steady["t"] < 0.3 - 1e-9
     np.testing.assert_array_equal(stepped["phi"][before], steady["phi"][before])
     assert np.max(np.abs(stepped["phi"][~before] - steady["phi"][~before])) > 1e-6
@@ -24,8 +25,8 @@ def test_the_plant_changes_at_the_step_and_only_then(plant):
 
 @pytest.mark.parametrize("plant", ["exact", "sap"])
 def test_the_estimator_follows_a_picked_up_payload(plant):
-    s = Scenario(controller="adaptive", plant=plant, payload_error=0.0, duration=1.0,
-                 payload_step_time=0.5, payload_step=0.2)
+    s = Scenario(control={"law": "adaptive"}, plant={"kind": plant}, payload={"error": 0.0, "step_time": 0.5,
+                                                                              "step": 0.2}, motion={"duration": 1.0})
     log = simulate(s).log
     m_hat = log["m_hat"]
     k = np.searchsorted(log["t"], 0.5)
@@ -45,7 +46,7 @@ def test_the_estimator_follows_a_picked_up_payload(plant):
 
 
 def test_the_exact_plant_payload_is_a_context_parameter():
-    built = build_diagram(Scenario(plant="exact"))
+    built = build_diagram(Scenario(plant={"kind": "exact"}))
     plant = built.exact_plant
     ctx = plant.CreateDefaultContext()
     assert plant.GetPayloadMass(ctx) == built.plant_model.payload_mass
@@ -91,12 +92,12 @@ def test_compiled_and_python_exact_plants_agree_with_a_changed_payload():
 @pytest.mark.parametrize(
     "changes, match",
     [
-        (dict(payload_step_time=0.0), "payload_step_time must be inside the run"),
-        (dict(payload_step_time=5.0), "payload_step_time must be inside the run"),
-        (dict(payload_step_time=float("nan")), "payload_step_time must be inside the run"),
-        (dict(payload_step=0.2), "payload_step needs a payload_step_time"),
-        (dict(payload_step_time=1.0, payload_step=-1.0), "payload_step must be a finite number > -1"),
-        (dict(payload_step_time=1.0, payload_step=float("inf")), "payload_step must be a finite number > -1"),
+        (dict(payload={"step_time": 0.0}), "payload.step_time must be inside the run"),
+        (dict(payload={"step_time": 5.0}), "payload.step_time must be inside the run"),
+        (dict(payload={"step_time": float("nan")}), "payload.step_time must be inside the run"),
+        (dict(payload={"step": 0.2}), "payload.step needs a payload.step_time"),
+        (dict(payload={"step_time": 1.0, "step": -1.0}), "payload.step must be a finite number > -1"),
+        (dict(payload={"step_time": 1.0, "step": float("inf")}), "payload.step must be a finite number > -1"),
     ],
 )
 def test_bad_steps_are_refused(changes, match):
@@ -109,7 +110,7 @@ def test_cli_payload_step(tmp_path, capsys):
                "--payload-step-time", "0.1", "--payload-step", "0.2", "--duration", "0.2", "--out", str(tmp_path)])
     assert rc == 0
     assert main(["simulate", "--payload-step", "0.2", "--duration", "0.2", "--out", str(tmp_path)]) == 2
-    assert "payload_step needs a payload_step_time" in capsys.readouterr().err
+    assert "payload.step needs a payload.step_time" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("plant, time_step", [("exact", 1e-3), ("sap", 1e-3), ("sap", 1e-4)])
@@ -117,7 +118,8 @@ def test_the_change_test_does_not_fire_without_a_change(plant, time_step):
     """A restart replaces a second of data by one sample, or by the nominal 30 kg until the
     motion re-excites it: a jump of kilograms in one period. Without one, m_hat moves by
     grams per period (SAP at 0.1 ms is where 8 standard deviations once fired)."""
-    log = simulate(Scenario(controller="adaptive", plant=plant, time_step=time_step, payload_error=0.2)).log
+    log = simulate(Scenario(control={"law": "adaptive"}, plant={"kind": plant, "time_step": time_step},
+                            payload={"error": 0.2})).log
     later = log["t"] >= 0.1
     assert np.max(np.abs(np.diff(log["m_hat"][later]))) < 0.1
     assert abs(log["m_hat"][-1] - 36.0) < 0.5  # and it ends near the truth (SAP's bias ~1 %)

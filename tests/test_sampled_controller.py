@@ -16,11 +16,11 @@ from mami_drake.simulation import Scenario, build_diagram, simulate
 
 CASES = {
     "SAP 1 ms, a sample per step (the paper run)": dict(),
-    "SAP 0.5 ms under a 1 kHz hold": dict(time_step=5e-4),
-    "exact plant, 1 kHz hold": dict(plant="exact"),
-    "adaptive, SAP 0.5 ms, hold compensation": dict(controller="adaptive", time_step=5e-4),
-    "adaptive, exact plant, hold compensation": dict(controller="adaptive", plant="exact"),
-    "MAMI decomposition, exact plant": dict(controller="mami_decomposition", plant="exact"),
+    "SAP 0.5 ms under a 1 kHz hold": dict(plant={"time_step": 5e-4}),
+    "exact plant, 1 kHz hold": dict(plant={"kind": "exact"}),
+    "adaptive, SAP 0.5 ms, hold compensation": dict(control={"law": "adaptive"}, plant={"time_step": 5e-4}),
+    "adaptive, exact plant, hold compensation": dict(control={"law": "adaptive"}, plant={"kind": "exact"}),
+    "MAMI decomposition, exact plant": dict(control={"law": "mami_decomposition"}, plant={"kind": "exact"}),
 }
 
 
@@ -28,8 +28,8 @@ CASES = {
 def runs():
     out = {}
     for name, changes in CASES.items():
-        base = Scenario(duration=0.2).replace(**changes)
-        out[name] = {b: simulate(base.replace(controller_backend=b)).log for b in ("reference", "python", "compiled")}
+        base = Scenario(motion={"duration": 0.2}).replace(**changes)
+        out[name] = {b: simulate(base.replace(control={"backend": b})).log for b in ("reference", "python", "compiled")}
     return out
 
 
@@ -51,7 +51,7 @@ def test_logs_agree_with_the_reference_wiring(runs, case, backend):
 
 
 def test_the_same_scenario_gives_identical_logs():
-    s = Scenario(duration=0.1, controller="adaptive", plant="exact")
+    s = Scenario(motion={"duration": 0.1}, control={"law": "adaptive"}, plant={"kind": "exact"})
     a, b = simulate(s).log, simulate(s).log
     for k in ("phi", "torque", "m_hat", "V"):
         np.testing.assert_array_equal(a[k], b[k])
@@ -59,7 +59,7 @@ def test_the_same_scenario_gives_identical_logs():
 
 @pytest.mark.parametrize("plant", ["sap", "exact"])
 def test_the_controller_is_the_only_python_system_besides_the_exact_plant(plant):
-    built = build_diagram(Scenario(plant=plant))
+    built = build_diagram(Scenario(plant={"kind": plant}))
     python = sorted(
         type(s).__name__ for s in built.diagram.GetSystems() if type(s).__module__.startswith("mami_drake")
     )
@@ -78,7 +78,7 @@ def test_one_python_call_per_control_period():
 
     sampled.SampledMamiController._update = counting
     try:
-        r = simulate(Scenario(plant="exact", duration=0.05))
+        r = simulate(Scenario(plant={"kind": "exact"}, motion={"duration": 0.05}))
     finally:
         sampled.SampledMamiController._update = real
     # One update per period, at t_k = 0, 1 ms, ... (the run's last instant ends it).
@@ -87,14 +87,15 @@ def test_one_python_call_per_control_period():
 
 def test_compiled_is_the_default_on_every_builtin_mechanism():
     for mechanism in ("parallel", "parallel-drake", "serial"):
-        built = build_diagram(Scenario(mechanism=mechanism, duration=0.1))
+        built = build_diagram(Scenario(motion={"duration": 0.1}, mechanism=mechanism))
         c = built.sampled_controller
         assert c.backend == "compiled", (mechanism, c.kernel_unavailable_reason)
 
 
 def test_serial_run_compiled_is_the_reference_run():
-    s = Scenario(mechanism="serial", plant="exact", controller="adaptive", amplitude=0.05, duration=0.2)
-    ref = simulate(s.replace(controller_backend="reference")).log
+    s = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, motion={"amplitude": 0.05, "duration": 0.2},
+                 mechanism="serial")
+    ref = simulate(s.replace(control={"backend": "reference"})).log
     log = simulate(s).log
     np.testing.assert_allclose(log["phi"], ref["phi"], rtol=0, atol=1e-10)
     scale = np.max(np.abs(ref["torque"]))
@@ -102,5 +103,5 @@ def test_serial_run_compiled_is_the_reference_run():
 
 
 def test_unknown_backend_is_refused():
-    with pytest.raises(ValueError, match="controller_backend must be one of"):
-        Scenario(controller_backend="fast")
+    with pytest.raises(ValueError, match="control.backend must be one of"):
+        Scenario(control={"backend": "fast"})

@@ -159,8 +159,8 @@ def test_sap_reports_the_mean_rate_of_the_step_before_the_sample(time_step):
     rate is the one at the sample, and differs from that difference by the acceleration's h/2."""
     from mami_drake.simulation import Scenario, simulate
 
-    log = simulate(Scenario(plant="sap", controller="stabilizing", payload_error=0.0, time_step=time_step,
-                            duration=0.3)).log
+    log = simulate(Scenario(plant={"kind": "sap", "time_step": time_step}, control={"law": "stabilizing"},
+                            payload={"error": 0.0}, motion={"duration": 0.3})).log
     phi, phidot, t = log["phi"], log["phidot"], log["t"]
     mean_rate = (phi[1:] - phi[:-1]) / (t[1] - t[0])
     if time_step == 1e-3:
@@ -169,6 +169,7 @@ def test_sap_reports_the_mean_rate_of_the_step_before_the_sample(time_step):
     else:
         # Logged every 10th step: the rate is the last 0.1 ms step's, not the 1 ms mean.
         assert np.max(np.abs(phidot[1:] - mean_rate)) > 1e-4
-    exact = simulate(Scenario(plant="exact", controller="stabilizing", payload_error=0.0, duration=0.3)).log
+    exact = simulate(Scenario(plant={"kind": "exact"}, control={"law": "stabilizing"}, payload={"error": 0.0},
+                              motion={"duration": 0.3})).log
     exact_mean = (exact["phi"][1:] - exact["phi"][:-1]) / 1e-3
     assert np.max(np.abs(exact["phidot"][1:] - exact_mean)) > 1e-4

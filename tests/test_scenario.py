@@ -1,25 +1,38 @@
-"""Scenario files: round trip, the shipped paper scenario, and messages for bad files."""
+"""Scenario files: nested typed configs, round trip, merging onto defaults, the shipped paper
+scenario, the refused flat form, and messages for bad files."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
+import pickle
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
 
 import pytest
+from pydrake.systems.analysis import SimulatorConfig
 
 from mami_drake import models_dir
 from mami_drake.cli import main
-from mami_drake.control.laws import LAWS, MamiDecomposition, Robust, Stabilizing
+from mami_drake.control.laws import LAWS, Adaptive, Robust, Stabilizing
 from mami_drake.control.sensors import Sensors
-from mami_drake.scenario import ScenarioError, dump_scenario, load_scenario, paper_scenario_path
-from mami_drake.simulation import Scenario, SimulatorSettings
+from mami_drake.scenario import (
+    FLAT_FIELDS,
+    ScenarioError,
+    dump_scenario,
+    load_scenario,
+    paper_scenario_path,
+    scenario_from_text,
+)
+from mami_drake.simulation import Scenario, check_before_run
 
 ROOT = Path(__file__).resolve().parents[1]
-FIELDS = [f.name for f in dataclasses.fields(Scenario)]
+GROUPS = [f.name for f in dataclasses.fields(Scenario) if f.name not in ("mechanism", "seed")]
+SIMULATOR_FIELDS = ("integration_scheme", "max_step_size", "accuracy", "use_error_control", "start_time",
+                    "target_realtime_rate", "publish_every_time_step")
 
 
 def _write(tmp_path: Path, text: str, name: str = "s.yaml") -> Path:
@@ -28,60 +41,59 @@ def _write(tmp_path: Path, text: str, name: str = "s.yaml") -> Path:
     return path
 
 
+def _fields(obj) -> list[str]:
+    if isinstance(obj, SimulatorConfig):
+        return list(SIMULATOR_FIELDS)
+    return [f.name for f in dataclasses.fields(obj)]
+
+
 # ----------------------------------------------------------------------- round trip
 ALTERED = Scenario(
     mechanism="serial",
-    controller=Robust(
-        form="paper",
-        bounds="interval",
-        relative_mass_uncertainty=0.1,
-        q_scale=123.5,
-        lambdas=(1.0, 2.0, 3.0, 4.0, 5.0, 6.5),
-    ),
-    payload_error=-0.15,
-    nominal_payload_mass=25.0,
-    amplitude=0.05,
-    frequency=0.25,
-    path_direction=(1.0, 0.5, 0.1),
-    duration=0.7,
-    time_step=5e-4,
-    control_period=2e-3,
-    hold_compensation=True,
-    plant="exact",
-    controller_sampling="continuous",
-    simulator=SimulatorSettings(
-        integration_scheme="runge_kutta5", accuracy=1e-6, max_step_size=2e-4, use_error_control=False
-    ),
-    initial_offset=(0.001, -0.002, 0.003),
-    seed=42,
+    plant={"kind": "exact", "time_step": 5e-4, "actuation": "ideal"},
+    motion={"amplitude": 0.05, "frequency": 0.25, "path_direction": [1.0, 0.5, 0.1], "duration": 0.7,
+            "initial_offset": [0.001, -0.002, 0.003]},
+    payload={"error": -0.15, "nominal_mass": 25.0, "step_time": 0.4, "step": 0.1},
+    limits={"torque_macro": 300.0, "torque_micro": float("inf")},
+    control={
+        "law": Robust(form="paper", bounds="interval", relative_mass_uncertainty=0.1, q_scale=123.5,
+                      lambdas=[1.0, 2.0, 3.0, 4.0, 5.0, 6.5]),
+        "period": 2e-3, "hold_compensation": True, "sampling": "continuous", "backend": "python",
+    },
     # An inactive change (encoders need the sampled controller; this scenario's is continuous).
-    sensors=Sensors(filter_time=0.01),
-    payload_step_time=0.4,
-    payload_step=0.1,
-    torque_limit_macro=300.0,
-    torque_limit_micro=float("inf"),
-    actuation="ideal",
-    controller_backend="python",
+    sensors=Sensors(filter_time=0.01, encoders="link", observer=dataclasses.replace(Sensors().observer,
+                                                                                     bandwidth=100.0)),
+    simulator=SimulatorConfig(integration_scheme="runge_kutta5", accuracy=1e-6, max_step_size=2e-4,
+                              use_error_control=False, target_realtime_rate=0.5, publish_every_time_step=True),
+    seed=42,
 )
 
 
-def test_altered_scenario_differs_from_default_in_every_field():
-    # Makes the round trip below meaningful: a loader that ignored a field would fail it.
+def test_altered_scenario_differs_from_default_in_every_group():
+    # Makes the round trip below meaningful: a loader that ignored a field would fail it. Every
+    # field of the plant, motion, payload, limits and control groups and of the law differs;
+    # the simulator's too but start_time (a run starts at 0); sensors in some fields only
+    # (active encoders need a sampled controller, which ALTERED's continuous one is not).
     default = Scenario()
-    same = [f for f in FIELDS if getattr(ALTERED, f) == getattr(default, f)]
-    assert same == []
-    for group in ("controller", "simulator"):
-        inner = [f.name for f in dataclasses.fields(getattr(ALTERED, group))]
-        same = [f for f in inner if getattr(getattr(ALTERED, group), f) == getattr(getattr(default, group), f)]
+    assert ALTERED.mechanism != default.mechanism and ALTERED.seed != default.seed
+    for group in ("plant", "motion", "payload", "limits", "control", "simulator"):
+        a, d = getattr(ALTERED, group), getattr(default, group)
+        same = [f for f in _fields(a) if getattr(a, f) == getattr(d, f) and f != "start_time"]
         assert same == [], group
+    law = [f for f in _fields(ALTERED.control.law) if getattr(ALTERED.control.law, f) == getattr(Robust(), f)]
+    assert law == []
+    assert ALTERED.sensors != default.sensors and ALTERED.sensors.observer != default.sensors.observer
 
 
 @pytest.mark.parametrize("law", sorted(LAWS))
 def test_every_law_round_trips_with_its_tag(tmp_path, law):
-    s = Scenario(controller=law)
+    s = Scenario(control={"law": law})
     text = dump_scenario(s)
-    assert f"controller: !{LAWS[law].__name__}" in text
-    assert load_scenario(_write(tmp_path, text)) == s
+    name = LAWS[law].__name__
+    # Drake writes the union's first member (Robust) untagged, and reads an untagged law as it.
+    assert (f"law: !{name}" in text) == (LAWS[law] is not Robust)
+    loaded = load_scenario(_write(tmp_path, text))
+    assert loaded == s and type(loaded.control.law) is LAWS[law]
 
 
 @pytest.mark.parametrize("scenario", [Scenario(), ALTERED], ids=["default", "altered"])
@@ -89,26 +101,128 @@ def test_dump_load_round_trip(tmp_path, scenario):
     path = _write(tmp_path, dump_scenario(scenario))
     loaded = load_scenario(path)
     assert loaded == scenario
-    assert isinstance(loaded.controller.lambdas, tuple) and isinstance(loaded.initial_offset, tuple)
+    assert dump_scenario(loaded) == dump_scenario(scenario)
+
+
+def test_equality_sees_every_field_of_drakes_simulator_config():
+    # SimulatorConfig has no __eq__ of its own; Scenario compares its fields.
+    for name in SIMULATOR_FIELDS:
+        other = copy.deepcopy(Scenario())
+        value = getattr(other.simulator, name)
+        if isinstance(value, str):
+            changed = "runge_kutta5"
+        elif isinstance(value, bool):
+            changed = not value
+        else:
+            changed = 0.5 * value if value else 0.25
+        setattr(other.simulator, name, changed)
+        assert other != Scenario(), name
+
+
+def test_a_scenario_pickles_for_the_workers():
+    # Drake's SimulatorConfig does not pickle by itself; a study sends scenarios to Dask workers.
+    assert pickle.loads(pickle.dumps(ALTERED)) == ALTERED
+
+
+def test_the_json_record_holds_every_group_and_the_laws_name():
+    d = json.loads(json.dumps(ALTERED.to_dict()))
+    assert set(d) == {f.name for f in dataclasses.fields(Scenario)}
+    assert d["control"]["law"]["law"] == "robust" and d["control"]["law"]["q_scale"] == 123.5
+    assert d["simulator"]["integration_scheme"] == "runge_kutta5" and d["payload"]["nominal_mass"] == 25.0
 
 
 def test_a_subset_of_fields_keeps_the_other_defaults(tmp_path):
-    path = _write(tmp_path, "controller: !Stabilizing\n  q_scale: 1.0e4\n  lambdas: [9, 9, 9, 4, 4, 4]\n")
+    path = _write(tmp_path, "control:\n  law: !Stabilizing\n    q_scale: 1.0e4\n    lambdas: [9, 9, 9, 4, 4, 4]\n"
+                            "motion: {duration: 0.5}\n")
     s = load_scenario(path)
-    lambdas = (9.0, 9.0, 9.0, 4.0, 4.0, 4.0)
-    assert s == Scenario().replace(controller="stabilizing", q_scale=1e4, lambdas=lambdas)
-    assert s.controller == Stabilizing(lambdas=lambdas, q_scale=1e4)
+    lambdas = [9.0, 9.0, 9.0, 4.0, 4.0, 4.0]
+    assert s.control.law == Stabilizing(lambdas=lambdas, q_scale=1e4)
+    assert s == Scenario().replace(control={"law": Stabilizing(lambdas=lambdas, q_scale=1e4)},
+                                   motion={"duration": 0.5})
+    assert s.motion.amplitude == 0.15 and s.control.period == 1e-3  # the rest of each group kept
 
 
-def test_a_law_name_means_its_default_settings(tmp_path):
-    assert load_scenario(_write(tmp_path, "controller: mami_decomposition  # Prop. 4\n")) == Scenario(
-        controller=MamiDecomposition()
-    )
+def test_text_merges_onto_given_defaults_the_way_yaml_load_typed_does():
+    base = Scenario(control={"law": Adaptive(q_scale=5e3)}, motion={"duration": 0.4}, seed=3)
+    s = scenario_from_text("control: {law: !Adaptive {relative_mass_uncertainty: 0.1}}\nmotion: {amplitude: 0.1}\n",
+                           defaults=base)
+    assert s.control.law == Adaptive(q_scale=5e3, relative_mass_uncertainty=0.1)  # the same tag: merged
+    assert s.motion.duration == 0.4 and s.motion.amplitude == 0.1 and s.seed == 3
+    other = scenario_from_text("control: {law: !Stabilizing {}}\n", defaults=base)
+    assert other.control.law == Stabilizing()  # another tag: that law's defaults
+    assert base == Scenario(control={"law": Adaptive(q_scale=5e3)}, motion={"duration": 0.4}, seed=3)  # untouched
+
+
+def test_a_law_name_is_refused_with_the_tag_to_write(tmp_path):
+    with pytest.raises(ScenarioError, match=r"law: !MamiDecomposition \{\}"):
+        load_scenario(_write(tmp_path, "control: {law: mami_decomposition}  # Prop. 4\n"))
 
 
 @pytest.mark.parametrize("text", ["", "# only a comment\n\n"], ids=["empty", "comments"])
 def test_an_empty_file_is_the_default_scenario(tmp_path, text):
     assert load_scenario(_write(tmp_path, text)) == Scenario()
+
+
+# ------------------------------------------------------------- the flat form
+@pytest.mark.parametrize("flat", sorted(FLAT_FIELDS))
+def test_the_flat_form_is_refused_saying_how_to_write_it_now(tmp_path, flat):
+    value = "!Robust {}" if flat == "controller" else "0.1"
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(_write(tmp_path, f"{flat}: {value}\n"))
+    msg = str(info.value)
+    group, field = FLAT_FIELDS[flat].split(": {")
+    assert "flat scenario form" in msg and f"'{flat}' as {group}: {{{field.split(':')[0]}: ...}}" in msg
+
+
+def test_the_flat_plant_is_refused_with_its_kind(tmp_path):
+    with pytest.raises(ScenarioError, match=r"'plant' as plant: \{kind: \.\.\.\}"):
+        load_scenario(_write(tmp_path, "plant: exact\n"))
+
+
+def test_replace_refuses_a_flat_name_saying_where_it_lives():
+    with pytest.raises(ValueError, match=r"'duration' is not a Scenario field .*motion: \{duration: \.\.\.\}"):
+        Scenario().replace(duration=0.5)
+
+
+# ------------------------------------------------------------- changed copies and validation
+def test_replace_changes_a_group_in_part_and_shares_nothing():
+    base = Scenario()
+    s = base.replace(motion={"duration": 0.5}, seed=9)
+    assert s.motion.duration == 0.5 and s.motion.amplitude == base.motion.amplitude and s.seed == 9
+    s.motion.path_direction[0] = 0.25  # a copy's lists are its own
+    s.control.law.lambdas[0] = 1.0
+    assert base == Scenario()
+
+
+def test_with_law_keeps_the_shared_settings():
+    s = Scenario().with_law(q_scale=1e3).with_law("adaptive")
+    assert isinstance(s.control.law, Adaptive) and s.control.law.q_scale == 1e3
+    with pytest.raises(ValueError, match="not settings of the 'adaptive' controller"):
+        s.with_law(bounds="interval")
+
+
+def test_a_scenario_changed_by_hand_is_checked_before_it_runs():
+    s = Scenario()
+    s.motion.duration = -1.0  # mutable configs: nothing checks an assignment ...
+    with pytest.raises(ValueError, match="motion.duration must be a positive finite number"):
+        check_before_run(s)  # ... the run does, at its one place
+    s.motion.duration = 0.1
+    s.control.law.q_scale = float("nan")  # a law's own checks run there too
+    with pytest.raises(ValueError, match=r"control.law.q_scale \(!Robust\): q_scale"):
+        s.validate()
+
+
+def test_constructing_a_bad_group_names_its_path():
+    with pytest.raises(ValueError, match="plant.kind must be one of"):
+        Scenario(plant={"kind": "fem"})
+    with pytest.raises(ValueError, match=r"plant has unknown field\(s\) \['kinds'\]"):
+        Scenario(plant={"kinds": "sap"})
+
+
+def test_max_step_size_is_capped_at_the_control_period():
+    s = Scenario(control={"period": 2e-3}, simulator=SimulatorConfig(max_step_size=0.01, accuracy=1e-8))
+    assert s.simulator_config.max_step_size == 2e-3 and s.simulator.max_step_size == 0.01
+    assert Scenario().simulator_config.max_step_size == 1e-3
 
 
 # ------------------------------------------------------------- the paper's scenario
@@ -119,18 +233,37 @@ def test_paper_scenario_is_shipped_and_equals_the_defaults():
     assert load_scenario(path) == Scenario()
 
 
+def _keys(lines):
+    """(dotted path, line index) of every key in a block-style YAML file."""
+    stack, out = [], {}
+    for i, line in enumerate(lines):
+        body = line.split("#", 1)[0].rstrip()
+        if not body.strip() or ":" not in body:
+            continue
+        indent = len(body) - len(body.lstrip())
+        while stack and stack[-1][0] >= indent:
+            stack.pop()
+        key = body.strip().split(":", 1)[0]
+        out[".".join([k for _, k in stack] + [key])] = i
+        stack.append((indent, key))
+    return out
+
+
 def test_paper_scenario_sets_every_field_and_explains_each_one():
     lines = paper_scenario_path().read_text().splitlines()
-    keys = {}
-    for i, line in enumerate(lines):
-        if line.strip() and not line.strip().startswith("#") and ":" in line:
-            keys[line.split(":", 1)[0].strip()] = i
-    inner = [f.name for f in dataclasses.fields(Robust)] + [
-        f.name for f in dataclasses.fields(SimulatorSettings) if f.name != "max_step_size"
-    ]
-    assert sorted(keys) == sorted([f for f in FIELDS if f != "nominal_payload_mass"] + inner)
+    keys = _keys(lines)
+    s = Scenario()
+    expected = {"mechanism", "seed", "sensors"} | set(GROUPS)
+    for group in GROUPS:
+        if group == "sensors":
+            continue  # {}: the plant's own state
+        obj = getattr(s, group)
+        expected |= {f"{group}.{f}" for f in _fields(obj) if f != "start_time"}
+    expected |= {f"control.law.{f}" for f in _fields(Robust())}
+    assert sorted(keys) == sorted(expected)
     for key, i in keys.items():
-        assert lines[i - 1].strip().startswith("#"), f"paper.yaml: no comment above '{key}'"
+        above = lines[i - 1].strip()
+        assert above.startswith("#") or _keys([lines[i - 1]]), f"paper.yaml: no comment above '{key}'"
     text = "\n".join(lines)
     for eq in ("Eq. 111", "Eq. 113", "Eqs. 115-116", "Eqs. 117-119", "Eq. 107"):
         assert eq in text
@@ -145,21 +278,26 @@ def test_paper_scenario_is_in_the_wheels_package_data():
 
 # ----------------------------------------------------------------------- bad files
 BAD = [
-    ("unknown_field", "controller: robust\nbogus_gain: 3\n", "bogus_gain"),
-    ("wrong_type", "time_step: fast\n", "time_step"),
-    ("wrong_int", "seed: 1.5\n", "seed"),
-    ("negative_duration", "duration: -1.0\n", "duration"),
-    ("infinite_q_scale", "controller: !Robust {q_scale: .inf}\n", "q_scale"),
-    ("lambdas_too_short", "controller: !Robust {lambdas: [10, 10, 10, 5, 5]}\n", "lambdas"),
-    ("lambdas_not_a_list", "controller: !Robust {lambdas: 10}\n", "controller"),
-    ("lambdas_not_numbers", "controller: !Stabilizing {lambdas: [10, 10, 10, 5, 5, x]}\n", "controller"),
-    ("law_field_of_another_law", "controller: !ResolvedAcceleration {q_scale: 3}\n", "controller"),
-    ("offset_wrong_length", "initial_offset: [0.0, 0.1]\n", "initial_offset"),
-    ("unknown_controller", "controller: pid\n", "controller"),
-    ("unknown_controller_tag", "controller: !Pid {}\n", "!Pid"),
+    ("unknown_field", "bogus_gain: 3\n", "bogus_gain"),
+    ("unknown_group_field", "motion: {durations: 1}\n", "motion"),
+    ("wrong_type", "plant: {time_step: fast}\n", "plant.time_step"),
+    ("wrong_int", "seed: 1.5\n", "'seed'"),
+    ("negative_duration", "motion: {duration: -1.0}\n", "motion.duration"),
+    ("infinite_q_scale", "control: {law: !Robust {q_scale: .inf}}\n", "q_scale"),
+    ("lambdas_too_short", "control: {law: !Robust {lambdas: [10, 10, 10, 5, 5]}}\n", "control.law.lambdas"),
+    ("lambdas_not_a_list", "control: {law: !Robust {lambdas: 10}}\n", "control.law.lambdas"),
+    ("lambdas_not_numbers", "control: {law: !Stabilizing {lambdas: [10, 10, 10, 5, 5, x]}}\n", "control.law.lambdas"),
+    ("law_field_of_another_law", "control: {law: !ResolvedAcceleration {q_scale: 3}}\n", "control.law"),
+    ("offset_wrong_length", "motion: {initial_offset: [0.0, 0.1]}\n", "motion.initial_offset"),
+    ("unknown_controller", "control: {law: pid}\n", "control.law"),
+    ("unknown_controller_tag", "control: {law: !Pid {}}\n", "!Pid"),
     ("bad_simulator", "simulator: {accuracy: -1}\n", "simulator.accuracy"),
+    ("bad_integrator", "simulator: {integration_scheme: euler4}\n", "simulator.integration_scheme"),
+    ("unknown_simulator_field", "simulator: {accurate: 1}\n", "simulator"),
     ("unknown_mechanism", "mechanism: delta-robot\n", "delta-robot"),
-    ("malformed_yaml", "controller: [robust\n", "not valid YAML"),
+    ("nested_sensor_field", "sensors: {observer: {bandwidth: abc}}\n", "sensors.observer.bandwidth"),
+    ("a_tag_on_a_group", "motion: !Robust {duration: 1}\n", "motion"),
+    ("malformed_yaml", "control: [robust\n", "not valid YAML"),
     ("not_a_mapping", "- 1\n- 2\n", "mapping"),
 ]
 
@@ -171,15 +309,16 @@ def test_bad_file_raises_scenario_error_naming_the_field(tmp_path, text, names):
         load_scenario(path)
     msg = str(info.value)
     assert names in msg
-    assert str(path) in msg
+    assert str(path) in msg and len(msg.splitlines()) == 1
 
 
 def test_the_bad_field_is_named_even_after_good_ones(tmp_path):
     # 1e-3 without a dot is a string to PyYAML but a float to Drake's loader: it must
     # not be blamed for the bad field after it.
-    path = _write(tmp_path, "time_step: 1e-3\namplitude: 0.1\nseed: many\n")
+    path = _write(tmp_path, "plant: {time_step: 1e-3}\nmotion: {amplitude: 0.1}\nseed: many\n")
     with pytest.raises(ScenarioError, match="'seed'"):
         load_scenario(path)
+    assert load_scenario(_write(tmp_path, "plant: {time_step: 1e-3}\n")).plant.time_step == 1e-3
 
 
 def test_missing_file(tmp_path):
@@ -211,18 +350,21 @@ def test_cli_missing_scenario_in_a_real_process(tmp_path):
 
 
 def test_cli_runs_a_scenario_file_and_options_override_it(tmp_path, capsys):
-    path = _write(tmp_path, "controller: stabilizing\nduration: 0.3\npayload_error: -0.1\nseed: 7\n")
+    path = _write(tmp_path, "control: {law: !Stabilizing {}}\nmotion: {duration: 0.3}\npayload: {error: -0.1}\n"
+                            "seed: 7\n")
     out = tmp_path / "run"
-    assert main(["simulate", "--scenario", str(path), "--duration", "0.05", "--out", str(out)]) == 0
+    assert main(["simulate", "--scenario", str(path), "--duration", "0.05", "--scenario-text",
+                 "{motion: {amplitude: 0.1}}", "--out", str(out)]) == 0
     assert capsys.readouterr().out.startswith("stabilizing:")
     saved = json.loads((out / "metrics.json").read_text())["scenario"]
-    assert saved["controller"]["law"] == "stabilizing"
-    assert saved["payload_error"] == -0.1 and saved["seed"] == 7
-    assert saved["duration"] == 0.05  # the option wins over the file's 0.3
-    assert saved["controller"]["q_scale"] == Stabilizing().q_scale
+    assert saved["control"]["law"]["law"] == "stabilizing"
+    assert saved["payload"]["error"] == -0.1 and saved["seed"] == 7
+    assert saved["motion"]["duration"] == 0.05  # the option wins over the file's 0.3
+    assert saved["motion"]["amplitude"] == 0.1  # --scenario-text on top of the file
+    assert saved["control"]["law"]["q_scale"] == Stabilizing().q_scale
 
 
 def test_sensors_round_trip_through_yaml(tmp_path):
-    s = Scenario(plant="exact", sensors=Sensors(counts_per_revolution=4096, noise=1e-6, velocity="filtered",
-                                                filter_time=0.01))
+    s = Scenario(plant={"kind": "exact"}, sensors=Sensors(counts_per_revolution=4096, noise=1e-6,
+                                                          velocity="filtered", filter_time=0.01))
     assert load_scenario(_write(tmp_path, dump_scenario(s))) == s

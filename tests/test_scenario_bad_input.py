@@ -12,25 +12,32 @@ import sys
 import typing
 
 import pytest
+from pydrake.systems.analysis import SimulatorConfig
 
 from mami_drake.cli import main
 from mami_drake.control.laws import LAWS
+from mami_drake.scenario import ControlConfig
 from mami_drake.simulation import Scenario
 
 VALUES = [".nan", "-1", "0", "1.0e+300", "abc", ".inf"]
-RUN = "duration: 0.02\n"  # a case that runs lasts 20 control periods
+RUN = ("motion", "duration", "0.02")  # a case that runs lasts 20 control periods
 
 
 def _leaves(cls=Scenario, path=(), tag=None):
-    """(path, type, default, law tag) of every scalar or list field, nested settings opened."""
+    """(path, type, default, law tag) of every scalar or list field, groups and nested settings
+    opened, every law's settings under control.law."""
+    if cls is SimulatorConfig:
+        for f in SimulatorConfig.__fields__:
+            yield (*path, f.name), f.type, getattr(SimulatorConfig(), f.name), tag
+        return
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         tp = hints[f.name]
         default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
-        if cls is Scenario and f.name == "controller":
+        if cls is ControlConfig and f.name == "law":
             for law in LAWS.values():
-                yield from _leaves(law, ("controller",), f"!{law.__name__}")
-        elif dataclasses.is_dataclass(tp):
+                yield from _leaves(law, (*path, "law"), f"!{law.__name__}")
+        elif dataclasses.is_dataclass(tp) or tp is SimulatorConfig:
             yield from _leaves(tp, (*path, f.name), tag)
         else:
             yield (*path, f.name), tp, default, tag
@@ -39,17 +46,34 @@ def _leaves(cls=Scenario, path=(), tag=None):
 LEAVES = list(_leaves())
 
 
-def _entry(path, tag, value: str) -> str:
-    text = f"{{{path[-1]}: {value}}}"
-    for i, key in reversed(list(enumerate(path[:-1]))):
-        text = f"{{{key}: {tag + ' ' if i == 0 and tag else ''}{text}}}"
-    return text[1:-1] + "\n"
+def _entry(path, tag, value: str, run: bool = True) -> str:
+    """A scenario file setting ``path`` to ``value`` (and, with ``run``, motion.duration to
+    RUN's, unless that is the field), nested mappings in flow style, the law's tag at law."""
+    tree: dict = {}
+    if run and path != RUN[:2]:
+        tree.setdefault(RUN[0], {})[RUN[1]] = RUN[2]
+    node = tree
+    for key in path[:-1]:
+        node = node.setdefault(key, {})
+    node[path[-1]] = value
+
+    def text(node, keys):
+        items = []
+        for k, v in node.items():
+            if isinstance(v, dict):
+                prefix = f"{tag} " if tag and (*keys, k) == ("control", "law") else ""
+                items.append(f"{k}: {prefix}{text(v, (*keys, k))}")
+            else:
+                items.append(f"{k}: {v}")
+        return "{" + ", ".join(items) + "}"
+
+    return text(tree, ())[1:-1] + "\n"
 
 
 def _cases():
     for path, tp, default, tag in LEAVES:
         name = ".".join(path) + (f"[{tag}]" if tag else "")
-        if typing.get_origin(tp) is tuple:
+        if typing.get_origin(tp) is list:
             rest = ", ".join(repr(float(v)) for v in default[1:])
             values = [f"[{v}, {rest}]" for v in VALUES] + [f"[{rest}]", "1.0"]  # + wrong length, a scalar
         else:
@@ -61,24 +85,28 @@ def _cases():
 CASES = list(_cases())
 
 MEANINGFUL = {
-    ("payload_error", "0"): "the exact payload",
-    ("amplitude", "0"): "no motion: the plate held at home",
+    ("payload.error", "0"): "the exact payload",
+    ("motion.amplitude", "0"): "no motion: the plate held at home",
     ("seed", "0"): "a seed like any other",
     ("sensors.noise", "0"): "noiseless encoders",
-    ("payload_step", "0"): "no step",
-    ("torque_limit_macro", "1.0e+300"): "no limit", ("torque_limit_macro", ".inf"): "no limit",
-    ("torque_limit_micro", "1.0e+300"): "no limit", ("torque_limit_micro", ".inf"): "no limit",
+    ("payload.step", "0"): "no step",
+    ("limits.torque_macro", "1.0e+300"): "no limit", ("limits.torque_macro", ".inf"): "no limit",
+    ("limits.torque_micro", "1.0e+300"): "no limit", ("limits.torque_micro", ".inf"): "no limit",
     ("simulator.accuracy", "1.0e+300"): "the integrator's coarsest setting (its step limit still holds)",
-    ("initial_offset", "[0, 0.0, 0.0]"): "no offset: the default",
-    ("initial_offset", "[-1, 0.0, 0.0]"): "a pose 1 m off in -x, still reachable (a large initial error)",
-    ("path_direction", "[0, 1.0, 0.0]"): "a motion along y",
-    ("path_direction", "[-1, 1.0, 0.0]"): "the paper's motion mirrored in x",
-    ("controller.estimator.forgetting_time", "1.0e+300"): "no forgetting: plain least squares",
-    ("controller.estimator.min_excitation", "1.0e+300"): "never excited: the declared set's radius throughout",
-    ("controller.estimator.confidence", "1.0e+300"): "the radius capped at the declared set's",
-    ("controller.estimator.radius_floor", "1.0e+300"): "the radius capped at the declared set's",
-    ("controller.estimator.change_time", "1.0e+300"): "no change test: its average never moves",
-    ("controller.estimator.change_sigmas", "1.0e+300"): "no change test: a threshold never reached",
+    ("simulator.max_step_size", "1.0e+300"): "capped at the control period (Scenario.simulator_config)",
+    ("simulator.start_time", "0"): "the default: a run starts at t = 0",
+    ("simulator.target_realtime_rate", "0"): "the default: as fast as possible",
+    ("simulator.target_realtime_rate", "1.0e+300"): "a pace no run reaches: as fast as possible",
+    ("motion.initial_offset", "[0, 0.0, 0.0]"): "no offset: the default",
+    ("motion.initial_offset", "[-1, 0.0, 0.0]"): "a pose 1 m off in -x, still reachable (a large initial error)",
+    ("motion.path_direction", "[0, 1.0, 0.0]"): "a motion along y",
+    ("motion.path_direction", "[-1, 1.0, 0.0]"): "the paper's motion mirrored in x",
+    ("control.law.estimator.forgetting_time", "1.0e+300"): "no forgetting: plain least squares",
+    ("control.law.estimator.min_excitation", "1.0e+300"): "never excited: the declared set's radius throughout",
+    ("control.law.estimator.confidence", "1.0e+300"): "the radius capped at the declared set's",
+    ("control.law.estimator.radius_floor", "1.0e+300"): "the radius capped at the declared set's",
+    ("control.law.estimator.change_time", "1.0e+300"): "no change test: its average never moves",
+    ("control.law.estimator.change_sigmas", "1.0e+300"): "no change test: a threshold never reached",
 }
 """(field, value) -> why it is a run, not an error."""
 
@@ -92,8 +120,8 @@ NAMED_AS = {
 def test_every_field_is_catalogued_and_no_entry_is_stale():
     names = {".".join(p) for p, *_ in LEAVES}
     # The walk finds the nested settings and every law's (not only the top level).
-    assert {"sensors.noise", "simulator.accuracy", "controller.q_scale", "controller.estimator.confidence",
-            "controller.lambda_e", "path_direction"} <= names
+    assert {"sensors.noise", "simulator.accuracy", "control.law.q_scale", "control.law.estimator.confidence",
+            "control.law.lambda_e", "motion.path_direction", "simulator.publish_every_time_step"} <= names
     assert {f for f, _ in MEANINGFUL} <= names
     assert len(CASES) >= 6 * len(LEAVES)
 
@@ -108,7 +136,7 @@ def _run(tmp_path, text, capsys):
 @pytest.mark.parametrize("path, tag, value", CASES)
 def test_each_field_value_is_a_run_or_a_one_line_error_naming_it(path, tag, value, tmp_path, capsys):
     field = ".".join(path)
-    rc, err = _run(tmp_path, (RUN if field != "duration" else "") + _entry(path, tag, value), capsys)
+    rc, err = _run(tmp_path, _entry(path, tag, value), capsys)
     if (field, value) in MEANINGFUL:
         assert rc == 0, err
         return
@@ -119,25 +147,29 @@ def test_each_field_value_is_a_run_or_a_one_line_error_naming_it(path, tag, valu
 
 
 MALFORMED = [
-    ("syntax", "controller: [robust\n", "not valid YAML"),
-    ("bad_indentation", "duration: 1\n  seed: 2\n", "not valid YAML"),
-    ("repeated_key", "duration: 1.0\nduration: 2.0\n", "duration"),
+    ("syntax", "control: [robust\n", "not valid YAML"),
+    ("bad_indentation", "motion: {duration: 1}\n  seed: 2\n", "not valid YAML"),
+    ("repeated_key", "motion: {duration: 1.0}\nmotion: {duration: 2.0}\n", "motion"),
+    ("repeated_nested_key", "motion: {duration: 1.0, duration: 2.0}\n", "duration"),
     ("not_a_mapping", "- 1\n- 2\n", "mapping"),
     ("a_scalar_file", "42\n", "mapping"),
     ("unknown_field", "bogus: 1\n", "bogus"),
+    ("unknown_group_field", "plant: {bogus: 1}\n", "bogus"),
     ("unknown_nested_field", "sensors: {bogus: 1}\n", "bogus"),
-    ("unknown_law_field", "controller: !Robust {bogus: 1}\n", "bogus"),
-    ("unknown_estimator_field", "controller: !Adaptive {estimator: {bogus: 1}}\n", "bogus"),
+    ("unknown_law_field", "control: {law: !Robust {bogus: 1}}\n", "bogus"),
+    ("unknown_estimator_field", "control: {law: !Adaptive {estimator: {bogus: 1}}}\n", "bogus"),
     ("settings_not_a_mapping", "sensors: 3\n", "sensors"),
+    ("group_not_a_mapping", "motion: 3\n", "motion"),
     ("simulator_a_list", "simulator: [1, 2]\n", "simulator"),
-    ("estimator_a_scalar", "controller: !Adaptive {estimator: 3}\n", "estimator"),
-    ("controller_a_number", "controller: 5\n", "controller"),
-    ("controller_a_list", "controller: !Robust [1, 2]\n", "controller"),
-    ("controller_unknown_tag", "controller: !Pid {}\n", "!Pid"),
-    ("scalar_field_a_list", "duration: [1, 2]\n", "duration"),
+    ("estimator_a_scalar", "control: {law: !Adaptive {estimator: 3}}\n", "estimator"),
+    ("controller_a_number", "control: {law: 5}\n", "control.law"),
+    ("controller_a_list", "control: {law: !Robust [1, 2]}\n", "control.law"),
+    ("controller_unknown_tag", "control: {law: !Pid {}}\n", "!Pid"),
+    ("scalar_field_a_list", "motion: {duration: [1, 2]}\n", "motion.duration"),
     ("scalar_field_a_mapping", "mechanism: {a: 1}\n", "mechanism"),
-    ("list_field_a_mapping", "initial_offset: {a: 1}\n", "initial_offset"),
-    ("list_of_lists", "initial_offset: [[0], [0], [0]]\n", "initial_offset"),
+    ("list_field_a_mapping", "motion: {initial_offset: {a: 1}}\n", "motion.initial_offset"),
+    ("list_of_lists", "motion: {initial_offset: [[0], [0], [0]]}\n", "motion.initial_offset"),
+    ("the_flat_form", "duration: 1.0\n", "motion: {duration: ...}"),
 ]
 
 
@@ -152,17 +184,19 @@ def test_malformed_file_is_a_one_line_error(text, names, tmp_path, capsys):
 # nested settings field, a law's field, a nested law field) and a malformed file, through a real
 # process: exit 2, one line naming the field, no traceback.
 SUBPROCESS = [
-    ("duration: -1\n", "duration"),
-    ("torque_limit_macro: .nan\n", "torque_limit_macro"),
+    ("motion: {duration: -1}\n", "motion.duration"),
+    ("limits: {torque_macro: .nan}\n", "limits.torque_macro"),
     ("seed: 1.0e+300\n", "seed"),
-    ("plant: abc\n", "plant"),
-    ("hold_compensation: abc\n", "hold_compensation"),
-    ("initial_offset: [.inf, 0, 0]\n", "initial_offset"),
-    ("sensors: {filter_time: 0}\n", "filter_time"),
-    ("controller: !Robust {q_scale: abc}\n", "q_scale"),
-    ("controller: !Adaptive {estimator: {confidence: -1}}\n", "confidence"),
-    ("controller: !Robust {lambdas: 10}\n", "lambdas"),
-    ("duration: 1.0\nduration: 2.0\n", "duration"),
+    ("plant: {kind: abc}\n", "plant.kind"),
+    ("control: {hold_compensation: abc}\n", "control.hold_compensation"),
+    ("motion: {initial_offset: [.inf, 0, 0]}\n", "motion.initial_offset"),
+    ("sensors: {filter_time: 0}\n", "sensors.filter_time"),
+    ("control: {law: !Robust {q_scale: abc}}\n", "control.law.q_scale"),
+    ("control: {law: !Adaptive {estimator: {confidence: -1}}}\n", "confidence"),
+    ("control: {law: !Robust {lambdas: 10}}\n", "control.law.lambdas"),
+    ("simulator: {use_error_control: maybe}\n", "simulator.use_error_control"),
+    ("motion: {duration: 1.0}\nmotion: {duration: 2.0}\n", "motion"),
+    ("duration: 1.0\n", "motion: {duration: ...}"),
 ]
 
 

@@ -38,22 +38,24 @@ def test_measure_quantizes_and_differences():
 @pytest.mark.parametrize("controller", ["robust", "adaptive"])
 def test_compiled_and_python_sensor_paths_agree(velocity, controller):
     sensors = Sensors(counts_per_revolution=RES, noise=1e-6, velocity=velocity)
-    base = Scenario(controller=controller, plant="exact", sensors=sensors, duration=0.2)
+    base = Scenario(control={"law": controller}, plant={"kind": "exact"}, motion={"duration": 0.2}, sensors=sensors)
     a = simulate(base).log
-    b = simulate(base.replace(controller_backend="python")).log
+    b = simulate(base.replace(control={"backend": "python"})).log
     # rounding of the kernel against the reference, over 200 periods (tests/test_kernels.py)
     np.testing.assert_allclose(a["phi"], b["phi"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(a["torque"], b["torque"], rtol=0, atol=1e-9 * np.max(np.abs(b["torque"])))
 
 
 def test_the_controller_reads_the_measured_state_not_the_plants():
-    perfect = simulate(Scenario(plant="exact", duration=0.2)).log
-    coarse = simulate(Scenario(plant="exact", duration=0.2, sensors=Sensors(counts_per_revolution=4096))).log
+    perfect = simulate(Scenario(plant={"kind": "exact"}, motion={"duration": 0.2})).log
+    coarse = simulate(Scenario(plant={"kind": "exact"}, motion={"duration": 0.2},
+                               sensors=Sensors(counts_per_revolution=4096))).log
     assert np.max(np.abs(coarse["torque"] - perfect["torque"])) > 1e-3
 
 
 def test_noise_is_seeded_and_reproducible():
-    s = Scenario(plant="exact", duration=0.1, sensors=Sensors(noise=1e-5, velocity="filtered"), seed=3)
+    s = Scenario(plant={"kind": "exact"}, motion={"duration": 0.1}, sensors=Sensors(noise=1e-5, velocity="filtered"),
+                 seed=3)
     a, b = simulate(s).log, simulate(s).log
     np.testing.assert_array_equal(a["torque"], b["torque"])
     c = simulate(s.replace(seed=4)).log
@@ -64,7 +66,7 @@ def test_noise_is_seeded_and_reproducible():
 
 def test_sensors_need_the_sampled_controller():
     with pytest.raises(ValueError, match="encoder models need the sampled controller"):
-        Scenario(sensors=Sensors(counts_per_revolution=RES), controller_backend="reference")
+        Scenario(control={"backend": "reference"}, sensors=Sensors(counts_per_revolution=RES))
 
 
 @pytest.mark.parametrize(

@@ -25,11 +25,13 @@ from mami_drake.trajectories import (
     planned_conditioning,
 )
 
-ALONG_Y = dict(path_direction=(0.0, 1.0, 0.0))
-NEAR = Scenario(plant="exact", amplitude=0.4, frequency=0.35, duration=1.6, **ALONG_Y)
+ALONG_Y = [0.0, 1.0, 0.0]
+NEAR = Scenario(plant={"kind": "exact"},
+                motion={"amplitude": 0.4, "frequency": 0.35, "duration": 1.6, "path_direction": ALONG_Y})
 """Out to y = 0.8 m at t = 1.43 s (1/kappa 0.075) and a little back; its feedforward is within
 the limits (191 of 250 N m macro, 6.9 of 8 N m micro)."""
-PAST = Scenario(plant="exact", amplitude=0.46, frequency=0.25, duration=2.0, **ALONG_Y)
+PAST = Scenario(plant={"kind": "exact"},
+                motion={"amplitude": 0.46, "frequency": 0.25, "duration": 2.0, "path_direction": ALONG_Y})
 """Out to y = 0.92 m (1/kappa 0.025), still inside the workspace and within the torque limits."""
 
 
@@ -82,7 +84,7 @@ def test_the_near_path_is_above_the_threshold_and_the_past_one_below():
 
 @pytest.mark.parametrize("law", [Robust(bounds="interval"), Adaptive()], ids=["robust", "adaptive"])
 def test_the_near_singular_path_is_survived_on_the_exact_plant(law):
-    r = simulate(NEAR.replace(controller=law))
+    r = simulate(NEAR.with_law(law))
     e = np.linalg.norm(r.log["e"][:, :2], axis=1)
     # On the paper's path the same laws peak at 0.88 mm (robust, interval bounds) and 8.4 um
     # (adaptive) (README fault table); near the singular pose the error stays within 1.5 times
@@ -106,6 +108,7 @@ def test_cli_refuses_the_past_path_up_front_in_one_line(tmp_path, capsys):
 
 def test_a_scenario_file_selects_the_path(tmp_path, capsys):
     path = tmp_path / "s.yaml"
-    path.write_text("plant: exact\npath_direction: [0.0, 1.0, 0.0]\namplitude: 0.46\nfrequency: 0.25\n")
+    path.write_text("plant: {kind: exact}\n"
+                    "motion: {path_direction: [0.0, 1.0, 0.0], amplitude: 0.46, frequency: 0.25}\n")
     assert main(["simulate", "--scenario", str(path), "--out", str(tmp_path / "out")]) == 2
     assert "singular pose" in capsys.readouterr().err

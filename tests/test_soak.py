@@ -14,7 +14,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def soak():
-    return simulate(Scenario(duration=60.0))
+    return simulate(Scenario(motion={"duration": 60.0}))
 
 
 def test_the_error_stays_bounded(soak):
@@ -50,7 +50,7 @@ def test_the_log_grows_with_the_duration_and_memory_stays_flat(soak):
     from mami_drake.simulation import build_diagram, make_simulator, set_initial_state
 
     assert len(soak.log["t"]) == 60001  # one sample per control period
-    s = Scenario(duration=60.0)
+    s = Scenario(motion={"duration": 60.0})
     built = build_diagram(s)
     simulator = make_simulator(built, s)
     set_initial_state(built, simulator.get_mutable_context(), s)

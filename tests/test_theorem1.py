@@ -45,16 +45,16 @@ epsilon_o > 1 of Eq. 92), where the bound decays from V0 instead of rising to it
 OFFSET_Q_SCALE = 1e3
 
 CASES = {
-    "paper": Scenario(duration=DURATION),  # section 3.4: +20 % payload, oracle bounds
-    "offset": Scenario(duration=DURATION, initial_offset=OFFSET).replace(q_scale=OFFSET_Q_SCALE),
-    "minus20": Scenario(duration=DURATION, payload_error=-0.2),
-    "interval_plus20": Scenario(duration=DURATION).replace(bounds="interval"),
-    "interval_minus20": Scenario(duration=DURATION, payload_error=-0.2).replace(bounds="interval"),
+    "paper": Scenario(motion={"duration": DURATION}),  # section 3.4: +20 % payload, oracle bounds
+    "offset": Scenario(motion={"duration": DURATION, "initial_offset": OFFSET}).with_law(q_scale=OFFSET_Q_SCALE),
+    "minus20": Scenario(motion={"duration": DURATION}, payload={"error": -0.2}),
+    "interval_plus20": Scenario(motion={"duration": DURATION}).with_law(bounds="interval"),
+    "interval_minus20": Scenario(motion={"duration": DURATION}, payload={"error": -0.2}).with_law(bounds="interval"),
 }
 PLANTS = {
-    "sap": dict(plant="sap"),
-    "exact_continuous": dict(plant="exact", controller_sampling="continuous"),
-    "exact_sampled": dict(plant="exact", controller_sampling="sampled"),
+    "sap": dict(plant={"kind": "sap"}),
+    "exact_continuous": dict(plant={"kind": "exact"}, control={"sampling": "continuous"}),
+    "exact_sampled": dict(plant={"kind": "exact"}, control={"sampling": "sampled"}),
 }
 
 V_RTOL = {"sap": 0.0, "exact_continuous": 1e-6, "exact_sampled": 0.0}
@@ -91,10 +91,10 @@ def _analyse(key: tuple[str, str]) -> dict:
     log = res.log
     nominal = MamiModel(ModelParameters())
     m_nom = nominal.payload_mass
-    if s.controller.bounds == "interval":
-        masses = m_nom * (1.0 + MASS_STEPS * s.controller.relative_mass_uncertainty / 4.0)
+    if s.control.law.bounds == "interval":
+        masses = m_nom * (1.0 + MASS_STEPS * s.control.law.relative_mass_uncertainty / 4.0)
     else:
-        masses = np.array([m_nom * (1.0 + s.payload_error)])
+        masses = np.array([m_nom * (1.0 + s.payload.error)])
     plants = [MamiModel(ModelParameters(plate_mass=float(m))) for m in masses]
     n = len(log["t"])
     lam_min_s = np.empty((len(masses), n))
@@ -190,7 +190,7 @@ def test_offset_case_starts_on_the_second_branch_and_decays(runs, plant):
     assert check.V_max == pytest.approx(check.V0, rel=1e-9)  # V never rises above its start
     # after 1 s V has fallen below its own bound's value by a factor >= 5 (bound: 6.1 v_ult,
     # measured V: 0.84 v_ult on the exact plant)
-    assert check.V_final < 0.2 * v_bound(s.duration, check.V0, 0.0, c.delta_m)
+    assert check.V_final < 0.2 * v_bound(s.motion.duration, check.V0, 0.0, c.delta_m)
 
 
 @pytest.mark.slow
@@ -209,10 +209,10 @@ def test_bound_functions_valid_at_every_step(runs, key):
     ab = alpha * beta
     worst_o = np.min(ab[None, :] * (1.0 + BOUND_RTOL) + 1e-12 - r["lt_omega"])
     assert worst_o >= 0.0, worst_o
-    if s.controller.bounds == "interval":
-        np.testing.assert_allclose(alpha, 1.0 / (1.0 + s.controller.relative_mass_uncertainty), rtol=1e-15)
+    if s.control.law.bounds == "interval":
+        np.testing.assert_allclose(alpha, 1.0 / (1.0 + s.control.law.relative_mass_uncertainty), rtol=1e-15)
         # the set's bounds are conservative, not void: the true plant uses a fraction of them
-        true_k = 4 if s.payload_error > 0 else -4
+        true_k = 4 if s.payload.error > 0 else -4
         j = int(np.flatnonzero(MASS_STEPS == true_k)[0])
         busy = ab > 1e-9
         use = r["lt_omega"][j][busy] / ab[busy]

@@ -27,12 +27,12 @@ def test_defaults_come_from_the_mechanism():
     assert load_mechanism("serial").default_torque_limits == (math.inf, math.inf)
     limits = Scenario().torque_limits(load_mechanism("parallel"))
     np.testing.assert_array_equal(limits, [250.0] * 3 + [8.0] * 3)
-    limits = Scenario(torque_limit_micro=math.inf).torque_limits(load_mechanism("parallel"))
+    limits = Scenario(limits={"torque_micro": math.inf}).torque_limits(load_mechanism("parallel"))
     np.testing.assert_array_equal(limits, [250.0] * 3 + [math.inf] * 3)
 
 
 def test_the_paper_run_never_reaches_the_default_limits():
-    r = simulate(Scenario(plant="exact"))
+    r = simulate(Scenario(plant={"kind": "exact"}))
     assert r.metrics["time_in_saturation_s"] == 0.0
     assert not r.log["saturated"].any()
     # the margin the defaults were sized with: the paper's peaks are about half the limits
@@ -43,7 +43,7 @@ def test_the_paper_run_never_reaches_the_default_limits():
 def test_minimum_torque_law_saturates_its_micro_joints_and_voids_theorem_1():
     from mami_drake.analysis import check_lyapunov_log
 
-    s = Scenario(controller="minimum_torque", duration=0.3)
+    s = Scenario(control={"law": "minimum_torque"}, motion={"duration": 0.3})
     r = simulate(s)
     assert r.metrics["time_in_saturation_micro_s"] > 0.1
     assert r.metrics["time_in_saturation_macro_s"] == 0.0
@@ -58,8 +58,8 @@ def test_estimator_regresses_on_the_applied_torque(backend):
     """Anti-windup: 122 N m is above the plan's feedforward (119 N m) and below what the law
     commands at the start (126 N m), so the macro joints saturate for ~0.1 s; the estimate
     still converges to the true payload, being fitted to the torque the plant received."""
-    s = Scenario(controller="adaptive", plant="exact", torque_limit_macro=122.0, duration=0.5,
-                 controller_backend=backend)
+    s = Scenario(control={"law": "adaptive", "backend": backend}, plant={"kind": "exact"},
+                 limits={"torque_macro": 122.0}, motion={"duration": 0.5})
     r = simulate(s)
     assert r.metrics["time_in_saturation_macro_s"] > 0.05
     true = float(r.log["payload_mass_true"])
@@ -80,22 +80,22 @@ def test_the_saturation_sits_inside_the_sampled_controller():
     assert "torque_limits" not in names(Scenario())
     np.testing.assert_array_equal(built.sampled_controller.torque_limits, built.torque_limits)
     assert np.all(np.isfinite(built.torque_limits))
-    assert "torque_limits" in names(Scenario(controller_backend="reference"))
-    unlimited = Scenario(controller_backend="reference", torque_limit_macro=math.inf, torque_limit_micro=math.inf)
+    assert "torque_limits" in names(Scenario(control={"backend": "reference"}))
+    unlimited = Scenario(control={"backend": "reference"}, limits={"torque_macro": math.inf, "torque_micro": math.inf})
     assert "torque_limits" not in names(unlimited)
 
 
 def test_a_limit_changes_the_motion_it_binds():
-    base = Scenario(plant="exact", duration=0.2)
+    base = Scenario(plant={"kind": "exact"}, motion={"duration": 0.2})
     free = simulate(base).log
-    tight = simulate(base.replace(torque_limit_macro=122.0)).log  # above the plan's 119 N m
+    tight = simulate(base.replace(limits={"torque_macro": 122.0})).log  # above the plan's 119 N m
     assert np.max(np.abs(free["phi"] - tight["phi"])) > 1e-4
 
 
 @pytest.mark.parametrize("value", [0.0, -1.0, math.nan, True, "10"])
 def test_bad_limits_are_refused(value):
-    with pytest.raises(ValueError, match="torque_limit_macro must be a positive number"):
-        Scenario(torque_limit_macro=value)
+    with pytest.raises(ValueError, match="limits.torque_macro must be a positive number"):
+        Scenario(limits={"torque_macro": value})
 
 
 def test_cli_limit_options(tmp_path, capsys):
@@ -109,7 +109,7 @@ def test_a_motion_the_actuators_cannot_follow_is_refused_up_front(tmp_path, caps
     from mami_drake.trajectories import InfeasibleMotion
 
     with pytest.raises(InfeasibleMotion, match=r"needs .* N m at leg1_large_joint \(limit 250 N m\)"):
-        simulate(Scenario(frequency=20.0, duration=0.2))
+        simulate(Scenario(motion={"frequency": 20.0, "duration": 0.2}))
     assert main(["simulate", "--frequency", "20", "--duration", "0.2", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "the planned motion needs" in err
@@ -130,7 +130,7 @@ def test_a_run_longer_than_the_limit_is_refused_up_front(capsys):
     from mami_drake.simulation import MAX_DURATION
 
     with pytest.raises(ValueError, match="is longer than the limit"):
-        Scenario(duration=2 * MAX_DURATION)
+        Scenario(motion={"duration": 2 * MAX_DURATION})
     assert main(["simulate", "--duration", "1e9", "--time-step", "1", "--out", "x"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
@@ -145,7 +145,7 @@ def test_a_payload_outside_the_declared_set_is_said(tmp_path, capsys):
     m = json.loads((out / "metrics.json").read_text())
     assert m["payload_within_declared_set"] is False
     assert m["lyapunov_check"]["verdict"].startswith("void") and not m["lyapunov_check"]["assumptions_hold"]
-    assert Scenario(controller="robust").payload_within_declared_set is None  # oracle: no declared set
+    assert Scenario(control={"law": "robust"}).payload_within_declared_set is None  # oracle: no declared set
 
 
 def test_the_exact_plant_refuses_a_joint_past_its_range(tmp_path, capsys):
@@ -153,10 +153,11 @@ def test_the_exact_plant_refuses_a_joint_past_its_range(tmp_path, capsys):
     SAP holds them there; the exact plant, which has none, stops the run naming the joint."""
     from mami_drake.plants.exact import JointLimitExceeded
 
-    s = Scenario(controller="adaptive", plant="exact", initial_offset=(0.05, 0.0, 0.1), duration=0.5)
+    s = Scenario(control={"law": "adaptive"}, plant={"kind": "exact"}, motion={"initial_offset": (0.05, 0.0, 0.1),
+                                                                               "duration": 0.5})
     with pytest.raises(JointLimitExceeded, match=r"small_joint reached .* outside its range \[-0.5, 0.5\] rad"):
         simulate(s)
-    sap = simulate(s.replace(plant="sap"))
+    sap = simulate(s.replace(plant={"kind": "sap"}))
     assert sap.metrics["peak_small_joint_excursion"] <= 0.5 + 1e-3  # SAP's stop (its compliance)
     assert main(["simulate", "--controller", "adaptive", "--plant", "exact", "--initial-offset", "0.05,0,0.1",
                  "--duration", "0.5", "--out", str(tmp_path)]) == 2

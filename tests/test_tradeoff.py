@@ -12,7 +12,7 @@ from mami_drake.studies.tradeoff import recommended_scale, run_tradeoff, tradeof
 
 # 0.3 s at 1 kHz, +20 % payload: long enough for the robust term to act (beta ~ 5-10) and, at
 # s = 1e6, to saturate; short enough for a test (~1 s of simulation in all).
-BASE = Scenario(duration=0.3)
+BASE = Scenario(motion={"duration": 0.3})
 SCALES = (1e3, 1e6)
 
 
