@@ -59,7 +59,7 @@ def test_simulate_writes_log_metrics_and_plot(tmp_path, capsys):
         "wall_time_s",
     ):
         assert np.isfinite(metrics[key]), key
-    ctrl = metrics["scenario"]["controller"]
+    ctrl = metrics["scenario"]["control"]["law"]
     assert ctrl["bounds"] == "interval" and ctrl["q_scale"] == 1e4
     np.testing.assert_allclose(metrics["peak_error_x"], np.max(np.abs(log["e"][:, 0])))
     assert (out / "run.png").stat().st_size > 10_000
@@ -120,7 +120,7 @@ def test_exact_plant_options_reach_the_scenario(tmp_path):
                "--integrator-accuracy", "1e-7", "--duration", "0.1", "--out", str(out)])
     assert rc == 0
     scenario = json.loads((out / "metrics.json").read_text())["scenario"]
-    assert (scenario["plant"], scenario["controller_sampling"], scenario["simulator"]["accuracy"]) == (
+    assert (scenario["plant"]["kind"], scenario["control"]["sampling"], scenario["simulator"]["accuracy"]) == (
         "exact", "continuous", 1e-7)
 
 

@@ -58,7 +58,7 @@ def test_diagram_and_html_files_are_checked_before_the_run(tmp_path, monkeypatch
 
 VECTOR_OPTIONS = {
     "simulate": (["simulate", "--path-direction", "-1,-1,0", "--initial-offset", "-0.001,0,0", "--out", "X"],
-                 dict(motion={"path_direction": [-1.0, -1.0, 0.0], "initial_offset": [-0.001, 0.0, 0.0]})),
+                 dict(path_direction=(-1.0, -1.0, 0.0), initial_offset=(-0.001, 0.0, 0.0))),
     "montecarlo": (["montecarlo", "--runs", "1", "--max-offset", "-0.001,0,0", "--out", "X"],
                    dict(max_offset=(-0.001, 0.0, 0.0))),
     "tradeoff": (["tradeoff", "--scales", "-1e4,2e4", "--time-steps", "-1e-3", "--payload-errors", "-0.2,0.2",
@@ -75,7 +75,7 @@ def test_negative_numbers_work_in_every_vector_option(command):
         assert getattr(args, name) == value, name
     if command == "simulate":
         s = _scenario_from_args(args)
-        assert s.motion.path_direction == (-1.0, -1.0, 0.0) and s.motion.initial_offset == (-0.001, 0.0, 0.0)
+        assert s.motion.path_direction == [-1.0, -1.0, 0.0] and s.motion.initial_offset == [-0.001, 0.0, 0.0]
     # every option that takes comma-separated numbers is covered here
     covered = {a for argv, _ in VECTOR_OPTIONS.values() for a in argv if a.startswith("--")} - {"--runs", "--out"}
     assert covered == cli._VECTOR_OPTIONS
@@ -104,18 +104,20 @@ def test_scenario_text_goes_on_top_of_the_file_and_under_the_shortcuts(tmp_path,
     from mami_drake.scenario import paper_scenario_path
 
     argv = ["simulate", "--scenario", str(paper_scenario_path()),
-            "--scenario-text", "{plant: exact, simulator: {accuracy: 1.0e-9}, controller: !Robust {bounds: interval}}",
+            "--scenario-text",
+            "{plant: {kind: exact}, simulator: {accuracy: 1.0e-9}, control: {law: !Robust {bounds: interval}}}",
             "--q-scale", "1e4", "--out", "X"]
     s = _scenario_from_args(build_parser().parse_args(argv))
     assert s.plant.kind == "exact" and s.simulator.accuracy == 1e-9
     assert s.simulator.integration_scheme == "runge_kutta3"  # a nested mapping sets only what it names
     assert s.control.law.bounds == "interval" and s.control.law.q_scale == 1e4  # the shortcut on top
+    assert s.plant.time_step == 1e-3 and s.control.law.form == "weighted"  # the file's, kept
     s = _scenario_from_args(build_parser().parse_args([*argv[:-4], "--plant", "sap", "--out", "X"]))
     assert s.plant.kind == "sap"
     # a bad field: one line naming the option and the field, exit 2, before any run
     assert main(["simulate", "--scenario-text", "{simulator: {acuracy: 1}}", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "--scenario-text" in err and "acuracy" in err
+    assert err.count("\n") == 0 and "--scenario-text" in err and "acuracy" in err and "'simulator'" in err
 
 
 SHORTCUT_VALUES = {
@@ -140,7 +142,17 @@ def test_every_shortcut_reaches_its_scenario_field():
     for flag, target, _ in cli._SHORTCUTS:
         args = build_parser().parse_args(["simulate", flag, *SHORTCUT_VALUES[flag], "--out", "X"])
         s = _scenario_from_args(args)
-        head, _, name = target.partition(".")
-        got = getattr(getattr(s, head), name) if name else getattr(s, head)
-        assert got == getattr(args, cli._dest(flag)) and got != (
-            getattr(getattr(Scenario(), head), name) if name else getattr(Scenario(), head)), flag
+        def at(scenario, path=target):
+            for name in path.split("."):
+                scenario = getattr(scenario, name)
+            return scenario
+
+        given = getattr(args, cli._dest(flag))
+        assert at(s) == (list(given) if isinstance(given, tuple) else given) and at(s) != at(Scenario()), flag
+        # nothing else changed: the same scenario with that one field put back is the default
+        owner_path, _, leaf = target.rpartition(".")
+        owner = at(s, owner_path) if owner_path else s
+        setattr(owner, leaf, at(Scenario()))
+        if flag == "--payload-step":
+            s.payload.step_time = None
+        assert s == Scenario(), flag

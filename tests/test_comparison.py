@@ -28,6 +28,6 @@ def test_every_controller_on_every_judge(tmp_path):
     assert set(saved) == set(judges) and set(judges) <= set(JUDGES)
     # Each judge's runs really ran on its plant.
     run = json.loads((out / "exact" / "payload_plus20" / "adaptive" / "metrics.json").read_text())
-    assert run["scenario"]["plant"] == "exact" and run["scenario"]["control_period"] == 1e-3
+    assert run["scenario"]["plant"]["kind"] == "exact" and run["scenario"]["control"]["period"] == 1e-3
     run = json.loads((out / "sap_1ms" / "payload_plus20" / "robust" / "metrics.json").read_text())
-    assert run["scenario"]["time_step"] == 1e-3 and run["scenario"]["plant"] == "sap"
+    assert run["scenario"]["plant"]["time_step"] == 1e-3 and run["scenario"]["plant"]["kind"] == "sap"
