@@ -57,17 +57,17 @@ def _entry(path, tag, value: str, run: bool = True) -> str:
         node = node.setdefault(key, {})
     node[path[-1]] = value
 
-    def text(node, keys):
-        items = []
+    def items(node, keys):
+        out = []
         for k, v in node.items():
             if isinstance(v, dict):
                 prefix = f"{tag} " if tag and (*keys, k) == ("control", "law") else ""
-                items.append(f"{k}: {prefix}{text(v, (*keys, k))}")
+                out.append(f"{k}: {prefix}{{{', '.join(items(v, (*keys, k)))}}}")
             else:
-                items.append(f"{k}: {v}")
-        return "{" + ", ".join(items) + "}"
+                out.append(f"{k}: {v}")
+        return out
 
-    return text(tree, ())[1:-1] + "\n"
+    return "".join(f"{line}\n" for line in items(tree, ()))  # one top-level field a line
 
 
 def _cases():

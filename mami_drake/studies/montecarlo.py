@@ -278,7 +278,7 @@ def run_montecarlo(
 
 
 def _controller_text(scenario: dict) -> str:
-    c = scenario["controller"]
+    c = scenario["control"]["law"]
     text = {"robust": "robust controller", "adaptive": "adaptive controller"}.get(c["law"], f"{c['law']} controller")
     if c.get("form") == "paper":
         text += " (paper's form)"
@@ -288,9 +288,10 @@ def _controller_text(scenario: dict) -> str:
 
 
 def _plant_text(scenario: dict) -> str:
-    if scenario["plant"] == "exact":
-        return f"exact plant, {1.0 / scenario['control_period']:g} Hz controller"
-    return f"SAP plant h = {scenario['time_step']:g} s, {1.0 / scenario['control_period']:g} Hz controller"
+    rate = 1.0 / scenario["control"]["period"]
+    if scenario["plant"]["kind"] == "exact":
+        return f"exact plant, {rate:g} Hz controller"
+    return f"SAP plant h = {scenario['plant']['time_step']:g} s, {rate:g} Hz controller"
 
 
 def _offset_text(max_offset) -> str:

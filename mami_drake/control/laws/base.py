@@ -1,8 +1,8 @@
 """The control-law plug-in interface and its registry.
 
-A law is built from its settings (a frozen dataclass, one member of the Scenario's
-``controller`` tagged union) and the controller's model, and then has one call
-signature::
+A law is built from its settings (a plain dataclass, one member of the Scenario's
+``control.law`` tagged union; not frozen, since Drake's yaml_load_typed fills it in place)
+and the controller's model, and then has one call signature::
 
     law(step, desired, t) -> LawOutput(torque, diagnostics)
 
@@ -63,7 +63,8 @@ class ControlLaw(Protocol):
 
 
 class LawSettings(Protocol):
-    """The settings of one law: a frozen dataclass, one member of the tagged union."""
+    """The settings of one law: a plain (mutable) dataclass, one member of the tagged union; its
+    ``__post_init__`` checks run again in ``Scenario.validate``."""
 
     name: ClassVar[str]
     """The law's name on the command line and in the registry."""
