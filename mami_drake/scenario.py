@@ -886,9 +886,13 @@ def _simulator_problem(value, path: tuple) -> str | None:
     unknown = sorted(str(k) for k in value if k not in _SIMULATOR_FIELDS)
     if unknown:
         return f"field '{name}' has unknown field(s) {unknown}; known fields: {list(_SIMULATOR_FIELDS)}"
+    types = {f.name: f.type for f in SimulatorConfig.__fields__}
     for key, v in value.items():
         if isinstance(v, (list, dict, _Tagged)):
             return f"field '{name}.{key}' must be a single value, got {_shown(v)}"
+        problem = _scalar_problem(v, types[key], f"{name}.{key}")
+        if problem:
+            return problem
     return None
 
 

@@ -100,7 +100,7 @@ def test_bad_limits_are_refused(value):
 
 def test_cli_limit_options(tmp_path, capsys):
     assert main(["simulate", "--torque-limit-micro", "0", "--duration", "0.01", "--out", str(tmp_path)]) == 2
-    assert "torque_limit_micro must be a positive number" in capsys.readouterr().err
+    assert "limits.torque_micro must be a positive number" in capsys.readouterr().err
     rc = main(["simulate", "--controller", "minimum_torque", "--duration", "0.2", "--out", str(tmp_path / "r")])
     assert rc == 0 and "torque saturated for" in capsys.readouterr().out
 
