@@ -347,7 +347,8 @@ class Scenario:
                 hint = f" (the flat form of the last release: write {FLAT_FIELDS[name]})" if name in FLAT_FIELDS else ""
                 raise ValueError(f"{name!r} is not a Scenario field{hint}; the fields: {', '.join(known)}")
             current = getattr(new, name)
-            if isinstance(value, Mapping) and dataclasses.is_dataclass(current):
+            if isinstance(value, Mapping) and (dataclasses.is_dataclass(current)
+                                               or isinstance(current, SimulatorConfig)):
                 value = _updated(current, value, name)
             setattr(new, name, copy.deepcopy(value))
         return new.validate()
@@ -634,7 +635,8 @@ def _group_from_mapping(cls, values: Mapping, where: str):
 def _updated(group, values: Mapping, where: str):
     """A copy of a config group with the fields in ``values`` changed (``law`` by name: that
     law, keeping the settings it shares with the current one)."""
-    known = [f.name for f in dataclasses.fields(group)]
+    known = _SIMULATOR_FIELDS if isinstance(group, SimulatorConfig) else [f.name for f in dataclasses.fields(group)]
+    known = list(known)
     unknown = sorted(str(k) for k in values if k not in known)
     if unknown:
         raise ValueError(f"{where} has unknown field(s) {unknown}; known fields: {known}")

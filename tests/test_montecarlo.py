@@ -104,12 +104,10 @@ def test_exact_plant_runs_start_from_their_drawn_offsets(two_processes):
 def test_exact_plant_runs_use_the_scenarios_integrator_settings():
     # One simulator config for every study: a coarse accuracy changes the exact plant's
     # Monte Carlo run (it was silently ignored before); the fine one matches simulate().
-    import dataclasses
-
     from mami_drake.simulation import simulate
 
     base = BASE.replace(plant={"kind": "exact"}, motion={"duration": 0.1})
-    coarse = base.replace(simulator=dataclasses.replace(base.simulator, accuracy=1e-2))
+    coarse = base.replace(simulator={"accuracy": 1e-2})  # Drake's SimulatorConfig, changed in part
     fine = run_montecarlo(base, runs=1, seed=SEED, processes=1, progress=False).runs[0]
     rough = run_montecarlo(coarse, runs=1, seed=SEED, processes=1, progress=False).runs[0]
     assert not np.array_equal(fine["eps_norm"], rough["eps_norm"])
