@@ -125,4 +125,5 @@ def test_an_endpoint_stage_needs_the_sampled_wiring():
     from mami_drake.simulation import Scenario
 
     with pytest.raises(ValueError, match="sampled wiring"):
-        build_diagram(Scenario(plant="exact", controller_backend="reference", duration=0.3), endpoint=EndpointStage())
+        build_diagram(Scenario(plant={"kind": "exact"}, control={"backend": "reference"}, motion={"duration": 0.3}),
+                      endpoint=EndpointStage())

@@ -112,10 +112,10 @@ def add_endpoint_stage(builder, stage: EndpointStage, *, scenario, controller, d
     loop = None
     loggers = {}
     if stage.loop is not None:
-        if abs(stage.loop.model_period - s.control_period) > 1e-12:
+        if abs(stage.loop.model_period - s.control.period) > 1e-12:
             raise ValueError(
                 f"the end-point loop's model_period {stage.loop.model_period:g} s must be the law's control "
-                f"period {s.control_period:g} s (the estimator regresses on the loop's period mean torque)"
+                f"period {s.control.period:g} s (the estimator regresses on the loop's period mean torque)"
             )
         loop = builder.AddSystem(
             EndpointLoop(settings=stage.loop, sensor=stage.sensor, model=controller_model,

@@ -53,9 +53,9 @@ class MicrostageCase:
     def __post_init__(self):
         if not isinstance(self.scenario, Scenario):
             raise ValueError(f"scenario must be a Scenario, got {self.scenario!r}")
-        if self.scenario.duration <= SETTLE_TIME:
+        if self.scenario.motion.duration <= SETTLE_TIME:
             raise ValueError(
-                f"the duration {self.scenario.duration:g} s must be longer than the {SETTLE_TIME:g} s the "
+                f"the duration {self.scenario.motion.duration:g} s must be longer than the {SETTLE_TIME:g} s the "
                 "targets start at"
             )
     compensation: bool = False
@@ -106,7 +106,7 @@ def case_stage(case: MicrostageCase):
     from mami_drake.plants.transmission import load_actuation
 
     s = case.scenario
-    if s.plant == "sap" and (case.lock_micro or case.plant_friction_scale != 1.0):
+    if s.plant.kind == "sap" and (case.lock_micro or case.plant_friction_scale != 1.0):
         raise ValueError("on the SAP plant the micro-stage study runs the scenario's actuation as it is (no "
                          "welded micro joints, no friction fault): those change the exact plant only")
     if case.compensation and (case.actuation is None or case.loop is None):
@@ -114,14 +114,14 @@ def case_stage(case: MicrostageCase):
     model = s.models()[0]
     plant_actuation = compensation = None
     if case.actuation is not None:
-        s = s.replace(actuation=str(case.actuation))
+        s = s.replace(plant={"actuation": str(case.actuation)})
         nominal = load_actuation(case.actuation, model)
-        if s.plant == "exact":
+        if s.plant.kind == "exact":
             plant_actuation = scaled_actuation(nominal, friction=case.plant_friction_scale)
         if case.compensation:
             compensation = scaled_actuation(nominal, stiffness=case.controller_stiffness_scale)
     else:
-        s = s.replace(actuation="ideal")
+        s = s.replace(plant={"actuation": "ideal"})
     stage = EndpointStage(sensor=case.sensor, loop=case.loop, centering=case.centering, compensation=compensation,
                           plant_actuation=plant_actuation, locked_group="micro" if case.lock_micro else None)
     return s, stage
@@ -273,13 +273,14 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
     comp = not rigid
     cases = []
     for pe in payload_errors:
-        base = Scenario(plant="exact", controller="adaptive", payload_error=pe, duration=duration)
+        base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": pe},
+                        motion={"duration": duration})
         tag = f"{pe:+.0%}"
         if paper_laws:
             cases += [
                 MicrostageCase(f"paper_adaptive{tag}", base, None, actuation=act,
                                label="(c) adaptive law alone (the paper's deployable law)"),
-                MicrostageCase(f"paper_robust_interval{tag}", base.replace(controller="robust", bounds="interval"),
+                MicrostageCase(f"paper_robust_interval{tag}", base.with_law("robust", bounds="interval"),
                                None, actuation=act, label="(c) robust law, interval bounds (Thm. 1)"),
             ]
         cases += [
@@ -329,7 +330,8 @@ def macro_sweep_cases(*, duration: float = DEFAULT_DURATION, payload_error: floa
     from mami_drake.plants.transmission import strain_wave_32_path
 
     act = str(strain_wave_32_path() if actuation is None else actuation)
-    base = Scenario(plant="exact", controller="adaptive", payload_error=payload_error, duration=duration)
+    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": payload_error},
+                    motion={"duration": duration})
     return [macro_alone_case(base, float(b), actuation=act, compensation=True, name=f"macro_alone_{float(b):g}Hz")
             for b in bandwidths]
 
@@ -343,7 +345,8 @@ def sap_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2),
     act = str(strain_wave_32_path())
     out = []
     for pe in payload_errors:
-        base = Scenario(plant="sap", time_step=time_step, controller="adaptive", payload_error=pe, duration=duration)
+        base = Scenario(plant={"kind": "sap", "time_step": time_step}, control={"law": "adaptive"},
+                        payload={"error": pe}, motion={"duration": duration})
         out.append(MicrostageCase(
             f"macro_micro_sap{pe:+.0%}", base, EndpointLoopSettings(bandwidth=micro_bandwidth), actuation=act,
             compensation=True, centering=centering_loop(macro_bandwidth),
@@ -360,7 +363,8 @@ def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.
     from mami_drake.plants.transmission import strain_wave_32_path
 
     act = str(strain_wave_32_path())
-    base = Scenario(plant="exact", controller="adaptive", payload_error=payload_error, duration=duration)
+    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": payload_error},
+                    motion={"duration": duration})
     loop = EndpointLoopSettings(bandwidth=micro_bandwidth)
     common = dict(actuation=act, compensation=True, centering=centering_loop(5.0))  # (b) as in study_cases
     return [
@@ -392,8 +396,8 @@ def run_study(out_dir, *, short: bool = False, cases=None, progress=None) -> dic
             print(f"microstage: {case.name} ...", file=progress, flush=True)
         r = run_case(case)
         summary[case.name] = {
-            "label": case.label, "payload_error": case.scenario.payload_error,
-            "duration": case.scenario.duration, "wall_time_s": r.wall_time, **r.metrics,
+            "label": case.label, "payload_error": case.scenario.payload.error,
+            "duration": case.scenario.motion.duration, "wall_time_s": r.wall_time, **r.metrics,
         }
         if case.lock_micro and case.loop is not None:
             summary[case.name]["macro_bandwidth_hz"] = case.loop.bandwidth if case.loop.enabled else 0.0

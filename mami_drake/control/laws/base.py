@@ -1,8 +1,8 @@
 """The control-law plug-in interface and its registry.
 
-A law is built from its settings (a frozen dataclass, one member of the Scenario's
-``controller`` tagged union) and the controller's model, and then has one call
-signature::
+A law is built from its settings (a plain dataclass, one member of the Scenario's
+``control.law`` tagged union; not frozen, since Drake's yaml_load_typed fills it in place)
+and the controller's model, and then has one call signature::
 
     law(step, desired, t) -> LawOutput(torque, diagnostics)
 
@@ -72,8 +72,9 @@ class ControlLaw(Protocol):
 
 
 class LawSettings(Protocol):
-    """The settings of one law: a frozen dataclass, one member of the tagged union, deriving
-    from :class:`LawSettingsBase` (the optional members' neutral defaults)."""
+    """The settings of one law: a plain (mutable) dataclass, one member of the tagged union,
+    deriving from :class:`LawSettingsBase` (the optional members' neutral defaults); its
+    ``__post_init__`` checks run again in ``Scenario.validate``."""
 
     name: ClassVar[str]
     """The law's name on the command line and in the registry."""
@@ -93,7 +94,7 @@ class LawSettingsBase:
     """The neutral defaults of the optional members of :class:`LawSettings`, so that code
     reading a law's settings asks them instead of probing with ``getattr``/``hasattr``.
 
-    Every shipped settings class derives from it (a frozen dataclass may: these are class
+    Every shipped settings class derives from it (a dataclass may: these are class
     attributes, not fields); a law overrides what it has (e.g. ``bounds`` as a field).
     """
 
