@@ -119,6 +119,35 @@ def test_a_certificate_that_fails_is_refused(plate_channel):
         verify_ellipsoid(phi, G, C, P, 0.9 * cert.gamma, cert.a)
 
 
+PAPER_LAMBDAS = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
+
+
+def test_sampled_theorem1_is_verified_cached_and_refused_when_tampered(tmp_path, monkeypatch):
+    """Theorem 1 under the hold (docs/certificate.md §9): the SDP's point passes the float and
+    exact checks; a rate past the loop's decay, or the held relay's constant halved, is refused."""
+    import dataclasses
+
+    from mami_drake.verification.sampled_theorem1 import sampled_theorem1, verify_sampled_theorem1
+
+    monkeypatch.setenv("MAMI_CERTIFICATE_CACHE", str(tmp_path))
+    cert = sampled_theorem1(PAPER_LAMBDAS, 2e4, H, interval_robust_constant(0.2), 0.42, 0.0156)
+    assert cert.verified_exactly and cert.solver == "Clarabel"
+    verify_sampled_theorem1(cert)
+    assert len(list(tmp_path.glob("sampled-theorem1-*.json"))) == 1
+    assert sampled_theorem1(PAPER_LAMBDAS, 2e4, H, interval_robust_constant(0.2), 0.42, 0.0156) == cert
+    # The ultimate bound at these levels (the +20 % interval run's medians) is 1.99 mm, above
+    # Theorem 1's continuous 1.70 mm: the held relay's second-order term costs half the relay's
+    # constant, the hold remainder a tenth (docs/certificate.md §9).
+    relay = cert.t / cert.q_scale * H * cert.c_star
+    assert 0.3 * relay < 0.5 * cert.mu1 * 0.42**2 < relay
+    assert 0.5 * cert.mu2 * 0.0156**2 < 0.3 * relay
+    assert 1.70e-3 < cert.ultimate < 2.2e-3
+    with pytest.raises(CertificateRefused):
+        verify_sampled_theorem1(dataclasses.replace(cert, a=min(0.9, 2.0 * cert.a)))
+    with pytest.raises(CertificateRefused):
+        verify_sampled_theorem1(dataclasses.replace(cert, mu1=0.5 * cert.mu1))
+
+
 def test_exact_positive_definiteness_decides_what_floating_point_cannot():
     assert exact_positive_definite(np.array([[2.0, 1.0], [1.0, 2.0]]))
     assert not exact_positive_definite(np.array([[1.0, 1.0], [1.0, 1.0]]))
@@ -180,7 +209,11 @@ def test_the_certificate_holds_on_the_shipped_scenario(runs, kind):
     assert c.applicable and c.interval_holds
     assert c.holds, c.as_dict()
     assert np.all(c.measured <= c.envelope)
-    assert c.decisive == "L1"  # the exact peak gain beats the quadratic certificate (1.09x)
+    if c.envelope_sampled_theorem1 is not None:
+        assert np.all(c.measured <= c.envelope_sampled_theorem1)
+    # The exact peak gain beats the quadratic certificate (1.09x); for the robust law with
+    # interval bounds at +20 %, Theorem 1 under the hold beats both (2.35 mm against 5.88 mm).
+    assert c.decisive == ("sampled Theorem 1" if kind == "interval+" else "L1")
 
 
 @pytest.mark.slow
@@ -195,10 +228,13 @@ def test_the_certified_envelope_meets_issue_19s_targets(runs, kind, target):
 @pytest.mark.slow
 def test_interval_bounds_theorem1_on_e_xy_is_within_2x_the_sampled_certificate_is_not(runs):
     """The robust law with interval bounds: Theorem 1 on e_xy with the refined constant meets 2x
-    (continuous time: the hold is outside it); the sampled certificate is 6.7x (docs/certificate.md §6)."""
+    (continuous time: the hold is outside it); the sampled certificate, now Theorem 1 under the
+    hold, is 2.67x (docs/certificate.md §6, §9)."""
     _, _, c = runs["interval+"]
     assert c.continuous_ratio_after <= 2.0
     assert c.ratio_after > 2.0  # the finding, reported; a change that tightens it should update the docs
+    # Theorem 1 under the hold: 2.67x, against the L1's 6.7x (docs/certificate.md §9).
+    assert c.sampled_theorem1_after < 0.5 * float(c.envelope_l1[c.t >= 0.2 - 1e-12].max())
 
 
 def _logged_input(log, ch):
@@ -228,6 +264,29 @@ def test_the_logged_input_never_exceeds_its_bound(runs, kind):
     assert np.all(excess <= 0), f"worst {excess.max():.3g} m/s^2 at hold {int(np.argmax(excess))}"
     # The bound is not vacuous: the input reaches a fair share of it where it is large.
     assert w.max() >= 0.3 * c.inputs.W.max()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["interval+", "oracle-"])
+def test_the_logged_input_of_all_six_components_never_exceeds_its_bound(runs, kind):
+    """Theorem 1 under the hold bounds the input of all six components of eps: ||u1|| <= U_k at
+    the sample and ||u2|| <= H + Delta_k. The hold-mean input the log implies (per component,
+    as in _logged_input) stays inside U_k + H + Delta_k plus the projection's share of rho."""
+    s, log, c = runs[kind]
+    b = c.sampled_theorem1_inputs
+    eps, eps_dot = np.asarray(log["eps"]), np.asarray(log["eps_dot"])
+    w = []
+    for i, lam in enumerate(s.controller.lambdas):
+        ch = sampled_channel((lam, lam), H, 4)
+        xi = np.stack([eps[:, i], eps_dot[:, i]], axis=1)
+        d = xi[1:] - xi[:-1] @ ch.phi[0].T
+        g = ch.gamma[0]
+        w.append(d @ g / (g @ g))
+    w = np.linalg.norm(np.array(w), axis=0)
+    inv_g = 1.0 / min(float(np.linalg.norm(sampled_channel((lam, lam), H, 4).gamma[0])) for lam in (5.0, 10.0))
+    excess = w - (b["U"] + b["u2"] + b["rho"] * inv_g)
+    assert np.all(excess <= 0), f"worst {excess.max():.3g} m/s^2 at hold {int(np.argmax(excess))}"
+    assert w.max() >= 0.3 * (b["U"] + b["u2"]).max()
 
 
 # ------------------------------------------------------------------ counter-tests

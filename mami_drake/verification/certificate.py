@@ -17,6 +17,7 @@ controller, no torque saturation, the true payload inside the admitted interval 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -26,6 +27,7 @@ from mami_drake.verification.channel import sampled_channel
 from mami_drake.verification.inputs import (
     PLAN_RATE_FACTOR,
     SMOOTH_MARGIN,
+    SUBINTERVALS,
     InputBounds,
     hold_remainder_bound,
     payload_bounds,
@@ -211,7 +213,8 @@ class CertificateCheck:
         margin: min_k (envelope_k - ||e_xy,k||) [m].
         peak_envelope, peak_measured: over the whole run; peak_envelope_after,
             peak_measured_after, ratio_after: after AFTER seconds (the issue's targets).
-        decisive: "L1" or "ellipsoid": the envelope that is lower at the peak after AFTER.
+        decisive: "L1", "ellipsoid" or "sampled Theorem 1": the envelope that is lowest at the
+            peak after AFTER.
         l1_gain, l1_gain_error, ellipsoid_gain: the channel's exact peak gain (1/lambda^2) with
             its error bound, and the verified ellipsoid's (>= the L1, by definition).
         input_bound_peak, hold_remainder: max_j W_j and the a-priori H [m/s^2].
@@ -241,6 +244,10 @@ class CertificateCheck:
     envelope: np.ndarray | None = field(default=None, repr=False)
     envelope_l1: np.ndarray | None = field(default=None, repr=False)
     envelope_ellipsoid: np.ndarray | None = field(default=None, repr=False)
+    envelope_sampled_theorem1: np.ndarray | None = field(default=None, repr=False)
+    sampled_theorem1: object | None = field(default=None, repr=False)
+    sampled_theorem1_inputs: dict | None = field(default=None, repr=False)
+    sampled_theorem1_after: float | None = None
     measured: np.ndarray | None = field(default=None, repr=False)
     inputs: InputBounds | None = field(default=None, repr=False)
     continuous: dict | None = field(default=None, repr=False)
@@ -257,7 +264,7 @@ class CertificateCheck:
         for k in ("law", "applicable", "reason", "holds", "margin", "peak_envelope", "peak_measured",
                   "peak_envelope_after", "peak_measured_after", "ratio_after", "decisive", "l1_gain",
                   "l1_gain_error", "ellipsoid_gain", "input_bound_peak", "hold_remainder", "interval_holds",
-                  "continuous_envelope_after", "continuous_ratio_after"):
+                  "continuous_envelope_after", "continuous_ratio_after", "sampled_theorem1_after"):
             v = getattr(self, k)
             out[k] = float(v) if isinstance(v, float | np.floating) else v
         out["verdict"] = self.verdict
@@ -286,7 +293,7 @@ def _ellipsoid_for(ch):
 
 
 def check_certificate_log(log: Mapping, settings: CertificateSettings, model=None, *,
-                          ellipsoid: bool = True) -> CertificateCheck:
+                          ellipsoid: bool = True, sampled_theorem1: bool = True) -> CertificateCheck:
     """The certificate of a logged run (docs/certificate.md).
 
     Args:
@@ -296,6 +303,8 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
         settings: :func:`settings_from_scenario` or :func:`settings_from_metrics`.
         model: the controller's (nominal) mechanism; built from the settings when None.
         ellipsoid: also compute the SDP envelope (cached on disk after the first time).
+        sampled_theorem1: for the robust laws, also Theorem 1 under the hold
+            (:mod:`.sampled_theorem1`, cached likewise).
 
     Raises:
         ValueError: a needed log field is missing or misshapen, or the samples are not one per
@@ -386,10 +395,16 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
         env_ell = ell.envelope(np.array([eps[0, 0], eps_dot[0, 0], eps[0, 1], eps_dot[0, 1]]), W)
         env_ell = env_ell + kick_part + INTEGRATOR_ERROR_BOUND
         env = np.minimum(env_l1, env_ell)
+    env_thm1 = thm1 = thm1_inputs = None
+    if sampled_theorem1 and law in ("robust_interval", "robust_oracle"):
+        thm1, env_thm1, thm1_inputs = _sampled_theorem1_envelope(
+            settings, law, h, terms, T_s, T_r, m_nom, m_hat, radius, m_true, eps, eps_dot, jerk_w, snap_w)
+        env = np.minimum(env, env_thm1)
     measured = np.linalg.norm(eps[:, :2], axis=1)
     after = t >= AFTER - 1e-12
     k_peak = int(np.flatnonzero(after)[np.argmax(env[after])]) if after.any() else int(np.argmax(env))
-    decisive = "L1" if env_ell is None or env_l1[k_peak] <= env_ell[k_peak] else "ellipsoid"
+    candidates = {"L1": env_l1, "ellipsoid": env_ell, "sampled Theorem 1": env_thm1}
+    decisive = min((k for k, v in candidates.items() if v is not None), key=lambda k: candidates[k][k_peak])
     pe_after = float(env[after].max()) if after.any() else None
     pm_after = float(measured[after].max()) if after.any() else None
     holds = bool(np.all(measured <= env))
@@ -405,10 +420,69 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
         peak_measured_after=pm_after, ratio_after=_ratio(pe_after, pm_after),
         decisive=decisive, l1_gain=ch.l1, l1_gain_error=ch.l1_error, ellipsoid_gain=ell_gain,
         input_bound_peak=float(W.max()), hold_remainder=float(H), interval_holds=inside, t=t, envelope=env,
-        envelope_l1=env_l1, envelope_ellipsoid=env_ell, measured=measured, inputs=inputs,
+        envelope_l1=env_l1, envelope_ellipsoid=env_ell, envelope_sampled_theorem1=env_thm1,
+        sampled_theorem1=thm1, sampled_theorem1_inputs=thm1_inputs,
+        sampled_theorem1_after=float(env_thm1[after].max()) if env_thm1 is not None and after.any() else None,
+        measured=measured, inputs=inputs,
         continuous_envelope_after=ce_after, continuous_ratio_after=_ratio(ce_after, pm_after),
         continuous=cont,
     )
+
+
+THM1_SPREAD_FACTOR = math.sqrt(6.0)
+"""||rho_k||_2 over the six components <= sqrt(6) (rho_e^2 + rho_v^2)^(1/2) D_k: each component's
+intra-hold remainder is bounded by rho_e, rho_v times its own spread, which D_k bounds."""
+
+
+def _bucket(x: float) -> float:
+    """x rounded to a quarter power of two (the SDP's reference levels: runs share cache entries)."""
+    return 2.0 ** (round(4.0 * math.log2(x)) / 4.0) if x > 0 else 0.0
+
+
+def _sampled_theorem1_envelope(settings, law, h, terms, T_s, T_r, m_nom, m_hat, radius, m_true, eps, eps_dot,
+                               jerk_w, snap_w):
+    """Theorem 1 under the hold (:mod:`.sampled_theorem1`) for a logged robust run: the
+    certificate and its envelope on ||e_xy|| (docs/certificate.md §9)."""
+    from mami_drake.verification.inputs import payload_input
+    from mami_drake.verification.sampled_theorem1 import sampled_theorem1
+
+    n = eps.shape[0]
+    j = np.arange(n - 1)
+    start = {k: v[j] for k, v in terms.items()}
+    end = {k: v[j + 1] for k, v in terms.items()}
+    lams = tuple(float(v) for v in settings.lambdas)
+    lam = max(lams)
+    every = slice(None)
+    # U_k: sup over the admitted masses of ||p(m; t_k)||, all components, at the sample.
+    U = payload_bounds(start, T_s[j], T_r[j], m_nom, m_hat[j], radius[j], m_true, rows=every)
+    # Delta_k: how far the hold-mean of p moves from its value at the sample: the change over the
+    # hold on the masses of the pieces' ends (SUBINTERVALS pieces) (p is smooth in m and t), plus SMOOTH_MARGIN of U for
+    # the masses between them and the curvature within the hold.
+    masses = [m_true] if m_true is not None else list(np.linspace(m_nom * (1 - settings.relative_mass_uncertainty),
+                                                                   m_nom * (1 + settings.relative_mass_uncertainty),
+                                                                   SUBINTERVALS + 1))
+    delta = np.zeros(n - 1)
+    for m in masses:
+        d = payload_input(end, T_s[j], T_r[j], m_nom, m_hat[j], float(m)) - \
+            payload_input(start, T_s[j], T_r[j], m_nom, m_hat[j], float(m))
+        delta = np.maximum(delta, np.linalg.norm(d, axis=1))
+    delta = delta + SMOOTH_MARGIN * U
+    # The hold remainder on all six components: e and e_bar both track u_d, whose heading is
+    # constant on the paper's path, so the plan's rates are sqrt(2) those of the plate's xy.
+    H6 = hold_remainder_bound(lambdas_xy=(lam, lam), h=h, compensated=settings.compensated,
+                              jerk=math.sqrt(2.0) * jerk_w, snap=math.sqrt(2.0) * snap_w)
+    u2 = H6 + delta
+    e_n, ed_n = np.linalg.norm(eps, axis=1), np.linalg.norm(eps_dot, axis=1)
+    e_max, ed_max = np.maximum(e_n[j], e_n[j + 1]), np.maximum(ed_n[j], ed_n[j + 1])
+    edd = U + u2 + lam**2 * e_max + 2.0 * lam * ed_max
+    D = h * (math.sqrt(2.0) * jerk_w + lam**2 * ed_max + 2.0 * lam * edd)
+    ch = sampled_channel((lam, min(lams)), h, 1)
+    rho = THM1_SPREAD_FACTOR * math.hypot(ch.rho_e, ch.rho_v) * D
+    c_star = interval_robust_constant(settings.relative_mass_uncertainty) if law == "robust_interval" else 0.25
+    cert = sampled_theorem1(lams, settings.q_scale, h, c_star, _bucket(float(np.median(U))),
+                            _bucket(float(np.median(u2))))
+    x0 = np.concatenate([eps[0], eps_dot[0]])
+    return cert, cert.envelope(x0, U, u2, rho) + INTEGRATOR_ERROR_BOUND, {"U": U, "u2": u2, "rho": rho, "H": H6}
 
 
 def certificate_record(log: Mapping, scenario, model=None) -> dict:

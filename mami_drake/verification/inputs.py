@@ -67,13 +67,26 @@ class InputBounds:
     prediction_factor: float
 
 
-def _xy_norm(G, u):
-    """||[G u]_xy|| for batched G (N, n, n), u (N, n)."""
-    return np.linalg.norm(np.einsum("kij,kj->ki", G[:, :2, :], u), axis=1)
+def _xy_norm(G, u, rows=slice(0, 2)):
+    """||[G u]_rows|| for batched G (N, n, n), u (N, n) (rows: the plate's xy by default)."""
+    return np.linalg.norm(np.einsum("kij,kj->ki", G[:, rows, :], u), axis=1)
+
+
+def payload_input(steps: dict, T_s: np.ndarray, T_r: np.ndarray, m_nominal: float, m_hat: np.ndarray,
+                  m: float) -> np.ndarray:
+    """p(m) = G~ I(m)^-1 (T^r - (m - m_hat) v), all components (N, n), for one payload mass m."""
+    G, I_m, N_m = steps["G_tilde"], steps["I_m"], steps["N_m"]
+    dm_hat = (m_hat - m_nominal)[:, None, None]
+    N_hat = steps["bias"] + dm_hat[:, :, 0] * N_m
+    a = np.linalg.solve(steps["inertia"] + dm_hat * I_m, (T_s - N_hat)[..., None])[..., 0]
+    v = np.einsum("kij,kj->ki", I_m, a) + N_m
+    u = T_r - (m - m_hat)[:, None] * v
+    x = np.linalg.solve(steps["inertia"] + (m - m_nominal) * I_m, u[..., None])[..., 0]
+    return np.einsum("kij,kj->ki", G, x)
 
 
 def payload_bounds(steps: dict, T_s: np.ndarray, T_r: np.ndarray, m_nominal: float, m_hat: np.ndarray,
-                   radius: np.ndarray, m_true: float | None = None) -> np.ndarray:
+                   radius: np.ndarray, m_true: float | None = None, *, rows=slice(0, 2)) -> np.ndarray:
     """P for each (state, torque) pair: sup over the admitted masses of ||p_xy(m)||.
 
     Args:
@@ -83,6 +96,8 @@ def payload_bounds(steps: dict, T_s: np.ndarray, T_r: np.ndarray, m_nominal: flo
         m_nominal: m~; m_hat: (N,) the mass T^s was computed with.
         radius: (N,) rho: the admitted masses are |m - m_hat| <= rho (ignored with m_true).
         m_true: the true mass (oracle bounds): P is then ||p_xy(m_true)|| exactly.
+        rows: the task components bounded (the plate's xy by default; ``slice(None)`` for all,
+            as :mod:`.sampled_theorem1` needs).
     """
     G = steps["G_tilde"]
     I_m, N_m = steps["I_m"], steps["N_m"]
@@ -94,19 +109,19 @@ def payload_bounds(steps: dict, T_s: np.ndarray, T_r: np.ndarray, m_nominal: flo
     if m_true is not None:
         I_t = steps["inertia"] + (m_true - m_nominal) * I_m
         u = T_r - (m_true - m_hat)[:, None] * v
-        return _xy_norm(G, np.linalg.solve(I_t, u[..., None])[..., 0])
+        return _xy_norm(G, np.linalg.solve(I_t, u[..., None])[..., 0], rows)
     out = np.zeros(m_hat.shape[0])
     # Pieces per sample: enough that each has a relative half-width <= PIECE_HALF_WIDTH (a narrow
     # interval, the adaptive law's after excitation, is one piece).
     pieces = np.clip(np.ceil(radius / (m_hat * PIECE_HALF_WIDTH)), 1, SUBINTERVALS).astype(int)
     for count in np.unique(pieces):
-        rows = np.flatnonzero(pieces == count)
-        sub = {k: steps[k][rows] for k in ("G_tilde", "inertia", "I_m")}
-        out[rows] = _interval_bound(sub, T_r[rows], v[rows], m_nominal, m_hat[rows], radius[rows], int(count))
+        sel = np.flatnonzero(pieces == count)
+        sub = {k: steps[k][sel] for k in ("G_tilde", "inertia", "I_m")}
+        out[sel] = _interval_bound(sub, T_r[sel], v[sel], m_nominal, m_hat[sel], radius[sel], int(count), rows)
     return out
 
 
-def _interval_bound(steps, T_r, v, m_nominal, m_hat, radius, count: int) -> np.ndarray:
+def _interval_bound(steps, T_r, v, m_nominal, m_hat, radius, count: int, rows=slice(0, 2)) -> np.ndarray:
     """sup of ||p_xy(m)|| over |m - m_hat| <= radius, on ``count`` pieces (module docstring)."""
     G, I_m = steps["G_tilde"], steps["I_m"]
     out = np.zeros(m_hat.shape[0])
@@ -121,7 +136,7 @@ def _interval_bound(steps, T_r, v, m_nominal, m_hat, radius, count: int) -> np.n
         I_c = steps["inertia"] + (m_c - m_nominal)[:, None, None] * I_m
         L = np.linalg.cholesky(I_c)
         # L^-1 of [T_r, v, G~^T] in one batched solve.
-        rhs = np.concatenate([T_r[..., None], v[..., None], np.swapaxes(G[:, :2, :], -1, -2)], axis=2)
+        rhs = np.concatenate([T_r[..., None], v[..., None], np.swapaxes(G[:, rows, :], -1, -2)], axis=2)
         sol = np.linalg.solve(L, rhs)
         LTr, Lv, LG = sol[..., 0], sol[..., 1], sol[..., 2:]  # LG = L^-1 G~_xy^T = (G~_xy L^-T)^T
         main = np.zeros_like(out)
@@ -129,10 +144,13 @@ def _interval_bound(steps, T_r, v, m_nominal, m_hat, radius, count: int) -> np.n
             # [G~ I_c^-1 u]_xy = (G~_xy L^-T)(L^-1 u)
             y = np.einsum("kij,ki->kj", LG, LTr - delta[:, None] * Lv)
             main = np.maximum(main, np.linalg.norm(y, axis=1))
-        # ||G~_xy L^-T||_2 from its 2x2 Gram matrix (closed-form largest eigenvalue).
         gram = np.einsum("kia,kib->kab", LG, LG)
-        tr, det = gram[:, 0, 0] + gram[:, 1, 1], gram[:, 0, 0] * gram[:, 1, 1] - gram[:, 0, 1] ** 2
-        g_xy = np.sqrt(0.5 * tr + np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0)))
+        if gram.shape[1] == 2:
+            # ||G~_xy L^-T||_2 from its 2x2 Gram matrix (closed-form largest eigenvalue).
+            tr, det = gram[:, 0, 0] + gram[:, 1, 1], gram[:, 0, 0] * gram[:, 1, 1] - gram[:, 0, 1] ** 2
+            g_xy = np.sqrt(0.5 * tr + np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0)))
+        else:
+            g_xy = np.sqrt(np.linalg.eigvalsh(gram)[:, -1])
         dmax = np.maximum(np.abs(a_c - m_hat), np.abs(b_c - m_hat))
         corr = g_xy * (rel / (1.0 - rel)) * (np.linalg.norm(LTr, axis=1) + dmax * np.linalg.norm(Lv, axis=1))
         out = np.maximum(out, main + corr)
