@@ -8,7 +8,9 @@ Reported (issue 19's target: one certificate <= 10 s on 2 cores, nothing once ca
 
 1. The verified invariant ellipsoid of the plate channel (lambda = 10, 1 kHz), cold (a fresh
    cache directory: 40 Clarabel SDPs and their exact checks) and cached (a file read).
-2. The check of a 2 s adaptive run of the paper on the exact plant (model terms at each logged
+2. Theorem 1 under the hold (the robust laws' SDP: six 4x4 LMI blocks at 14 rates, each point
+   checked in exact arithmetic), cold and cached.
+3. The check of a 2 s adaptive run of the paper on the exact plant (model terms at each logged
    state, input bounds, the L1 and ellipsoid envelopes), the ellipsoid cached.
 """
 
@@ -26,6 +28,7 @@ from mami_drake.control.laws import Adaptive
 from mami_drake.simulation import Scenario, simulate
 from mami_drake.verification.certificate import _ellipsoid_for, check_certificate_log, settings_from_scenario
 from mami_drake.verification.channel import sampled_channel
+from mami_drake.verification.sampled_theorem1 import sampled_theorem1
 
 
 def main() -> None:
@@ -46,6 +49,19 @@ def main() -> None:
             cached.append(time.perf_counter() - t0)
     print(f"ellipsoid, cold:   median {statistics.median(cold):.3f} s over {args.repeats} (target <= 10 s)")
     print(f"ellipsoid, cached: median {statistics.median(cached) * 1e3:.2f} ms")
+    cold, cached = [], []
+    args_thm1 = ((10.0, 10.0, 10.0, 5.0, 5.0, 5.0), 2e4, 1e-3, 0.25 / 1.2, 0.42, 0.0156)
+    for _ in range(args.repeats):
+        with tempfile.TemporaryDirectory() as d:
+            os.environ["MAMI_CERTIFICATE_CACHE"] = d
+            t0 = time.perf_counter()
+            sampled_theorem1(*args_thm1)
+            cold.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            sampled_theorem1(*args_thm1)
+            cached.append(time.perf_counter() - t0)
+    print(f"Theorem 1 under the hold, cold:   median {statistics.median(cold):.3f} s (target <= 10 s)")
+    print(f"Theorem 1 under the hold, cached: median {statistics.median(cached) * 1e3:.2f} ms")
     s = Scenario(plant="exact", controller=Adaptive())
     log = simulate(s).log
     settings = settings_from_scenario(s)

@@ -286,7 +286,10 @@ def test_the_logged_input_of_all_six_components_never_exceeds_its_bound(runs, ki
     inv_g = 1.0 / min(float(np.linalg.norm(sampled_channel((lam, lam), H, 4).gamma[0])) for lam in (5.0, 10.0))
     excess = w - (b["U"] + b["u2"] + b["rho"] * inv_g)
     assert np.all(excess <= 0), f"worst {excess.max():.3g} m/s^2 at hold {int(np.argmax(excess))}"
-    assert w.max() >= 0.3 * (b["U"] + b["u2"]).max()
+    # Not vacuous. With oracle bounds U_k is the true mass's own input; with interval bounds the
+    # bound's peak is at the set's far end, where residual and robust term add (0.77 m/s^2 at
+    # +20 %, against the true 0.23): the input reaches 30 % of it there (a quarter asserted).
+    assert w.max() >= (0.5 if kind == "oracle-" else 0.25) * (b["U"] + b["u2"]).max()
 
 
 # ------------------------------------------------------------------ counter-tests

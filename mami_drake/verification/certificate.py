@@ -479,8 +479,15 @@ def _sampled_theorem1_envelope(settings, law, h, terms, T_s, T_r, m_nom, m_hat, 
     ch = sampled_channel((lam, min(lams)), h, 1)
     rho = THM1_SPREAD_FACTOR * math.hypot(ch.rho_e, ch.rho_v) * D
     c_star = interval_robust_constant(settings.relative_mass_uncertainty) if law == "robust_interval" else 0.25
-    cert = sampled_theorem1(lams, settings.q_scale, h, c_star, _bucket(float(np.median(U))),
-                            _bucket(float(np.median(u2))))
+    from mami_drake.verification.sdp import CertificateRefused
+
+    try:
+        cert = sampled_theorem1(lams, settings.q_scale, h, c_star, _bucket(float(np.median(U))),
+                                _bucket(float(np.median(u2))))
+    except CertificateRefused:
+        # No verified point: the run keeps its L1 and ellipsoid envelopes (a refused SDP is
+        # never used; docs/certificate.md §9.1).
+        return None, None, {"U": U, "u2": u2, "rho": rho, "H": H6}
     x0 = np.concatenate([eps[0], eps_dot[0]])
     return cert, cert.envelope(x0, U, u2, rho) + INTEGRATOR_ERROR_BOUND, {"U": U, "u2": u2, "rho": rho, "H": H6}
 

@@ -244,7 +244,7 @@ def verify_sampled_theorem1(cert: SampledTheorem1) -> None:
 
 def _key(**kw) -> str:
     payload = json.dumps({**kw, "solver": SOLVER_NAME, "inflate": INFLATE, "rates": RATE_STEPS,
-                          "version": 2}, sort_keys=True)
+                          "version": 3}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:32]
 
 
@@ -278,15 +278,23 @@ def sampled_theorem1(lambdas, q_scale: float, h: float, c_star: float, u_ref: fl
         if sol is None:
             return math.inf, None
         t, n, mu1, mu2 = sol
-        cert = SampledTheorem1(
-            lambdas=lambdas, q_scale=float(q_scale), h=float(h), c_star=float(c_star), t=t, n=n,
-            mu1=max(mu1, 0.0) * (1.0 + INFLATE) + 1e-300, mu2=max(mu2, 0.0) * (1.0 + INFLATE) + 1e-300,
-            a=a * (1.0 - INFLATE), u_ref=float(u_ref), d_ref=float(d_ref), ultimate=0.0, solver=SOLVER_NAME,
-            verified_exactly=True,
-        )
-        try:
-            verify_sampled_theorem1(cert)
-        except CertificateRefused:
+        cert = None
+        # The solver's point made strictly feasible: INFLATE first, then 100x and 10^4x that when
+        # the check fails (the solver's accuracy varies between rates; the bound moves by as much).
+        for inflate in (INFLATE, 1e2 * INFLATE, 1e4 * INFLATE):
+            trial = SampledTheorem1(
+                lambdas=lambdas, q_scale=float(q_scale), h=float(h), c_star=float(c_star), t=t, n=n,
+                mu1=max(mu1, 0.0) * (1.0 + inflate) + 1e-300, mu2=max(mu2, 0.0) * (1.0 + inflate) + 1e-300,
+                a=a * (1.0 - inflate), u_ref=float(u_ref), d_ref=float(d_ref), ultimate=0.0, solver=SOLVER_NAME,
+                verified_exactly=True,
+            )
+            try:
+                verify_sampled_theorem1(trial)
+            except CertificateRefused:
+                continue
+            cert = trial
+            break
+        if cert is None:
             return math.inf, None
         c = float(cert.constant(np.array([u_ref]), np.array([d_ref]))[0])
         ult = math.sqrt(2.0 * c / cert.a)
