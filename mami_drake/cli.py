@@ -583,6 +583,9 @@ def build_parser() -> argparse.ArgumentParser:
     from mami_drake.studies.microstage import add_parser as _add_microstage
 
     _add_microstage(sub)  # mami-drake microstage (studies/microstage.py)
+    from mami_drake.studies.certificate import add_parser as _add_certificate
+
+    _add_certificate(sub)  # mami-drake certificate (studies/certificate.py)
     return parser
 
 
@@ -603,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
         if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults) or (
-            args.command == "microstage"
+            args.command in ("microstage", "certificate")
         ):
             from mami_drake.kernels import warm_up
 

@@ -5,7 +5,8 @@ it and where in that command's ``--out`` directory it lands (``tests/test_readme
 that no picture is missing here). To refresh them, run the commands, then::
 
     python tools/readme_figures.py --results results --serial serial \
-        --mc-robust-interval mc_robust_interval --mc-adaptive mc_adaptive --tradeoff tr
+        --mc-robust-interval mc_robust_interval --mc-adaptive mc_adaptive --tradeoff tr \
+        --certificate cert
 
 Options not given are skipped. The diagram is written by its command directly, and the two
 Meshcat views are screenshots of a ``--html`` page in headless Chromium
@@ -32,6 +33,7 @@ OUTPUTS = {
     "meshcat": "mami-drake simulate --out run --html run/anim.html",
     "meshcat_serial": "mami-drake simulate --mechanism serial --out run --html run/anim.html",
     "microstage": "mami-drake microstage --duration 0.3 --out ms",
+    "certificate": "mami-drake certificate --out cert",
 }
 """The command behind each output directory (the key is its option name here)."""
 
@@ -50,6 +52,7 @@ FIGURES = {
     "microstage_error_norm.png": ("microstage", "error_norm_macro_alone_vs_macro_micro.png"),
     "microstage_micro_stroke.png": ("microstage", "micro_stroke.png"),
     "microstage_unseen_deflection.png": ("microstage", "unseen_deflection.png"),
+    "certificate_envelopes.png": ("certificate", "certificate_envelopes.png"),
 }
 """docs/figures/NAME -> (the output it comes from, its path there; None: not a copy)."""
 

@@ -1,0 +1,143 @@
+"""The certificate figure: the certified envelopes against the measured error, by a command.
+
+``mami-drake certificate --out DIR`` runs the paper's motion on the exact plant at 1 kHz with
+the adaptive law and the robust law (interval and oracle bounds), checks each run's certificate
+(docs/certificate.md) and writes
+
+- ``DIR/certificate_envelopes.png``: per law, on a log scale, the measured ||e_xy||, the sampled
+  certificate (the run's envelope: the smallest of the L1, ellipsoid and, for the robust laws,
+  Theorem 1 under the hold), Theorem 1 on e_xy in continuous time, and Corollary 1's ||eps||
+  envelope as checked on every run;
+- ``DIR/certificate.md`` and ``DIR/certificate.json``: the verdicts and the peaks after 0.2 s.
+
+Notebook 03 calls :func:`certificate_runs` and :func:`plot_certificates`, the same functions.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+__all__ = ["LAWS", "add_parser", "certificate_runs", "certificate_study", "plot_certificates"]
+
+DEFAULT_DURATION = 2.0
+"""The paper's motion [s]."""
+
+LAWS = ("adaptive", "robust, interval bounds", "robust, oracle bounds")
+
+
+def _law(name: str):
+    from mami_drake.control.laws import Adaptive, Robust
+
+    return {"adaptive": Adaptive(), "robust, interval bounds": Robust(bounds="interval"),
+            "robust, oracle bounds": Robust(bounds="oracle")}[name]
+
+
+def certificate_runs(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2, laws=LAWS) -> dict:
+    """{law: CertificateCheck} of the paper's scenario on the exact plant, one run per law."""
+    from mami_drake.scenario import load_scenario, paper_scenario_path
+    from mami_drake.simulation import simulate
+    from mami_drake.verification.certificate import check_certificate_log, settings_from_scenario
+
+    if not (math.isfinite(duration) and duration > 0.2):
+        raise ValueError(f"duration must be longer than the 0.2 s the targets start at, got {duration!r}")
+    if not (math.isfinite(payload_error) and -1.0 < payload_error):
+        raise ValueError(f"payload_error must be a finite number above -1, got {payload_error!r}")
+    base = load_scenario(paper_scenario_path()).replace(plant="exact", duration=duration,
+                                                         payload_error=payload_error)
+    out = {}
+    for name in laws:
+        s = base.replace(controller=_law(name))
+        out[name] = check_certificate_log(simulate(s).log, settings_from_scenario(s))
+    return out
+
+
+def plot_certificates(certs: dict, path=None):
+    """The figure of the module docstring; saved to ``path`` when given. Returns the figure."""
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(certs), figsize=(5.4 * len(certs), 4.4), sharey=True, squeeze=False)
+    for ax, (name, c) in zip(axes[0], certs.items(), strict=True):
+        ax.semilogy(c.t, c.measured, "C0", lw=1.2, label=r"measured $\|e_{xy}\|$")
+        ax.semilogy(c.t, c.envelope, "k-", lw=1.6, label=f"sampled certificate ({c.decisive} decisive)")
+        if c.envelope_sampled_theorem1 is not None and c.decisive != "sampled Theorem 1":
+            ax.semilogy(c.t, c.envelope_sampled_theorem1, "C2-.", lw=1.0, label="Theorem 1 under the hold")
+        if c.envelope_l1 is not None and c.decisive != "L1":
+            ax.semilogy(c.t, c.envelope_l1, "C1-.", lw=1.0, label="L1 envelope")
+        ax.semilogy(c.t, c.continuous["theorem1_xy"], "C3--", lw=1.0, label=r"Theorem 1 on $e_{xy}$ (continuous)")
+        ax.semilogy(c.t, c.continuous["corollary1"], color="0.45", ls=":", lw=1.4,
+                    label=r"Corollary 1, $\|\varepsilon\|$")
+        ax.axvline(0.2, color="0.8", lw=0.8)
+        ratio = f"{c.ratio_after:.2f}x" if c.ratio_after is not None else "n/a"
+        ax.set_title(f"{name}: {c.verdict}; after 0.2 s {ratio}", fontsize=10)
+        ax.set_xlabel("time t [s]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0][0].set_ylabel("[m]")
+    axes[0][0].set_ylim(1e-8, 1e-1)
+    fig.suptitle("Certified envelopes against the measured plate error (exact plant, 1 kHz hold)", fontsize=11)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+    return fig
+
+
+def certificate_study(out, *, duration: float = DEFAULT_DURATION, payload_error: float = 0.2) -> dict:
+    """Runs :func:`certificate_runs`, writes the figure and the tables to ``out``; returns the
+    records (law -> :meth:`CertificateCheck.as_dict`)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    certs = certificate_runs(duration=duration, payload_error=payload_error)
+    import matplotlib.pyplot as plt
+
+    plt.close(plot_certificates(certs, out / "certificate_envelopes.png"))
+    records = {name: c.as_dict() for name, c in certs.items()}
+    (out / "certificate.json").write_text(json.dumps(
+        {"duration": duration, "payload_error": payload_error, "runs": records}, indent=1, default=float))
+
+    def um(v):
+        return "n/a" if v is None else f"{1e6 * v:.4g}"
+
+    lines = [
+        f"# Certificates of the paper's run (exact plant, 1 kHz, payload error {payload_error:+g}, {duration:g} s)",
+        "",
+        "Peaks after 0.2 s [um]. The certificate is the smallest of the run's envelopes (docs/certificate.md).",
+        "",
+        "| law | verdict | measured | certified | ratio | decisive | Theorem 1 under the hold | "
+        "Theorem 1 on e_xy (continuous) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, d in records.items():
+        ratio = "n/a" if d.get("ratio_after") is None else f"{d['ratio_after']:.3g}x"
+        lines.append(f"| {name} | {d['verdict']} | {um(d.get('peak_measured_after'))} | "
+                     f"{um(d.get('peak_envelope_after'))} | {ratio} | {d.get('decisive')} | "
+                     f"{um(d.get('sampled_theorem1_after'))} | {um(d.get('continuous_envelope_after'))} |")
+    (out / "certificate.md").write_text("\n".join(lines) + "\n")
+    return records
+
+
+def add_parser(sub) -> None:
+    """Registers ``mami-drake certificate`` (cli.py calls this)."""
+    p = sub.add_parser("certificate", help="the certified envelopes against the measured error, three laws "
+                       "(DIR/certificate_envelopes.png, DIR/certificate.md)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION,
+                   help=f"simulated time [s] (default {DEFAULT_DURATION:g}: the paper's motion)")
+    p.add_argument("--payload-error", dest="payload_error", type=float, default=0.2,
+                   help="relative payload error of the plant (default 0.2)")
+    p.set_defaults(func=_cmd_certificate)
+
+
+def _cmd_certificate(args) -> int:
+    records = certificate_study(args.out, duration=args.duration, payload_error=args.payload_error)
+    for name, d in records.items():
+        ratio = "" if d.get("ratio_after") is None else f", {d['ratio_after']:.3g}x after 0.2 s ({d['decisive']})"
+        print(f"{name}: {d['verdict']}{ratio}")
+    print(f"wrote {Path(args.out) / 'certificate_envelopes.png'}")
+    return 0 if all(d.get("holds") is not False for d in records.values()) else 3
+
