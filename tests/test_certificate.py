@@ -383,3 +383,19 @@ def test_metrics_json_and_mami_drake_check_carry_the_verdict(runs, tmp_path, cap
     np.savez(tmp_path / "run" / "log.npz", **bad)
     assert main(["check", str(tmp_path / "run" / "log.npz")]) == CHECK_VIOLATED_EXIT
     assert "certificate: VIOLATED" in capsys.readouterr().out
+
+
+def test_choose_gains_takes_the_admitted_candidate_with_the_smallest_worst_certificate():
+    """verification.synthesis.choose_gains (docs/certificate.md §9.4): the worst of a candidate's
+    payload rows decides, and a candidate with one row not admitted (a torque limit, the hold, or
+    a violated certificate) is out."""
+    from mami_drake.verification.synthesis import choose_gains
+
+    def row(lam, s, cert, ok=True):
+        return {"lambda": lam, "q_scale": s, "certified_after": cert, "admitted": ok}
+
+    rows = [row(10, 2e4, 2.35e-3), row(10, 2e4, 2.05e-3), row(50, 2e4, 1.74e-4), row(50, 2e4, 1.26e-4),
+            row(50, 2e5, 1.9e-4), row(50, 2e5, 1.2e-4), row(80, 2e4, 1e-5, ok=False), row(80, 2e4, 1e-5)]
+    assert choose_gains(rows) == (50, 2e4)
+    with pytest.raises(ValueError, match="no candidate"):
+        choose_gains([row(80, 2e4, 1e-5, ok=False)])

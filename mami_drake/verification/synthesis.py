@@ -28,7 +28,7 @@ from mami_drake.verification.certificate import AFTER, CertificateCheck, Certifi
 from mami_drake.verification.channel import sampled_channel
 from mami_drake.verification.inputs import PLAN_RATE_FACTOR, hold_remainder_bound, plan_rates, prediction_factor
 
-__all__ = ["LAMBDA_H_MAX", "predicted_envelope", "predicted_peak", "choose_lambda"]
+__all__ = ["LAMBDA_H_MAX", "choose_gains", "choose_lambda", "gain_table", "predicted_envelope", "predicted_peak"]
 
 LAMBDA_H_MAX = 0.05
 """Largest lambda h accepted: the prediction factor's first-order term 2 lambda tau = lambda h stays
@@ -67,3 +67,51 @@ def choose_lambda(reference: CertificateCheck, settings: CertificateSettings, ca
     if not admitted:
         raise ValueError(f"no candidate lambda is admitted by the hold (lambda h <= {LAMBDA_H_MAX})")
     return min(admitted, key=admitted.get), table
+
+
+def gain_table(controller_factory, candidates, payload_errors=(0.2, -0.2), *, duration: float = 2.0,
+               torque_limits=(250.0, 8.0)) -> list[dict]:
+    """The certificate evaluated on a verifying run of each candidate (lambda on e, Q scale s):
+    one row per (candidate, payload error) with the certified and measured peaks after AFTER,
+    the verdict, the peak torque of the large and small joints and whether the candidate is
+    admitted (lambda h <= LAMBDA_H_MAX, torques within ``torque_limits`` (macro, micro) [N m],
+    the certificate holding). Used for the Q-scale synthesis of docs/certificate.md §9.4.
+
+    Args:
+        controller_factory: (lambdas, q_scale) -> a controller (the law's settings).
+        candidates: iterable of (lambda, q_scale); lambda on e, the e_bar lambdas kept at 5.
+    """
+    from mami_drake.scenario import load_scenario, paper_scenario_path
+    from mami_drake.simulation import simulate
+    from mami_drake.verification.certificate import check_certificate_log, settings_from_scenario
+
+    base = load_scenario(paper_scenario_path()).replace(plant="exact", duration=duration)
+    rows = []
+    for lam, q_scale in candidates:
+        lambdas = (float(lam),) * 3 + (5.0,) * 3
+        for pe in payload_errors:
+            s = base.replace(payload_error=pe, controller=controller_factory(lambdas, float(q_scale)))
+            log = simulate(s).log
+            c = check_certificate_log(log, settings_from_scenario(s))
+            torque = np.abs(np.asarray(log["torque"], dtype=float))
+            n_macro = int(np.asarray(log["n_macro"])) if "n_macro" in log else 3
+            t_macro, t_micro = float(torque[:, :n_macro].max()), float(torque[:, n_macro:].max())
+            ok = (lam * s.control_period <= LAMBDA_H_MAX * (1 + 1e-12) and t_macro <= torque_limits[0]
+                  and t_micro <= torque_limits[1] and bool(c.holds))
+            rows.append({"lambda": float(lam), "q_scale": float(q_scale), "payload_error": float(pe),
+                         "certified_after": c.peak_envelope_after, "measured_after": c.peak_measured_after,
+                         "ratio_after": c.ratio_after, "decisive": c.decisive, "verdict": c.verdict,
+                         "torque_macro": t_macro, "torque_micro": t_micro, "admitted": ok})
+    return rows
+
+
+def choose_gains(rows: list[dict]) -> tuple[float, float]:
+    """The admitted candidate (lambda, q_scale) whose worst certified peak after AFTER over the
+    payload errors is smallest (a candidate is admitted when every one of its rows is)."""
+    by = {}
+    for r in rows:
+        by.setdefault((r["lambda"], r["q_scale"]), []).append(r)
+    ok = {k: max(r["certified_after"] for r in v) for k, v in by.items() if all(r["admitted"] for r in v)}
+    if not ok:
+        raise ValueError("no candidate gains are admitted (hold, torque limits, certificate)")
+    return min(ok, key=ok.get)
