@@ -10,16 +10,30 @@ Reported:
 1. Per stage, one call at a mid-motion state (median of timed blocks, hot caches): the model
    step (both closures, task terms, I*, N), the law with its bounds, and the whole period
    (estimator, hold compensation where the law has them), Python vs compiled.
-2. Inside the loop, over whole runs: the controller's computation per period (the kernel
-   call, which writes the new discrete state in place) and the whole Python callback (the
-   port reads and the kernel), median, p99 and p99.9; beside them the same percentiles of a
-   fixed 20 us busy-wait on the same host (its noise floor: a tail percentile of the
-   controller cannot be told apart below it).
+2. The controller's update against a trivial LeafSystem's (:class:`TrivialController`: the
+   same ports, the same discrete state, the same periodic and forced updates, whose update
+   reads its input ports and copies the run's logged torque of that sample into its state, no
+   computation). Two ways, each interleaved controller / trivial, with the ratio of medians:
+   in the simulator's loop (the paper run; the Python callback timed from its entry to its
+   return: port reads, kernel, clip; for the controller also the kernel call alone), and as a
+   robot's loop calls it (``CalcForcedDiscreteVariableUpdate`` then ``SetDiscreteState`` on
+   the system's own context with its inputs fixed to the run's logged values, timed from
+   Python around the Drake call, so Drake's dispatch into Python is included). Beside them
+   the percentiles of a fixed 20 us busy-wait on the same host (its noise floor: a tail
+   percentile of the controller cannot be told apart below it).
 3. The paper run (SAP at 1 ms, weighted robust controller, +20 % payload, every logger)
-   against the same SAP plant driven open loop by that run's logged torques through a C++
-   ``TrajectorySource`` (the replay baseline: same motion, so the same plant cost). Runs are
-   interleaved (run, replay, run, replay, ...) and the median of the pairwise ratios reported,
-   which cancels the host's slow drifts. For the three controller backends.
+   against its replay baseline, which contains exactly: the same SAP plant (the
+   MultibodyPlant and its SceneGraph, ``MacroMicroMechanism.AddToBuilder`` of the true
+   payload, same time step), driven through its actuation input port by one C++
+   ``TrajectorySource`` of a ``PiecewisePolynomial.ZeroOrderHold`` of the run's applied torque
+   (the logged command clipped to the torque limits, actuator order) at the control instants;
+   the same initial positions; no controller, no trajectory source, no hold, no logger; a
+   default ``Simulator``, advanced over the same duration (timed like the run: AdvanceTo
+   only). Same motion, so the same plant cost. Runs are interleaved (run, replay, run,
+   replay, ...) and the median of the pairwise ratios reported, which cancels the host's slow
+   drifts. For the three controller backends, then two floors in the run's own wiring: the
+   controller with its kernel replaced by a compiled table lookup of the run's torques, and
+   the trivial LeafSystem in the controller's place.
 4. The exact plant: a 2 s run's wall time per backend, and the derivative evaluations.
 """
 
@@ -31,6 +45,7 @@ import time
 
 import numpy as np
 from bench_model_step import machine_info  # benchmarks/ is on sys.path when run as a script
+from pydrake.systems.framework import LeafSystem
 
 from mami_drake.control.laws import Adaptive, Robust
 from mami_drake.control.sampled import SampledMamiController
@@ -153,7 +168,7 @@ def replay_time(scenario: Scenario, log: dict) -> float:
     from pydrake.trajectories import PiecewisePolynomial
 
     nominal, true = scenario.models()
-    actuation = log["torque"][:, nominal.actuator_phi_indices]
+    actuation = applied_table(scenario, log)
     builder = DiagramBuilder()
     sap = true.AddToBuilder(builder, time_step=scenario.time_step)
     source = builder.AddSystem(TrajectorySource(PiecewisePolynomial.ZeroOrderHold(log["t"], actuation.T)))
@@ -167,38 +182,229 @@ def replay_time(scenario: Scenario, log: dict) -> float:
     return time.perf_counter() - start
 
 
+def applied_table(scenario: Scenario, log: dict) -> np.ndarray:
+    """The run's applied torque at each logged instant, actuator order: the logged command
+    (phi order) clipped to the torque limits, as the controller's actuation output."""
+    nominal = scenario.models()[0]
+    limits = scenario.torque_limits(nominal)
+    applied = np.clip(log["torque"], -limits, limits)
+    return np.ascontiguousarray(applied[:, nominal.actuator_phi_indices])
+
+
+# Timing (the same order as the SampledMamiController's, docs/compiled_kernels.md): the SAP
+# plant's step at t_k and the controller's update at t_k read the same state, so the plant
+# applies over [t_k, t_k+1) the actuation held before the update of t_k; the loggers publish
+# at t_k before it too. So row k of the log is what the plant applies from t_k, and the
+# update of t_k writes row k + 1 (the initialization event writes row 0).
+def table_row(t: float, period: float, rows: int) -> int:
+    return min(int(round(t / period)) + 1, rows - 1)
+
+
 def framework_floor(scenario: Scenario, log: dict, repeats: int) -> float:
     """Median ratio to the replay of the same wiring with the law replaced by a table lookup of
     the run's own torques (so the motion, hence the plant's cost, is the same): what the Python
-    controller system, its ports, the C++ trajectory and the loggers cost without the law."""
+    controller system, its ports, the C++ trajectory and the loggers cost without the law.
+    The initialization event still runs the law (once, before the timed part)."""
     from numba import njit
 
-    nominal = scenario.models()[0]
-    table = np.ascontiguousarray(log["torque"][:, nominal.actuator_phi_indices])
+    table = applied_table(scenario, log)
     period = scenario.control_period
+    rows = table.shape[0]
 
     @njit
     def lookup(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation, diagnostics, memory):
-        k = min(int(round(t / period)) + 1, table.shape[0] - 1)  # the run's torque of this step
+        k = min(int(round(t / period)) + 1, rows - 1)  # table_row
         actuation[:] = table[k]
         return 0
 
-    original = SampledMamiController._build_kernel
+    original = SampledMamiController._compiled_update
 
-    def patched(self, *args, **kwargs):
-        original(self, *args, **kwargs)
-        self._control_period_into = lookup
+    def patched(self):
+        real = self._control_period_into
+        self._control_period_into = lookup  # the periodic update only; not the initialization
+        try:
+            return original(self)
+        finally:
+            self._control_period_into = real
 
     ratios = []
-    SampledMamiController._build_kernel = patched
+    SampledMamiController._compiled_update = patched
     try:
         check = simulate(scenario).log
         assert np.max(np.abs(check["phi"] - log["phi"])) < 1e-9, "the lookup does not replay the run"
         for _ in range(repeats):
             ratios.append(simulate(scenario).wall_time / replay_time(scenario, log))
     finally:
-        SampledMamiController._build_kernel = original
+        SampledMamiController._compiled_update = original
     return statistics.median(ratios)
+
+
+class TrivialController(LeafSystem):
+    """The issue's baseline: a LeafSystem with the controller's ports, discrete state and
+    events, whose update does no computation: it reads its input ports (as the controller
+    does) and copies the run's logged torque of that sample (and its diagnostics row) into
+    its state, so a run with it in the controller's place has the same motion.
+
+    .. pydrake_system::
+
+        name: TrivialController
+        input_ports:
+        - state
+        - desired
+        - desired_ahead (when the controller has it)
+        output_ports:
+        - actuation
+        - diagnostics
+    """
+
+    def __init__(self, controller: SampledMamiController, *, actuation: np.ndarray, diagnostics: np.ndarray,
+                 period: float, offset: float, timer: list | None = None):
+        super().__init__()
+        n, size = actuation.shape[1], diagnostics.shape[1]
+        self._table = actuation
+        self._diag = diagnostics
+        self._period = period
+        self.controller = controller  # its layout (diagnostics_slices) and models, for the log
+        self.state_input = self.DeclareVectorInputPort("state", controller.state_input.size())
+        self.desired_input = self.DeclareVectorInputPort("desired", controller.desired_input.size())
+        self.desired_ahead_input = None
+        if controller.desired_ahead_input is not None:
+            self.desired_ahead_input = self.DeclareVectorInputPort("desired_ahead",
+                                                                   controller.desired_ahead_input.size())
+        self.encoder_noise_input = None
+        self.applied_torque_input = None
+        self._actuation_state = self.DeclareDiscreteState(actuation[0])
+        self._diagnostics_state = self.DeclareDiscreteState(diagnostics[0])
+        self._i_act, self._i_diag = int(self._actuation_state), int(self._diagnostics_state)
+        self._timer = timer
+        self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
+        self.DeclareForcedDiscreteUpdateEvent(self._update)
+        self.actuation_output = self.DeclareStateOutputPort("actuation", self._actuation_state)
+        self.diagnostics_output = self.DeclareStateOutputPort("diagnostics", self._diagnostics_state)
+        assert n == controller.actuation_output.size() and size == controller.diagnostics_output.size()
+
+    def diagnostics_slices(self):
+        return self.controller.diagnostics_slices()
+
+    def _update(self, context, discrete_state) -> None:
+        t0 = time.perf_counter()
+        self.state_input.Eval(context)
+        self.desired_input.Eval(context)
+        if self.desired_ahead_input is not None:
+            self.desired_ahead_input.Eval(context)
+        k = table_row(context.get_time(), self._period, self._table.shape[0])
+        discrete_state.get_mutable_value(self._i_act)[:] = self._table[k]
+        discrete_state.get_mutable_value(self._i_diag)[:] = self._diag[k]
+        if self._timer is not None:
+            self._timer.append(time.perf_counter() - t0)
+
+
+def _with_trivial(scenario: Scenario, log: dict, timer: list | None):
+    """A context manager: simulate() builds the TrivialController in the controller's place."""
+    import contextlib
+
+    import mami_drake.controller as factory
+
+    table = applied_table(scenario, log)
+
+    @contextlib.contextmanager
+    def swapped():
+        original = factory.make_controller
+
+        def make(s, **kwargs):
+            real = original(s, **kwargs)
+            return TrivialController(real, actuation=table, diagnostics=_diagnostics_rows(real, log),
+                                     period=s.control_period, offset=kwargs.get("offset", 0.0), timer=timer)
+
+        factory.make_controller = make
+        try:
+            yield
+        finally:
+            factory.make_controller = original
+
+    return swapped()
+
+
+def _diagnostics_rows(controller: SampledMamiController, log: dict) -> np.ndarray:
+    """The log's diagnostics fields back in the controller's diagnostics vector layout."""
+    slices = controller.diagnostics_slices()
+    size = max(sl.stop for sl in slices.values())
+    out = np.zeros((log["t"].size, size))
+    for name, sl in slices.items():
+        out[:, sl] = np.asarray(log[name]).reshape(log["t"].size, -1)
+    return out
+
+
+def trivial_floor(scenario: Scenario, log: dict, repeats: int) -> float:
+    """Median ratio to the replay of the run's own wiring with the TrivialController in the
+    controller's place (what a Python LeafSystem with these ports costs in Drake's loop)."""
+    ratios = []
+    with _with_trivial(scenario, log, None):
+        check = simulate(scenario).log
+        assert np.max(np.abs(check["phi"] - log["phi"])) < 1e-9, "the trivial system does not replay the run"
+        for _ in range(repeats):
+            ratios.append(simulate(scenario).wall_time / replay_time(scenario, log))
+    return statistics.median(ratios)
+
+
+def update_against_trivial(scenario: Scenario, runs: int):
+    """In the simulator's loop, interleaved (controller run, trivial run) x runs: every
+    update's callback time for the controller (and its kernel call alone) and for the
+    trivial system [us]."""
+    log = simulate(scenario).log
+    computation, callback, trivial = [], [], []
+    for _ in range(runs):
+        c, cb = in_loop(scenario, 1)
+        computation.append(c)
+        callback.append(cb)
+        timer: list = []
+        with _with_trivial(scenario, log, timer):
+            simulate(scenario)
+        trivial.append(1e6 * np.array(timer))
+    return np.concatenate(computation), np.concatenate(callback), np.concatenate(trivial)
+
+
+def robot_loop(scenario: Scenario, runs: int) -> tuple[np.ndarray, np.ndarray]:
+    """As a robot's loop calls the update: on the system's own context, its inputs fixed to
+    the run's logged state and desired motion of each period, ``CalcForcedDiscreteVariableUpdate``
+    then ``SetDiscreteState``, timed around those two Drake calls [us]; controller and trivial
+    system interleaved period by period."""
+    from mami_drake.controller import make_controller
+
+    log = simulate(scenario).log
+    controller = make_controller(scenario)  # the public factory: the system a robot's loop runs
+    nominal = scenario.models()[0]
+    table = applied_table(scenario, log)
+    trivial = TrivialController(controller, actuation=table, diagnostics=_diagnostics_rows(controller, log),
+                                period=scenario.control_period, offset=0.0)
+    traj = scenario.trajectory
+    states = np.column_stack([log["q"], _velocities(nominal, log)])
+    desired = np.array([traj.evaluate(t, nominal.home_pose) for t in log["t"]])
+    systems = []
+    for system in (controller, trivial):
+        ctx = system.CreateDefaultContext()
+        ports = [system.state_input.FixValue(ctx, states[0]), system.desired_input.FixValue(ctx, desired[0])]
+        if system.desired_ahead_input is not None:
+            ports.append(system.desired_ahead_input.FixValue(ctx, desired[0]))
+        system.ExecuteInitializationEvents(ctx)
+        systems.append((system, ctx, ports, system.AllocateDiscreteVariables(), []))
+    clock = time.perf_counter
+    for _ in range(runs):
+        for k in range(1, log["t"].size):
+            for system, ctx, ports, ds, times in systems:
+                ctx.SetTime(log["t"][k])
+                ports[0].GetMutableData().set_value(states[k])
+                ports[1].GetMutableData().set_value(desired[k])
+                t0 = clock()
+                system.CalcForcedDiscreteVariableUpdate(ctx, ds)
+                ctx.SetDiscreteState(ds)
+                times.append(clock() - t0)
+    return 1e6 * np.array(systems[0][4]), 1e6 * np.array(systems[1][4])
+
+
+def _velocities(model, log: dict) -> np.ndarray:
+    """The plant's generalized velocities at the logged states (from phi, phidot)."""
+    return np.array([model.reduced_state(p, pd).v for p, pd in zip(log["phi"], log["phidot"], strict=True)])
 
 
 def pct(v: np.ndarray) -> str:
@@ -206,49 +412,71 @@ def pct(v: np.ndarray) -> str:
             f"p99.9 {np.percentile(v, 99.9):6.1f} us")
 
 
+def ratio_line(label: str, controller: np.ndarray, trivial: np.ndarray) -> str:
+    return (f"   {label:34s} controller median {np.median(controller):6.1f} us, trivial {np.median(trivial):5.1f} us: "
+            f"{np.median(controller) / np.median(trivial):4.1f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--sections", default="1234", help="which sections to run, e.g. 23")
     args = ap.parse_args()
     warm = warm_up()
     print(machine_info())
-    print(f"command: python benchmarks/bench_controller.py --repeats {args.repeats} --duration {args.duration}")
+    print(f"command: python benchmarks/bench_controller.py --repeats {args.repeats} --duration {args.duration} "
+          f"--sections {args.sections}")
     print(f"kernels loaded in {warm:.2f} s (numba cache)")
-    print("\n1. per stage, one call [us]:          Python reference   compiled   speed-up")
-    for label, before, after in stages():
-        print(f"   {label:48s} {before:8.1f}      {after:7.1f}   {before / after:6.1f}x")
     paper = Scenario(duration=args.duration)
-    print("\n2. inside the loop, every period of 3 runs: the controller's computation (the kernel call)")
-    print("   and the whole Python callback (port reads + kernel):")
-    adaptive = paper.replace(controller="adaptive", time_step=5e-4)
-    for label, s in (("robust, SAP 1 ms", paper), ("adaptive + hold comp., SAP 0.5 ms", adaptive)):
-        computation, callback = in_loop(s, 3)
-        print(f"   {label:34s} computation {pct(computation)}")
-        print(f"   {'':34s} callback    {pct(callback)}")
-    print(f"   {'host floor, a fixed 20 us busy-wait':34s}             {pct(spin_floor())}")
-    print("\n3. paper run / replay of its own torques (interleaved pairs, median ratio):")
-    for backend in ("reference", "python", "compiled"):
-        s = paper.replace(controller_backend=backend)
-        log = simulate(s).log
-        ratios, runs, replays = [], [], []
-        for _ in range(args.repeats):
-            w = simulate(s).wall_time
-            r = replay_time(s, log)
-            runs.append(w)
-            replays.append(r)
-            ratios.append(w / r)
-        steps = args.duration / s.time_step
-        print(f"   {backend:9s}: run {1e6 * statistics.median(runs) / steps:6.1f} us/step, replay "
-              f"{1e6 * statistics.median(replays) / steps:6.1f} us/step, ratio {statistics.median(ratios):.2f}")
-    print(f"   the same wiring, the law replaced by a lookup of the run's torques: ratio "
-          f"{framework_floor(paper, simulate(paper).log, args.repeats):.2f}")
-    print("\n4. exact plant, 2 s paper run (RK3, accuracy 1e-8), wall time per backend:")
-    exact = paper.replace(plant="exact")
-    for backend in ("reference", "compiled"):
-        s = exact.replace(controller_backend=backend)
-        w = statistics.median(simulate(s).wall_time for _ in range(max(3, args.repeats // 2)))
-        print(f"   {backend:9s}: {w:.3f} s")
+    if "1" in args.sections:
+        print("\n1. per stage, one call [us]:          Python reference   compiled   speed-up")
+        for label, before, after in stages():
+            print(f"   {label:48s} {before:8.1f}      {after:7.1f}   {before / after:6.1f}x")
+    if "2" in args.sections:
+        print("\n2. the update, every period of 3 runs of each, interleaved: the controller's (its kernel call alone,")
+        print("   the whole Python callback: port reads + kernel + clip) and the trivial LeafSystem's callback:")
+        adaptive = paper.replace(controller="adaptive", time_step=5e-4)
+        for label, s in (("robust, SAP 1 ms", paper), ("adaptive + hold comp., SAP 0.5 ms", adaptive)):
+            computation, callback, trivial = update_against_trivial(s, 3)
+            print(f"   {label:34s} computation {pct(computation)}")
+            print(f"   {'':34s} callback    {pct(callback)}")
+            print(f"   {'':34s} trivial     {pct(trivial)}")
+            print(ratio_line("  callback / trivial", callback, trivial))
+        print(f"   {'host floor, a fixed 20 us busy-wait':34s}             {pct(spin_floor())}")
+        print("   as a robot's loop calls it (CalcForcedDiscreteVariableUpdate + SetDiscreteState, from Python):")
+        for label, s in (("robust", paper), ("adaptive + hold comp.", adaptive)):
+            controller, trivial = robot_loop(s, 3)
+            print(f"   {label:34s} controller  {pct(controller)}")
+            print(f"   {'':34s} trivial     {pct(trivial)}")
+            print(ratio_line("  controller / trivial", controller, trivial))
+    if "3" in args.sections:
+        print("\n3. paper run / its replay baseline (see the module docstring; interleaved pairs, median ratio):")
+        for backend in ("reference", "python", "compiled"):
+            s = paper.replace(controller_backend=backend)
+            log = simulate(s).log
+            ratios, runs, replays = [], [], []
+            for _ in range(args.repeats):
+                w = simulate(s).wall_time
+                r = replay_time(s, log)
+                runs.append(w)
+                replays.append(r)
+                ratios.append(w / r)
+            steps = args.duration / s.time_step
+            print(f"   {backend:9s}: run {1e6 * statistics.median(runs) / steps:6.1f} us/step, replay "
+                  f"{1e6 * statistics.median(replays) / steps:6.1f} us/step, ratio {statistics.median(ratios):.2f}")
+        log = simulate(paper).log
+        print(f"   the same wiring, the law replaced by a compiled lookup of the run's torques: ratio "
+              f"{framework_floor(paper, log, args.repeats):.2f}")
+        print(f"   the same wiring, the trivial LeafSystem in the controller's place: ratio "
+              f"{trivial_floor(paper, log, args.repeats):.2f}")
+    if "4" in args.sections:
+        print("\n4. exact plant, 2 s paper run (RK3, accuracy 1e-8), wall time per backend:")
+        exact = paper.replace(plant="exact")
+        for backend in ("reference", "compiled"):
+            s = exact.replace(controller_backend=backend)
+            w = statistics.median(simulate(s).wall_time for _ in range(max(3, args.repeats // 2)))
+            print(f"   {backend:9s}: {w:.3f} s")
 
 
 if __name__ == "__main__":
