@@ -24,86 +24,57 @@ from mami_drake.kernels.jit import njit
 from mami_drake.kernels.linalg import cholesky, lower_solve_vec, mm, solve_mat, solve_vec
 
 
+# Each operation once, as a compiled function of (A, B) returning its result; one timing loop
+# for all of them (numba compiles it once per operation it is given).
 @njit
-def _loop_solve_vec(A, b, calls):
-    s = 0.0
-    for _ in range(calls):
-        x, ok = solve_vec(A, b)
-        s += x[0]
-    return s
+def _hand_solve_vec(A, b):
+    return solve_vec(A, b)[0]
 
 
 @njit
-def _loop_np_solve(A, b, calls):
-    s = 0.0
-    for _ in range(calls):
-        x = np.linalg.solve(A, b)
-        s += x[0]
-    return s
+def _np_solve(A, B):
+    return np.linalg.solve(A, B)
 
 
 @njit
-def _loop_solve_mat(A, B, calls):
-    s = 0.0
-    for _ in range(calls):
-        X, ok = solve_mat(A, B)
-        s += X[0, 0]
-    return s
+def _hand_solve_mat(A, B):
+    return solve_mat(A, B)[0]
 
 
 @njit
-def _loop_np_solve_mat(A, B, calls):
-    s = 0.0
-    for _ in range(calls):
-        X = np.linalg.solve(A, B)
-        s += X[0, 0]
-    return s
+def _hand_chol_solve(A, b):
+    return lower_solve_vec(cholesky(A)[0], b)
 
 
 @njit
-def _loop_chol_solve(A, b, calls):
-    s = 0.0
-    for _ in range(calls):
-        L, ok = cholesky(A)
-        x = lower_solve_vec(L, b)
-        s += x[0]
-    return s
+def _np_chol_solve(A, b):
+    return np.linalg.solve(np.linalg.cholesky(A), b)
 
 
 @njit
-def _loop_np_chol_solve(A, b, calls):
-    s = 0.0
-    for _ in range(calls):
-        L = np.linalg.cholesky(A)
-        x = np.linalg.solve(L, b)
-        s += x[0]
-    return s
+def _hand_mm(A, B):
+    return mm(A, B)
 
 
 @njit
-def _loop_mm(A, B, calls):
-    s = 0.0
-    for _ in range(calls):
-        C = mm(A, B)
-        s += C[0, 0]
-    return s
+def _np_mm(A, B):
+    return A @ B
 
 
 @njit
-def _loop_np_mm(A, B, calls):
+def _loop(op, A, B, calls):
     s = 0.0
     for _ in range(calls):
-        C = A @ B
-        s += C[0, 0]
+        s += op(A, B).flat[0]
     return s
 
 
-def _time(fn, args, calls) -> float:
-    fn(*args, 10)
+def _time(op, args, calls) -> float:
+    _loop(op, *args, 10)
     out = []
     for _ in range(7):
         t0 = time.perf_counter()
-        fn(*args, calls)
+        _loop(op, *args, calls)
         out.append((time.perf_counter() - t0) / calls)
     return 1e6 * statistics.median(out)
 
@@ -121,15 +92,13 @@ def main() -> None:
         b = rng.normal(size=n)
         B = rng.normal(size=(n, n))
         rows = [
-            ("LU solve, vector", _loop_solve_vec, _loop_np_solve, (A, b),
-             solve_vec(A, b)[0], np.linalg.solve(A, b)),
-            ("LU solve, matrix", _loop_solve_mat, _loop_np_solve_mat, (A, B),
-             solve_mat(A, B)[0], np.linalg.solve(A, B)),
-            ("Cholesky + triangular solve", _loop_chol_solve, _loop_np_chol_solve, (S, b),
-             lower_solve_vec(cholesky(S)[0], b), np.linalg.solve(np.linalg.cholesky(S), b)),
-            ("matrix product", _loop_mm, _loop_np_mm, (A, B), mm(A, B), A @ B),
+            ("LU solve, vector", _hand_solve_vec, _np_solve, (A, b)),
+            ("LU solve, matrix", _hand_solve_mat, _np_solve, (A, B)),
+            ("Cholesky + triangular solve", _hand_chol_solve, _np_chol_solve, (S, b)),
+            ("matrix product", _hand_mm, _np_mm, (A, B)),
         ]
-        for name, ours, theirs, data, x_ours, x_theirs in rows:
+        for name, ours, theirs, data in rows:
+            x_ours, x_theirs = ours(*data), theirs(*data)
             t_ours = _time(ours, data, args.calls)
             t_theirs = _time(theirs, data, args.calls)
             diff = float(np.max(np.abs(x_ours - x_theirs)) / np.max(np.abs(x_theirs)))
