@@ -608,7 +608,13 @@ def main(argv: list[str] | None = None) -> int:
             from mami_drake.kernels import warm_up
 
             # A fresh checkout compiles the kernels once; it says so first (piped output too).
-            warm_up(announce=sys.stderr)
+            # One run compiles only its own law's period; check runs none.
+            laws = None
+            if args.func is _cmd_simulate:
+                laws = (_scenario_from_args(args).controller.name,)
+            elif args.func is _cmd_check:
+                laws = ()
+            warm_up(announce=sys.stderr, laws=laws)
         return args.func(args)
     except (
         CliError,

@@ -318,3 +318,65 @@ def test_warm_up_says_when_it_compiles(monkeypatch):
     monkeypatch.setattr(kernels, "cache_is_warm", lambda: True)
     kernels.warm_up(announce=out)
     assert out.getvalue() == ""
+
+
+def test_warm_up_compiles_only_the_laws_asked_for(monkeypatch):
+    """A command that runs one law compiles that law's period only (each law's period is an
+    entry point of its own, about a minute of CPU when cold); None keeps every law."""
+    import mami_drake.control.period as period
+    import mami_drake.kernels as kernels
+
+    seen = []
+    original = period.compiled_period
+    monkeypatch.setattr(period, "compiled_period", lambda cls: seen.append(cls.name) or original(cls))
+    kernels.warm_up(laws=("adaptive",))
+    assert set(seen) == {"adaptive"}
+    seen.clear()
+    kernels.warm_up(laws=())
+    assert seen == []
+    seen.clear()
+    kernels.warm_up()
+    from mami_drake.control.laws import LAWS
+
+    assert set(seen) == {name for name, c in LAWS.items() if getattr(c, "kernel", None) is not None}
+    with pytest.raises(ValueError, match="no registered law named 'nope'"):
+        kernels.warm_up(laws=("nope",))
+
+
+def test_the_simulate_command_warms_up_its_own_law_only(monkeypatch):
+    import mami_drake.kernels as kernels
+    from mami_drake import cli
+
+    class Stop(Exception):
+        pass
+
+    calls = []
+
+    def record(**kw):
+        calls.append(kw["laws"])
+        raise Stop
+
+    monkeypatch.setattr(kernels, "warm_up", record)
+    for argv, laws in ((["simulate", "--controller", "adaptive", "--out", "x"], ("adaptive",)),
+                       (["simulate", "--out", "x"], ("robust",)),
+                       (["check", "some/log.npz"], ())):
+        with pytest.raises(Stop):
+            cli.main(argv)
+        assert calls[-1] == laws
+
+
+def test_is_cached_names_a_compiled_period():
+    """is_cached reads numba's index of a period: True once it is compiled (this process
+    compiled or loaded it), and never True for a function that was never compiled."""
+    from mami_drake.control.period import compiled_period
+    from mami_drake.kernels.jit import is_cached, njit
+
+    kernels_warm = compiled_period(Robust)
+    assert is_cached(kernels_warm) is True  # the session's warm_up compiled or loaded it
+
+    @njit(cache=True)
+    def never_called(x):
+        return x
+
+    assert is_cached(never_called) is False
+    assert is_cached(object()) is None

@@ -28,22 +28,33 @@ def cache_is_warm() -> bool | None:
         return None
 
 
-def warm_up(*, announce=None) -> float:
-    """Compiles (or loads from numba's cache) every kernel entry point; returns the seconds taken.
+def warm_up(*, announce=None, laws=None) -> float:
+    """Compiles (or loads from numba's cache) the kernel entry points; returns the seconds taken.
 
     Args:
         announce: a file (e.g. ``sys.stderr``) to which one line is written before compiling
             when the cache is cold; None: silent.
+        laws: the names of the laws whose control period to compile (each is its own entry
+            point, about a minute of CPU each when cold); None: every registered law with a
+            kernel. The mechanism's kernels are compiled in any case; a law left out compiles
+            on its first use (numba), and is cached then.
     """
     import numpy as np
-
-    if announce is not None and cache_is_warm() is False:
-        print("compiling the controller kernels (first run after an install or an edit; a few minutes "
-              "on 2 cores)...", file=announce, flush=True)
 
     # The layer above registers the laws; this function-local import is the one way up (docs/compiled_kernels.md).
     from mami_drake.control.laws import LAWS
     from mami_drake.control.period import compiled_period
+    from mami_drake.kernels.jit import is_cached
+
+    unknown = [] if laws is None else sorted(set(laws) - set(LAWS))
+    if unknown:
+        raise ValueError(f"warm_up: no registered law named {', '.join(map(repr, unknown))} (registered: "
+                         f"{', '.join(sorted(LAWS))})")
+    chosen = [c for c in LAWS.values() if getattr(c, "kernel", None) is not None and (laws is None or c.name in laws)]
+    if announce is not None and (cache_is_warm() is False or any(is_cached(compiled_period(c)) is False
+                                                                 for c in chosen)):
+        print("compiling the controller kernels (first run after an install or an edit; a few minutes "
+              "on 2 cores)...", file=announce, flush=True)
     from mami_drake.control.sampled import SampledMamiController
     from mami_drake.kernels import compiled as K
     from mami_drake.mechanisms import load_mechanism
@@ -51,12 +62,11 @@ def warm_up(*, announce=None) -> float:
     start = time.perf_counter()
     model = load_mechanism("parallel")
     kernel = model.compiled_kernel()
+    MF, MI = kernel.MF, kernel.MI
     n = model.n_phi
     xs = np.concatenate([model.solve_closure(model.phi0).q, np.zeros(model.num_velocities)])
     desired = np.concatenate([model.home_pose, np.zeros(6)])
-    for settings_class in LAWS.values():
-        if getattr(settings_class, "kernel", None) is None:
-            continue
+    for settings_class in chosen:
         settings = settings_class()
         true_model = model if getattr(settings, "bounds", None) == "oracle" else None
         c = SampledMamiController(settings=settings, model=model, true_model=true_model, period=1e-3, hold=1e-3)

@@ -34,6 +34,7 @@ from pathlib import Path
 __all__ = [
     "cache_directory",
     "interpreted",
+    "is_cached",
     "njit",
     "specialize",
     "source_hash",
@@ -111,6 +112,17 @@ def specialize(template, name: str, **bindings):
     fn.__module__ = template.__module__
     fn.__doc__ = template.__doc__
     return njit(cache=True)(fn)
+
+
+def is_cached(dispatcher) -> bool | None:
+    """Whether numba's on-disk cache holds ``dispatcher`` (an ``njit(cache=True)`` function)
+    for the current sources: its index file exists (None: numba's layout unknown, cannot tell).
+    A per-law period (:func:`specialize`) has an index of its own, so this says whether that
+    law would compile."""
+    try:
+        return os.path.exists(dispatcher._cache._cache_file._index_path)
+    except Exception:  # noqa: BLE001 - numba's private layout changed: no answer, not an error
+        return None
 
 
 def interpreted(function, _memo=None):
