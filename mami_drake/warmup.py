@@ -3,7 +3,8 @@
 :func:`warm_up` builds the paper's mechanism and a sampled controller of every registered law
 with a kernel (or of the laws asked for), and calls each compiled entry point once. The CLI
 calls it before a simulation command (with a line on stderr when the cache is cold); the study
-runner in the parent before it starts worker processes, so a process tree compiles at most once (docs/compiled_kernels.md).
+runner in the parent before it starts worker processes, so a process tree compiles at most
+once (docs/compiled_kernels.md).
 
 It lives above the control layer, whose laws it compiles: the kernels (the lowest layer)
 import nothing above them.
