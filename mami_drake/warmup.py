@@ -54,6 +54,7 @@ def warm_up(*, announce=None, laws=None) -> float:
     start = time.perf_counter()
     model = load_mechanism("parallel")
     kernel = model.compiled_kernel()
+    MF, MI = kernel.MF, kernel.MI
     n = model.n_phi
     xs = np.concatenate([model.solve_closure(model.phi0).q, np.zeros(model.num_velocities)])
     desired = np.concatenate([model.home_pose, np.zeros(6)])

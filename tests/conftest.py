@@ -19,6 +19,16 @@ LARGE_RANGE = 0.15
 SMALL_RANGE = 0.3
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _kernels_compiled():
+    """Every law's compiled period, compiled (or loaded from numba's cache) once for the session,
+    as a user's first command leaves them: a CLI test then sees only its own output, whatever
+    order the tests run in (a command compiling a law prints one progress line first)."""
+    from mami_drake.warmup import warm_up
+
+    warm_up()
+
+
 @pytest.fixture(scope="session")
 def model() -> MamiModel:
     """The nominal model (SDF as committed, 30 kg plate), shared by all tests.

@@ -227,7 +227,7 @@ def test_a_law_without_a_kernel_runs_the_python_path_and_says_so_once(models):
     from mami_drake.control.laws.task_space import FunctionLaw
     from mami_drake.control.sampled import LawNotCompiled
 
-    @dataclasses.dataclass(frozen=True)
+    @dataclasses.dataclass
     class MyLaw(Stabilizing):  # a user's plug-in with its own Python law: no kernel of its own
         name = "my_law_without_kernel"
 

@@ -105,7 +105,7 @@ def test_a_case_becomes_a_scenario_and_an_endpoint_stage():
 
     rows = {c.name: c for c in fault_cases(duration=0.4)}
     s, stage = case_stage(rows["fault_friction_x2"])
-    assert s.actuation == rows["fault_friction_x2"].actuation and stage.locked_group is None
+    assert s.plant.actuation == rows["fault_friction_x2"].actuation and stage.locked_group is None
     j0 = stage.plant_actuation.joints[0]
     assert j0.friction.coulomb == 2.0 * stage.compensation.joints[0].friction.coulomb
     s, stage = case_stage(rows["fault_stiffness+30%"])
