@@ -1,5 +1,6 @@
 """The end-point loop: its observer's poles, its settings' checks, stroke awareness and anti-windup."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -35,6 +36,9 @@ def test_observer_poles_are_placed(h, w):
     (dict(lock_micro=1), "lock_micro"),
     (dict(track="tip"), "track"),
     (dict(lock_servo=0), "lock_servo"),
+    (dict(command_filter=-1.0), "command_filter"),
+    (dict(command_filter=float("nan")), "command_filter"),
+    (dict(command_filter=2000.0), "cannot place"),
 ])
 def test_bad_settings_are_refused(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -104,3 +108,29 @@ def test_at_the_stroke_limit_it_says_so_and_does_not_wind_up(model):
     a_applied = np.linalg.solve(W, corr[3:])
     np.testing.assert_allclose(diag[sl["disturbance"]], -a_applied, rtol=1e-2)
     assert abs(d_hist[-1] - d_hist[-2]) < 1e-3 * abs(d_hist[2] - d_hist[1])
+
+
+def test_the_command_filter_is_a_double_pole_low_pass_on_the_command(model):
+    """command_filter: two first-order sections at rest before the first sample, so the first
+    correction is beta^2 times the unfiltered one (the same observer state at the first sample;
+    beta = 1 - exp(-omega_f h)), and 0 Hz leaves the loop exactly as it was."""
+    xs = _home_state(model)
+    desired = np.concatenate([model.home_pose, np.zeros(6)])
+    pose = model.home_pose + np.array([1e-5, -2e-5, 0.0])
+
+    def first(settings):
+        loop = EndpointLoop(settings=settings, sensor=EndpointSensorSettings(), model=model)
+        mem = np.zeros(loop.memory_size)
+        loop._refresh_model(xs, mem, None)
+        _, diag, _ = loop.compute(0.0, xs, np.zeros(6), desired, pose, 1.0, mem)
+        return diag[loop.diagnostics_slices()["correction"]]
+
+    base = EndpointLoopSettings(joints="macro", track="virtual", lock_micro=True, lock_servo=False, bandwidth=2.0)
+    plain = first(base)
+    assert np.abs(plain[:3]).max() > 0  # a correction to filter
+    np.testing.assert_array_equal(first(dataclasses.replace(base, command_filter=0.0)), plain)
+    fc = 10.0
+    beta = 1.0 - math.exp(-2.0 * math.pi * fc * base.period)
+    filtered = first(dataclasses.replace(base, command_filter=fc))
+    # Exact up to rounding: W (beta^2 a) against beta^2 (W a).
+    np.testing.assert_allclose(filtered, beta * beta * plain, rtol=1e-12, atol=0)

@@ -113,6 +113,11 @@ class EndpointLoopSettings:
     reading minus the micro joints' part G_s (phi_s - phi_s0) at the encoders (first order). A
     macro loop on "virtual" keeps the micro joints near nominal while a micro loop holds the
     plate: it offloads the micro stroke to the macro robot."""
+    command_filter: float = 0.0
+    """omega_f / 2 pi [Hz] of a low-pass on the loop's task-acceleration command a (step 4): two
+    first-order sections in cascade (a critically damped double pole at -omega_f), e.g. to keep
+    a slow centring loop's command off the macro transmissions' ~20 Hz torsional mode
+    (docs/micro_stage.md section 5); 0: none (a goes to the joints unfiltered)."""
     enabled: bool = True
     """False: no end-point correction (the loop passes the law's torque through, with the
     micro lock if asked): the laws alone, on the same wiring."""
@@ -125,6 +130,9 @@ class EndpointLoopSettings:
         for name in ("period", "bandwidth", "damping", "observer_ratio", "model_period", "barrier_bandwidth",
                      "lock_bandwidth", "offset_filter_time"):
             _positive(f"endpoint_loop.{name}", getattr(self, name))
+        cf = self.command_filter
+        if isinstance(cf, bool) or not (isinstance(cf, (int, float)) and math.isfinite(cf) and cf >= 0):
+            raise ValueError(f"endpoint_loop.command_filter must be a finite number >= 0 [Hz] (0: none), got {cf!r}")
         f = self.stroke_fraction
         if isinstance(f, bool) or not (isinstance(f, (int, float)) and 0 < f <= 1):
             raise ValueError(f"endpoint_loop.stroke_fraction must be in (0, 1], got {f!r}")
@@ -135,7 +143,8 @@ class EndpointLoopSettings:
                 f"({self.period:g} s)"
             )
         nyquist = 0.5 / self.period
-        fastest = max(self.bandwidth * self.observer_ratio, self.barrier_bandwidth, self.lock_bandwidth)
+        fastest = max(self.bandwidth * self.observer_ratio, self.barrier_bandwidth, self.lock_bandwidth,
+                      self.command_filter)
         if 2 * math.pi * fastest * self.period >= 1.0:
             raise ValueError(
                 f"endpoint_loop: the fastest pole ({fastest:g} Hz) must satisfy omega h < 1 at the "
@@ -297,6 +306,8 @@ class EndpointLoop(LeafSystem):
         w = settings.omega
         self._kp, self._kd = w * w, 2.0 * settings.damping * w
         self._alpha = 1.0 - math.exp(-h / settings.offset_filter_time)
+        # The command low-pass: each section y += beta (input - y), beta = 1 - exp(-omega_f h).
+        self._beta = 1.0 - math.exp(-2.0 * math.pi * settings.command_filter * h) if settings.command_filter else 0.0
         D = self._D
         # Memory layout.
         lay = {}
@@ -304,7 +315,7 @@ class EndpointLoop(LeafSystem):
         for name, size in (
             ("x", 3 * m), ("a_ring", (D + 1) * m), ("u_enc_ring", D * m), ("u_ref", m), ("phi_ref", n),
             ("G_ref", m * n), ("W", m * m), ("inertia_diag", n), ("offset", m), ("count", 1),
-            ("u_d", m), ("window_sum", n), ("window_mean", n),
+            ("u_d", m), ("window_sum", n), ("window_mean", n), ("a_filter", 2 * m),
         ):
             lay[name] = slice(at, at + size)
             at += size
@@ -430,6 +441,12 @@ class EndpointLoop(LeafSystem):
         inertia_diag = mem[lay["inertia_diag"]]
         if s.enabled:
             a_cmd = -self._kp * e_hat - self._kd * edot_hat - d_hat
+            if s.command_filter:
+                af = mem[lay["a_filter"]].reshape(2, m)  # starts at rest (zero)
+                af[0] += self._beta * (a_cmd - af[0])
+                af[1] += self._beta * (af[0] - af[1])
+                mem[lay["a_filter"]] = af.ravel()
+                a_cmd = af[1].copy()
             correction[self._driven] = W @ a_cmd
         at_limit = 0.0
         phi_s = meas.phi[self._micro]
