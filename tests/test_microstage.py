@@ -208,7 +208,35 @@ def test_the_centring_macro_loop_offloads_the_micro_stroke():
     case = next(c for c in study_cases(duration=0.21, rigid=True, payload_errors=(0.2,))
                 if c.name == "macro_micro+20%")
     assert case.centering is not None and case.centering.track == "virtual"
+    # At 5 Hz: the study's 1 Hz loop (CENTERING_BANDWIDTH) needs longer than these 0.21 s to
+    # re-centre (a 1 Hz double pole's time constant is 0.16 s; here it uses 0.54 mrad against the
+    # micro loop alone's 0.38); over the whole 2 s it is what keeps the stage off its stroke limit.
+    from mami_drake.studies.microstage import centering_loop
+
+    case = dataclasses.replace(case, centering=centering_loop(5.0))
     with_centring = run_case(case).metrics
     without = run_case(dataclasses.replace(case, centering=None)).metrics
     assert with_centring["micro_stroke_used"] < 0.5 * without["micro_stroke_used"]
     assert with_centring["peak_position_error_after_settle"] <= 2e-6
+
+
+def test_a_slow_centring_loop_leaves_the_gears_mode_alone():
+    """(b) on the compliant exact plant over 0.3 s at +20 %: with the centring macro loop at the
+    macro-alone loop's 5 Hz the pair rings the gears' 18-23 Hz torsional mode into the macro
+    torque limits (saturated about 0.11 s, 68 um after 0.2 s); at the study's 1 Hz it stays off
+    the limits, the deflection stays 3x smaller and the plate meets the 2 um target here (1.57 um
+    measured; over the whole 2 s it is 2.47 um, docs/micro_stage.md section 5). Deterministic runs (no
+    sensor noise draw differs between them: same seed), so the comparisons are exact numbers."""
+    import dataclasses
+
+    from mami_drake.studies.microstage import CENTERING_BANDWIDTH, centering_loop
+
+    case = next(c for c in study_cases(duration=0.3, payload_errors=(0.2,), paper_laws=False)
+                if c.name == "macro_micro+20%")
+    assert CENTERING_BANDWIDTH == 1.0 and case.centering == centering_loop(1.0)
+    slow = run_case(case).metrics
+    fast = run_case(dataclasses.replace(case, centering=centering_loop(5.0))).metrics
+    assert fast["time_saturated_s"] > 0.05 and fast["peak_macro_torque"] == 250.0
+    assert slow["time_saturated_s"] == 0.0 and slow["peak_macro_torque"] < 250.0
+    assert slow["peak_unseen_deflection"] < 0.5 * fast["peak_unseen_deflection"]
+    assert slow["peak_position_error_after_settle"] <= 2e-6  # the issue's target (b), not loosened

@@ -251,13 +251,17 @@ def case_metrics(log: dict, s: Scenario) -> dict:
 
 
 DEFAULT_DURATION = 2.0
+CENTERING_BANDWIDTH = 1.0
+"""The centring macro loop's bandwidth [Hz] in (b): well below the macro transmissions' 18-23 Hz
+torsional mode (at 5 Hz, the macro-alone loop's, the pair rang that mode into the torque limits;
+docs/micro_stage.md section 5)."""
 SHORT_DURATION = 0.25
 """The notebook's and the tests' short run [s] (just past the 0.2 s the targets start at)."""
 
 
 def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), actuation=None,
                 macro_bandwidth: float = 5.0, micro_bandwidth: float = 40.0, rigid: bool = False,
-                paper_laws: bool = True) -> list[MicrostageCase]:
+                paper_laws: bool = True, centering_bandwidth: float = CENTERING_BANDWIDTH) -> list[MicrostageCase]:
     """The study's cases on the paper's mechanism and motion, at each payload error.
 
     Args:
@@ -266,6 +270,7 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
         paper_laws: include the paper's laws alone (c).
         macro_bandwidth: the macro-alone end-point loop's bandwidth [Hz] (its best stable one).
         micro_bandwidth: the micro loop's [Hz].
+        centering_bandwidth: (b)'s centring macro loop's [Hz].
     """
     from mami_drake.plants.transmission import strain_wave_32_path
 
@@ -287,8 +292,8 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
             macro_alone_case(base, macro_bandwidth, actuation=act, compensation=comp, name=f"macro_alone{tag}"),
             MicrostageCase(
                 f"macro_micro{tag}", base, EndpointLoopSettings(bandwidth=micro_bandwidth),
-                actuation=act, compensation=comp, centering=centering_loop(macro_bandwidth),
-                label=f"(b) macro-micro: the same, the {macro_bandwidth:g} Hz macro loop on the virtual end effector "
+                actuation=act, compensation=comp, centering=centering_loop(centering_bandwidth),
+                label=f"(b) macro-micro: the same, a {centering_bandwidth:g} Hz macro loop on the virtual end effector "
                       f"+ {micro_bandwidth:g} Hz micro loop at 10 kHz",
             ),
         ]
@@ -299,7 +304,7 @@ def centering_loop(bandwidth: float) -> EndpointLoopSettings:
     """The macro-micro pair's macro end-point loop: on the macro joints, tracking the virtual end
     effector (the reading less the micro joints' part), with the welded robot's mobility
     G_l (I*_ll)^-1 (the micro loop holds the plate: to the macro loop the micro joints are
-    stiff), at the macro-alone loop's bandwidth. It re-centres the micro stage."""
+    stiff), at ``bandwidth`` (the study's: :data:`CENTERING_BANDWIDTH`). It re-centres the micro stage."""
     return EndpointLoopSettings(joints="macro", track="virtual", lock_micro=True, lock_servo=False, bandwidth=bandwidth)
 
 
@@ -337,7 +342,8 @@ def macro_sweep_cases(*, duration: float = DEFAULT_DURATION, payload_error: floa
 
 
 def sap_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), time_step: float = 1e-4,
-              micro_bandwidth: float = 40.0, macro_bandwidth: float = 5.0) -> list[MicrostageCase]:
+              micro_bandwidth: float = 40.0,
+              centering_bandwidth: float = CENTERING_BANDWIDTH) -> list[MicrostageCase]:
     """(d) the macro-micro pair on Drake's SAP plant at ``time_step`` (the compliant SAP plant of
     plants/sap_actuation.py: rotor bodies on spring-dampers), beside the exact plant's (b)."""
     from mami_drake.plants.transmission import strain_wave_32_path
@@ -349,14 +355,15 @@ def sap_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2),
                         payload={"error": pe}, motion={"duration": duration})
         out.append(MicrostageCase(
             f"macro_micro_sap{pe:+.0%}", base, EndpointLoopSettings(bandwidth=micro_bandwidth), actuation=act,
-            compensation=True, centering=centering_loop(macro_bandwidth),
+            compensation=True, centering=centering_loop(centering_bandwidth),
             label=f"(d) macro-micro on SAP at {1e3 * time_step:g} ms",
         ))
     return out
 
 
 def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2,
-                micro_bandwidth: float = 40.0) -> list[MicrostageCase]:
+                micro_bandwidth: float = 40.0,
+                centering_bandwidth: float = CENTERING_BANDWIDTH) -> list[MicrostageCase]:
     """The macro-micro controller under the faults of the issue (Deliver 7), on the compliant macro:
     the compensation's stiffness 30 % off either way, the plant's friction doubled, the end-point
     sensor dropping out for 50 ms (at 0.25 s) and a stroke that the motion needs more of than it has."""
@@ -366,7 +373,8 @@ def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.
     base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": payload_error},
                     motion={"duration": duration})
     loop = EndpointLoopSettings(bandwidth=micro_bandwidth)
-    common = dict(actuation=act, compensation=True, centering=centering_loop(5.0))  # (b) as in study_cases
+    common = dict(actuation=act, compensation=True,
+                  centering=centering_loop(centering_bandwidth))  # (b) as in study_cases
     return [
         MicrostageCase("fault_stiffness+30%", base, loop, controller_stiffness_scale=1.3,
                        label="fault: stiffness model 30 % high", **common),
