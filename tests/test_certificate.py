@@ -84,14 +84,10 @@ def test_envelope_bounds_the_exact_recursion_and_is_attained_by_the_worst_input(
 
 @pytest.fixture(scope="module")
 def plate_channel():
+    from mami_drake.verification.certificate import plate_error_system
+
     ch = sampled_channel((10.0, 10.0), H, 4)
-    phi = np.zeros((4, 4))
-    phi[:2, :2], phi[2:, 2:] = ch.phi
-    G = np.zeros((4, 2))
-    G[:2, 0], G[2:, 1] = ch.gamma
-    C = np.zeros((2, 4))
-    C[0, 0] = C[1, 2] = 1.0
-    return ch, phi, G, C
+    return (ch, *plate_error_system(ch))
 
 
 def test_ellipsoid_is_verified_and_no_tighter_than_the_exact_peak_gain(plate_channel, tmp_path, monkeypatch):

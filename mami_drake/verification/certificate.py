@@ -283,16 +283,22 @@ def _not_applicable(law: str, reason: str) -> CertificateCheck:
     return CertificateCheck(law=law, applicable=False, reason=reason, holds=None)
 
 
-def _ellipsoid_for(ch):
-    from mami_drake.verification.sdp import best_ellipsoid
-
+def plate_error_system(ch):
+    """The x and y channels of ``ch`` as one system of the plate position error: (Phi, Gamma, C)
+    with the state (e_x, e_x', e_y, e_y'), the input w_xy and the output e_xy."""
     phi = np.zeros((4, 4))
     phi[:2, :2], phi[2:, 2:] = ch.phi
     G = np.zeros((4, 2))
     G[:2, 0], G[2:, 1] = ch.gamma
     C = np.zeros((2, 4))
     C[0, 0] = C[1, 2] = 1.0
-    return best_ellipsoid(phi, G, C)
+    return phi, G, C
+
+
+def _ellipsoid_for(ch):
+    from mami_drake.verification.sdp import best_ellipsoid
+
+    return best_ellipsoid(*plate_error_system(ch))
 
 
 def check_certificate_log(log: Mapping, settings: CertificateSettings, model=None, *,

@@ -44,7 +44,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from mami_drake.verification.channel import _phi_gamma
-from mami_drake.verification.sdp import SOLVER_NAME, CertificateRefused, cache_dir, exact_positive_definite
+from mami_drake.verification.sdp import (
+    SOLVER_NAME,
+    CertificateRefused,
+    cache_dir,
+    exact_positive_definite,
+    store_certificate,
+)
 
 __all__ = ["SampledTheorem1", "sampled_theorem1", "solve_sampled_theorem1", "verify_sampled_theorem1"]
 
@@ -312,8 +318,5 @@ def sampled_theorem1(lambdas, q_scale: float, h: float, c_star: float, u_ref: fl
         raise CertificateRefused("the SDP found no sampled Theorem 1 certificate for any rate a")
     cert = best[1]
     if use_cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(asdict(cert)))
-        tmp.replace(path)
+        store_certificate(path, cert)
     return cert

@@ -273,6 +273,15 @@ def cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "mami-drake" / "certificates"
 
 
+def store_certificate(path: Path, cert) -> None:
+    """Writes a verified certificate (a dataclass) to the cache file ``path``, atomically (a
+    reader never sees a half-written file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(asdict(cert)))
+    tmp.replace(path)
+
+
 def _key(phi, gamma_in, C) -> str:
     payload = json.dumps(
         {"phi": np.asarray(phi).tolist(), "gamma": np.asarray(gamma_in).tolist(), "C": np.asarray(C).tolist(),
@@ -354,8 +363,5 @@ def best_ellipsoid(phi: np.ndarray, gamma_in: np.ndarray, C: np.ndarray, *, use_
         min_eig_margin=float(margin),
     )
     if use_cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(asdict(cert)))
-        tmp.replace(path)
+        store_certificate(path, cert)
     return cert
