@@ -462,7 +462,7 @@ def main() -> None:
                 runs.append(w)
                 replays.append(r)
                 ratios.append(w / r)
-            steps = args.duration / s.time_step
+            steps = args.duration / s.plant.time_step
             print(f"   {backend:9s}: run {1e6 * statistics.median(runs) / steps:6.1f} us/step, replay "
                   f"{1e6 * statistics.median(replays) / steps:6.1f} us/step, ratio {statistics.median(ratios):.2f}")
         log = simulate(paper).log
