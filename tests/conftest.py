@@ -216,6 +216,36 @@ def close(a, b, rtol=RTOL, floor=1e-9):
     assert err <= rtol * scale, (err, scale)
 
 
+def assert_model_step_is_the_reference(model, phi, phidot):
+    """The compiled kernel's model step at (phi, phidot) against the mechanism's Python
+    ``step`` (and the quantities the laws derive from it), each at :func:`close`'s rounding
+    tolerance. Returns the reference step."""
+    from mami_drake.kernels import compiled as K
+
+    kernel = model.compiled_kernel()
+    ref = model.step(phi, phidot)
+    out = kernel.step(phi, phidot, kernel.home_hint())
+    assert out["status"] == K.OK
+    I_m, N_m = model.payload_sensitivity(ref)
+    phidot_l = phidot.copy()
+    phidot_l[model.n_macro :] = 0.0
+    for key, want in (
+        ("inertia", ref.inertia),
+        ("bias", ref.bias),
+        ("G_tilde", ref.G_tilde),
+        ("H_tilde_phidot", ref.H_tilde_phidot),
+        ("q", ref.q),
+        ("v", ref.v),
+        ("I_m", I_m),
+        ("N_m", N_m),
+        ("h_ll", model.task_bias(ref, phidot_l)),
+        ("U", np.concatenate([ref.actual.u, ref.virtual.u])),
+        ("U_dot", np.concatenate([ref.actual.u_dot, ref.virtual.u_dot])),
+    ):
+        close(out[key], want)
+    return ref
+
+
 @pytest.fixture(scope="module")
 def models():
     """(the paper's mechanism at its nominal payload, the same with a 20 % heavier payload)."""

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import close
+from conftest import assert_model_step_is_the_reference, close
 
 from mami_drake.control.laws import Adaptive
 from mami_drake.control.sampled import SampledMamiController
@@ -88,35 +88,10 @@ def test_tree_dynamics_are_drakes_with_prismatic_joints(mech, seed):
     close(Cv, plant.CalcBiasTerm(ctx))
 
 
-def _compare_step(model, phi, phidot):
-    kernel = model.compiled_kernel()
-    ref = model.step(phi, phidot)
-    out = kernel.step(phi, phidot, kernel.home_hint())
-    assert out["status"] == K.OK
-    I_m, N_m = model.payload_sensitivity(ref)
-    phidot_l = phidot.copy()
-    phidot_l[model.n_macro :] = 0.0
-    for key, want in (
-        ("inertia", ref.inertia),
-        ("bias", ref.bias),
-        ("G_tilde", ref.G_tilde),
-        ("H_tilde_phidot", ref.H_tilde_phidot),
-        ("q", ref.q),
-        ("v", ref.v),
-        ("I_m", I_m),
-        ("N_m", N_m),
-        ("h_ll", model.task_bias(ref, phidot_l)),
-        ("U", np.concatenate([ref.actual.u, ref.virtual.u])),
-        ("U_dot", np.concatenate([ref.actual.u_dot, ref.virtual.u_dot])),
-    ):
-        close(out[key], want)
-    return ref
-
-
 @pytest.mark.parametrize("seed", range(6))
 def test_model_step_of_the_industrial_mechanism_is_the_python_step(mech, seed):
     phi, phidot = _state(mech, np.random.default_rng(100 + seed))
-    ref = _compare_step(mech, phi, phidot)
+    ref = assert_model_step_is_the_reference(mech, phi, phidot)
     # The springs and dampers are in N: at least the flexure's force at 0.8 mm scale matters.
     T_k = mech.joint_spring_force(phi, phidot)
     assert np.max(np.abs(T_k[3:5])) > 1.0  # [N]: k = 5e4-6e4 N/m times up to 0.8 mm
@@ -129,7 +104,7 @@ def test_model_step_of_the_industrial_mechanism_is_the_python_step(mech, seed):
 @pytest.mark.parametrize("seed", range(4))
 def test_model_step_with_a_passive_prismatic_joint_in_a_loop(looped, seed):
     phi, phidot = _state(looped, np.random.default_rng(300 + seed), macro=0.15)
-    _compare_step(looped, phi, phidot)
+    assert_model_step_is_the_reference(looped, phi, phidot)
 
 
 @pytest.mark.parametrize("seed", range(3))

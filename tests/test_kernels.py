@@ -14,7 +14,7 @@ import zlib
 
 import numpy as np
 import pytest
-from conftest import close
+from conftest import assert_model_step_is_the_reference, close
 
 from mami_drake.control import common
 from mami_drake.control.common import AssumptionViolation
@@ -69,33 +69,13 @@ def test_model_step_is_the_reference_step(name):
     """Both kinds: the parallel closed form, and the planar kind (any planar tree of vertical
     revolute joints with point loops)."""
     model = load_mechanism(name)
-    kernel = model.compiled_kernel()
     rng = np.random.default_rng(zlib.crc32(name.encode()))
     for _ in range(16):
         phi = model.phi0 + np.concatenate(
             [rng.uniform(-0.1, 0.1, model.n_macro), rng.uniform(-0.02, 0.02, model.n_micro)]
         )
         phidot = rng.normal(scale=0.5, size=model.n_phi)
-        ref = model.step(phi, phidot)
-        out = kernel.step(phi, phidot, kernel.home_hint())
-        assert out["status"] == K.OK
-        I_m, N_m = model.payload_sensitivity(ref)
-        phidot_l = phidot.copy()
-        phidot_l[model.n_macro :] = 0.0
-        for key, want in (
-            ("inertia", ref.inertia),
-            ("bias", ref.bias),
-            ("G_tilde", ref.G_tilde),
-            ("H_tilde_phidot", ref.H_tilde_phidot),
-            ("q", ref.q),
-            ("v", ref.v),
-            ("I_m", I_m),
-            ("N_m", N_m),
-            ("h_ll", model.task_bias(ref, phidot_l)),
-            ("U", np.concatenate([ref.actual.u, ref.virtual.u])),
-            ("U_dot", np.concatenate([ref.actual.u_dot, ref.virtual.u_dot])),
-        ):
-            close(out[key], want)
+        assert_model_step_is_the_reference(model, phi, phidot)
 
 
 @pytest.mark.parametrize("law", ["robust", "adaptive"])
