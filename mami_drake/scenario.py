@@ -288,25 +288,25 @@ class Scenario:
         return self
 
     def _check_gains(self) -> None:
-        """The law's lambdas: 2 task_dim of them, each below the control rate 1 / control.period
-        (a sampled loop cannot place a closed-loop eigenvalue -lambda faster than it samples)."""
+        """The law's augmented-error gains (``feedback_gains``): 2 task_dim of them, each below
+        the control rate 1 / control.period (a sampled loop cannot place a closed-loop
+        eigenvalue -lambda faster than it samples)."""
         c = self.control.law
         rate = 1.0 / self.control.period
-        if hasattr(c, "lambdas"):
-            values = {"lambdas": max(c.lambdas)}
-            if len(c.lambdas) != 2 * PLANAR_TASK_DIM:
-                raise ValueError(
-                    f"control.law.lambdas must be {2 * PLANAR_TASK_DIM} numbers (one per component of the "
-                    f"augmented error (e, e_bar)), got {len(c.lambdas)}: {c.lambdas!r}"
-                )
-        else:
-            values = {f.name: getattr(c, f.name) for f in dataclasses.fields(c) if f.name.startswith("lambda")}
-        for name, v in values.items():
-            if v >= rate:
-                raise ValueError(
-                    f"control.law.{name} {v:g} 1/s is not below the control rate 1 / control.period = "
-                    f"{rate:g} 1/s (a sampled loop cannot place an eigenvalue that fast)"
-                )
+        lambdas = tuple(float(v) for v in c.feedback_gains(PLANAR_TASK_DIM).lambdas)
+        # The fields the gains come from, to name them in the message.
+        fields = "/".join(f"control.law.{f.name}" for f in dataclasses.fields(c) if f.name.startswith("lambda"))
+        if len(lambdas) != 2 * PLANAR_TASK_DIM:
+            raise ValueError(
+                f"{fields} ({c.name}) give {len(lambdas)} augmented-error gains {lambdas!r}; the law needs "
+                f"{2 * PLANAR_TASK_DIM} (one per component of the augmented error (e, e_bar))"
+            )
+        fastest = max(lambdas)
+        if fastest >= rate:
+            raise ValueError(
+                f"{fields} ({c.name}): the gain {fastest:g} 1/s is not below the control rate "
+                f"1 / control.period = {rate:g} 1/s (a sampled loop cannot place an eigenvalue that fast)"
+            )
 
     def _check_sensors(self) -> None:
         """Bounds the encoders need beyond their own (:class:`Sensors`) checks."""

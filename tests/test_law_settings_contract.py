@@ -38,3 +38,32 @@ def test_register_law_refuses_settings_without_the_base():
     with pytest.raises(TypeError, match="LawSettingsBase"):
         register_law(Stray)
     assert "stray_law_without_base" not in LAWS
+
+
+def test_the_payload_set_is_declared_once_and_none_for_a_law_without_one():
+    assert Stabilizing().relative_mass_uncertainty is None  # the base's neutral default
+    assert Robust().relative_mass_uncertainty == Adaptive().relative_mass_uncertainty == 0.2  # their fields
+    for name, cls in LAWS.items():
+        s = cls()
+        declares = s.bounds == "interval" or s.estimates_payload
+        assert not declares or 0.0 < s.relative_mass_uncertainty < 1.0, name
+
+
+@pytest.mark.parametrize("law, changes", [
+    ("adaptive", {"lambdas": (8.0, 8.0, 8.0, 4.0, 4.0, 4.0), "q_scale": 1e3, "relative_mass_uncertainty": 0.3}),
+    ("robust", {"lambdas": (12.0, 11.0, 10.0, 6.0, 5.0, 4.0), "q_scale": 5e4, "relative_mass_uncertainty": 0.1}),
+    ("resolved_acceleration", {"lambda_e": 7.0, "lambda_virtual": 3.0}),
+])
+def test_the_certificate_reads_the_laws_own_gains(law, changes):
+    """What the certificate is computed for comes from the law's ``feedback_gains`` and its
+    declared set, never from a default standing in for a missing field."""
+    from mami_drake.simulation import Scenario
+    from mami_drake.verification.certificate import settings_from_scenario
+
+    s = Scenario().with_law(law, **changes)
+    c = settings_from_scenario(s)
+    gains = s.control.law.feedback_gains(3)
+    assert c.lambdas == tuple(gains.lambdas) and c.q_scale == gains.q_scale
+    assert c.relative_mass_uncertainty == changes.get("relative_mass_uncertainty")
+    if law == "resolved_acceleration":
+        assert c.lambdas == (7.0,) * 3 + (3.0,) * 3

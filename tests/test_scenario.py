@@ -368,3 +368,23 @@ def test_sensors_round_trip_through_yaml(tmp_path):
     s = Scenario(plant={"kind": "exact"}, sensors=Sensors(counts_per_revolution=4096, noise=1e-6,
                                                           velocity="filtered", filter_time=0.01))
     assert load_scenario(_write(tmp_path, dump_scenario(s))) == s
+
+
+@pytest.mark.parametrize("law, field, fast", [
+    ("robust", "lambdas", (10.0, 10.0, 10.0, 5.0, 5.0, 1000.0)),
+    ("adaptive", "lambdas", (10.0, 10.0, 1500.0, 5.0, 5.0, 5.0)),
+    ("resolved_acceleration", "lambda_e", 1000.0),
+    ("resolved_acceleration", "lambda_virtual", 2000.0),
+])
+def test_a_gain_at_the_control_rate_is_refused_naming_the_laws_gain_fields(law, field, fast):
+    """The check reads the law's own augmented-error gains (``feedback_gains``): a gain at or past
+    1 / control.period (1000 1/s at the paper's 1 ms) is refused, whichever field it comes from."""
+    with pytest.raises(ValueError, match=rf"control\.law\.{field}.*not below the control rate"):
+        Scenario().with_law(law, **{field: fast})
+    fast_loop = Scenario().replace(plant={"time_step": 1e-4}, control={"period": 1e-4})
+    fast_loop.with_law(law, **{field: fast})  # at 10 kHz the same gain can be placed
+
+
+def test_a_wrong_number_of_gains_is_refused_saying_how_many():
+    with pytest.raises(ValueError, match=r"control\.law\.lambdas \(robust\) give 4 augmented-error gains.*needs 6"):
+        Scenario().with_law("robust", lambdas=(10.0, 10.0, 5.0, 5.0))

@@ -86,14 +86,13 @@ def mechanism_title(mechanism: str) -> str:
 
 def _describe(s: Scenario, payload_errors=None) -> str:
     """One line naming the scenario's settings; ``payload_errors``: the several a table holds."""
-    q = getattr(s.control.law, "q_scale", None)
     payload = (f"payload error {s.payload.error:+.0%}" if payload_errors is None
                else "payload errors " + ", ".join(f"{pe:+.0%}" for pe in payload_errors))
     return (
         f"{mechanism_title(s.mechanism)} mechanism, {payload}, f = {s.motion.frequency:g} Hz, "
         f"A = {s.motion.amplitude:g} m, control period {s.control.period:g} s, "
         + (f"SAP plant h = {s.plant.time_step:g} s" if s.plant.kind == "sap" else f"exact plant ({s.control.sampling})")
-        + (f", s = {q:g}" if isinstance(s.control.law, Robust) else "")
+        + (f", s = {s.control.law.q_scale:g}" if isinstance(s.control.law, Robust) else "")
     )
 
 

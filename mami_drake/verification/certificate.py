@@ -66,7 +66,8 @@ class CertificateSettings:
     lambdas: tuple[float, ...]
     period: float
     compensated: bool
-    relative_mass_uncertainty: float
+    relative_mass_uncertainty: float | None
+    """r of the law's interval payload set (the adaptive and robust laws); None: the law has none."""
     amplitude: float
     frequency: float
     direction: tuple[float, float, float]
@@ -91,16 +92,20 @@ def _law_key(controller_name: str, bounds: str | None, form: str | None) -> str:
 
 def settings_from_scenario(s) -> CertificateSettings:
     """The certificate's settings of a :class:`~mami_drake.simulation.Scenario`."""
+    from mami_drake.mechanisms import PLANAR_TASK_DIM
+
     c, m = s.control.law, s.motion
-    lambdas = tuple(getattr(c, "lambdas", (10.0, 10.0)))
+    gains = c.feedback_gains(PLANAR_TASK_DIM)
+    r = c.relative_mass_uncertainty
     return CertificateSettings(
         law=_law_key(c.name, c.bounds, c.form),
-        lambdas=lambdas, period=float(s.control.period), compensated=bool(s.compensates_hold),
-        relative_mass_uncertainty=float(getattr(c, "relative_mass_uncertainty", 0.2)),
+        lambdas=tuple(float(v) for v in gains.lambdas), period=float(s.control.period),
+        compensated=bool(s.compensates_hold),
+        relative_mass_uncertainty=None if r is None else float(r),
         amplitude=float(m.amplitude), frequency=float(m.frequency),
         direction=tuple(float(v) for v in m.path_direction), plant=str(s.plant.kind),
         sampled=bool(s.held), mechanism=str(s.mechanism), nominal_payload_mass=s.payload.nominal_mass,
-        q_scale=float(getattr(c, "q_scale", 2e4)),
+        q_scale=float(gains.q_scale),
     )
 
 
