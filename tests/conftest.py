@@ -246,6 +246,23 @@ def assert_model_step_is_the_reference(model, phi, phidot):
     return ref
 
 
+def assert_period_is_the_python_period(controller, xs, memory, trajectory, home_pose, t: float = 0.4):
+    """One control period of ``controller`` (a SampledMamiController on its compiled path) at
+    plant state ``xs`` against its Python reference period: the actuation and the memory at
+    :func:`close`'s rounding tolerance, each diagnostic at the same with a 1e-6 floor (some are
+    zero by construction). Returns the reference's new memory."""
+    h = 5e-4  # the look-ahead the controller's hold compensation reads (half a 1 ms period)
+    desired = trajectory.evaluate(t, home_pose)
+    ahead = trajectory.evaluate(t + h, home_pose)
+    ref = controller.python_period(t, xs, desired, ahead, memory)
+    act, diag, mem = controller.compute_period(t, xs, desired, ahead, memory)
+    close(act, ref[0])
+    for sl in controller.diagnostics_slices().values():
+        close(diag[sl], ref[1][sl], floor=1e-6)
+    close(mem, ref[2])
+    return ref[2]
+
+
 @pytest.fixture(scope="module")
 def models():
     """(the paper's mechanism at its nominal payload, the same with a 20 % heavier payload)."""

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_model_step_is_the_reference, close
+from conftest import assert_model_step_is_the_reference, assert_period_is_the_python_period, close
 
 from mami_drake.control.laws import Adaptive
 from mami_drake.control.sampled import SampledMamiController
@@ -139,15 +139,7 @@ def test_the_adaptive_law_compiled_is_its_python_reference(mech):
         phi, phidot = _state(mech, rng, macro=0.1)
         rs = mech.reduced_state(phi, phidot)
         xs = np.concatenate([rs.solution.q, rs.v])
-        desired = traj.evaluate(0.4, mech.home_pose)
-        ahead = traj.evaluate(0.4005, mech.home_pose)
-        ref = c.python_period(0.4, xs, desired, ahead, memory)
-        act, diag, mem = c.compute_period(0.4, xs, desired, ahead, memory)
-        close(act, ref[0])
-        for sl in c.diagnostics_slices().values():
-            close(diag[sl], ref[1][sl], floor=1e-6)
-        close(mem, ref[2])
-        memory = ref[2]
+        memory = assert_period_is_the_python_period(c, xs, memory, traj, mech.home_pose)
 
 
 def test_the_industrial_scenario_runs_compiled():

@@ -14,7 +14,7 @@ import zlib
 
 import numpy as np
 import pytest
-from conftest import assert_model_step_is_the_reference, close
+from conftest import assert_model_step_is_the_reference, assert_period_is_the_python_period, close
 
 from mami_drake.control import common
 from mami_drake.control.common import AssumptionViolation
@@ -94,15 +94,7 @@ def test_serial_laws_compiled_are_their_python_reference(law):
         phi = nominal.phi0 + np.concatenate([rng.uniform(-0.1, 0.1, 3), rng.uniform(-0.02, 0.02, 3)])
         phidot = rng.normal(scale=0.5, size=6)
         xs = plant_state(nominal, phi, phidot)
-        desired = traj.evaluate(0.4, nominal.home_pose)
-        ahead = traj.evaluate(0.4005, nominal.home_pose)
-        ref = c.python_period(0.4, xs, desired, ahead, memory)
-        act, diag, mem = c.compute_period(0.4, xs, desired, ahead, memory)
-        close(act, ref[0])
-        for sl in c.diagnostics_slices().values():
-            close(diag[sl], ref[1][sl], floor=1e-6)
-        close(mem, ref[2])
-        memory = ref[2]
+        memory = assert_period_is_the_python_period(c, xs, memory, traj, nominal.home_pose)
 
 
 def test_warm_start_from_the_measured_q_is_the_reference_hint(models):
