@@ -196,3 +196,21 @@ def test_a_tls_scheduler_is_reached_with_the_certificates_of_dasks_config(tmp_pa
         # the same address without the certificates: a TLS server that a plain client cannot use
         with pytest.raises(SchedulerUnreachable, match="cannot reach the Dask scheduler"), engine(scheduler=address):
             pass
+
+
+def test_the_embedded_clusters_teardown_leaves_the_nannys_logging_as_it_was():
+    """The teardown after the last result hides the nanny's warnings about killing a slow-exiting
+    worker (harmless then), and only there: the logger's level is restored afterwards."""
+    import logging
+
+    from mami_drake.studies.runner import engine
+
+    nanny = logging.getLogger("distributed.nanny")
+    nanny.setLevel(logging.INFO)
+    try:
+        with engine(processes=2) as e:
+            assert e.workers == 2
+            assert nanny.level == logging.INFO  # while runs are on, its warnings are shown
+        assert nanny.level == logging.INFO
+    finally:
+        nanny.setLevel(logging.NOTSET)

@@ -43,6 +43,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import logging
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -191,24 +192,32 @@ def engine(*, processes: int | None = None, scheduler: str | None = None,
     from mami_drake.warmup import warm_up
 
     warm_up()
-    with (
-        local_cluster(processes) as cluster,
-        Client(cluster, set_as_default=False) as client,
-    ):
-        client.register_plugin(RecycleWorker(rss_limit), name=RecycleWorker.name)
-        client.register_plugin(IgnoreInterrupt(), name=IgnoreInterrupt.name)
-        try:
-            yield _Engine(client)
-        except KeyboardInterrupt:
-            # Ctrl-C: the cluster closes as it leaves this block, killing the workers that are
-            # busy with a run; that is the point, so Dask's warnings about it are not shown.
-            _quiet_dask()
-            raise
+    nanny = logging.getLogger("distributed.nanny")
+    level = nanny.level
+    try:
+        with (
+            local_cluster(processes) as cluster,
+            Client(cluster, set_as_default=False) as client,
+        ):
+            client.register_plugin(RecycleWorker(rss_limit), name=RecycleWorker.name)
+            client.register_plugin(IgnoreInterrupt(), name=IgnoreInterrupt.name)
+            try:
+                yield _Engine(client)
+            except KeyboardInterrupt:
+                # Ctrl-C: the cluster closes as it leaves this block, killing the workers that are
+                # busy with a run; that is the point, so Dask's warnings about it are not shown.
+                _quiet_dask()
+                raise
+            # Every result is in. On a loaded machine a worker's exit can outlast the nanny's
+            # grace of a few seconds; the nanny then kills it and says so as a WARNING ("Worker
+            # process still alive after 4.0 seconds, killing"), harmless after the last result,
+            # so the teardown's warnings are not shown (errors are).
+            nanny.setLevel(logging.ERROR)
+    finally:
+        nanny.setLevel(level)
 
 
 def _quiet_dask() -> None:
-    import logging
-
     for name in ("distributed", "tornado", "asyncio"):
         logging.getLogger(name).setLevel(logging.CRITICAL)
 
