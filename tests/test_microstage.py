@@ -187,6 +187,22 @@ def test_micro_metrics_report_each_unit_apart():
     assert (m["micro_stroke_used"], m["micro_stroke_available"]) == (2e-3, 5e-3)
     assert (m["micro_stroke_used_m"], m["micro_stroke_available_m"]) == (1e-3, 1e-3)
     assert (m["peak_micro_torque"], m["peak_micro_force"]) == (3.0, 40.0)
+    # The paper's laws alone (no end-point loop): the law's torque is the whole actuation.
+    law_only = {k: v for k, v in log.items() if not k.startswith("loop_")}
+    law_only["law_torque"] = np.where(np.arange(6) == 4, -55.0, 0.5) * np.ones((k, 6))
+    m_law = case_metrics(law_only, None)
+    assert (m_law["peak_micro_torque"], m_law["peak_micro_force"], m_law["peak_macro_torque"]) == (0.5, 55.0, 0.5)
+    # The table shows both units, and a dash, never a NaN, for what a run did not produce.
+    from mami_drake.studies.microstage import format_table
+
+    rows = {name: {"label": name, "payload_error": 0.2, "wall_time_s": 1.0, "refused": None,
+                   "peak_position_error": 1e-6, "peak_position_error_after_settle": 1e-6,
+                   "rms_position_error_after_settle": 1e-7, **metrics}
+            for name, metrics in (("stage", m), ("bare", {}))}
+    stage, bare = format_table(rows).splitlines()[2:]
+    assert "0.002 / 0.005; 1 / 1 mm" in stage and "3; 40 N" in stage
+    assert "nan" not in (stage + bare).lower()
+    assert [c.strip() for c in bare.split("|")][6:9] == ["-", "-", "-"]
 
 
 def test_the_sap_case_runs_the_scenarios_actuation_and_refuses_exact_only_changes():

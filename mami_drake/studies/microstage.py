@@ -265,6 +265,13 @@ def case_metrics(log: dict, s: Scenario) -> dict:
         out["time_at_stroke_limit_s"] = float(np.count_nonzero(at_limit) * dt)
         out["stroke_limit_recoveries"] = stroke_limit_recoveries(t, e, at_limit)
         out["time_saturated_s"] = float(np.count_nonzero(log["loop_saturated"] > 0.5) * dt)
+    elif "law_torque" in log:
+        # No end-point loop (the paper's laws alone): the law's torque is the whole actuation.
+        tot = np.asarray(log["law_torque"])
+        for key, sel in (("peak_micro_torque", groups[""]), ("peak_micro_force", groups["_m"])):
+            if np.any(sel):
+                out[key] = float(np.max(np.abs(tot[:, nm:][:, sel])))
+        out["peak_macro_torque"] = float(np.max(np.abs(tot[:, :nm])))
     if "phi_encoders" in log:
         defl = log["phi_encoders"][:, :nm] - log["phi"][:, :nm]
         out["peak_unseen_deflection"] = float(np.max(np.abs(defl)))
@@ -507,11 +514,27 @@ def _ratios(summary: dict) -> None:
                 row["ratio_macro_alone_over_macro_micro"] = alone[key] / row[key]
 
 
+def _stroke(row: dict, suffix: str, scale: float, unit: str) -> str | None:
+    used, available = row.get(f"micro_stroke_used{suffix}"), row.get(f"micro_stroke_available{suffix}")
+    return None if used is None else f"{scale * used:.3g} / {scale * available:.3g}{unit}"
+
+
+def _effort(row: dict, key: str, unit: str) -> str | None:
+    return None if row.get(key) is None else f"{row[key]:.3g}{unit}"
+
+
+def _joined(revolute: str | None, prismatic: str | None) -> str:
+    """A table cell: the revolute micro joints' figure [rad, N m] and the prismatic ones' (in their
+    own unit), a dash for a figure the run did not produce (never a NaN)."""
+    parts = [p for p in (revolute, prismatic) if p is not None]
+    return "; ".join(parts) if parts else "-"
+
+
 def format_table(summary: dict) -> str:
     lines = [
         "| case | payload | peak ‖e_xy‖ [um] | peak ‖e_xy‖ after 0.2 s [um] | RMS after 0.2 s [um] | "
-        "micro stroke used / available [rad] | peak micro torque [N m] | unseen deflection [mrad] | "
-        "macro alone / this | wall [s] |",
+        "micro stroke used / available [rad; prismatic mm] | peak micro torque [N m; prismatic N] | "
+        "unseen deflection [mrad] | macro alone / this | wall [s] |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in summary.values():
@@ -528,13 +551,15 @@ def format_table(summary: dict) -> str:
 
         def um(k, row=row):
             return f"{1e6 * row[k]:.3g}"
+
         ratio = row.get("ratio_macro_alone_over_macro_micro")
+        defl = row.get("peak_unseen_deflection")
         lines.append(
             f"| {row['label']} | {row['payload_error']:+.0%} | {um('peak_position_error')} | "
             f"{um('peak_position_error_after_settle')} | {um('rms_position_error_after_settle')} | "
-            f"{row.get('micro_stroke_used', math.nan):.3g} / {row.get('micro_stroke_available', math.nan):.3g} | "
-            f"{row.get('peak_micro_torque', float('nan')):.3g} | "
-            f"{1e3 * row.get('peak_unseen_deflection', float('nan')):.3g} | "
+            f"{_joined(_stroke(row, '', 1.0, ''), _stroke(row, '_m', 1e3, ' mm'))} | "
+            f"{_joined(_effort(row, 'peak_micro_torque', ''), _effort(row, 'peak_micro_force', ' N'))} | "
+            f"{'-' if defl is None else f'{1e3 * defl:.3g}'} | "
             f"{'' if ratio is None else f'{ratio:.3g}x'} | {row['wall_time_s']:.0f} |"
         )
     return "\n".join(lines) + "\n"
