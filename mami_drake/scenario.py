@@ -438,13 +438,16 @@ class Scenario:
         return abs(self.payload.error) <= c.relative_mass_uncertainty * (1.0 + 1e-12)
 
     def torque_limits(self, model) -> np.ndarray:
-        """Each actuated joint's torque limit [N m] in phi's order (inf: unlimited)."""
-        macro, micro = model.default_torque_limits
+        """Each actuated joint's torque limit [N m] in phi's order (inf: unlimited): a group's
+        limit that the scenario sets, else each joint's own (the model's ``effort_limits``)."""
+        own = np.asarray(model.effort_limits, dtype=float)
+        nm = model.n_macro
+        macro, micro = own[:nm], own[nm:]
         if self.limits.torque_macro is not None:
-            macro = self.limits.torque_macro
+            macro = np.full(nm, float(self.limits.torque_macro))
         if self.limits.torque_micro is not None:
-            micro = self.limits.torque_micro
-        return np.concatenate([np.full(model.n_macro, float(macro)), np.full(model.n_micro, float(micro))])
+            micro = np.full(model.n_micro, float(self.limits.torque_micro))
+        return np.concatenate([macro, micro])
 
     @property
     def simulator_config(self) -> SimulatorConfig:

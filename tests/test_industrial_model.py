@@ -69,9 +69,22 @@ def test_loads_by_name_with_the_papers_split(mech):
                                    "stage_theta")
     assert mech.prismatic_joints == ("stage_x", "stage_y")
     assert mech.payload_body_name == "plate" and mech.payload_mass == 2.0
-    # Effort limits of the model file: the largest of each group (N m for the SCARA; the
-    # stage's group mixes its voice coils' 100 N with the rotary one's 2 N m).
-    assert mech.default_torque_limits == (200.0, 100.0)
+    # Effort limits of the model file, per joint: the SCARA's are its CHA-25A / 20A / 14A-class
+    # actuators' maximum torques (157 / 56 / 18 N m, docs/industrial_mechanism.md), the stage's
+    # its voice coils' 100 N, 100 N and 2 N m; the largest of each group is the group's default.
+    np.testing.assert_array_equal(mech.effort_limits, [157.0, 56.0, 18.0, 100.0, 100.0, 2.0])
+    assert mech.default_torque_limits == (157.0, 100.0)
+
+
+def test_a_scenario_applies_each_joints_own_limit(mech):
+    """With no group limit set, each joint gets its own effort limit (not its group's largest:
+    the quill is not given the shoulder's 157 N m, nor the rotary voice coil the linear ones'
+    100 N); a group limit the scenario sets replaces that group's."""
+    from mami_drake.simulation import Scenario
+
+    np.testing.assert_array_equal(Scenario(mechanism="industrial").torque_limits(mech), mech.effort_limits)
+    s = Scenario(mechanism="industrial", limits={"torque_macro": 30.0})
+    np.testing.assert_array_equal(s.torque_limits(mech), [30.0, 30.0, 30.0, 100.0, 100.0, 2.0])
 
 
 def test_home_is_the_world_origin(mech, gen):

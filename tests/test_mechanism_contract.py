@@ -90,8 +90,8 @@ def _protocol_members() -> tuple[set[str], set[str]]:
 def test_the_protocol_is_the_whole_contract():
     """The members every consumer reads are declared (a missing declaration would let a probe back in)."""
     data, methods = _protocol_members()
-    for name in ("payload_body_name", "default_torque_limits", "phi_labels", "actuator_names", "phi_lower",
-                 "phi_upper", "phi_position_indices", "phi_velocity_indices", "prismatic_joints",
+    for name in ("payload_body_name", "default_torque_limits", "effort_limits", "phi_labels", "actuator_names",
+                 "phi_lower", "phi_upper", "phi_position_indices", "phi_velocity_indices", "prismatic_joints",
                  "has_joint_forces", "source", "plant", "ball_constraints"):
         assert name in data, name
     for name in ("n_phi", "measured", "step", "reduced_state", "compiled_kernel", "joint_spring_force",
@@ -122,6 +122,10 @@ def test_every_member_answers(mechanism):
     assert m.plant.GetBodyByName(m.payload_body_name).default_mass() == pytest.approx(m.payload_mass, rel=1e-12)
     macro, micro = m.default_torque_limits
     assert macro > 0 and micro > 0
+    # Each joint's own limit, in phi's order; each group's largest is the group's default.
+    effort = np.asarray(m.effort_limits, dtype=float)
+    assert effort.shape == (n,) and np.all(effort > 0)
+    assert (effort[: m.n_macro].max(), effort[m.n_macro :].max()) == (macro, micro)
     assert set(m.prismatic_joints) <= set(m.actuator_names)
     assert isinstance(m.has_joint_forces, bool)
     assert m.source is None or m.source.is_file()

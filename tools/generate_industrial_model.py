@@ -69,10 +69,12 @@ class IndustrialGeometry:
     # --- the plate (payload) on the rotor: tool, fixture and part; a 0.12 m square.
     plate_mass: float = 2.0  # [kg]: within the class's 5 kg rated / 10 kg maximum load
     plate_side: float = 0.12  # [m]
-    # --- actuator limits (the model's effort limits): the SCARA's joint torques with its
-    # strain-wave gears [N m] (shoulder, elbow, quill), the stage's voice-coil peak forces
-    # [N] (x, y) and its rotary voice coil's peak torque [N m].
-    macro_effort: tuple[float, float, float] = (200.0, 100.0, 20.0)
+    # --- actuator limits (the model's effort limits, applied per joint): the SCARA's joint
+    # torques [N m] (shoulder, elbow, quill): the maximum output torques of its strain-wave
+    # servo actuators, CHA-25A / CHA-20A / CHA-14A class (models/industrial/
+    # scara_strain_wave.actuation.yaml; docs/industrial_mechanism.md); the stage's voice-coil
+    # peak forces [N] (x, y) and its rotary voice coil's peak torque [N m].
+    macro_effort: tuple[float, float, float] = (157.0, 56.0, 18.0)
     micro_effort: tuple[float, float, float] = (100.0, 100.0, 2.0)
     # --- the home pose: elbow bent 90 deg; the plate at the world origin, 0.5 m from the
     # shoulder's axis, in the direction 155 deg from world +x as seen from the shoulder

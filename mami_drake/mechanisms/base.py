@@ -279,6 +279,9 @@ class MacroMicroMechanism(Protocol):
         payload_body_name: the name of the plant body whose mass is the payload.
         default_torque_limits: (macro, micro): the largest |torque| of each group's actuators
             [N m] (N for a prismatic joint) when a scenario sets none; inf: unlimited.
+        effort_limits: each actuated joint's own |torque| limit in phi's order [N m] (N for a
+            prismatic joint; inf: none), what a scenario that sets no group limit applies; each
+            group's largest is ``default_torque_limits``.
         prismatic_joints: the names of the actuated joints that slide (their phi in m, their
             effort in N); the others turn. Empty for a mechanism of revolute joints.
         has_joint_forces: whether N (Eq. 1) holds joint springs or joint damping
@@ -310,6 +313,7 @@ class MacroMicroMechanism(Protocol):
     payload_mass: float
     payload_body_name: str
     default_torque_limits: tuple[float, float]
+    effort_limits: np.ndarray
     prismatic_joints: tuple[str, ...]
     has_joint_forces: bool
     source: Path | None

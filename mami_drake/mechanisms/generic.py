@@ -16,6 +16,9 @@ from a YAML file by :func:`load_mechanism_description`::
     payload_body: plate
     joint_springs:                      # optional: joint -> {stiffness, damping, nominal}
       leg1_small_joint: {stiffness: 50.0, damping: 0.1}
+    study_actuation: gears.actuation.yaml  # optional: the macro as it is built (the micro-stage study's)
+    study_loops:                        # optional: the micro-stage study's loops for this mechanism
+      centering_bandwidth: 3.0          # [Hz]; also micro_bandwidth [Hz], micro_observer_ratio
 
 The rule on a mechanism: exactly 3 macro and 3 micro joints (n_macro = n_micro = task_dim = 3:
 the task is planar, and G_l, G_s and G~ are square), each a 1-dof revolute or prismatic joint
@@ -360,6 +363,9 @@ class DrakeMechanism(DrakeSolvers):
         self.default_torque_limits = (float(max(macro)), float(max(micro)))
         """Largest |torque| of each (macro, micro) actuator [N m] when a scenario sets none:
         the largest effort limit the model file gives each group (inf: unlimited)."""
+        self.effort_limits = np.array(macro + micro, dtype=float)
+        """Each actuated joint's effort limit in phi's order [N m, N for a slide] (inf: none):
+        the model file's, what a scenario that sets no group limit applies per joint."""
         self.prismatic_joints = tuple(j.name() for j in joints if isinstance(j, PrismaticJoint))
         """The actuated joints that slide (their phi in m, their effort in N): the rest turn."""
         self._index_joint_forces()

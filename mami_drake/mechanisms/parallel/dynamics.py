@@ -222,6 +222,13 @@ class MamiModel:
     stop a law that asks for much more (Prop. 2 asks its micro joints for 71 N m)."""
 
     @property
+    def effort_limits(self) -> np.ndarray:
+        """Each actuated joint's |torque| limit in phi's order [N m]: its group's
+        (:attr:`default_torque_limits`; the three legs' actuators are alike)."""
+        macro, micro = self.default_torque_limits
+        return np.array([macro] * self.n_macro + [micro] * self.n_micro, dtype=float)
+
+    @property
     def payload_mass(self) -> float:
         """The plate's mass with its payload [kg] (the payload body is the plate)."""
         return self.mami.plate_mass
