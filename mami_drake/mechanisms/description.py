@@ -19,7 +19,8 @@ from pydrake.common.yaml import yaml_load_typed
 
 from mami_drake.mechanisms.base import PLANAR_TASK_DIM, MechanismError
 
-__all__ = ["MODEL_TYPES", "TASK_DIM", "JointSpring", "MechanismDescription", "load_mechanism_description"]
+__all__ = ["MODEL_TYPES", "STUDY_LOOP_KEYS", "TASK_DIM", "JointSpring", "MechanismDescription",
+           "load_mechanism_description"]
 
 TASK_DIM = PLANAR_TASK_DIM
 """The task is planar: u = (x, y, theta)."""
@@ -33,13 +34,22 @@ _FIELDS = (
     "end_effector_frame",
     "payload_body",
 )
-_OPTIONAL_FIELDS = ("joint_springs", "actuation", "study_actuation")
+_OPTIONAL_FIELDS = ("joint_springs", "actuation", "study_actuation", "study_loops")
 """Optional fields; ``actuation`` (each joint's motor, gear and drive) is read by
 :func:`mami_drake.plants.transmission.load_actuation` from the same file; ``study_actuation``
 names an actuation file (relative to this file) of the mechanism as it is built, which the
-studies of a realistic macro run by default (the plant's default stays ``actuation``, or ideal)."""
+studies of a realistic macro run by default (the plant's default stays ``actuation``, or ideal);
+``study_loops`` sets the micro-stage study's loops for this mechanism (:data:`STUDY_LOOP_KEYS`)."""
 """Fields a description may leave out (the rest are required)."""
 _SPRING_KEYS = ("stiffness", "damping", "nominal")
+STUDY_LOOP_KEYS = {
+    "centering_bandwidth": "the centring macro loop's bandwidth [Hz]",
+    "micro_bandwidth": "the micro loop's bandwidth [Hz]",
+    "micro_observer_ratio": "the micro loop's observer pole over its bandwidth [-]",
+}
+"""The keys of a description's ``study_loops`` mapping (each a positive finite number): the
+macro-micro pair's loop settings in the micro-stage study (mami_drake.studies.microstage), for
+this mechanism; a key left out keeps the study's default."""
 MODEL_TYPES = {".sdf": "sdf", ".urdf": "urdf"}
 
 # --------------------------------------------------------------------------- description
@@ -113,6 +123,10 @@ class MechanismDescription:
     study_actuation: Path | None = None
     """The actuation file of the mechanism as it is built (optional field ``study_actuation``,
     absolute): the micro-stage study's default actuation; None: none named."""
+    study_loops: tuple[tuple[str, float], ...] = ()
+    """The micro-stage study's loop settings for this mechanism (optional field ``study_loops``,
+    keys of :data:`STUDY_LOOP_KEYS`), as (key, value) pairs in the file's order; (): the study's
+    defaults."""
 
     @property
     def n_macro(self) -> int:
@@ -154,6 +168,24 @@ def _check_name(path: Path, raw: dict, field: str) -> str:
     if not isinstance(value, str) or not value.strip():
         raise _field_error(path, field, f"must be a non-empty string, got {value!r}")
     return value.strip()
+
+
+def _check_study_loops(path: Path, value) -> tuple[tuple[str, float], ...]:
+    """``study_loops``: a mapping of :data:`STUDY_LOOP_KEYS` to positive finite numbers."""
+    if value is None:
+        return ()
+    if not isinstance(value, dict):
+        raise _field_error(path, "study_loops", f"must be a mapping of {list(STUDY_LOOP_KEYS)} to numbers, "
+                           f"got {value!r}")
+    out = []
+    for key, x in value.items():
+        if key not in STUDY_LOOP_KEYS:
+            raise _field_error(path, "study_loops", f"unknown key {key!r} (the keys are {list(STUDY_LOOP_KEYS)})")
+        if isinstance(x, bool) or not (isinstance(x, (int, float)) and math.isfinite(x) and x > 0):
+            raise _field_error(path, f"study_loops.{key}",
+                               f"must be a positive finite number ({STUDY_LOOP_KEYS[key]}), got {x!r}")
+        out.append((key, float(x)))
+    return tuple(out)
 
 
 def _check_springs(path: Path, value) -> tuple[JointSpring, ...]:
@@ -288,6 +320,7 @@ def load_mechanism_description(path) -> MechanismDescription:
         study_actuation = (path.parent / study_actuation).resolve()
         if not study_actuation.is_file():
             raise _field_error(path, "study_actuation", f"actuation file not found: {study_actuation}")
+    study_loops = _check_study_loops(path, raw.get("study_loops"))
     return MechanismDescription(
         name=name,
         model=model_path,
@@ -299,5 +332,6 @@ def load_mechanism_description(path) -> MechanismDescription:
         source=path.resolve(),
         joint_springs=springs,
         study_actuation=study_actuation,
+        study_loops=study_loops,
     )
 

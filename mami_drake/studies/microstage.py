@@ -290,11 +290,49 @@ gives the plate error of 60 Hz (within 2 %) on 15 % less peak micro torque (6.1 
 of 8); docs/micro_stage.md section 5."""
 SHORT_DURATION = 0.25
 """The notebook's and the tests' short run [s] (just past the 0.2 s the targets start at)."""
+MICRO_OBSERVER_RATIO = EndpointLoopSettings().observer_ratio
+"""The micro loop's observer pole over its bandwidth in (b) (the loop's default, 3)."""
+
+
+@dataclass(frozen=True)
+class StudyLoops:
+    """The macro-micro pair's loop settings in (b), (d) and the fault rows: the study's defaults
+    (the paper's mechanism's), or what a mechanism's description sets (``study_loops``)."""
+
+    centering_bandwidth: float = CENTERING_BANDWIDTH
+    micro_bandwidth: float = MICRO_BANDWIDTH
+    micro_observer_ratio: float = MICRO_OBSERVER_RATIO
+
+
+def study_loops(mechanism: str = "parallel") -> StudyLoops:
+    """The loops (b) runs ``mechanism`` with: its description's ``study_loops`` (keys checked when
+    the description is read: mechanisms.description.STUDY_LOOP_KEYS) over the study's defaults.
+    Nothing here knows a mechanism: a description without the field runs the defaults."""
+    model = Scenario(mechanism=mechanism).models()[0]
+    named = dict(getattr(getattr(model, "description", None), "study_loops", ()) or ())
+    loops = StudyLoops(**named)
+    # A value the 10 kHz loop cannot place is refused here, naming the setting.
+    try:
+        micro_loop(loops.micro_bandwidth, observer_ratio=loops.micro_observer_ratio)
+        centering_loop(loops.centering_bandwidth)
+    except ValueError as exc:
+        raise ValueError(f"mechanism {mechanism!r}: study_loops {named}: {exc}") from None
+    return loops
+
+
+def _resolve_loops(mechanism: str, centering_bandwidth, micro_bandwidth) -> StudyLoops:
+    """The mechanism's loops with the caller's overrides (None: the mechanism's)."""
+    loops = study_loops(mechanism)
+    if centering_bandwidth is not None:
+        loops = dataclasses.replace(loops, centering_bandwidth=float(centering_bandwidth))
+    if micro_bandwidth is not None:
+        loops = dataclasses.replace(loops, micro_bandwidth=float(micro_bandwidth))
+    return loops
 
 
 def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), actuation=None,
-                macro_bandwidth: float = 5.0, micro_bandwidth: float = MICRO_BANDWIDTH, rigid: bool = False,
-                paper_laws: bool = True, centering_bandwidth: float = CENTERING_BANDWIDTH,
+                macro_bandwidth: float = 5.0, micro_bandwidth: float | None = None, rigid: bool = False,
+                paper_laws: bool = True, centering_bandwidth: float | None = None,
                 mechanism: str = "parallel") -> list[MicrostageCase]:
     """The study's cases on the paper's mechanism (or ``mechanism``) and motion, at each payload error.
 
@@ -305,9 +343,11 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
         rigid: the paper's ideal actuators instead (no compliance, friction or compensation).
         paper_laws: include the paper's laws alone (c).
         macro_bandwidth: the macro-alone end-point loop's bandwidth [Hz] (its best stable one).
-        micro_bandwidth: the micro loop's [Hz].
-        centering_bandwidth: (b)'s centring macro loop's [Hz].
+        micro_bandwidth: the micro loop's [Hz]; None: the mechanism's (:func:`study_loops`).
+        centering_bandwidth: (b)'s centring macro loop's [Hz]; None: the mechanism's.
     """
+    loops = _resolve_loops(mechanism, centering_bandwidth, micro_bandwidth)
+    centering_bandwidth, micro_bandwidth = loops.centering_bandwidth, loops.micro_bandwidth
     act = None if rigid else _actuation_file(actuation, mechanism)
     comp = not rigid
     cases = []
@@ -315,7 +355,7 @@ def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2
         base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": pe},
                         motion={"duration": duration}, mechanism=mechanism)
         tag = f"{pe:+.0%}"
-        micro = micro_loop(micro_bandwidth, act, base.models()[0])
+        micro = micro_loop(micro_bandwidth, act, base.models()[0], observer_ratio=loops.micro_observer_ratio)
         if paper_laws:
             cases += [
                 MicrostageCase(f"paper_adaptive{tag}", base, None, actuation=act,
@@ -346,20 +386,21 @@ def _actuation_file(actuation, mechanism: str) -> str:
     return str(study_actuation_path(Scenario(mechanism=mechanism).models()[0]))
 
 
-def micro_loop(bandwidth: float, actuation=None, model=None) -> EndpointLoopSettings:
-    """The macro-micro pair's micro loop at ``bandwidth``, cancelling the harmonics of the macro
-    gears' transmission error that the nominal ``actuation`` file names for ``model`` (their
-    phase from the encoders; amplitude and phase learnt: EndpointLoopSettings.harmonics); none
-    without a file."""
+def micro_loop(bandwidth: float, actuation=None, model=None, *,
+               observer_ratio: float = MICRO_OBSERVER_RATIO) -> EndpointLoopSettings:
+    """The macro-micro pair's micro loop at ``bandwidth`` (its observer at ``observer_ratio``
+    times it), cancelling the harmonics of the macro gears' transmission error that the nominal
+    ``actuation`` file names for ``model`` (their phase from the encoders; amplitude and phase
+    learnt: EndpointLoopSettings.harmonics); none without a file."""
     if actuation is None:
-        return EndpointLoopSettings(bandwidth=bandwidth)
+        return EndpointLoopSettings(bandwidth=bandwidth, observer_ratio=observer_ratio)
     from mami_drake.control.macro_compensation import transmission_error_harmonics
     from mami_drake.plants.transmission import load_actuation
 
     if model is None:
         raise ValueError("micro_loop: an actuation file needs the mechanism model it describes")
     harmonics = transmission_error_harmonics(load_actuation(actuation, model))
-    return EndpointLoopSettings(bandwidth=bandwidth, harmonics=harmonics)
+    return EndpointLoopSettings(bandwidth=bandwidth, harmonics=harmonics, observer_ratio=observer_ratio)
 
 
 def centering_loop(bandwidth: float) -> EndpointLoopSettings:
@@ -403,35 +444,40 @@ def macro_sweep_cases(*, duration: float = DEFAULT_DURATION, payload_error: floa
 
 
 def sap_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), time_step: float = 1e-4,
-              micro_bandwidth: float = MICRO_BANDWIDTH, centering_bandwidth: float = CENTERING_BANDWIDTH,
+              micro_bandwidth: float | None = None, centering_bandwidth: float | None = None,
               mechanism: str = "parallel") -> list[MicrostageCase]:
     """(d) the macro-micro pair on Drake's SAP plant at ``time_step`` (the compliant SAP plant of
-    plants/sap_actuation.py: rotor bodies on spring-dampers), beside the exact plant's (b)."""
+    plants/sap_actuation.py: rotor bodies on spring-dampers), beside the exact plant's (b); its
+    loops the mechanism's (:func:`study_loops`) unless given."""
+    loops = _resolve_loops(mechanism, centering_bandwidth, micro_bandwidth)
     act = _actuation_file(None, mechanism)
     out = []
     for pe in payload_errors:
         base = Scenario(plant={"kind": "sap", "time_step": time_step}, control={"law": "adaptive"},
                         payload={"error": pe}, motion={"duration": duration}, mechanism=mechanism)
         out.append(MicrostageCase(
-            f"macro_micro_sap{pe:+.0%}", base, micro_loop(micro_bandwidth, act, base.models()[0]), actuation=act,
-            compensation=True, centering=centering_loop(centering_bandwidth),
+            f"macro_micro_sap{pe:+.0%}", base,
+            micro_loop(loops.micro_bandwidth, act, base.models()[0], observer_ratio=loops.micro_observer_ratio),
+            actuation=act, compensation=True, centering=centering_loop(loops.centering_bandwidth),
             label=f"(d) macro-micro on SAP at {1e3 * time_step:g} ms",
         ))
     return out
 
 
 def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2,
-                micro_bandwidth: float = MICRO_BANDWIDTH, centering_bandwidth: float = CENTERING_BANDWIDTH,
+                micro_bandwidth: float | None = None, centering_bandwidth: float | None = None,
                 mechanism: str = "parallel") -> list[MicrostageCase]:
-    """The macro-micro controller under the faults of the issue (Deliver 7), on the compliant macro:
+    """The macro-micro controller (its loops the mechanism's, :func:`study_loops`, unless given)
+    under the faults of the issue (Deliver 7), on the compliant macro:
     the compensation's stiffness 30 % off either way, the plant's friction doubled, the end-point
     sensor dropping out for 50 ms (at 0.25 s) and a stroke that the motion needs more of than it has."""
     act = _actuation_file(None, mechanism)
     base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": payload_error},
                     motion={"duration": duration}, mechanism=mechanism)
-    loop = micro_loop(micro_bandwidth, act, base.models()[0])
+    loops = _resolve_loops(mechanism, centering_bandwidth, micro_bandwidth)
+    loop = micro_loop(loops.micro_bandwidth, act, base.models()[0], observer_ratio=loops.micro_observer_ratio)
     common = dict(actuation=act, compensation=True,
-                  centering=centering_loop(centering_bandwidth))  # (b) as in study_cases
+                  centering=centering_loop(loops.centering_bandwidth))  # (b) as in study_cases
     return [
         MicrostageCase("fault_stiffness+30%", base, loop, controller_stiffness_scale=1.3,
                        label="fault: stiffness model 30 % high", **common),
@@ -652,8 +698,9 @@ def add_parser(sub) -> None:
     p.add_argument("--mechanism", default="parallel",
                    help="the mechanism (parallel, the default; industrial; or a description *.yaml): the macro "
                    "joints on the actuation file's gears, the paper's motion")
-    p.add_argument("--centering-bandwidth", dest="centering_bandwidth", type=float, default=CENTERING_BANDWIDTH,
-                   metavar="HZ", help=f"(b)'s centring macro loop's bandwidth (default {CENTERING_BANDWIDTH:g} Hz)")
+    p.add_argument("--centering-bandwidth", dest="centering_bandwidth", type=float, default=None,
+                   metavar="HZ", help="(b)'s centring macro loop's bandwidth (default: the mechanism's, its "
+                   f"description's study_loops, else {CENTERING_BANDWIDTH:g} Hz)")
     p.add_argument("--cases", default=None, metavar="NAME,NAME,...",
                    help="run only these of the study's cases (e.g. macro_micro+20%%,macro_alone+20%%)")
     p.set_defaults(func=_cmd_microstage)
@@ -670,7 +717,7 @@ def _cmd_microstage(args) -> int:
     if not (math.isfinite(duration) and duration > SETTLE_TIME):
         raise ValueError(f"--duration must be longer than the {SETTLE_TIME:g} s the targets start at, got {duration:g}")
     centering = args.centering_bandwidth
-    if not (math.isfinite(centering) and centering > 0):
+    if centering is not None and not (math.isfinite(centering) and centering > 0):
         raise ValueError(f"--centering-bandwidth must be a positive number of Hz, got {centering:g}")
     if args.faults and args.macro_sweep is not None:
         raise ValueError("--faults and --macro-sweep are two different studies: give one")

@@ -42,3 +42,11 @@ joint_springs:
 # compliance, friction, transmission error and current loops; docs/industrial_mechanism.md.
 # The plant's default stays the ideal actuators above (no `actuation:` section).
 study_actuation: scara_strain_wave.actuation.yaml
+# The micro-stage study's loops for this mechanism (the study's defaults, the paper's
+# mechanism's, for a key left out: centring 1 Hz, micro loop 50 Hz, observer 3x):
+# centring at 3 Hz: with 1 Hz the SCARA's own error at the motion's deceleration (0.77 s, +20 %
+# payload) exceeds the stage's usable 0.8 mm and the stage sits at its stroke (473 um); at 3 Hz
+# it uses 0.24 mm, still well below the SCARA's 17-37 Hz motor-side modes;
+# docs/industrial_mechanism.md, "In the micro-stage study".
+study_loops:
+  centering_bandwidth: 3.0
