@@ -49,8 +49,9 @@ def _description_with(tmp_path, loops_text: str):
 
 def test_each_mechanism_runs_b_with_its_own_loops():
     """(b), (d) and the fault rows take the loops the mechanism's description sets (the industrial
-    one: centring at 3 Hz), the paper's mechanism the study's defaults (1 Hz, 50 Hz, 3x); a
-    bandwidth given to the study (the CLI's --centering-bandwidth) overrides the mechanism's."""
+    one: centring at 3 Hz, the micro loop at 60 Hz with its observer at 5x), the paper's mechanism
+    the study's defaults (1 Hz, 50 Hz, 3x); a bandwidth given to the study (the CLI's
+    --centering-bandwidth) overrides the mechanism's."""
     from mami_drake.studies.microstage import (
         CENTERING_BANDWIDTH,
         MICRO_BANDWIDTH,
@@ -65,7 +66,7 @@ def test_each_mechanism_runs_b_with_its_own_loops():
     assert study_loops("parallel") == StudyLoops(CENTERING_BANDWIDTH, MICRO_BANDWIDTH, MICRO_OBSERVER_RATIO)
     assert (CENTERING_BANDWIDTH, MICRO_BANDWIDTH, MICRO_OBSERVER_RATIO) == (1.0, 50.0, 3.0)
     industrial = study_loops("industrial")
-    assert industrial.centering_bandwidth == 3.0
+    assert industrial == StudyLoops(centering_bandwidth=3.0, micro_bandwidth=60.0, micro_observer_ratio=5.0)
     for mechanism, loops in (("parallel", study_loops("parallel")), ("industrial", industrial)):
         cases = [c for c in study_cases(duration=0.3, payload_errors=(0.2, -0.2), mechanism=mechanism)
                  if c.name.startswith("macro_micro")]
