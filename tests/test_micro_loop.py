@@ -117,6 +117,43 @@ def test_at_the_stroke_limit_it_says_so_and_does_not_wind_up(model):
     assert abs(d_hist[-1] - d_hist[-2]) < 1e-3 * abs(d_hist[2] - d_hist[1])
 
 
+def test_past_its_usable_stroke_the_loops_outward_push_fades_out(model):
+    """Past its usable stroke a joint is held by the barrier, and the loop's own torque on it is
+    kept where it points inward and faded out where it points outward, linearly over half the
+    margin to the joint's range (a plate error the stage cannot take up grows the loop's command
+    without bound, which would overpower the barrier and drive the joint out of its range). The
+    other joints keep the loop's torque."""
+    import math
+
+    desired = np.concatenate([model.home_pose, np.zeros(6)])
+    held = EndpointLoop(settings=EndpointLoopSettings(stroke_fraction=0.5), sensor=EndpointSensorSettings(),
+                        model=model)  # usable +-0.25 of +-0.5 rad: the push is gone 0.125 rad past
+    free = EndpointLoop(settings=EndpointLoopSettings(stroke_fraction=1.0), sensor=EndpointSensorSettings(),
+                        model=model)  # the same loop with the joint inside its stroke: its own push
+    sl = held.diagnostics_slices()
+    wb = 2.0 * math.pi * held.settings.barrier_bandwidth
+    for past in (0.05, 0.2):  # the push kept at 0.6 of itself, and gone
+        xs = _home_state(model, np.array([0, 0, 0, 0.25 + past, 0, 0]))
+        pen = (model.phi0[3] + 0.25 + past) - held.stroke_upper[0]  # as the loop computes it
+        outward = 0
+        for offset in ([1e-3, 0, 0], [-1e-3, 0, 0], [0, 1e-3, 0], [0, -1e-3, 0]):
+            pose = model.home_pose + np.array(offset)
+            mems = []
+            for loop in (held, free):
+                mem = np.zeros(loop.memory_size)
+                loop._refresh_model(xs, mem, None)
+                mems.append(mem)
+            _, d_held, mem = held.compute(0.0, xs, np.zeros(6), desired, pose, 1.0, mems[0])
+            _, d_free, _ = free.compute(0.0, xs, np.zeros(6), desired, pose, 1.0, mems[1])
+            own = d_free[sl["correction"]]
+            barrier = -mem[held._lay["inertia_diag"]][3] * (wb * wb * pen + 2.0 * wb * 0.0)  # at rest
+            kept = own[3] if own[3] < 0 else (1.0 - min(abs(pen) / 0.125, 1.0)) * own[3]
+            outward += own[3] > 0
+            np.testing.assert_allclose(d_held[sl["correction"]][3], kept + barrier, rtol=1e-12)
+            np.testing.assert_array_equal(d_held[sl["correction"]][4:], own[4:])
+        assert 0 < outward < 4  # both directions were exercised
+
+
 def test_the_command_filter_is_a_double_pole_low_pass_on_the_command(model):
     """command_filter: two first-order sections at rest before the first sample, so the first
     correction is beta^2 times the unfiltered one (the same observer state at the first sample;

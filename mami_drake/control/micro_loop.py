@@ -51,8 +51,12 @@ Per sample t_k (period h, from :class:`EndpointLoopSettings`):
    learnt cancellation goes on, frozen).
 5. Stroke awareness (``joints="micro"``): each micro joint has a usable stroke, the
    fraction ``stroke_fraction`` of its range about nominal. Beyond it a stiff barrier
-   torque (omega_b, critically damped, on the joint's own inertia) holds the joint, and the
-   loop reports ``at_stroke_limit``. Anti-windup: the observer is fed the task acceleration
+   torque (omega_b, critically damped, on the joint's own inertia) holds the joint, the loop's
+   own torque on that joint is faded out where it points outward (it grows with a plate error the
+   stage cannot take up, and would overpower any finite barrier), and the loop reports
+   ``at_stroke_limit``. The outward push fades out linearly over half the margin between the
+   usable stroke and the joint's range (gone before the range; continuous at the stroke, so the
+   joint does not chatter across it). Anti-windup: the observer is fed the task acceleration
    of the torque actually applied (the barrier and the torque limits included), so its d
    estimates the true disturbance and nothing accumulates while the stage is held: the loop
    resumes tracking as soon as the demand is back inside the stroke.
@@ -344,6 +348,10 @@ class EndpointLoop(LeafSystem):
         self.stroke_lower = np.where(np.isfinite(lo), s0 + f * (lo - s0), -np.inf)
         self.stroke_upper = np.where(np.isfinite(hi), s0 + f * (hi - s0), np.inf)
         """The micro joints' usable stroke [rad] (phi's micro order)."""
+        # Past the usable stroke the loop's outward push fades out over half the margin left to
+        # the joint's range (step 5): gone before the range, continuous at the stroke.
+        self._fade_upper = np.where(np.isfinite(hi), 0.5 * (hi - self.stroke_upper), np.inf)
+        self._fade_lower = np.where(np.isfinite(lo), 0.5 * (self.stroke_lower - lo), np.inf)
         self._phi0 = phi0
         h = settings.period
         self._h = h
@@ -512,6 +520,15 @@ class EndpointLoop(LeafSystem):
             pen = phi_s - over
             if np.any(pen != 0.0):
                 at_limit = 1.0
+                # Past its usable stroke the loop's own push outward on a joint fades out (gone at
+                # half the margin to the range) and the barrier holds it. The loop's command grows
+                # with the plate's error, which grows while the stage is held, so left in it would
+                # overpower any finite barrier and drive the joint out of its range (the industrial
+                # stage's theta under a doubled quill friction: docs/industrial_mechanism.md).
+                cm = correction[self._micro]
+                margin = np.where(pen > 0.0, self._fade_upper, self._fade_lower)
+                keep = 1.0 - np.clip(np.abs(pen) / margin, 0.0, 1.0)
+                correction[self._micro] = np.where(cm * pen > 0.0, keep * cm, cm)
                 wb = 2.0 * math.pi * s.barrier_bandwidth
                 pen_rate = np.where(pen != 0.0, phidot_s, 0.0)
                 correction[self._micro] += -inertia_diag[self._micro] * (wb * wb * pen + 2.0 * wb * pen_rate)
