@@ -139,7 +139,7 @@ class LimitsConfig:
     torque_macro: float | None = None
     """Largest |torque| of each macro joint's actuator [N m]; None: the mechanism's default
     (the parallel mechanism: 250 N m, argued in ParallelMechanism.default_torque_limits; a
-    model file: its effort limits); .inf: none."""
+    model file: each joint's own effort limit, the mechanism's ``effort_limits``); .inf: none."""
     torque_micro: float | None = None
     """The same for each micro joint (the parallel mechanism: 8 N m)."""
 
