@@ -37,7 +37,8 @@ from mami_drake.control.micro_loop import EndpointLoopSettings
 from mami_drake.simulation import Scenario
 from mami_drake.studies.runner import RUN_ERRORS
 
-__all__ = ["MicrostageCase", "CaseResult", "case_stage", "run_case", "run_study", "study_cases"]
+__all__ = ["MicrostageCase", "CaseResult", "StudyLoops", "case_stage", "run_case", "run_study", "study_cases",
+           "study_loops"]
 
 SETTLE_TIME = 0.2
 """The targets count the error after the first 0.2 s (issue: Deliver 6 (b))."""
