@@ -157,6 +157,9 @@ def add_endpoint_stage(builder, stage: EndpointStage, *, scenario, controller, d
     loggers["state"] = LogVectorOutput(state_port, builder, period)
     if encoder_port is not state_port:
         loggers["encoders"] = LogVectorOutput(encoder_port, builder, period)
+    if compensation is not None:  # what the law reads (the deflection-corrected encoders), the feed-forward
+        loggers["law_reading"] = LogVectorOutput(encoders, builder, period)
+        loggers["feedforward"] = LogVectorOutput(compensation.feedforward_output, builder, period)
     for name, lg in loggers.items():
         lg.set_name(f"log_endpoint_{name}")
     return EndpointParts(sensor, loop, compensation, loggers)

@@ -207,6 +207,17 @@ def _collect(run_log: dict, case: MicrostageCase) -> dict:
     if "m_hat" in run_log:
         mh = np.asarray(run_log["m_hat"])
         log["law_m_hat"] = mh[:, 0] if mh.ndim == 2 else mh
+    if "torque" in run_log and len(run_log["t"]) >= 3:
+        # What the law's model omits along the run, from the plant's 10 kHz rows (the thm_ fields;
+        # Theorem 1 under compliance, docs/micro_stage.md section 4).
+        from mami_drake.plants.transmission import load_actuation
+        from mami_drake.verification.disturbed_theorem1 import logged_disturbance
+
+        s, stage = case_stage(case)
+        plant_actuation = stage.plant_actuation
+        if plant_actuation is None and case.actuation is not None:
+            plant_actuation = load_actuation(case.actuation, model)  # SAP: the scenario's file as it is
+        log.update(logged_disturbance(run_log, s, plant_actuation=plant_actuation, nominal=stage.compensation))
     return log
 
 
@@ -218,6 +229,18 @@ def theorem1_check(log: dict, s: Scenario) -> dict:
     chk = check_lyapunov_log({"t": log["law_t"], "eps": log["law_eps"], "eps_dot": log["law_eps_dot"]}, s.gains)
     return {"v_bound_holds": bool(chk.holds), "worst_relative_violation": float(chk.worst_relative_violation),
             "V_max": float(chk.V_max), "v_ultimate": float(chk.v_ultimate)}
+
+
+def theorem1_disturbed_check(log: dict, s: Scenario, *, c_scale: float = 1.0) -> dict:
+    """Theorem 1 as a bounded-disturbance bound (docs/micro_stage.md section 4) on the law's own
+    (eps, eps_dot), with c from the disturbance w measured on the plant's rows (the thm_ fields):
+    c, ||I*^-1 w||_max and where it peaks, V_inf, whether V stays under the bound, the worst
+    V / bound. ``c_scale`` scales c (a counter-check only)."""
+    from mami_drake.verification.disturbed_theorem1 import check_disturbed_theorem1
+
+    dist = {"t": log["thm_t"], "D": log["thm_D"], "Iinv_w": log["thm_Iinv_w"], "part_gain": log["thm_part_gain"]}
+    return check_disturbed_theorem1(t=log["law_t"], eps=log["law_eps"], eps_dot=log["law_eps_dot"], gains=s.gains,
+                                    disturbance=dist, c_scale=c_scale, settle_time=SETTLE_TIME)
 
 
 def stroke_limit_recoveries(t, e, at_limit) -> list[list[float | None]]:
@@ -272,6 +295,8 @@ def case_metrics(log: dict, s: Scenario) -> dict:
         out["m_hat_final"] = float(log["law_m_hat"][-1])
     if "law_eps" in log and len(log["law_t"]) >= 3:
         out["theorem1"] = theorem1_check(log, s)
+        if "thm_D" in log:
+            out["theorem1_disturbed"] = theorem1_disturbed_check(log, s)
     return out
 
 
@@ -511,8 +536,8 @@ def format_table(summary: dict) -> str:
     lines = [
         "| case | payload | peak ‖e_xy‖ [um] | peak ‖e_xy‖ after 0.2 s [um] | RMS after 0.2 s [um] | "
         "micro stroke used / available [rad] | peak micro torque [N m] | unseen deflection [mrad] | "
-        "macro alone / this | wall [s] |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "macro alone / this | Thm 1 disturbed: V_max / V_inf | wall [s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in summary.values():
         if row.get("refused"):
@@ -523,7 +548,7 @@ def format_table(summary: dict) -> str:
             reason = reason.split(": ", 1)[1] if reason.startswith("exact_plant: ") else reason
             reason = reason.replace("|", "/")
             lines.append(f"| {row['label']} | {row['payload_error']:+.0%} | refused{when}: {reason} "
-                         f"| | | | | | | {row['wall_time_s']:.0f} |")
+                         f"| | | | | | | | {row['wall_time_s']:.0f} |")
             continue
 
         def um(k, row=row):
@@ -535,9 +560,18 @@ def format_table(summary: dict) -> str:
             f"{row.get('micro_stroke_used', math.nan):.3g} / {row.get('micro_stroke_available', math.nan):.3g} | "
             f"{row.get('peak_micro_torque', float('nan')):.3g} | "
             f"{1e3 * row.get('peak_unseen_deflection', float('nan')):.3g} | "
-            f"{'' if ratio is None else f'{ratio:.3g}x'} | {row['wall_time_s']:.0f} |"
+            f"{'' if ratio is None else f'{ratio:.3g}x'} | {_disturbed_cell(row.get('theorem1_disturbed'))} | "
+            f"{row['wall_time_s']:.0f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _disturbed_cell(chk: dict | None) -> str:
+    """Theorem 1's disturbed bound in the table: holds or violated, V_max / V_inf (how much of the
+    bound the run used; docs/micro_stage.md section 4)."""
+    if chk is None:
+        return ""
+    return f"{'holds' if chk['holds'] else 'VIOLATED'}, {chk['V_max_over_V_inf']:.2g}"
 
 
 def _figure(path: Path, panels, *, xlabel: str = "t [s]", logy: bool = False) -> Path:
