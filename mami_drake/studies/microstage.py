@@ -238,7 +238,8 @@ def theorem1_disturbed_check(log: dict, s: Scenario, *, c_scale: float = 1.0) ->
     V / bound. ``c_scale`` scales c (a counter-check only)."""
     from mami_drake.verification.disturbed_theorem1 import check_disturbed_theorem1
 
-    dist = {"t": log["thm_t"], "D": log["thm_D"], "Iinv_w": log["thm_Iinv_w"], "part_gain": log["thm_part_gain"]}
+    dist = {"t": log["thm_t"], "D": log["thm_D"], "Iinv_w": log["thm_Iinv_w"], "part_gain": log["thm_part_gain"],
+            "mass_gap": log["thm_mass_gap"]}
     return check_disturbed_theorem1(t=log["law_t"], eps=log["law_eps"], eps_dot=log["law_eps_dot"], gains=s.gains,
                                     disturbance=dist, c_scale=c_scale, settle_time=SETTLE_TIME)
 

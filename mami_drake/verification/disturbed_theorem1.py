@@ -46,7 +46,7 @@ __all__ = [
 ]
 
 PARTS = ("rotor", "friction", "deflection_and_rest", "endpoint_loop", "centering_loop", "latch_and_clip", "hold",
-         "position")
+         "payload_uncovered", "position")
 """The terms of D, in order (:func:`law_disturbance`):
 
 - ``rotor``: -B (x_ddot - phiddot_d), the rotors' inertial torque less its feed-forward;
@@ -62,11 +62,16 @@ X
   samples late), and the loop clips the sum at the torque limits;
 - ``hold``: the law's held torque less its continuous-time counterpart (the law's samples
   interpolated linearly, placed at the middle of the hold when the law compensates it);
+- ``payload_uncovered``: the payload the robust term does not cover. The adaptive law's robust
+  term covers the masses within its radius rho of its estimate m_hat; where the true mass m is
+  outside [m_hat - rho, m_hat + rho], the law's plant is written at the covered mass m_c nearest
+  m (its Omega is then covered) and (m_c - m) (I_m x_ddot + N_m) joins w (I*, N are affine in m);
 - ``position``: the position row d (the others act through B G~ I*^-1)."""
 
 
 def law_disturbance(*, model, t, reading, law_t, law_torque, received=None, loops=None, feedforward=None,
-                    actuation=None, nominal=None, torque_limit=None, hold_middle: bool = False) -> dict:
+                    actuation=None, nominal=None, torque_limit=None, hold_middle: bool = False,
+                    covered=None) -> dict:
     """w of Eq. (1) and the disturbance D of the error dynamics, per interval of the logs.
 
     Over each interval [t_k, t_k+1] of the end-point rows the torque the plant receives is
@@ -91,6 +96,8 @@ def law_disturbance(*, model, t, reading, law_t, law_torque, received=None, loop
             friction); None: ideal actuators.
         nominal: the compensation's nominal actuation (its friction feed-forward); None: none.
         hold_middle: the law's torque stands for the middle of its hold (hold compensation).
+        covered: (m_hat, radius) rows of the law (at ``law_t``): the masses its robust term
+            covers; None: every mass of the declared set, which holds the true one.
 
     Returns:
         {"t": (K,) midpoints, "w": (K, n), "Iinv_w": (K, n), "D": (K, 4 m), "parts": {name: (K, 4 m)},
@@ -152,11 +159,22 @@ def law_disturbance(*, model, t, reading, law_t, law_torque, received=None, loop
     gt = np.empty((k_count, m2, n))
     scratch = model.make_scratch()
     hint = None
+    payload = np.zeros((k_count, n))
+    dm = np.zeros(k_count)  # m_c - m: the covered mass nearest the true one, less it
+    if covered is not None:
+        m_hat, radius = (np.asarray(v, dtype=float)[held_at] for v in covered)
+        m = float(model.payload_mass)
+        dm = np.clip(m, m_hat - radius, m_hat + radius) - m
     for k in range(k_count):
         step = model.step(phi_mid[k], rate_mid[k], hint, scratch=scratch)
         hint = step.actual.solution
-        w[k] = step.inertia @ acc[k] + step.bias - t_cont[k]
-        iinv[k] = np.linalg.inv(step.inertia)
+        inertia, bias = step.inertia, step.bias
+        if dm[k] != 0.0:
+            I_m, N_m = model.payload_sensitivity(step)
+            payload[k] = dm[k] * (I_m @ acc[k] + N_m)
+            inertia, bias = inertia + dm[k] * I_m, bias + dm[k] * N_m
+        w[k] = inertia @ acc[k] + bias - t_cont[k]
+        iinv[k] = np.linalg.inv(inertia)
         gt[k] = step.G_tilde
     torques = {
         "rotor": -B * acc + (ff - f_nominal),
@@ -165,6 +183,7 @@ def law_disturbance(*, model, t, reading, law_t, law_torque, received=None, loop
         "centering_loop": loop_torques.get("centering_loop", np.zeros((k_count, n))),
         "latch_and_clip": latch,
         "hold": t_held - t_cont,
+        "payload_uncovered": payload,
     }
     known = sum(torques.values(), np.zeros((k_count, n)))
     torques["deflection_and_rest"] = w - known
@@ -177,7 +196,7 @@ def law_disturbance(*, model, t, reading, law_t, law_torque, received=None, loop
     parts["position"] = np.concatenate([d, np.zeros((k_count, m2))], axis=1)
     iinv_w = np.einsum("kij,kj->ki", iinv, w)
     D = np.concatenate([d, np.einsum("kij,kj->ki", gt, iinv_w)], axis=1)
-    return {"t": t_mid, "w": w, "Iinv_w": iinv_w, "D": D, "parts": {p: parts[p] for p in PARTS},
+    return {"t": t_mid, "w": w, "Iinv_w": iinv_w, "D": D, "parts": {p: parts[p] for p in PARTS}, "mass_gap": -dm,
             "part_torques": {p: torques[p] for p in PARTS if p != "position"},
             "G_tilde_norm": np.linalg.norm(gt, ord=2, axis=(1, 2))}
 
@@ -272,8 +291,11 @@ def _bound_on(t, V, eps, disturbance, rows, const, c_scale) -> dict:
     loose = math.sqrt(2.0 / const.lambda_min_P) * (
         pb * float(np.max(np.linalg.norm(D[:, n2:], axis=1))) + pe * float(np.max(np.linalg.norm(D[:, :n2], axis=1))))
     eps_norm = np.linalg.norm(eps, axis=1)
+    gap = np.asarray(disturbance.get("mass_gap", np.zeros(1)), dtype=float)
+    gap = gap[rows] if gap.size == rows.size else gap
     return {
         "t0": float(t[0]),
+        "payload_uncovered_max_kg": float(np.abs(gap).max()),
         "c": c,
         "c_peak_t": float(td[k]),
         "c_section4_loose": loose * float(c_scale),
@@ -339,12 +361,14 @@ def logged_disturbance(run_log, scenario, *, plant_actuation=None, nominal=None)
         ff = np.asarray(run_log["endpoint_feedforward"], dtype=float)
         feedforward = np.zeros_like(ff)
         feedforward[:, np.asarray(model.actuator_phi_indices, dtype=int)] = ff
+    covered = (run_log["m_hat"], run_log["radius"]) if "m_hat" in run_log and "radius" in run_log else None
     d = law_disturbance(model=model, t=run_log["endpoint_t"], reading=reading, law_t=run_log["t"],
                         law_torque=run_log["torque"], received=received, loops=loops, feedforward=feedforward,
                         actuation=plant_actuation,
                         nominal=nominal, torque_limit=run_log.get("torque_limit"),
-                        hold_middle=bool(scenario.compensates_hold))
+                        hold_middle=bool(scenario.compensates_hold), covered=covered)
     P = lyapunov_constants(scenario.gains).P
     return {"thm_t": d["t"], "thm_w": d["w"], "thm_Iinv_w": d["Iinv_w"], "thm_D": d["D"],
             "thm_part_gain": part_gains(d["parts"], P),
-            "thm_part_torque": np.stack([d["part_torques"][p] for p in PARTS if p != "position"], axis=1)}
+            "thm_part_torque": np.stack([d["part_torques"][p] for p in PARTS if p != "position"], axis=1),
+            "thm_mass_gap": d["mass_gap"]}
