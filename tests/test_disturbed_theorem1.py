@@ -21,6 +21,7 @@ from mami_drake.verification.disturbed_theorem1 import (
     check_disturbed_theorem1,
     disturbance_gain,
     disturbed_v_bound,
+    law_disturbance,
 )
 
 DURATION = 0.3
@@ -114,6 +115,19 @@ def test_c_is_the_largest_p_weighted_disturbance_and_the_bound_starts_at_v0():
 def test_bad_input_is_refused_with_its_name(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_law_disturbance_refuses_rows_that_do_not_match():
+    model = Scenario().models()[1]
+    nx = model.num_positions + model.num_velocities
+    t = np.arange(4) * 1e-4
+    args = dict(model=model, t=t, reading=np.zeros((4, nx)), law_t=[0.0, 1e-3], law_torque=np.zeros((2, 6)))
+    with pytest.raises(ValueError, match="received must be"):
+        law_disturbance(**args, received=np.zeros((3, 6)))
+    with pytest.raises(ValueError, match="feedforward has NaN"):
+        law_disturbance(**args, feedforward=np.full((4, 6), np.nan))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        law_disturbance(**{**args, "t": t[::-1]})
 
 
 # ------------------------------------------------------------------ the idealized rigid plant

@@ -118,6 +118,12 @@ def law_disturbance(*, model, t, reading, law_t, law_torque, received=None, loop
     if not np.all(h > 0):
         raise ValueError("law_disturbance: t must be strictly increasing")
     n = model.n_phi
+    rows = {"received": received, "feedforward": feedforward, **{f"loops[{k!r}]": v for k, v in (loops or {}).items()}}
+    for name, a in rows.items():
+        if a is not None and np.shape(a) != (t.size, n):
+            raise ValueError(f"law_disturbance: {name} must be ({t.size}, {n}) like the rows, got {np.shape(a)}")
+        if a is not None and not np.all(np.isfinite(a)):
+            raise ValueError(f"law_disturbance: {name} has NaN or infinite entries")
     meas = [model.measured(x) for x in reading]
     phi = np.array([mm.phi for mm in meas], dtype=float)
     phidot = np.array([mm.phidot for mm in meas], dtype=float)
