@@ -57,9 +57,10 @@ PARTS = ("rotor", "friction", "deflection_and_rest", "endpoint_loop", "centering
   reading, not at the link), the gears' damping and transmission error, the current loop's lag,
   a welded joint's reaction, and the integration and differencing error;
 X
-- ``latch_and_clip``: the law's held torque less what of it reached the plant: the 10 kHz loop
-  latches the law's output at its own samples (a new law torque arrives one or two 0.1 ms
-  samples late), and the loop clips the sum at the torque limits;
+- ``latch_and_clip``: the law's held torque less what of it reached the plant: through the
+  10 kHz loop a new law torque reaches the plant two loop samples (0.2 ms) after the law's
+  sample, and none over the run's first 0.1 ms (measured on the rigid plant); and the loop's
+  clipping of the sum at the torque limits;
 - ``hold``: the law's held torque less its continuous-time counterpart (the law's samples
   interpolated linearly, placed at the middle of the hold when the law compensates it);
 - ``payload_uncovered``: the payload the robust term does not cover. The adaptive law's robust
