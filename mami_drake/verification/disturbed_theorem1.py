@@ -336,8 +336,9 @@ def part_gains(parts: dict, P) -> np.ndarray:
 def logged_disturbance(run_log, scenario, *, plant_actuation=None, nominal=None) -> dict:
     """The ``thm_`` fields of a micro-stage run's log from its pipeline log (its ``endpoint_*``
     rows at 10 kHz and the law's rows): ``thm_t``, ``thm_w``, ``thm_Iinv_w``, ``thm_D``,
-    ``thm_part_gain`` (K, len(PARTS)) and ``thm_part_torque`` (K, len(PARTS) - 1, n_phi), the
-    torque of every part but ``position`` (in PARTS' order)."""
+    ``thm_part_gain`` (K, len(PARTS)), ``thm_mass_gap`` (K,) and ``thm_part_torque``
+    (K, len(PARTS) - 1, n_phi, float32), the torque of every part but ``position`` (in PARTS'
+    order)."""
     model = scenario.models()[1]  # the plant's: the true payload
     if "endpoint_law_reading" in run_log:
         reading = run_log["endpoint_law_reading"]
@@ -377,5 +378,7 @@ def logged_disturbance(run_log, scenario, *, plant_actuation=None, nominal=None)
     P = lyapunov_constants(scenario.gains).P
     return {"thm_t": d["t"], "thm_w": d["w"], "thm_Iinv_w": d["Iinv_w"], "thm_D": d["D"],
             "thm_part_gain": part_gains(d["parts"], P),
-            "thm_part_torque": np.stack([d["part_torques"][p] for p in PARTS if p != "position"], axis=1),
+            # float32 (7 digits): a diagnostic, and 20 000 rows x 8 parts x n_phi per 2 s run.
+            "thm_part_torque": np.stack([d["part_torques"][p] for p in PARTS if p != "position"],
+                                        axis=1).astype(np.float32),
             "thm_mass_gap": d["mass_gap"]}
