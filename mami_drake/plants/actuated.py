@@ -42,107 +42,38 @@ function interpreted (``.py_func``), so compiled and interpreted agree to roundi
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-from numba import njit
 from pydrake.systems.framework import BasicVector
 
-from mami_drake.kernels.linalg import cholesky, lower_solve_vec, upper_solve_vec
 from mami_drake.mechanisms.base import MacroMicroMechanism, as_vector
+from mami_drake.plants.actuation_kernel import (  # noqa: F401 (the gear's parts: re-exported for the SAP plant)
+    P_B,
+    P_D1,
+    P_D2,
+    P_DAMP,
+    P_FC,
+    P_FS,
+    P_K1,
+    P_K2,
+    P_K3,
+    P_N,
+    P_VISC,
+    P_VREG,
+    P_VS,
+    _friction_torque,
+    _stiffness_torque,
+    _transmission_error,
+    actuated_xdot,
+    actuated_xdot_shifted,
+)
 from mami_drake.plants.exact import ReducedPlant
 from mami_drake.plants.transmission import Actuation, ActuationError, P, actuation_tables
 
-__all__ = ["ActuatedPlant", "actuated_xdot", "state_indices"]
+__all__ = ["DRIVE_TRANSIENTS", "ActuatedPlant", "actuated_xdot", "actuated_xdot_shifted", "state_indices"]
 
-
-# ----------------------------------------------------------------------------- the kernel
-@njit(cache=True)
-def _stiffness_torque(delta, K1, K2, K3, d1, d2):
-    """K(delta) of the odd, piecewise-linear curve (slopes K1, K2, K3 past deflections d1, d2)."""
-    a = abs(delta)
-    if a <= d1:
-        m = K1 * a
-    elif a <= d2:
-        m = K1 * d1 + K2 * (a - d1)
-    else:
-        m = K1 * d1 + K2 * (d2 - d1) + K3 * (a - d2)
-    return m if delta >= 0.0 else -m
-
-
-@njit(cache=True)
-def _friction_torque(v, Fc, Fs, vs, b, vreg):
-    """(F_c + (F_s - F_c) exp(-(v / v_s)^2)) tanh(v / v_reg) + b v."""
-    level = Fc + (Fs - Fc) * math.exp(-((v / vs) ** 2))
-    return level * math.tanh(v / vreg) + b * v
-
-
-@njit(cache=True)
-def _transmission_error(theta_m, te_row):
-    """(e, de/dtheta_m) of sum a_k sin(h_k theta_m + p_k); te_row = (amplitudes, harmonics, phases)."""
-    e = 0.0
-    de = 0.0
-    for k in range(te_row.shape[1]):
-        a = te_row[0, k]
-        if a == 0.0:
-            continue
-        h = te_row[1, k]
-        arg = h * theta_m + te_row[2, k]
-        e += a * math.sin(arg)
-        de += a * h * math.cos(arg)
-    return e, de
-
-
-@njit(cache=True)
-def actuated_xdot(x, tau_a, inertia, bias, params, te, ci):
-    """xdot of the actuated plant at x = (phi, phidot, theta_c, theta_dot_c).
-
-    ``tau_a``: the drives' torques in phi's order; ``inertia``, ``bias``: I*, N at (phi,
-    phidot); ``params``, ``te``, ``ci``: the :class:`ActuationTables`. Returns
-    (ok, xdot); ok is False when a torque or the solve of (I* + diag(B)) phiddot = rhs is not finite."""
-    n = inertia.shape[0]
-    nc = 0
-    for j in range(n):
-        if ci[j] >= 0:
-            nc += 1
-    xdot = np.zeros(x.shape[0])
-    phidot = x[n : 2 * n]
-    o_th = 2 * n
-    o_thd = 2 * n + nc
-    M = inertia.copy()
-    rhs = -bias.copy()
-    for j in range(n):
-        p = params[j]
-        c = ci[j]
-        if c >= 0:
-            theta = x[o_th + c]
-            thetadot = x[o_thd + c]
-            e, de = _transmission_error(p[P_N] * theta, te[j])
-            ratio = 1.0 + p[P_N] * de  # d(theta + e(N theta)) / d theta
-            delta = theta + e - x[j]
-            delta_dot = ratio * thetadot - phidot[j]
-            tt = _stiffness_torque(delta, p[P_K1], p[P_K2], p[P_K3], p[P_D1], p[P_D2]) + p[P_DAMP] * delta_dot
-            rhs[j] += tt
-            tf = _friction_torque(thetadot, p[P_FC], p[P_FS], p[P_VS], p[P_VISC], p[P_VREG])
-            xdot[o_th + c] = thetadot
-            xdot[o_thd + c] = (tau_a[j] - ratio * tt - tf) / p[P_B]
-        else:
-            M[j, j] += p[P_B]
-            rhs[j] += tau_a[j] - _friction_torque(phidot[j], p[P_FC], p[P_FS], p[P_VS], p[P_VISC], p[P_VREG])
-    for j in range(n):
-        if not (math.isfinite(M[j, j]) and math.isfinite(rhs[j])):
-            return False, xdot
-    L, ok = cholesky(M)  # I* + reflected inertia: symmetric positive definite, else a failure
-    if not ok:
-        return False, xdot
-    a = upper_solve_vec(L, lower_solve_vec(L, rhs))
-    xdot[:n] = phidot
-    xdot[n : 2 * n] = a
-    return True, xdot
-
-
-P_B, P_N, P_K1, P_K2, P_K3, P_D1, P_D2 = P["B"], P["N"], P["K1"], P["K2"], P["K3"], P["d1"], P["d2"]
-P_DAMP, P_FC, P_FS, P_VS, P_VISC, P_VREG = P["D"], P["Fc"], P["Fs"], P["vs"], P["b"], P["vreg"]
+DRIVE_TRANSIENTS = ("analytic", "integrated")
+"""How a compliant joint's motor side takes its drive's transient: "analytic" (theta~ = theta -
+psi(t) integrated, psi in closed form; the default) or "integrated" (theta itself; the reference)."""
 
 
 def state_indices(model: MacroMicroMechanism) -> tuple[np.ndarray, np.ndarray]:
@@ -210,6 +141,8 @@ class ActuatedPlant(ReducedPlant):
         compiled: bool = False,
         joint_ranges: bool = True,
         locked_joints=(),
+        drive_transient: str = "analytic",
+        error_weights=(1.0, 1.0, 1.0),
     ):
         if not isinstance(actuation, Actuation):
             raise ActuationError(f"actuation must be an Actuation, got {type(actuation).__name__}")
@@ -232,12 +165,13 @@ class ActuatedPlant(ReducedPlant):
         if len(locked):
             phidot0 = phidot0.copy()
             phidot0[locked] = 0.0
-        extra = np.concatenate(self._unloaded(tables, phi0, phidot0, comp))
+        w = self._error_weights(error_weights, n, len(comp))
+        extra = np.concatenate(self._unloaded(tables, phi0, phidot0, comp)) * w[2 * n :]
         super().__init__(
             model,
             name=name,
             default_phi=phi0,
-            default_phidot=phidot0,
+            default_phidot=phidot0 * w[n : 2 * n],
             compiled=compiled,
             joint_ranges=joint_ranges,
             extra_state=extra,
@@ -249,19 +183,36 @@ class ActuatedPlant(ReducedPlant):
         self._nc, self._nl = len(comp), len(loops)
         self._iq, self._iv = state_indices(model)
         self._locked = locked
-        self._xdot = actuated_xdot if compiled else actuated_xdot.py_func
+        self._xdot = actuated_xdot_shifted if compiled else actuated_xdot_shifted.py_func
         self._rates = tables.params[loops, P["rate"]]
+        if drive_transient not in DRIVE_TRANSIENTS:
+            raise ActuationError(f"drive_transient must be one of {list(DRIVE_TRANSIENTS)}, got {drive_transient!r}")
+        self._drive_transient = drive_transient
+        # The compliant joints with a current loop whose motor side is integrated in theta~ =
+        # theta - psi(t) (module docstring): (their index among the compliant ones, among the loops,
+        # their phi index), and their B.
+        shifted = [j for j in comp if tables.loop_index[j] >= 0] if drive_transient == "analytic" else []
+        self._shift_c = np.array([int(np.flatnonzero(comp == j)[0]) for j in shifted], dtype=int)
+        self._shift_l = np.array([int(tables.loop_index[j]) for j in shifted], dtype=int)
+        self._shift_j = np.array(shifted, dtype=int)
+        self._shift_B = tables.params[self._shift_j, P_B] if shifted else np.zeros(0)
+        self._no_shift = np.zeros(2 * len(comp))
+        # The state's units: the context holds w x (w = 1 on phi, phidot), so that the integrator's
+        # error norm weighs each motor-side state by w (powers of two: exact).
+        self._w = w
+        self._weights = tuple(float(v) for v in error_weights)
         # The drives' lag, integrated exactly over each step: (t_s, tau_s) at the step's start.
         self._drive = self.DeclareDiscreteState(np.zeros(1 + len(loops)))
-        if len(loops):
+        if len(shifted):
+            self.DeclarePerStepUnrestrictedUpdateEvent(self._rebase_drive)
+        elif len(loops):
             self.DeclarePerStepDiscreteUpdateEvent(self._update_drive)
         nx = model.num_positions + model.num_velocities
-        self.DeclareVectorOutputPort(
-            "motor_state", BasicVector(nx), self._calc_motor_state, {self.all_state_ticket()}
-        )
-        self.DeclareVectorOutputPort(
-            "motor_phi_state", BasicVector(2 * n), self._calc_motor_phi_state, {self.all_state_ticket()}
-        )
+        # With shifted motor sides theta = theta~ + psi(t), and psi depends on the time and the
+        # held command (the actuation input) as well as the state.
+        motor_deps = {self.all_sources_ticket()} if len(shifted) else {self.all_state_ticket()}
+        self.DeclareVectorOutputPort("motor_state", BasicVector(nx), self._calc_motor_state, motor_deps)
+        self.DeclareVectorOutputPort("motor_phi_state", BasicVector(2 * n), self._calc_motor_phi_state, motor_deps)
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -276,6 +227,17 @@ class ActuatedPlant(ReducedPlant):
     @property
     def current_loop_joints(self) -> np.ndarray:
         return self._loops.copy()
+
+    @property
+    def drive_transient(self) -> str:
+        """"analytic" (the motor side's response to the drives' transient in closed form) or
+        "integrated" (by the integrator; the reference)."""
+        return self._drive_transient
+
+    @property
+    def shifted_joints(self) -> np.ndarray:
+        """phi indices of the compliant joints whose motor side is integrated as theta - psi(t)."""
+        return self._shift_j.copy()
 
     @property
     def locked_joints(self) -> np.ndarray:
@@ -331,23 +293,81 @@ class ActuatedPlant(ReducedPlant):
             )
         theta, thetadot = self._unloaded(self._tables, phi, phidot, self._comp)
         self.ValidateContext(context)
-        context.SetContinuousState(np.concatenate([phi, phidot, theta, thetadot]))
+        context.SetContinuousState(np.concatenate([phi, phidot, theta, thetadot]) * self._w)
         context.SetDiscreteState(int(self._drive), np.concatenate([[context.get_time()], np.zeros(self._nl)]))
 
     def SetActuatorState(self, context, theta=None, thetadot=None, torque=None) -> None:
         """Sets the motor sides (theta_c, theta_dot_c, over the compliant joints) and the drives'
         torques now (over the joints with a current loop); None keeps a part."""
-        x = context.get_continuous_state_vector().CopyToVector()
         n, nc, nl = self._n, self._nc, self._nl
-        if theta is not None:
-            x[2 * n : 2 * n + nc] = as_vector("theta", theta, nc)
-        if thetadot is not None:
-            x[2 * n + nc : 2 * n + 2 * nc] = as_vector("thetadot", thetadot, nc)
-        context.SetContinuousState(x)
         if torque is not None:
             context.SetDiscreteState(
                 int(self._drive), np.concatenate([[context.get_time()], as_vector("torque", torque, nl)])
             )
+        x = self.true_state(context)
+        if theta is not None:
+            x[2 * n : 2 * n + nc] = as_vector("theta", theta, nc)
+        if thetadot is not None:
+            x[2 * n + nc : 2 * n + 2 * nc] = as_vector("thetadot", thetadot, nc)
+        context.SetContinuousState((x - self._full_shift(context)) * self._w)
+
+    def true_state(self, context) -> np.ndarray:
+        """The continuous state with the true motor sides, (phi, phidot, theta_c, theta_dot_c), from
+        the context's own: w (phi, phidot, theta~_c, theta~_dot_c), whose shifted joints hold
+        theta~ = theta - psi(t) and whose motor sides are weighted by w (module docstring)."""
+        return context.get_continuous_state_vector().CopyToVector() / self._w + self._full_shift(context)
+
+    @property
+    def error_weights(self) -> tuple[float, float, float]:
+        """(w_phidot, w_theta, w_thetadot): the integrator's error weights of the link rates, the
+        motor angles and the motor rates (the link angles phi: 1)."""
+        return self._weights
+
+    @staticmethod
+    def _error_weights(weights, n: int, nc: int) -> np.ndarray:
+        try:
+            w = np.asarray(weights, dtype=float)
+        except (TypeError, ValueError):
+            raise ActuationError(f"error_weights must be (w_phidot, w_theta, w_thetadot), got {weights!r}") from None
+        if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0) or np.any(np.frexp(w)[0] != 0.5):
+            raise ActuationError(
+                "error_weights must be three positive powers of two (w_phidot, w_theta, w_thetadot: a change of "
+                f"units, exact in binary), got {weights!r}"
+            )
+        return np.concatenate([np.ones(n), np.full(n, w[0]), np.full(nc, w[1]), np.full(nc, w[2])])
+
+    def _phi_phidot(self, context) -> tuple[np.ndarray, np.ndarray]:
+        x = context.get_continuous_state_vector().CopyToVector()
+        return x[: self._n], x[self._n : 2 * self._n] / self._w[self._n : 2 * self._n]
+
+    def _calc_phi_state(self, context, output) -> None:
+        output.SetFromVector(np.concatenate(self._phi_phidot(context)))
+
+    def _full_shift(self, context) -> np.ndarray:
+        """The context's state's offset to the true one (0 on phi, phidot)."""
+        return np.concatenate([np.zeros(2 * self._n), self._motor_shift(context)])
+
+    def _motor_shift(self, context, cmd=None) -> np.ndarray:
+        """(psi, psi_dot) over the compliant joints at the context's time under the held command
+        ``cmd`` (phi's order; default: the actuation input's): on a shifted joint, the motor side's
+        response from rest at the step's start t_s to the drive's transient,
+
+            B psi'' = (tau_s - T) exp(-r (t - t_s)),  psi(t_s) = psi'(t_s) = 0:
+            psi = (tau_s - T) / (B r^2) (exp(-r s) - 1 + r s),  psi' = (tau_s - T) / (B r) (1 - exp(-r s)),
+
+        s = t - t_s, r = 2 pi f_c; 0 elsewhere."""
+        if not len(self._shift_j):
+            return self._no_shift
+        cmd = self._torque(context) if cmd is None else cmd
+        d = context.get_discrete_state(int(self._drive)).value()
+        r = self._rates[self._shift_l]
+        c = d[1 + self._shift_l] - cmd[self._shift_j]
+        rs = r * (context.get_time() - d[0])
+        em = np.expm1(-rs)
+        out = np.zeros(2 * self._nc)
+        out[self._shift_c] = c / (self._shift_B * r * r) * (em + rs)
+        out[self._nc + self._shift_c] = -c / (self._shift_B * r) * em
+        return out
 
     def DriveTorque(self, context, torque=None) -> np.ndarray:
         """The drives' torques tau_a at the context's time (phi's order) under the commanded
@@ -402,6 +422,17 @@ class ActuatedPlant(ReducedPlant):
         tau[k] = 0.0
         return M, b, tau
 
+    def _rebase_drive(self, context, state) -> None:
+        # At a step's start (before every discrete update: Drake's order), with the command of
+        # the step before: the drives' torques now become (t_s, tau_s), and the shifted motor
+        # sides absorb psi, psi' (so that psi restarts from 0). The true state is unchanged.
+        tau = self.DriveTorque(context)
+        x = self.true_state(context)
+        state.get_mutable_continuous_state().get_mutable_vector().SetFromVector(x * self._w)
+        state.get_mutable_discrete_state().get_mutable_vector(int(self._drive)).SetFromVector(
+            np.concatenate([[context.get_time()], tau[self._loops]])
+        )
+
     def _update_drive(self, context, discrete_state) -> None:
         # At a step's start every discrete update reads the inputs as they were over the step
         # before (Drake's simultaneous updates), so this is tau_a at the end of that step.
@@ -411,22 +442,27 @@ class ActuatedPlant(ReducedPlant):
         )
 
     def _calc_motor_phi_state(self, context, output) -> None:
-        theta, thetadot = self.motor_phi(context.get_continuous_state_vector().CopyToVector())
+        theta, thetadot = self.motor_phi(self.true_state(context))
         output.SetFromVector(np.concatenate([theta, thetadot]))
 
     def _calc_motor_state(self, context, output) -> None:
         r = self._closure.Eval(context)
         q = np.array(r.solution.q, dtype=float)
         v = np.array(r.v, dtype=float)
-        theta, thetadot = self.motor_phi(context.get_continuous_state_vector().CopyToVector())
+        theta, thetadot = self.motor_phi(self.true_state(context))
         q[self._iq] = theta
         v[self._iv] = thetadot
         output.SetFromVector(np.concatenate([q, v]))
 
     def DoCalcTimeDerivatives(self, context, derivatives) -> None:
-        x = context.get_continuous_state_vector().CopyToVector()
+        x = context.get_continuous_state_vector().CopyToVector() / self._w
         n = self._n
-        tau_a = self.DriveTorque(context)
+        cmd = self._torque(context)
+        tau_a = self.DriveTorque(context, cmd)
+        shift = self._no_shift
+        if len(self._shift_j):
+            shift = self._motor_shift(context, cmd)
+            tau_a[self._shift_j] = cmd[self._shift_j]  # their transient is in psi
         inertia = bias = None
         if self._kernel is not None:
             from mami_drake.kernels.compiled import reduced_state_warm
@@ -443,13 +479,13 @@ class ActuatedPlant(ReducedPlant):
         if len(self._locked):
             inertia, bias, tau_a = self._lock(inertia, bias, tau_a)
         t = self._tables
-        ok, xdot = self._xdot(x, tau_a, inertia, bias, t.params, t.te, t.compliant_index)
+        ok, xdot = self._xdot(x, shift, tau_a, inertia, bias, t.params, t.te, t.compliant_index)
         if not ok:
             raise RuntimeError(
                 f"{self.get_name()}: the actuated dynamics are not finite at t = {context.get_time():.9g} s "
                 "(a non-finite state, or I* + diag(B) not positive definite)"
             )
-        derivatives.get_mutable_vector().SetFromVector(xdot)
+        derivatives.get_mutable_vector().SetFromVector(xdot * self._w)
 
 
 # ----------------------------------------------------------------------------- the wiring

@@ -1,0 +1,137 @@
+"""The compiled derivative of the actuated exact plant (plants/actuated.py): one joint's gear,
+friction and transmission error, and the plant's xdot.
+
+Kept apart from the plant's LeafSystem so that the numba cache (keyed on the compiled sources,
+:func:`mami_drake.kernels.jit.compiled_sources`) depends on this physics only, not on the
+plant's wiring.
+
+For a compliant joint j (everything on the link side; docs/macro_actuation.md)::
+
+    I* phiddot + N(phi, phidot) = tau_t,   tau_t = K(delta) + D delta_dot,  delta = theta + e(N theta) - phi
+    B theta_ddot = tau_a - (1 + N e'(N theta)) tau_t - tau_f(theta_dot)
+
+and for a rigid one ``(I* + B) phiddot + N = tau_a - tau_f(phidot)``.
+
+:func:`actuated_xdot_shifted` integrates a compliant joint's motor side in the variable
+theta~ = theta - psi(t), where psi is the motor side's exact response to the current loop's
+transient (plants/actuated.py, "The drives' transient on the motor side"): the caller passes
+psi, psi_dot and, on those joints, the held command T in place of tau_a(t), since
+B psi_ddot = tau_a(t) - T. :func:`actuated_xdot` is the same function with psi = 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from mami_drake.kernels.linalg import cholesky, lower_solve_vec, upper_solve_vec
+from mami_drake.plants.transmission import P
+
+__all__ = ["actuated_xdot", "actuated_xdot_shifted"]
+
+P_B, P_N, P_K1, P_K2, P_K3, P_D1, P_D2 = P["B"], P["N"], P["K1"], P["K2"], P["K3"], P["d1"], P["d2"]
+P_DAMP, P_FC, P_FS, P_VS, P_VISC, P_VREG = P["D"], P["Fc"], P["Fs"], P["vs"], P["b"], P["vreg"]
+
+
+@njit(cache=True)
+def _stiffness_torque(delta, K1, K2, K3, d1, d2):
+    """K(delta) of the odd, piecewise-linear curve (slopes K1, K2, K3 past deflections d1, d2)."""
+    a = abs(delta)
+    if a <= d1:
+        m = K1 * a
+    elif a <= d2:
+        m = K1 * d1 + K2 * (a - d1)
+    else:
+        m = K1 * d1 + K2 * (d2 - d1) + K3 * (a - d2)
+    return m if delta >= 0.0 else -m
+
+
+@njit(cache=True)
+def _friction_torque(v, Fc, Fs, vs, b, vreg):
+    """(F_c + (F_s - F_c) exp(-(v / v_s)^2)) tanh(v / v_reg) + b v."""
+    level = Fc + (Fs - Fc) * math.exp(-((v / vs) ** 2))
+    return level * math.tanh(v / vreg) + b * v
+
+
+@njit(cache=True)
+def _transmission_error(theta_m, te_row):
+    """(e, de/dtheta_m) of sum a_k sin(h_k theta_m + p_k); te_row = (amplitudes, harmonics, phases)."""
+    e = 0.0
+    de = 0.0
+    for k in range(te_row.shape[1]):
+        a = te_row[0, k]
+        if a == 0.0:
+            continue
+        h = te_row[1, k]
+        arg = h * theta_m + te_row[2, k]
+        e += a * math.sin(arg)
+        de += a * h * math.cos(arg)
+    return e, de
+
+
+@njit(cache=True)
+def actuated_xdot_shifted(x, shift, tau_a, inertia, bias, params, te, ci):
+    """xdot of the actuated plant at x = (phi, phidot, theta~_c, theta~_dot_c), theta = theta~ + psi.
+
+    ``shift`` (2 n_c): (psi, psi_dot) per compliant joint (0: no shift; then theta~ = theta);
+    ``tau_a``: the drives' torques in phi's order, with the held command T on the shifted joints
+    (their transient is in psi); ``inertia``, ``bias``: I*, N at (phi, phidot); ``params``,
+    ``te``, ``ci``: the :class:`~mami_drake.plants.transmission.ActuationTables`. The motor
+    side's rows are d theta~ / dt = theta~_dot and B d theta~_dot / dt = tau_a - (1 + N e')
+    tau_t - tau_f, with tau_t, tau_f at the true theta, theta_dot. Returns (ok, xdot); ok is
+    False when a torque or the solve of (I* + diag(B)) phiddot = rhs is not finite."""
+    n = inertia.shape[0]
+    nc = 0
+    for j in range(n):
+        if ci[j] >= 0:
+            nc += 1
+    xdot = np.zeros(x.shape[0])
+    phidot = x[n : 2 * n]
+    o_th = 2 * n
+    o_thd = 2 * n + nc
+    M = inertia.copy()
+    rhs = -bias.copy()
+    for j in range(n):
+        p = params[j]
+        c = ci[j]
+        if c >= 0:
+            theta = x[o_th + c] + shift[c]
+            thetadot = x[o_thd + c] + shift[nc + c]
+            e, de = _transmission_error(p[P_N] * theta, te[j])
+            ratio = 1.0 + p[P_N] * de  # d(theta + e(N theta)) / d theta
+            delta = theta + e - x[j]
+            delta_dot = ratio * thetadot - phidot[j]
+            tt = _stiffness_torque(delta, p[P_K1], p[P_K2], p[P_K3], p[P_D1], p[P_D2]) + p[P_DAMP] * delta_dot
+            rhs[j] += tt
+            tf = _friction_torque(thetadot, p[P_FC], p[P_FS], p[P_VS], p[P_VISC], p[P_VREG])
+            xdot[o_th + c] = x[o_thd + c]
+            xdot[o_thd + c] = (tau_a[j] - ratio * tt - tf) / p[P_B]
+        else:
+            M[j, j] += p[P_B]
+            rhs[j] += tau_a[j] - _friction_torque(phidot[j], p[P_FC], p[P_FS], p[P_VS], p[P_VISC], p[P_VREG])
+    for j in range(n):
+        if not (math.isfinite(M[j, j]) and math.isfinite(rhs[j])):
+            return False, xdot
+    L, ok = cholesky(M)  # I* + reflected inertia: symmetric positive definite, else a failure
+    if not ok:
+        return False, xdot
+    a = upper_solve_vec(L, lower_solve_vec(L, rhs))
+    xdot[:n] = phidot
+    xdot[n : 2 * n] = a
+    return True, xdot
+
+
+@njit(cache=True)
+def actuated_xdot(x, tau_a, inertia, bias, params, te, ci):
+    """xdot of the actuated plant at x = (phi, phidot, theta_c, theta_dot_c) (no shift).
+
+    ``tau_a``: the drives' torques in phi's order; the rest as :func:`actuated_xdot_shifted`,
+    which this is with psi = 0 (the same arithmetic: theta + 0.0 is theta). Returns (ok, xdot)."""
+    n = inertia.shape[0]
+    nc = 0
+    for j in range(n):
+        if ci[j] >= 0:
+            nc += 1
+    return actuated_xdot_shifted(x, np.zeros(2 * nc), tau_a, inertia, bias, params, te, ci)
