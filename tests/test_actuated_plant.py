@@ -334,3 +334,125 @@ def test_locked_micro_joints_are_welded(model, datasheet):
 def test_bad_locked_joints_are_refused(model, datasheet, bad, match):
     with pytest.raises(ActuationError, match=match):
         ActuatedPlant(model, datasheet, locked_joints=bad)
+
+
+# ----------------------------------------------------------------------------- the run's cost
+def _held_run(plant, duration, accuracy, *, fixed_step=None):
+    """The plant under a command held by a 1 kHz zero-order hold (as a sampled controller holds
+    it), a different sine per joint; returns the true continuous state at ``duration``."""
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import Sine, ZeroOrderHold
+
+    n = plant.get_actuation_input_port().size()
+    b = DiagramBuilder()
+    p = b.AddSystem(plant)
+    sine = b.AddSystem(Sine(np.linspace(40.0, 90.0, n), np.linspace(150.0, 400.0, n), np.linspace(0.0, 2.0, n)))
+    hold = b.AddSystem(ZeroOrderHold(1e-3, n))
+    b.Connect(sine.get_output_port(0), hold.get_input_port())
+    b.Connect(hold.get_output_port(), p.get_actuation_input_port())
+    diagram = b.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    integrator = sim.get_mutable_integrator()
+    integrator.set_target_accuracy(accuracy)
+    if fixed_step is not None:
+        integrator.set_fixed_step_mode(True)
+        integrator.set_maximum_step_size(fixed_step)
+    sim.Initialize()
+    sim.AdvanceTo(duration)
+    return p.true_state(p.GetMyContextFromRoot(ctx)), sim.get_num_steps_taken()
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_analytic_drive_transient_is_exact(model, datasheet, compiled):
+    # Mid-step (t - t_s = 0.13 ms, tau_s != T) at the same true state, the analytic plant's
+    # theta~ = theta - psi(t) obeys d theta~/dt + psi' = theta_dot and d theta~_dot/dt + psi'' =
+    # theta_ddot of the reference, with psi'' = (tau_s - T) exp(-r s) / B: rounding only.
+    rng = np.random.default_rng(4)
+    u = 60 * rng.standard_normal(6)
+    runs = []
+    for mode in ("analytic", "integrated"):
+        plant = ActuatedPlant(model, datasheet, compiled=compiled, joint_ranges=False, drive_transient=mode)
+        ctx = _context(plant, model.phi0 + 0.01, np.full(6, 0.2), u)
+        plant.SetActuatorState(ctx, torque=[30.0, -40.0, 50.0])
+        ctx.SetTime(1.3e-4)
+        plant.SetActuatorState(ctx, theta=model.phi0[:3] + 0.01 + np.array([1e-4, -2e-4, 3e-4]),
+                               thetadot=[0.3, 0.1, -0.2])
+        runs.append((plant, ctx, plant.true_state(ctx), plant.EvalTimeDerivatives(ctx).CopyToVector()))
+    (pa, ca, xa, da), (pr, cr, xr, dr) = runs
+    np.testing.assert_array_equal(pa.shifted_joints, [0, 1, 2])
+    assert len(pr.shifted_joints) == 0
+    np.testing.assert_array_equal(xa, xr)
+    raw = ca.get_continuous_state_vector().CopyToVector()
+    assert np.max(np.abs(raw[12:15] - xa[12:15])) > 1e-8  # the shift is in the state: psi != 0
+    cmd = np.empty(6)
+    cmd[model.actuator_phi_indices] = u
+    rate = 2 * math.pi * 1000.0
+    B = datasheet.joints[0].motor.reflected_inertia
+    psi_ddot = (np.array([30.0, -40.0, 50.0]) - cmd[:3]) * math.exp(-rate * 1.3e-4) / B
+    shift = xa - raw
+    d_true = da.copy()
+    d_true[12:15] += shift[15:18]
+    d_true[15:18] += psi_ddot
+    np.testing.assert_allclose(d_true, dr, rtol=0, atol=1e-13 * np.max(np.abs(dr)))
+    # motor_state and motor_phi_state report the true motor sides
+    np.testing.assert_array_equal(pa.GetOutputPort("motor_phi_state").Eval(ca)[:3], xr[12:15])
+
+
+def test_shifted_kernel_compiled_equals_interpreted(model, datasheet):
+    from mami_drake.plants.actuated import actuated_xdot_shifted
+
+    t = actuation_tables(datasheet)
+    rng = np.random.default_rng(5)
+    phi, phidot, u = _random_state(model, 6)
+    r = model.reduced_state(phi, phidot)
+    x = np.concatenate([phi, phidot, phi[:3] + 1e-3 * rng.standard_normal(3), phidot[:3]])
+    shift = np.concatenate([1e-7 * rng.standard_normal(3), 1e-3 * rng.standard_normal(3)])
+    ok_c, xc = actuated_xdot_shifted(x, shift, u, r.inertia, r.bias, t.params, t.te, t.compliant_index)
+    ok_p, xp = actuated_xdot_shifted.py_func(x, shift, u, r.inertia, r.bias, t.params, t.te, t.compliant_index)
+    assert ok_c and ok_p
+    np.testing.assert_allclose(xc, xp, rtol=0, atol=1e-12 * np.max(np.abs(xp)))
+    # with the shift folded into x, the unshifted kernel gives the same forces (the motor angle's
+    # own rate row differs by psi' by construction)
+    x_true = x.copy()
+    x_true[12:] += shift
+    _, x0 = actuated_xdot(x_true, u, r.inertia, r.bias, t.params, t.te, t.compliant_index)
+    np.testing.assert_allclose(x0[[*range(12), *range(15, 18)]], xc[[*range(12), *range(15, 18)]], rtol=0,
+                               atol=1e-12 * np.max(np.abs(xp)))
+    np.testing.assert_array_equal(xc[12:15], x[15:18])  # d theta~ / dt = theta~_dot
+    np.testing.assert_array_equal(x0[12:15], x_true[15:18])
+
+
+def test_analytic_drive_transient_run_matches_the_integrated_one(model, datasheet):
+    # 6 ms of the gears under a held, changing command (6 jumps of the drives' transient): the two
+    # formulations of the same equations agree to what the integrator at 1e-12 leaves (measured
+    # 3e-13 on rates of up to 15 rad/s over ~9 000 steps; at 1e-8 the reference itself is 6e-9 off).
+    act = datasheet.without("friction")
+    xa, na = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False), 6e-3, 1e-12)
+    xr, nr = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False, drive_transient="integrated"),
+                       6e-3, 1e-12)
+    assert nr > na  # the reference resolves the transient with steps
+    scale = np.maximum(1.0, np.abs(xr))
+    np.testing.assert_allclose(xa / scale, xr / scale, rtol=0, atol=1e-11)
+
+
+def test_error_weights_are_an_exact_change_of_units(model, datasheet):
+    # On the same steps (fixed-step mode) the weighted plant's trajectory is bit for bit the
+    # unweighted one's: a power of two scales every stage exactly.
+    act = datasheet.without("friction")
+    x1, _ = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False), 3e-3, 1e-8, fixed_step=1e-4)
+    x2, _ = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False, error_weights=(2.0**-7, 0.5,
+                                                                                                  2.0**-7)),
+                      3e-3, 1e-8, fixed_step=1e-4)
+    np.testing.assert_array_equal(x1, x2)
+
+
+@pytest.mark.parametrize("bad", [(1.0, 1.0), (0.01, 1.0, 1.0), (0.0, 1.0, 1.0), (-0.5, 1.0, 1.0), "x"])
+def test_bad_error_weights_are_refused(model, datasheet, bad):
+    with pytest.raises(ActuationError, match="error_weights"):
+        ActuatedPlant(model, datasheet, error_weights=bad)
+
+
+def test_bad_drive_transient_is_refused(model, datasheet):
+    with pytest.raises(ActuationError, match="drive_transient"):
+        ActuatedPlant(model, datasheet, drive_transient="exact")

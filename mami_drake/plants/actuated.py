@@ -65,6 +65,7 @@ from mami_drake.plants.actuation_kernel import (  # noqa: F401 (the gear's parts
     _transmission_error,
     actuated_xdot,
     actuated_xdot_shifted,
+    drive_torques,
 )
 from mami_drake.plants.exact import ReducedPlant
 from mami_drake.plants.transmission import Actuation, ActuationError, P, actuation_tables
@@ -197,6 +198,10 @@ class ActuatedPlant(ReducedPlant):
         self._shift_j = np.array(shifted, dtype=int)
         self._shift_B = tables.params[self._shift_j, P_B] if shifted else np.zeros(0)
         self._no_shift = np.zeros(2 * len(comp))
+        self._shifted_flags = np.zeros(n, dtype=np.int64)
+        self._shifted_flags[self._shift_j] = 1
+        self._no_flags = np.zeros(n, dtype=np.int64)
+        self._drives = drive_torques if compiled else drive_torques.py_func
         # The state's units: the context holds w x (w = 1 on phi, phidot), so that the integrator's
         # error norm weighs each motor-side state by w (powers of two: exact).
         self._w = w
@@ -355,30 +360,23 @@ class ActuatedPlant(ReducedPlant):
             B psi'' = (tau_s - T) exp(-r (t - t_s)),  psi(t_s) = psi'(t_s) = 0:
             psi = (tau_s - T) / (B r^2) (exp(-r s) - 1 + r s),  psi' = (tau_s - T) / (B r) (1 - exp(-r s)),
 
-        s = t - t_s, r = 2 pi f_c; 0 elsewhere."""
+        s = t - t_s, r = 2 pi f_c (:func:`~mami_drake.plants.actuation_kernel.drive_torques`); 0 elsewhere."""
         if not len(self._shift_j):
             return self._no_shift
-        cmd = self._torque(context) if cmd is None else cmd
+        return self._drive_now(context, cmd, self._shifted_flags)[1]
+
+    def _drive_now(self, context, cmd, flags):
+        cmd = self._torque(context) if cmd is None else np.asarray(cmd, dtype=float)
+        t = self._tables
         d = context.get_discrete_state(int(self._drive)).value()
-        r = self._rates[self._shift_l]
-        c = d[1 + self._shift_l] - cmd[self._shift_j]
-        rs = r * (context.get_time() - d[0])
-        em = np.expm1(-rs)
-        out = np.zeros(2 * self._nc)
-        out[self._shift_c] = c / (self._shift_B * r * r) * (em + rs)
-        out[self._nc + self._shift_c] = -c / (self._shift_B * r) * em
-        return out
+        return self._drives(context.get_time(), d, cmd, t.params, t.loop_index, t.compliant_index, flags)
 
     def DriveTorque(self, context, torque=None) -> np.ndarray:
         """The drives' torques tau_a at the context's time (phi's order) under the commanded
         ``torque`` (phi's order; default: the actuation input's)."""
-        cmd = self._torque(context) if torque is None else np.asarray(torque, dtype=float)
-        tau = cmd.copy()
-        if self._nl:
-            d = context.get_discrete_state(int(self._drive)).value()
-            decay = np.exp(-self._rates * (context.get_time() - d[0]))
-            tau[self._loops] = cmd[self._loops] + (d[1:] - cmd[self._loops]) * decay
-        return tau
+        if not self._nl:
+            return (self._torque(context) if torque is None else np.asarray(torque, dtype=float)).copy()
+        return self._drive_now(context, torque, self._no_flags)[0]
 
     def motor_phi(self, x) -> tuple[np.ndarray, np.ndarray]:
         """(theta, theta_dot) in phi's order from a continuous state x (phi on rigid joints)."""
@@ -457,12 +455,10 @@ class ActuatedPlant(ReducedPlant):
     def DoCalcTimeDerivatives(self, context, derivatives) -> None:
         x = context.get_continuous_state_vector().CopyToVector() / self._w
         n = self._n
-        cmd = self._torque(context)
-        tau_a = self.DriveTorque(context, cmd)
-        shift = self._no_shift
-        if len(self._shift_j):
-            shift = self._motor_shift(context, cmd)
-            tau_a[self._shift_j] = cmd[self._shift_j]  # their transient is in psi
+        if self._nl:  # on the shifted joints tau_a = T: their transient is in psi
+            tau_a, shift = self._drive_now(context, None, self._shifted_flags)
+        else:
+            tau_a, shift = self._torque(context), self._no_shift
         inertia = bias = None
         if self._kernel is not None:
             from mami_drake.kernels.compiled import reduced_state_warm

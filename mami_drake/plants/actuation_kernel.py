@@ -29,10 +29,11 @@ from numba import njit
 from mami_drake.kernels.linalg import cholesky, lower_solve_vec, upper_solve_vec
 from mami_drake.plants.transmission import P
 
-__all__ = ["actuated_xdot", "actuated_xdot_shifted"]
+__all__ = ["actuated_xdot", "actuated_xdot_shifted", "drive_torques"]
 
 P_B, P_N, P_K1, P_K2, P_K3, P_D1, P_D2 = P["B"], P["N"], P["K1"], P["K2"], P["K3"], P["d1"], P["d2"]
 P_DAMP, P_FC, P_FS, P_VS, P_VISC, P_VREG = P["D"], P["Fc"], P["Fs"], P["vs"], P["b"], P["vreg"]
+P_RATE = P["rate"]
 
 
 @njit(cache=True)
@@ -135,3 +136,43 @@ def actuated_xdot(x, tau_a, inertia, bias, params, te, ci):
         if ci[j] >= 0:
             nc += 1
     return actuated_xdot_shifted(x, np.zeros(2 * nc), tau_a, inertia, bias, params, te, ci)
+
+
+@njit(cache=True)
+def drive_torques(t, drive, cmd, params, li, ci, shifted):
+    """The drives' torques and the shifted motor sides' (psi, psi_dot) at time ``t``.
+
+    ``drive`` = (t_s, tau_s over the joints with a current loop), ``cmd`` the held command T
+    (phi's order), ``li`` / ``ci`` each joint's index among the loops / the compliant joints
+    (-1: none), ``shifted`` (phi's order, 0 / 1) the compliant joints with a loop whose motor
+    side is integrated as theta~ = theta - psi. With s = t - t_s and r = 2 pi f_c:
+
+        tau_a = T + (tau_s - T) exp(-r s)                     (a joint with a loop, not shifted)
+        tau = T,  psi = (tau_s - T) / (B r^2) (exp(-r s) - 1 + r s),
+                  psi' = (tau_s - T) / (B r) (1 - exp(-r s))  (a shifted joint: B psi'' = tau_a - T)
+
+    Returns (tau, shift): tau in phi's order (T elsewhere), shift = (psi, psi_dot) over the
+    compliant joints (0 on the others)."""
+    n = cmd.shape[0]
+    nc = 0
+    for j in range(n):
+        if ci[j] >= 0:
+            nc += 1
+    tau = cmd.copy()
+    shift = np.zeros(2 * nc)
+    s = t - drive[0]
+    for j in range(n):
+        loop = li[j]
+        if loop < 0:
+            continue
+        r = params[j, P_RATE]
+        c = drive[1 + loop] - cmd[j]
+        if shifted[j] != 0:
+            k = ci[j]
+            em = math.expm1(-r * s)
+            b = params[j, P_B]
+            shift[k] = c / (b * r * r) * (em + r * s)
+            shift[nc + k] = -c / (b * r) * em
+        else:
+            tau[j] = cmd[j] + c * math.exp(-r * s)
+    return tau, shift
