@@ -456,3 +456,21 @@ def test_bad_error_weights_are_refused(model, datasheet, bad):
 def test_bad_drive_transient_is_refused(model, datasheet):
     with pytest.raises(ActuationError, match="drive_transient"):
         ActuatedPlant(model, datasheet, drive_transient="exact")
+
+
+def test_compiled_plant_derivative_equals_the_reference(model, datasheet):
+    # The compiled plant's one fused call against the interpreted reference path, mid-step with
+    # every part, the drives' transient shifted and error weights: rounding only.
+    rng = np.random.default_rng(7)
+    u = 60 * rng.standard_normal(6)
+    out = []
+    for compiled in (True, False):
+        plant = ActuatedPlant(model, datasheet, compiled=compiled, joint_ranges=False,
+                              error_weights=(2.0**-7, 1.0, 2.0**-4))
+        ctx = _context(plant, model.phi0 + 0.01, np.full(6, 0.2), u)
+        plant.SetActuatorState(ctx, torque=[30.0, -40.0, 50.0])
+        ctx.SetTime(2.1e-4)
+        plant.SetActuatorState(ctx, theta=model.phi0[:3] + 0.01 + np.array([1e-4, -2e-4, 3e-4]),
+                               thetadot=[0.3, 0.1, -0.2])
+        out.append(plant.EvalTimeDerivatives(ctx).CopyToVector())
+    np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-12 * np.max(np.abs(out[1])))

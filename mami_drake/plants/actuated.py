@@ -63,6 +63,7 @@ from mami_drake.plants.actuation_kernel import (  # noqa: F401 (the gear's parts
     _friction_torque,
     _stiffness_torque,
     _transmission_error,
+    actuated_plant_derivative,
     actuated_xdot,
     actuated_xdot_shifted,
     drive_torques,
@@ -453,7 +454,21 @@ class ActuatedPlant(ReducedPlant):
         output.SetFromVector(np.concatenate([q, v]))
 
     def DoCalcTimeDerivatives(self, context, derivatives) -> None:
-        x = context.get_continuous_state_vector().CopyToVector() / self._w
+        y = context.get_continuous_state_vector().CopyToVector()
+        if self._kernel is not None and not len(self._locked) and self._actuation.HasValue(context):
+            # One compiled call (the reference path below, fused); on a failure the reference
+            # path raises the error with its message.
+            t = self._tables
+            status, ydot = actuated_plant_derivative(
+                self._kernel.MF, self._kernel.MI, y, self._w, self._actuation.Eval(context),
+                context.get_discrete_state(self._warm_start_index).value(), self._payload_change(context),
+                context.get_time(), context.get_discrete_state(int(self._drive)).value(), t.params, t.te,
+                t.compliant_index, t.loop_index, self._shifted_flags,
+            )
+            if status == 0:
+                derivatives.get_mutable_vector().SetFromVector(ydot)
+                return
+        x = y / self._w
         n = self._n
         if self._nl:  # on the shifted joints tau_a = T: their transient is in psi
             tau_a, shift = self._drive_now(context, None, self._shifted_flags)

@@ -26,10 +26,11 @@ import math
 import numpy as np
 from numba import njit
 
-from mami_drake.kernels.linalg import cholesky, lower_solve_vec, upper_solve_vec
+from mami_drake.kernels.compiled import H_I_ACT, H_NPHI, NON_FINITE, OK, reduced_state_warm
+from mami_drake.kernels.linalg import all_finite, cholesky, lower_solve_vec, upper_solve_vec
 from mami_drake.plants.transmission import P
 
-__all__ = ["actuated_xdot", "actuated_xdot_shifted", "drive_torques"]
+__all__ = ["actuated_plant_derivative", "actuated_xdot", "actuated_xdot_shifted", "drive_torques"]
 
 P_B, P_N, P_K1, P_K2, P_K3, P_D1, P_D2 = P["B"], P["N"], P["K1"], P["K2"], P["K3"], P["d1"], P["d2"]
 P_DAMP, P_FC, P_FS, P_VS, P_VISC, P_VREG = P["D"], P["Fc"], P["Fs"], P["vs"], P["b"], P["vreg"]
@@ -176,3 +177,31 @@ def drive_torques(t, drive, cmd, params, li, ci, shifted):
         else:
             tau[j] = cmd[j] + c * math.exp(-r * s)
     return tau, shift
+
+
+@njit(cache=True)
+def actuated_plant_derivative(MF, MI, y, w, actuation, q_warm, dm, t, drive, params, te, ci, li, shifted):
+    """The compiled plant's whole derivative in one call: d y / dt of the context's state
+    y = w x (x = (phi, phidot, theta~_c, theta~_dot_c), w the error weights), from the command
+    ``actuation`` (the plant's actuator order), the drives' state ``drive`` at time ``t`` and the
+    mechanism's compiled kernel (MF, MI; its closure from ``q_warm``, payload ``dm`` heavier).
+    The same arithmetic as the reference path (the plant's own calls, one by one). Returns
+    (status, w xdot); a status other than OK (a closure failure, a non-finite command or
+    torque) leaves the message to the reference path."""
+    xdot = np.zeros(y.shape[0])
+    if not all_finite(actuation):
+        return NON_FINITE, xdot
+    n = MI[H_NPHI]
+    x = y / w
+    act = MI[MI[H_I_ACT] : MI[H_I_ACT] + n]
+    cmd = np.empty(n)
+    for i in range(n):
+        cmd[act[i]] = actuation[i]
+    tau, shift = drive_torques(t, drive, cmd, params, li, ci, shifted)
+    status, q, v, inertia, bias = reduced_state_warm(MF, MI, x[:n], x[n : 2 * n], q_warm, dm)
+    if status != OK:
+        return status, xdot
+    ok, xd = actuated_xdot_shifted(x, shift, tau, inertia, bias, params, te, ci)
+    if not ok:
+        return NON_FINITE, xdot
+    return OK, xd * w
