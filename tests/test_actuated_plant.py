@@ -9,7 +9,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from mami_drake.mechanisms import load_mechanism
-from mami_drake.plants.actuated import ActuatedPlant, actuated_xdot
+from mami_drake.plants.actuated import ActuatedPlant, actuated_xdot, error_weights_for
 from mami_drake.plants.exact import ReducedPlant
 from mami_drake.plants.transmission import (
     Actuation,
@@ -441,16 +441,47 @@ def test_error_weights_are_an_exact_change_of_units(model, datasheet):
     # unweighted one's: a power of two scales every stage exactly.
     act = datasheet.without("friction")
     x1, _ = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False), 3e-3, 1e-8, fixed_step=1e-4)
-    x2, _ = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False, error_weights=(2.0**-7, 0.5,
-                                                                                                  2.0**-7)),
+    w = error_weights_for(act)
+    w[12:15] = 0.5  # the motor angles too
+    x2, _ = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False, error_weights=w),
                       3e-3, 1e-8, fixed_step=1e-4)
     np.testing.assert_array_equal(x1, x2)
 
 
-@pytest.mark.parametrize("bad", [(1.0, 1.0), (0.01, 1.0, 1.0), (0.0, 1.0, 1.0), (-0.5, 1.0, 1.0), "x"])
-def test_bad_error_weights_are_refused(model, datasheet, bad):
+def test_error_weights_are_the_argued_times(model, datasheet):
+    # A rate's weight is the time its error lasts, rounded up to a power of two: the law's
+    # slowest loop for a rate it reads (1 / 5 1/s = 0.2 s -> 2^-2), the gear's slowest mode for one
+    # it does not (sqrt(6.7e4 / 6.1) = 104.8 rad/s, 9.5 ms -> 2^-6); angles 1.
+    assert math.sqrt(6.7e4 / datasheet.joints[0].motor.reflected_inertia) == pytest.approx(104.8, abs=0.05)
+    w = error_weights_for(datasheet, encoders="motor", law_rate=5.0)
+    np.testing.assert_array_equal(w[:6], 1.0)
+    np.testing.assert_array_equal(w[6:9], 2.0**-6)  # the compliant joints' link rates: not read
+    np.testing.assert_array_equal(w[9:12], 2.0**-2)  # the rigid micro joints' rates: read
+    np.testing.assert_array_equal(w[12:15], 1.0)
+    np.testing.assert_array_equal(w[15:18], 2.0**-2)  # the motor rates: read by the encoders
+    link = error_weights_for(datasheet, encoders="link", law_rate=5.0)
+    np.testing.assert_array_equal(link[6:12], 2.0**-2)
+    np.testing.assert_array_equal(link[15:18], 2.0**-6)
+    # a faster law reads its rates for a shorter time: 1 / 10 1/s -> 2^-3
+    np.testing.assert_array_equal(error_weights_for(datasheet, law_rate=10.0)[15:18], 2.0**-3)
+    assert error_weights_for(datasheet.without("compliance", "transmission_error")) is None
+    # what a run's plant gets (the scenario's law: lambda_min = 5 1/s)
+    from mami_drake.simulation import Scenario, build_diagram
+
+    s = Scenario(plant={"kind": "exact", "actuation": str(strain_wave_32_path())}, control={"law": "adaptive"},
+                 motion={"duration": 0.01})
+    np.testing.assert_array_equal(build_diagram(s).exact_plant.error_weights, w)
+
+
+@pytest.mark.parametrize("change", [{"size": 17}, {12: 0.01}, {12: 0.0}, {15: -0.5}, {0: 0.5}, {6: math.nan}])
+def test_bad_error_weights_are_refused(model, datasheet, change):
+    w = np.ones(18)
+    for k, v in change.items():
+        w = np.ones(v) if k == "size" else w
+        if k != "size":
+            w[k] = v
     with pytest.raises(ActuationError, match="error_weights"):
-        ActuatedPlant(model, datasheet, error_weights=bad)
+        ActuatedPlant(model, datasheet, error_weights=w)
 
 
 def test_bad_drive_transient_is_refused(model, datasheet):
@@ -466,7 +497,7 @@ def test_compiled_plant_derivative_equals_the_reference(model, datasheet):
     out = []
     for compiled in (True, False):
         plant = ActuatedPlant(model, datasheet, compiled=compiled, joint_ranges=False,
-                              error_weights=(2.0**-7, 1.0, 2.0**-4))
+                              error_weights=error_weights_for(datasheet))
         ctx = _context(plant, model.phi0 + 0.01, np.full(6, 0.2), u)
         plant.SetActuatorState(ctx, torque=[30.0, -40.0, 50.0])
         ctx.SetTime(2.1e-4)

@@ -42,6 +42,8 @@ function interpreted (``.py_func``), so compiled and interpreted agree to roundi
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.systems.framework import BasicVector
 
@@ -71,7 +73,8 @@ from mami_drake.plants.actuation_kernel import (  # noqa: F401 (the gear's parts
 from mami_drake.plants.exact import ReducedPlant
 from mami_drake.plants.transmission import Actuation, ActuationError, P, actuation_tables
 
-__all__ = ["DRIVE_TRANSIENTS", "ActuatedPlant", "actuated_xdot", "actuated_xdot_shifted", "state_indices"]
+__all__ = ["DRIVE_TRANSIENTS", "ActuatedPlant", "actuated_xdot", "actuated_xdot_shifted", "error_weights_for",
+           "state_indices"]
 
 DRIVE_TRANSIENTS = ("analytic", "integrated")
 """How a compliant joint's motor side takes its drive's transient: "analytic" (theta~ = theta -
@@ -144,7 +147,7 @@ class ActuatedPlant(ReducedPlant):
         joint_ranges: bool = True,
         locked_joints=(),
         drive_transient: str = "analytic",
-        error_weights=(1.0, 1.0, 1.0),
+        error_weights=None,
     ):
         if not isinstance(actuation, Actuation):
             raise ActuationError(f"actuation must be an Actuation, got {type(actuation).__name__}")
@@ -206,7 +209,6 @@ class ActuatedPlant(ReducedPlant):
         # The state's units: the context holds w x (w = 1 on phi, phidot), so that the integrator's
         # error norm weighs each motor-side state by w (powers of two: exact).
         self._w = w
-        self._weights = tuple(float(v) for v in error_weights)
         # The drives' lag, integrated exactly over each step: (t_s, tau_s) at the step's start.
         self._drive = self.DeclareDiscreteState(np.zeros(1 + len(loops)))
         if len(shifted):
@@ -324,23 +326,30 @@ class ActuatedPlant(ReducedPlant):
         return context.get_continuous_state_vector().CopyToVector() / self._w + self._full_shift(context)
 
     @property
-    def error_weights(self) -> tuple[float, float, float]:
-        """(w_phidot, w_theta, w_thetadot): the integrator's error weights of the link rates, the
-        motor angles and the motor rates (the link angles phi: 1)."""
-        return self._weights
+    def error_weights(self) -> np.ndarray:
+        """The integrator's error weight of each continuous state, in the order (phi, phidot,
+        theta_c, theta_dot_c) (:func:`error_weights_for`; all 1: unweighted)."""
+        return self._w.copy()
 
     @staticmethod
     def _error_weights(weights, n: int, nc: int) -> np.ndarray:
+        size = 2 * n + 2 * nc
+        if weights is None:
+            return np.ones(size)
         try:
             w = np.asarray(weights, dtype=float)
         except (TypeError, ValueError):
-            raise ActuationError(f"error_weights must be (w_phidot, w_theta, w_thetadot), got {weights!r}") from None
-        if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0) or np.any(np.frexp(w)[0] != 0.5):
-            raise ActuationError(
-                "error_weights must be three positive powers of two (w_phidot, w_theta, w_thetadot: a change of "
-                f"units, exact in binary), got {weights!r}"
-            )
-        return np.concatenate([np.ones(n), np.full(n, w[0]), np.full(nc, w[1]), np.full(nc, w[2])])
+            raise ActuationError(f"error_weights must be {size} numbers (phi, phidot, theta_c, theta_dot_c), got "
+                                 f"{weights!r}") from None
+        if w.shape != (size,):
+            raise ActuationError(f"error_weights must be {size} numbers (phi, phidot, theta_c, theta_dot_c), got "
+                                 f"shape {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w <= 0) or np.any(np.frexp(w)[0] != 0.5):
+            raise ActuationError(f"error_weights must be positive powers of two (a change of units, exact in "
+                                 f"binary), got {w.tolist()}")
+        if np.any(w[:n] != 1.0):
+            raise ActuationError("error_weights of phi must be 1 (the link angles are the plate's: unweighted)")
+        return w
 
     def _phi_phidot(self, context) -> tuple[np.ndarray, np.ndarray]:
         x = context.get_continuous_state_vector().CopyToVector()
@@ -527,8 +536,57 @@ def make_exact_plant(scenario, plant_model, default_phi, *, actuation=None, lock
         )
     if actuation.ideal and not len(locked_joints):
         return ReducedPlant(plant_model, default_phi=default_phi, compiled=compiled)
+    weights = error_weights_for(actuation, encoders=scenario.sensors.encoders,
+                                law_rate=float(np.min(scenario.gains.lambdas)))
     return ActuatedPlant(plant_model, actuation, default_phi=default_phi, compiled=compiled,
-                         locked_joints=locked_joints)
+                         locked_joints=locked_joints, error_weights=weights)
+
+
+def _time_weight(seconds: float) -> float:
+    """The power of two at or above ``seconds`` (a weight no looser than the time it stands for)."""
+    return float(2.0 ** np.ceil(np.log2(seconds)))
+
+
+def error_weights_for(actuation: Actuation, *, encoders: str = "motor", law_rate: float = 5.0) -> np.ndarray | None:
+    """The integrator's error weights of a run's actuated plant, per state (phi, phidot,
+    theta_c, theta_dot_c); None (unweighted) without a compliant joint.
+
+    The error-controlled integrator bounds each state's local error by the accuracy in that
+    state's own unit: rad for an angle, rad/s for a rate. What the studies report is the plate's
+    pose, i.e. the link angles phi (weight 1, as on the idealized plant). A rate error dv made in
+    one step becomes an angle error dv tau, tau the time it lasts; so a rate's weight is a time,
+    rounded up to a power of two (never looser than the argument; exact units):
+
+    - a rate the controller reads (a motor rate under motor-side encoders, a rigid joint's rate,
+      a link rate under link-side encoders) lasts until the law's slowest loop removes it:
+      tau = 1 / lambda_min (``law_rate``: the paper's lambda = 5 1/s on e_bar, Eqs. 115-116:
+      0.2 s, weight 2^-2);
+    - a rate it does not read (a compliant joint's link rate under motor-side encoders, a motor
+      rate under link-side ones) rings in the gear's torsional mode and displaces the angle by
+      dv / omega: tau = 1 / omega_1, omega_1 = min sqrt(K_min / B), the softest gear against its
+      rotor with the link held, the slowest such mode (a size-32 gear at ratio 100 on the
+      CHA-32A's rotor: sqrt(6.7e4 / 6.1) = 105 rad/s, 9.5 ms, weight 2^-6);
+    - the motor angles: 1 (an angle error reaches the link through the gear's spring whole).
+
+    docs/macro_actuation.md ("Cost") measures the plate's error against a tight reference.
+    """
+    comp = actuation.compliant_joints
+    if not comp:
+        return None
+    if encoders not in ("motor", "link"):
+        raise ActuationError(f"encoders must be 'motor' or 'link', got {encoders!r}")
+    if not (math.isfinite(law_rate) and law_rate > 0):
+        raise ActuationError(f"law_rate must be a positive rate [1/s], got {law_rate!r}")
+    n = len(actuation.joints)
+    omega = min(math.sqrt(min(actuation.joints[j].compliance.stiffness) / actuation.joints[j].motor.reflected_inertia)
+                for j in comp)
+    read = _time_weight(1.0 / law_rate)
+    unread = _time_weight(1.0 / omega)
+    link_rate = np.full(n, read)
+    if encoders == "motor":
+        link_rate[list(comp)] = unread
+    motor_rate = np.full(len(comp), read if encoders == "motor" else unread)
+    return np.concatenate([np.ones(n), link_rate, np.ones(len(comp)), motor_rate])
 
 
 def sensed_state_port(scenario, plant):
