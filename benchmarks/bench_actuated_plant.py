@@ -17,10 +17,10 @@ joint out of its range with the datasheet friction, docs/macro_actuation.md) is 
 failure; its ratio is per simulated second.
 
 ``--accuracy``: each realistic case is also run on the reference formulation (the drives'
-transient integrated, every state unweighted: ``drive_transient="integrated"``,
-``error_weights=None``) at accuracy 1e-11, and the default run's plate error u(phi) - u_d is
-compared with it (max |d e_xy| over the run [nm]), beside the previous default (the reference
-formulation at the scenario's 1e-8).
+transient integrated, every state unweighted, RK3: ``drive_transient="integrated"``,
+``error_weights=None``, no scheme promotion) at accuracy 1e-11, and the default run's plate
+error u(phi) - u_d is compared with it (max |d e_xy| over the run [nm]), beside the previous
+release's default (the reference formulation at the scenario's RK3 1e-8).
 """
 
 from __future__ import annotations
@@ -57,16 +57,17 @@ CASES = (
 @contextlib.contextmanager
 def reference_formulation():
     """Runs built inside use the actuated plant's reference formulation: the drives' transient
-    integrated, every state unweighted (the previous release's plant)."""
+    integrated, every state unweighted, the scenario's integrator as it is (the previous
+    release's plant and integrator)."""
     import mami_drake.plants.actuated as actuated
+    import mami_drake.run as run_module
 
-    original = actuated.ActuatedPlant
-
-    def reference(*args, **kwargs):
-        kwargs.update(drive_transient="integrated", error_weights=None)
-        return original(*args, **kwargs)
-
-    with mock.patch.object(actuated, "ActuatedPlant", reference):
+    defaults = actuated.ActuatedPlant.__init__.__kwdefaults__
+    with (
+        mock.patch.dict(defaults, {"drive_transient": "integrated"}),
+        mock.patch.object(actuated, "error_weights_for", lambda *args, **kwargs: None),
+        mock.patch.object(run_module, "REALISTIC_SCHEME", None),
+    ):
         yield
 
 
@@ -116,6 +117,29 @@ def run_microstage(rigid: bool, duration: float):
     return cpu / reached, steps, reached
 
 
+def microstage_error(duration: float, accuracy: float | None = None) -> np.ndarray:
+    """The micro-stage study's (b) case at +20 %: its true plate error e_xy per sensor sample [m]."""
+    import dataclasses
+
+    from mami_drake.studies.microstage import run_case, study_cases
+
+    case = next(c for c in study_cases(duration=duration, payload_errors=(0.2,), paper_laws=False)
+                if c.name.startswith("macro_micro"))
+    if accuracy is not None:
+        config = copy.deepcopy(case.scenario.simulator)
+        config.accuracy = accuracy
+        case = dataclasses.replace(case, scenario=case.scenario.replace(simulator=config))
+    return run_case(case).log["e_true"][:, :2]
+
+
+def _accuracy_row(name: str, new, old, ref, ref_steps) -> None:
+    k = min(len(new), len(old), len(ref))
+    d_new = np.abs(new[:k] - ref[:k]).max() * 1e9
+    d_old = np.abs(old[:k] - ref[:k]).max() * 1e9
+    peak = np.linalg.norm(ref[:k], axis=1).max() * 1e6
+    print(f"{name:36s} {d_new:12.3f} {d_old:10.3f} {ref_steps:>9} {peak:12.4f}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=3)
@@ -162,16 +186,20 @@ def main(argv=None) -> int:
               f"ratio {statistics.median(micro['ratio']):.2f}")
     if args.accuracy:
         print(f"\naccuracy, {args.accuracy_duration:g} s: max |d e_xy| [nm] against the reference formulation at 1e-11")
-        print(f"{'case':36s} {'this release':>12s} {'previous':>10s} {'ref steps':>9s}")
+        print(f"{'case':36s} {'this release':>12s} {'previous':>10s} {'ref steps':>9s} {'peak [um]':>12s}")
         for c in CASES[1:]:
             _, _, _, e_new = run(files[c.name], args.accuracy_duration)
             with reference_formulation():
                 _, _, _, e_old = run(files[c.name], args.accuracy_duration)
                 _, n_ref, _, e_ref = run(files[c.name], args.accuracy_duration, accuracy=1e-11)
-            k = min(len(e_new), len(e_old), len(e_ref))
-            d_new = np.abs(e_new[:k] - e_ref[:k]).max() * 1e9
-            d_old = np.abs(e_old[:k] - e_ref[:k]).max() * 1e9
-            print(f"{c.name:36s} {d_new:12.3f} {d_old:10.3f} {n_ref:9d}")
+            _accuracy_row(c.name, e_new, e_old, e_ref, n_ref)
+        if not args.no_microstage:
+            d = max(args.accuracy_duration, 0.25)
+            e_new = microstage_error(d)
+            with reference_formulation():
+                e_old = microstage_error(d)
+                e_ref = microstage_error(d, accuracy=1e-11)
+            _accuracy_row("micro-stage (b) +20 %", e_new, e_old, e_ref, "")
     return 0
 
 

@@ -80,10 +80,37 @@ def set_payload_mass(built: BuiltDiagram, context, mass: float) -> None:
 
 
 def make_simulator(built: BuiltDiagram, scenario: Scenario, context=None) -> Simulator:
-    """A Simulator of the diagram with the scenario's integrator settings applied."""
+    """A Simulator of the diagram with the scenario's integrator settings applied
+    (:func:`simulator_config_for`: the realistic exact plant's scheme at the default settings)."""
     simulator = Simulator(built.diagram) if context is None else Simulator(built.diagram, context)
-    ApplySimulatorConfig(scenario.simulator_config, simulator)
+    ApplySimulatorConfig(simulator_config_for(built, scenario), simulator)
     return simulator
+
+
+def simulator_config_for(built: BuiltDiagram, scenario: Scenario):
+    """The integrator settings of a run: the scenario's ``simulator_config``, except that a run on
+    the realistic exact plant (an ActuatedPlant with compliant joints) at the project's default
+    integrator (error-controlled RK3 at 1e-8) takes Drake's error-controlled RK5 at the same
+    accuracy and step limit: the gears' modes and the transmission error's ripple are smooth,
+    and the fifth-order scheme resolves them with 5x fewer steps at a plate error closer to a
+    tight reference (docs/macro_actuation.md, "Cost"). Any other setting is the scenario's own,
+    and the idealized runs are unchanged."""
+    from mami_drake.plants.actuated import ActuatedPlant
+    from mami_drake.scenario import _simulator_values, default_simulator_config
+
+    config = scenario.simulator_config
+    plant = built.exact_plant
+    realistic = isinstance(plant, ActuatedPlant) and len(plant.compliant_joints) > 0
+    if realistic and REALISTIC_SCHEME and _simulator_values(scenario.simulator) == _simulator_values(
+        default_simulator_config()
+    ):
+        config.integration_scheme = REALISTIC_SCHEME
+    return config
+
+
+REALISTIC_SCHEME = "runge_kutta5"
+"""The scheme the realistic exact plant takes at the default integrator settings (None: the
+scenario's own, as for every other plant)."""
 
 
 def check_before_run(scenario: Scenario, model=None) -> None:

@@ -31,13 +31,36 @@ ratio N). For a joint j:
   error-controlled RK3 take 1e-5 s steps to resolve its transient after each command change at
   1e-8 accuracy (119 000 steps in 0.2 s against 400 for the ideal plant).
 
-The continuous state is x = (phi, phidot, theta_c, theta_dot_c) with theta_c over the
+The drives' transient on the motor side (``drive_transient="analytic"``, the default): the
+exponential also drives a compliant joint's motor, B theta_ddot = T + (tau_s - T) exp(-r s) -
+..., and resolving its 0.16 ms response after every sample cost the integrator several short
+steps. Its particular solution from rest at the step's start,
+
+    psi(t) = (tau_s - T) / (B r^2) (exp(-r s) - 1 + r s),   B psi'' = (tau_s - T) exp(-r s),
+
+is taken out of the integrated state: the state holds theta~ = theta - psi(t) (and its rate),
+whose equation B theta~_ddot = T - (1 + N e') tau_t - tau_f is the same with the held command T
+in place of tau_a(t) and tau_t, tau_f at the true theta = theta~ + psi. This is a change of
+variable, exact: the integrator sees the motor's smooth motion and the remaining coupling of psi
+through the gear (K psi, D psi', 2e-3 of the forcing at the datasheet values). At every step's
+start an unrestricted update re-bases the drives (t_s, tau_s) and adds psi, psi' into theta~, so
+psi restarts from 0; the true state, every output and the log are unchanged by it
+(:meth:`ActuatedPlant.true_state`). ``"integrated"`` keeps theta itself in the state (the
+reference).
+
+Error weights (``error_weights``, :func:`error_weights_for`): the context holds w x, w a power of
+two per state, so that Drake's error norm (an infinity norm of the local error in each state's
+own unit; pydrake does not bind the integrators' weight vectors) weighs each state by w. A
+power of two changes no digit of any stage: on the same steps the trajectory is bit-identical;
+only the steps the error control picks change. The link angles keep weight 1.
+
+The continuous state is w x, x = (phi, phidot, theta~_c, theta~_dot_c) with theta_c over the
 compliant joints in phi's order; the discrete state ``drive`` is (t_s, tau_s over the joints
-with a current loop). The
-derivative of the actuation is one compiled function (:func:`actuated_xdot`, numba), called
-after the mechanism's reduced dynamics (its compiled kernel's public entry point
-``reduced_state_warm``, or the mechanism's ``reduced_state``); the reference path runs the same
-function interpreted (``.py_func``), so compiled and interpreted agree to rounding.
+with a current loop). The compiled derivative is one call (plants/actuation_kernel.py,
+:func:`~mami_drake.plants.actuation_kernel.actuated_plant_derivative`: the command, the drives,
+the mechanism's compiled closure ``reduced_state_warm`` and the gears); the reference path makes
+the same calls one by one, interpreted (``.py_func``), so compiled and interpreted agree to
+rounding.
 """
 
 from __future__ import annotations
@@ -128,9 +151,15 @@ class ActuatedPlant(ReducedPlant):
     joint is taken by the lock (the macro-alone baseline: a macro robot with its micro joints
     welded at nominal, docs/micro_stage.md). A locked joint must have a rigid transmission.
 
+    ``drive_transient``: "analytic" (the compliant joints' motor sides integrated as theta -
+    psi(t), module docstring) or "integrated" (the reference). ``error_weights``: the
+    integrator's weight per continuous state, (phi, phidot, theta_c, theta_dot_c), positive
+    powers of two with 1 on phi (:func:`error_weights_for` argues a run's); None: all 1.
+
     Raises (construction):
-        ActuationError: ``actuation`` is not one JointActuation per actuated joint, or
-            ``locked_joints`` is not a set of rigid joints' phi indices.
+        ActuationError: ``actuation`` is not one JointActuation per actuated joint,
+            ``locked_joints`` is not a set of rigid joints' phi indices, or ``drive_transient``
+            or ``error_weights`` is not one of the above.
     Raises (simulation): as ReducedPlant; and RuntimeError naming the time when I* + diag(B)
         is singular.
     """
