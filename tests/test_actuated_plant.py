@@ -505,3 +505,19 @@ def test_compiled_plant_derivative_equals_the_reference(model, datasheet):
                                thetadot=[0.3, 0.1, -0.2])
         out.append(plant.EvalTimeDerivatives(ctx).CopyToVector())
     np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-12 * np.max(np.abs(out[1])))
+
+
+def test_realistic_plant_takes_rk5_at_the_default_integrator():
+    from mami_drake.run import simulator_config_for
+    from mami_drake.simulation import Scenario, build_diagram
+
+    realistic = Scenario(plant={"kind": "exact", "actuation": str(strain_wave_32_path())},
+                         control={"law": "adaptive"}, motion={"duration": 0.01})
+    ideal = realistic.replace(plant={"actuation": "ideal"})
+    explicit = realistic.replace(simulator={"accuracy": 1e-9})
+    got = {name: simulator_config_for(build_diagram(s), s) for name, s in
+           (("realistic", realistic), ("ideal", ideal), ("explicit", explicit))}
+    assert got["realistic"].integration_scheme == "runge_kutta5"
+    assert got["realistic"].accuracy == 1e-10 and got["realistic"].max_step_size == 1e-3
+    assert got["ideal"].integration_scheme == "runge_kutta3"  # the paper's runs: unchanged
+    assert got["explicit"].integration_scheme == "runge_kutta3" and got["explicit"].accuracy == 1e-9
