@@ -521,3 +521,26 @@ def test_realistic_plant_takes_rk5_at_the_default_integrator():
     assert got["realistic"].accuracy == 1e-10 and got["realistic"].max_step_size == 1e-3
     assert got["ideal"].integration_scheme == "runge_kutta3"  # the paper's runs: unchanged
     assert got["explicit"].integration_scheme == "runge_kutta3" and got["explicit"].accuracy == 1e-9
+
+
+def test_fused_derivative_is_bit_identical_to_the_step_by_step_calls(model, datasheet):
+    # What keeps the rigid-gear runs' logs bit-identical: the fused call makes the same
+    # compiled calls in the same order (closure, then the gears with psi = 0).
+    from mami_drake.kernels.compiled import reduced_state_warm
+
+    act = datasheet.without("compliance", "transmission_error", "current_loop")
+    plant = ActuatedPlant(model, act, compiled=True, joint_ranges=False)
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        phi, phidot, u = _random_state(model, int(rng.integers(1000)))
+        ctx = _context(plant, phi, phidot, u)
+        fused = plant.EvalTimeDerivatives(ctx).CopyToVector()
+        x = ctx.get_continuous_state_vector().CopyToVector()
+        warm = ctx.get_discrete_state(plant._warm_start_index).value()
+        _, _, _, inertia, bias = reduced_state_warm(plant._kernel.MF, plant._kernel.MI, x[:6], x[6:12], warm, 0.0)
+        t = actuation_tables(act)
+        cmd = np.empty(6)
+        cmd[model.actuator_phi_indices] = u
+        ok, xdot = actuated_xdot(x, cmd, inertia, bias, t.params, t.te, t.compliant_index)
+        assert ok
+        np.testing.assert_array_equal(fused, xdot)
