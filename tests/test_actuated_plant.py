@@ -9,7 +9,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from mami_drake.mechanisms import load_mechanism
-from mami_drake.plants.actuated import ActuatedPlant, actuated_xdot
+from mami_drake.plants.actuated import ActuatedPlant, actuated_xdot, error_weights_for
 from mami_drake.plants.exact import ReducedPlant
 from mami_drake.plants.transmission import (
     Actuation,
@@ -334,3 +334,213 @@ def test_locked_micro_joints_are_welded(model, datasheet):
 def test_bad_locked_joints_are_refused(model, datasheet, bad, match):
     with pytest.raises(ActuationError, match=match):
         ActuatedPlant(model, datasheet, locked_joints=bad)
+
+
+# ----------------------------------------------------------------------------- the run's cost
+def _held_run(plant, duration, accuracy, *, fixed_step=None):
+    """The plant under a command held by a 1 kHz zero-order hold (as a sampled controller holds
+    it), a different sine per joint; returns the true continuous state at ``duration``."""
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import Sine, ZeroOrderHold
+
+    n = plant.get_actuation_input_port().size()
+    b = DiagramBuilder()
+    p = b.AddSystem(plant)
+    sine = b.AddSystem(Sine(np.linspace(40.0, 90.0, n), np.linspace(150.0, 400.0, n), np.linspace(0.0, 2.0, n)))
+    hold = b.AddSystem(ZeroOrderHold(1e-3, n))
+    b.Connect(sine.get_output_port(0), hold.get_input_port())
+    b.Connect(hold.get_output_port(), p.get_actuation_input_port())
+    diagram = b.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    integrator = sim.get_mutable_integrator()
+    integrator.set_target_accuracy(accuracy)
+    if fixed_step is not None:
+        integrator.set_fixed_step_mode(True)
+        integrator.set_maximum_step_size(fixed_step)
+    sim.Initialize()
+    sim.AdvanceTo(duration)
+    return p.true_state(p.GetMyContextFromRoot(ctx)), sim.get_num_steps_taken()
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_analytic_drive_transient_is_exact(model, datasheet, compiled):
+    # Mid-step (t - t_s = 0.13 ms, tau_s != T) at the same true state, the analytic plant's
+    # theta~ = theta - psi(t) obeys d theta~/dt + psi' = theta_dot and d theta~_dot/dt + psi'' =
+    # theta_ddot of the reference, with psi'' = (tau_s - T) exp(-r s) / B: rounding only.
+    rng = np.random.default_rng(4)
+    u = 60 * rng.standard_normal(6)
+    runs = []
+    for mode in ("analytic", "integrated"):
+        plant = ActuatedPlant(model, datasheet, compiled=compiled, joint_ranges=False, drive_transient=mode)
+        ctx = _context(plant, model.phi0 + 0.01, np.full(6, 0.2), u)
+        plant.SetActuatorState(ctx, torque=[30.0, -40.0, 50.0])
+        ctx.SetTime(1.3e-4)
+        plant.SetActuatorState(ctx, theta=model.phi0[:3] + 0.01 + np.array([1e-4, -2e-4, 3e-4]),
+                               thetadot=[0.3, 0.1, -0.2])
+        runs.append((plant, ctx, plant.true_state(ctx), plant.EvalTimeDerivatives(ctx).CopyToVector()))
+    (pa, ca, xa, da), (pr, cr, xr, dr) = runs
+    np.testing.assert_array_equal(pa.shifted_joints, [0, 1, 2])
+    assert len(pr.shifted_joints) == 0
+    np.testing.assert_array_equal(xa, xr)
+    raw = ca.get_continuous_state_vector().CopyToVector()
+    assert np.max(np.abs(raw[12:15] - xa[12:15])) > 1e-8  # the shift is in the state: psi != 0
+    cmd = np.empty(6)
+    cmd[model.actuator_phi_indices] = u
+    rate = 2 * math.pi * 1000.0
+    B = datasheet.joints[0].motor.reflected_inertia
+    psi_ddot = (np.array([30.0, -40.0, 50.0]) - cmd[:3]) * math.exp(-rate * 1.3e-4) / B
+    shift = xa - raw
+    d_true = da.copy()
+    d_true[12:15] += shift[15:18]
+    d_true[15:18] += psi_ddot
+    np.testing.assert_allclose(d_true, dr, rtol=0, atol=1e-13 * np.max(np.abs(dr)))
+    # motor_state and motor_phi_state report the true motor sides
+    np.testing.assert_array_equal(pa.GetOutputPort("motor_phi_state").Eval(ca)[:3], xr[12:15])
+
+
+def test_shifted_kernel_compiled_equals_interpreted(model, datasheet):
+    from mami_drake.plants.actuated import actuated_xdot_shifted
+
+    t = actuation_tables(datasheet)
+    rng = np.random.default_rng(5)
+    phi, phidot, u = _random_state(model, 6)
+    r = model.reduced_state(phi, phidot)
+    x = np.concatenate([phi, phidot, phi[:3] + 1e-3 * rng.standard_normal(3), phidot[:3]])
+    shift = np.concatenate([1e-7 * rng.standard_normal(3), 1e-3 * rng.standard_normal(3)])
+    ok_c, xc = actuated_xdot_shifted(x, shift, u, r.inertia, r.bias, t.params, t.te, t.compliant_index)
+    ok_p, xp = actuated_xdot_shifted.py_func(x, shift, u, r.inertia, r.bias, t.params, t.te, t.compliant_index)
+    assert ok_c and ok_p
+    np.testing.assert_allclose(xc, xp, rtol=0, atol=1e-12 * np.max(np.abs(xp)))
+    # with the shift folded into x, the unshifted kernel gives the same forces (the motor angle's
+    # own rate row differs by psi' by construction)
+    x_true = x.copy()
+    x_true[12:] += shift
+    _, x0 = actuated_xdot(x_true, u, r.inertia, r.bias, t.params, t.te, t.compliant_index)
+    np.testing.assert_allclose(x0[[*range(12), *range(15, 18)]], xc[[*range(12), *range(15, 18)]], rtol=0,
+                               atol=1e-12 * np.max(np.abs(xp)))
+    np.testing.assert_array_equal(xc[12:15], x[15:18])  # d theta~ / dt = theta~_dot
+    np.testing.assert_array_equal(x0[12:15], x_true[15:18])
+
+
+def test_analytic_drive_transient_run_matches_the_integrated_one(model, datasheet):
+    # 6 ms of the gears under a held, changing command (6 jumps of the drives' transient): the two
+    # formulations of the same equations agree to what the integrator at 1e-12 leaves (measured
+    # 3e-13 on rates of up to 15 rad/s over ~9 000 steps; at 1e-8 the reference itself is 6e-9 off).
+    act = datasheet.without("friction")
+    xa, na = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False), 6e-3, 1e-12)
+    xr, nr = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False, drive_transient="integrated"),
+                       6e-3, 1e-12)
+    assert nr > na  # the reference resolves the transient with steps
+    scale = np.maximum(1.0, np.abs(xr))
+    np.testing.assert_allclose(xa / scale, xr / scale, rtol=0, atol=1e-11)
+
+
+def test_error_weights_are_an_exact_change_of_units(model, datasheet):
+    # On the same steps (fixed-step mode) the weighted plant's trajectory is bit for bit the
+    # unweighted one's: a power of two scales every stage exactly.
+    act = datasheet.without("friction")
+    x1, _ = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False), 3e-3, 1e-8, fixed_step=1e-4)
+    w = error_weights_for(act)
+    w[12:15] = 0.5  # the motor angles too
+    x2, _ = _held_run(ActuatedPlant(model, act, compiled=True, joint_ranges=False, error_weights=w),
+                      3e-3, 1e-8, fixed_step=1e-4)
+    np.testing.assert_array_equal(x1, x2)
+
+
+def test_error_weights_are_the_argued_times(model, datasheet):
+    # A rate's weight is the time its error lasts, rounded up to a power of two: the law's
+    # slowest loop for a rate it reads (1 / 5 1/s = 0.2 s -> 2^-2), the gear's slowest mode for one
+    # it does not (sqrt(6.7e4 / 6.1) = 104.8 rad/s, 9.5 ms -> 2^-6); angles 1.
+    assert math.sqrt(6.7e4 / datasheet.joints[0].motor.reflected_inertia) == pytest.approx(104.8, abs=0.05)
+    w = error_weights_for(datasheet, encoders="motor", law_rate=5.0)
+    np.testing.assert_array_equal(w[:6], 1.0)
+    np.testing.assert_array_equal(w[6:9], 2.0**-6)  # the compliant joints' link rates: not read
+    np.testing.assert_array_equal(w[9:12], 2.0**-2)  # the rigid micro joints' rates: read
+    np.testing.assert_array_equal(w[12:15], 1.0)
+    np.testing.assert_array_equal(w[15:18], 2.0**-2)  # the motor rates: read by the encoders
+    link = error_weights_for(datasheet, encoders="link", law_rate=5.0)
+    np.testing.assert_array_equal(link[6:12], 2.0**-2)
+    np.testing.assert_array_equal(link[15:18], 2.0**-6)
+    # a faster law reads its rates for a shorter time: 1 / 10 1/s -> 2^-3
+    np.testing.assert_array_equal(error_weights_for(datasheet, law_rate=10.0)[15:18], 2.0**-3)
+    assert error_weights_for(datasheet.without("compliance", "transmission_error")) is None
+    # what a run's plant gets (the scenario's law: lambda_min = 5 1/s)
+    from mami_drake.simulation import Scenario, build_diagram
+
+    s = Scenario(plant={"kind": "exact", "actuation": str(strain_wave_32_path())}, control={"law": "adaptive"},
+                 motion={"duration": 0.01})
+    np.testing.assert_array_equal(build_diagram(s).exact_plant.error_weights, w)
+
+
+@pytest.mark.parametrize("change", [{"size": 17}, {12: 0.01}, {12: 0.0}, {15: -0.5}, {0: 0.5}, {6: math.nan}])
+def test_bad_error_weights_are_refused(model, datasheet, change):
+    w = np.ones(18)
+    for k, v in change.items():
+        w = np.ones(v) if k == "size" else w
+        if k != "size":
+            w[k] = v
+    with pytest.raises(ActuationError, match="error_weights"):
+        ActuatedPlant(model, datasheet, error_weights=w)
+
+
+def test_bad_drive_transient_is_refused(model, datasheet):
+    with pytest.raises(ActuationError, match="drive_transient"):
+        ActuatedPlant(model, datasheet, drive_transient="exact")
+
+
+def test_compiled_plant_derivative_equals_the_reference(model, datasheet):
+    # The compiled plant's one fused call against the interpreted reference path, mid-step with
+    # every part, the drives' transient shifted and error weights: rounding only.
+    rng = np.random.default_rng(7)
+    u = 60 * rng.standard_normal(6)
+    out = []
+    for compiled in (True, False):
+        plant = ActuatedPlant(model, datasheet, compiled=compiled, joint_ranges=False,
+                              error_weights=error_weights_for(datasheet))
+        ctx = _context(plant, model.phi0 + 0.01, np.full(6, 0.2), u)
+        plant.SetActuatorState(ctx, torque=[30.0, -40.0, 50.0])
+        ctx.SetTime(2.1e-4)
+        plant.SetActuatorState(ctx, theta=model.phi0[:3] + 0.01 + np.array([1e-4, -2e-4, 3e-4]),
+                               thetadot=[0.3, 0.1, -0.2])
+        out.append(plant.EvalTimeDerivatives(ctx).CopyToVector())
+    np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-12 * np.max(np.abs(out[1])))
+
+
+def test_realistic_plant_takes_rk5_at_the_default_integrator():
+    from mami_drake.run import simulator_config_for
+    from mami_drake.simulation import Scenario, build_diagram
+
+    realistic = Scenario(plant={"kind": "exact", "actuation": str(strain_wave_32_path())},
+                         control={"law": "adaptive"}, motion={"duration": 0.01})
+    ideal = realistic.replace(plant={"actuation": "ideal"})
+    explicit = realistic.replace(simulator={"accuracy": 1e-9})
+    got = {name: simulator_config_for(build_diagram(s), s) for name, s in
+           (("realistic", realistic), ("ideal", ideal), ("explicit", explicit))}
+    assert got["realistic"].integration_scheme == "runge_kutta5"
+    assert got["realistic"].accuracy == 1e-10 and got["realistic"].max_step_size == 1e-3
+    assert got["ideal"].integration_scheme == "runge_kutta3"  # the paper's runs: unchanged
+    assert got["explicit"].integration_scheme == "runge_kutta3" and got["explicit"].accuracy == 1e-9
+
+
+def test_fused_derivative_is_bit_identical_to_the_step_by_step_calls(model, datasheet):
+    # What keeps the rigid-gear runs' logs bit-identical: the fused call makes the same
+    # compiled calls in the same order (closure, then the gears with psi = 0).
+    from mami_drake.kernels.compiled import reduced_state_warm
+
+    act = datasheet.without("compliance", "transmission_error", "current_loop")
+    plant = ActuatedPlant(model, act, compiled=True, joint_ranges=False)
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        phi, phidot, u = _random_state(model, int(rng.integers(1000)))
+        ctx = _context(plant, phi, phidot, u)
+        fused = plant.EvalTimeDerivatives(ctx).CopyToVector()
+        x = ctx.get_continuous_state_vector().CopyToVector()
+        warm = ctx.get_discrete_state(plant._warm_start_index).value()
+        _, _, _, inertia, bias = reduced_state_warm(plant._kernel.MF, plant._kernel.MI, x[:6], x[6:12], warm, 0.0)
+        t = actuation_tables(act)
+        cmd = np.empty(6)
+        cmd[model.actuator_phi_indices] = u
+        ok, xdot = actuated_xdot(x, cmd, inertia, bias, t.params, t.te, t.compliant_index)
+        assert ok
+        np.testing.assert_array_equal(fused, xdot)

@@ -31,13 +31,36 @@ ratio N). For a joint j:
   error-controlled RK3 take 1e-5 s steps to resolve its transient after each command change at
   1e-8 accuracy (119 000 steps in 0.2 s against 400 for the ideal plant).
 
-The continuous state is x = (phi, phidot, theta_c, theta_dot_c) with theta_c over the
+The drives' transient on the motor side (``drive_transient="analytic"``, the default): the
+exponential also drives a compliant joint's motor, B theta_ddot = T + (tau_s - T) exp(-r s) -
+..., and resolving its 0.16 ms response after every sample cost the integrator several short
+steps. Its particular solution from rest at the step's start,
+
+    psi(t) = (tau_s - T) / (B r^2) (exp(-r s) - 1 + r s),   B psi'' = (tau_s - T) exp(-r s),
+
+is taken out of the integrated state: the state holds theta~ = theta - psi(t) (and its rate),
+whose equation B theta~_ddot = T - (1 + N e') tau_t - tau_f is the same with the held command T
+in place of tau_a(t) and tau_t, tau_f at the true theta = theta~ + psi. This is a change of
+variable, exact: the integrator sees the motor's smooth motion and the remaining coupling of psi
+through the gear (K psi, D psi', 2e-3 of the forcing at the datasheet values). At every step's
+start an unrestricted update re-bases the drives (t_s, tau_s) and adds psi, psi' into theta~, so
+psi restarts from 0; the true state, every output and the log are unchanged by it
+(:meth:`ActuatedPlant.true_state`). ``"integrated"`` keeps theta itself in the state (the
+reference).
+
+Error weights (``error_weights``, :func:`error_weights_for`): the context holds w x, w a power of
+two per state, so that Drake's error norm (an infinity norm of the local error in each state's
+own unit; pydrake does not bind the integrators' weight vectors) weighs each state by w. A
+power of two changes no digit of any stage: on the same steps the trajectory is bit-identical;
+only the steps the error control picks change. The link angles keep weight 1.
+
+The continuous state is w x, x = (phi, phidot, theta~_c, theta~_dot_c) with theta_c over the
 compliant joints in phi's order; the discrete state ``drive`` is (t_s, tau_s over the joints
-with a current loop). The
-derivative of the actuation is one compiled function (:func:`actuated_xdot`, numba), called
-after the mechanism's reduced dynamics (its compiled kernel's public entry point
-``reduced_state_warm``, or the mechanism's ``reduced_state``); the reference path runs the same
-function interpreted (``.py_func``), so compiled and interpreted agree to rounding.
+with a current loop). The compiled derivative is one call (plants/actuation_kernel.py,
+:func:`~mami_drake.plants.actuation_kernel.actuated_plant_derivative`: the command, the drives,
+the mechanism's compiled closure ``reduced_state_warm`` and the gears); the reference path makes
+the same calls one by one, interpreted (``.py_func``), so compiled and interpreted agree to
+rounding.
 """
 
 from __future__ import annotations
@@ -45,104 +68,40 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from pydrake.systems.framework import BasicVector
 
-from mami_drake.kernels.linalg import cholesky, lower_solve_vec, upper_solve_vec
 from mami_drake.mechanisms.base import MacroMicroMechanism, as_vector
+from mami_drake.plants.actuation_kernel import (  # noqa: F401 (the gear's parts: re-exported for the SAP plant)
+    P_B,
+    P_D1,
+    P_D2,
+    P_DAMP,
+    P_FC,
+    P_FS,
+    P_K1,
+    P_K2,
+    P_K3,
+    P_N,
+    P_VISC,
+    P_VREG,
+    P_VS,
+    _friction_torque,
+    _stiffness_torque,
+    _transmission_error,
+    actuated_plant_derivative,
+    actuated_xdot,
+    actuated_xdot_shifted,
+    drive_torques,
+)
 from mami_drake.plants.exact import ReducedPlant
 from mami_drake.plants.transmission import Actuation, ActuationError, P, actuation_tables
 
-__all__ = ["ActuatedPlant", "actuated_xdot", "state_indices"]
+__all__ = ["DRIVE_TRANSIENTS", "ActuatedPlant", "actuated_xdot", "actuated_xdot_shifted", "error_weights_for",
+           "state_indices"]
 
-
-# ----------------------------------------------------------------------------- the kernel
-@njit(cache=True)
-def _stiffness_torque(delta, K1, K2, K3, d1, d2):
-    """K(delta) of the odd, piecewise-linear curve (slopes K1, K2, K3 past deflections d1, d2)."""
-    a = abs(delta)
-    if a <= d1:
-        m = K1 * a
-    elif a <= d2:
-        m = K1 * d1 + K2 * (a - d1)
-    else:
-        m = K1 * d1 + K2 * (d2 - d1) + K3 * (a - d2)
-    return m if delta >= 0.0 else -m
-
-
-@njit(cache=True)
-def _friction_torque(v, Fc, Fs, vs, b, vreg):
-    """(F_c + (F_s - F_c) exp(-(v / v_s)^2)) tanh(v / v_reg) + b v."""
-    level = Fc + (Fs - Fc) * math.exp(-((v / vs) ** 2))
-    return level * math.tanh(v / vreg) + b * v
-
-
-@njit(cache=True)
-def _transmission_error(theta_m, te_row):
-    """(e, de/dtheta_m) of sum a_k sin(h_k theta_m + p_k); te_row = (amplitudes, harmonics, phases)."""
-    e = 0.0
-    de = 0.0
-    for k in range(te_row.shape[1]):
-        a = te_row[0, k]
-        if a == 0.0:
-            continue
-        h = te_row[1, k]
-        arg = h * theta_m + te_row[2, k]
-        e += a * math.sin(arg)
-        de += a * h * math.cos(arg)
-    return e, de
-
-
-@njit(cache=True)
-def actuated_xdot(x, tau_a, inertia, bias, params, te, ci):
-    """xdot of the actuated plant at x = (phi, phidot, theta_c, theta_dot_c).
-
-    ``tau_a``: the drives' torques in phi's order; ``inertia``, ``bias``: I*, N at (phi,
-    phidot); ``params``, ``te``, ``ci``: the :class:`ActuationTables`. Returns
-    (ok, xdot); ok is False when a torque or the solve of (I* + diag(B)) phiddot = rhs is not finite."""
-    n = inertia.shape[0]
-    nc = 0
-    for j in range(n):
-        if ci[j] >= 0:
-            nc += 1
-    xdot = np.zeros(x.shape[0])
-    phidot = x[n : 2 * n]
-    o_th = 2 * n
-    o_thd = 2 * n + nc
-    M = inertia.copy()
-    rhs = -bias.copy()
-    for j in range(n):
-        p = params[j]
-        c = ci[j]
-        if c >= 0:
-            theta = x[o_th + c]
-            thetadot = x[o_thd + c]
-            e, de = _transmission_error(p[P_N] * theta, te[j])
-            ratio = 1.0 + p[P_N] * de  # d(theta + e(N theta)) / d theta
-            delta = theta + e - x[j]
-            delta_dot = ratio * thetadot - phidot[j]
-            tt = _stiffness_torque(delta, p[P_K1], p[P_K2], p[P_K3], p[P_D1], p[P_D2]) + p[P_DAMP] * delta_dot
-            rhs[j] += tt
-            tf = _friction_torque(thetadot, p[P_FC], p[P_FS], p[P_VS], p[P_VISC], p[P_VREG])
-            xdot[o_th + c] = thetadot
-            xdot[o_thd + c] = (tau_a[j] - ratio * tt - tf) / p[P_B]
-        else:
-            M[j, j] += p[P_B]
-            rhs[j] += tau_a[j] - _friction_torque(phidot[j], p[P_FC], p[P_FS], p[P_VS], p[P_VISC], p[P_VREG])
-    for j in range(n):
-        if not (math.isfinite(M[j, j]) and math.isfinite(rhs[j])):
-            return False, xdot
-    L, ok = cholesky(M)  # I* + reflected inertia: symmetric positive definite, else a failure
-    if not ok:
-        return False, xdot
-    a = upper_solve_vec(L, lower_solve_vec(L, rhs))
-    xdot[:n] = phidot
-    xdot[n : 2 * n] = a
-    return True, xdot
-
-
-P_B, P_N, P_K1, P_K2, P_K3, P_D1, P_D2 = P["B"], P["N"], P["K1"], P["K2"], P["K3"], P["d1"], P["d2"]
-P_DAMP, P_FC, P_FS, P_VS, P_VISC, P_VREG = P["D"], P["Fc"], P["Fs"], P["vs"], P["b"], P["vreg"]
+DRIVE_TRANSIENTS = ("analytic", "integrated")
+"""How a compliant joint's motor side takes its drive's transient: "analytic" (theta~ = theta -
+psi(t) integrated, psi in closed form; the default) or "integrated" (theta itself; the reference)."""
 
 
 def state_indices(model: MacroMicroMechanism) -> tuple[np.ndarray, np.ndarray]:
@@ -192,9 +151,15 @@ class ActuatedPlant(ReducedPlant):
     joint is taken by the lock (the macro-alone baseline: a macro robot with its micro joints
     welded at nominal, docs/micro_stage.md). A locked joint must have a rigid transmission.
 
+    ``drive_transient``: "analytic" (the compliant joints' motor sides integrated as theta -
+    psi(t), module docstring) or "integrated" (the reference). ``error_weights``: the
+    integrator's weight per continuous state, (phi, phidot, theta_c, theta_dot_c), positive
+    powers of two with 1 on phi (:func:`error_weights_for` argues a run's); None: all 1.
+
     Raises (construction):
-        ActuationError: ``actuation`` is not one JointActuation per actuated joint, or
-            ``locked_joints`` is not a set of rigid joints' phi indices.
+        ActuationError: ``actuation`` is not one JointActuation per actuated joint,
+            ``locked_joints`` is not a set of rigid joints' phi indices, or ``drive_transient``
+            or ``error_weights`` is not one of the above.
     Raises (simulation): as ReducedPlant; and RuntimeError naming the time when I* + diag(B)
         is singular.
     """
@@ -210,6 +175,8 @@ class ActuatedPlant(ReducedPlant):
         compiled: bool = False,
         joint_ranges: bool = True,
         locked_joints=(),
+        drive_transient: str = "analytic",
+        error_weights=None,
     ):
         if not isinstance(actuation, Actuation):
             raise ActuationError(f"actuation must be an Actuation, got {type(actuation).__name__}")
@@ -232,12 +199,13 @@ class ActuatedPlant(ReducedPlant):
         if len(locked):
             phidot0 = phidot0.copy()
             phidot0[locked] = 0.0
-        extra = np.concatenate(self._unloaded(tables, phi0, phidot0, comp))
+        w = self._error_weights(error_weights, n, len(comp))
+        extra = np.concatenate(self._unloaded(tables, phi0, phidot0, comp)) * w[2 * n :]
         super().__init__(
             model,
             name=name,
             default_phi=phi0,
-            default_phidot=phidot0,
+            default_phidot=phidot0 * w[n : 2 * n],
             compiled=compiled,
             joint_ranges=joint_ranges,
             extra_state=extra,
@@ -249,19 +217,39 @@ class ActuatedPlant(ReducedPlant):
         self._nc, self._nl = len(comp), len(loops)
         self._iq, self._iv = state_indices(model)
         self._locked = locked
-        self._xdot = actuated_xdot if compiled else actuated_xdot.py_func
+        self._xdot = actuated_xdot_shifted if compiled else actuated_xdot_shifted.py_func
         self._rates = tables.params[loops, P["rate"]]
+        if drive_transient not in DRIVE_TRANSIENTS:
+            raise ActuationError(f"drive_transient must be one of {list(DRIVE_TRANSIENTS)}, got {drive_transient!r}")
+        self._drive_transient = drive_transient
+        # The compliant joints with a current loop whose motor side is integrated in theta~ =
+        # theta - psi(t) (module docstring): (their index among the compliant ones, among the loops,
+        # their phi index), and their B.
+        shifted = [j for j in comp if tables.loop_index[j] >= 0] if drive_transient == "analytic" else []
+        self._shift_c = np.array([int(np.flatnonzero(comp == j)[0]) for j in shifted], dtype=int)
+        self._shift_l = np.array([int(tables.loop_index[j]) for j in shifted], dtype=int)
+        self._shift_j = np.array(shifted, dtype=int)
+        self._shift_B = tables.params[self._shift_j, P_B] if shifted else np.zeros(0)
+        self._no_shift = np.zeros(2 * len(comp))
+        self._shifted_flags = np.zeros(n, dtype=np.int64)
+        self._shifted_flags[self._shift_j] = 1
+        self._no_flags = np.zeros(n, dtype=np.int64)
+        self._drives = drive_torques if compiled else drive_torques.py_func
+        # The state's units: the context holds w x (w = 1 on phi, phidot), so that the integrator's
+        # error norm weighs each motor-side state by w (powers of two: exact).
+        self._w = w
         # The drives' lag, integrated exactly over each step: (t_s, tau_s) at the step's start.
         self._drive = self.DeclareDiscreteState(np.zeros(1 + len(loops)))
-        if len(loops):
+        if len(shifted):
+            self.DeclarePerStepUnrestrictedUpdateEvent(self._rebase_drive)
+        elif len(loops):
             self.DeclarePerStepDiscreteUpdateEvent(self._update_drive)
         nx = model.num_positions + model.num_velocities
-        self.DeclareVectorOutputPort(
-            "motor_state", BasicVector(nx), self._calc_motor_state, {self.all_state_ticket()}
-        )
-        self.DeclareVectorOutputPort(
-            "motor_phi_state", BasicVector(2 * n), self._calc_motor_phi_state, {self.all_state_ticket()}
-        )
+        # With shifted motor sides theta = theta~ + psi(t), and psi depends on the time and the
+        # held command (the actuation input) as well as the state.
+        motor_deps = {self.all_sources_ticket()} if len(shifted) else {self.all_state_ticket()}
+        self.DeclareVectorOutputPort("motor_state", BasicVector(nx), self._calc_motor_state, motor_deps)
+        self.DeclareVectorOutputPort("motor_phi_state", BasicVector(2 * n), self._calc_motor_phi_state, motor_deps)
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -276,6 +264,17 @@ class ActuatedPlant(ReducedPlant):
     @property
     def current_loop_joints(self) -> np.ndarray:
         return self._loops.copy()
+
+    @property
+    def drive_transient(self) -> str:
+        """"analytic" (the motor side's response to the drives' transient in closed form) or
+        "integrated" (by the integrator; the reference)."""
+        return self._drive_transient
+
+    @property
+    def shifted_joints(self) -> np.ndarray:
+        """phi indices of the compliant joints whose motor side is integrated as theta - psi(t)."""
+        return self._shift_j.copy()
 
     @property
     def locked_joints(self) -> np.ndarray:
@@ -331,34 +330,92 @@ class ActuatedPlant(ReducedPlant):
             )
         theta, thetadot = self._unloaded(self._tables, phi, phidot, self._comp)
         self.ValidateContext(context)
-        context.SetContinuousState(np.concatenate([phi, phidot, theta, thetadot]))
+        context.SetContinuousState(np.concatenate([phi, phidot, theta, thetadot]) * self._w)
         context.SetDiscreteState(int(self._drive), np.concatenate([[context.get_time()], np.zeros(self._nl)]))
 
     def SetActuatorState(self, context, theta=None, thetadot=None, torque=None) -> None:
         """Sets the motor sides (theta_c, theta_dot_c, over the compliant joints) and the drives'
         torques now (over the joints with a current loop); None keeps a part."""
-        x = context.get_continuous_state_vector().CopyToVector()
         n, nc, nl = self._n, self._nc, self._nl
-        if theta is not None:
-            x[2 * n : 2 * n + nc] = as_vector("theta", theta, nc)
-        if thetadot is not None:
-            x[2 * n + nc : 2 * n + 2 * nc] = as_vector("thetadot", thetadot, nc)
-        context.SetContinuousState(x)
         if torque is not None:
             context.SetDiscreteState(
                 int(self._drive), np.concatenate([[context.get_time()], as_vector("torque", torque, nl)])
             )
+        x = self.true_state(context)
+        if theta is not None:
+            x[2 * n : 2 * n + nc] = as_vector("theta", theta, nc)
+        if thetadot is not None:
+            x[2 * n + nc : 2 * n + 2 * nc] = as_vector("thetadot", thetadot, nc)
+        context.SetContinuousState((x - self._full_shift(context)) * self._w)
+
+    def true_state(self, context) -> np.ndarray:
+        """The continuous state with the true motor sides, (phi, phidot, theta_c, theta_dot_c), from
+        the context's own: w (phi, phidot, theta~_c, theta~_dot_c), whose shifted joints hold
+        theta~ = theta - psi(t) and whose motor sides are weighted by w (module docstring)."""
+        return context.get_continuous_state_vector().CopyToVector() / self._w + self._full_shift(context)
+
+    @property
+    def error_weights(self) -> np.ndarray:
+        """The integrator's error weight of each continuous state, in the order (phi, phidot,
+        theta_c, theta_dot_c) (:func:`error_weights_for`; all 1: unweighted)."""
+        return self._w.copy()
+
+    @staticmethod
+    def _error_weights(weights, n: int, nc: int) -> np.ndarray:
+        size = 2 * n + 2 * nc
+        if weights is None:
+            return np.ones(size)
+        try:
+            w = np.asarray(weights, dtype=float)
+        except (TypeError, ValueError):
+            raise ActuationError(f"error_weights must be {size} numbers (phi, phidot, theta_c, theta_dot_c), got "
+                                 f"{weights!r}") from None
+        if w.shape != (size,):
+            raise ActuationError(f"error_weights must be {size} numbers (phi, phidot, theta_c, theta_dot_c), got "
+                                 f"shape {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w <= 0) or np.any(np.frexp(w)[0] != 0.5):
+            raise ActuationError(f"error_weights must be positive powers of two (a change of units, exact in "
+                                 f"binary), got {w.tolist()}")
+        if np.any(w[:n] != 1.0):
+            raise ActuationError("error_weights of phi must be 1 (the link angles are the plate's: unweighted)")
+        return w
+
+    def _phi_phidot(self, context) -> tuple[np.ndarray, np.ndarray]:
+        x = context.get_continuous_state_vector().CopyToVector()
+        return x[: self._n], x[self._n : 2 * self._n] / self._w[self._n : 2 * self._n]
+
+    def _calc_phi_state(self, context, output) -> None:
+        output.SetFromVector(np.concatenate(self._phi_phidot(context)))
+
+    def _full_shift(self, context) -> np.ndarray:
+        """The context's state's offset to the true one (0 on phi, phidot)."""
+        return np.concatenate([np.zeros(2 * self._n), self._motor_shift(context)])
+
+    def _motor_shift(self, context, cmd=None) -> np.ndarray:
+        """(psi, psi_dot) over the compliant joints at the context's time under the held command
+        ``cmd`` (phi's order; default: the actuation input's): on a shifted joint, the motor side's
+        response from rest at the step's start t_s to the drive's transient,
+
+            B psi'' = (tau_s - T) exp(-r (t - t_s)),  psi(t_s) = psi'(t_s) = 0:
+            psi = (tau_s - T) / (B r^2) (exp(-r s) - 1 + r s),  psi' = (tau_s - T) / (B r) (1 - exp(-r s)),
+
+        s = t - t_s, r = 2 pi f_c (:func:`~mami_drake.plants.actuation_kernel.drive_torques`); 0 elsewhere."""
+        if not len(self._shift_j):
+            return self._no_shift
+        return self._drive_now(context, cmd, self._shifted_flags)[1]
+
+    def _drive_now(self, context, cmd, flags):
+        cmd = self._torque(context) if cmd is None else np.asarray(cmd, dtype=float)
+        t = self._tables
+        d = context.get_discrete_state(int(self._drive)).value()
+        return self._drives(context.get_time(), d, cmd, t.params, t.loop_index, t.compliant_index, flags)
 
     def DriveTorque(self, context, torque=None) -> np.ndarray:
         """The drives' torques tau_a at the context's time (phi's order) under the commanded
         ``torque`` (phi's order; default: the actuation input's)."""
-        cmd = self._torque(context) if torque is None else np.asarray(torque, dtype=float)
-        tau = cmd.copy()
-        if self._nl:
-            d = context.get_discrete_state(int(self._drive)).value()
-            decay = np.exp(-self._rates * (context.get_time() - d[0]))
-            tau[self._loops] = cmd[self._loops] + (d[1:] - cmd[self._loops]) * decay
-        return tau
+        if not self._nl:
+            return (self._torque(context) if torque is None else np.asarray(torque, dtype=float)).copy()
+        return self._drive_now(context, torque, self._no_flags)[0]
 
     def motor_phi(self, x) -> tuple[np.ndarray, np.ndarray]:
         """(theta, theta_dot) in phi's order from a continuous state x (phi on rigid joints)."""
@@ -402,6 +459,17 @@ class ActuatedPlant(ReducedPlant):
         tau[k] = 0.0
         return M, b, tau
 
+    def _rebase_drive(self, context, state) -> None:
+        # At a step's start (before every discrete update: Drake's order), with the command of
+        # the step before: the drives' torques now become (t_s, tau_s), and the shifted motor
+        # sides absorb psi, psi' (so that psi restarts from 0). The true state is unchanged.
+        tau = self.DriveTorque(context)
+        x = self.true_state(context)
+        state.get_mutable_continuous_state().get_mutable_vector().SetFromVector(x * self._w)
+        state.get_mutable_discrete_state().get_mutable_vector(int(self._drive)).SetFromVector(
+            np.concatenate([[context.get_time()], tau[self._loops]])
+        )
+
     def _update_drive(self, context, discrete_state) -> None:
         # At a step's start every discrete update reads the inputs as they were over the step
         # before (Drake's simultaneous updates), so this is tau_a at the end of that step.
@@ -411,22 +479,39 @@ class ActuatedPlant(ReducedPlant):
         )
 
     def _calc_motor_phi_state(self, context, output) -> None:
-        theta, thetadot = self.motor_phi(context.get_continuous_state_vector().CopyToVector())
+        theta, thetadot = self.motor_phi(self.true_state(context))
         output.SetFromVector(np.concatenate([theta, thetadot]))
 
     def _calc_motor_state(self, context, output) -> None:
         r = self._closure.Eval(context)
         q = np.array(r.solution.q, dtype=float)
         v = np.array(r.v, dtype=float)
-        theta, thetadot = self.motor_phi(context.get_continuous_state_vector().CopyToVector())
+        theta, thetadot = self.motor_phi(self.true_state(context))
         q[self._iq] = theta
         v[self._iv] = thetadot
         output.SetFromVector(np.concatenate([q, v]))
 
     def DoCalcTimeDerivatives(self, context, derivatives) -> None:
-        x = context.get_continuous_state_vector().CopyToVector()
+        y = context.get_continuous_state_vector().CopyToVector()
+        if self._kernel is not None and not len(self._locked) and self._actuation.HasValue(context):
+            # One compiled call (the reference path below, fused); on a failure the reference
+            # path raises the error with its message.
+            t = self._tables
+            status, ydot = actuated_plant_derivative(
+                self._kernel.MF, self._kernel.MI, y, self._w, self._actuation.Eval(context),
+                context.get_discrete_state(self._warm_start_index).value(), self._payload_change(context),
+                context.get_time(), context.get_discrete_state(int(self._drive)).value(), t.params, t.te,
+                t.compliant_index, t.loop_index, self._shifted_flags,
+            )
+            if status == 0:
+                derivatives.get_mutable_vector().SetFromVector(ydot)
+                return
+        x = y / self._w
         n = self._n
-        tau_a = self.DriveTorque(context)
+        if self._nl:  # on the shifted joints tau_a = T: their transient is in psi
+            tau_a, shift = self._drive_now(context, None, self._shifted_flags)
+        else:
+            tau_a, shift = self._torque(context), self._no_shift
         inertia = bias = None
         if self._kernel is not None:
             from mami_drake.kernels.compiled import reduced_state_warm
@@ -443,13 +528,13 @@ class ActuatedPlant(ReducedPlant):
         if len(self._locked):
             inertia, bias, tau_a = self._lock(inertia, bias, tau_a)
         t = self._tables
-        ok, xdot = self._xdot(x, tau_a, inertia, bias, t.params, t.te, t.compliant_index)
+        ok, xdot = self._xdot(x, shift, tau_a, inertia, bias, t.params, t.te, t.compliant_index)
         if not ok:
             raise RuntimeError(
                 f"{self.get_name()}: the actuated dynamics are not finite at t = {context.get_time():.9g} s "
                 "(a non-finite state, or I* + diag(B) not positive definite)"
             )
-        derivatives.get_mutable_vector().SetFromVector(xdot)
+        derivatives.get_mutable_vector().SetFromVector(xdot * self._w)
 
 
 # ----------------------------------------------------------------------------- the wiring
@@ -480,8 +565,57 @@ def make_exact_plant(scenario, plant_model, default_phi, *, actuation=None, lock
         )
     if actuation.ideal and not len(locked_joints):
         return ReducedPlant(plant_model, default_phi=default_phi, compiled=compiled)
+    weights = error_weights_for(actuation, encoders=scenario.sensors.encoders,
+                                law_rate=float(np.min(scenario.gains.lambdas)))
     return ActuatedPlant(plant_model, actuation, default_phi=default_phi, compiled=compiled,
-                         locked_joints=locked_joints)
+                         locked_joints=locked_joints, error_weights=weights)
+
+
+def _time_weight(seconds: float) -> float:
+    """The power of two at or above ``seconds`` (a weight no looser than the time it stands for)."""
+    return float(2.0 ** np.ceil(np.log2(seconds)))
+
+
+def error_weights_for(actuation: Actuation, *, encoders: str = "motor", law_rate: float = 5.0) -> np.ndarray | None:
+    """The integrator's error weights of a run's actuated plant, per state (phi, phidot,
+    theta_c, theta_dot_c); None (unweighted) without a compliant joint.
+
+    The error-controlled integrator bounds each state's local error by the accuracy in that
+    state's own unit: rad for an angle, rad/s for a rate. What the studies report is the plate's
+    pose, i.e. the link angles phi (weight 1, as on the idealized plant). A rate error dv made in
+    one step becomes an angle error dv tau, tau the time it lasts; so a rate's weight is a time,
+    rounded up to a power of two (never looser than the argument; exact units):
+
+    - a rate the controller reads (a motor rate under motor-side encoders, a rigid joint's rate,
+      a link rate under link-side encoders) lasts until the law's slowest loop removes it:
+      tau = 1 / lambda_min (``law_rate``: the paper's lambda = 5 1/s on e_bar, Eqs. 115-116:
+      0.2 s, weight 2^-2);
+    - a rate it does not read (a compliant joint's link rate under motor-side encoders, a motor
+      rate under link-side ones) rings in the gear's torsional mode and displaces the angle by
+      dv / omega: tau = 1 / omega_1, omega_1 = min sqrt(K_min / B), the softest gear against its
+      rotor with the link held, the slowest such mode (a size-32 gear at ratio 100 on the
+      CHA-32A's rotor: sqrt(6.7e4 / 6.1) = 105 rad/s, 9.5 ms, weight 2^-6);
+    - the motor angles: 1 (an angle error reaches the link through the gear's spring whole).
+
+    docs/macro_actuation.md ("Cost") measures the plate's error against a tight reference.
+    """
+    comp = actuation.compliant_joints
+    if not comp:
+        return None
+    if encoders not in ("motor", "link"):
+        raise ActuationError(f"encoders must be 'motor' or 'link', got {encoders!r}")
+    if not (math.isfinite(law_rate) and law_rate > 0):
+        raise ActuationError(f"law_rate must be a positive rate [1/s], got {law_rate!r}")
+    n = len(actuation.joints)
+    omega = min(math.sqrt(min(actuation.joints[j].compliance.stiffness) / actuation.joints[j].motor.reflected_inertia)
+                for j in comp)
+    read = _time_weight(1.0 / law_rate)
+    unread = _time_weight(1.0 / omega)
+    link_rate = np.full(n, read)
+    if encoders == "motor":
+        link_rate[list(comp)] = unread
+    motor_rate = np.full(len(comp), read if encoders == "motor" else unread)
+    return np.concatenate([np.ones(n), link_rate, np.ones(len(comp)), motor_rate])
 
 
 def sensed_state_port(scenario, plant):
