@@ -339,3 +339,21 @@ def test_stroke_limit_recoveries_time_each_exit_until_the_plate_is_back():
     assert rec[0][0] == 0.03 and abs(rec[0][1] - 0.02) < 1e-15
     assert rec[1] == [0.08, None]  # at the limit again at 0.09 s before the plate came back
     assert stroke_limit_recoveries(t, e, np.zeros(12, dtype=bool)) == []
+
+
+def test_the_stroke_figure_puts_each_joint_against_its_own_range():
+    """A stage of two slides [m] and a rotation [rad]: each joint as a fraction of its range, named
+    with it, the usable stroke at the loop's fraction (a single axis in rad would mix units)."""
+    from mami_drake.studies.microstage import stroke_fractions
+
+    phi = np.zeros((2, 6))
+    phi[1, 3:] = (0.5e-3, -0.25e-3, 4e-3)
+    log = {"n_macro": np.array(3), "phi": phi, "phi0": np.zeros(6),
+           "phi_lower": np.array([-9, -9, -9, -1e-3, -1e-3, -5e-3]), "phi_upper": np.array([9, 9, 9, 1e-3, 1e-3, 5e-3]),
+           "prismatic": np.array([0, 0, 0, 1, 1, 0], dtype=bool),
+           "joint_names": np.array(["j1", "j2", "j3", "stage_x", "stage_y", "stage_theta"]),
+           "stroke_upper": 0.8 * np.array([1e-3, 1e-3, 5e-3])}
+    fractions, labels, usable = stroke_fractions(log)
+    np.testing.assert_allclose(fractions[1], [0.5, 0.25, 0.8], rtol=1e-12)
+    assert labels == ["stage_x (range +-1 mm)", "stage_y (range +-1 mm)", "stage_theta (range +-0.005 rad)"]
+    np.testing.assert_allclose(usable, 0.8, rtol=1e-12)

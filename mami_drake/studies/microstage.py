@@ -197,6 +197,7 @@ def _collect(run_log: dict, case: MicrostageCase) -> dict:
     # rad and N m (the metrics report each unit apart, never a max over both).
     prismatic = set(model.prismatic_joints)
     log["prismatic"] = np.array([name in prismatic for name in model.actuator_names], dtype=bool)
+    log["joint_names"] = np.array(model.actuator_names)
     log["phi0"] = np.asarray(model.phi0)
     log["phi_lower"] = np.asarray(model.phi_lower)
     log["phi_upper"] = np.asarray(model.phi_upper)
@@ -678,6 +679,24 @@ def _legend(label: str) -> str:
     return textwrap.fill(label, 64)
 
 
+def stroke_fractions(log: dict):
+    """Each micro joint's |phi_s - phi_s0| as a fraction of its own range about nominal (a stage
+    mixes slides [m] and a rotation [rad], so one axis in one unit would mislead), with a label
+    naming the joint and its range, and the usable stroke as the same fraction (None without a
+    micro loop). Returns (fractions (N, n_micro), labels, usable (n_micro) or None)."""
+    nm = int(log["n_macro"])
+    phi0 = np.asarray(log["phi0"], dtype=float)[nm:]
+    reach = np.minimum(phi0 - np.asarray(log["phi_lower"])[nm:], np.asarray(log["phi_upper"])[nm:] - phi0)
+    fractions = np.abs(np.asarray(log["phi"])[:, nm:] - phi0) / reach
+    names = ([str(v) for v in log["joint_names"][nm:]] if "joint_names" in log
+             else [f"micro {j + 1}" for j in range(phi0.size)])
+    prismatic = np.asarray(log.get("prismatic", np.zeros(nm + phi0.size, dtype=bool)), dtype=bool)[nm:]
+    labels = [f"{n} (range +-{1e3 * r:.3g} mm)" if p else f"{n} (range +-{r:.3g} rad)"
+              for n, r, p in zip(names, reach, prismatic, strict=True)]
+    usable = (np.asarray(log["stroke_upper"]) - phi0) / reach if "stroke_upper" in log else None
+    return fractions, labels, usable
+
+
 def write_figures(logs: dict, summary: dict, out: Path) -> list[Path]:
     """||e_xy(t)|| macro alone vs macro-micro (log scale), micro stroke used vs available, and
     the deflection the motor encoders cannot see; with a macro-alone bandwidth sweep, its figure."""
@@ -704,15 +723,15 @@ def write_figures(logs: dict, summary: dict, out: Path) -> list[Path]:
         for name in micro:
             lg = logs[name]
             nm = int(lg["n_macro"])
-            used = np.abs(lg["phi"][:, nm:] - lg["phi0"][nm:])
-            curves += [(lg["t_pose"], used[:, j], f"{name} micro {j + 1}", "-") for j in range(used.shape[1])]
-        lg = logs[micro[0]]
-        nm = int(lg["n_macro"])
-        if "stroke_upper" in lg:
-            lines.append(("h", float(np.min(lg["stroke_upper"] - lg["phi0"][nm:])), "usable stroke", "r", "--"))
-        lines.append(("h", float(np.min(lg["phi_upper"][nm:] - lg["phi0"][nm:])), "joint range", "k", "-"))
+            used, labels, _ = stroke_fractions(lg)
+            curves += [(lg["t_pose"], used[:, j], f"{name} {label}", "-") for j, label in enumerate(labels)]
+        usable = stroke_fractions(logs[micro[0]])[2]
+        if usable is not None:
+            lines.append(("h", float(np.min(usable)), "usable stroke", "r", "--"))
+        lines.append(("h", 1.0, "joint range", "k", "-"))
         paths.append(_figure(out / "micro_stroke.png",
-                             [("micro stroke used against available", "|phi_s - phi_s0| [rad]", curves, lines)]))
+                             [("micro stroke used against available", "|phi_s - phi_s0| / the joint's range",
+                               curves, lines)]))
         curves = []
         for name in micro:
             lg = logs[name]
