@@ -88,7 +88,7 @@ def test_the_rotor_feedforward_is_b_times_the_desired_joint_acceleration(industr
     compiled and the Python model step alike, and the deflection estimate taking it out of the
     applied torque."""
     model = industrial
-    comp = MacroCompensation(model=model, actuation=scara_actuation)
+    comp = MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=False)
     rng = np.random.default_rng(3)
     home = model.home
     nx = model.num_positions + model.num_velocities
@@ -131,6 +131,72 @@ def test_the_rotor_feedforward_is_b_times_the_desired_joint_acceleration(industr
     # Off: no rotor term.
     off = MacroCompensation(model=model, actuation=scara_actuation, inertia=False)
     np.testing.assert_array_equal(off.rotor_torque(xs, desired), np.zeros(model.n_phi))
+
+
+def _moving_state(model, rng):
+    """An encoder state near home with the macro joints moving and the stage still (microns)."""
+    nx = model.num_positions + model.num_velocities
+    xs = np.zeros(nx)
+    xs[: model.num_positions] = model.home.q
+    meas = model.measured(xs)
+    phidot = rng.normal(scale=0.3, size=model.n_phi)
+    phidot[model.n_macro:] *= 1e-3
+    sol = model.solve_closure(meas.phi)
+    step = model.step(meas.phi, phidot, meas.hint)
+    xs[: model.num_positions] = sol.q
+    xs[model.num_positions:] = step.v
+    return xs, step
+
+
+def test_the_rotor_term_is_b_times_the_acceleration_the_law_commands(industrial, scara_actuation):
+    """With ``rotor_feedback`` (the default) the rotor torque is B a, a = I*^-1 (T_law - N) the
+    joint acceleration the law's torque asks of the controller's model: the law as if its inertia
+    were I* + diag(B), feedback included. A torque that asks for phiddot_d gives the feed-forward
+    of the desired-motion path exactly; one that adds feedback adds B times that feedback's
+    acceleration (the term the desired-motion path leaves out: on the quill B = 0.087 kg m^2
+    against a link inertia of about a tenth of it). Compiled and Python model steps agree."""
+    model = industrial
+    comp = MacroCompensation(model=model, actuation=scara_actuation)
+    ref = MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=False)
+    assert comp.rotor_feedback and not ref.rotor_feedback
+    rng = np.random.default_rng(7)
+    xs, step = _moving_state(model, rng)
+    act = np.asarray(model.actuator_phi_indices)
+    desired = np.concatenate([np.zeros(3), np.zeros(3), [1.5, -0.7, 0.2]])
+    acc_d = ref.desired_acceleration(xs, desired)
+    B = np.array([j.motor.reflected_inertia for j in scara_actuation.joints])
+    # The law's torque for a = phiddot_d + a_fb (computed torque on the controller's model).
+    a_fb = rng.normal(scale=2.0, size=model.n_phi)
+    tau_phi = step.inertia @ (acc_d + a_fb) + step.bias
+    law_act = tau_phi[act]
+    a = comp.commanded_acceleration(xs, law_act)
+    np.testing.assert_allclose(a, acc_d + a_fb, rtol=1e-9, atol=1e-9)  # one solve of I* (cond ~1e4)
+    kin = comp._kin
+    assert kin is not None
+    comp._kin = None  # the Python model step
+    np.testing.assert_allclose(comp.commanded_acceleration(xs, law_act), a, rtol=1e-12, atol=1e-12)
+    comp._kin = kin
+    # Without feedback (a_fb = 0) the two paths are one feed-forward.
+    tau_d = (step.inertia @ acc_d + step.bias)[act]
+    np.testing.assert_allclose(comp.rotor_torque(xs, None, law_actuation=tau_d), ref.rotor_torque(xs, desired),
+                               rtol=1e-9, atol=1e-9)
+    # Through the ports: feedforward = F(theta_dot) + B a, the deflection estimate taking B a out.
+    ctx = comp.CreateDefaultContext()
+    comp.motor_state_input.FixValue(ctx, xs)
+    comp.applied_input.FixValue(ctx, np.zeros(model.n_phi))
+    comp.desired_input.FixValue(ctx, desired)
+    comp.law_actuation_input.FixValue(ctx, law_act)
+    mphidot = model.measured(xs).phidot
+    expect = comp.friction_torque(mphidot) + B * a
+    np.testing.assert_allclose(comp.feedforward_output.Eval(ctx), expect[act], rtol=1e-12, atol=1e-12)
+    # The feedback's share on each macro joint is B_j a_fb_j, not 0: the term this fixes.
+    ff_ref = ref.friction_torque(mphidot) + ref.rotor_torque(xs, desired)
+    np.testing.assert_allclose((expect - ff_ref)[: model.n_macro], (B * a_fb)[: model.n_macro], rtol=1e-8, atol=1e-9)
+    theta = model.measured(xs).phi
+    link = comp.link_state_output.Eval(ctx)[comp._iq]
+    for j in range(model.n_macro):
+        assert link[j] == pytest.approx(theta[j] - scara_actuation.joints[j].compliance.deflection(-expect[j]),
+                                        abs=1e-15)
 
 
 def test_the_industrial_macro_micro_pair_holds_the_plate_within_its_stroke():

@@ -104,6 +104,7 @@ def add_endpoint_stage(builder, stage: EndpointStage, *, scenario, controller, d
         compensation.set_name("macro_compensation")
         builder.Connect(encoder_port, compensation.motor_state_input)
         builder.Connect(desired_port, compensation.desired_input)
+        builder.Connect(controller.actuation_output, compensation.law_actuation_input)  # rotor feedback
         encoders = compensation.link_state_output
     builder.Connect(encoders, controller.state_input)
     sensor = builder.AddSystem(EndpointSensor(settings=stage.sensor, model=plant_model, seed=s.seed))

@@ -1,4 +1,4 @@
-"""What a controller can know of its macro transmissions: deflection, friction and rotor feed-forward.
+"""What a controller can know of its macro transmissions: deflection, friction and rotor torque.
 
 Motor-side encoders report theta, the motor angle over the gear ratio. The link is at
 phi = theta + e(theta_m) - delta, where the gear's deflection delta carries the transmission
@@ -7,14 +7,19 @@ B theta_ddot = tau_a - tau_t - F(theta_dot), B = J_m N^2 the rotor's reflected i
 mechanism's I* (the controller's model) does not hold. A controller that knows the nominal
 actuation:
 
-- feeds the rotor's inertial torque forward, B phiddot_d, from the desired joint acceleration
-  phiddot_d = G~^-1 ((u_d_ddot, u_d_ddot) - H~ phidot) at the encoders (Eqs. 38-41: the end
-  effector and the virtual end effector on the desired motion, the micro joints at rest);
+- adds the rotor's inertial torque B a to the law's torque, where a is the joint acceleration
+  the law commands, a = I*^-1 (T_law - N) on the controller's model at the encoders: the law's
+  feed-forward and its feedback alike, as if the law's inertia were I* + diag(B) (a rigid
+  transmission's reflected inertia). ``rotor_feedback=False`` gives the desired acceleration
+  only, phiddot_d = G~^-1 ((u_d_ddot, u_d_ddot) - H~ phidot) (Eqs. 38-41: the end effector and the
+  virtual end effector on the desired motion, the micro joints at rest): the rotor fed forward
+  but not fed back, so the law's feedback on a joint whose rotor outweighs its link is weaker
+  than designed by the factor I*_jj / (I*_jj + B_j);
 - cancels the gear's friction with the nominal model, F(theta_dot) (Coulomb + Stribeck +
   viscous, at the encoder's rate);
 - estimates the link angle as
 
-      phi_est = theta - K^-1(tau_t,est),    tau_t,est = T_applied - F(theta_dot) - B phiddot_d.
+      phi_est = theta - K^-1(tau_t,est),    tau_t,est = T_applied - F(theta_dot) - B a.
 
 :class:`MacroCompensation` computes the three from the nominal actuation description: the
 macro-alone baseline's "deflection feed-forward from the nominal stiffness, friction
@@ -22,6 +27,10 @@ feed-forward from the nominal friction model", and the rotor's inertia a fair ba
 given to the macro-alone and the macro-micro cases alike. Without the rotor term
 (``inertia=False``) the controller's model misses B: on the paper's mechanism 5-10 % of the
 transmission torque (B = 6.1 kg m^2), on the SCARA more than its links' own inertia.
+
+a is taken at the controller's nominal payload, I~ and N~: against the law's I(m_hat), N(m_hat)
+it differs by I~^-1 (m_hat - m~)(I_m a + N_m), the payload's torque error read as acceleration,
+times B (on the paper's mechanism B / I*_jj ~ 0.14 of at most the 20 % payload error's torque).
 """
 
 from __future__ import annotations
@@ -66,25 +75,31 @@ class MacroCompensation(LeafSystem):
         - motor_state
         - applied
         - desired
+        - law_actuation
         output_ports:
         - link_state
         - feedforward
 
     - ``motor_state``: the encoders' plant state (ActuatedPlant's ``motor_state``).
     - ``applied`` (n_phi, actuator order): the torque the plant receives now.
-    - ``desired`` (3 task_dim): (u_d, u_d_dot, u_d_ddot) now (read with ``inertia`` only).
+    - ``desired`` (3 task_dim): (u_d, u_d_dot, u_d_ddot) now (read with ``inertia`` and without
+      ``rotor_feedback`` only).
+    - ``law_actuation`` (n_phi, actuator order): the law's torque T_law (the sampled controller's
+      ``actuation``, held: no feedthrough), read with ``inertia`` and ``rotor_feedback`` only.
     - ``link_state``: ``motor_state`` with each compliant joint's angle replaced by
-      theta - K^-1(applied - F(theta_dot) - B phiddot_d) (``deflection``), its rate unchanged.
-    - ``feedforward`` (n_phi, actuator order): F(theta_dot) (``friction``) + B phiddot_d
-      (``inertia``) of each joint that has them, 0 elsewhere.
+      theta - K^-1(applied - F(theta_dot) - B a) (``deflection``), its rate unchanged.
+    - ``feedforward`` (n_phi, actuator order): F(theta_dot) (``friction``) + B a (``inertia``)
+      of each joint that has them, 0 elsewhere.
 
-    Both are feedthrough of their inputs (no state). Args: model (the controller's),
-    actuation (the nominal :class:`~mami_drake.plants.transmission.Actuation`), deflection,
-    friction, inertia (which parts to compute).
+    a is the law's commanded acceleration I*^-1 (T_law - N) (``rotor_feedback``) or the desired
+    one phiddot_d (module docstring). Both outputs are feedthrough of their inputs (no state).
+    Args: model (the controller's), actuation (the nominal
+    :class:`~mami_drake.plants.transmission.Actuation`), deflection, friction, inertia (which
+    parts to compute), rotor_feedback (which acceleration the rotor term multiplies).
     """
 
     def __init__(self, *, model: MacroMicroMechanism, actuation, deflection: bool = True, friction: bool = True,
-                 inertia: bool = True):
+                 inertia: bool = True, rotor_feedback: bool = True):
         super().__init__()
         from mami_drake.plants.actuated import state_indices
 
@@ -113,6 +128,8 @@ class MacroCompensation(LeafSystem):
         self.motor_state_input = self.DeclareVectorInputPort("motor_state", nx)
         self.applied_input = self.DeclareVectorInputPort("applied", n)
         self.desired_input = self.DeclareVectorInputPort("desired", 3 * m)
+        self.law_actuation_input = self.DeclareVectorInputPort("law_actuation", n)
+        self.rotor_feedback = bool(rotor_feedback)
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
@@ -144,15 +161,36 @@ class MacroCompensation(LeafSystem):
             Gt, H = step.G_tilde, step.H_tilde_phidot
         return np.linalg.solve(Gt, np.concatenate([u_dd, u_dd]) - H)
 
-    def rotor_torque(self, xs, desired, scratch=None) -> np.ndarray:
-        """B phiddot_d per joint in phi's order (0 where no rotor is modelled or ``inertia`` is off)."""
+    def commanded_acceleration(self, xs, law_actuation, scratch=None) -> np.ndarray:
+        """a = I*^-1 (T_law - N) at the encoder state ``xs`` on the controller's model (phi order;
+        ``law_actuation`` in actuator order): the joint acceleration the law's torque asks for."""
+        model = self.model
+        tau = np.zeros(self._n)
+        tau[self._actuator_phi] = np.asarray(law_actuation, dtype=float)
+        meas = model.measured(xs)
+        inertia = bias = None
+        if self._kin is not None:
+            hint = self._kin.hint_from_positions(xs[: model.num_positions])
+            out = self._kin.step(meas.phi, meas.phidot, hint)
+            if out["status"] == 0:
+                inertia, bias = out["inertia"], out["bias"]
+        if inertia is None:
+            step = model.step(meas.phi, meas.phidot, meas.hint, scratch=scratch)
+            inertia, bias = step.inertia, step.bias
+        return np.linalg.solve(inertia, tau - bias)
+
+    def rotor_torque(self, xs, desired, scratch=None, law_actuation=None) -> np.ndarray:
+        """B a per joint in phi's order (0 where no rotor is modelled or ``inertia`` is off): a the
+        law's commanded acceleration when ``law_actuation`` is given, else the desired one."""
         if not np.any(self._rotor > 0):
             return np.zeros(self._n)
+        if law_actuation is not None:
+            return self._rotor * self.commanded_acceleration(xs, law_actuation, scratch)
         return self._rotor * self.desired_acceleration(xs, desired, scratch)
 
     def link_angles(self, theta, thetadot, applied_phi, rotor=None) -> np.ndarray:
         """phi_est = theta - K^-1(applied - F(theta_dot) - rotor) on the compliant joints
-        (``rotor``: B phiddot_d in phi's order; None: 0)."""
+        (``rotor``: B a in phi's order; None: 0)."""
         phi = np.array(theta, dtype=float)
         f = self.friction_torque(thetadot)
         if rotor is not None:
@@ -168,6 +206,8 @@ class MacroCompensation(LeafSystem):
         if not np.any(self._rotor > 0):
             return None
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        if self.rotor_feedback:
+            return self.rotor_torque(xs, None, scratch, law_actuation=self.law_actuation_input.Eval(context))
         return self.rotor_torque(xs, self.desired_input.Eval(context), scratch)
 
     def _calc_link(self, context, output) -> None:
