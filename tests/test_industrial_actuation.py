@@ -156,7 +156,7 @@ def test_the_rotor_term_is_b_times_the_acceleration_the_law_commands(industrial,
     acceleration (the term the desired-motion path leaves out: on the quill B = 0.087 kg m^2
     against a link inertia of about a tenth of it). Compiled and Python model steps agree."""
     model = industrial
-    comp = MacroCompensation(model=model, actuation=scara_actuation)
+    comp = MacroCompensation(model=model, actuation=scara_actuation, observer_ratio=None)  # the rotor term alone
     ref = MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=False)
     assert comp.rotor_feedback and not ref.rotor_feedback
     rng = np.random.default_rng(7)
@@ -221,3 +221,57 @@ def test_the_industrial_macro_micro_pair_holds_the_plate_within_its_stroke():
     assert m["micro_stroke_used_m"] < 0.8 * m["micro_stroke_available_m"]
     assert m["micro_stroke_used"] < 0.8 * m["micro_stroke_available"]
     assert m["peak_position_error_after_settle"] <= 2e-6
+
+
+def test_the_disturbance_observer_takes_up_a_stuck_joints_missing_torque(industrial, scara_actuation):
+    """The motor-side disturbance observer on each macro joint (a rotor, friction and a compliant
+    gear; none on the stage's ideal actuators) at a quarter of the joint's first torsional mode on
+    K1, sqrt(K1 (1/B + 1/I*_jj(phi0))). With the joints stuck (theta_dot = 0) and the law asking
+    for a, d = -J a, and the observer's forward-Euler recursion z_k+1 = (1 - g h) z_k - g h J a
+    gives d_hat_k = -J a (1 - (1 - g h)^k) exactly: the feed-forward gains +J a (1 - (1 - g h)^k),
+    the torque the stuck joint needs beyond the model, without any friction model."""
+    model = industrial
+    comp = MacroCompensation(model=model, actuation=scara_actuation)
+    nm = model.n_macro
+    assert comp._obs == list(range(nm))
+    B = np.array([j.motor.reflected_inertia for j in scara_actuation.joints])
+    home = np.diag(model.step(np.asarray(model.phi0), np.zeros(model.n_phi)).inertia)
+    K1 = np.array([j.compliance.stiffness[0] for j in scara_actuation.joints[:nm]])
+    g = 0.25 * np.sqrt(K1 * (1.0 / B[:nm] + 1.0 / home[:nm]))
+    np.testing.assert_allclose(comp._g[:nm], g, rtol=1e-12)
+    np.testing.assert_array_equal(comp._g[nm:], 0.0)
+    J = home[:nm] + B[:nm]
+    # At rest at home, the law asking for a (its torque I* a + N at the encoders).
+    nx = model.num_positions + model.num_velocities
+    xs = np.zeros(nx)
+    xs[: model.num_positions] = model.home.q
+    meas = model.measured(xs)
+    step = model.step(meas.phi, np.zeros(model.n_phi), meas.hint)
+    a = np.array([2.0, -3.0, 5.0, 0.0, 0.0, 0.0])
+    act = np.asarray(model.actuator_phi_indices)
+    law_act = (step.inertia @ a + step.bias)[act]
+    ctx = comp.CreateDefaultContext()
+    comp.motor_state_input.FixValue(ctx, xs)
+    comp.applied_input.FixValue(ctx, np.zeros(model.n_phi))
+    comp.desired_input.FixValue(ctx, np.zeros(3 * model.task_dim))
+    comp.law_actuation_input.FixValue(ctx, law_act)
+    ff0 = np.asarray(comp.feedforward_output.Eval(ctx)).copy()  # z = 0: F(0) + B a
+    # One periodic update every 1 ms (the law's period); its handler, called as the simulator does.
+    assert comp.GetUniquePeriodicDiscreteUpdateAttribute().period_sec() == 1e-3
+    values = comp.AllocateDiscreteVariables()
+    k = 40
+    for _ in range(k):
+        comp._update_observer(ctx, values)
+        ctx.get_mutable_discrete_state().SetFrom(values)
+    gh = g * 1e-3
+    expect = J * a[:nm] * (1.0 - (1.0 - gh) ** k)
+    ff = np.asarray(comp.feedforward_output.Eval(ctx))
+    # One solve of I* for a (cond ~1e4) and k Euler steps: 1e-9 relative.
+    assert list(act) == list(range(model.n_phi))  # actuator order is phi order on this mechanism
+    np.testing.assert_allclose((ff - ff0)[:nm], expect, rtol=1e-9)
+    np.testing.assert_array_equal((ff - ff0)[nm:], 0.0)
+    # Off: no state, the feed-forward as without it.
+    off = MacroCompensation(model=model, actuation=scara_actuation, observer_ratio=None)
+    assert off._z is None and off.num_discrete_state_groups() == 0
+    with pytest.raises(ValueError, match="observer_ratio"):
+        MacroCompensation(model=model, actuation=scara_actuation, observer_ratio=1.5)

@@ -19,7 +19,21 @@ actuation:
   viscous, at the encoder's rate);
 - estimates the link angle as
 
-      phi_est = theta - K^-1(tau_t,est),    tau_t,est = T_applied - F(theta_dot) - B a.
+      phi_est = theta - K^-1(tau_t,est),    tau_t,est = T_applied - F(theta_dot) - B a;
+
+- corrects what the nominal model misses with a disturbance observer on each joint's motor side
+  (as industrial drives run one on their encoder): per joint j with a rotor, friction and a
+  compliant gear, the torque its motion shows beyond the commanded acceleration,
+  d = J_j (theta_ddot_j - a_j) with J_j = I*_jj(phi0) + B_j, low-passed at g_j:
+
+      d_hat = z + g J theta_dot,    z_dot = -g z - g^2 J theta_dot - g J a    (d_hat = g/(s+g) J (s theta_dot - a)),
+
+  and -d_hat is added to the torque. It needs no friction model (a plant whose friction is twice
+  the nominal is what it is for) and no acceleration from differentiating the encoder. Its
+  bandwidth g_j is ``observer_ratio`` (0.25) of the joint's first torsional mode on the softest
+  slope, sqrt(K1 (1/B + 1/I*_jj(phi0))): the same quarter-of-the-mode margin as the end-point
+  loops (docs/micro_stage.md section 3). It runs at ``period`` (the law's, 1 ms; forward Euler,
+  g h <= 0.12 on the shipped files).
 
 :class:`MacroCompensation` computes the three from the nominal actuation description: the
 macro-alone baseline's "deflection feed-forward from the nominal stiffness, friction
@@ -92,14 +106,19 @@ class MacroCompensation(LeafSystem):
       of each joint that has them, 0 elsewhere.
 
     a is the law's commanded acceleration I*^-1 (T_law - N) (``rotor_feedback``) or the desired
-    one phiddot_d (module docstring). Both outputs are feedthrough of their inputs (no state).
+    one phiddot_d (module docstring). With the disturbance observer (``observer_ratio``, needs
+    ``rotor_feedback``) ``feedforward`` also holds -d_hat, and the system has its state z
+    (n_phi, 0 off the observed joints), updated every ``period``; otherwise it has no state.
     Args: model (the controller's), actuation (the nominal
     :class:`~mami_drake.plants.transmission.Actuation`), deflection, friction, inertia (which
-    parts to compute), rotor_feedback (which acceleration the rotor term multiplies).
+    parts to compute), rotor_feedback (which acceleration the rotor term multiplies),
+    observer_ratio (the disturbance observer's bandwidth over each joint's mode; None: off),
+    period (the observer's update period [s]).
     """
 
     def __init__(self, *, model: MacroMicroMechanism, actuation, deflection: bool = True, friction: bool = True,
-                 inertia: bool = True, rotor_feedback: bool = True):
+                 inertia: bool = True, rotor_feedback: bool = True, observer_ratio: float | None = 0.25,
+                 period: float = 1e-3):
         super().__init__()
         from mami_drake.plants.actuated import state_indices
 
@@ -135,8 +154,54 @@ class MacroCompensation(LeafSystem):
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
             {self.nothing_ticket()},
         )
+        # The disturbance observer (module docstring): on each joint with a rotor, friction and a
+        # compliant gear, at observer_ratio of the joint's first torsional mode.
+        self._obs = []
+        self._g = np.zeros(n)
+        self._J = np.zeros(n)
+        if observer_ratio is not None and self.rotor_feedback:
+            if not (0.0 < float(observer_ratio) < 1.0):
+                raise ValueError(f"MacroCompensation observer_ratio must be in (0, 1) or None, got {observer_ratio!r}")
+            if not (float(period) > 0.0):
+                raise ValueError(f"MacroCompensation period must be > 0, got {period!r}")
+            home = self._home_inertia()
+            for j in range(n):
+                if j in self._frictional and j in self._compliant and self._rotor[j] > 0:
+                    k1 = float(joints[j].compliance.stiffness[0])
+                    omega = np.sqrt(k1 * (1.0 / self._rotor[j] + 1.0 / home[j]))
+                    self._obs.append(j)
+                    self._g[j] = float(observer_ratio) * omega
+                    self._J[j] = home[j] + self._rotor[j]
+            if np.any(self._g * float(period) >= 0.5):
+                raise ValueError(f"MacroCompensation: the observer's bandwidth {self._g.max():.4g} rad/s is too fast "
+                                 f"for its period {period:g} s (g h < 0.5)")
+        self._period = float(period)
+        self._z = None
+        if self._obs:
+            self._z = self.DeclareDiscreteState(n)
+            self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update_observer)
         self.link_state_output = self.DeclareVectorOutputPort("link_state", BasicVector(nx), self._calc_link)
         self.feedforward_output = self.DeclareVectorOutputPort("feedforward", BasicVector(n), self._calc_feedforward)
+
+    def _home_inertia(self) -> np.ndarray:
+        """diag I*(phi0) of the controller's model at home, at rest."""
+        model = self.model
+        return np.diag(model.step(np.asarray(model.phi0, dtype=float), np.zeros(self._n)).inertia).copy()
+
+    def observer_estimate(self, z, thetadot) -> np.ndarray:
+        """d_hat = z + g J theta_dot per observer joint (phi order, 0 elsewhere): the torque the
+        joint's motion shows beyond what the law's commanded acceleration takes, J (theta_ddot - a)."""
+        return np.where(self._g > 0, np.asarray(z) + self._g * self._J * np.asarray(thetadot), 0.0)
+
+    def _update_observer(self, context, state) -> None:
+        xs = np.asarray(self.motor_state_input.Eval(context), dtype=float)
+        _, thetadot = self._phi_of(xs)
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        a = self.commanded_acceleration(xs, self.law_actuation_input.Eval(context), scratch)
+        z = np.asarray(context.get_discrete_state(self._z).value(), dtype=float)
+        g, J, h = self._g, self._J, self._period
+        z_next = z + h * (-g * z - g * g * J * thetadot - g * J * a)
+        state.get_mutable_vector(self._z).SetFromVector(np.where(g > 0, z_next, 0.0))
 
     def friction_torque(self, thetadot) -> np.ndarray:
         """F(theta_dot) per joint in phi's order (0 where no friction is modelled)."""
@@ -225,4 +290,6 @@ class MacroCompensation(LeafSystem):
         rotor = self._rotor_of(context, xs)
         if rotor is not None:
             f = f + rotor
+        if self._z is not None:
+            f = f - self.observer_estimate(context.get_discrete_state(self._z).value(), thetadot)
         output.SetFromVector(f[self._actuator_phi])
