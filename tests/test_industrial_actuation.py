@@ -149,15 +149,15 @@ def _moving_state(model, rng):
 
 
 def test_the_rotor_term_is_b_times_the_acceleration_the_law_commands(industrial, scara_actuation):
-    """With ``rotor_feedback`` (the default) the rotor torque is B a, a = I*^-1 (T_law - N) the
+    """With ``rotor_feedback`` (not the default) the rotor torque is B a, a = I*^-1 (T_law - N) the
     joint acceleration the law's torque asks of the controller's model: the law as if its inertia
     were I* + diag(B), feedback included. A torque that asks for phiddot_d gives the feed-forward
     of the desired-motion path exactly; one that adds feedback adds B times that feedback's
     acceleration (the term the desired-motion path leaves out: on the quill B = 0.087 kg m^2
     against a link inertia of about a tenth of it). Compiled and Python model steps agree."""
     model = industrial
-    comp = MacroCompensation(model=model, actuation=scara_actuation, observer_ratio=None)  # the rotor term alone
-    ref = MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=False)
+    comp = MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=True)
+    ref = MacroCompensation(model=model, actuation=scara_actuation)  # the default: B phiddot_d
     assert comp.rotor_feedback and not ref.rotor_feedback
     rng = np.random.default_rng(7)
     xs, step = _moving_state(model, rng)
@@ -231,7 +231,7 @@ def test_the_disturbance_observer_takes_up_a_stuck_joints_missing_torque(industr
     gives d_hat_k = -J a (1 - (1 - g h)^k) exactly: the feed-forward gains +J a (1 - (1 - g h)^k),
     the torque the stuck joint needs beyond the model, without any friction model."""
     model = industrial
-    comp = MacroCompensation(model=model, actuation=scara_actuation)
+    comp = MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=True, observer_ratio=0.25)
     nm = model.n_macro
     assert comp._obs == list(range(nm))
     B = np.array([j.motor.reflected_inertia for j in scara_actuation.joints])
@@ -271,7 +271,8 @@ def test_the_disturbance_observer_takes_up_a_stuck_joints_missing_torque(industr
     np.testing.assert_allclose((ff - ff0)[:nm], expect, rtol=1e-9)
     np.testing.assert_array_equal((ff - ff0)[nm:], 0.0)
     # Off: no state, the feed-forward as without it.
-    off = MacroCompensation(model=model, actuation=scara_actuation, observer_ratio=None)
-    assert off._z is None and off.num_discrete_state_groups() == 0
+    for off in (MacroCompensation(model=model, actuation=scara_actuation),  # the default: off
+                MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=True)):
+        assert off._z is None and off.num_discrete_state_groups() == 0
     with pytest.raises(ValueError, match="observer_ratio"):
-        MacroCompensation(model=model, actuation=scara_actuation, observer_ratio=1.5)
+        MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=True, observer_ratio=1.5)

@@ -7,14 +7,15 @@ B theta_ddot = tau_a - tau_t - F(theta_dot), B = J_m N^2 the rotor's reflected i
 mechanism's I* (the controller's model) does not hold. A controller that knows the nominal
 actuation:
 
-- adds the rotor's inertial torque B a to the law's torque, where a is the joint acceleration
-  the law commands, a = I*^-1 (T_law - N) on the controller's model at the encoders: the law's
-  feed-forward and its feedback alike, as if the law's inertia were I* + diag(B) (a rigid
-  transmission's reflected inertia). ``rotor_feedback=False`` gives the desired acceleration
-  only, phiddot_d = G~^-1 ((u_d_ddot, u_d_ddot) - H~ phidot) (Eqs. 38-41: the end effector and the
-  virtual end effector on the desired motion, the micro joints at rest): the rotor fed forward
-  but not fed back, so the law's feedback on a joint whose rotor outweighs its link is weaker
-  than designed by the factor I*_jj / (I*_jj + B_j);
+- adds the rotor's inertial torque B a to the law's torque. By default a is the desired joint
+  acceleration phiddot_d = G~^-1 ((u_d_ddot, u_d_ddot) - H~ phidot) (Eqs. 38-41: the end effector
+  and the virtual end effector on the desired motion, the micro joints at rest): the rotor fed
+  forward but not fed back, so the law's feedback on a joint whose rotor outweighs its link is
+  weaker than designed by I*_jj / (I*_jj + B_j). With ``rotor_feedback=True`` a is the joint
+  acceleration the law commands, a = I*^-1 (T_law - N) on the controller's model at the
+  encoders: feed-forward and feedback alike, as if the law's inertia were I* + diag(B). It is
+  not the default: it stiffens the law against the end-point loops' corrections as well, and
+  the macro-alone baseline loses by it (docs/micro_stage.md section 3: 175 -> 232 um);
 - cancels the gear's friction with the nominal model, F(theta_dot) (Coulomb + Stribeck +
   viscous, at the encoder's rate);
 - estimates the link angle as
@@ -28,9 +29,11 @@ actuation:
 
       d_hat = z + g J theta_dot,    z_dot = -g z - g^2 J theta_dot - g J a    (d_hat = g/(s+g) J (s theta_dot - a)),
 
-  and -d_hat is added to the torque. It needs no friction model (a plant whose friction is twice
-  the nominal is what it is for) and no acceleration from differentiating the encoder. Its
-  bandwidth g_j is ``observer_ratio`` (0.25) of the joint's first torsional mode on the softest
+  and -d_hat is added to the torque (``observer_ratio``, with ``rotor_feedback``; off by
+  default: measured, it does not remove the friction-doubled fault and costs the macro-alone
+  baseline, docs/micro_stage.md section 6). It needs no friction model (a plant whose friction
+  is twice the nominal is what it is for) and no acceleration from differentiating the encoder.
+  Its bandwidth g_j is ``observer_ratio`` (e.g. 0.25) of the joint's first torsional mode on the softest
   slope, sqrt(K1 (1/B + 1/I*_jj(phi0))): the same quarter-of-the-mode margin as the end-point
   loops (docs/micro_stage.md section 3). It runs at ``period`` (the law's, 1 ms; forward Euler,
   g h <= 0.12 on the shipped files).
@@ -117,7 +120,7 @@ class MacroCompensation(LeafSystem):
     """
 
     def __init__(self, *, model: MacroMicroMechanism, actuation, deflection: bool = True, friction: bool = True,
-                 inertia: bool = True, rotor_feedback: bool = True, observer_ratio: float | None = 0.25,
+                 inertia: bool = True, rotor_feedback: bool = False, observer_ratio: float | None = None,
                  period: float = 1e-3):
         super().__init__()
         from mami_drake.plants.actuated import state_indices

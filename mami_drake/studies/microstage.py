@@ -522,10 +522,12 @@ def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.
                        label="fault: friction doubled", **common),
         MicrostageCase("fault_dropout_50ms", base, loop, EndpointSensorSettings(dropouts=((0.25, 0.05),)),
                        label="fault: end-point sensor out 0.25-0.30 s", **common),
-        # A twentieth of the micro joints' 0.5 rad: 0.025 rad, where (b) uses 0.037 in the first 0.4 s
-        # and 0.062 over 2 s (with the centring loop), so the stage reaches its limit in either run.
+        # A twentieth of each micro joint's range: on the paper's mechanism 0.025 rad of 0.5, where (b)
+        # uses 0.037 in the first 0.4 s and 0.062 over 2 s (with the centring loop); on the industrial
+        # stage 50 um and 0.25 mrad, where (b) uses 0.23 mm and 0.66 mrad: the stage reaches its limit
+        # in either run. (The label names no mechanism's numbers.)
         MicrostageCase("fault_stroke_limit", base, dataclasses.replace(loop, stroke_fraction=0.05),
-                       label="fault: usable stroke 0.025 rad (the motion needs 0.062)", **common),
+                       label="fault: usable stroke 0.05 of each micro joint's range", **common),
     ]
 
 
