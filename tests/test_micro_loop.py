@@ -266,6 +266,8 @@ def test_during_a_dropout_the_learnt_cancellation_goes_on_frozen(model):
     coef = np.array([[0.3, -0.2], [0.1, 0.05], [0.0, 0.02]])
     mem[loop._lay["harmonic"]] = coef.ravel()
     mem[loop._lay["count"]] = 1.0  # not the first sample: the observer runs
+    mem[loop._lay["ok"]] = 1.0  # and the previous one (whose interval closes now) was valid,
+    mem[loop._lay["learnt"]] = coef.ravel()  # its learning step left the coefficients as they are
     mem_plain = np.zeros(plain.memory_size)
     plain._refresh_model(xs, mem_plain, None)
     mem_plain[plain._lay["count"]] = 1.0
@@ -278,13 +280,20 @@ def test_during_a_dropout_the_learnt_cancellation_goes_on_frozen(model):
         term = W @ (coef[:, 0] * math.cos(psi) + coef[:, 1] * math.sin(psi))
         np.testing.assert_allclose(diag[sl["correction"]][3:] - diag_p[sl["correction"]][3:], term, rtol=0,
                                    atol=1e-12)
-        learnt = new[loop._lay["harmonic"]].reshape(3, 1, 2)[:, 0]
+        # A sample's learning step is kept or not when its interval closes, at the next sample
+        # (whether the torques clipped over it is known then: micro_loop.py, "Timing").
+        np.testing.assert_array_equal(new[loop._lay["harmonic"]], coef.ravel())
+        _, _, after = loop.compute(1e-4, xs, np.zeros(6), desired, pose, 1.0, new)
+        learnt = after[loop._lay["harmonic"]].reshape(3, 1, 2)[:, 0]
         if valid == 0.0:
             np.testing.assert_array_equal(learnt, coef)
             # The readings back: the learning still holds for harmonic_time (the observer is
             # re-converging from the encoders' fallback).
-            _, _, after = loop.compute(1e-4, xs, np.zeros(6), desired, pose, 1.0, new)
-            np.testing.assert_array_equal(after[loop._lay["harmonic"]], coef.ravel())
-            assert after[loop._lay["harmonic_hold"]][0] == round(settings.harmonic_time / settings.period) - 1
+            hold = round(settings.harmonic_time / settings.period)
+            assert after[loop._lay["harmonic_hold"]][0] == hold
+            _, _, later = loop.compute(2e-4, xs, np.zeros(6), desired, pose, 1.0, after)
+            np.testing.assert_array_equal(later[loop._lay["harmonic"]], coef.ravel())
+            assert later[loop._lay["harmonic_hold"]][0] == hold - 1
         else:
+            np.testing.assert_array_equal(learnt.ravel(), new[loop._lay["learnt"]])
             assert np.all(np.abs(learnt - coef).sum(axis=1)[:2] > 0)

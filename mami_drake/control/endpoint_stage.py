@@ -17,6 +17,11 @@ with the scenario's own trajectory, controller and plant::
   estimator's ``applied_torque``. Without a loop (``loop=None``) the law's torque goes to the
   plant unchanged and the sensor only observes.
 
+Timing: each loop latches only its own correction at its 10 kHz samples and passes the torque
+before it through (its ``actuation`` is a feedthrough of ``law_actuation``), so the law's sample
+of t_k reaches the plant at t_k through the centring and the micro loop alike, as without the
+stage (control/micro_loop.py, "Timing"); the end-point sensor's latency is the stage's only delay.
+
 Two settings change the plant itself, not the scenario (the micro-stage study's cases and fault
 rows): ``plant_actuation`` (an Actuation that replaces the scenario's, e.g. its friction
 doubled) and ``locked_group`` (a joint group welded in the exact plant: the macro robot alone).

@@ -17,6 +17,23 @@ The loop is the last stage before the plant: it reads the 1 kHz law's held actua
 (``law_actuation``), adds its correction, clips the sum to the torque limits and knows what
 it actually applied (anti-windup, below).
 
+Timing. Drake evaluates the events of one instant together: each discrete update reads the
+inputs as they were before that instant's events. At a 1 kHz instant t_k the law's update and
+the loop's read the same pre-event values, so a loop that latched the sum law + correction in
+its state (as this one did) would apply the law's sample of t_k only from its own next sample,
+t_k + h, and one loop more in the chain (the centring loop before the micro loop) would add
+another h: 0.2 ms in the micro-stage pipeline, and no law torque at all over [0, h). That was
+the wiring, not a drive's transport delay: the loops' own corrections reached the plant at
+their sample instant, and the law's hold compensation places its torque at the middle of a
+hold that starts at t_k. So only the correction (and the feed-forward) is latched; the
+``actuation`` port is clip(the law's current torque + the latched correction), a feedthrough of
+``law_actuation`` alone, and a new law sample reaches the plant at its own instant through any
+number of loops. What depends on the torque the plant received over [t_k-1, t_k) (the
+anti-windup's applied acceleration, the model period's mean torque, the clipping that gates
+the harmonics' learning) is taken when that interval closes, at t_k, from the law's torque in
+force over it (the input before the events of t_k) and what was latched at t_k-1: exact
+whether or not the law changed at t_k-1. The sensor's latency L (below) is physical and stays.
+
 Per sample t_k (period h, from :class:`EndpointLoopSettings`):
 
 1. Every ``model_every`` samples (1 kHz) the controller's model at the encoders gives the
@@ -276,14 +293,18 @@ class EndpointLoop(LeafSystem):
     - ``feedforward`` (n_phi, actuator order; unconnected: none): added to the law's torque
       (the nominal friction and rotor-inertia feed-forward of
       :class:`~mami_drake.control.macro_compensation.MacroCompensation`).
-    - ``actuation`` (n_phi): clip(law + correction) to the torque limits, actuator order.
-    - ``diagnostics``: :data:`DIAGNOSTICS` of the last sample.
-    - ``period_torque`` (n_phi, phi order): the mean torque the plant received over the last
-      complete model period (``model_period``, the 1 kHz law's period): the law's payload
-      estimator regresses on it (SampledMamiController's ``applied_torque`` input).
+    - ``actuation`` (n_phi): clip(the law's current torque + the correction and feed-forward
+      latched at the last sample) to the torque limits, actuator order (feedthrough of
+      ``law_actuation`` only: the law's new sample reaches the plant at its instant).
+    - ``diagnostics``: :data:`DIAGNOSTICS` of the last sample; ``correction``,
+      ``actuation_total`` and ``saturated`` are those of the torque the plant receives now.
+    - ``period_torque`` (n_phi, phi order): the mean torque the plant received (feed-forward
+      left out) over a model period (``model_period``, the 1 kHz law's period): the one that
+      ends with the current interval at the law's instants, else the last complete one. The
+      law's payload estimator regresses on it (SampledMamiController's ``applied_torque`` input).
 
-    State (discrete, updated every ``settings.period`` from ``offset``): the held actuation,
-    the diagnostics and the loop's memory: the observer's estimate (3 x 3) at t_k - L, the
+    State (discrete, updated every ``settings.period`` from ``offset``): the diagnostics and
+    the loop's memory: the latched correction and feed-forward, the observer's estimate (3 x 3) at t_k - L, the
     applied task accelerations of the last D + 1 samples, the encoder poses of the last D,
     the model's reference (u_ref, phi_ref, G_ref, W, the joints' inertia diagonal), the
     dropout offset and the harmonics' learnt coefficients (with their learning's hold count).
@@ -373,6 +394,7 @@ class EndpointLoop(LeafSystem):
             ("G_ref", m * n), ("W", m * m), ("inertia_diag", n), ("offset", m), ("count", 1),
             ("u_d", m), ("window_sum", n), ("window_mean", n), ("a_filter", 2 * m),
             ("harmonic", 2 * m * len(settings.harmonics)), ("harmonic_hold", 1),
+            ("learnt", 2 * m * len(settings.harmonics)), ("ok", 1), ("correction", n), ("ff", n),
         ):
             lay[name] = slice(at, at + size)
             at += size
@@ -387,7 +409,6 @@ class EndpointLoop(LeafSystem):
         self.pose_input = self.DeclareVectorInputPort("pose", m)
         self.valid_input = self.DeclareVectorInputPort("valid", 1)
         self.feedforward_input = self.DeclareVectorInputPort("feedforward", n)
-        self._actuation_state = self.DeclareDiscreteState(n)
         self._diagnostics_state = self.DeclareDiscreteState(size)
         self._memory_state = self.DeclareDiscreteState(at)
         self._scratch = self.DeclareCacheEntry(
@@ -397,14 +418,20 @@ class EndpointLoop(LeafSystem):
         )
         self.DeclarePeriodicDiscreteUpdateEvent(h, float(offset), weak(self._update))
         self.DeclareInitializationDiscreteUpdateEvent(weak(self._initialize))
-        self.actuation_output = self.DeclareStateOutputPort("actuation", self._actuation_state)
-        self.diagnostics_output = self.DeclareStateOutputPort("diagnostics", self._diagnostics_state)
-        wm = lay["window_mean"]
+        # The outputs are the law's current torque plus what the loop latched at its last sample:
+        # feedthrough of ``law_actuation`` alone (its source is the law's held state, so a new law
+        # sample reaches the plant at its own instant), never of the other inputs.
+        law_ticket = self.input_port_ticket(self.law_actuation_input.get_index())
+        mem_ticket = self.discrete_state_ticket(self._memory_state)
+        diag_ticket = self.discrete_state_ticket(self._diagnostics_state)
+        self.actuation_output = self.DeclareVectorOutputPort(
+            "actuation", BasicVector(n), weak(self._calc_actuation), {law_ticket, mem_ticket})
+        self.diagnostics_output = self.DeclareVectorOutputPort(
+            "diagnostics", BasicVector(size), weak(self._calc_diagnostics), {law_ticket, mem_ticket, diag_ticket})
         self.period_torque_output = self.DeclareVectorOutputPort(
-            "period_torque", BasicVector(n),
-            lambda c, o: o.SetFromVector(c.get_discrete_state(self._memory_state).value()[wm]),
-            {self.discrete_state_ticket(self._memory_state)},
-        )
+            "period_torque", BasicVector(n), weak(self._calc_period_torque), {law_ticket, mem_ticket})
+        sl = self.diagnostics_slices()
+        self._received_slices = (sl["correction"], sl["actuation_total"], sl["saturated"])
 
     # ------------------------------------------------------------------ layout helpers
     def diagnostics_slices(self) -> dict[str, slice]:
@@ -440,26 +467,99 @@ class EndpointLoop(LeafSystem):
         return mem[lay["u_ref"]] + G @ (phi - mem[lay["phi_ref"]])
 
     # ------------------------------------------------------------------ one sample
+    def received(self, law_phi, mem) -> tuple[np.ndarray, np.ndarray]:
+        """(applied, total) in phi order: what the plant receives while the law's torque is
+        ``law_phi`` (phi order), with the correction and feed-forward latched at the last sample
+        (``mem``), clipped to the torque limits, and the sum before the clipping."""
+        lay = self._lay
+        total = law_phi + mem[lay["ff"]] + mem[lay["correction"]]
+        return np.clip(total, -self.torque_limits, self.torque_limits), total
+
+    def _law_phi(self, law_actuation) -> np.ndarray:
+        law = np.empty(self._n)
+        law[self._actuator_phi] = np.asarray(law_actuation, dtype=float)
+        return law
+
+    def _close_interval(self, law, mem) -> None:
+        """The bookkeeping of the interval [t_k-1, t_k) that ends at this sample, from what the
+        plant received over it: the law's torque in force over it (``law``, phi order: the law's
+        output before the events of t_k) plus the correction and feed-forward latched at t_k-1.
+        Its task acceleration joins the observer's ring (anti-windup), its torque the model
+        period's window, and its clipping gates the harmonics' learning of t_k-1."""
+        s = self.settings
+        lay, m, D = self._lay, self._m, self._D
+        applied, total = self.received(law, mem)
+        ff = mem[lay["ff"]]
+        saturated = bool(np.any(applied != total))
+        if s.enabled and len(self._harm_rate):
+            # Learn only from a valid reading with the torques unclipped, and not for harmonic_time
+            # after either: the observer's estimate is then re-converging from the encoders'
+            # fallback (its transient is not the harmonic) and the applied cancellation is not
+            # the one computed.
+            hold = int(round(mem[lay["harmonic_hold"]][0]))
+            if mem[lay["ok"]][0] < 0.5 or saturated:
+                hold = int(round(s.harmonic_time / self._h))
+            elif hold > 0:
+                hold -= 1
+            else:
+                mem[lay["harmonic"]] = mem[lay["learnt"]]
+            mem[lay["harmonic_hold"]] = hold
+        # Anti-windup: the observer's input is the task acceleration of what the loop really
+        # added to the law's torque (the driving joints' part, through B = W^-1; W of t_k-1).
+        W = mem[lay["W"]].reshape(m, m)
+        added = (applied - law - ff)[self._driven]
+        a_ring = mem[lay["a_ring"]].reshape(D + 1, m)
+        mem[lay["a_ring"]] = np.vstack([a_ring[1:], np.linalg.solve(W, added)[None, :]]).ravel()
+        # The mean applied torque over each model period (the 1 kHz law's period), complete with
+        # its last interval: what the law's payload estimator regresses on.
+        j = (int(round(mem[lay["count"]][0])) - 1) % s.model_every
+        window = applied - ff if j == 0 else mem[lay["window_sum"]] + applied - ff
+        mem[lay["window_sum"]] = window
+        if j == s.model_every - 1:
+            mem[lay["window_mean"]] = window / s.model_every
+
+    def period_torque(self, law_phi, mem) -> np.ndarray:
+        """The mean torque (phi order, feed-forward left out) over the model period that ends with
+        the current interval when it is that period's last (the law's sample instants: the
+        current interval's torque is ``law_phi`` + the latched correction, known in full), else
+        over the last complete one."""
+        lay, M = self._lay, self.settings.model_every
+        count = int(round(mem[lay["count"]][0]))
+        j_open = (count - 1) % M
+        if count < 1 or j_open != M - 1:
+            return mem[lay["window_mean"]].copy()
+        applied, _ = self.received(law_phi, mem)
+        partial = mem[lay["window_sum"]] if j_open > 0 else 0.0
+        return (partial + applied - mem[lay["ff"]]) / M
+
     def compute(self, t, plant_state, law_actuation, desired, pose, valid, memory, *, scratch=None,
                 feedforward=None):
-        """One sample: (actuation [actuator order], diagnostics, new memory).
+        """One sample t_k: (actuation [actuator order], diagnostics, new memory).
 
-        ``feedforward`` (actuator order, e.g. the nominal friction) is added to the law's torque;
-        the observer and the period torque leave it out (it cancels what the model omits)."""
+        ``law_actuation`` is the law's torque as the loop's input has it at t_k before that
+        instant's events: the one in force over [t_k-1, t_k), which closes the last interval
+        (:meth:`_close_interval`). The correction of t_k (and ``feedforward``, actuator order,
+        e.g. the nominal friction, added to the law's torque; the observer and the period torque
+        leave it out: it cancels what the model omits) is latched in the memory; the plant
+        receives clip(the law's *current* torque + them) (:meth:`received`, the ``actuation``
+        port), so a new law sample reaches it at its own instant. The returned actuation and the
+        diagnostics' ``correction``, ``actuation_total`` and ``saturated`` are those of
+        ``law_actuation`` held over [t_k, t_k+1) (the ports evaluate them at the law's current
+        torque)."""
         s = self.settings
         lay, m, n, D = self._lay, self._m, self._n, self._D
         mem = np.array(memory, dtype=float)
         xs = np.asarray(plant_state, dtype=float)
         meas = self.model.measured(xs)
+        law = self._law_phi(law_actuation)
         count = int(round(mem[lay["count"]][0]))
+        if count >= 1:
+            self._close_interval(law, mem)
         if count % s.model_every == 0:
             self._refresh_model(xs, mem, scratch)
-        law = np.empty(n)
-        law[self._actuator_phi] = np.asarray(law_actuation, dtype=float)
         ff = np.zeros(n)
         if feedforward is not None:
             ff[self._actuator_phi] = np.asarray(feedforward, dtype=float)
-        law = law + ff
         d = np.asarray(desired, dtype=float)
         L = self.sensor.latency
         u_d_then = d[:m] - L * d[m : 2 * m] + 0.5 * L * L * d[2 * m : 3 * m]
@@ -507,6 +607,7 @@ class EndpointLoop(LeafSystem):
             if len(self._harm_rate):
                 a_h, learnt = self._cancel_harmonics(meas, e_hat, mem)
                 a_cmd = a_cmd + a_h
+                mem[lay["learnt"]] = learnt  # kept or not when this interval closes
             correction[self._driven] = W @ a_cmd
         at_limit = 0.0
         phi_s = meas.phi[self._micro]
@@ -532,43 +633,19 @@ class EndpointLoop(LeafSystem):
                 wb = 2.0 * math.pi * s.barrier_bandwidth
                 pen_rate = np.where(pen != 0.0, phidot_s, 0.0)
                 correction[self._micro] += -inertia_diag[self._micro] * (wb * wb * pen + 2.0 * wb * pen_rate)
-        total = law + correction
-        applied = np.clip(total, -self.torque_limits, self.torque_limits)
-        saturated = float(np.any(applied != total))
-        if s.enabled and len(self._harm_rate):
-            # Learn only from a valid reading with the torques unclipped, and not for harmonic_time
-            # after either: the observer's estimate is then re-converging from the encoders'
-            # fallback (its transient is not the harmonic) and the applied cancellation is not
-            # the one computed.
-            hold = int(round(mem[lay["harmonic_hold"]][0]))
-            if not ok or saturated:
-                hold = int(round(s.harmonic_time / self._h))
-            elif hold > 0:
-                hold -= 1
-            else:
-                mem[lay["harmonic"]] = learnt
-            mem[lay["harmonic_hold"]] = hold
-        # Anti-windup: the observer's input is the task acceleration of what the loop really
-        # added to the law's torque (the driving joints' part, through B = W^-1).
-        added = (applied - law)[self._driven]
-        a_applied = np.linalg.solve(W, added)
-        new_ring = np.vstack([a_ring[1:], a_applied[None, :]])
         new_enc = np.vstack([u_enc[None, :], ring[: D - 1]]) if D > 1 else u_enc[None, :]
         mem[lay["x"]] = x.ravel()
-        mem[lay["a_ring"]] = new_ring.ravel()
         mem[lay["u_enc_ring"]] = new_enc.ravel()
         mem[lay["offset"]] = off
         mem[lay["count"]] = count + 1
         mem[lay["u_d"]] = d[:m]
-        # The mean applied torque over each model period (the 1 kHz law's period), complete at
-        # its last sample: what the law's payload estimator regresses on.
-        j = count % s.model_every
-        window = applied - ff if j == 0 else mem[lay["window_sum"]] + applied - ff
-        mem[lay["window_sum"]] = window
-        if j == s.model_every - 1:
-            mem[lay["window_mean"]] = window / s.model_every
+        mem[lay["correction"]] = correction
+        mem[lay["ff"]] = ff
+        mem[lay["ok"]] = 1.0 if ok else 0.0
+        applied, total = self.received(law, mem)
         diag = np.concatenate(
-            [e_meas, e_hat, edot_hat, d_hat, applied - law, applied, [at_limit], [1.0 if ok else 0.0], [saturated]]
+            [e_meas, e_hat, edot_hat, d_hat, applied - law - ff, applied, [at_limit], [1.0 if ok else 0.0],
+             [float(np.any(applied != total))]]
         )
         return applied[self._actuator_phi], diag, mem
 
@@ -608,31 +685,46 @@ class EndpointLoop(LeafSystem):
             float(self.valid_input.Eval(context)[0]),
         )
 
+    def _memory(self, context) -> np.ndarray:
+        return context.get_discrete_state(self._memory_state).value()
+
+    def _calc_actuation(self, context, output) -> None:
+        applied, _ = self.received(self._law_phi(self.law_actuation_input.Eval(context)), self._memory(context))
+        output.SetFromVector(applied[self._actuator_phi])
+
+    def _calc_diagnostics(self, context, output) -> None:
+        """The last sample's diagnostics, with what the plant receives now (the law's current torque)."""
+        diag = context.get_discrete_state(self._diagnostics_state).CopyToVector()
+        mem = self._memory(context)
+        law = self._law_phi(self.law_actuation_input.Eval(context))
+        applied, total = self.received(law, mem)
+        corr, tot, sat = self._received_slices
+        diag[corr] = applied - law - mem[self._lay["ff"]]
+        diag[tot] = applied
+        diag[sat] = float(np.any(applied != total))
+        output.SetFromVector(diag)
+
+    def _calc_period_torque(self, context, output) -> None:
+        output.SetFromVector(self.period_torque(self._law_phi(self.law_actuation_input.Eval(context)),
+                                                self._memory(context)))
+
     def _update(self, context, discrete_state) -> None:
         xs, law, d, pose, valid = self._inputs(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
-        memory = context.get_discrete_state(self._memory_state).value()
-        act, diag, mem = self.compute(context.get_time(), xs, law, d, pose, valid, memory, scratch=scratch,
-                                      feedforward=self._feedforward(context))
-        discrete_state.get_mutable_vector(self._actuation_state).SetFromVector(act)
+        memory = self._memory(context)
+        _, diag, mem = self.compute(context.get_time(), xs, law, d, pose, valid, memory, scratch=scratch,
+                                    feedforward=self._feedforward(context))
         discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
         discrete_state.get_mutable_vector(self._memory_state).SetFromVector(mem)
 
     def _initialize(self, context, discrete_state) -> None:
-        """Before the first sample the plant receives the law's torque (no correction yet)
-        and the model is evaluated at the initial encoders."""
-        xs, law, _, _, _ = self._inputs(context)
+        """Before the first sample nothing is latched (the plant receives the law's torque, no
+        correction yet) and the model is evaluated at the initial encoders."""
+        xs = self.state_input.Eval(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         mem = np.zeros(self.memory_size)
         self._refresh_model(xs, mem, scratch)
-        n = self._n
-        lawp = np.empty(n)
-        lawp[self._actuator_phi] = np.asarray(law, dtype=float)
-        applied = np.clip(lawp, -self.torque_limits, self.torque_limits)
         diag = np.zeros(sum(s for _, s in self.diagnostics_layout))
-        sl = self.diagnostics_slices()
-        diag[sl["actuation_total"]] = applied
-        diag[sl["valid"]] = 1.0
-        discrete_state.get_mutable_vector(self._actuation_state).SetFromVector(applied[self._actuator_phi])
+        diag[self.diagnostics_slices()["valid"]] = 1.0
         discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
         discrete_state.get_mutable_vector(self._memory_state).SetFromVector(mem)
