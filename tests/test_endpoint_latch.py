@@ -50,21 +50,19 @@ def model():
     return load_mechanism("parallel")
 
 
-def _held_before(law_t, t):
-    """Index of the law's sample in force just before each time t (the loggers publish before
-    the updates of their instant). The 10 kHz and 1 kHz event times are computed apart, k h and
-    j T, and at about a fifth of the law's instants k h rounds one ulp above j T (e.g. 110 x 1e-4
-    > 11 x 1e-3): the law's update then comes 2e-18 s before the loop's and the row of k h
-    already shows the law's new sample, over that sliver."""
-    return np.searchsorted(law_t, t, side="left") - 1
+def _held_over(law_t, t):
+    """Index of the law's sample in force over each interval [t_i-1, t_i) (at its middle: the
+    1 kHz and 10 kHz event times are computed apart, j T and k h, and at about a fifth of the
+    law's instants k h rounds an ulp above j T, e.g. 110 x 1e-4 > 11 x 1e-3)."""
+    return np.searchsorted(law_t, 0.5 * (t[1:] + t[:-1]), side="right") - 1
 
 
 def test_the_law_sample_reaches_the_plant_at_its_instant_through_both_loops(rigid_log):
     """Row i of the loop's log (published at t_i, before that instant's updates) is the torque
-    the plant receives just before t_i, over [t_i-1, t_i). Less the two loops' corrections
-    (latched at t_i-1) it is the law's sample in force there, from the first interval [0, 0.1 ms)
-    on. Exact up to the rounding of clip(law + c) - c (a few ulps of the ~130 N m peak torque:
-    1e-12 of it)."""
+    the plant received over [t_i-1, t_i). Less the two loops' corrections (latched at t_i-1) it
+    is the law's sample in force there, from the first interval [0, 0.1 ms) on: the law's
+    sample of t_k over [t_k, t_k + 1 ms). Exact up to the rounding of clip(law + c) - c (a few
+    ulps of the ~130 N m peak torque: 1e-12 of it)."""
     s, log = rigid_log
     n = s.models()[0].n_phi
     t = np.asarray(log["endpoint_t"])
@@ -75,41 +73,30 @@ def test_the_law_sample_reaches_the_plant_at_its_instant_through_both_loops(rigi
     law_t, law = np.asarray(log["t"]), np.asarray(log["torque"])  # the law's samples, unclipped (phi order)
     np.testing.assert_allclose(t[:5], h * np.arange(5), rtol=0, atol=1e-15)
     np.testing.assert_allclose(law_t[:3], period * np.arange(3), rtol=0, atol=1e-15)
-    rows = np.arange(1, t.size)
-    held = _held_before(law_t, t[rows])
-    # The held sample is the one of the interval's start but for the sliver rows (above).
-    start = np.floor(t[rows - 1] / period + 0.5 * h / period).astype(int)
-    assert np.all((held == start) | ((held == start + 1) & (law_t[np.minimum(held, law_t.size - 1)] - t[rows] < 0)
-                                     & (t[rows] - law_t[np.minimum(held, law_t.size - 1)] < 1e-15)))
+    held = _held_over(law_t, t)
+    np.testing.assert_array_equal(held[: 3 * 10], np.repeat(np.arange(3), 10))  # ten rows per law sample
     scale = float(np.abs(law).max())
-    np.testing.assert_allclose(received[rows] - loops[rows], law[held], rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(received[1:] - loops[1:], law[held], rtol=0, atol=1e-12 * scale)
     # The first 0.1 ms is no longer torque-free: the plant gets the law's first sample (over
     # 100 N m on the macro joints), not 0.
     assert np.abs(received[1] - loops[1]).max() > 100.0
-    assert np.abs(received[1] - loops[1] - law[0]).max() <= 1e-12 * scale
+    # Some law instants were computed an ulp before the loop's (the check covered them).
+    k = np.arange(10, t.size, 10)
+    assert np.any(t[k] > law_t[k // 10])
 
 
 def test_on_the_rigid_plant_nothing_of_the_law_torque_is_lost(rigid_log):
     """The disturbed Theorem 1's latch_and_clip term (the law's held torque less what of it the
     plant received; it was the law's step over 0.2 ms of every hold, over 100 N m on the first
-    interval) is rounding alone on the rigid plant without clipping, but on the sliver rows
-    (:func:`_held_before`), where the logged torque is the law's next sample: there it is that
-    step, which is what the logger saw for 2e-18 s."""
+    interval) is rounding alone on the rigid plant without clipping."""
     from mami_drake.verification.disturbed_theorem1 import PARTS, logged_disturbance
 
     s, log = rigid_log
     d = logged_disturbance(log, s)
     parts = dict(zip([p for p in PARTS if p != "position"], np.moveaxis(d["thm_part_torque"], 1, 0), strict=True))
-    latch = parts["latch_and_clip"]
-    t, law_t, law = np.asarray(log["endpoint_t"]), np.asarray(log["t"]), np.asarray(log["torque"])
-    mid = np.searchsorted(law_t, 0.5 * (t[1:] + t[:-1]), side="right") - 1  # the theorem's held sample
-    end = _held_before(law_t, t[1:])
-    scale = float(np.abs(law).max())
-    sliver = end != mid
-    assert 0 < sliver.sum() < 0.3 * law_t.size
+    scale = float(np.abs(log["torque"]).max())
     # float32 storage of the per-part torques: 6e-8 of their size; 1e-6 leaves room.
-    assert np.abs(latch[~sliver]).max() <= 1e-6 * scale
-    np.testing.assert_allclose(latch[sliver], (law[end] - law[mid])[sliver], rtol=0, atol=1e-6 * scale)
+    assert np.abs(parts["latch_and_clip"]).max() <= 1e-6 * scale
 
 
 # ------------------------------------------------------------------ the loop's bookkeeping, sample by sample

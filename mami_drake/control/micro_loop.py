@@ -411,12 +411,19 @@ class EndpointLoop(LeafSystem):
         self.feedforward_input = self.DeclareVectorInputPort("feedforward", n)
         self._diagnostics_state = self.DeclareDiscreteState(size)
         self._memory_state = self.DeclareDiscreteState(at)
+        # The law's torque at the middle of each interval (and how many intervals have had it):
+        # what the plant received over the interval. The 1 kHz and 10 kHz event times are
+        # computed apart (j T and k h) and at about a fifth of the law's instants k h rounds an
+        # ulp above j T, so at t_k the input may already show the law's next sample, received
+        # for 2e-18 s only; at the middle it is unambiguous.
+        self._law_mid_state = self.DeclareDiscreteState(n + 1)
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
             {self.nothing_ticket()},
         )
         self.DeclarePeriodicDiscreteUpdateEvent(h, float(offset), weak(self._update))
+        self.DeclarePeriodicDiscreteUpdateEvent(h, float(offset) + 0.5 * h, weak(self._sample_law_mid))
         self.DeclareInitializationDiscreteUpdateEvent(weak(self._initialize))
         # The outputs are the law's current torque plus what the loop latched at its last sample:
         # feedthrough of ``law_actuation`` alone (its source is the law's held state, so a new law
@@ -424,12 +431,14 @@ class EndpointLoop(LeafSystem):
         law_ticket = self.input_port_ticket(self.law_actuation_input.get_index())
         mem_ticket = self.discrete_state_ticket(self._memory_state)
         diag_ticket = self.discrete_state_ticket(self._diagnostics_state)
+        mid_ticket = self.discrete_state_ticket(self._law_mid_state)
         self.actuation_output = self.DeclareVectorOutputPort(
             "actuation", BasicVector(n), weak(self._calc_actuation), {law_ticket, mem_ticket})
         self.diagnostics_output = self.DeclareVectorOutputPort(
-            "diagnostics", BasicVector(size), weak(self._calc_diagnostics), {law_ticket, mem_ticket, diag_ticket})
+            "diagnostics", BasicVector(size), weak(self._calc_diagnostics),
+            {law_ticket, mem_ticket, diag_ticket, mid_ticket})
         self.period_torque_output = self.DeclareVectorOutputPort(
-            "period_torque", BasicVector(n), weak(self._calc_period_torque), {law_ticket, mem_ticket})
+            "period_torque", BasicVector(n), weak(self._calc_period_torque), {law_ticket, mem_ticket, mid_ticket})
         sl = self.diagnostics_slices()
         self._received_slices = (sl["correction"], sl["actuation_total"], sl["saturated"])
 
@@ -533,7 +542,7 @@ class EndpointLoop(LeafSystem):
         return (partial + applied - mem[lay["ff"]]) / M
 
     def compute(self, t, plant_state, law_actuation, desired, pose, valid, memory, *, scratch=None,
-                feedforward=None):
+                feedforward=None, law_interval=None):
         """One sample t_k: (actuation [actuator order], diagnostics, new memory).
 
         ``law_actuation`` is the law's torque as the loop's input has it at t_k before that
@@ -545,7 +554,8 @@ class EndpointLoop(LeafSystem):
         port), so a new law sample reaches it at its own instant. The returned actuation and the
         diagnostics' ``correction``, ``actuation_total`` and ``saturated`` are those of
         ``law_actuation`` held over [t_k, t_k+1) (the ports evaluate them at the law's current
-        torque)."""
+        torque). ``law_interval`` (actuator order): the law's torque over [t_k-1, t_k) when it
+        is not ``law_actuation`` (the system passes its mid-interval sample); None: it is."""
         s = self.settings
         lay, m, n, D = self._lay, self._m, self._n, self._D
         mem = np.array(memory, dtype=float)
@@ -554,7 +564,7 @@ class EndpointLoop(LeafSystem):
         law = self._law_phi(law_actuation)
         count = int(round(mem[lay["count"]][0]))
         if count >= 1:
-            self._close_interval(law, mem)
+            self._close_interval(law if law_interval is None else self._law_phi(law_interval), mem)
         if count % s.model_every == 0:
             self._refresh_model(xs, mem, scratch)
         ff = np.zeros(n)
@@ -692,11 +702,24 @@ class EndpointLoop(LeafSystem):
         applied, _ = self.received(self._law_phi(self.law_actuation_input.Eval(context)), self._memory(context))
         output.SetFromVector(applied[self._actuator_phi])
 
+    def _interval_law(self, context, mem) -> np.ndarray:
+        """The law's torque (phi order) over the current interval: its mid-interval sample once
+        taken, else the input now."""
+        mid = context.get_discrete_state(self._law_mid_state).value()
+        if int(round(mid[-1])) == int(round(mem[self._lay["count"]][0])) >= 1:
+            return self._law_phi(mid[:-1])
+        return self._law_phi(self.law_actuation_input.Eval(context))
+
+    def _sample_law_mid(self, context, discrete_state) -> None:
+        v = discrete_state.get_mutable_vector(self._law_mid_state)
+        v.SetFromVector(np.concatenate([self.law_actuation_input.Eval(context),
+                                        [self._memory(context)[self._lay["count"]][0]]]))
+
     def _calc_diagnostics(self, context, output) -> None:
-        """The last sample's diagnostics, with what the plant receives now (the law's current torque)."""
+        """The last sample's diagnostics, with what the plant receives over the current interval."""
         diag = context.get_discrete_state(self._diagnostics_state).CopyToVector()
         mem = self._memory(context)
-        law = self._law_phi(self.law_actuation_input.Eval(context))
+        law = self._interval_law(context, mem)
         applied, total = self.received(law, mem)
         corr, tot, sat = self._received_slices
         diag[corr] = applied - law - mem[self._lay["ff"]]
@@ -705,15 +728,18 @@ class EndpointLoop(LeafSystem):
         output.SetFromVector(diag)
 
     def _calc_period_torque(self, context, output) -> None:
-        output.SetFromVector(self.period_torque(self._law_phi(self.law_actuation_input.Eval(context)),
-                                                self._memory(context)))
+        mem = self._memory(context)
+        output.SetFromVector(self.period_torque(self._interval_law(context, mem), mem))
 
     def _update(self, context, discrete_state) -> None:
         xs, law, d, pose, valid = self._inputs(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         memory = self._memory(context)
+        mid = context.get_discrete_state(self._law_mid_state).value()
+        count = int(round(memory[self._lay["count"]][0]))
+        interval = mid[:-1] if count >= 1 and int(round(mid[-1])) == count else None
         _, diag, mem = self.compute(context.get_time(), xs, law, d, pose, valid, memory, scratch=scratch,
-                                    feedforward=self._feedforward(context))
+                                    feedforward=self._feedforward(context), law_interval=interval)
         discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
         discrete_state.get_mutable_vector(self._memory_state).SetFromVector(mem)
 
