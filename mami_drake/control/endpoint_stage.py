@@ -143,6 +143,7 @@ def add_endpoint_stage(builder, stage: EndpointStage, *, scenario, controller, d
             builder.Connect(sensor.pose_output, first.pose_input)
             builder.Connect(sensor.valid_output, first.valid_input)
             law_port = first.actuation_output
+            builder.Connect(first.interval_actuation_output, loop.law_interval_input)
             loggers["centering"] = LogVectorOutput(first.diagnostics_output, builder, period)
         builder.Connect(law_port, loop.law_actuation_input)
         builder.Connect(desired_port, loop.desired_input)

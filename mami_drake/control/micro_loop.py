@@ -30,9 +30,10 @@ hold that starts at t_k. So only the correction (and the feed-forward) is latche
 ``law_actuation`` alone, and a new law sample reaches the plant at its own instant through any
 number of loops. What depends on the torque the plant received over [t_k-1, t_k) (the
 anti-windup's applied acceleration, the model period's mean torque, the clipping that gates
-the harmonics' learning) is taken when that interval closes, at t_k, from the law's torque in
-force over it (the input before the events of t_k) and what was latched at t_k-1: exact
-whether or not the law changed at t_k-1. The sensor's latency L (below) is physical and stays.
+the harmonics' learning) is taken when that interval closes, at t_k, from the torque before the
+loop in force over it and what was latched at t_k-1: exact whether or not the law changed at
+t_k-1, and whatever the rounding of the event times (``law_interval``, :meth:`EndpointLoop._interval_input`).
+The sensor's latency L (below) is physical and stays.
 
 Per sample t_k (period h, from :class:`EndpointLoopSettings`):
 
@@ -280,8 +281,10 @@ class EndpointLoop(LeafSystem):
         - pose
         - valid
         - feedforward (optional)
+        - law_interval (optional)
         output_ports:
         - actuation
+        - interval_actuation
         - diagnostics
         - period_torque
 
@@ -293,11 +296,17 @@ class EndpointLoop(LeafSystem):
     - ``feedforward`` (n_phi, actuator order; unconnected: none): added to the law's torque
       (the nominal friction and rotor-inertia feed-forward of
       :class:`~mami_drake.control.macro_compensation.MacroCompensation`).
+    - ``law_interval`` (n_phi, actuator order; unconnected: derived from ``law_actuation``, which
+      must then be the 1 kHz law's): the torque before this loop over the current interval, from
+      the loop before it (its ``interval_actuation``).
     - ``actuation`` (n_phi): clip(the law's current torque + the correction and feed-forward
       latched at the last sample) to the torque limits, actuator order (feedthrough of
       ``law_actuation`` only: the law's new sample reaches the plant at its instant).
+    - ``interval_actuation`` (n_phi): the same over the current interval [t_k-1, t_k), free of
+      the event times' rounding (:meth:`_interval_input`): what a loop after this one accounts.
     - ``diagnostics``: :data:`DIAGNOSTICS` of the last sample; ``correction``,
-      ``actuation_total`` and ``saturated`` are those of the torque the plant receives now.
+      ``actuation_total`` and ``saturated`` are those of the torque the plant receives over the
+      current interval.
     - ``period_torque`` (n_phi, phi order): the mean torque the plant received (feed-forward
       left out) over a model period (``model_period``, the 1 kHz law's period): the one that
       ends with the current interval at the law's instants, else the last complete one. The
@@ -395,6 +404,7 @@ class EndpointLoop(LeafSystem):
             ("u_d", m), ("window_sum", n), ("window_mean", n), ("a_filter", 2 * m),
             ("harmonic", 2 * m * len(settings.harmonics)), ("harmonic_hold", 1),
             ("learnt", 2 * m * len(settings.harmonics)), ("ok", 1), ("correction", n), ("ff", n),
+            ("law_seen", n),
         ):
             lay[name] = slice(at, at + size)
             at += size
@@ -409,21 +419,15 @@ class EndpointLoop(LeafSystem):
         self.pose_input = self.DeclareVectorInputPort("pose", m)
         self.valid_input = self.DeclareVectorInputPort("valid", 1)
         self.feedforward_input = self.DeclareVectorInputPort("feedforward", n)
+        self.law_interval_input = self.DeclareVectorInputPort("law_interval", n)
         self._diagnostics_state = self.DeclareDiscreteState(size)
         self._memory_state = self.DeclareDiscreteState(at)
-        # The law's torque at the middle of each interval (and how many intervals have had it):
-        # what the plant received over the interval. The 1 kHz and 10 kHz event times are
-        # computed apart (j T and k h) and at about a fifth of the law's instants k h rounds an
-        # ulp above j T, so at t_k the input may already show the law's next sample, received
-        # for 2e-18 s only; at the middle it is unambiguous.
-        self._law_mid_state = self.DeclareDiscreteState(n + 1)
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
             {self.nothing_ticket()},
         )
         self.DeclarePeriodicDiscreteUpdateEvent(h, float(offset), weak(self._update))
-        self.DeclarePeriodicDiscreteUpdateEvent(h, float(offset) + 0.5 * h, weak(self._sample_law_mid))
         self.DeclareInitializationDiscreteUpdateEvent(weak(self._initialize))
         # The outputs are the law's current torque plus what the loop latched at its last sample:
         # feedthrough of ``law_actuation`` alone (its source is the law's held state, so a new law
@@ -431,14 +435,16 @@ class EndpointLoop(LeafSystem):
         law_ticket = self.input_port_ticket(self.law_actuation_input.get_index())
         mem_ticket = self.discrete_state_ticket(self._memory_state)
         diag_ticket = self.discrete_state_ticket(self._diagnostics_state)
-        mid_ticket = self.discrete_state_ticket(self._law_mid_state)
+        interval_ticket = self.input_port_ticket(self.law_interval_input.get_index())
+        tickets = {law_ticket, interval_ticket, mem_ticket}
         self.actuation_output = self.DeclareVectorOutputPort(
             "actuation", BasicVector(n), weak(self._calc_actuation), {law_ticket, mem_ticket})
+        self.interval_actuation_output = self.DeclareVectorOutputPort(
+            "interval_actuation", BasicVector(n), weak(self._calc_interval_actuation), tickets)
         self.diagnostics_output = self.DeclareVectorOutputPort(
-            "diagnostics", BasicVector(size), weak(self._calc_diagnostics),
-            {law_ticket, mem_ticket, diag_ticket, mid_ticket})
+            "diagnostics", BasicVector(size), weak(self._calc_diagnostics), tickets | {diag_ticket})
         self.period_torque_output = self.DeclareVectorOutputPort(
-            "period_torque", BasicVector(n), weak(self._calc_period_torque), {law_ticket, mem_ticket, mid_ticket})
+            "period_torque", BasicVector(n), weak(self._calc_period_torque), tickets)
         sl = self.diagnostics_slices()
         self._received_slices = (sl["correction"], sl["actuation_total"], sl["saturated"])
 
@@ -555,7 +561,7 @@ class EndpointLoop(LeafSystem):
         diagnostics' ``correction``, ``actuation_total`` and ``saturated`` are those of
         ``law_actuation`` held over [t_k, t_k+1) (the ports evaluate them at the law's current
         torque). ``law_interval`` (actuator order): the law's torque over [t_k-1, t_k) when it
-        is not ``law_actuation`` (the system passes its mid-interval sample); None: it is."""
+        is not ``law_actuation`` (the system passes :meth:`_interval_input`); None: it is."""
         s = self.settings
         lay, m, n, D = self._lay, self._m, self._n, self._D
         mem = np.array(memory, dtype=float)
@@ -652,6 +658,7 @@ class EndpointLoop(LeafSystem):
         mem[lay["correction"]] = correction
         mem[lay["ff"]] = ff
         mem[lay["ok"]] = 1.0 if ok else 0.0
+        mem[lay["law_seen"]] = law
         applied, total = self.received(law, mem)
         diag = np.concatenate(
             [e_meas, e_hat, edot_hat, d_hat, applied - law - ff, applied, [at_limit], [1.0 if ok else 0.0],
@@ -702,18 +709,30 @@ class EndpointLoop(LeafSystem):
         applied, _ = self.received(self._law_phi(self.law_actuation_input.Eval(context)), self._memory(context))
         output.SetFromVector(applied[self._actuator_phi])
 
-    def _interval_law(self, context, mem) -> np.ndarray:
-        """The law's torque (phi order) over the current interval: its mid-interval sample once
-        taken, else the input now."""
-        mid = context.get_discrete_state(self._law_mid_state).value()
-        if int(round(mid[-1])) == int(round(mem[self._lay["count"]][0])) >= 1:
-            return self._law_phi(mid[:-1])
-        return self._law_phi(self.law_actuation_input.Eval(context))
+    def _interval_input(self, context, mem):
+        """The torque before this loop (actuator order) over the current interval [t_k-1, t_k),
+        unambiguous at its end: the 1 kHz and 10 kHz event times are computed apart (j T and
+        k h) and at about a fifth of the law's instants k h rounds an ulp above j T, so at t_k
+        the law's output may already show its next sample (received for 2e-18 s only). From
+        ``law_interval`` when connected (the loop before this one's ``interval_actuation``);
+        else ``law_actuation`` is the law's, which changes at its instants only: over an
+        interval that starts at one (count % model_every == 0) its value now, over any other
+        the value read at the interval's start."""
+        if self.law_interval_input.HasValue(context):
+            return self.law_interval_input.Eval(context)
+        lay = self._lay
+        count = int(round(mem[lay["count"]][0]))
+        if count >= 1 and (count - 1) % self.settings.model_every != 0:
+            return mem[lay["law_seen"]][self._actuator_phi]
+        return self.law_actuation_input.Eval(context)
 
-    def _sample_law_mid(self, context, discrete_state) -> None:
-        v = discrete_state.get_mutable_vector(self._law_mid_state)
-        v.SetFromVector(np.concatenate([self.law_actuation_input.Eval(context),
-                                        [self._memory(context)[self._lay["count"]][0]]]))
+    def _interval_law(self, context, mem) -> np.ndarray:
+        return self._law_phi(self._interval_input(context, mem))
+
+    def _calc_interval_actuation(self, context, output) -> None:
+        mem = self._memory(context)
+        applied, _ = self.received(self._interval_law(context, mem), mem)
+        output.SetFromVector(applied[self._actuator_phi])
 
     def _calc_diagnostics(self, context, output) -> None:
         """The last sample's diagnostics, with what the plant receives over the current interval."""
@@ -735,9 +754,7 @@ class EndpointLoop(LeafSystem):
         xs, law, d, pose, valid = self._inputs(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         memory = self._memory(context)
-        mid = context.get_discrete_state(self._law_mid_state).value()
-        count = int(round(memory[self._lay["count"]][0]))
-        interval = mid[:-1] if count >= 1 and int(round(mid[-1])) == count else None
+        interval = self._interval_input(context, memory)
         _, diag, mem = self.compute(context.get_time(), xs, law, d, pose, valid, memory, scratch=scratch,
                                     feedforward=self._feedforward(context), law_interval=interval)
         discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
