@@ -57,10 +57,11 @@ PARTS = ("rotor", "friction", "deflection_and_rest", "endpoint_loop", "centering
   reading, not at the link), the gears' damping and transmission error, the current loop's lag,
   a welded joint's reaction, and the integration and differencing error;
 X
-- ``latch_and_clip``: the law's held torque less what of it reached the plant: through the
-  10 kHz loop a new law torque reaches the plant two loop samples (0.2 ms) after the law's
-  sample, and none over the run's first 0.1 ms (measured on the rigid plant); and the loop's
-  clipping of the sum at the torque limits;
+- ``latch_and_clip``: the law's held torque less what of it reached the plant: the loops'
+  clipping of the sum at the torque limits, and any delay of the law's torque on its way through
+  the 10 kHz loops (none since the loops pass the law's current torque through: rounding alone on
+  the rigid plant, tests/test_endpoint_latch.py; before that fix it reached the plant two loop
+  samples, 0.2 ms, late, and not at all over the run's first 0.1 ms);
 - ``hold``: the law's held torque less its continuous-time counterpart (the law's samples
   interpolated linearly, placed at the middle of the hold when the law compensates it);
 - ``payload_uncovered``: the payload the robust term does not cover. The adaptive law's robust
