@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from mami_drake.control.endpoint_sensor import EndpointSensorSettings
-from mami_drake.control.micro_loop import DIAGNOSTICS, EndpointLoop, EndpointLoopSettings
+from mami_drake.control.micro_loop import EndpointLoop, EndpointLoopSettings, diagnostics_slices
 from mami_drake.mechanisms import load_mechanism
 from mami_drake.simulation import Scenario
 from mami_drake.studies.microstage import CENTERING_BANDWIDTH, centering_loop
@@ -23,13 +23,7 @@ DURATION = 0.02  # 20 law samples, 200 loop samples: enough to see every hold st
 
 
 def _column(diag, name, n):
-    at = 0
-    for field, size in DIAGNOSTICS:
-        size = n if size is None else size
-        if field == name:
-            return np.asarray(diag)[:, at:at + size]
-        at += size
-    raise KeyError(name)
+    return np.asarray(diag)[:, diagnostics_slices(n)[name]]
 
 
 @pytest.fixture(scope="module")

@@ -215,36 +215,30 @@ class MacroCompensation(LeafSystem):
 
     def desired_acceleration(self, xs, desired, scratch=None) -> np.ndarray:
         """phiddot_d = G~^-1 ((u_d_ddot, u_d_ddot) - H~ phidot) at the encoder state ``xs`` (phi order)."""
-        model, m = self.model, self._m
+        m = self._m
         u_dd = np.asarray(desired, dtype=float)[2 * m : 3 * m]
+        Gt, H = self._model_at(xs, scratch, "G_tilde", "H_tilde_phidot")
+        return np.linalg.solve(Gt, np.concatenate([u_dd, u_dd]) - H)
+
+    def _model_at(self, xs, scratch, *names) -> tuple:
+        """The controller's model step at the encoder state ``xs``: the named quantities (the
+        compiled kernel's step, or the mechanism's Python step where it has none or it fails)."""
+        model = self.model
         meas = model.measured(xs)
-        Gt = H = None
         if self._kin is not None:
             hint = self._kin.hint_from_positions(xs[: model.num_positions])
             out = self._kin.step(meas.phi, meas.phidot, hint)
             if out["status"] == 0:
-                Gt, H = out["G_tilde"], out["H_tilde_phidot"]
-        if Gt is None:
-            step = model.step(meas.phi, meas.phidot, meas.hint, scratch=scratch)
-            Gt, H = step.G_tilde, step.H_tilde_phidot
-        return np.linalg.solve(Gt, np.concatenate([u_dd, u_dd]) - H)
+                return tuple(out[k] for k in names)
+        step = model.step(meas.phi, meas.phidot, meas.hint, scratch=scratch)
+        return tuple(getattr(step, k) for k in names)
 
     def commanded_acceleration(self, xs, law_actuation, scratch=None) -> np.ndarray:
         """a = I*^-1 (T_law - N) at the encoder state ``xs`` on the controller's model (phi order;
         ``law_actuation`` in actuator order): the joint acceleration the law's torque asks for."""
-        model = self.model
         tau = np.zeros(self._n)
         tau[self._actuator_phi] = np.asarray(law_actuation, dtype=float)
-        meas = model.measured(xs)
-        inertia = bias = None
-        if self._kin is not None:
-            hint = self._kin.hint_from_positions(xs[: model.num_positions])
-            out = self._kin.step(meas.phi, meas.phidot, hint)
-            if out["status"] == 0:
-                inertia, bias = out["inertia"], out["bias"]
-        if inertia is None:
-            step = model.step(meas.phi, meas.phidot, meas.hint, scratch=scratch)
-            inertia, bias = step.inertia, step.bias
+        inertia, bias = self._model_at(xs, scratch, "inertia", "bias")
         return np.linalg.solve(inertia, tau - bias)
 
     def rotor_torque(self, xs, desired, scratch=None, law_actuation=None) -> np.ndarray:

@@ -101,7 +101,7 @@ from mami_drake.control.callbacks import weak
 from mami_drake.control.endpoint_sensor import EndpointSensorSettings, PoseKinematics
 from mami_drake.mechanisms.base import PLANAR_TASK_DIM, MacroMicroMechanism
 
-__all__ = ["EndpointLoop", "EndpointLoopSettings", "observer_gain", "DIAGNOSTICS"]
+__all__ = ["EndpointLoop", "EndpointLoopSettings", "observer_gain", "DIAGNOSTICS", "diagnostics_slices"]
 
 JOINT_GROUPS = ("micro", "macro")
 
@@ -266,6 +266,17 @@ DIAGNOSTICS = (
     ("saturated", 1),
 )
 """The loop's diagnostics vector, in order (None: n_phi entries)."""
+
+
+def diagnostics_slices(n_phi: int) -> dict[str, slice]:
+    """Where each of :data:`DIAGNOSTICS` lies in the loop's diagnostics vector (and in a logged
+    row of it) for a mechanism of ``n_phi`` joints."""
+    out, at = {}, 0
+    for name, size in DIAGNOSTICS:
+        size = n_phi if size is None else size
+        out[name] = slice(at, at + size)
+        at += size
+    return out
 
 
 class EndpointLoop(LeafSystem):
@@ -450,11 +461,7 @@ class EndpointLoop(LeafSystem):
 
     # ------------------------------------------------------------------ layout helpers
     def diagnostics_slices(self) -> dict[str, slice]:
-        out, at = {}, 0
-        for name, size in self.diagnostics_layout:
-            out[name] = slice(at, at + size)
-            at += size
-        return out
+        return diagnostics_slices(self._n)
 
     def _refresh_model(self, xs, mem, scratch) -> None:
         """u_ref, phi_ref, G_ref, W and the joints' inertia diagonal at the encoders."""

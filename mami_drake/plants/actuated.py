@@ -71,21 +71,15 @@ import numpy as np
 from pydrake.systems.framework import BasicVector
 
 from mami_drake.mechanisms.base import MacroMicroMechanism, as_vector
-from mami_drake.plants.actuation_kernel import (  # noqa: F401 (the gear's parts: re-exported for the SAP plant)
+from mami_drake.plants.actuation_kernel import (
     P_B,
     P_D1,
     P_D2,
     P_DAMP,
-    P_FC,
-    P_FS,
     P_K1,
     P_K2,
     P_K3,
     P_N,
-    P_VISC,
-    P_VREG,
-    P_VS,
-    _friction_torque,
     _stiffness_torque,
     _transmission_error,
     actuated_plant_derivative,

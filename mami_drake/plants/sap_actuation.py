@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 
-from mami_drake.plants.actuated import (
+from mami_drake.plants.actuation_kernel import (  # the gear's parts, one text with the exact plant's
     P_D1,
     P_D2,
     P_DAMP,

@@ -157,7 +157,7 @@ def run_case(case: MicrostageCase) -> CaseResult:
 
 def _collect(run_log: dict, case: MicrostageCase) -> dict:
     """The study's arrays from a pipeline log (its ``endpoint_*`` rows at the sensor's period)."""
-    from mami_drake.control.micro_loop import DIAGNOSTICS
+    from mami_drake.control.micro_loop import diagnostics_slices
 
     model = case.scenario.models()[0]
     m = model.task_dim
@@ -181,12 +181,9 @@ def _collect(run_log: dict, case: MicrostageCase) -> dict:
         log["phi_encoders"] = np.array([model.measured(x).phi for x in enc])
     if "endpoint_loop" in run_log:
         diag = run_log["endpoint_loop"][keep]
-        at = 0
-        for name, size in DIAGNOSTICS:
-            size = n if size is None else size
-            col = diag[:, at:at + size]
-            log[f"loop_{name}"] = col[:, 0] if size == 1 else col
-            at += size
+        for name, at in diagnostics_slices(n).items():
+            col = diag[:, at]
+            log[f"loop_{name}"] = col[:, 0] if col.shape[1] == 1 else col
         f = case.loop.stroke_fraction
         nm = model.n_macro
         lo, hi, s0 = (np.asarray(v, dtype=float)[nm:] for v in (model.phi_lower, model.phi_upper, model.phi0))

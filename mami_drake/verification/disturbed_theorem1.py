@@ -350,16 +350,12 @@ def logged_disturbance(run_log, scenario, *, plant_actuation=None, nominal=None)
     received = loops = None
     n = model.n_phi
     if "endpoint_loop" in run_log:
-        from mami_drake.control.micro_loop import DIAGNOSTICS
+        from mami_drake.control.micro_loop import diagnostics_slices
+
+        where = diagnostics_slices(n)
 
         def column(diag, name):
-            at = 0
-            for field, size in DIAGNOSTICS:
-                size = n if size is None else size
-                if field == name:
-                    return np.asarray(diag)[:, at:at + size]
-                at += size
-            raise KeyError(name)
+            return np.asarray(diag)[:, where[name]]
 
         received = column(run_log["endpoint_loop"], "actuation_total")
         loops = {"endpoint_loop": column(run_log["endpoint_loop"], "correction")}
