@@ -276,3 +276,5 @@ def test_the_disturbance_observer_takes_up_a_stuck_joints_missing_torque(industr
         assert off._z is None and off.num_discrete_state_groups() == 0
     with pytest.raises(ValueError, match="observer_ratio"):
         MacroCompensation(model=model, actuation=scara_actuation, rotor_feedback=True, observer_ratio=1.5)
+    with pytest.raises(ValueError, match="observer_ratio needs rotor_feedback"):  # not silently off
+        MacroCompensation(model=model, actuation=scara_actuation, observer_ratio=0.25)

@@ -162,7 +162,10 @@ class MacroCompensation(LeafSystem):
         self._obs = []
         self._g = np.zeros(n)
         self._J = np.zeros(n)
-        if observer_ratio is not None and self.rotor_feedback:
+        if observer_ratio is not None and not self.rotor_feedback:
+            raise ValueError("MacroCompensation observer_ratio needs rotor_feedback=True (the observer's "
+                             "model is the law's commanded acceleration)")
+        if observer_ratio is not None:
             if not (0.0 < float(observer_ratio) < 1.0):
                 raise ValueError(f"MacroCompensation observer_ratio must be in (0, 1) or None, got {observer_ratio!r}")
             if not (float(period) > 0.0):
