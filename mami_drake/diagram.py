@@ -29,7 +29,7 @@ from mami_drake.mechanisms import ClosureError, ClosureSolution
 from mami_drake.scenario import Scenario
 from mami_drake.trajectories import PaperTrajectory
 
-__all__ = ["BuiltDiagram", "build_diagram", "initial_closure", "initial_phi"]
+__all__ = ["BuiltDiagram", "build_diagram", "initial_closure", "initial_phi", "initial_state"]
 
 
 def initial_closure(scenario: Scenario, model) -> ClosureSolution:
@@ -41,6 +41,13 @@ def initial_closure(scenario: Scenario, model) -> ClosureSolution:
     except ClosureError as exc:
         where = f"the initial offset {tuple(scenario.motion.initial_offset)} is outside the workspace: "
         raise exc.prefixed(where) from exc
+
+
+def initial_state(scenario: Scenario, model) -> np.ndarray:
+    """The plant's full state (q, v) at t = 0 in the model's order (see :func:`initial_closure`):
+    the assembled configuration at rest, what the encoders of a plant at rest read."""
+    sol = initial_closure(scenario, model)
+    return np.concatenate([np.asarray(sol.q, dtype=float), np.zeros(model.num_velocities)])
 
 
 def initial_phi(scenario: Scenario, model) -> np.ndarray:
@@ -60,7 +67,8 @@ class BuiltDiagram:
     """The controller: :class:`~mami_drake.control.sampled.SampledMamiController` (the sampled
     wiring) or the feedthrough :class:`~mami_drake.control.system.MamiController`."""
     trajectory: object
-    """The desired motion's source (PaperTrajectorySource or PaperTrajectory)."""
+    """The desired motion's source (the reference wiring's PaperTrajectory); None in the sampled
+    wiring, where the source sits inside the controller (``controller_system``)."""
     loggers: dict
     """"desired", "state", "diagnostics" -> its VectorLogSink (one sample per control period)."""
     controller_model: object
@@ -90,6 +98,9 @@ class BuiltDiagram:
     compliant transmissions, else the plant's ``state`` (plants/actuated.py)."""
     motor_logger: object = None
     """The logger of the exact actuated plant's motor sides (plants/actuated.py), else None."""
+    controller_system: object = None
+    """The sampled wiring's whole controller (:class:`~mami_drake.controller.MamiControllerDiagram`),
+    else None."""
     endpoint: object = None
     """The end-point stage's parts (:class:`~mami_drake.control.endpoint_stage.EndpointParts`)
     when build_diagram was given one, else None."""
@@ -121,7 +132,7 @@ def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat, end
 
         if endpoint is not None and (endpoint.plant_actuation is not None or endpoint.locked_group is not None):
             raise ValueError("an end-point stage's plant_actuation and locked_group change the exact plant only "
-                             f"(plant {s.plant!r})")
+                             f"(plant.kind {s.plant.kind!r})")
 
         # The mechanism's MultibodyPlant; with a non-ideal actuation (plants/sap_actuation.py) its
         # rotors and the actuation system, whose ports are in the mechanism's layout.
@@ -137,12 +148,17 @@ def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat, end
         # The run's initial configuration is the plant's default state too (a context reset
         # to defaults, e.g. by SetRandomContext, starts there). ReducedPlant with ideal
         # actuators, ActuatedPlant with the run's actuation (plants/actuated.py).
-        plant_options = {}
-        if endpoint is not None:
-            from mami_drake.mechanisms.base import joint_group
+        from mami_drake.mechanisms.base import joint_group
 
-            plant_options = {"actuation": endpoint.plant_actuation, "locked_joints": () if endpoint.locked_group is None
-                             else joint_group(plant_model, endpoint.locked_group)}
+        welded = s.plant.welded  # plant.welded, or a study's stage's own lock
+        plant_actuation = None
+        if endpoint is not None:
+            welded = endpoint.locked_group if endpoint.locked_group is not None else welded
+            plant_actuation = endpoint.plant_actuation
+        plant_options = {}
+        if welded is not None or plant_actuation is not None:
+            plant_options = {"actuation": plant_actuation,
+                             "locked_joints": () if welded is None else joint_group(plant_model, welded)}
         exact = builder.AddSystem(make_exact_plant(s, plant_model, initial_phi(s, controller_model), **plant_options))
         exact.set_name("exact_plant")
         plant = exact
@@ -309,42 +325,37 @@ def _finish_diagram(builder, s: Scenario, logged_ports, period, limits, parts: _
 
 
 def _build_sampled_diagram(s: Scenario, *, meshcat=None, endpoint=None) -> BuiltDiagram:
-    """The diagram with :class:`~mami_drake.control.sampled.SampledMamiController`
-    (:func:`~mami_drake.controller.make_controller`): one Python call per control period,
-    everything else Drake's C++ systems. The controller clips its own torque (no Saturation
-    after it)."""
+    """The diagram with the scenario's whole controller (:func:`~mami_drake.controller.make_controller`:
+    the law, and with an end-point stage its compensation and loops, one Diagram), the plant, and
+    on the plant's side the encoders' noise and the end-point sensor; everything outside the
+    controller's Python systems is Drake's C++. The controller clips its own torque."""
+    from mami_drake.control.endpoint_stage import stage_from_scenario
     from mami_drake.controller import make_controller
-    from mami_drake.trajectories import PaperTrajectorySource
 
     builder = DiagramBuilder()
     controller_model, plant_model = s.models()
     limits = s.torque_limits(controller_model)
     shift, sample_offset = _sampler_timing(s)
-    shifts = {"desired": 0.0, "desired_control": shift}
-    if s.compensates_hold:
-        shifts["desired_ahead"] = shift + 0.5 * s.control.period
-    traj = PaperTrajectorySource(builder, s.trajectory, controller_model.home_pose, shifts)
+    stage = stage_from_scenario(s, controller_model) if endpoint is None else endpoint
     controller = builder.AddSystem(
         make_controller(
             s,
             models=(controller_model, plant_model),
             offset=sample_offset,
+            desired_shift=shift,
             # With a sample at every SAP step, the first step is the previous release's
             # feedthrough evaluation: at the desired motion of t = 0, not of the next step.
             initial_desired=(
                 s.trajectory.evaluate(0.0, controller_model.home_pose) if s.plant.kind == "sap" and not s.held else None
             ),
-            # The payload estimator regresses on the torque the end-point loop really applied.
-            applied_torque_input=endpoint is not None and endpoint.loop is not None,
+            stage=stage,
         )
     )
-    parts = _add_plant(builder, s, controller_model, plant_model, meshcat, endpoint)
-    builder.Connect(traj.outputs["desired_control"], controller.desired_input)
-    if controller.desired_ahead_input is not None:
-        builder.Connect(traj.outputs["desired_ahead"], controller.desired_ahead_input)
-    stage = None
-    if endpoint is None:
-        builder.Connect(parts.sensed_state_port, controller.state_input)
+    if controller.desired_input is not None:
+        raise ValueError("control.desired_motion 'input' is a controller for a lab's own loop; a simulation runs the "
+                         "scenario's planned motion (control.desired_motion: internal)")
+    parts = _add_plant(builder, s, controller_model, plant_model, meshcat, stage)
+    builder.Connect(parts.sensed_state_port, controller.encoders_input)
     if controller.encoder_noise_input is not None:
         # The encoders' noise: a seeded Gaussian source sampled at the control period (C++).
         from pydrake.common import RandomDistribution
@@ -357,22 +368,21 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None, endpoint=None) -> Built
         gain.set_name("encoder_noise")
         builder.Connect(source.get_output_port(0), gain.get_input_port())
         builder.Connect(gain.get_output_port(), controller.encoder_noise_input)
-    if endpoint is None:
-        builder.Connect(controller.actuation_output, parts.actuation_port)
-    else:
-        from mami_drake.control.endpoint_stage import add_endpoint_stage
+    builder.Connect(controller.actuation_output, parts.actuation_port)
+    parts_endpoint = None
+    if stage is not None:
+        from mami_drake.control.endpoint_stage import add_endpoint_sensor
 
-        stage = add_endpoint_stage(
-            builder, endpoint, scenario=s, controller=controller, desired_port=traj.outputs["desired"],
-            state_port=parts.state_port, encoder_port=parts.sensed_state_port, actuation_port=parts.actuation_port,
-            controller_model=controller_model, plant_model=plant_model, torque_limits=limits,
+        seed = s.seed if s.endpoint.sensor.seed is None or endpoint is not None else s.endpoint.sensor.seed
+        parts_endpoint = add_endpoint_sensor(
+            builder, stage, seed=seed, state_port=parts.state_port, encoder_port=parts.sensed_state_port,
+            controller=controller, plant_model=plant_model,
         )
     # On the exact plant the loggers publish at t_k before the update of t_k: the logged
     # diagnostics of t_k are the evaluation of t_(k-1) (collect_log realigns them).
     return _finish_diagram(
-        builder, s, (traj.outputs["desired"], parts.state_port, controller.diagnostics_output), s.control.period,
-        limits, parts, controller=controller, trajectory=traj, models=(controller_model, plant_model),
-        sampled_controller=controller, diagnostics_lag=s.plant.kind == "exact", endpoint=stage,
+        builder, s, (controller.desired_output, parts.state_port, controller.diagnostics_output), s.control.period,
+        limits, parts, controller=controller.law, trajectory=None, models=(controller_model, plant_model),
+        sampled_controller=controller.law, diagnostics_lag=s.plant.kind == "exact", endpoint=parts_endpoint,
+        controller_system=controller,
     )
-
-

@@ -41,6 +41,7 @@ import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.systems.analysis import GetIntegrationSchemes, SimulatorConfig
 
+from mami_drake.control.endpoint_config import EndpointConfig
 from mami_drake.control.laws import LAWS, ControllerSettings, Robust, law_settings_class
 from mami_drake.control.sensors import Sensors
 from mami_drake.mechanisms import PLANAR_TASK_DIM, load_mechanism
@@ -49,6 +50,8 @@ from mami_drake.trajectories import TrajectoryParameters
 __all__ = [
     "Scenario",
     "PlantConfig",
+    "PlantDeviationConfig",
+    "EndpointConfig",
     "MotionConfig",
     "PayloadConfig",
     "LimitsConfig",
@@ -83,6 +86,26 @@ class ScenarioError(ValueError):
 
 
 @dataclass
+class PlantDeviationConfig:
+    """How the simulated plant's actuation differs from its file: a plant the controller was not
+    tuned to (the controller's nominal stays the file: ``endpoint.compensation.actuation``)."""
+
+    stiffness: float = 1.0
+    """Every compliance this many times stiffer (slopes and limit torques: the same breakpoints)."""
+    friction: float = 1.0
+    """Every friction torque (Coulomb, static, viscous) this many times larger."""
+    transmission_error: float = 1.0
+    """Every transmission-error amplitude this many times larger."""
+    transmission_error_phase: float = 0.0
+    """[rad] added to the phase of every transmission-error harmonic (an unknown phase)."""
+
+    @property
+    def active(self) -> bool:
+        return (self.stiffness, self.friction, self.transmission_error, self.transmission_error_phase) != (
+            1.0, 1.0, 1.0, 0.0)
+
+
+@dataclass
 class PlantConfig:
     """The simulated plant."""
 
@@ -96,6 +119,11 @@ class PlantConfig:
     YAML file with an ``actuation:`` section (e.g. the shipped
     ``models/macro_strain_wave_32.actuation.yaml``), "ideal" (the paper's ideal actuators), or
     None: the mechanism description's own ``actuation:`` section, ideal where it has none."""
+    deviation: PlantDeviationConfig = field(default_factory=PlantDeviationConfig)
+    """The plant's actuation off its file (stiffness, friction, transmission error; default: none)."""
+    welded: str | None = None
+    """A joint group welded at its initial angles in the exact plant: "micro" (the macro robot
+    alone, a 3-DOF robot with 3 actuators; a mechanical lock, not a servo) or "macro"; None: none."""
 
 
 @dataclass
@@ -163,6 +191,10 @@ class ControlConfig:
     """Evaluate the law at the state predicted for the middle of each hold (a sampled
     controller only; docs/hold_compensation.md). None: the law's default (on for the
     adaptive law, off for the others)."""
+    desired_motion: str = "internal"
+    """Where the controller's desired motion comes from (:func:`~mami_drake.controller.make_controller`):
+    "internal" (the scenario's planned ``motion``, a source inside the controller) or "input"
+    (its ``desired`` input, e.g. a lab's own planner)."""
     backend: str = "compiled"
     """How the controller runs: "compiled" (one compiled kernel call per control period,
     in :class:`~mami_drake.control.sampled.SampledMamiController`, with the trajectory in
@@ -218,6 +250,9 @@ class Scenario:
     sensors: Sensors = field(default_factory=Sensors)
     """The encoders the controller reads (quantization, noise, the velocity estimate); the
     defaults: the plant's own state (:mod:`mami_drake.control.sensors`)."""
+    endpoint: EndpointConfig = field(default_factory=EndpointConfig)
+    """The end-point sensor, the end-point loops on it (the 10 kHz micro loop, the centring loop)
+    and the macro compensation (:mod:`mami_drake.control.endpoint_config`); default: none."""
     simulator: SimulatorConfig = field(default_factory=default_simulator_config)
     """Drake's simulator config, applied with ``ApplySimulatorConfig`` to every run (on the
     exact plant it is the integrator; ``max_step_size`` is capped at ``control.period``)."""
@@ -256,6 +291,7 @@ class Scenario:
         _check_payload(self.payload, self.motion.duration)
         _check_limits(self.limits)
         _revalidate(self.sensors)
+        self.endpoint.check(control_period=self.control.period)
         _check_simulator(self.simulator)
         p, c = self.plant, self.control
         for name, value in (("plant.time_step", p.time_step), ("control.period", c.period)):
@@ -282,6 +318,13 @@ class Scenario:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
             seed = f"{self.seed:.3g}" if isinstance(self.seed, int) and abs(self.seed) > MAX_SEED else repr(self.seed)
             raise ValueError(f"seed must be an integer in [0, 2**32 - 1] (Drake's 32-bit seed), got {seed}")
+        if self.endpoint.active and not self.sampled_wiring:
+            raise ValueError(
+                "endpoint.sensor needs the sampled controller (control.backend compiled or python, and a sampled "
+                "controller on the exact plant)"
+            )
+        if p.welded is not None and p.kind != "exact":
+            raise ValueError(f"plant.welded {p.welded!r} welds joints of the exact plant only (plant.kind {p.kind!r})")
         self._check_gains()
         self._check_sensors()
         _ = self.trajectory  # validates amplitude, frequency and path_direction
@@ -551,6 +594,17 @@ def _check_mechanism(m) -> None:
 def _check_plant(p: PlantConfig) -> None:
     _one_of("plant.kind", p.kind, PLANTS)
     _positive("plant.time_step", p.time_step)
+    if p.welded is not None:
+        _one_of("plant.welded", p.welded, ("micro", "macro"))
+    d = p.deviation
+    for name in ("stiffness", "friction", "transmission_error"):
+        v = getattr(d, name)
+        if not (_number(v) and math.isfinite(v) and v >= 0) or (name == "stiffness" and v == 0):
+            raise ValueError(f"plant.deviation.{name} must be a finite factor > 0 (>= 0 for friction and the "
+                             f"transmission error), got {v!r}")
+    if not (_number(d.transmission_error_phase) and math.isfinite(d.transmission_error_phase)):
+        raise ValueError(f"plant.deviation.transmission_error_phase must be a finite angle [rad], "
+                         f"got {d.transmission_error_phase!r}")
     if p.actuation is not None and not (isinstance(p.actuation, str) and p.actuation):
         raise ValueError(f"plant.actuation must be a file path, 'ideal' or null, got {p.actuation!r}")
 
@@ -609,6 +663,7 @@ def _check_control(c: ControlConfig) -> None:
     if c.hold_compensation is not None and not isinstance(c.hold_compensation, bool):
         raise ValueError(f"control.hold_compensation must be true, false or null, got {c.hold_compensation!r}")
     _one_of("control.backend", c.backend, CONTROLLER_BACKENDS)
+    _one_of("control.desired_motion", c.desired_motion, ("internal", "input"))
 
 
 def _check_simulator(s: SimulatorConfig) -> None:
@@ -632,7 +687,7 @@ def _group_from_mapping(cls, values: Mapping, where: str):
     unknown = sorted(str(k) for k in values if k not in known)
     if unknown:
         raise ValueError(f"{where} has unknown field(s) {unknown}; known fields: {known}")
-    return cls(**values)
+    return _updated(cls(), values, where)  # a nested group given as a mapping: the fields it names
 
 
 def _updated(group, values: Mapping, where: str):
@@ -651,6 +706,9 @@ def _updated(group, values: Mapping, where: str):
                                for f in dataclasses.fields(group.law) if f.name in names})
     new = copy.deepcopy(group)
     for name, value in values.items():
+        current = getattr(new, name)
+        if isinstance(value, Mapping) and dataclasses.is_dataclass(current):
+            value = _updated(current, value, f"{where}.{name}")  # a nested group: the fields it names
         setattr(new, name, value)
     return new
 
@@ -850,6 +908,13 @@ def _shape_problem(data, cls, path: tuple) -> str | None:
             problem = _simulator_problem(value, sub)
         elif dataclasses.is_dataclass(tp):
             problem = _shape_problem(value, tp, sub)
+        elif typing.get_origin(tp) is list and typing.get_origin(typing.get_args(tp)[0]) is list:
+            ok = isinstance(value, list) and all(
+                isinstance(v, list) and not any(isinstance(x, (list, dict, _Tagged)) for x in v) for v in value)
+            problem = None if ok else f"field '{sub_name}' must be a list of lists of numbers, got {_shown(value)}"
+            if ok:
+                (item,) = typing.get_args(typing.get_args(tp)[0])
+                problem = next(filter(None, (_scalar_problem(x, item, sub_name) for v in value for x in v)), None)
         elif typing.get_origin(tp) is list:
             ok = isinstance(value, list) and not any(isinstance(v, (list, dict, _Tagged)) for v in value)
             problem = None if ok else f"field '{sub_name}' must be a list of numbers, got {_shown(value)}"

@@ -179,17 +179,20 @@ class EndpointSensor(LeafSystem):
         output_ports:
         - pose
         - valid
+        - stamp
         - true_pose
 
     - ``state``: the plant's full state (q, v), link side (the truth the sensor sees).
     - ``pose`` (3): the reading of ``latency`` ago: true pose + noise, rounded to the
       resolution; during a dropout, the last delivered reading.
     - ``valid`` (1): 1 when ``pose`` is a fresh reading, 0 during a dropout.
+    - ``stamp`` (1): when ``pose`` was taken [s] (during a dropout: the last delivered one's time;
+      before the first sample: the start time less the latency).
     - ``true_pose`` (3): the noiseless pose at the last sample (for logs and checks only).
 
     State (discrete, updated every ``period`` from ``offset``): a first-in first-out buffer
-    of the last ``delay_samples`` readings with their valid flags, and the true pose of the
-    last sample. A reader updating at a sample instant t_k sees the reading taken at
+    of the last ``delay_samples`` readings with their valid flags, the true pose of the last
+    sample, and (a second state group) the buffer's time stamps. A reader updating at a sample instant t_k sees the reading taken at
     t_k - latency. The noise of sample k is drawn from ``default_rng([seed, k // NOISE_BLOCK])``
     (a pure function of the seed and k).
 
@@ -228,6 +231,8 @@ class EndpointSensor(LeafSystem):
         # Buffer: D rows of (pose (3), valid (1)), newest first; then the true pose (3).
         init = np.concatenate([np.tile(np.concatenate([u0, [1.0]]), D), u0])
         self._state = self.DeclareDiscreteState(init)
+        # The readings' time stamps, newest first (a group of its own: the readings' layout is unchanged).
+        self._stamps = self.DeclareDiscreteState(np.full(D, self.offset - settings.latency))
         self._noise_block = {}
         self.state_input = self.DeclareVectorInputPort("state", model.num_positions + model.num_velocities)
         self._scratch = self.DeclareCacheEntry(
@@ -244,6 +249,11 @@ class EndpointSensor(LeafSystem):
         )
         self.valid_output = self.DeclareVectorOutputPort(
             "valid", BasicVector(1), lambda c, o: o.SetAtIndex(0, self._buffer(c)[last + m]), ticket
+        )
+        self.stamp_output = self.DeclareVectorOutputPort(
+            "stamp", BasicVector(1),
+            lambda c, o: o.SetAtIndex(0, c.get_discrete_state(self._stamps).value()[D - 1]),
+            {self.discrete_state_ticket(self._stamps)},
         )
         self.true_pose_output = self.DeclareVectorOutputPort(
             "true_pose", BasicVector(m), lambda c, o: o.SetFromVector(self._buffer(c)[4 * D : 4 * D + m]), ticket
@@ -289,6 +299,12 @@ class EndpointSensor(LeafSystem):
         new[3] = valid
         new[4 * D:] = u
         discrete_state.get_mutable_vector(self._state).SetFromVector(new)
+        stamps = context.get_discrete_state(self._stamps).value()
+        fresh = np.empty(D)
+        fresh[1:] = stamps[:D - 1]
+        # A dropout delivers the previous reading: its stamp too.
+        fresh[0] = context.get_time() if valid else stamps[0]
+        discrete_state.get_mutable_vector(self._stamps).SetFromVector(fresh)
 
     def _initialize(self, context, discrete_state) -> None:
         """Before the first sample the buffer holds the initial state's true pose (a
@@ -298,3 +314,7 @@ class EndpointSensor(LeafSystem):
         discrete_state.get_mutable_vector(self._state).SetFromVector(
             np.concatenate([np.tile(np.concatenate([u, [1.0]]), D), u])
         )
+        # Readings of a sensor running at rest before the start: one per period before it.
+        t0 = context.get_time()
+        discrete_state.get_mutable_vector(self._stamps).SetFromVector(
+            t0 - self.settings.period * np.arange(1, D + 1))

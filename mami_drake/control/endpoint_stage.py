@@ -1,32 +1,21 @@
-"""The end-point stage: an end-point sensor and loop between a scenario's controller and its plant.
+"""The end-point stage: what a scenario's ``endpoint`` group puts between the law and the plant.
 
-:func:`~mami_drake.diagram.build_diagram` takes an optional :class:`EndpointStage` and wires,
-with the scenario's own trajectory, controller and plant::
+:class:`EndpointStage` holds the stage's settings objects: the end-point sensor's, the loops'
+and the compensation's nominal :class:`~mami_drake.plants.transmission.Actuation`.
+:func:`stage_from_scenario` makes it from a scenario (``endpoint``, ``plant.welded``); a study
+may pass its own (e.g. a plant actuation object that no file holds). The controller's side of
+the stage is built by :func:`mami_drake.controller.make_controller` (law, compensation,
+centring loop, last loop); the plant's side, the end-point sensor and the stage's loggers, by
+:func:`add_endpoint_sensor`, which :func:`~mami_drake.diagram.build_diagram` calls::
 
-    encoders --> [MacroCompensation] --state--> controller --actuation--> EndpointLoop --> plant
-                                                                            ^    ^
-    plant state --> EndpointSensor --pose, valid--------------------------+    |
-    trajectory ----------------------------------------desired-----------------+
-
-- the controller reads the encoders, corrected for the deflection the nominal stiffness
-  predicts (``compensation``: :class:`~mami_drake.control.macro_compensation.MacroCompensation`,
-  which also gives the loop the nominal friction and rotor-inertia feed-forward);
-- :class:`~mami_drake.control.endpoint_sensor.EndpointSensor` reads the plant's true state;
-- :class:`~mami_drake.control.micro_loop.EndpointLoop` adds its correction to the law's
-  torque and is the last stage before the plant; its ``period_torque`` is the law's payload
-  estimator's ``applied_torque``. Without a loop (``loop=None``) the law's torque goes to the
-  plant unchanged and the sensor only observes.
+    plant --encoders--------------------------------> controller --actuation--> plant
+    plant state --> EndpointSensor --pose, valid, stamp--^
 
 Timing: each loop latches only its own correction at its 10 kHz samples and passes the torque
-before it through (its ``actuation`` is a feedthrough of ``law_actuation``), so the law's sample
-of t_k reaches the plant at t_k through the centring and the micro loop alike, as without the
-stage (control/micro_loop.py, "Timing"); the end-point sensor's latency is the stage's only delay.
-
-Two settings change the plant itself, not the scenario (the micro-stage study's cases and fault
-rows): ``plant_actuation`` (an Actuation that replaces the scenario's, e.g. its friction
-doubled) and ``locked_group`` (a joint group welded in the exact plant: the macro robot alone).
-The stage's loggers sample at the sensor's period; :func:`~mami_drake.log.collect_log` puts
-their rows in the log under ``endpoint_*`` (:func:`endpoint_log`).
+before it through, so the law's sample of t_k reaches the plant at t_k (control/micro_loop.py,
+"Timing"); the end-point sensor's latency is the stage's only delay. The loggers sample at the
+sensor's period; :func:`~mami_drake.log.collect_log` puts their rows in the log under
+``endpoint_*`` (:func:`endpoint_log`).
 """
 
 from __future__ import annotations
@@ -37,9 +26,9 @@ import numpy as np
 from pydrake.systems.primitives import LogVectorOutput
 
 from mami_drake.control.endpoint_sensor import EndpointSensor, EndpointSensorSettings
-from mami_drake.control.micro_loop import EndpointLoop, EndpointLoopSettings
+from mami_drake.control.micro_loop import EndpointLoopSettings
 
-__all__ = ["EndpointParts", "EndpointStage", "add_endpoint_stage", "endpoint_log"]
+__all__ = ["EndpointParts", "EndpointStage", "add_endpoint_sensor", "endpoint_log", "stage_from_scenario"]
 
 
 @dataclass(frozen=True)
@@ -95,81 +84,87 @@ class EndpointParts:
     diagnostics, with a loop) -> VectorLogSink."""
 
 
-def add_endpoint_stage(builder, stage: EndpointStage, *, scenario, controller, desired_port, state_port,
-                       encoder_port, actuation_port, controller_model, plant_model, torque_limits) -> EndpointParts:
-    """Wires ``stage`` between ``controller`` and the plant (module docstring): connects the
-    controller's state input and the plant's actuation input."""
-    s = scenario
-    compensation = None
-    encoders = encoder_port
-    if stage.compensation is not None:
-        from mami_drake.control.macro_compensation import MacroCompensation
+def stage_from_scenario(scenario, model) -> EndpointStage | None:
+    """The end-point stage a scenario describes (``endpoint``, ``plant.welded``), or None
+    without an end-point sensor.
 
-        compensation = builder.AddSystem(MacroCompensation(model=controller_model, actuation=stage.compensation))
-        compensation.set_name("macro_compensation")
-        builder.Connect(encoder_port, compensation.motor_state_input)
-        builder.Connect(desired_port, compensation.desired_input)
-        builder.Connect(controller.actuation_output, compensation.law_actuation_input)  # rotor feedback
-        encoders = compensation.link_state_output
-    builder.Connect(encoders, controller.state_input)
-    sensor = builder.AddSystem(EndpointSensor(settings=stage.sensor, model=plant_model, seed=s.seed))
+    The compensation's nominal actuation is ``endpoint.compensation.actuation``, else the
+    plant's file (``plant.actuation``, without ``plant.deviation``: what the controller does not
+    know), its stiffness scaled by ``endpoint.compensation.stiffness_scale``. The loops cancel
+    the transmission-error harmonics that this nominal names
+    (:func:`~mami_drake.control.macro_compensation.transmission_error_harmonics`), where their
+    ``transmission_error_cancellation`` is on."""
+    e = scenario.endpoint
+    if not e.sensor.enabled:
+        return None
+    nominal = nominal_actuation(scenario, model)
+    harmonics = ()
+    if nominal is not None:
+        from mami_drake.control.macro_compensation import transmission_error_harmonics
+
+        harmonics = transmission_error_harmonics(nominal)
+    compensation = None
+    if e.compensation.enabled:
+        from mami_drake.plants.transmission import deviated_actuation
+
+        if nominal is None:
+            raise ValueError("endpoint.compensation needs an actuation file (endpoint.compensation.actuation or "
+                             "plant.actuation); the plant's actuators are ideal")
+        compensation = deviated_actuation(nominal, stiffness=e.compensation.stiffness_scale)
+    return EndpointStage(
+        sensor=e.sensor.settings(),
+        loop=e.loop.settings(harmonics) if e.loop.enabled else None,
+        centering=e.centering.settings(harmonics) if e.centering.enabled else None,
+        compensation=compensation,
+        locked_group=scenario.plant.welded,
+    )
+
+
+def nominal_actuation(scenario, model):
+    """The controller's nominal :class:`~mami_drake.plants.transmission.Actuation` (see
+    :func:`stage_from_scenario`), or None where it is the ideal actuators."""
+    from mami_drake.plants.actuated import scenario_actuation
+
+    path = scenario.endpoint.compensation.actuation
+    if path is None:
+        path = scenario.plant.actuation
+    if path == "ideal":
+        return None
+    bare = scenario.replace(plant={"actuation": path, "deviation": {"stiffness": 1.0, "friction": 1.0,
+                                                                    "transmission_error": 1.0,
+                                                                    "transmission_error_phase": 0.0}})
+    actuation = scenario_actuation(bare, model)
+    return None if actuation.ideal else actuation
+
+
+def add_endpoint_sensor(builder, stage: EndpointStage, *, seed: int, state_port, encoder_port, controller,
+                        plant_model, extra_loggers=None) -> EndpointParts:
+    """The plant's side of ``stage``: the end-point sensor on the plant's true state, its
+    outputs to the controller's end-point inputs (when it reads them), and the stage's loggers."""
+    sensor = builder.AddSystem(EndpointSensor(settings=stage.sensor, model=plant_model, seed=seed))
     sensor.set_name("endpoint_sensor")
     builder.Connect(state_port, sensor.state_input)
+    if controller.endpoint_pose_input is not None:
+        builder.Connect(sensor.pose_output, controller.endpoint_pose_input)
+        builder.Connect(sensor.valid_output, controller.endpoint_valid_input)
+        builder.Connect(sensor.stamp_output, controller.endpoint_stamp_input)
     period = stage.sensor.period
-    loop = None
     loggers = {}
-    if stage.loop is not None:
-        if abs(stage.loop.model_period - s.control.period) > 1e-12:
-            raise ValueError(
-                f"the end-point loop's model_period {stage.loop.model_period:g} s must be the law's control "
-                f"period {s.control.period:g} s (the estimator regresses on the loop's period mean torque)"
-            )
-        loop = builder.AddSystem(
-            EndpointLoop(settings=stage.loop, sensor=stage.sensor, model=controller_model,
-                         torque_limits=torque_limits)
-        )
-        loop.set_name(f"endpoint_loop_{stage.loop.joints}")
-        builder.Connect(encoders, loop.state_input)
-        law_port = controller.actuation_output
-        if stage.centering is not None:
-            # The first loop adds its correction to the law's torque; the second reads the sum.
-            first = builder.AddSystem(
-                EndpointLoop(settings=stage.centering, sensor=stage.sensor, model=controller_model,
-                             torque_limits=torque_limits)
-            )
-            first.set_name(f"endpoint_centering_{stage.centering.joints}")
-            builder.Connect(encoders, first.state_input)
-            builder.Connect(controller.actuation_output, first.law_actuation_input)
-            builder.Connect(desired_port, first.desired_input)
-            builder.Connect(sensor.pose_output, first.pose_input)
-            builder.Connect(sensor.valid_output, first.valid_input)
-            law_port = first.actuation_output
-            builder.Connect(first.interval_actuation_output, loop.law_interval_input)
-            loggers["centering"] = LogVectorOutput(first.diagnostics_output, builder, period)
-        builder.Connect(law_port, loop.law_actuation_input)
-        builder.Connect(desired_port, loop.desired_input)
-        builder.Connect(sensor.pose_output, loop.pose_input)
-        builder.Connect(sensor.valid_output, loop.valid_input)
-        builder.Connect(loop.actuation_output, actuation_port)
-        if compensation is not None:
-            builder.Connect(loop.actuation_output, compensation.applied_input)
-            builder.Connect(compensation.feedforward_output, loop.feedforward_input)
-        if controller.applied_torque_input is not None:
-            builder.Connect(loop.period_torque_output, controller.applied_torque_input)
-        loggers["loop"] = LogVectorOutput(loop.diagnostics_output, builder, period)
-    else:
-        builder.Connect(controller.actuation_output, actuation_port)
+    if controller.centering_diagnostics_output is not None:
+        loggers["centering"] = LogVectorOutput(controller.centering_diagnostics_output, builder, period)
+    if controller.loop_diagnostics_output is not None:
+        loggers["loop"] = LogVectorOutput(controller.loop_diagnostics_output, builder, period)
     loggers["true_pose"] = LogVectorOutput(sensor.true_pose_output, builder, period)
-    loggers["desired"] = LogVectorOutput(desired_port, builder, period)
+    loggers["desired"] = LogVectorOutput(controller.desired_output, builder, period)
     loggers["state"] = LogVectorOutput(state_port, builder, period)
     if encoder_port is not state_port:
         loggers["encoders"] = LogVectorOutput(encoder_port, builder, period)
-    if compensation is not None:  # what the law reads (the deflection-corrected encoders), the feed-forward
-        loggers["law_reading"] = LogVectorOutput(encoders, builder, period)
-        loggers["feedforward"] = LogVectorOutput(compensation.feedforward_output, builder, period)
+    if controller.law_reading_output is not None:  # what the law reads (the corrected encoders), the feed-forward
+        loggers["law_reading"] = LogVectorOutput(controller.law_reading_output, builder, period)
+        loggers["feedforward"] = LogVectorOutput(controller.feedforward_output, builder, period)
     for name, lg in loggers.items():
         lg.set_name(f"log_endpoint_{name}")
-    return EndpointParts(sensor, loop, compensation, loggers)
+    return EndpointParts(sensor, controller.loop, controller.compensation, loggers)
 
 
 def endpoint_log(parts: EndpointParts, context) -> dict:

@@ -534,16 +534,24 @@ class ActuatedPlant(ReducedPlant):
 # ----------------------------------------------------------------------------- the wiring
 def scenario_actuation(scenario, model) -> Actuation:
     """The run's :class:`Actuation`: the scenario's ``actuation`` file, "ideal", or (None) the
-    mechanism description's ``actuation:`` section (ideal for a mechanism without one)."""
+    mechanism description's ``actuation:`` section (ideal for a mechanism without one), off its
+    file by ``plant.deviation``."""
     from mami_drake.plants.transmission import load_actuation
+
+    from mami_drake.plants.transmission import deviated_actuation
 
     a = scenario.plant.actuation
     if a == "ideal":
         return Actuation.ideal_for(model)
     if a is None:
         source = model.source
-        return load_actuation(source, model) if source is not None else Actuation.ideal_for(model)
-    return load_actuation(a, model)
+        actuation = load_actuation(source, model) if source is not None else Actuation.ideal_for(model)
+    else:
+        actuation = load_actuation(a, model)
+    d = scenario.plant.deviation  # the plant off its file (what the controller does not know)
+    return deviated_actuation(actuation, stiffness=d.stiffness, friction=d.friction,
+                              transmission_error=d.transmission_error,
+                              transmission_error_phase=d.transmission_error_phase)
 
 
 def make_exact_plant(scenario, plant_model, default_phi, *, actuation=None, locked_joints=()):

@@ -55,6 +55,7 @@ __all__ = [
     "load_actuation",
     "strain_wave_32_path",
     "study_actuation_path",
+    "deviated_actuation",
 ]
 
 ARCMIN = math.pi / (180.0 * 60.0)
@@ -484,6 +485,33 @@ def load_actuation(path, model) -> Actuation:
     if not isinstance(raw, dict):
         raise ActuationError(f"{path}: the top level must be a mapping with an 'actuation' section")
     return actuation_from_mapping(raw.get("actuation"), model, source=str(path))
+
+
+def deviated_actuation(actuation: Actuation, *, stiffness: float = 1.0, friction: float = 1.0,
+                       transmission_error: float = 1.0, transmission_error_phase: float = 0.0) -> Actuation:
+    """``actuation`` off its datasheet (a scenario's ``plant.deviation``, a compensation's model
+    error): every compliance ``stiffness`` times stiffer (slopes and limit torques scaled: the same
+    deflection breakpoints), every friction torque ``friction`` times larger, every
+    transmission-error amplitude ``transmission_error`` times larger and its phases shifted by
+    ``transmission_error_phase`` [rad]. The same object when nothing changes."""
+    if (stiffness, friction, transmission_error, transmission_error_phase) == (1.0, 1.0, 1.0, 0.0):
+        return actuation
+    joints = []
+    for j in actuation.joints:
+        c, f, te = j.compliance, j.friction, j.transmission_error
+        if c.active and stiffness != 1.0:
+            c = dataclasses.replace(c, stiffness=tuple(stiffness * k for k in c.stiffness),
+                                    limit_torques=tuple(stiffness * t for t in c.limit_torques))
+        if f.active and friction != 1.0:
+            f = dataclasses.replace(f, coulomb=friction * f.coulomb,
+                                    static=None if f.static is None else friction * f.static,
+                                    viscous=friction * f.viscous)
+        if te.active and (transmission_error != 1.0 or transmission_error_phase != 0.0):
+            phases = te.phases if len(te.phases) else (0.0,) * len(te.amplitudes)
+            te = dataclasses.replace(te, amplitudes=tuple(transmission_error * a for a in te.amplitudes),
+                                     phases=tuple(p + transmission_error_phase for p in phases))
+        joints.append(dataclasses.replace(j, compliance=c, friction=f, transmission_error=te))
+    return dataclasses.replace(actuation, joints=tuple(joints))
 
 
 def study_actuation_path(model) -> Path:

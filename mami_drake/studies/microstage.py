@@ -89,22 +89,11 @@ class MicrostageCase:
 
 
 def scaled_actuation(actuation, *, stiffness: float = 1.0, friction: float = 1.0):
-    """``actuation`` with every compliance ``stiffness`` times stiffer (slopes and limit torques
-    scaled: the same deflection breakpoints) and every friction torque ``friction`` times larger."""
-    if stiffness == 1.0 and friction == 1.0:
-        return actuation
-    joints = []
-    for j in actuation.joints:
-        c, f = j.compliance, j.friction
-        if c.active and stiffness != 1.0:
-            c = dataclasses.replace(c, stiffness=tuple(stiffness * k for k in c.stiffness),
-                                    limit_torques=tuple(stiffness * t for t in c.limit_torques))
-        if f.active and friction != 1.0:
-            f = dataclasses.replace(f, coulomb=friction * f.coulomb,
-                                    static=None if f.static is None else friction * f.static,
-                                    viscous=friction * f.viscous)
-        joints.append(dataclasses.replace(j, compliance=c, friction=f))
-    return dataclasses.replace(actuation, joints=tuple(joints))
+    """``actuation`` with every compliance ``stiffness`` times stiffer and every friction torque
+    ``friction`` times larger (:func:`~mami_drake.plants.transmission.deviated_actuation`)."""
+    from mami_drake.plants.transmission import deviated_actuation
+
+    return deviated_actuation(actuation, stiffness=stiffness, friction=friction)
 
 
 def case_stage(case: MicrostageCase):
