@@ -70,7 +70,6 @@ macro-micro controller (b) around a bare SAP plant of its own, matching ``simula
 
 from __future__ import annotations
 
-import numpy as np
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 
 from mami_drake.diagram import initial_closure
@@ -297,7 +296,6 @@ class MamiControllerDiagram(Diagram):
         from mami_drake.control.micro_loop import EndpointLoop
 
         outputs = {}
-        encoders_ports = []  # what reads the (corrected) encoders
         compensation = None
         if stage.compensation is not None:
             from mami_drake.control.macro_compensation import MacroCompensation

@@ -142,13 +142,12 @@ def _add_plant(builder, s: Scenario, controller_model, plant_model, meshcat, end
         plant = sap.plant
         scene_graph = sap.scene_graph
     else:
-        from mami_drake.plants.actuated import add_motor_logger, make_exact_plant
-        from mami_drake.plants.actuated import sensed_state_port as sensed_port_of
-
         # The run's initial configuration is the plant's default state too (a context reset
         # to defaults, e.g. by SetRandomContext, starts there). ReducedPlant with ideal
         # actuators, ActuatedPlant with the run's actuation (plants/actuated.py).
         from mami_drake.mechanisms.base import joint_group
+        from mami_drake.plants.actuated import add_motor_logger, make_exact_plant
+        from mami_drake.plants.actuated import sensed_state_port as sensed_port_of
 
         welded = s.plant.welded  # plant.welded, or a study's stage's own lock
         plant_actuation = None

@@ -43,6 +43,10 @@ class SimulationResult:
     metrics: dict
     wall_time: float
     built: BuiltDiagram | None = None
+    endpoint: dict | None = None
+    """With an end-point stage: its arrays (:func:`~mami_drake.endpoint_metrics.endpoint_rows`:
+    the plate's true error at the sensor's period, the loop's diagnostics), whose figures are
+    ``metrics["endpoint"]``; else None."""
 
 
 def set_initial_state(built: BuiltDiagram, context, scenario: Scenario) -> None:
@@ -213,6 +217,25 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False, en
     metrics = compute_metrics(log, wall_time=wall)
     if s.payload_within_declared_set is not None:
         metrics["payload_within_declared_set"] = s.payload_within_declared_set
-    return SimulationResult(s, log, metrics, wall, built if keep_diagram else None)
+    rows = None
+    if built.endpoint is not None:
+        from mami_drake.endpoint_metrics import endpoint_metrics, endpoint_rows
+
+        rows = endpoint_rows(log, s, built.controller_system.stage)
+        metrics["endpoint"] = endpoint_metrics(rows, s)
+    # The run's scenario as it ran: the integrator the realistic plant takes is written in it.
+    ran = s.replace(simulator=_simulator_fields(simulator_config_for(built, s), s.simulator))
+    return SimulationResult(ran, log, metrics, wall, built if keep_diagram else None, rows)
+
+
+def _simulator_fields(applied, own):
+    """``own`` with the scheme and accuracy that the run applied (the rest, e.g. the step limit
+    before its cap at the control period, as the scenario has it)."""
+    import copy
+
+    out = copy.deepcopy(own)
+    out.integration_scheme = applied.integration_scheme
+    out.accuracy = applied.accuracy
+    return out
 
 

@@ -192,8 +192,9 @@ class EndpointSensor(LeafSystem):
 
     State (discrete, updated every ``period`` from ``offset``): a first-in first-out buffer
     of the last ``delay_samples`` readings with their valid flags, the true pose of the last
-    sample, and (a second state group) the buffer's time stamps. A reader updating at a sample instant t_k sees the reading taken at
-    t_k - latency. The noise of sample k is drawn from ``default_rng([seed, k // NOISE_BLOCK])``
+    sample, and (a second state group) the buffer's time stamps. A reader updating at a sample
+    instant t_k sees the reading taken at t_k - latency. The noise of sample k is drawn from
+    ``default_rng([seed, k // NOISE_BLOCK])``
     (a pure function of the seed and k).
 
     Args:

@@ -536,9 +536,7 @@ def scenario_actuation(scenario, model) -> Actuation:
     """The run's :class:`Actuation`: the scenario's ``actuation`` file, "ideal", or (None) the
     mechanism description's ``actuation:`` section (ideal for a mechanism without one), off its
     file by ``plant.deviation``."""
-    from mami_drake.plants.transmission import load_actuation
-
-    from mami_drake.plants.transmission import deviated_actuation
+    from mami_drake.plants.transmission import deviated_actuation, load_actuation
 
     a = scenario.plant.actuation
     if a == "ideal":

@@ -34,19 +34,22 @@ import numpy as np
 
 from mami_drake.control.endpoint_sensor import EndpointSensorSettings
 from mami_drake.control.micro_loop import EndpointLoopSettings
+from mami_drake.endpoint_metrics import (  # noqa: F401 (the study's figures, re-exported)
+    RECOVERY_LEVEL,
+    SETTLE_TIME,
+    endpoint_metrics,
+    endpoint_rows,
+    stroke_limit_recoveries,
+    theorem1_check,
+    theorem1_disturbed_check,
+)
 from mami_drake.simulation import Scenario
 from mami_drake.studies.runner import RUN_ERRORS
 
+case_metrics = endpoint_metrics
+
 __all__ = ["MicrostageCase", "CaseResult", "StudyLoops", "case_stage", "run_case", "run_study", "study_cases",
            "study_loops"]
-
-SETTLE_TIME = 0.2
-"""The targets count the error after the first 0.2 s (issue: Deliver 6 (b))."""
-
-RECOVERY_LEVEL = 2e-6
-"""[m] The plate error that counts as recovered after the stage leaves its stroke limit: (b)'s
-target (Deliver 6), so "recovered" means back to the precision the pair is there for."""
-
 
 @dataclass(frozen=True)
 class MicrostageCase:
@@ -140,160 +143,7 @@ def run_case(case: MicrostageCase) -> CaseResult:
 
     s, stage = case_stage(case)
     r = simulate(s, endpoint=stage)
-    log = _collect(r.log, case)
-    return CaseResult(case, log, case_metrics(log, s), r.wall_time)
-
-
-def _collect(run_log: dict, case: MicrostageCase) -> dict:
-    """The study's arrays from a pipeline log (its ``endpoint_*`` rows at the sensor's period)."""
-    from mami_drake.control.micro_loop import diagnostics_slices
-
-    model = case.scenario.models()[0]
-    m = model.task_dim
-    n = model.n_phi
-    h = case.sensor.period
-    t = run_log["endpoint_t"]
-    # The sensor's true_pose logged at t_k is that of its last sample, t_k - h (the loggers
-    # publish before the updates of t_k); the desired motion is compared at the same time.
-    pose = run_log["endpoint_true_pose"]
-    t_pose = t - h
-    origin = model.home_pose
-    traj = case.scenario.trajectory
-    u_d = np.array([traj.evaluate(tt, origin)[:m] for tt in t_pose])
-    keep = t_pose >= 0.0
-    e_true = (pose - u_d)[keep]
-    state = run_log["endpoint_state"][keep]
-    phi = np.array([model.measured(x).phi for x in state])
-    log = {"t": t[keep], "t_pose": t_pose[keep], "e_true": e_true, "u_d": u_d[keep], "pose": pose[keep], "phi": phi}
-    if "endpoint_encoders" in run_log:
-        enc = run_log["endpoint_encoders"][keep]
-        log["phi_encoders"] = np.array([model.measured(x).phi for x in enc])
-    if "endpoint_loop" in run_log:
-        diag = run_log["endpoint_loop"][keep]
-        for name, at in diagnostics_slices(n).items():
-            col = diag[:, at]
-            log[f"loop_{name}"] = col[:, 0] if col.shape[1] == 1 else col
-        f = case.loop.stroke_fraction
-        nm = model.n_macro
-        lo, hi, s0 = (np.asarray(v, dtype=float)[nm:] for v in (model.phi_lower, model.phi_upper, model.phi0))
-        log["stroke_lower"] = np.where(np.isfinite(lo), s0 + f * (lo - s0), -np.inf)
-        log["stroke_upper"] = np.where(np.isfinite(hi), s0 + f * (hi - s0), np.inf)
-    log["n_macro"] = np.array(model.n_macro)
-    # Each joint's kind: a prismatic joint's phi is in m and its effort in N, a revolute one's in
-    # rad and N m (the metrics report each unit apart, never a max over both).
-    prismatic = set(model.prismatic_joints)
-    log["prismatic"] = np.array([name in prismatic for name in model.actuator_names], dtype=bool)
-    log["joint_names"] = np.array(model.actuator_names)
-    log["phi0"] = np.asarray(model.phi0)
-    log["phi_lower"] = np.asarray(model.phi_lower)
-    log["phi_upper"] = np.asarray(model.phi_upper)
-    # The 1 kHz law's own diagnostics, realigned by collect_log (row k: its evaluation at t_k).
-    log["law_t"] = run_log["t"]
-    for name in ("eps", "eps_dot", "V", "torque"):
-        if name in run_log:
-            log[f"law_{name}"] = run_log[name]
-    if "m_hat" in run_log:
-        mh = np.asarray(run_log["m_hat"])
-        log["law_m_hat"] = mh[:, 0] if mh.ndim == 2 else mh
-    if "torque" in run_log and len(run_log["t"]) >= 3:
-        # What the law's model omits along the run, from the plant's 10 kHz rows (the thm_ fields;
-        # Theorem 1 under compliance, docs/micro_stage.md section 4).
-        from mami_drake.plants.transmission import load_actuation
-        from mami_drake.verification.disturbed_theorem1 import logged_disturbance
-
-        s, stage = case_stage(case)
-        plant_actuation = stage.plant_actuation
-        if plant_actuation is None and case.actuation is not None:
-            plant_actuation = load_actuation(case.actuation, model)  # SAP: the scenario's file as it is
-        log.update(logged_disturbance(run_log, s, plant_actuation=plant_actuation, nominal=stage.compensation))
-    return log
-
-
-def theorem1_check(log: dict, s: Scenario) -> dict:
-    """Theorem 1's V bound (Eq. 94) on the law's own augmented error, the one it computes
-    from its encoders: what the theorem speaks of (docs/micro_stage.md, section 4)."""
-    from mami_drake.analysis import check_lyapunov_log
-
-    chk = check_lyapunov_log({"t": log["law_t"], "eps": log["law_eps"], "eps_dot": log["law_eps_dot"]}, s.gains)
-    return {"v_bound_holds": bool(chk.holds), "worst_relative_violation": float(chk.worst_relative_violation),
-            "V_max": float(chk.V_max), "v_ultimate": float(chk.v_ultimate)}
-
-
-def theorem1_disturbed_check(log: dict, s: Scenario, *, c_scale: float = 1.0) -> dict:
-    """Theorem 1 as a bounded-disturbance bound (docs/micro_stage.md section 4) on the law's own
-    (eps, eps_dot), with c from the disturbance w measured on the plant's rows (the thm_ fields):
-    c, ||I*^-1 w||_max and where it peaks, V_inf, whether V stays under the bound, the worst
-    V / bound. ``c_scale`` scales c (a counter-check only)."""
-    from mami_drake.verification.disturbed_theorem1 import check_disturbed_theorem1
-
-    dist = {"t": log["thm_t"], "D": log["thm_D"], "Iinv_w": log["thm_Iinv_w"], "part_gain": log["thm_part_gain"],
-            "mass_gap": log["thm_mass_gap"]}
-    return check_disturbed_theorem1(t=log["law_t"], eps=log["law_eps"], eps_dot=log["law_eps_dot"], gains=s.gains,
-                                    disturbance=dist, c_scale=c_scale, settle_time=SETTLE_TIME)
-
-
-def stroke_limit_recoveries(t, e, at_limit) -> list[list[float | None]]:
-    """Per exit from the stroke limit: [the exit's time, the time from it until ||e_xy|| is below
-    :data:`RECOVERY_LEVEL`] [s], the second None when the stage is back at the limit (or the run
-    ends) first. A loop that wound up at the limit would keep pushing after it: a slow or no
-    recovery."""
-    t, e, at_limit = np.asarray(t), np.asarray(e), np.asarray(at_limit, dtype=bool)
-    out = []
-    for i in np.flatnonzero(at_limit[:-1] & ~at_limit[1:]) + 1:
-        back = np.flatnonzero(at_limit[i:])
-        end = i + back[0] if back.size else t.size
-        below = np.flatnonzero(e[i:end] < RECOVERY_LEVEL)
-        out.append([float(t[i]), float(t[i + below[0]] - t[i]) if below.size else None])
-    return out
-
-
-def case_metrics(log: dict, s: Scenario) -> dict:
-    e = np.linalg.norm(log["e_true"][:, :2], axis=1)
-    t = log["t_pose"]
-    after = t >= SETTLE_TIME - 1e-12
-    nm = int(log["n_macro"])
-    phi_s = log["phi"][:, nm:] - log["phi0"][nm:]
-    rng = np.minimum(log["phi0"][nm:] - log["phi_lower"][nm:], log["phi_upper"][nm:] - log["phi0"][nm:])
-    prismatic = np.asarray(log.get("prismatic", np.zeros(len(log["phi0"]), dtype=bool)), dtype=bool)
-    groups = {"": ~prismatic[nm:], "_m": prismatic[nm:]}  # revolute [rad, N m], prismatic [m, N]
-    out = {
-        "peak_position_error": float(e.max()),
-        "peak_position_error_after_settle": float(e[after].max()),
-        "rms_position_error_after_settle": float(np.sqrt(np.mean(e[after] ** 2))),
-        "peak_theta_error": float(np.abs(log["e_true"][:, 2]).max()),
-    }
-    for suffix, sel in groups.items():
-        if np.any(sel):
-            out[f"micro_stroke_used{suffix}"] = float(np.max(np.abs(phi_s[:, sel])))
-            out[f"micro_stroke_available{suffix}"] = float(np.min(rng[sel]))
-    if "loop_actuation_total" in log:
-        tot = log["loop_actuation_total"]
-        for key, sel in (("peak_micro_torque", groups[""]), ("peak_micro_force", groups["_m"])):
-            if np.any(sel):
-                out[key] = float(np.max(np.abs(tot[:, nm:][:, sel])))
-        out["peak_macro_torque"] = float(np.max(np.abs(tot[:, :nm])))
-        dt = float(np.median(np.diff(t)))
-        at_limit = log["loop_at_stroke_limit"] > 0.5
-        out["time_at_stroke_limit_s"] = float(np.count_nonzero(at_limit) * dt)
-        out["stroke_limit_recoveries"] = stroke_limit_recoveries(t, e, at_limit)
-        out["time_saturated_s"] = float(np.count_nonzero(log["loop_saturated"] > 0.5) * dt)
-    elif "law_torque" in log:
-        # No end-point loop (the paper's laws alone): the law's torque is the whole actuation.
-        tot = np.asarray(log["law_torque"])
-        for key, sel in (("peak_micro_torque", groups[""]), ("peak_micro_force", groups["_m"])):
-            if np.any(sel):
-                out[key] = float(np.max(np.abs(tot[:, nm:][:, sel])))
-        out["peak_macro_torque"] = float(np.max(np.abs(tot[:, :nm])))
-    if "phi_encoders" in log:
-        defl = log["phi_encoders"][:, :nm] - log["phi"][:, :nm]
-        out["peak_unseen_deflection"] = float(np.max(np.abs(defl)))
-    if "law_m_hat" in log:
-        out["m_hat_final"] = float(log["law_m_hat"][-1])
-    if "law_eps" in log and len(log["law_t"]) >= 3:
-        out["theorem1"] = theorem1_check(log, s)
-        if "thm_D" in log:
-            out["theorem1_disturbed"] = theorem1_disturbed_check(log, s)
-    return out
+    return CaseResult(case, r.endpoint, r.metrics["endpoint"], r.wall_time)
 
 
 DEFAULT_DURATION = 2.0
