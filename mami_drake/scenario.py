@@ -771,7 +771,27 @@ def load_scenario(path: str | Path, *, defaults: Scenario | None = None) -> Scen
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"cannot read scenario file {path}: {exc}") from None
-    return scenario_from_text(text, where=str(path), defaults=defaults)
+    scenario = scenario_from_text(text, where=str(path), defaults=defaults)
+    return _resolve_paths(scenario, path.parent)
+
+
+def _resolve_paths(scenario: Scenario, folder: Path) -> Scenario:
+    """A file path in a scenario file (``mechanism``, ``plant.actuation``,
+    ``endpoint.compensation.actuation``) that names no file from the working folder but does
+    from the scenario file's folder is read from there: a shipped scenario names its files
+    relative to itself, as a mechanism description does."""
+    def resolved(value):
+        if not isinstance(value, str) or value == "ideal" or Path(value).is_absolute() or Path(value).is_file():
+            return value
+        candidate = folder / value
+        return str(candidate.resolve()) if candidate.is_file() else value
+
+    mechanism = scenario.mechanism
+    if mechanism.lower().endswith((".yaml", ".yml")):
+        scenario.mechanism = resolved(mechanism)
+    scenario.plant.actuation = resolved(scenario.plant.actuation)
+    scenario.endpoint.compensation.actuation = resolved(scenario.endpoint.compensation.actuation)
+    return scenario.validate()
 
 
 def scenario_from_text(text: str, *, where: str = "<scenario>", defaults: Scenario | None = None) -> Scenario:

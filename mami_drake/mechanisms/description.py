@@ -19,7 +19,7 @@ from pydrake.common.yaml import yaml_load_typed
 
 from mami_drake.mechanisms.base import PLANAR_TASK_DIM, MechanismError
 
-__all__ = ["MODEL_TYPES", "STUDY_LOOP_KEYS", "TASK_DIM", "JointSpring", "MechanismDescription",
+__all__ = ["MODEL_TYPES", "TASK_DIM", "JointSpring", "MechanismDescription",
            "load_mechanism_description"]
 
 TASK_DIM = PLANAR_TASK_DIM
@@ -34,22 +34,18 @@ _FIELDS = (
     "end_effector_frame",
     "payload_body",
 )
-_OPTIONAL_FIELDS = ("joint_springs", "actuation", "study_actuation", "study_loops")
+_OPTIONAL_FIELDS = ("joint_springs", "actuation")
 """Optional fields; ``actuation`` (each joint's motor, gear and drive) is read by
-:func:`mami_drake.plants.transmission.load_actuation` from the same file; ``study_actuation``
-names an actuation file (relative to this file) of the mechanism as it is built, which the
-studies of a realistic macro run by default (the plant's default stays ``actuation``, or ideal);
-``study_loops`` sets the micro-stage study's loops for this mechanism (:data:`STUDY_LOOP_KEYS`)."""
+:func:`mami_drake.plants.transmission.load_actuation` from the same file. A description holds
+the mechanism only: how a study runs it (its actuation file, its loops) is a scenario's
+(``models/scenarios/<mechanism>_macro_micro.yaml``)."""
+_MOVED_FIELDS = {
+    "study_actuation": "plant.actuation",
+    "study_loops": "endpoint.loop / endpoint.centering",
+}
+"""Fields of the previous release's descriptions -> where a scenario holds them now."""
 """Fields a description may leave out (the rest are required)."""
 _SPRING_KEYS = ("stiffness", "damping", "nominal")
-STUDY_LOOP_KEYS = {
-    "centering_bandwidth": "the centring macro loop's bandwidth [Hz]",
-    "micro_bandwidth": "the micro loop's bandwidth [Hz]",
-    "micro_observer_ratio": "the micro loop's observer pole over its bandwidth [-]",
-}
-"""The keys of a description's ``study_loops`` mapping (each a positive finite number): the
-macro-micro pair's loop settings in the micro-stage study (mami_drake.studies.microstage), for
-this mechanism; a key left out keeps the study's default."""
 MODEL_TYPES = {".sdf": "sdf", ".urdf": "urdf"}
 
 # --------------------------------------------------------------------------- description
@@ -120,13 +116,6 @@ class MechanismDescription:
     payload_body: str
     source: Path | None = None
     joint_springs: tuple[JointSpring, ...] = ()
-    study_actuation: Path | None = None
-    """The actuation file of the mechanism as it is built (optional field ``study_actuation``,
-    absolute): the micro-stage study's default actuation; None: none named."""
-    study_loops: tuple[tuple[str, float], ...] = ()
-    """The micro-stage study's loop settings for this mechanism (optional field ``study_loops``,
-    keys of :data:`STUDY_LOOP_KEYS`), as (key, value) pairs in the file's order; (): the study's
-    defaults."""
 
     @property
     def n_macro(self) -> int:
@@ -168,24 +157,6 @@ def _check_name(path: Path, raw: dict, field: str) -> str:
     if not isinstance(value, str) or not value.strip():
         raise _field_error(path, field, f"must be a non-empty string, got {value!r}")
     return value.strip()
-
-
-def _check_study_loops(path: Path, value) -> tuple[tuple[str, float], ...]:
-    """``study_loops``: a mapping of :data:`STUDY_LOOP_KEYS` to positive finite numbers."""
-    if value is None:
-        return ()
-    if not isinstance(value, dict):
-        raise _field_error(path, "study_loops", f"must be a mapping of {list(STUDY_LOOP_KEYS)} to numbers, "
-                           f"got {value!r}")
-    out = []
-    for key, x in value.items():
-        if key not in STUDY_LOOP_KEYS:
-            raise _field_error(path, "study_loops", f"unknown key {key!r} (the keys are {list(STUDY_LOOP_KEYS)})")
-        if isinstance(x, bool) or not (isinstance(x, (int, float)) and math.isfinite(x) and x > 0):
-            raise _field_error(path, f"study_loops.{key}",
-                               f"must be a positive finite number ({STUDY_LOOP_KEYS[key]}), got {x!r}")
-        out.append((key, float(x)))
-    return tuple(out)
 
 
 def _check_springs(path: Path, value) -> tuple[JointSpring, ...]:
@@ -260,6 +231,10 @@ def load_mechanism_description(path) -> MechanismDescription:
             f"{path}: malformed mechanism description: the top level must be a mapping with the "
             f"fields {list(_FIELDS)}, got {type(raw).__name__}"
         )
+    moved = [k for k in raw if k in _MOVED_FIELDS]
+    if moved:
+        raise _field_error(path, moved[0], "a mechanism description no longer holds study settings: write it in "
+                           f"a scenario's {_MOVED_FIELDS[moved[0]]} (models/scenarios/*_macro_micro.yaml)")
     unknown = [k for k in raw if k not in _FIELDS + _OPTIONAL_FIELDS]
     if unknown:
         raise _field_error(
@@ -313,14 +288,6 @@ def load_mechanism_description(path) -> MechanismDescription:
         raise _field_error(path, "model", f"model file not found: {model_path}")
     if model_path.suffix.lower() not in MODEL_TYPES:
         raise _field_error(path, "model", f"must be an .sdf or .urdf file, got {model_path.name}")
-    study_actuation = raw.get("study_actuation")
-    if study_actuation is not None:
-        if not isinstance(study_actuation, str) or not study_actuation.strip():
-            raise _field_error(path, "study_actuation", f"must be an actuation file name, got {study_actuation!r}")
-        study_actuation = (path.parent / study_actuation).resolve()
-        if not study_actuation.is_file():
-            raise _field_error(path, "study_actuation", f"actuation file not found: {study_actuation}")
-    study_loops = _check_study_loops(path, raw.get("study_loops"))
     return MechanismDescription(
         name=name,
         model=model_path,
@@ -331,7 +298,5 @@ def load_mechanism_description(path) -> MechanismDescription:
         payload_body=payload,
         source=path.resolve(),
         joint_springs=springs,
-        study_actuation=study_actuation,
-        study_loops=study_loops,
     )
 

@@ -16,9 +16,6 @@ from a YAML file by :func:`load_mechanism_description`::
     payload_body: plate
     joint_springs:                      # optional: joint -> {stiffness, damping, nominal}
       leg1_small_joint: {stiffness: 50.0, damping: 0.1}
-    study_actuation: gears.actuation.yaml  # optional: the macro as it is built (the micro-stage study's)
-    study_loops:                        # optional: the micro-stage study's loops for this mechanism
-      centering_bandwidth: 3.0          # [Hz]; also micro_bandwidth [Hz], micro_observer_ratio
 
 The rule on a mechanism: exactly 3 macro and 3 micro joints (n_macro = n_micro = task_dim = 3:
 the task is planar, and G_l, G_s and G~ are square), each a 1-dof revolute or prismatic joint

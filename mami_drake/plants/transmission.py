@@ -54,7 +54,6 @@ __all__ = [
     "actuation_from_mapping",
     "load_actuation",
     "strain_wave_32_path",
-    "study_actuation_path",
     "deviated_actuation",
 ]
 
@@ -512,15 +511,6 @@ def deviated_actuation(actuation: Actuation, *, stiffness: float = 1.0, friction
                                      phases=tuple(p + transmission_error_phase for p in phases))
         joints.append(dataclasses.replace(j, compliance=c, friction=f, transmission_error=te))
     return dataclasses.replace(actuation, joints=tuple(joints))
-
-
-def study_actuation_path(model) -> Path:
-    """The actuation file a study of the realistic macro runs ``model`` on by default: the one its
-    mechanism description names (``study_actuation``), else the size-32 strain-wave gear file
-    (:func:`strain_wave_32_path`)."""
-    description = getattr(model, "description", None)
-    named = getattr(description, "study_actuation", None)
-    return Path(named) if named is not None else strain_wave_32_path()
 
 
 def strain_wave_32_path() -> Path:

@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 
-from mami_drake.control.endpoint_sensor import EndpointSensorSettings
 from mami_drake.control.micro_loop import EndpointLoopSettings
 from mami_drake.endpoint_metrics import (  # noqa: F401 (the study's figures, re-exported)
     RECOVERY_LEVEL,
@@ -48,18 +47,15 @@ from mami_drake.studies.runner import RUN_ERRORS
 
 case_metrics = endpoint_metrics
 
-__all__ = ["MicrostageCase", "CaseResult", "StudyLoops", "case_stage", "run_case", "run_study", "study_cases",
-           "study_loops"]
+__all__ = ["MicrostageCase", "CaseResult", "case_stage", "laws_alone_scenario", "macro_alone_scenario",
+           "macro_micro_scenario", "rigid_scenario", "run_case", "run_study", "shipped_scenario_path", "study_cases"]
 
 @dataclass(frozen=True)
 class MicrostageCase:
-    """One run: the scenario (plant, law, payload error, motion), the end-point sensor and loop."""
+    """One run of the study: a whole scenario (plant, law, end-point sensor and loops, motion)."""
 
     name: str
     scenario: Scenario
-    loop: EndpointLoopSettings | None = EndpointLoopSettings()
-    """The end-point loop; None: the law's torque goes to the plant unchanged."""
-    sensor: EndpointSensorSettings = EndpointSensorSettings()
     label: str = ""
 
     def __post_init__(self):
@@ -70,25 +66,9 @@ class MicrostageCase:
                 f"the duration {self.scenario.motion.duration:g} s must be longer than the {SETTLE_TIME:g} s the "
                 "targets start at"
             )
-    compensation: bool = False
-    """Deflection feed-forward from the nominal stiffness and friction feed-forward from the
-    nominal friction model (:class:`~mami_drake.control.macro_compensation.MacroCompensation`),
-    for the law and the loop (needs ``actuation`` and a loop)."""
-    controller_stiffness_scale: float = 1.0
-    """The compensation's stiffness over the plant's (fault: +-30 % off)."""
-    plant_friction_scale: float = 1.0
-    """The plant's friction over the compensation's nominal (fault: doubled)."""
-    centering: EndpointLoopSettings | None = None
-    """A slow macro end-point loop on the virtual end effector before ``loop`` (it keeps the
-    micro joints near nominal, offloading their stroke to the macro robot); None: none."""
-    lock_micro: bool = False
-    """The micro joints welded at nominal in the plant (ActuatedPlant's ``locked_joints``: a
-    mechanical lock, not a servo): the macro robot alone, a 3-DOF robot with 3 actuators."""
-    actuation: str | None = None
-    """The macro robot as it is built: an actuation file (e.g. the size-32 strain-wave gear
-    defaults, :func:`~mami_drake.plants.transmission.strain_wave_32_path`) for the exact
-    plant's :class:`~mami_drake.plants.actuated.ActuatedPlant`; None: the paper's ideal
-    actuators (ReducedPlant)."""
+        if not self.scenario.endpoint.sensor.enabled:
+            raise ValueError(f"case {self.name!r}: the study measures the plate with the end-point sensor "
+                             "(endpoint.sensor.enabled: true)")
 
 
 def scaled_actuation(actuation, *, stiffness: float = 1.0, friction: float = 1.0):
@@ -100,32 +80,11 @@ def scaled_actuation(actuation, *, stiffness: float = 1.0, friction: float = 1.0
 
 
 def case_stage(case: MicrostageCase):
-    """The scenario and the end-point stage of one case (the pipeline's inputs): the plant's
-    actuation (friction scaled for a fault row), the compensation's nominal one (stiffness
-    scaled for a fault row), the lock of the macro robot alone."""
-    from mami_drake.control.endpoint_stage import EndpointStage
-    from mami_drake.plants.transmission import load_actuation
+    """The scenario and the end-point stage of one case (what the run builds from the scenario)."""
+    from mami_drake.control.endpoint_stage import stage_from_scenario
 
     s = case.scenario
-    if s.plant.kind == "sap" and (case.lock_micro or case.plant_friction_scale != 1.0):
-        raise ValueError("on the SAP plant the micro-stage study runs the scenario's actuation as it is (no "
-                         "welded micro joints, no friction fault): those change the exact plant only")
-    if case.compensation and (case.actuation is None or case.loop is None):
-        raise ValueError("compensation needs an actuation file and an end-point loop")
-    model = s.models()[0]
-    plant_actuation = compensation = None
-    if case.actuation is not None:
-        s = s.replace(plant={"actuation": str(case.actuation)})
-        nominal = load_actuation(case.actuation, model)
-        if s.plant.kind == "exact":
-            plant_actuation = scaled_actuation(nominal, friction=case.plant_friction_scale)
-        if case.compensation:
-            compensation = scaled_actuation(nominal, stiffness=case.controller_stiffness_scale)
-    else:
-        s = s.replace(plant={"actuation": "ideal"})
-    stage = EndpointStage(sensor=case.sensor, loop=case.loop, centering=case.centering, compensation=compensation,
-                          plant_actuation=plant_actuation, locked_group="micro" if case.lock_micro else None)
-    return s, stage
+    return s, stage_from_scenario(s, s.models()[0])
 
 
 @dataclass
@@ -138,165 +97,139 @@ class CaseResult:
 
 def run_case(case: MicrostageCase) -> CaseResult:
     """Runs one case on the pipeline (:func:`~mami_drake.run.simulate`: every up-front check, the
-    scenario's diagram with the end-point stage); its log (true pose error, stroke, torques) and metrics."""
+    scenario's diagram with its end-point stage); its log (true pose error, stroke, torques) and metrics."""
     from mami_drake.run import simulate
 
-    s, stage = case_stage(case)
-    r = simulate(s, endpoint=stage)
+    r = simulate(case.scenario)
     return CaseResult(case, r.endpoint, r.metrics["endpoint"], r.wall_time)
 
 
 DEFAULT_DURATION = 2.0
-CENTERING_BANDWIDTH = 1.0
-"""The centring macro loop's bandwidth [Hz] in (b): well below the macro transmissions' 18-23 Hz
-torsional mode (at 5 Hz, the macro-alone loop's, the pair rang that mode into the torque limits;
-docs/micro_stage.md section 5)."""
-MICRO_BANDWIDTH = 50.0
-"""The micro loop's bandwidth [Hz] in (b), (d) and the fault rows. On the compliant macro the
-plate's error left after the centring loop was the gears' transmission error, twice per
-wave-generator turn, at 5-27 Hz along the motion and amplified near their 18-27 Hz torsional
-mode: the 40 Hz loop's observer leaves a third of a 25 Hz disturbance. With the error's harmonics
-cancelled (:func:`micro_loop`) what is left is the sensor's noise passed to the plate, and 50 Hz
-gives the plate error of 60 Hz (within 2 %) on 15 % less peak micro torque (6.1 against 7.2 N m
-of 8); docs/micro_stage.md section 5."""
 SHORT_DURATION = 0.25
 """The notebook's and the tests' short run [s] (just past the 0.2 s the targets start at)."""
-MICRO_OBSERVER_RATIO = EndpointLoopSettings().observer_ratio
-"""The micro loop's observer pole over its bandwidth in (b) (the loop's default, 3)."""
+MACRO_BANDWIDTH = 5.0
+"""[Hz] The macro-alone end-point loop's bandwidth: its best stable one on the compliant macro
+(:func:`macro_sweep_cases`; docs/micro_stage.md)."""
 
 
-@dataclass(frozen=True)
-class StudyLoops:
-    """The macro-micro pair's loop settings in (b), (d) and the fault rows: the study's defaults
-    (the paper's mechanism's), or what a mechanism's description sets (``study_loops``)."""
+def shipped_scenario_path(mechanism: str, kind: str = "macro_micro") -> Path:
+    """The shipped scenario of (b) (``kind`` "macro_micro") or (a) ("macro_alone") for a built-in
+    mechanism (``models/scenarios/<mechanism>_<kind>.yaml``); the paper mechanism's for one that
+    has none (a user's description: the size-32 gears and the paper mechanism's loops)."""
+    from mami_drake.resources import models_dir
 
-    centering_bandwidth: float = CENTERING_BANDWIDTH
-    micro_bandwidth: float = MICRO_BANDWIDTH
-    micro_observer_ratio: float = MICRO_OBSERVER_RATIO
-
-
-def study_loops(mechanism: str = "parallel") -> StudyLoops:
-    """The loops (b) runs ``mechanism`` with: its description's ``study_loops`` (keys checked when
-    the description is read: mechanisms.description.STUDY_LOOP_KEYS) over the study's defaults.
-    Nothing here knows a mechanism: a description without the field runs the defaults."""
-    model = Scenario(mechanism=mechanism).models()[0]
-    named = dict(getattr(getattr(model, "description", None), "study_loops", ()) or ())
-    loops = StudyLoops(**named)
-    # A value the 10 kHz loop cannot place is refused here, naming the setting.
-    try:
-        micro_loop(loops.micro_bandwidth, observer_ratio=loops.micro_observer_ratio)
-        centering_loop(loops.centering_bandwidth)
-    except ValueError as exc:
-        raise ValueError(f"mechanism {mechanism!r}: study_loops {named}: {exc}") from None
-    return loops
+    folder = models_dir() / "scenarios"
+    path = folder / f"{mechanism}_{kind}.yaml"
+    return path if path.is_file() else folder / f"parallel_{kind}.yaml"
 
 
-def _resolve_loops(mechanism: str, centering_bandwidth, micro_bandwidth) -> StudyLoops:
-    """The mechanism's loops with the caller's overrides (None: the mechanism's)."""
-    loops = study_loops(mechanism)
+def macro_micro_scenario(mechanism: str = "parallel") -> Scenario:
+    """(b) as shipped for ``mechanism`` (:func:`shipped_scenario_path`), with ``mechanism`` set."""
+    from mami_drake.scenario import load_scenario
+
+    path = shipped_scenario_path(mechanism)
+    s = load_scenario(path)
+    return s if s.mechanism == mechanism else s.replace(mechanism=mechanism)
+
+
+def macro_alone_scenario(base: Scenario, bandwidth: float = MACRO_BANDWIDTH) -> Scenario:
+    """(a) from a macro-micro scenario: the same plant with the micro joints welded at nominal
+    (a mechanical lock: a 3-DOF robot with 3 actuators), the same law, encoders, feed-forward and
+    sensor, and an end-point loop of ``bandwidth`` [Hz] on the macro joints (0: none, the law and
+    the feed-forward alone)."""
+    from mami_drake.control.endpoint_config import EndpointLoopConfig, centering_defaults
+
+    loop = EndpointLoopConfig(enabled=True, joints="macro", lock_micro=True, lock_servo=False,
+                              transmission_error_cancellation=False, correction=bandwidth != 0)
+    if bandwidth != 0:
+        loop.bandwidth = float(bandwidth)
+    centering = dataclasses.asdict(centering_defaults())
+    return base.replace(plant={"welded": "micro"}, endpoint={"loop": dataclasses.asdict(loop), "centering": centering})
+
+
+def laws_alone_scenario(base: Scenario) -> Scenario:
+    """(c) from a macro-micro scenario: the law alone (no compensation, no end-point loop; the
+    sensor only measures the plate) on the same plant."""
+    return base.replace(endpoint={"loop": {"enabled": False}, "centering": {"enabled": False},
+                                  "compensation": {"enabled": False}})
+
+
+def rigid_scenario(base: Scenario) -> Scenario:
+    """A scenario on the paper's ideal actuators: no compliance, friction or compensation (and the
+    project's default integrator)."""
+    from mami_drake.scenario import default_simulator_config
+
+    return base.replace(plant={"actuation": "ideal"}, endpoint={"compensation": {"enabled": False}},
+                        simulator=default_simulator_config())
+
+
+def _base(scenario, mechanism: str, *, duration: float, payload_error: float, actuation=None,
+          centering_bandwidth=None, micro_bandwidth=None) -> Scenario:
+    """The study's (b) at one payload error and duration: ``scenario`` (default: the shipped one of
+    ``mechanism``) with the caller's overrides."""
+    s = macro_micro_scenario(mechanism) if scenario is None else scenario
+    s = s.replace(payload={"error": payload_error}, motion={"duration": duration})
+    if actuation is not None:
+        s = s.replace(plant={"actuation": str(actuation)})
     if centering_bandwidth is not None:
-        loops = dataclasses.replace(loops, centering_bandwidth=float(centering_bandwidth))
+        s = s.replace(endpoint={"centering": {"bandwidth": float(centering_bandwidth)}})
     if micro_bandwidth is not None:
-        loops = dataclasses.replace(loops, micro_bandwidth=float(micro_bandwidth))
-    return loops
+        s = s.replace(endpoint={"loop": {"bandwidth": float(micro_bandwidth)}})
+    return s
+
+
+def _micro_label(s: Scenario) -> str:
+    e = s.endpoint
+    cancels = e.loop.transmission_error_cancellation and s.plant.actuation != "ideal"
+    return (f"(b) macro-micro: the same, a {e.centering.bandwidth:g} Hz macro loop on the virtual end effector "
+            f"+ {e.loop.bandwidth:g} Hz micro loop at 10 kHz"
+            + (" cancelling the gears' transmission error" if cancels else ""))
 
 
 def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), actuation=None,
-                macro_bandwidth: float = 5.0, micro_bandwidth: float | None = None, rigid: bool = False,
+                macro_bandwidth: float = MACRO_BANDWIDTH, micro_bandwidth: float | None = None, rigid: bool = False,
                 paper_laws: bool = True, centering_bandwidth: float | None = None,
-                mechanism: str = "parallel") -> list[MicrostageCase]:
-    """The study's cases on the paper's mechanism (or ``mechanism``) and motion, at each payload error.
+                mechanism: str = "parallel", scenario: Scenario | None = None) -> list[MicrostageCase]:
+    """The study's cases, at each payload error: (c) the paper's laws alone, (a) the macro robot
+    alone, (b) the macro-micro pair, all from one (b) scenario.
 
     Args:
-        mechanism: the scenario's mechanism (a built-in name or a description file).
-        actuation: the macro transmissions (default: the actuation file the mechanism's description
-            names, ``study_actuation``, else the size-32 strain-wave gear file).
+        scenario: the (b) scenario (default: the shipped one of ``mechanism``,
+            ``models/scenarios/<mechanism>_macro_micro.yaml``); its motion and plant are every case's.
+        mechanism: the mechanism of the shipped scenario (ignored with ``scenario``).
+        actuation: the macro transmissions' file in place of the scenario's.
         rigid: the paper's ideal actuators instead (no compliance, friction or compensation).
         paper_laws: include the paper's laws alone (c).
-        macro_bandwidth: the macro-alone end-point loop's bandwidth [Hz] (its best stable one).
-        micro_bandwidth: the micro loop's [Hz]; None: the mechanism's (:func:`study_loops`).
-        centering_bandwidth: (b)'s centring macro loop's [Hz]; None: the mechanism's.
+        macro_bandwidth: (a)'s end-point loop bandwidth [Hz] (its best stable one).
+        micro_bandwidth, centering_bandwidth: (b)'s loops [Hz] in place of the scenario's.
     """
-    loops = _resolve_loops(mechanism, centering_bandwidth, micro_bandwidth)
-    centering_bandwidth, micro_bandwidth = loops.centering_bandwidth, loops.micro_bandwidth
-    act = None if rigid else _actuation_file(actuation, mechanism)
-    comp = not rigid
     cases = []
     for pe in payload_errors:
-        base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": pe},
-                        motion={"duration": duration}, mechanism=mechanism)
+        b = _base(scenario, mechanism, duration=duration, payload_error=pe, actuation=actuation,
+                  centering_bandwidth=centering_bandwidth, micro_bandwidth=micro_bandwidth)
+        if rigid:
+            b = rigid_scenario(b)
         tag = f"{pe:+.0%}"
-        micro = micro_loop(micro_bandwidth, act, base.models()[0], observer_ratio=loops.micro_observer_ratio)
         if paper_laws:
+            c = laws_alone_scenario(b)
             cases += [
-                MicrostageCase(f"paper_adaptive{tag}", base, None, actuation=act,
+                MicrostageCase(f"paper_adaptive{tag}", c.with_law("adaptive"),
                                label="(c) adaptive law alone (the paper's deployable law)"),
-                MicrostageCase(f"paper_robust_interval{tag}", base.with_law("robust", bounds="interval"),
-                               None, actuation=act, label="(c) robust law, interval bounds (Thm. 1)"),
+                MicrostageCase(f"paper_robust_interval{tag}", c.with_law("robust", bounds="interval"),
+                               label="(c) robust law, interval bounds (Thm. 1)"),
             ]
         cases += [
-            macro_alone_case(base, macro_bandwidth, actuation=act, compensation=comp, name=f"macro_alone{tag}"),
-            MicrostageCase(
-                f"macro_micro{tag}", base, micro,
-                actuation=act, compensation=comp, centering=centering_loop(centering_bandwidth),
-                label=f"(b) macro-micro: the same, a {centering_bandwidth:g} Hz macro loop on the virtual end effector "
-                      f"+ {micro_bandwidth:g} Hz micro loop at 10 kHz"
-                      + (" cancelling the gears' transmission error" if micro.harmonics else ""),
-            ),
+            _macro_alone_case(b, macro_bandwidth, name=f"macro_alone{tag}"),
+            MicrostageCase(f"macro_micro{tag}", b, label=_micro_label(b)),
         ]
     return cases
 
 
-def _actuation_file(actuation, mechanism: str) -> str:
-    """``actuation``, else the mechanism's own (its description's ``study_actuation``), else the
-    size-32 strain-wave gear file (:func:`~mami_drake.plants.transmission.study_actuation_path`)."""
-    if actuation is not None:
-        return str(actuation)
-    from mami_drake.plants.transmission import study_actuation_path
-
-    return str(study_actuation_path(Scenario(mechanism=mechanism).models()[0]))
-
-
-def micro_loop(bandwidth: float, actuation=None, model=None, *,
-               observer_ratio: float = MICRO_OBSERVER_RATIO) -> EndpointLoopSettings:
-    """The macro-micro pair's micro loop at ``bandwidth`` (its observer at ``observer_ratio``
-    times it), cancelling the harmonics of the macro gears' transmission error that the nominal
-    ``actuation`` file names for ``model`` (their phase from the encoders; amplitude and phase
-    learnt: EndpointLoopSettings.harmonics); none without a file."""
-    if actuation is None:
-        return EndpointLoopSettings(bandwidth=bandwidth, observer_ratio=observer_ratio)
-    from mami_drake.control.macro_compensation import transmission_error_harmonics
-    from mami_drake.plants.transmission import load_actuation
-
-    if model is None:
-        raise ValueError("micro_loop: an actuation file needs the mechanism model it describes")
-    harmonics = transmission_error_harmonics(load_actuation(actuation, model))
-    return EndpointLoopSettings(bandwidth=bandwidth, harmonics=harmonics, observer_ratio=observer_ratio)
-
-
-def centering_loop(bandwidth: float) -> EndpointLoopSettings:
-    """The macro-micro pair's macro end-point loop: on the macro joints, tracking the virtual end
-    effector (the reading less the micro joints' part), with the welded robot's mobility
-    G_l (I*_ll)^-1 (the micro loop holds the plate: to the macro loop the micro joints are
-    stiff), at ``bandwidth`` (the study's: :data:`CENTERING_BANDWIDTH`). It re-centres the micro stage."""
-    return EndpointLoopSettings(joints="macro", track="virtual", lock_micro=True, lock_servo=False, bandwidth=bandwidth)
-
-
-def macro_alone_case(base: Scenario, bandwidth: float, *, actuation, compensation: bool, name: str) -> MicrostageCase:
-    """(a) the macro robot alone: its micro joints welded at nominal in the plant, the adaptive
-    law (computed torque with the payload estimate) on the encoders with the deflection and
-    friction feed-forward, and an end-point loop of ``bandwidth`` [Hz] on the macro joints
-    (0: no end-point correction, the law and the feed-forward alone)."""
-    if bandwidth == 0:
-        loop = EndpointLoopSettings(joints="macro", lock_micro=True, lock_servo=False, enabled=False)
-        what = "no end-point loop"
-    else:
-        loop = EndpointLoopSettings(joints="macro", lock_micro=True, lock_servo=False, bandwidth=bandwidth)
-        what = f"{bandwidth:g} Hz end-point loop"
-    return MicrostageCase(
-        name, base, loop, actuation=actuation, compensation=compensation, lock_micro=True,
-        label=f"(a) macro alone: micro welded, adaptive + deflection/friction FF + {what}",
-    )
+def _macro_alone_case(base: Scenario, bandwidth: float, *, name: str) -> MicrostageCase:
+    a = macro_alone_scenario(base, bandwidth)
+    what = "no end-point loop" if bandwidth == 0 else f"{bandwidth:g} Hz end-point loop"
+    ff = " + deflection/friction FF" if a.endpoint.compensation.enabled else ""
+    return MicrostageCase(name, a, label=f"(a) macro alone: micro welded, {a.control.law.name}{ff} + {what}")
 
 
 MACRO_SWEEP_BANDWIDTHS = (0.0, 1.0, 2.0, 3.0, 5.0, 10.0)
@@ -305,65 +238,52 @@ MACRO_SWEEP_BANDWIDTHS = (0.0, 1.0, 2.0, 3.0, 5.0, 10.0)
 
 def macro_sweep_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2,
                       bandwidths=MACRO_SWEEP_BANDWIDTHS, actuation=None,
-                      mechanism: str = "parallel") -> list[MicrostageCase]:
+                      mechanism: str = "parallel", scenario: Scenario | None = None) -> list[MicrostageCase]:
     """(a) at each end-point loop bandwidth, on the compliant macro (the sweep that picks its best)."""
-    act = _actuation_file(actuation, mechanism)
-    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": payload_error},
-                    motion={"duration": duration}, mechanism=mechanism)
-    return [macro_alone_case(base, float(b), actuation=act, compensation=True, name=f"macro_alone_{float(b):g}Hz")
-            for b in bandwidths]
+    b = _base(scenario, mechanism, duration=duration, payload_error=payload_error, actuation=actuation)
+    return [_macro_alone_case(b, float(w), name=f"macro_alone_{float(w):g}Hz") for w in bandwidths]
 
 
 def sap_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), time_step: float = 1e-4,
               micro_bandwidth: float | None = None, centering_bandwidth: float | None = None,
-              mechanism: str = "parallel") -> list[MicrostageCase]:
+              mechanism: str = "parallel", scenario: Scenario | None = None) -> list[MicrostageCase]:
     """(d) the macro-micro pair on Drake's SAP plant at ``time_step`` (the compliant SAP plant of
-    plants/sap_actuation.py: rotor bodies on spring-dampers), beside the exact plant's (b); its
-    loops the mechanism's (:func:`study_loops`) unless given."""
-    loops = _resolve_loops(mechanism, centering_bandwidth, micro_bandwidth)
-    act = _actuation_file(None, mechanism)
+    plants/sap_actuation.py: rotor bodies on spring-dampers), beside the exact plant's (b)."""
     out = []
     for pe in payload_errors:
-        base = Scenario(plant={"kind": "sap", "time_step": time_step}, control={"law": "adaptive"},
-                        payload={"error": pe}, motion={"duration": duration}, mechanism=mechanism)
-        out.append(MicrostageCase(
-            f"macro_micro_sap{pe:+.0%}", base,
-            micro_loop(loops.micro_bandwidth, act, base.models()[0], observer_ratio=loops.micro_observer_ratio),
-            actuation=act, compensation=True, centering=centering_loop(loops.centering_bandwidth),
-            label=f"(d) macro-micro on SAP at {1e3 * time_step:g} ms",
-        ))
+        b = _base(scenario, mechanism, duration=duration, payload_error=pe, centering_bandwidth=centering_bandwidth,
+                  micro_bandwidth=micro_bandwidth)
+        from mami_drake.scenario import default_simulator_config
+
+        d = b.replace(plant={"kind": "sap", "time_step": time_step}, simulator=default_simulator_config())
+        out.append(MicrostageCase(f"macro_micro_sap{pe:+.0%}", d,
+                                  label=f"(d) macro-micro on SAP at {1e3 * time_step:g} ms"))
     return out
 
 
 def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2,
                 micro_bandwidth: float | None = None, centering_bandwidth: float | None = None,
-                mechanism: str = "parallel") -> list[MicrostageCase]:
-    """The macro-micro controller (its loops the mechanism's, :func:`study_loops`, unless given)
-    under the faults of the issue (Deliver 7), on the compliant macro:
-    the compensation's stiffness 30 % off either way, the plant's friction doubled, the end-point
-    sensor dropping out for 50 ms (at 0.25 s) and a stroke that the motion needs more of than it has."""
-    act = _actuation_file(None, mechanism)
-    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": payload_error},
-                    motion={"duration": duration}, mechanism=mechanism)
-    loops = _resolve_loops(mechanism, centering_bandwidth, micro_bandwidth)
-    loop = micro_loop(loops.micro_bandwidth, act, base.models()[0], observer_ratio=loops.micro_observer_ratio)
-    common = dict(actuation=act, compensation=True,
-                  centering=centering_loop(loops.centering_bandwidth))  # (b) as in study_cases
+                mechanism: str = "parallel", scenario: Scenario | None = None) -> list[MicrostageCase]:
+    """The macro-micro controller under faults, on the compliant macro: the compensation's
+    stiffness 30 % off either way, the plant's friction doubled, the end-point sensor dropping out
+    for 50 ms (at 0.25 s) and a stroke that the motion needs more of than it has."""
+    b = _base(scenario, mechanism, duration=duration, payload_error=payload_error,
+              centering_bandwidth=centering_bandwidth, micro_bandwidth=micro_bandwidth)
     return [
-        MicrostageCase("fault_stiffness+30%", base, loop, controller_stiffness_scale=1.3,
-                       label="fault: stiffness model 30 % high", **common),
-        MicrostageCase("fault_stiffness-30%", base, loop, controller_stiffness_scale=0.7,
-                       label="fault: stiffness model 30 % low", **common),
-        MicrostageCase("fault_friction_x2", base, loop, plant_friction_scale=2.0,
-                       label="fault: friction doubled", **common),
-        MicrostageCase("fault_dropout_50ms", base, loop, EndpointSensorSettings(dropouts=((0.25, 0.05),)),
-                       label="fault: end-point sensor out 0.25-0.30 s", **common),
+        MicrostageCase("fault_stiffness+30%", b.replace(endpoint={"compensation": {"stiffness_scale": 1.3}}),
+                       label="fault: stiffness model 30 % high"),
+        MicrostageCase("fault_stiffness-30%", b.replace(endpoint={"compensation": {"stiffness_scale": 0.7}}),
+                       label="fault: stiffness model 30 % low"),
+        MicrostageCase("fault_friction_x2", b.replace(plant={"deviation": {"friction": 2.0}}),
+                       label="fault: friction doubled"),
+        MicrostageCase("fault_dropout_50ms", b.replace(endpoint={"sensor": {"dropouts": [[0.25, 0.05]]}}),
+                       label="fault: end-point sensor out 0.25-0.30 s"),
         # A twentieth of each micro joint's range: on the paper's mechanism 0.025 rad of 0.5, where (b)
         # uses 0.037 in the first 0.4 s and 0.062 over 2 s (with the centring loop); on the industrial
         # stage 50 um and 0.25 mrad, where (b) uses 0.23 mm and 0.66 mrad: the stage reaches its limit
         # in either run. (The label names no mechanism's numbers.)
-        MicrostageCase("fault_stroke_limit", base, dataclasses.replace(loop, stroke_fraction=0.05),
-                       label="fault: usable stroke 0.05 of each micro joint's range", **common),
+        MicrostageCase("fault_stroke_limit", b.replace(endpoint={"loop": {"stroke_fraction": 0.05}}),
+                       label="fault: usable stroke 0.05 of each micro joint's range"),
     ]
 
 
@@ -391,8 +311,9 @@ def run_study(out_dir, *, short: bool = False, cases=None, progress=None) -> dic
             summary[case.name] = {**row, "wall_time_s": time.perf_counter() - start, **refusal(exc)}
             continue
         summary[case.name] = {**row, "wall_time_s": r.wall_time, "refused": None, **r.metrics}
-        if case.lock_micro and case.loop is not None:
-            summary[case.name]["macro_bandwidth_hz"] = case.loop.bandwidth if case.loop.enabled else 0.0
+        loop = case.scenario.endpoint.loop
+        if case.scenario.plant.welded == "micro" and loop.enabled:
+            summary[case.name]["macro_bandwidth_hz"] = loop.bandwidth if loop.correction else 0.0
         logs[case.name] = r.log
         np.savez_compressed(out / f"{case.name}.npz", **{k: v for k, v in r.log.items()})
     _ratios(summary)
@@ -617,8 +538,7 @@ def add_parser(sub) -> None:
                    help="the mechanism (parallel, the default; industrial; or a description *.yaml): the macro "
                    "joints on the actuation file's gears, the paper's motion")
     p.add_argument("--centering-bandwidth", dest="centering_bandwidth", type=float, default=None,
-                   metavar="HZ", help="(b)'s centring macro loop's bandwidth (default: the mechanism's, its "
-                   f"description's study_loops, else {CENTERING_BANDWIDTH:g} Hz)")
+                   metavar="HZ", help="(b)'s centring macro loop's bandwidth (default: the scenario's)")
     p.add_argument("--cases", default=None, metavar="NAME,NAME,...",
                    help="run only these of the study's cases (e.g. macro_micro+20%%,macro_alone+20%%)")
     p.set_defaults(func=_cmd_microstage)

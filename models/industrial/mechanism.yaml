@@ -36,24 +36,7 @@ joint_springs:
   stage_theta: {stiffness: 100.0, damping: 0.029}
 # No `actuation:` section: the plant's default is the ideal actuators (the paper's idealized
 # comparison; the scenario models/scenarios/industrial.yaml runs it).
-# The SCARA as it is built, for the studies of a realistic macro (the micro-stage study runs it
-# by default): its joints on strain-wave-geared servo actuators sized to each joint (shoulder
-# size 25 at ratio 100, elbow size 20 and quill size 14 at ratio 50), with their rotors,
-# compliance, friction, transmission error and current loops; docs/industrial_mechanism.md.
-# The plant's default stays the ideal actuators above (no `actuation:` section).
-study_actuation: scara_strain_wave.actuation.yaml
-# The micro-stage study's loops for this mechanism (the study's defaults, the paper's
-# mechanism's, for a key left out: centring 1 Hz, micro loop 50 Hz, observer 3x);
-# docs/industrial_mechanism.md, "In the micro-stage study":
-# - centring at 3 Hz: with 1 Hz the SCARA's own error at the motion's deceleration (0.77 s, +20 %
-#   payload) exceeds the stage's usable 0.8 mm and the stage sits at its stroke (473 um); at 3 Hz
-#   it uses 0.24 mm, still well below the SCARA's 17-37 Hz motor-side modes;
-# - the micro loop at 60 Hz with its observer at 5x (300 Hz): what the plate keeps at 50 Hz / 3x
-#   is the gears' transmission error at 15-40 Hz (0.45 um RMS without sensor noise, against the
-#   0.40 um the noise passes); the per-axis model leaves a 25 Hz disturbance at 2.3 um per m/s^2
-#   instead of 6.9 for 0.34 um RMS of noise per axis instead of 0.28. The stage's light carriages
-#   (3.7 / 2.9 kg moved, 100 N voice coils) take it with 34 N peak.
-study_loops:
-  centering_bandwidth: 3.0
-  micro_bandwidth: 60.0
-  micro_observer_ratio: 5.0
+# The SCARA as it is built (its joints on strain-wave-geared servo actuators sized to each joint,
+# scara_strain_wave.actuation.yaml) and the loops the micro-stage study runs it with are a
+# scenario's, not the mechanism's: ../scenarios/industrial_macro_micro.yaml. The plant's default
+# stays the ideal actuators above (no `actuation:` section).

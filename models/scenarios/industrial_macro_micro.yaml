@@ -1,0 +1,39 @@
+# The macro-micro pair (b) on the industrial mechanism: a SCARA on strain-wave-geared servo
+# actuators sized to each joint (../industrial/scara_strain_wave.actuation.yaml) carrying a
+# flexure XY + theta stage, with motor-side encoders and the 10 kHz end-point sensor.
+# docs/industrial_mechanism.md, "In the micro-stage study".
+#
+#   mami-drake simulate --scenario models/scenarios/industrial_macro_micro.yaml --out results/b
+#
+# Its loops differ from the paper mechanism's (parallel_macro_micro.yaml):
+# - centring at 3 Hz: at 1 Hz the SCARA's own error at the motion's deceleration (0.77 s, +20 %
+#   payload) exceeds the stage's usable 0.8 mm and the stage sits at its stroke; at 3 Hz it uses
+#   0.24 mm, still well below the SCARA's 17-37 Hz motor-side modes;
+# - the micro loop at 60 Hz with its observer at 5x (300 Hz): at 50 Hz / 3x the plate keeps the
+#   gears' transmission error at 15-40 Hz.
+mechanism: industrial
+plant:
+  kind: exact
+  actuation: ../industrial/scara_strain_wave.actuation.yaml
+payload:
+  error: 0.2
+motion:
+  duration: 2.0
+control:
+  law: !Adaptive {}
+simulator:
+  integration_scheme: runge_kutta5
+  accuracy: 1.0e-10
+endpoint:
+  sensor:
+    enabled: true
+  compensation:
+    enabled: true
+  centering:
+    enabled: true
+    bandwidth: 3.0
+  loop:
+    enabled: true
+    joints: micro
+    bandwidth: 60.0
+    observer_ratio: 5.0
