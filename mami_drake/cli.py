@@ -108,16 +108,19 @@ def _cmd_report(args) -> int:
     return 0
 
 
-def _scenario_from_args(args):
-    """The run's scenario: ``--scenario FILE``, then ``--scenario-text YAML`` on top of it, then
-    ``--controller`` and the shortcut options (:data:`_SHORTCUTS`, each setting one nested field)
-    on top of both, validated once."""
+def _scenario_from_args(args, *, base=None):
+    """The run's scenario: ``--scenario FILE`` (else ``base()``, else the defaults), then
+    ``--scenario-text YAML`` on top of it, then ``--controller`` and the shortcut options
+    (:data:`_SHORTCUTS`, each setting one nested field) on top of both, validated once."""
     import copy
     import dataclasses
 
     from mami_drake.scenario import Scenario, load_scenario, scenario_from_text
 
-    s = load_scenario(args.scenario) if getattr(args, "scenario", None) else Scenario()
+    if getattr(args, "scenario", None):
+        s = load_scenario(args.scenario)
+    else:
+        s = base() if base is not None else Scenario()
     if getattr(args, "scenario_text", None) is not None:
         s = scenario_from_text(args.scenario_text, where="--scenario-text", defaults=s)
     s = copy.deepcopy(s)
@@ -160,7 +163,29 @@ def _cmd_simulate(args) -> int:
 
         write_html(meshcat, args.html)
     print(_summary(scenario, metrics) + f"; wrote {args.out}")
+    if "endpoint" in metrics:
+        print(_endpoint_summary(metrics["endpoint"]))
     return 0
+
+
+def _endpoint_summary(m: dict) -> str:
+    """The end-point stage's line: the plate's true error (what the end-point sensor's loops are
+    for) after the start's transient, and what the stage used."""
+    from mami_drake.endpoint_metrics import SETTLE_TIME
+
+    parts = [f"plate ||e_xy|| {1e6 * m['peak_position_error_after_settle']:.4g} um peak after {SETTLE_TIME:g} s "
+             f"({1e6 * m['rms_position_error_after_settle']:.3g} um RMS)"]
+    if "micro_stroke_used" in m:
+        parts.append(f"micro stroke {m['micro_stroke_used']:.3g} of {m['micro_stroke_available']:.3g} rad")
+    if "micro_stroke_used_m" in m:
+        parts.append(f"{1e3 * m['micro_stroke_used_m']:.3g} of {1e3 * m['micro_stroke_available_m']:.3g} mm")
+    if m.get("time_at_stroke_limit_s"):
+        parts.append(f"at the micro stroke limit for {m['time_at_stroke_limit_s']:.3g} s")
+    if m.get("time_saturated_s"):
+        parts.append(f"torque saturated for {m['time_saturated_s']:.3g} s")
+    if "m_hat_final" in m:
+        parts.append(f"payload estimate {m['m_hat_final']:.4g} kg at the end")
+    return "end-point: " + "; ".join(parts)
 
 
 def _summary(scenario, metrics: dict) -> str:

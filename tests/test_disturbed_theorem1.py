@@ -13,7 +13,6 @@ import pytest
 
 from mami_drake.analysis import lyapunov_constants
 from mami_drake.control.gains import FeedbackGains
-from mami_drake.control.micro_loop import EndpointLoopSettings
 from mami_drake.simulation import Scenario
 from mami_drake.studies.microstage import MicrostageCase, run_case, study_cases, theorem1_disturbed_check
 from mami_drake.verification.disturbed_theorem1 import (
@@ -134,8 +133,8 @@ def test_law_disturbance_refuses_rows_that_do_not_match():
 @pytest.fixture(scope="module")
 def rigid_run():
     base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": 0.2},
-                    motion={"duration": 0.25})
-    return run_case(MicrostageCase("macro_micro", base, EndpointLoopSettings()))
+                    motion={"duration": 0.25}, endpoint={"sensor": {"enabled": True}, "loop": {"enabled": True}})
+    return run_case(MicrostageCase("macro_micro", base))
 
 
 def test_on_the_rigid_plant_w_is_what_the_loop_and_the_hold_add(rigid_run):

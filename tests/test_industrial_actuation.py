@@ -12,8 +12,8 @@ from mami_drake.control.macro_compensation import MacroCompensation
 from mami_drake.mechanisms import load_mechanism, mechanism_description_path
 from mami_drake.mechanisms.base import MechanismError
 from mami_drake.mechanisms.description import load_mechanism_description
-from mami_drake.plants.transmission import ARCMIN, load_actuation, strain_wave_32_path, study_actuation_path
-from mami_drake.studies.microstage import study_cases
+from mami_drake.plants.transmission import ARCMIN, load_actuation, strain_wave_32_path
+from mami_drake.studies.microstage import macro_micro_scenario, study_cases
 
 CONTROL_PERIOD = 1e-3
 RK3_STABILITY = 2.5
@@ -27,27 +27,32 @@ def industrial():
 
 @pytest.fixture(scope="module")
 def scara_actuation(industrial):
-    return load_actuation(study_actuation_path(industrial), industrial)
+    return load_actuation(macro_micro_scenario("industrial").plant.actuation, industrial)
 
 
-def test_the_industrial_description_names_its_actuation_file(industrial):
-    path = study_actuation_path(industrial)
+def test_each_mechanisms_macro_micro_scenario_names_its_actuation_file():
+    """The SCARA's file is its shipped (b) scenario's; the paper's mechanism's is the size-32 file;
+    the study runs each mechanism on its own file, never on one hard-coded for a mechanism."""
+    from pathlib import Path
+
+    path = Path(macro_micro_scenario("industrial").plant.actuation)
     assert path.name == "scara_strain_wave.actuation.yaml" and path.is_file()
-    # The paper's mechanism names none: the size-32 file.
-    assert study_actuation_path(load_mechanism("parallel")) == strain_wave_32_path()
-    # The study runs each mechanism on its own file, never on one hard-coded for a mechanism.
-    for mechanism, expected in (("industrial", path), ("parallel", strain_wave_32_path())):
-        assert {c.actuation for c in study_cases(duration=0.25, mechanism=mechanism)} == {str(expected)}
+    assert Path(macro_micro_scenario("parallel").plant.actuation) == strain_wave_32_path().resolve()
+    for mechanism, expected in (("industrial", path), ("parallel", strain_wave_32_path().resolve())):
+        assert {Path(c.scenario.plant.actuation) for c in study_cases(duration=0.25, mechanism=mechanism)} == {
+            expected}
 
 
-def test_a_named_actuation_file_that_is_missing_is_refused(tmp_path):
+def test_a_description_with_the_previous_releases_study_fields_is_refused_naming_where_they_live(tmp_path):
     src = mechanism_description_path("industrial")
     sdf = src.parent / "industrial_scara_stage.sdf"
     text = src.read_text().replace("model: industrial_scara_stage.sdf", f"model: {sdf}")
-    bad = tmp_path / "m.yaml"
-    bad.write_text(text.replace("study_actuation: scara_strain_wave.actuation.yaml", "study_actuation: nowhere.yaml"))
-    with pytest.raises(MechanismError, match="study_actuation.*not found"):
-        load_mechanism_description(bad)
+    for field, where in (("study_actuation: scara_strain_wave.actuation.yaml", "plant.actuation"),
+                         ("study_loops:\n  micro_bandwidth: 60.0", "endpoint.loop")):
+        bad = tmp_path / "m.yaml"
+        bad.write_text(text + field + "\n")
+        with pytest.raises(MechanismError, match=f"no longer holds study settings.*{where}"):
+            load_mechanism_description(bad)
 
 
 def test_each_scara_joint_has_a_catalogue_sized_actuator(industrial, scara_actuation):
@@ -201,7 +206,7 @@ def test_the_rotor_term_is_b_times_the_acceleration_the_law_commands(industrial,
 
 def test_the_industrial_macro_micro_pair_holds_the_plate_within_its_stroke():
     """(b) on the SCARA on its own gears (0.25 s, +20 %, exact plant), with the mechanism's own
-    loops (its description's study_loops: 3 Hz centring, the micro loop at 60 Hz with its observer
+    loops (its shipped scenario's: 3 Hz centring, the micro loop at 60 Hz with its observer
     at 5x): the run finishes (the stage stays inside its +-1 mm / +-5 mrad range), never reaches
     its usable stroke (0.8 of the range), no actuator clips (each joint at its own limit: the
     SCARA's 157 / 56 / 18 N m, the stage's 100 N, 100 N, 2 N m), and the plate error after 0.2 s is
@@ -210,12 +215,12 @@ def test_the_industrial_macro_micro_pair_holds_the_plate_within_its_stroke():
     through its bandwidth, 0.49 um RMS of ||e_xy|| on the loop's per-axis model, whose peak over a
     0.05 s window is 1.1 um on average, and the gears' transmission error it cancels; measured
     1.16 um over 0.2-0.25 s, docs/industrial_mechanism.md)."""
-    from mami_drake.studies.microstage import centering_loop, run_case
+    from mami_drake.studies.microstage import run_case
 
     case = next(c for c in study_cases(duration=0.25, payload_errors=(0.2,), mechanism="industrial")
                 if c.name == "macro_micro+20%")
-    assert (case.loop.bandwidth, case.loop.observer_ratio) == (60.0, 5.0)
-    assert case.centering == centering_loop(3.0)
+    e = case.scenario.endpoint
+    assert (e.loop.bandwidth, e.loop.observer_ratio, e.centering.bandwidth) == (60.0, 5.0, 3.0)
     m = run_case(case).metrics
     assert m["time_at_stroke_limit_s"] == 0.0 and m["time_saturated_s"] == 0.0
     assert m["micro_stroke_used_m"] < 0.8 * m["micro_stroke_available_m"]

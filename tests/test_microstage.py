@@ -7,19 +7,24 @@ the compliant macro's numbers come from ``mami-drake microstage`` (README, docs/
 import numpy as np
 import pytest
 
-from mami_drake.control.endpoint_sensor import EndpointSensorSettings
-from mami_drake.control.micro_loop import EndpointLoopSettings
 from mami_drake.simulation import Scenario
 from mami_drake.studies.microstage import SETTLE_TIME, MicrostageCase, run_case, study_cases
 
 DURATION = 0.25
+MICRO = {"sensor": {"enabled": True}, "loop": {"enabled": True}}
+"""The end-point group of the 40 Hz micro loop alone on the end-point sensor (ideal actuators)."""
+
+
+def _micro(**groups) -> Scenario:
+    """The adaptive law with the micro loop on the rigid exact plant (``groups`` on top)."""
+    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": 0.2},
+                    motion={"duration": DURATION}, endpoint=MICRO)
+    return base.replace(**groups) if groups else base
 
 
 @pytest.fixture(scope="module")
 def micro_run():
-    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": 0.2},
-                    motion={"duration": DURATION})
-    return run_case(MicrostageCase("macro_micro", base, EndpointLoopSettings()))
+    return run_case(MicrostageCase("macro_micro", _micro()))
 
 
 def test_the_logged_true_pose_is_the_pose_of_one_sensor_period_before(micro_run):
@@ -47,9 +52,7 @@ def test_the_micro_loop_meets_two_micrometres_after_settling_with_a_noisy_sensor
 
 def test_runs_are_reproducible():
     """Same case, same seed: identical logs (the sensor's noise is a function of seed and sample)."""
-    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": -0.2},
-                    motion={"duration": 0.21}, seed=4)
-    case = MicrostageCase("m", base, EndpointLoopSettings())
+    case = MicrostageCase("m", _micro(payload={"error": -0.2}, motion={"duration": 0.21}, seed=4))
     a, b = run_case(case), run_case(case)
     np.testing.assert_array_equal(a.log["e_true"], b.log["e_true"])
     np.testing.assert_array_equal(a.log["loop_actuation_total"], b.log["loop_actuation_total"])
@@ -58,10 +61,7 @@ def test_runs_are_reproducible():
 def test_a_50_ms_dropout_falls_back_to_the_encoders_and_recovers():
     """The sensor blocked over [0.1, 0.15) s: the loop flags every sample of it, falls back to
     the encoders plus the last offset, and is back under 2 um within 50 ms of the return."""
-    base = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": 0.2},
-                    motion={"duration": 0.25})
-    sensor = EndpointSensorSettings(dropouts=((0.1, 0.05),))
-    r = run_case(MicrostageCase("dropout", base, EndpointLoopSettings(), sensor))
+    r = run_case(MicrostageCase("dropout", _micro(endpoint={"sensor": {"dropouts": [[0.1, 0.05]]}})))
     log = r.log
     t = log["t"]
     # The loop's diagnostics logged at t_k are its sample of t_k - h, which saw the reading
@@ -82,11 +82,13 @@ def test_the_study_has_the_four_cases_per_payload():
         "paper_adaptive+20%", "paper_robust_interval+20%", "macro_alone+20%", "macro_micro+20%",
         "paper_adaptive-20%", "paper_robust_interval-20%", "macro_alone-20%", "macro_micro-20%",
     ]
-    assert all(c.actuation is None and not c.compensation for c in cases)
+    assert all(c.scenario.plant.actuation == "ideal" and not c.scenario.endpoint.compensation.enabled for c in cases)
     alone = [c for c in cases if c.name.startswith("macro_alone")]
     # The baseline's micro joints are welded in the plant, not held by a servo fighting the law.
-    assert all(c.lock_micro and c.loop.lock_micro and not c.loop.lock_servo for c in alone)
-    assert all(not c.lock_micro for c in cases if c not in alone)
+    loops = [c.scenario.endpoint.loop for c in alone]
+    assert all(c.scenario.plant.welded == "micro" for c in alone)
+    assert all(loop.lock_micro and not loop.lock_servo and loop.joints == "macro" for loop in loops)
+    assert all(c.scenario.plant.welded is None for c in cases if c not in alone)
 
 
 def test_the_macro_sweep_is_the_baseline_at_each_bandwidth():
@@ -94,22 +96,26 @@ def test_the_macro_sweep_is_the_baseline_at_each_bandwidth():
 
     cases = macro_sweep_cases(duration=0.3, bandwidths=(2.0, 14.0))
     assert [c.name for c in cases] == ["macro_alone_2Hz", "macro_alone_14Hz"]
-    assert [c.loop.bandwidth for c in cases] == [2.0, 14.0]
-    assert all(c.lock_micro and c.compensation and c.actuation is not None for c in cases)
+    assert [c.scenario.endpoint.loop.bandwidth for c in cases] == [2.0, 14.0]
+    assert all(c.scenario.plant.welded == "micro" and c.scenario.endpoint.compensation.enabled
+               and c.scenario.plant.actuation.endswith(".actuation.yaml") for c in cases)
 
 
 def test_a_case_becomes_a_scenario_and_an_endpoint_stage():
-    """The study runs on the pipeline: a case is the scenario (its actuation file) and a stage
-    (the plant's actuation with the fault's friction, the compensation's with its stiffness)."""
+    """The study runs on the pipeline: a case is a scenario, whose plant carries the fault's
+    friction (plant.deviation) and whose compensation its stiffness (endpoint.compensation)."""
+    from mami_drake.plants.actuated import scenario_actuation
     from mami_drake.studies.microstage import case_stage, fault_cases
 
     rows = {c.name: c for c in fault_cases(duration=0.4)}
     s, stage = case_stage(rows["fault_friction_x2"])
-    assert s.plant.actuation == rows["fault_friction_x2"].actuation and stage.locked_group is None
-    j0 = stage.plant_actuation.joints[0]
+    assert stage.locked_group is None and stage.plant_actuation is None  # the plant is the scenario's
+    model = s.models()[0]
+    j0 = scenario_actuation(s, model).joints[0]
     assert j0.friction.coulomb == 2.0 * stage.compensation.joints[0].friction.coulomb
     s, stage = case_stage(rows["fault_stiffness+30%"])
-    k_model, k_plant = (a.joints[0].compliance.stiffness[0] for a in (stage.compensation, stage.plant_actuation))
+    k_model, k_plant = (a.joints[0].compliance.stiffness[0] for a in (stage.compensation,
+                                                                      scenario_actuation(s, model)))
     assert k_model == 1.3 * k_plant
 
 
@@ -130,17 +136,19 @@ def test_fault_rows_scale_the_models_they_name():
                                        rtol=1e-12)
         if ja.friction.active:
             np.testing.assert_allclose(jb.friction.torque(0.3), 2.0 * ja.friction.torque(0.3), rtol=1e-12)
-    rows = {c.name: c for c in fault_cases(duration=0.4)}
-    assert rows["fault_stiffness+30%"].controller_stiffness_scale == 1.3
-    assert rows["fault_stiffness-30%"].controller_stiffness_scale == 0.7
-    assert rows["fault_friction_x2"].plant_friction_scale == 2.0
-    assert rows["fault_dropout_50ms"].sensor.dropouts == ((0.25, 0.05),)
-    assert rows["fault_stroke_limit"].loop.stroke_fraction == 0.05
-    assert all(c.centering is not None for c in rows.values())  # the controller of (b)
+    rows = {c.name: c.scenario for c in fault_cases(duration=0.4)}
+    assert rows["fault_stiffness+30%"].endpoint.compensation.stiffness_scale == 1.3
+    assert rows["fault_stiffness-30%"].endpoint.compensation.stiffness_scale == 0.7
+    assert rows["fault_friction_x2"].plant.deviation.friction == 2.0
+    assert rows["fault_dropout_50ms"].endpoint.sensor.dropouts == [[0.25, 0.05]]
+    assert rows["fault_stroke_limit"].endpoint.loop.stroke_fraction == 0.05
+    assert all(s.endpoint.centering.enabled for s in rows.values())  # the controller of (b)
 
 
 @pytest.mark.parametrize("argv, match", [
     (["--duration", "0.1"], "longer than the 0.2 s"),
+    (["--scenario-text", "{endpoint: {loop: {enabled: false}}}"], "needs a macro-micro scenario"),
+    (["--amplitude", "-1"], "amplitude"),
     (["--payload-errors", "a,b"], "payload-errors"),
     (["--macro-sweep", "2,x"], "macro-sweep"),
     (["--macro-sweep", "2000"], "cannot place it"),
@@ -199,7 +207,7 @@ def test_micro_metrics_report_each_unit_apart():
                    "peak_position_error": 1e-6, "peak_position_error_after_settle": 1e-6,
                    "rms_position_error_after_settle": 1e-7, **metrics}
             for name, metrics in (("stage", m), ("bare", {}))}
-    stage, bare = format_table(rows).splitlines()[2:]
+    stage, bare = format_table(rows).splitlines()[4:]
     assert "0.002 / 0.005; 1 / 1 mm" in stage and "3; 40 N" in stage
     assert "nan" not in (stage + bare).lower()
     assert [c.strip() for c in bare.split("|")][6:9] == ["-", "-", "-"]
@@ -212,10 +220,11 @@ def test_the_sap_case_runs_the_scenarios_actuation_and_refuses_exact_only_change
 
     (case,) = sap_cases(duration=0.3, payload_errors=(0.2,))
     s, stage = case_stage(case)
-    assert s.plant.kind == "sap" and s.plant.time_step == 1e-4 and s.plant.actuation == case.actuation
+    assert s.plant.kind == "sap" and s.plant.time_step == 1e-4 and s.plant.actuation.endswith(".actuation.yaml")
     assert stage.plant_actuation is None and stage.compensation is not None  # the SAP plant loads the file
     with pytest.raises(ValueError, match="exact plant only"):
-        case_stage(dataclasses.replace(case, lock_micro=True))
+        s.replace(plant={"welded": "micro"})
+    del dataclasses
 
 
 def test_the_centring_macro_loop_offloads_the_micro_stroke():
@@ -225,15 +234,15 @@ def test_the_centring_macro_loop_offloads_the_micro_stroke():
 
     case = next(c for c in study_cases(duration=0.21, rigid=True, payload_errors=(0.2,))
                 if c.name == "macro_micro+20%")
-    assert case.centering is not None and case.centering.track == "virtual"
-    # At 5 Hz: the study's 1 Hz loop (CENTERING_BANDWIDTH) needs longer than these 0.21 s to
-    # re-centre (a 1 Hz double pole's time constant is 0.16 s; here it uses 0.54 mrad against the
-    # micro loop alone's 0.38); over the whole 2 s it is what keeps the stage off its stroke limit.
-    from mami_drake.studies.microstage import centering_loop
-
-    case = dataclasses.replace(case, centering=centering_loop(5.0))
+    centering = case.scenario.endpoint.centering
+    assert centering.enabled and centering.track == "virtual"
+    # At 5 Hz: the study's 1 Hz loop needs longer than these 0.21 s to re-centre (a 1 Hz double
+    # pole's time constant is 0.16 s; here it uses 0.54 mrad against the micro loop alone's 0.38);
+    # over the whole 2 s it is what keeps the stage off its stroke limit.
+    case = dataclasses.replace(case, scenario=case.scenario.replace(endpoint={"centering": {"bandwidth": 5.0}}))
     with_centring = run_case(case).metrics
-    without = run_case(dataclasses.replace(case, centering=None)).metrics
+    off = case.scenario.replace(endpoint={"centering": {"enabled": False}})
+    without = run_case(dataclasses.replace(case, scenario=off)).metrics
     assert with_centring["micro_stroke_used"] < 0.5 * without["micro_stroke_used"]
     assert with_centring["peak_position_error_after_settle"] <= 2e-6
 
@@ -248,13 +257,12 @@ def test_a_slow_centring_loop_leaves_the_gears_mode_alone():
     sensor noise draw differs between them: same seed), so the comparisons are exact numbers."""
     import dataclasses
 
-    from mami_drake.studies.microstage import CENTERING_BANDWIDTH, centering_loop
-
     case = next(c for c in study_cases(duration=0.3, payload_errors=(0.2,), paper_laws=False)
                 if c.name == "macro_micro+20%")
-    assert CENTERING_BANDWIDTH == 1.0 and case.centering == centering_loop(1.0)
+    assert case.scenario.endpoint.centering.bandwidth == 1.0  # the shipped scenario's
     slow = run_case(case).metrics
-    fast = run_case(dataclasses.replace(case, centering=centering_loop(5.0))).metrics
+    fast_s = case.scenario.replace(endpoint={"centering": {"bandwidth": 5.0}})
+    fast = run_case(dataclasses.replace(case, scenario=fast_s)).metrics
     assert fast["time_saturated_s"] > 0.05 and fast["peak_macro_torque"] == 250.0
     assert slow["time_saturated_s"] == 0.0 and slow["peak_macro_torque"] < 250.0
     assert slow["peak_unseen_deflection"] < 0.5 * fast["peak_unseen_deflection"]
@@ -270,11 +278,11 @@ def test_a_refused_case_is_a_row_of_the_table_and_the_study_goes_on(tmp_path):
     from mami_drake.studies.microstage import run_study
 
     base = Scenario(plant={"kind": "exact"}, control={"law": "resolved_acceleration"}, payload={"error": 0.2},
-                    motion={"duration": 0.21, "initial_offset": [0.05, 0.0, 0.3]})
-    after = Scenario(plant={"kind": "exact"}, control={"law": "adaptive"}, payload={"error": 0.2},
-                     motion={"duration": 0.21})
-    cases = [MicrostageCase("paper_adaptive+20%", base, None, label="(c) resolved acceleration"),
-             MicrostageCase("macro_micro+20%", after, EndpointLoopSettings(), label="(b) after it")]
+                    motion={"duration": 0.21, "initial_offset": [0.05, 0.0, 0.3]},
+                    endpoint={"sensor": {"enabled": True}})
+    after = _micro(motion={"duration": 0.21})
+    cases = [MicrostageCase("paper_adaptive+20%", base, label="(c) resolved acceleration"),
+             MicrostageCase("macro_micro+20%", after, label="(b) after it")]
     summary = run_study(tmp_path, cases=cases)
     row = summary["paper_adaptive+20%"]
     assert "small_joint reached" in row["refused"] and "outside its range" in row["refused"]
@@ -283,7 +291,7 @@ def test_a_refused_case_is_a_row_of_the_table_and_the_study_goes_on(tmp_path):
     assert "peak_position_error" not in row  # no metric of a motion that did not run
     assert summary["macro_micro+20%"]["refused"] is None
     assert summary["macro_micro+20%"]["peak_position_error_after_settle"] <= 2e-6
-    table = (tmp_path / "microstage.md").read_text().splitlines()
+    table = (tmp_path / "microstage.md").read_text().splitlines()[2:]  # below the line naming the runs
     refused_line = next(line for line in table if line.startswith("| (c) resolved acceleration"))
     assert f"refused at {row['refused_at_s']:.3g} s:" in refused_line and "exact_plant" not in refused_line
     assert len(refused_line.split("|")) == len(table[0].split("|"))  # the table's columns
@@ -312,17 +320,20 @@ def test_the_micro_loop_cancels_the_gears_transmission_error_and_the_baseline_is
     """(b), (d) and the fault rows cancel the harmonics the actuation file names (twice per
     wave-generator turn on each macro joint: phase 2 N theta); (a) and the rigid plant's (b) have
     none (nothing to cancel: ideal actuators), and (a)'s loop is the one it was."""
-    from mami_drake.studies.microstage import MICRO_BANDWIDTH, fault_cases, sap_cases
+    from mami_drake.studies.microstage import case_stage, fault_cases, sap_cases
+
+    def loop(case):
+        return case_stage(case)[1].loop
 
     cases = {c.name: c for c in study_cases(duration=0.3, payload_errors=(0.2,))}
     te = ((0, 200.0), (1, 200.0), (2, 200.0))
-    assert cases["macro_micro+20%"].loop.harmonics == te
-    assert cases["macro_micro+20%"].loop.bandwidth == MICRO_BANDWIDTH
-    assert all(c.loop.harmonics == te for c in sap_cases(duration=0.3) + fault_cases(duration=0.3))
-    alone = cases["macro_alone+20%"].loop
+    assert loop(cases["macro_micro+20%"]).harmonics == te
+    assert loop(cases["macro_micro+20%"]).bandwidth == 50.0  # the shipped scenario's micro loop
+    assert all(loop(c).harmonics == te for c in sap_cases(duration=0.3) + fault_cases(duration=0.3))
+    alone = loop(cases["macro_alone+20%"])
     assert alone.harmonics == () and alone.bandwidth == 5.0 and alone.joints == "macro"
     rigid = {c.name: c for c in study_cases(duration=0.3, payload_errors=(0.2,), rigid=True)}
-    assert rigid["macro_micro+20%"].loop.harmonics == ()
+    assert loop(rigid["macro_micro+20%"]).harmonics == ()
 
 
 def test_stroke_limit_recoveries_time_each_exit_until_the_plate_is_back():

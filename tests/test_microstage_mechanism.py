@@ -28,77 +28,35 @@ def test_the_industrial_macro_alone_has_its_stage_welded_at_nominal():
     assert m["peak_position_error"] > 0.0
 
 
-def _description_with(tmp_path, loops_text: str):
-    """The industrial description copied to ``tmp_path`` with its ``study_loops`` replaced by
-    ``loops_text`` (its model and actuation files named by absolute path)."""
-    import re
-
-    from mami_drake.mechanisms import mechanism_description_path
-
-    src = mechanism_description_path("industrial")
-    text = src.read_text()
-    text = text.replace("model: industrial_scara_stage.sdf", f"model: {src.parent / 'industrial_scara_stage.sdf'}")
-    text = text.replace("study_actuation: scara_strain_wave.actuation.yaml",
-                        f"study_actuation: {src.parent / 'scara_strain_wave.actuation.yaml'}")
-    text, n = re.subn(r"study_loops:\n(  .*\n)+", loops_text, text)
-    assert n == 1
-    path = tmp_path / "industrial_copy.yaml"
-    path.write_text(text)
-    return path
-
-
 def test_each_mechanism_runs_b_with_its_own_loops():
-    """(b), (d) and the fault rows take the loops the mechanism's description sets (the industrial
-    one: centring at 3 Hz, the micro loop at 60 Hz with its observer at 5x), the paper's mechanism
-    the study's defaults (1 Hz, 50 Hz, 3x); a bandwidth given to the study (the CLI's
-    --centering-bandwidth) overrides the mechanism's."""
-    from mami_drake.studies.microstage import (
-        CENTERING_BANDWIDTH,
-        MICRO_BANDWIDTH,
-        MICRO_OBSERVER_RATIO,
-        StudyLoops,
-        centering_loop,
-        fault_cases,
-        sap_cases,
-        study_loops,
-    )
+    """(b), (d) and the fault rows take the loops of the mechanism's shipped (b) scenario (the
+    industrial one: centring at 3 Hz, the micro loop at 60 Hz with its observer at 5x; the paper's
+    mechanism: 1 Hz, 50 Hz, 3x); a bandwidth given to the study (the CLI's --centering-bandwidth)
+    overrides the scenario's; a description without a shipped scenario runs the paper mechanism's."""
+    from mami_drake.studies.microstage import fault_cases, sap_cases, shipped_scenario_path
 
-    assert study_loops("parallel") == StudyLoops(CENTERING_BANDWIDTH, MICRO_BANDWIDTH, MICRO_OBSERVER_RATIO)
-    assert (CENTERING_BANDWIDTH, MICRO_BANDWIDTH, MICRO_OBSERVER_RATIO) == (1.0, 50.0, 3.0)
-    industrial = study_loops("industrial")
-    assert industrial == StudyLoops(centering_bandwidth=3.0, micro_bandwidth=60.0, micro_observer_ratio=5.0)
-    for mechanism, loops in (("parallel", study_loops("parallel")), ("industrial", industrial)):
+    for mechanism, loops in (("parallel", (1.0, 50.0, 3.0)), ("industrial", (3.0, 60.0, 5.0))):
         cases = [c for c in study_cases(duration=0.3, payload_errors=(0.2, -0.2), mechanism=mechanism)
                  if c.name.startswith("macro_micro")]
         cases += sap_cases(duration=0.3, payload_errors=(0.2,), mechanism=mechanism)
         cases += fault_cases(duration=0.3, mechanism=mechanism)
         assert len(cases) == 8
         for c in cases:
-            assert c.centering == centering_loop(loops.centering_bandwidth), c.name
-            assert (c.loop.bandwidth, c.loop.observer_ratio) == (loops.micro_bandwidth, loops.micro_observer_ratio)
+            e = c.scenario.endpoint
+            assert (e.centering.bandwidth, e.loop.bandwidth, e.loop.observer_ratio) == loops, c.name
+            assert e.centering.enabled and e.centering.track == "virtual" and e.centering.joints == "macro"
     (b,) = [c for c in study_cases(duration=0.3, payload_errors=(0.2,), mechanism="industrial",
                                    centering_bandwidth=2.0) if c.name == "macro_micro+20%"]
-    assert b.centering == centering_loop(2.0)
+    assert b.scenario.endpoint.centering.bandwidth == 2.0
+    assert shipped_scenario_path("serial").name == "parallel_macro_micro.yaml"
 
 
-def test_a_bad_study_loops_entry_is_refused_by_name(tmp_path):
-    import pytest
+def test_the_shipped_macro_alone_scenarios_are_the_ones_the_study_derives():
+    """models/scenarios/<mechanism>_macro_alone.yaml is (a) as the study derives it from (b): the
+    same plant welded, the same law, sensor and compensation, the 5 Hz macro loop."""
+    from mami_drake.scenario import load_scenario
+    from mami_drake.studies.microstage import macro_alone_scenario, macro_micro_scenario, shipped_scenario_path
 
-    from mami_drake.mechanisms.base import MechanismError
-    from mami_drake.mechanisms.description import load_mechanism_description
-    from mami_drake.studies.microstage import study_loops
-
-    ok = load_mechanism_description(_description_with(tmp_path, "study_loops:\n  micro_bandwidth: 60\n"))
-    assert ok.study_loops == (("micro_bandwidth", 60.0),)
-    for text, match in (
-        ("study_loops:\n  centering_bandwidth: -1.0\n", r"study_loops\.centering_bandwidth.*positive finite"),
-        ("study_loops:\n  centering_bandwidth: .nan\n", r"study_loops\.centering_bandwidth.*positive finite"),
-        ("study_loops:\n  centring_bandwidth: 3.0\n", r"study_loops.*unknown key 'centring_bandwidth'"),
-        ("study_loops: 3.0\n", r"study_loops.*must be a mapping"),
-    ):
-        with pytest.raises(MechanismError, match=match):
-            load_mechanism_description(_description_with(tmp_path, text))
-    # Positive but more than the 10 kHz loop can place (observer 3 x 1000 Hz: omega h > 1).
-    fast = _description_with(tmp_path, "study_loops:\n  micro_bandwidth: 1000\n")
-    with pytest.raises(ValueError, match=r"study_loops.*micro_bandwidth.*omega h < 1"):
-        study_loops(str(fast))
+    for mechanism in ("parallel", "industrial"):
+        shipped = load_scenario(shipped_scenario_path(mechanism, "macro_alone"))
+        assert shipped == macro_alone_scenario(macro_micro_scenario(mechanism)), mechanism

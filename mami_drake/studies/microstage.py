@@ -287,35 +287,54 @@ def fault_cases(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.
     ]
 
 
-def run_study(out_dir, *, short: bool = False, cases=None, progress=None) -> dict:
-    """Runs the study's cases; writes DIR/microstage.md, DIR/microstage.json and the figures.
+def _run_case_task(task) -> dict:
+    """One case on a worker (picklable): runs it, saves its log to DIR/<name>.npz, returns its row."""
+    case, out = task
+    row = {"label": case.label, "payload_error": case.scenario.payload.error,
+           "duration": case.scenario.motion.duration, "mechanism": case.scenario.mechanism,
+           "plant": case.scenario.plant.kind,
+           "motion": {k: getattr(case.scenario.motion, k) for k in ("amplitude", "frequency", "path_direction")}}
+    start = time.perf_counter()
+    try:
+        r = run_case(case)
+    except RUN_ERRORS as exc:
+        # A refused run is a row of the table (the paper's laws on the compliant macro leave
+        # a micro joint's range): its one-line reason and the time it was refused at.
+        return {**row, "wall_time_s": time.perf_counter() - start, **refusal(exc)}
+    row = {**row, "wall_time_s": r.wall_time, "refused": None, **r.metrics}
+    loop = case.scenario.endpoint.loop
+    if case.scenario.plant.welded == "micro" and loop.enabled:
+        row["macro_bandwidth_hz"] = loop.bandwidth if loop.correction else 0.0
+    np.savez_compressed(Path(out) / f"{case.name}.npz", **{k: v for k, v in r.log.items()})
+    return row
 
-    Returns the summary (per case: metrics, label, payload error, wall time)."""
+
+def run_study(out_dir, *, short: bool = False, cases=None, progress=None, processes: int | None = 1,
+              scheduler: str | None = None, resume: bool = False) -> dict:
+    """Runs the study's cases on the study runner (:mod:`~mami_drake.studies.runner`: Dask, the
+    journal DIR/microstage.journal, ``resume``); writes DIR/microstage.md, DIR/microstage.json, a
+    log per case (DIR/<case>.npz) and the figures.
+
+    Returns the summary (per case: metrics, label, payload error, mechanism, plant, wall time)."""
+    from mami_drake.studies.runner import Journal, map_journaled
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if cases is None:
         cases = study_cases(duration=SHORT_DURATION if short else DEFAULT_DURATION)
-    summary = {}
+    params = {"cases": {c.name: c.scenario.to_dict() for c in cases}}
+    book = Journal(out / "microstage.journal", "microstage", params, resume=resume)
+    try:
+        rows = map_journaled(_run_case_task, [(c, str(out)) for c in cases], book, processes=processes,
+                             scheduler=scheduler, progress=bool(progress), desc="microstage", unit="run")
+    finally:
+        book.close()
+    summary = {c.name: row for c, row in zip(cases, rows, strict=True)}
     logs = {}
-    for case in cases:
-        if progress is not None:
-            print(f"microstage: {case.name} ...", file=progress, flush=True)
-        row = {"label": case.label, "payload_error": case.scenario.payload.error,
-               "duration": case.scenario.motion.duration}
-        start = time.perf_counter()
-        try:
-            r = run_case(case)
-        except RUN_ERRORS as exc:
-            # A refused run is a row of the table (the paper's laws on the compliant macro leave
-            # a micro joint's range): its one-line reason and the time it was refused at.
-            summary[case.name] = {**row, "wall_time_s": time.perf_counter() - start, **refusal(exc)}
-            continue
-        summary[case.name] = {**row, "wall_time_s": r.wall_time, "refused": None, **r.metrics}
-        loop = case.scenario.endpoint.loop
-        if case.scenario.plant.welded == "micro" and loop.enabled:
-            summary[case.name]["macro_bandwidth_hz"] = loop.bandwidth if loop.correction else 0.0
-        logs[case.name] = r.log
-        np.savez_compressed(out / f"{case.name}.npz", **{k: v for k, v in r.log.items()})
+    for name, row in summary.items():
+        if not row["refused"]:
+            with np.load(out / f"{name}.npz", allow_pickle=False) as data:
+                logs[name] = {k: data[k] for k in data.files}
     _ratios(summary)
     (out / "microstage.json").write_text(json.dumps(summary, indent=2))
     (out / "microstage.md").write_text(format_table(summary))
@@ -363,8 +382,27 @@ def _joined(revolute: str | None, prismatic: str | None) -> str:
     return "; ".join(parts) if parts else "-"
 
 
+def describe_runs(summary: dict) -> str:
+    """One line naming what the table's runs are: mechanism(s), plant(s), duration(s), motion(s),
+    and whether they are short (the paper's motion lasts :data:`DEFAULT_DURATION`)."""
+    def joined(key, fmt=str):
+        return ", ".join(dict.fromkeys(fmt(row[key]) for row in summary.values() if key in row))
+
+    def motion(m):
+        return f"A = {m['amplitude']:g} m, f = {m['frequency']:g} Hz along {tuple(m['path_direction'])}"
+
+    durations = [row["duration"] for row in summary.values()]
+    short = any(d < DEFAULT_DURATION for d in durations)
+    note = " (SHORT runs: the paper's motion lasts 2 s; these are not the study's figures)" if short else ""
+    times = joined("duration", lambda d: f"{d:g} s")
+    return (f"Mechanism {joined('mechanism')}; {joined('plant')} plant; {times}{note}; "
+            f"motion {joined('motion', motion)}.")
+
+
 def format_table(summary: dict) -> str:
     lines = [
+        describe_runs(summary),
+        "",
         "| case | payload | peak ‖e_xy‖ [um] | peak ‖e_xy‖ after 0.2 s [um] | RMS after 0.2 s [um] | "
         "micro stroke used / available [rad; prismatic mm] | peak micro torque [N m; prismatic N] | "
         "unseen deflection [mrad] | macro alone / this | Thm 1 disturbed: V_max / V_inf | wall [s] |",
@@ -515,15 +553,17 @@ def write_figures(logs: dict, summary: dict, out: Path) -> list[Path]:
 
 def add_parser(sub) -> None:
     """Registers ``mami-drake microstage`` (cli.py calls this)."""
+    from mami_drake.cli import _add_engine_options, _add_scenario_options
+
     p = sub.add_parser(
         "microstage",
         help="what the micro stage buys: macro alone vs macro-micro on the compliant macro "
         "(DIR/microstage.md, figures)",
     )
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--duration", type=float, default=None,
-                   help=f"simulated time [s] (default {DEFAULT_DURATION:g}: the paper's motion)")
-    p.add_argument("--short", action="store_true", help=f"a {SHORT_DURATION:g} s run of every case (tests, notebook)")
+    _add_scenario_options(p, with_controller=False)
+    p.add_argument("--short", action="store_true",
+                   help=f"a {SHORT_DURATION:g} s run of every case (tests, notebook; --duration overrides it)")
     p.add_argument("--payload-errors", dest="payload_errors", default="0.2,-0.2",
                    help="payload errors (comma-separated; default 0.2,-0.2)")
     p.add_argument("--faults", action="store_true",
@@ -534,24 +574,31 @@ def add_parser(sub) -> None:
                    "first payload error (DIR/macro_alone_bandwidth_sweep.png)")
     p.add_argument("--sap", action="store_true",
                    help="add (d): the macro-micro pair on the SAP plant at 0.1 ms beside the exact plant's")
-    p.add_argument("--mechanism", default="parallel",
-                   help="the mechanism (parallel, the default; industrial; or a description *.yaml): the macro "
-                   "joints on the actuation file's gears, the paper's motion")
     p.add_argument("--centering-bandwidth", dest="centering_bandwidth", type=float, default=None,
                    metavar="HZ", help="(b)'s centring macro loop's bandwidth (default: the scenario's)")
     p.add_argument("--cases", default=None, metavar="NAME,NAME,...",
                    help="run only these of the study's cases (e.g. macro_micro+20%%,macro_alone+20%%)")
+    _add_engine_options(p, resume="DIR/microstage.journal")
     p.set_defaults(func=_cmd_microstage)
 
 
 def _cmd_microstage(args) -> int:
     import sys
 
+    from mami_drake.cli import _scenario_from_args
+
     try:
         errors = tuple(float(v) for v in args.payload_errors.split(","))
     except ValueError:
         raise ValueError(f"--payload-errors must be comma-separated numbers, got {args.payload_errors!r}") from None
-    duration = args.duration if args.duration is not None else (SHORT_DURATION if args.short else DEFAULT_DURATION)
+    if args.duration is None and args.short:
+        args.duration = SHORT_DURATION
+    # (b) as the scenario says: --scenario, else the shipped one of --mechanism; the options on top.
+    base = _scenario_from_args(args, base=lambda: macro_micro_scenario(args.mechanism or "parallel"))
+    if not base.endpoint.sensor.enabled or not base.endpoint.loop.enabled:
+        raise ValueError("microstage needs a macro-micro scenario (endpoint.sensor and endpoint.loop enabled; e.g. "
+                         "models/scenarios/parallel_macro_micro.yaml)")
+    duration = base.motion.duration
     if not (math.isfinite(duration) and duration > SETTLE_TIME):
         raise ValueError(f"--duration must be longer than the {SETTLE_TIME:g} s the targets start at, got {duration:g}")
     centering = args.centering_bandwidth
@@ -559,9 +606,9 @@ def _cmd_microstage(args) -> int:
         raise ValueError(f"--centering-bandwidth must be a positive number of Hz, got {centering:g}")
     if args.faults and args.macro_sweep is not None:
         raise ValueError("--faults and --macro-sweep are two different studies: give one")
+    common = dict(duration=duration, scenario=base)
     if args.faults:
-        cases = fault_cases(duration=duration, payload_error=errors[0], mechanism=args.mechanism,
-                            centering_bandwidth=centering)
+        cases = fault_cases(payload_error=errors[0], centering_bandwidth=centering, **common)
     elif args.macro_sweep is not None:
         try:
             bandwidths = tuple(float(v) for v in args.macro_sweep.split(","))
@@ -570,14 +617,11 @@ def _cmd_microstage(args) -> int:
         for b in bandwidths:
             if b != 0:  # 0: the law and the feed-forward alone
                 EndpointLoopSettings(joints="macro", bandwidth=b)  # refuses a bandwidth the 10 kHz loop cannot place
-        cases = macro_sweep_cases(duration=duration, payload_error=errors[0], bandwidths=bandwidths,
-                                  mechanism=args.mechanism)
+        cases = macro_sweep_cases(payload_error=errors[0], bandwidths=bandwidths, **common)
     else:
-        cases = study_cases(duration=duration, payload_errors=errors, mechanism=args.mechanism,
-                            centering_bandwidth=centering)
+        cases = study_cases(payload_errors=errors, centering_bandwidth=centering, **common)
         if args.sap:
-            cases += sap_cases(duration=duration, payload_errors=errors, mechanism=args.mechanism,
-                               centering_bandwidth=centering)
+            cases += sap_cases(payload_errors=errors, centering_bandwidth=centering, **common)
     if args.cases is not None:
         wanted = [c for c in args.cases.split(",") if c]
         known = {c.name: c for c in cases}
@@ -585,7 +629,14 @@ def _cmd_microstage(args) -> int:
         if unknown:
             raise ValueError(f"--cases: unknown case(s) {', '.join(unknown)}; the study's are {', '.join(known)}")
         cases = [known[c] for c in wanted]
-    summary = run_study(args.out, cases=cases, progress=sys.stderr if sys.stderr.isatty() else None)
+    m = base.motion
+    short = " (a SHORT run: the paper's motion lasts 2 s)" if duration < DEFAULT_DURATION else ""
+    print(f"microstage: {len(cases)} cases of {base.mechanism} on the {base.plant.kind} plant, {duration:g} s{short}, "
+          f"motion A = {m.amplitude:g} m, f = {m.frequency:g} Hz along {tuple(m.path_direction)}",
+          file=sys.stderr, flush=True)
+    summary = run_study(args.out, cases=cases, progress=True, processes=args.processes, scheduler=args.scheduler,
+                        resume=args.resume)
     refused = sum(1 for row in summary.values() if row["refused"])
-    print(f"microstage: {len(summary)} runs, {refused} refused; wrote {Path(args.out) / 'microstage.md'}")
+    print(f"microstage: {len(summary)} runs of {base.mechanism} ({duration:g} s{', short' if short else ''}), "
+          f"{refused} refused; wrote {Path(args.out) / 'microstage.md'}")
     return 0
