@@ -37,15 +37,16 @@ The initial state: a controller starts from its context's defaults and its initi
 events, which evaluate the law at the first encoder reading. The plant starts at the
 scenario's assembled configuration, :func:`initial_closure` (the end effector at home plus
 ``motion.initial_offset``, micro joints at nominal, at rest): ``sol.q`` for a MultibodyPlant's
-positions, ``sol.phi`` for the actuated angles.
+positions, ``sol.phi`` for the actuated angles; :func:`initial_state` is the full state (q, v)
+at rest, what the encoders read at t = 0.
 
 A loop outside Drake's Simulator (the law alone, ``control.desired_motion: input``; every law)::
 
-    from mami_drake.controller import initial_closure, make_controller
+    from mami_drake.controller import initial_state, make_controller
 
     controller = make_controller(scenario)
     model = controller.model
-    x = initial_closure(scenario, model).state()         # the encoders at t = 0
+    x = initial_state(scenario, model)                  # the encoders at t = 0 (q, v)
     traj, home = scenario.trajectory, model.home_pose
     context = controller.CreateDefaultContext()
     controller.encoders_input.FixValue(context, x)
@@ -72,9 +73,10 @@ from __future__ import annotations
 
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 
-from mami_drake.diagram import initial_closure
+from mami_drake.diagram import initial_closure, initial_state
 
-__all__ = ["EndpointFreshness", "MamiControllerDiagram", "initial_closure", "make_controller", "make_law"]
+__all__ = ["EndpointFreshness", "MamiControllerDiagram", "initial_closure", "initial_state", "make_controller",
+           "make_law"]
 
 DESIRED_MOTIONS = ("internal", "input")
 

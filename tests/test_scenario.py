@@ -50,7 +50,8 @@ def _fields(obj) -> list[str]:
 # ----------------------------------------------------------------------- round trip
 ALTERED = Scenario(
     mechanism="serial",
-    plant={"kind": "exact", "time_step": 5e-4, "actuation": "ideal"},
+    plant={"kind": "exact", "time_step": 5e-4, "actuation": "ideal", "welded": "micro",
+           "deviation": {"stiffness": 0.7, "friction": 2.0, "transmission_error": 1.5, "transmission_error_phase": 0.3}},
     motion={"amplitude": 0.05, "frequency": 0.25, "path_direction": [1.0, 0.5, 0.1], "duration": 0.7,
             "initial_offset": [0.001, -0.002, 0.003]},
     payload={"error": -0.15, "nominal_mass": 25.0, "step_time": 0.4, "step": 0.1},
@@ -59,7 +60,12 @@ ALTERED = Scenario(
         "law": Robust(form="paper", bounds="interval", relative_mass_uncertainty=0.1, q_scale=123.5,
                       lambdas=[1.0, 2.0, 3.0, 4.0, 5.0, 6.5]),
         "period": 2e-3, "hold_compensation": True, "sampling": "continuous", "backend": "python",
+        "desired_motion": "input",
     },
+    # Inactive too (an end-point stage needs the sampled controller): the loops' settings changed.
+    endpoint={"sensor": {"noise": [2e-6, 2e-6, 1e-5], "dropouts": [[0.1, 0.02]], "seed": 7},
+              "loop": {"bandwidth": 30.0, "model_period": 2e-3}, "centering": {"bandwidth": 2.0},
+              "compensation": {"stiffness_scale": 1.3}},
     # An inactive change (encoders need the sampled controller; this scenario's is continuous).
     sensors=Sensors(filter_time=0.01, encoders="link", observer=dataclasses.replace(Sensors().observer,
                                                                                      bandwidth=100.0)),
@@ -83,6 +89,7 @@ def test_altered_scenario_differs_from_default_in_every_group():
     law = [f for f in _fields(ALTERED.control.law) if getattr(ALTERED.control.law, f) == getattr(Robust(), f)]
     assert law == []
     assert ALTERED.sensors != default.sensors and ALTERED.sensors.observer != default.sensors.observer
+    assert all(getattr(ALTERED.endpoint, g) != getattr(default.endpoint, g) for g in _fields(default.endpoint))
 
 
 @pytest.mark.parametrize("law", sorted(LAWS))

@@ -29,6 +29,12 @@ plant:
   # "ideal", or the path of a file with an actuation: section, e.g.
   # models/macro_strain_wave_32.actuation.yaml (docs/macro_actuation.md).
   actuation: null
+  # project: the plant off its actuation file, a plant the controller was not tuned to
+  # (stiffness, friction and transmission-error amplitude factors, a phase shift [rad]); {}: none.
+  deviation: {}
+  # project: a joint group welded at its initial angles in the exact plant ("micro": the macro
+  # robot alone, a 3-DOF robot with 3 actuators); null: none (the paper's).
+  welded: null
 
 # --- the desired motion (Eqs. 117-119) and the start -----------------------------------
 # x_d = x_0 + A (1 - cos 2 pi f t), y_d = y_0 + A (1 - cos 2 pi f t), theta_d = theta_0,
@@ -108,6 +114,9 @@ control:
   # the middle of each hold (docs/hold_compensation.md); null, the law's default (on for the
   # adaptive law only).
   hold_compensation: null
+  # project: the controller's desired motion: "internal" (the planned motion above, a source
+  # inside the controller) or "input" (a lab's own planner feeds it; mami_drake.controller).
+  desired_motion: internal
   # project: "compiled" (one compiled kernel call per control period, the trajectory in
   # Drake's C++ systems), "python" (the same wiring, the Python law) or "reference" (the
   # previous release's wiring: a feedthrough controller and zero-order holds). The three
@@ -119,6 +128,19 @@ control:
 # filtered | observer, filter_time [s], observer: {...}, encoders: motor | link}; {} is the
 # plant's own state (the paper's).
 sensors: {}
+
+# --- the end-point sensor and what the controller builds on it (docs/micro_stage.md) --------
+# project: none in the paper's simulation. The macro-micro pair (b) and the macro robot alone
+# (a) on a realistic macro: models/scenarios/<mechanism>_macro_micro.yaml / _macro_alone.yaml.
+endpoint:
+  # A three-axis interferometer on the plate at 10 kHz (noise, latency, resolution, dropouts).
+  sensor: {enabled: false}
+  # The macro joints' deflection and friction feed-forward from a nominal actuation file.
+  compensation: {enabled: false}
+  # A slow macro loop on the virtual end effector (Eq. 13) that re-centres the micro stage.
+  centering: {enabled: false}
+  # The last loop before the plant: the 10 kHz micro loop (b) or a macro end-point loop (a).
+  loop: {enabled: false}
 
 # --- Drake's SimulatorConfig, applied with ApplySimulatorConfig to every run ----------
 # On the exact plant it is the integrator (one setting for simulate, Monte Carlo and the
