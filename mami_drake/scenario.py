@@ -71,6 +71,9 @@ CONTROLLER_BACKENDS = ("compiled", "python", "reference")
 MAX_DURATION = 600.0
 """The longest run accepted [s]: at 1 kHz its log holds 600 000 samples (about 0.3 GB for the
 parallel mechanism's robust law); a longer one is refused up front, not by a MemoryError."""
+MAX_DEVIATION = 100.0
+"""The largest factor (1 over the smallest stiffness factor) of ``plant.deviation``: a plant two
+orders of magnitude off its datasheet is another machine, not an uncertain one."""
 MAX_SEED = 2**32 - 1
 """The largest seed: Drake's RandomGenerator takes a 32-bit seed."""
 MAX_ENCODER_COUNTS = 2**53
@@ -599,12 +602,13 @@ def _check_plant(p: PlantConfig) -> None:
     d = p.deviation
     for name in ("stiffness", "friction", "transmission_error"):
         v = getattr(d, name)
-        if not (_number(v) and math.isfinite(v) and v >= 0) or (name == "stiffness" and v == 0):
-            raise ValueError(f"plant.deviation.{name} must be a finite factor > 0 (>= 0 for friction and the "
-                             f"transmission error), got {v!r}")
-    if not (_number(d.transmission_error_phase) and math.isfinite(d.transmission_error_phase)):
-        raise ValueError(f"plant.deviation.transmission_error_phase must be a finite angle [rad], "
-                         f"got {d.transmission_error_phase!r}")
+        low = 1.0 / MAX_DEVIATION if name == "stiffness" else 0.0
+        if not (_number(v) and low <= v <= MAX_DEVIATION):
+            raise ValueError(f"plant.deviation.{name} must be a factor in [{low:g}, {MAX_DEVIATION:g}], got {v!r}")
+    phase = d.transmission_error_phase
+    if not (_number(phase) and abs(phase) <= 2 * math.pi):
+        raise ValueError(f"plant.deviation.transmission_error_phase must be an angle in [-2 pi, 2 pi] [rad], "
+                         f"got {phase!r}")
     if p.actuation is not None and not (isinstance(p.actuation, str) and p.actuation):
         raise ValueError(f"plant.actuation must be a file path, 'ideal' or null, got {p.actuation!r}")
 

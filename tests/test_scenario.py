@@ -51,7 +51,8 @@ def _fields(obj) -> list[str]:
 ALTERED = Scenario(
     mechanism="serial",
     plant={"kind": "exact", "time_step": 5e-4, "actuation": "ideal", "welded": "micro",
-           "deviation": {"stiffness": 0.7, "friction": 2.0, "transmission_error": 1.5, "transmission_error_phase": 0.3}},
+           "deviation": {"stiffness": 0.7, "friction": 2.0, "transmission_error": 1.5,
+                         "transmission_error_phase": 0.3}},
     motion={"amplitude": 0.05, "frequency": 0.25, "path_direction": [1.0, 0.5, 0.1], "duration": 0.7,
             "initial_offset": [0.001, -0.002, 0.003]},
     payload={"error": -0.15, "nominal_mass": 25.0, "step_time": 0.4, "step": 0.1},

@@ -107,6 +107,20 @@ MEANINGFUL = {
     ("control.law.estimator.radius_floor", "1.0e+300"): "the radius capped at the declared set's",
     ("control.law.estimator.change_time", "1.0e+300"): "no change test: its average never moves",
     ("control.law.estimator.change_sigmas", "1.0e+300"): "no change test: a threshold never reached",
+    ("plant.deviation.friction", "0"): "a frictionless plant (on the ideal actuators: no change)",
+    ("plant.deviation.transmission_error", "0"): "a plant without transmission error",
+    ("plant.deviation.transmission_error_phase", "0"): "the file's phases",
+    ("plant.deviation.transmission_error_phase", "-1"): "the file's phases shifted by -1 rad",
+    ("endpoint.sensor.noise", "[0, 1e-06, 2e-06]"): "a noiseless x axis (the sensor is off here)",
+    ("endpoint.sensor.resolution", "[0, 1e-09, 1e-09]"): "an unquantized x axis (the sensor is off here)",
+    ("endpoint.sensor.seed", "0"): "a seed like any other",
+    ("endpoint.sensor.dropouts", "[]"): "no dropout: the default",
+    ("endpoint.centering.command_filter", "0"): "no command filter: the default",
+    ("endpoint.loop.command_filter", "0"): "no command filter: the default",
+    **{(f"endpoint.{loop}.{name}", "1.0e+300"): why for loop in ("loop", "centering") for name, why in (
+        ("harmonic_time", "the harmonics never learnt: no cancellation"),
+        ("harmonic_min_frequency", "no harmonic fast enough to cancel"),
+        ("offset_filter_time", "the dropout offset frozen at its start"))},
 }
 """(field, value) -> why it is a run, not an error."""
 

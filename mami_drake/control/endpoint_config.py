@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 
 __all__ = [
     "CompensationConfig",
@@ -182,23 +183,36 @@ class EndpointConfig:
             if not (isinstance(w, list | tuple) and len(w) == 2):
                 raise ValueError(f"endpoint.sensor.dropouts must be pairs [start [s], length [s]], got {w!r}")
         _named("endpoint.sensor", "endpoint_sensor", self.sensor.settings)
+        sensor = self.sensor
+        if sensor.latency > MAX_LATENCY:
+            raise ValueError(f"endpoint.sensor.latency {sensor.latency:g} s is above {MAX_LATENCY:g} s (a reading that "
+                             "old is no end-point measurement)")
+        for name in ("noise", "resolution"):
+            worst = max(getattr(sensor, name))
+            if worst > MAX_SENSOR_ERROR:
+                raise ValueError(f"endpoint.sensor.{name} {worst:g} is above {MAX_SENSOR_ERROR:g} (m or rad): a sensor "
+                                 "that coarse measures nothing")
         for name in ("loop", "centering"):
             loop = getattr(self, name)
             for flag in ("enabled", "correction", "transmission_error_cancellation"):
                 _check_bool(f"endpoint.{name}.{flag}", getattr(loop, flag))
+            _check_poles(f"endpoint.{name}", loop)
             _named(f"endpoint.{name}", "endpoint_loop", loop.settings)
         c = self.compensation
         _check_bool("endpoint.compensation.enabled", c.enabled)
         _check_bool("endpoint.compensation.rotor_feedback", c.rotor_feedback)
         s = c.stiffness_scale
-        if isinstance(s, bool) or not (isinstance(s, int | float) and 0 < s < float("inf")):
-            raise ValueError(f"endpoint.compensation.stiffness_scale must be a positive finite number, got {s!r}")
+        if isinstance(s, bool) or not (isinstance(s, int | float) and 1.0 / MAX_MODEL_FACTOR <= s <= MAX_MODEL_FACTOR):
+            raise ValueError(f"endpoint.compensation.stiffness_scale must be a factor in [{1 / MAX_MODEL_FACTOR:g}, "
+                             f"{MAX_MODEL_FACTOR:g}], got {s!r}")
         if c.observer_ratio is not None and not (isinstance(c.observer_ratio, int | float)
                                                  and 0 < c.observer_ratio < float("inf")):
             raise ValueError(f"endpoint.compensation.observer_ratio must be a positive number or null, "
                              f"got {c.observer_ratio!r}")
         if c.actuation is not None and not (isinstance(c.actuation, str) and c.actuation):
             raise ValueError(f"endpoint.compensation.actuation must be a file path or null, got {c.actuation!r}")
+        if c.actuation is not None and c.actuation != "ideal" and not Path(c.actuation).is_file():
+            raise ValueError(f"endpoint.compensation.actuation: actuation file not found: {c.actuation}")
         if c.observer_ratio is not None and not c.rotor_feedback:
             raise ValueError("endpoint.compensation.observer_ratio needs endpoint.compensation.rotor_feedback: true")
         uses = [name for name, on in (("loop", self.loop.enabled), ("centering", self.centering.enabled),
@@ -217,6 +231,40 @@ class EndpointConfig:
                     f"endpoint.{name}.model_period {loop.model_period:g} s must be the law's control period "
                     f"{control_period:g} s (the estimator regresses on the loop's period mean torque)"
                 )
+
+
+MAX_LATENCY = 1.0
+"""[s] The oldest reading the sensor may deliver."""
+MAX_SENSOR_ERROR = 1.0
+"""[m, rad] The largest noise or resolution accepted on an axis."""
+MAX_MODEL_FACTOR = 100.0
+"""The largest factor (and 1 over the smallest) of a model error (``stiffness_scale``)."""
+MAX_DAMPING = 100.0
+"""The largest damping ratio zeta of a loop's error dynamics accepted."""
+
+
+def _check_poles(where: str, loop: EndpointLoopConfig) -> None:
+    """Each pole the sampled loop places, by the field that sets it: omega h < 1 at its period
+    (the settings' own check names only the fastest), and a damping ratio below MAX_DAMPING."""
+    import math
+
+    h = loop.period
+    if not (isinstance(h, int | float) and not isinstance(h, bool) and math.isfinite(h) and h > 0):
+        return  # the settings' own check names it
+    if h > MAX_LATENCY:
+        raise ValueError(f"{where}.period {h:g} s is above {MAX_LATENCY:g} s (an end-point loop samples the sensor)")
+    for name, hz in (("bandwidth", loop.bandwidth * loop.observer_ratio), ("barrier_bandwidth", loop.barrier_bandwidth),
+                     ("lock_bandwidth", loop.lock_bandwidth), ("command_filter", loop.command_filter)):
+        if isinstance(hz, int | float) and math.isfinite(hz) and 2 * math.pi * hz * h >= 1.0:
+            which = "bandwidth x observer_ratio" if name == "bandwidth" else name
+            raise ValueError(f"{where}.{name}: the pole at {hz:g} Hz ({which}) must satisfy omega h < 1 at the "
+                             f"{1 / h:g} Hz rate: the sampled loop cannot place it")
+    z = loop.damping
+    if isinstance(z, int | float) and math.isfinite(z) and z > MAX_DAMPING:
+        raise ValueError(f"{where}.damping {z:g} is above {MAX_DAMPING:g} (an error that never moves)")
+    mp = loop.model_period
+    if isinstance(mp, int | float) and math.isfinite(mp) and mp > MAX_LATENCY:
+        raise ValueError(f"{where}.model_period {mp:g} s is above {MAX_LATENCY:g} s (the model must follow the motion)")
 
 
 def _check_bool(name: str, v) -> None:
