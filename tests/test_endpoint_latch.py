@@ -13,11 +13,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from mami_drake.control.endpoint_config import centering_defaults
 from mami_drake.control.endpoint_sensor import EndpointSensorSettings
 from mami_drake.control.micro_loop import EndpointLoop, EndpointLoopSettings, diagnostics_slices
 from mami_drake.mechanisms import load_mechanism
 from mami_drake.simulation import Scenario
-from mami_drake.studies.microstage import CENTERING_BANDWIDTH, centering_loop
 
 DURATION = 0.02  # 20 law samples, 200 loop samples: enough to see every hold start
 
@@ -35,7 +35,7 @@ def rigid_log():
 
     s = Scenario(plant={"kind": "exact", "actuation": "ideal"}, control={"law": "adaptive"}, payload={"error": 0.2},
                  motion={"duration": DURATION})
-    stage = EndpointStage(loop=EndpointLoopSettings(), centering=centering_loop(CENTERING_BANDWIDTH))
+    stage = EndpointStage(loop=EndpointLoopSettings(), centering=centering_defaults().settings())
     return s, simulate(s, endpoint=stage).log
 
 
