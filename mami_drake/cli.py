@@ -596,9 +596,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     diag.set_defaults(func=_cmd_diagram)
     _add_verification_commands(sub)
-    from mami_drake.studies.microstage import add_parser as _add_microstage
-
-    _add_microstage(sub)  # mami-drake microstage (studies/microstage.py)
+    _add_microstage_parser(sub)  # mami-drake microstage (studies/microstage.py)
     from mami_drake.studies.certificate import add_parser as _add_certificate
 
     _add_certificate(sub)  # mami-drake certificate (studies/certificate.py)
@@ -607,6 +605,110 @@ def build_parser() -> argparse.ArgumentParser:
 
 INTERRUPTED_EXIT = 130
 """The exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)."""
+
+
+def _add_microstage_parser(sub) -> None:
+    """``mami-drake microstage`` (mami_drake/studies/microstage.py)."""
+    from mami_drake.studies.microstage import SHORT_DURATION
+
+    p = sub.add_parser(
+        "microstage",
+        help="what the micro stage buys: macro alone vs macro-micro on the compliant macro "
+        "(DIR/microstage.md, figures)",
+    )
+    p.add_argument("--out", required=True, help="output directory")
+    _add_scenario_options(p, with_controller=False)
+    p.add_argument("--short", action="store_true",
+                   help=f"a {SHORT_DURATION:g} s run of every case (tests, notebook; --duration overrides it)")
+    p.add_argument("--payload-errors", dest="payload_errors", default="0.2,-0.2",
+                   help="payload errors (comma-separated; default 0.2,-0.2)")
+    p.add_argument("--faults", action="store_true",
+                   help="the macro-micro controller's fault rows instead (stiffness +-30 %%, friction x2, "
+                   "50 ms sensor dropout, stroke limit), at the first payload error")
+    p.add_argument("--macro-sweep", dest="macro_sweep", default=None, metavar="HZ,HZ,...",
+                   help="the macro-alone end-point loop's bandwidth sweep instead (e.g. 2,5,10,14,20,30), at the "
+                   "first payload error (DIR/macro_alone_bandwidth_sweep.png)")
+    p.add_argument("--sap", action="store_true",
+                   help="add (d): the macro-micro pair on the SAP plant at 0.1 ms beside the exact plant's")
+    p.add_argument("--centering-bandwidth", dest="centering_bandwidth", type=float, default=None,
+                   metavar="HZ", help="(b)'s centring macro loop's bandwidth (default: the scenario's)")
+    p.add_argument("--cases", default=None, metavar="NAME,NAME,...",
+                   help="run only these of the study's cases (e.g. macro_micro+20%%,macro_alone+20%%)")
+    _add_engine_options(p, resume="DIR/microstage.journal")
+    p.set_defaults(func=_cmd_microstage)
+
+
+def _cmd_microstage(args) -> int:
+    import math
+
+    from mami_drake.control.micro_loop import EndpointLoopSettings
+    from mami_drake.studies.microstage import (
+        DEFAULT_DURATION,
+        SETTLE_TIME,
+        SHORT_DURATION,
+        fault_cases,
+        macro_micro_scenario,
+        macro_sweep_cases,
+        run_study,
+        sap_cases,
+        study_cases,
+    )
+
+    try:
+        errors = tuple(float(v) for v in args.payload_errors.split(","))
+    except ValueError:
+        raise ValueError(f"--payload-errors must be comma-separated numbers, got {args.payload_errors!r}") from None
+    if args.payload_error is not None:
+        raise ValueError("microstage runs each of --payload-errors (default 0.2,-0.2); --payload-error is simulate's")
+    if args.duration is None and args.short:
+        args.duration = SHORT_DURATION
+    # (b) as the scenario says: --scenario, else the shipped one of --mechanism; the options on top.
+    base = _scenario_from_args(args, base=lambda: macro_micro_scenario(args.mechanism or "parallel"))
+    if not base.endpoint.sensor.enabled or not base.endpoint.loop.enabled:
+        raise ValueError("microstage needs a macro-micro scenario (endpoint.sensor and endpoint.loop enabled; e.g. "
+                         "models/scenarios/parallel_macro_micro.yaml)")
+    duration = base.motion.duration
+    if not (math.isfinite(duration) and duration > SETTLE_TIME):
+        raise ValueError(f"--duration must be longer than the {SETTLE_TIME:g} s the targets start at, got {duration:g}")
+    centering = args.centering_bandwidth
+    if centering is not None and not (math.isfinite(centering) and centering > 0):
+        raise ValueError(f"--centering-bandwidth must be a positive number of Hz, got {centering:g}")
+    if args.faults and args.macro_sweep is not None:
+        raise ValueError("--faults and --macro-sweep are two different studies: give one")
+    common = dict(duration=duration, scenario=base)
+    if args.faults:
+        cases = fault_cases(payload_error=errors[0], centering_bandwidth=centering, **common)
+    elif args.macro_sweep is not None:
+        try:
+            bandwidths = tuple(float(v) for v in args.macro_sweep.split(","))
+        except ValueError:
+            raise ValueError(f"--macro-sweep must be comma-separated bandwidths, got {args.macro_sweep!r}") from None
+        for b in bandwidths:
+            if b != 0:  # 0: the law and the feed-forward alone
+                EndpointLoopSettings(joints="macro", bandwidth=b)  # refuses a bandwidth the 10 kHz loop cannot place
+        cases = macro_sweep_cases(payload_error=errors[0], bandwidths=bandwidths, **common)
+    else:
+        cases = study_cases(payload_errors=errors, centering_bandwidth=centering, **common)
+        if args.sap:
+            cases += sap_cases(payload_errors=errors, centering_bandwidth=centering, **common)
+    if args.cases is not None:
+        wanted = [c for c in args.cases.split(",") if c]
+        known = {c.name: c for c in cases}
+        unknown = [c for c in wanted if c not in known]
+        if unknown:
+            raise ValueError(f"--cases: unknown case(s) {', '.join(unknown)}; the study's are {', '.join(known)}")
+        cases = [known[c] for c in wanted]
+    m = base.motion
+    short = " (a SHORT run: the paper's motion lasts 2 s)" if duration < DEFAULT_DURATION else ""
+    print(f"microstage: {len(cases)} cases of {base.mechanism} on the {base.plant.kind} plant, {duration:g} s{short}, "
+          f"motion A = {m.amplitude:g} m, f = {m.frequency:g} Hz along {tuple(m.path_direction)}",
+          file=sys.stderr, flush=True)
+    summary = run_study(args.out, cases=cases, progress=True, processes=args.processes, scheduler=args.scheduler,
+                        resume=args.resume)
+    refused = sum(1 for row in summary.values() if row["refused"])
+    print(f"microstage: {len(summary)} runs of {base.mechanism} ({duration:g} s{', short' if short else ''}), "
+          f"{refused} refused; wrote {Path(args.out) / 'microstage.md'}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

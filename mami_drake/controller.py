@@ -71,14 +71,33 @@ macro-micro controller (b) around a bare SAP plant of its own, matching ``simula
 
 from __future__ import annotations
 
+import numpy as np
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 
-from mami_drake.diagram import initial_closure, initial_state
+from mami_drake.mechanisms import ClosureError, ClosureSolution
 
 __all__ = ["EndpointFreshness", "MamiControllerDiagram", "initial_closure", "initial_state", "make_controller",
            "make_law"]
 
 DESIRED_MOTIONS = ("internal", "input")
+
+
+def initial_closure(scenario, model) -> ClosureSolution:
+    """The assembled configuration at t = 0: the end effector at home plus the initial
+    offset, small joints at nominal, at rest (the mechanism's inverse kinematics)."""
+    u0 = model.home_pose + np.asarray(scenario.motion.initial_offset, dtype=float)
+    try:
+        return model.inverse(u0)
+    except ClosureError as exc:
+        where = f"the initial offset {tuple(scenario.motion.initial_offset)} is outside the workspace: "
+        raise exc.prefixed(where) from exc
+
+
+def initial_state(scenario, model) -> np.ndarray:
+    """The plant's full state (q, v) at t = 0 in the model's order (see :func:`initial_closure`):
+    the assembled configuration at rest, what the encoders of a plant at rest read."""
+    sol = initial_closure(scenario, model)
+    return np.concatenate([np.asarray(sol.q, dtype=float), np.zeros(model.num_velocities)])
 
 
 def make_law(scenario, *, models=None, offset: float = 0.0, initial_desired=None,

@@ -25,29 +25,11 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
 from mami_drake.control.system import MamiController
-from mami_drake.mechanisms import ClosureError, ClosureSolution
+from mami_drake.controller import initial_closure, initial_state  # noqa: F401 (re-exported)
 from mami_drake.scenario import Scenario
 from mami_drake.trajectories import PaperTrajectory
 
 __all__ = ["BuiltDiagram", "build_diagram", "initial_closure", "initial_phi", "initial_state"]
-
-
-def initial_closure(scenario: Scenario, model) -> ClosureSolution:
-    """The assembled configuration at t = 0: the end effector at home plus the initial
-    offset, small joints at nominal, at rest (the mechanism's inverse kinematics)."""
-    u0 = model.home_pose + np.asarray(scenario.motion.initial_offset, dtype=float)
-    try:
-        return model.inverse(u0)
-    except ClosureError as exc:
-        where = f"the initial offset {tuple(scenario.motion.initial_offset)} is outside the workspace: "
-        raise exc.prefixed(where) from exc
-
-
-def initial_state(scenario: Scenario, model) -> np.ndarray:
-    """The plant's full state (q, v) at t = 0 in the model's order (see :func:`initial_closure`):
-    the assembled configuration at rest, what the encoders of a plant at rest read."""
-    sol = initial_closure(scenario, model)
-    return np.concatenate([np.asarray(sol.q, dtype=float), np.zeros(model.num_velocities)])
 
 
 def initial_phi(scenario: Scenario, model) -> np.ndarray:

@@ -4,17 +4,15 @@
 into the arrays the figures are computed from, and :func:`endpoint_metrics` computes them:
 what the micro-stage study tabulates and what ``mami-drake simulate`` reports for a scenario
 with an ``endpoint`` group (its ``metrics.json`` ``endpoint`` entry). The targets count the
-error after :data:`SETTLE_TIME`.
+error after :data:`SETTLE_TIME`. Theorem 1's checks on the same rows are a layer above
+(:mod:`mami_drake.verification.endpoint_theorem1`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from mami_drake.scenario import Scenario
-
-__all__ = ["RECOVERY_LEVEL", "SETTLE_TIME", "endpoint_metrics", "endpoint_rows", "stroke_limit_recoveries",
-           "theorem1_check", "theorem1_disturbed_check"]
+__all__ = ["RECOVERY_LEVEL", "SETTLE_TIME", "endpoint_metrics", "endpoint_rows", "stroke_limit_recoveries"]
 
 SETTLE_TIME = 0.2
 """[s] The targets count the plate error after the first 0.2 s (the start's transient)."""
@@ -24,10 +22,11 @@ RECOVERY_LEVEL = 2e-6
 target (Deliver 6), so "recovered" means back to the precision the pair is there for."""
 
 
-def endpoint_rows(run_log: dict, scenario: Scenario, stage) -> dict:
+def endpoint_rows(run_log: dict, scenario, stage) -> dict:
     """The end-point stage's arrays from a run's log (its ``endpoint_*`` rows at the sensor's
-    period): the true plate error, the joints, the loop's diagnostics, the law's own rows and
-    what the law's model omits (the ``thm_*`` rows, Theorem 1 under compliance)."""
+    period): the true plate error, the joints, the loop's diagnostics and the law's own rows
+    (:func:`mami_drake.verification.endpoint_theorem1.with_theorem1` adds what the law's model
+    omits, the ``thm_*`` rows, and Theorem 1's checks)."""
     from mami_drake.control.micro_loop import diagnostics_slices
 
     model = scenario.models()[0]
@@ -77,43 +76,7 @@ def endpoint_rows(run_log: dict, scenario: Scenario, stage) -> dict:
     if "m_hat" in run_log:
         mh = np.asarray(run_log["m_hat"])
         log["law_m_hat"] = mh[:, 0] if mh.ndim == 2 else mh
-    if "torque" in run_log and len(run_log["t"]) >= 3:
-        # What the law's model omits along the run, from the plant's 10 kHz rows (the thm_ fields;
-        # Theorem 1 under compliance, docs/micro_stage.md section 4).
-        from mami_drake.verification.disturbed_theorem1 import logged_disturbance
-
-        plant_actuation = stage.plant_actuation
-        if plant_actuation is None and scenario.plant.actuation != "ideal":
-            from mami_drake.plants.actuated import scenario_actuation
-
-            plant_actuation = scenario_actuation(scenario, model)  # the plant's, off its file as the run's
-            plant_actuation = None if plant_actuation.ideal else plant_actuation
-        log.update(logged_disturbance(run_log, scenario, plant_actuation=plant_actuation,
-                                      nominal=stage.compensation))
     return log
-
-
-def theorem1_check(log: dict, s: Scenario) -> dict:
-    """Theorem 1's V bound (Eq. 94) on the law's own augmented error, the one it computes
-    from its encoders: what the theorem speaks of (docs/micro_stage.md, section 4)."""
-    from mami_drake.analysis import check_lyapunov_log
-
-    chk = check_lyapunov_log({"t": log["law_t"], "eps": log["law_eps"], "eps_dot": log["law_eps_dot"]}, s.gains)
-    return {"v_bound_holds": bool(chk.holds), "worst_relative_violation": float(chk.worst_relative_violation),
-            "V_max": float(chk.V_max), "v_ultimate": float(chk.v_ultimate)}
-
-
-def theorem1_disturbed_check(log: dict, s: Scenario, *, c_scale: float = 1.0) -> dict:
-    """Theorem 1 as a bounded-disturbance bound (docs/micro_stage.md section 4) on the law's own
-    (eps, eps_dot), with c from the disturbance w measured on the plant's rows (the thm_ fields):
-    c, ||I*^-1 w||_max and where it peaks, V_inf, whether V stays under the bound, the worst
-    V / bound. ``c_scale`` scales c (a counter-check only)."""
-    from mami_drake.verification.disturbed_theorem1 import check_disturbed_theorem1
-
-    dist = {"t": log["thm_t"], "D": log["thm_D"], "Iinv_w": log["thm_Iinv_w"], "part_gain": log["thm_part_gain"],
-            "mass_gap": log["thm_mass_gap"]}
-    return check_disturbed_theorem1(t=log["law_t"], eps=log["law_eps"], eps_dot=log["law_eps_dot"], gains=s.gains,
-                                    disturbance=dist, c_scale=c_scale, settle_time=SETTLE_TIME)
 
 
 def stroke_limit_recoveries(t, e, at_limit) -> list[list[float | None]]:
@@ -131,11 +94,11 @@ def stroke_limit_recoveries(t, e, at_limit) -> list[list[float | None]]:
     return out
 
 
-def endpoint_metrics(log: dict, s: Scenario) -> dict:
+def endpoint_metrics(log: dict, s) -> dict:
     """The figures of an end-point stage's run from :func:`endpoint_rows`: the plate's peak and RMS
     error (after :data:`SETTLE_TIME`), the micro stroke used [rad; m for a prismatic joint, the
     ``_m`` keys], the peak torques, the time at the stroke limit and saturated, the unseen
-    deflection, the final payload estimate, and Theorem 1's checks on the law's own error."""
+    deflection and the final payload estimate."""
     e = np.linalg.norm(log["e_true"][:, :2], axis=1)
     t = log["t_pose"]
     after = t >= SETTLE_TIME - 1e-12
@@ -177,8 +140,4 @@ def endpoint_metrics(log: dict, s: Scenario) -> dict:
         out["peak_unseen_deflection"] = float(np.max(np.abs(defl)))
     if "law_m_hat" in log:
         out["m_hat_final"] = float(log["law_m_hat"][-1])
-    if "law_eps" in log and len(log["law_t"]) >= 3:
-        out["theorem1"] = theorem1_check(log, s)
-        if "thm_D" in log:
-            out["theorem1_disturbed"] = theorem1_disturbed_check(log, s)
     return out

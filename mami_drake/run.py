@@ -43,6 +43,8 @@ class SimulationResult:
     metrics: dict
     wall_time: float
     built: BuiltDiagram | None = None
+    stage: object = None
+    """The run's end-point stage (:class:`~mami_drake.control.endpoint_stage.EndpointStage`), else None."""
     endpoint: dict | None = None
     """With an end-point stage: its arrays (:func:`~mami_drake.endpoint_metrics.endpoint_rows`:
     the plate's true error at the sensor's period, the loop's diagnostics), whose figures are
@@ -225,7 +227,8 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False, en
         metrics["endpoint"] = endpoint_metrics(rows, s)
     # The run's scenario as it ran: the integrator the realistic plant takes is written in it.
     ran = s.replace(simulator=_simulator_fields(simulator_config_for(built, s), s.simulator))
-    return SimulationResult(ran, log, metrics, wall, built if keep_diagram else None, rows)
+    stage = built.controller_system.stage if built.controller_system is not None else None
+    return SimulationResult(ran, log, metrics, wall, built if keep_diagram else None, stage, rows)
 
 
 def _simulator_fields(applied, own):

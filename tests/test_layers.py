@@ -30,7 +30,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("mami_drake.controller", "mami_drake.warmup"),
     ("mami_drake.scenario",),
     ("mami_drake.diagram",),
-    ("mami_drake.log", "mami_drake.metrics"),
+    ("mami_drake.log", "mami_drake.metrics", "mami_drake.endpoint_metrics"),
     ("mami_drake.run",),
     ("mami_drake.simulation",),
     ("mami_drake.analysis",),

@@ -39,6 +39,12 @@ def write_run(result: SimulationResult, out_dir: str | Path, *, key: str | None 
         metrics["estimate_check"] = check_estimate_log(
             result.log, relative_uncertainty=result.scenario.control.law.relative_mass_uncertainty
         )
+    if result.endpoint is not None:
+        # Theorem 1 on the law's own error, under the disturbance its model omits (end-point runs).
+        from mami_drake.verification.endpoint_theorem1 import with_theorem1
+
+        _, checks = with_theorem1(result.endpoint, result.log, result.scenario, result.stage)
+        metrics["endpoint"] = {**metrics["endpoint"], **checks}
     metrics["scenario"] = scenario_dict(result.scenario)
     gains = result.scenario.gains
     metrics["feedback_gains"] = {"lambdas": list(gains.lambdas), "q_scale": gains.q_scale}
