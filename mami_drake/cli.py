@@ -173,8 +173,12 @@ def _endpoint_summary(m: dict) -> str:
     for) after the start's transient, and what the stage used."""
     from mami_drake.endpoint_metrics import SETTLE_TIME
 
-    parts = [f"plate ||e_xy|| {1e6 * m['peak_position_error_after_settle']:.4g} um peak after {SETTLE_TIME:g} s "
-             f"({1e6 * m['rms_position_error_after_settle']:.3g} um RMS)"]
+    if m["peak_position_error_after_settle"] is None:
+        parts = [f"plate ||e_xy|| {1e6 * m['peak_position_error']:.4g} um peak (the run ends before the "
+                 f"{SETTLE_TIME:g} s the figures count from)"]
+    else:
+        parts = [f"plate ||e_xy|| {1e6 * m['peak_position_error_after_settle']:.4g} um peak after {SETTLE_TIME:g} s "
+                 f"({1e6 * m['rms_position_error_after_settle']:.3g} um RMS)"]
     if "micro_stroke_used" in m:
         parts.append(f"micro stroke {m['micro_stroke_used']:.3g} of {m['micro_stroke_available']:.3g} rad")
     if "micro_stroke_used_m" in m:

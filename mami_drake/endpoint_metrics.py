@@ -109,8 +109,9 @@ def endpoint_metrics(log: dict, s) -> dict:
     groups = {"": ~prismatic[nm:], "_m": prismatic[nm:]}  # revolute [rad, N m], prismatic [m, N]
     out = {
         "peak_position_error": float(e.max()),
-        "peak_position_error_after_settle": float(e[after].max()),
-        "rms_position_error_after_settle": float(np.sqrt(np.mean(e[after] ** 2))),
+        # None for a run that ends before SETTLE_TIME (nothing to count yet).
+        "peak_position_error_after_settle": float(e[after].max()) if np.any(after) else None,
+        "rms_position_error_after_settle": float(np.sqrt(np.mean(e[after] ** 2))) if np.any(after) else None,
         "peak_theta_error": float(np.abs(log["e_true"][:, 2]).max()),
     }
     for suffix, sel in groups.items():

@@ -147,8 +147,10 @@ def test_fault_rows_scale_the_models_they_name():
 
 @pytest.mark.parametrize("argv, match", [
     (["--duration", "0.1"], "longer than the 0.2 s"),
-    (["--scenario-text", "{endpoint: {loop: {enabled: false}}}"], "needs a macro-micro scenario"),
-    (["--amplitude", "-1"], "amplitude"),
+    (["--scenario-text", "{endpoint: {loop: {enabled: false}, centering: {enabled: false}, "
+      "compensation: {enabled: false}}}"], "needs a macro-micro scenario"),
+    (["--frequency", "-1"], "frequency"),
+    (["--payload-error", "0.1"], "--payload-errors"),
     (["--payload-errors", "a,b"], "payload-errors"),
     (["--macro-sweep", "2,x"], "macro-sweep"),
     (["--macro-sweep", "2000"], "cannot place it"),

@@ -387,13 +387,16 @@ def _joined(revolute: str | None, prismatic: str | None) -> str:
 def describe_runs(summary: dict) -> str:
     """One line naming what the table's runs are: mechanism(s), plant(s), duration(s), motion(s),
     and whether they are short (the paper's motion lasts :data:`DEFAULT_DURATION`)."""
+    if not any("mechanism" in row for row in summary.values()):
+        return "Runs of unnamed cases."
+
     def joined(key, fmt=str):
         return ", ".join(dict.fromkeys(fmt(row[key]) for row in summary.values() if key in row))
 
     def motion(m):
         return f"A = {m['amplitude']:g} m, f = {m['frequency']:g} Hz along {tuple(m['path_direction'])}"
 
-    durations = [row["duration"] for row in summary.values()]
+    durations = [row["duration"] for row in summary.values() if "duration" in row]
     short = any(d < DEFAULT_DURATION for d in durations)
     note = " (SHORT runs: the paper's motion lasts 2 s; these are not the study's figures)" if short else ""
     times = joined("duration", lambda d: f"{d:g} s")
