@@ -602,6 +602,9 @@ def build_parser() -> argparse.ArgumentParser:
     from mami_drake.studies.certificate import add_parser as _add_certificate
 
     _add_certificate(sub)  # mami-drake certificate (studies/certificate.py)
+    from mami_drake.studies.macro import add_parser as _add_macro
+
+    _add_macro(sub)  # mami-drake macro (studies/macro.py)
     return parser
 
 

@@ -10,13 +10,18 @@ the adaptive law and the robust law (interval and oracle bounds), checks each ru
   envelope as checked on every run;
 - ``DIR/certificate.md`` and ``DIR/certificate.json``: the verdicts and the peaks after 0.2 s.
 
-Notebook 03 calls :func:`certificate_runs` and :func:`plot_certificates`, the same functions.
+The three runs go through the study runner (:mod:`~mami_drake.studies.runner`: local Dask
+workers or ``--scheduler``, the journal ``DIR/certificate.journal`` holding each run's check,
+``--resume``). Notebook 03 calls :func:`certificate_runs` and :func:`plot_certificates`, the
+same functions.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import sys
+from dataclasses import fields
 from pathlib import Path
 
 __all__ = ["LAWS", "add_parser", "certificate_runs", "certificate_study", "plot_certificates"]
@@ -26,6 +31,9 @@ DEFAULT_DURATION = 2.0
 
 LAWS = ("adaptive", "robust, interval bounds", "robust, oracle bounds")
 
+JOURNAL = "certificate.journal"
+"""The study's journal in its output directory (what ``--resume`` reads)."""
+
 
 def _law(name: str):
     from mami_drake.control.laws import Adaptive, Robust
@@ -34,23 +42,85 @@ def _law(name: str):
             "robust, oracle bounds": Robust(bounds="oracle")}[name]
 
 
-def certificate_runs(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2, laws=LAWS) -> dict:
-    """{law: CertificateCheck} of the paper's scenario on the exact plant, one run per law."""
+def certificate_runs(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2, laws=LAWS,
+                     processes: int | None = 1, scheduler: str | None = None, journal=None, resume: bool = False,
+                     progress: bool = False) -> dict:
+    """{law: CertificateCheck} of the paper's scenario on the exact plant, one run per law, on
+    the study runner.
+
+    Args:
+        processes: local Dask workers (None: one per core; 1 without ``scheduler``: in this
+            process); ignored with ``scheduler``.
+        scheduler: the address of an existing Dask scheduler (``tcp://host:8786``).
+        journal: a JSON-lines file that receives each law's check as it finishes
+            (:class:`~mami_drake.studies.runner.Journal`).
+        resume: keep the checks ``journal`` holds (it must hold these runs: the same laws, each
+            with the same scenario) and run the others.
+    """
     from mami_drake.scenario import load_scenario, paper_scenario_path
-    from mami_drake.simulation import simulate
-    from mami_drake.verification.certificate import check_certificate_log, settings_from_scenario
+    from mami_drake.studies.runner import Journal, map_journaled
 
     if not (math.isfinite(duration) and duration > 0.2):
         raise ValueError(f"duration must be longer than the 0.2 s the targets start at, got {duration!r}")
     if not (math.isfinite(payload_error) and -1.0 < payload_error):
         raise ValueError(f"payload_error must be a finite number above -1, got {payload_error!r}")
+    if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
+        raise ValueError(f"processes must be a positive integer, got {processes!r}")  # before the journal is made
+    laws = tuple(laws)
+    unknown = [name for name in laws if name not in LAWS]
+    if unknown:
+        raise ValueError(f"laws: unknown {', '.join(map(repr, unknown))}; the study's are {', '.join(LAWS)}")
     base = load_scenario(paper_scenario_path()).replace(plant={"kind": "exact"}, motion={"duration": duration},
                                                          payload={"error": payload_error})
-    out = {}
-    for name in laws:
-        s = base.replace(control={"law": _law(name)})
-        out[name] = check_certificate_log(simulate(s).log, settings_from_scenario(s))
-    return out
+    tasks = [(name, base.replace(control={"law": _law(name)})) for name in laws]
+    params = {"runs": {name: s.to_dict() for name, s in tasks}}
+    book = Journal(journal, "certificate", params, resume=resume) if journal is not None else None
+    try:
+        records = map_journaled(_run_law, tasks, book, processes=processes, scheduler=scheduler, progress=progress,
+                                desc="certificate", unit="run")
+    finally:
+        if book:
+            book.close()
+    return {name: _check_from_record(r) for (name, _), r in zip(tasks, records, strict=True)}
+
+
+def _run_law(task) -> dict:
+    """One law's run and its certificate check on a worker (picklable): the check's fields, as
+    the journal stores them (:func:`_check_record`)."""
+    from mami_drake.simulation import simulate
+    from mami_drake.verification.certificate import check_certificate_log, settings_from_scenario
+
+    _, s = task
+    return _check_record(check_certificate_log(simulate(s).log, settings_from_scenario(s)))
+
+
+def _fields(obj) -> dict:
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+
+
+def _check_record(c) -> dict:
+    """A CertificateCheck as plain data (its fields; its input bounds and its sampled Theorem 1
+    certificate as theirs), which the runner's journal stores bit-exact."""
+    record = _fields(c)
+    for name in ("inputs", "sampled_theorem1"):
+        if record[name] is not None:
+            record[name] = _fields(record[name])
+    return record
+
+
+def _check_from_record(record: dict):
+    """The CertificateCheck of :func:`_check_record` (fresh, or read back from the journal)."""
+    from mami_drake.verification.certificate import CertificateCheck
+    from mami_drake.verification.inputs import InputBounds
+    from mami_drake.verification.sampled_theorem1 import SampledTheorem1
+
+    record = dict(record)
+    if record["inputs"] is not None:
+        record["inputs"] = InputBounds(**record["inputs"])
+    if record["sampled_theorem1"] is not None:  # the journal keeps its tuples as lists
+        record["sampled_theorem1"] = SampledTheorem1(
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in record["sampled_theorem1"].items()})
+    return CertificateCheck(**record)
 
 
 def plot_certificates(certs: dict, path=None):
@@ -87,12 +157,16 @@ def plot_certificates(certs: dict, path=None):
     return fig
 
 
-def certificate_study(out, *, duration: float = DEFAULT_DURATION, payload_error: float = 0.2) -> dict:
-    """Runs :func:`certificate_runs`, writes the figure and the tables to ``out``; returns the
-    records (law -> :meth:`CertificateCheck.as_dict`)."""
+def certificate_study(out, *, duration: float = DEFAULT_DURATION, payload_error: float = 0.2,
+                      processes: int | None = 1, scheduler: str | None = None, resume: bool = False,
+                      progress: bool = False) -> dict:
+    """Runs :func:`certificate_runs` (journal ``out/certificate.journal``; ``processes``,
+    ``scheduler``, ``resume`` as there), writes the figure and the tables to ``out``; returns
+    the records (law -> :meth:`CertificateCheck.as_dict`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    certs = certificate_runs(duration=duration, payload_error=payload_error)
+    certs = certificate_runs(duration=duration, payload_error=payload_error, processes=processes,
+                             scheduler=scheduler, journal=out / JOURNAL, resume=resume, progress=progress)
     import matplotlib.pyplot as plt
 
     plt.close(plot_certificates(certs, out / "certificate_envelopes.png"))
@@ -130,11 +204,24 @@ def add_parser(sub) -> None:
                    help=f"simulated time [s] (default {DEFAULT_DURATION:g}: the paper's motion)")
     p.add_argument("--payload-error", dest="payload_error", type=float, default=0.2,
                    help="relative payload error of the plant (default 0.2)")
+    from mami_drake.cli import _add_engine_options
+
+    _add_engine_options(p, resume=f"DIR/{JOURNAL}")
     p.set_defaults(func=_cmd_certificate)
 
 
 def _cmd_certificate(args) -> int:
-    records = certificate_study(args.out, duration=args.duration, payload_error=args.payload_error)
+    from mami_drake.cli import INTERRUPTED_EXIT, _writable_place
+    from mami_drake.studies.runner import interrupted_message
+
+    _writable_place(args.out, what="--out", directory=True)
+    try:
+        records = certificate_study(args.out, duration=args.duration, payload_error=args.payload_error,
+                                    processes=args.processes, scheduler=args.scheduler, resume=args.resume,
+                                    progress=sys.stderr.isatty())
+    except KeyboardInterrupt:  # one line, with what the journal kept (as cli.main says it for its studies)
+        print(f"mami-drake: {interrupted_message(Path(args.out) / JOURNAL)}", file=sys.stderr)
+        return INTERRUPTED_EXIT
     for name, d in records.items():
         ratio = "" if d.get("ratio_after") is None else f", {d['ratio_after']:.3g}x after 0.2 s ({d['decisive']})"
         print(f"{name}: {d['verdict']}{ratio}")

@@ -7,24 +7,36 @@ The controller reads the motor-side encoders (theta_m / N) unless a case says "l
 tracking error is what it sees. What the plate does is the true error, computed here from the
 logged link-side state: ``e_xy = u(phi) - u_d`` on the closure at the true phi.
 
-    python -m mami_drake.studies.macro --out results/macro
+    mami-drake macro --out results/macro        (or: python -m mami_drake.studies.macro --out ...)
 
-writes ``macro.json`` (every case's figures) and ``macro.md`` (the table).
+runs every (case, law, payload error) task on the study runner (:mod:`~mami_drake.studies.runner`:
+local Dask workers or ``--scheduler``, the journal ``DIR/macro.journal``, ``--resume``) and writes
+``macro.json`` (every case's figures) and ``macro.md`` (the table). Each task writes its case's
+actuation file under ``DIR/actuation/<law>_<payload error>/``, its own folder.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
+import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-__all__ = ["CASES", "MacroCase", "run_case", "true_task_error", "write_actuation"]
+__all__ = ["CASES", "DEFAULT_DURATION", "MacroCase", "add_parser", "run_case", "run_macro", "table", "true_task_error",
+           "write_actuation"]
+
+DEFAULT_DURATION = 2.0
+"""The paper's motion [s]."""
+
+DEFAULT_LAWS = ("adaptive", "robust")
+DEFAULT_PAYLOAD_ERRORS = (0.2, -0.2)
+SETTLE_TIME = 0.2
+"""The figures "after 0.2 s" need a run longer than this [s]."""
 
 
 @dataclass(frozen=True)
@@ -176,26 +188,152 @@ def table(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--laws", nargs="+", default=["adaptive", "robust"])
-    parser.add_argument("--payload-errors", nargs="+", type=float, default=[0.2, -0.2])
-    parser.add_argument("--cases", nargs="+", type=int, default=None, help="indices into CASES")
-    parser.add_argument("--duration", type=float, default=2.0)
-    args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    cases = CASES if args.cases is None else tuple(CASES[i] for i in args.cases)
-    rows = []
-    for case in cases:
-        for law in args.laws:
-            for pe in args.payload_errors:
-                row = run_case(case, law, pe, args.out / "actuation", duration=args.duration)
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-                (args.out / "macro.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
-                (args.out / "macro.md").write_text(table(rows), encoding="utf-8")
+def task_folder(folder: Path, law: str, payload_error: float) -> Path:
+    """Where the task (law, payload error) writes its cases' actuation files: a folder of its own,
+    so that parallel workers never write the same file."""
+    return Path(folder) / f"{law}_{payload_error:+g}"
+
+
+def _run_task(task: tuple) -> dict:
+    """One (case, law, payload error) task on a worker (picklable): :func:`run_case`'s row."""
+    case, law, payload_error, folder, duration = task
+    return run_case(case, law, payload_error, task_folder(Path(folder), law, payload_error), duration=duration)
+
+
+def _check_study(cases, laws, payload_errors, duration, processes) -> tuple:
+    """The study's inputs, checked before anything runs or is written (one-line ValueErrors)."""
+    from mami_drake.control.laws import LAWS
+
+    indices = list(range(len(CASES))) if cases is None else list(cases)
+    bad = [i for i in indices if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < len(CASES)]
+    if bad:
+        raise ValueError(f"cases: no case {', '.join(map(repr, bad))}; the cases are 0..{len(CASES) - 1}")
+    if not indices:
+        raise ValueError("cases: give at least one case")
+    laws = tuple(laws)
+    unknown = [law for law in laws if law not in LAWS]
+    if unknown or not laws:
+        raise ValueError(f"laws: unknown law(s) {', '.join(map(repr, unknown)) or '(none given)'}; "
+                         f"the laws are {', '.join(LAWS)}")
+    payload_errors = tuple(float(v) for v in payload_errors)
+    if not payload_errors or not all(math.isfinite(v) and v > -1.0 for v in payload_errors):
+        raise ValueError(f"payload errors must be finite numbers above -1, got {list(payload_errors)}")
+    if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > SETTLE_TIME):
+        raise ValueError(f"duration must be longer than the {SETTLE_TIME:g} s the figures are taken after, "
+                         f"got {duration!r}")
+    if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
+        raise ValueError(f"processes must be a positive integer, got {processes!r}")
+    return indices, laws, payload_errors, float(duration)
+
+
+def run_macro(out, *, cases=None, laws=DEFAULT_LAWS, payload_errors=DEFAULT_PAYLOAD_ERRORS,
+              duration: float = DEFAULT_DURATION, processes: int | None = 1, scheduler: str | None = None,
+              resume: bool = False, progress: bool = False) -> list[dict]:
+    """Every (case, law, payload error) task, in that nesting order, on the study runner; writes
+    ``out/macro.json`` and ``out/macro.md`` and returns the rows (:func:`run_case`'s).
+
+    Args:
+        cases: indices into :data:`CASES` (None: all).
+        processes: local Dask workers (None: one per core; 1 without ``scheduler``: in this
+            process); ignored with ``scheduler``.
+        scheduler: the address of an existing Dask scheduler (``tcp://host:8786``).
+        resume: keep the tasks ``out/macro.journal`` holds (it must hold this study: the same
+            cases, laws, payload errors and duration) and run the others.
+
+    Raises:
+        ValueError: a case, law, payload error, duration or number of processes out of range, or
+            a journal of another study (one line).
+    """
+    from mami_drake.studies.runner import Journal, map_journaled
+
+    indices, laws, payload_errors, duration = _check_study(cases, laws, payload_errors, duration, processes)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    chosen = [CASES[i] for i in indices]
+    tasks = [(case, law, pe, str(out / "actuation"), duration)
+             for case in chosen for law in laws for pe in payload_errors]
+    params = {"cases": [asdict(c) for c in chosen], "laws": list(laws), "payload_errors": list(payload_errors),
+              "duration": duration}
+    book = Journal(out / JOURNAL, "macro", params, resume=resume)
+    try:
+        rows = map_journaled(_run_task, tasks, book, processes=processes, scheduler=scheduler, progress=progress,
+                             desc="macro", unit="run")
+    finally:
+        book.close()
+    (out / "macro.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
+    (out / "macro.md").write_text(table(rows), encoding="utf-8")
+    return rows
+
+
+JOURNAL = "macro.journal"
+"""The study's journal in its output directory (what ``--resume`` reads)."""
+
+
+def _listed(kind):
+    """An argparse type: one value, or several separated by commas (``0,1`` as well as ``0 1``)."""
+
+    def parse(text: str):
+        import argparse
+
+        try:
+            return [kind(v) for v in text.split(",") if v]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__} values, got {text!r}") from None
+
+    return parse
+
+
+def add_parser(sub) -> None:
+    """Registers ``mami-drake macro`` (cli.py calls this)."""
+    from mami_drake.cli import _add_engine_options
+
+    p = sub.add_parser("macro", help="the paper's laws on the macro robot as built, part by part "
+                       "(DIR/macro.md, DIR/macro.json)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--laws", nargs="+", type=_listed(str), default=None, metavar="LAW",
+                   help=f"the laws to run (default: {' '.join(DEFAULT_LAWS)})")
+    p.add_argument("--payload-errors", dest="payload_errors", nargs="+", type=_listed(float), default=None,
+                   metavar="E", help="relative payload errors of the plant (default: 0.2 -0.2; also 0.2,-0.2)")
+    p.add_argument("--cases", nargs="+", type=_listed(int), default=None, metavar="I",
+                   help=f"indices into the study's cases, 0..{len(CASES) - 1} (default: all)")
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION,
+                   help=f"simulated time [s] (default {DEFAULT_DURATION:g}: the paper's motion)")
+    _add_engine_options(p, resume=f"DIR/{JOURNAL}")
+    p.set_defaults(func=_cmd_macro)
+
+
+def _flat(values):
+    return None if values is None else [v for group in values for v in group]
+
+
+def _cmd_macro(args) -> int:
+    from mami_drake.cli import INTERRUPTED_EXIT, _writable_place
+    from mami_drake.studies.runner import interrupted_message
+    from mami_drake.warmup import warm_up
+
+    laws = list(DEFAULT_LAWS) if args.laws is None else _flat(args.laws)
+    payload_errors = list(DEFAULT_PAYLOAD_ERRORS) if args.payload_errors is None else _flat(args.payload_errors)
+    cases = _flat(args.cases)
+    _check_study(cases, laws, payload_errors, args.duration, args.processes)
+    _writable_place(args.out, what="--out", directory=True)
+    warm_up(announce=sys.stderr, laws=laws)
+    try:
+        rows = run_macro(args.out, cases=cases, laws=laws, payload_errors=payload_errors, duration=args.duration,
+                         processes=args.processes, scheduler=args.scheduler, resume=args.resume,
+                         progress=sys.stderr.isatty())
+    except KeyboardInterrupt:  # one line, with what the journal kept (as cli.main says it for its studies)
+        print(f"mami-drake: {interrupted_message(Path(args.out) / JOURNAL)}", file=sys.stderr)
+        return INTERRUPTED_EXIT
+    failed = sum(1 for r in rows if r["status"] != "ok")
+    print(f"macro: {len(rows)} runs, {failed} failed; wrote {Path(args.out) / 'macro.md'}")
     return 0
+
+
+def main(argv=None) -> int:
+    """``python -m mami_drake.studies.macro ARGS``: ``mami-drake macro ARGS``."""
+    from mami_drake.cli import main as cli_main
+
+    return cli_main(["macro", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
