@@ -50,4 +50,4 @@ def test_bad_input_is_one_line_and_exit_2(bad, tmp_path, capsys):
     assert main(["certificate", "--out", str(out), *bad]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("mami-drake"), err
-    assert not (out / "certificate.journal").exists()
+    assert not out.exists()  # refused before anything (the journal) is written

@@ -59,6 +59,11 @@ def test_bad_input_is_one_line_and_exit_2_before_anything_is_written(bad, tmp_pa
     assert not out.exists()
 
 
-def test_python_m_is_the_same_command(tmp_path, capsys):
-    assert macro.main(["--out", str(tmp_path / "x"), "--cases", "99"]) == 2
-    assert "no case 99" in capsys.readouterr().err
+def test_python_m_is_the_same_command_with_the_scripts_space_separated_lists(tmp_path, capsys):
+    # the script's old form, a negative value first: read as the list it is, not as a stray 0.2
+    argv = ["--out", str(tmp_path / "x"), "--payload-errors", "-0.2", "0.2", "--cases", "0", "99"]
+    assert macro.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"mami-drake: error: cases: no case 99; the cases are 0..{len(macro.CASES) - 1}"]
+    assert macro._comma_joined(["--laws", "adaptive", "robust", "--cases", "0", "1", "--duration", "0.3"]) == [
+        "--laws=adaptive,robust", "--cases=0,1", "--duration", "0.3"]

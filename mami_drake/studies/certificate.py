@@ -60,16 +60,7 @@ def certificate_runs(*, duration: float = DEFAULT_DURATION, payload_error: float
     from mami_drake.scenario import load_scenario, paper_scenario_path
     from mami_drake.studies.runner import Journal, map_journaled
 
-    if not (math.isfinite(duration) and duration > 0.2):
-        raise ValueError(f"duration must be longer than the 0.2 s the targets start at, got {duration!r}")
-    if not (math.isfinite(payload_error) and -1.0 < payload_error):
-        raise ValueError(f"payload_error must be a finite number above -1, got {payload_error!r}")
-    if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
-        raise ValueError(f"processes must be a positive integer, got {processes!r}")  # before the journal is made
-    laws = tuple(laws)
-    unknown = [name for name in laws if name not in LAWS]
-    if unknown:
-        raise ValueError(f"laws: unknown {', '.join(map(repr, unknown))}; the study's are {', '.join(LAWS)}")
+    laws = _check_inputs(duration, payload_error, processes, laws)
     base = load_scenario(paper_scenario_path()).replace(plant={"kind": "exact"}, motion={"duration": duration},
                                                          payload={"error": payload_error})
     tasks = [(name, base.replace(control={"law": _law(name)})) for name in laws]
@@ -82,6 +73,21 @@ def certificate_runs(*, duration: float = DEFAULT_DURATION, payload_error: float
         if book:
             book.close()
     return {name: _check_from_record(r) for (name, _), r in zip(tasks, records, strict=True)}
+
+
+def _check_inputs(duration, payload_error, processes, laws) -> tuple:
+    """The study's inputs, checked before anything runs or is written (one-line ValueErrors)."""
+    if not (math.isfinite(duration) and duration > 0.2):
+        raise ValueError(f"duration must be longer than the 0.2 s the targets start at, got {duration!r}")
+    if not (math.isfinite(payload_error) and -1.0 < payload_error):
+        raise ValueError(f"payload_error must be a finite number above -1, got {payload_error!r}")
+    if processes is not None and (isinstance(processes, bool) or not (isinstance(processes, int) and processes >= 1)):
+        raise ValueError(f"processes must be a positive integer, got {processes!r}")
+    laws = tuple(laws)
+    unknown = [name for name in laws if name not in LAWS]
+    if unknown:
+        raise ValueError(f"laws: unknown {', '.join(map(repr, unknown))}; the study's are {', '.join(LAWS)}")
+    return laws
 
 
 def _run_law(task) -> dict:
@@ -163,6 +169,7 @@ def certificate_study(out, *, duration: float = DEFAULT_DURATION, payload_error:
     """Runs :func:`certificate_runs` (journal ``out/certificate.journal``; ``processes``,
     ``scheduler``, ``resume`` as there), writes the figure and the tables to ``out``; returns
     the records (law -> :meth:`CertificateCheck.as_dict`)."""
+    _check_inputs(duration, payload_error, processes, LAWS)  # before the folder is made
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     certs = certificate_runs(duration=duration, payload_error=payload_error, processes=processes,

@@ -293,7 +293,8 @@ def add_parser(sub) -> None:
     p.add_argument("--laws", nargs="+", type=_listed(str), default=None, metavar="LAW",
                    help=f"the laws to run (default: {' '.join(DEFAULT_LAWS)})")
     p.add_argument("--payload-errors", dest="payload_errors", nargs="+", type=_listed(float), default=None,
-                   metavar="E", help="relative payload errors of the plant (default: 0.2 -0.2; also 0.2,-0.2)")
+                   metavar="E,E,...", help="relative payload errors of the plant, comma-separated (default: "
+                   "0.2,-0.2; space-separated too when the first is not negative)")
     p.add_argument("--cases", nargs="+", type=_listed(int), default=None, metavar="I",
                    help=f"indices into the study's cases, 0..{len(CASES) - 1} (default: all)")
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION,
@@ -333,7 +334,30 @@ def main(argv=None) -> int:
     """``python -m mami_drake.studies.macro ARGS``: ``mami-drake macro ARGS``."""
     from mami_drake.cli import main as cli_main
 
-    return cli_main(["macro", *(sys.argv[1:] if argv is None else argv)])
+    return cli_main(["macro", *_comma_joined(sys.argv[1:] if argv is None else list(argv))])
+
+
+_LIST_OPTIONS = ("--laws", "--payload-errors", "--cases")
+
+
+def _comma_joined(argv: list[str]) -> list[str]:
+    """``--payload-errors -0.2 0.2`` (the script's old form) as ``--payload-errors=-0.2,0.2``: the
+    CLI reads a value starting with '-' after an option of comma-separated numbers as that
+    option's one value."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        i += 1
+        if token in _LIST_OPTIONS:
+            values = []
+            while i < len(argv) and not (argv[i].startswith("--") or argv[i] == "-h"):
+                values.append(argv[i])
+                i += 1
+            if values:
+                token = f"{token}={','.join(values)}"
+        out.append(token)
+    return out
 
 
 if __name__ == "__main__":
