@@ -38,6 +38,9 @@ DEFAULT_PAYLOAD_ERRORS = (0.2, -0.2)
 SETTLE_TIME = 0.2
 """The figures "after 0.2 s" need a run longer than this [s]."""
 
+JOURNAL = "macro.journal"
+"""The study's journal in its output directory (what ``--resume`` reads)."""
+
 
 @dataclass(frozen=True)
 class MacroCase:
@@ -263,10 +266,6 @@ def run_macro(out, *, cases=None, laws=DEFAULT_LAWS, payload_errors=DEFAULT_PAYL
     (out / "macro.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
     (out / "macro.md").write_text(table(rows), encoding="utf-8")
     return rows
-
-
-JOURNAL = "macro.journal"
-"""The study's journal in its output directory (what ``--resume`` reads)."""
 
 
 def _listed(kind):
