@@ -768,7 +768,8 @@ def main(argv: list[str] | None = None) -> int:
         return INTERRUPTED_EXIT
 
 
-_JOURNALS = {_cmd_montecarlo: "montecarlo.jsonl", _cmd_tradeoff: "tradeoff.jsonl", _cmd_faults: "faults.jsonl"}
+_JOURNALS = {_cmd_montecarlo: "montecarlo.jsonl", _cmd_tradeoff: "tradeoff.jsonl", _cmd_faults: "faults.jsonl",
+             _cmd_microstage: "microstage.journal"}
 """The journal each study writes in its --out directory (what --resume reads)."""
 
 
