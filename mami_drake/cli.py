@@ -160,6 +160,9 @@ def _cmd_simulate(args) -> int:
 
         write_html(meshcat, args.html)
     print(_summary(scenario, metrics) + f"; wrote {args.out}")
+    warning = _limits_warning(metrics, result.log)
+    if warning:
+        print(f"mami-drake: {warning}", file=sys.stderr)
     return 0
 
 
@@ -182,14 +185,58 @@ def _summary(scenario, metrics: dict) -> str:
                          " where Theorem 1 does not apply")
     chatter = metrics.get("chattering")
     if chatter and chatter["chattering"]:
-        notes.append(f"the torque chatters (total variation {chatter['torque_total_variation']:.4g} N m, "
-                     f"{chatter['ratio']:.3g}x the planned motion's {chatter['planned_total_variation']:.4g} N m)")
+        if "force_total_variation" not in chatter:
+            notes.append(f"the torque chatters (total variation {chatter['torque_total_variation']:.4g} N m, "
+                         f"{chatter['ratio']:.3g}x the planned motion's {chatter['planned_total_variation']:.4g} N m)")
+        else:  # the revolute joints' torques and the prismatic joints' forces apart
+            parts = []
+            if "torque_total_variation" in chatter:
+                parts.append(f"torque {chatter['torque_total_variation']:.4g} N m, {chatter['torque_ratio']:.3g}x "
+                             f"the planned motion's {chatter['planned_total_variation']:.4g} N m")
+            parts.append(f"force {chatter['force_total_variation']:.4g} N, {chatter['force_ratio']:.3g}x "
+                         f"the planned motion's {chatter['planned_force_total_variation']:.4g} N")
+            notes.append(f"the torque chatters (total variation: {'; '.join(parts)})")
+    units = metrics.get("units", {})
+
+    def figure(key: str, default_unit: str) -> str:
+        return f"{metrics[key]:.4g} {units.get(key, default_unit)}"
+
+    excursion = [figure(k, u) for k, u in (("peak_small_joint_excursion", "rad"), ("peak_small_joint_excursion_m", "m"))
+                 if k in metrics]
+    effort = [f"peak {what} {figure(k, u)}" for what, k, u in (("torque", "peak_torque_norm", "N m"),
+                                                                ("force", "peak_force_norm", "N")) if k in metrics]
     head = (
         f"{scenario.control.law.name}: peak position error {1e3 * metrics['peak_position_error']:.4g} mm, "
-        f"peak small-joint excursion {metrics['peak_small_joint_excursion']:.4g} rad, "
-        f"peak torque {metrics['peak_torque_norm']:.4g} N m"
+        f"peak small-joint excursion {' and '.join(excursion)}, " + ", ".join(effort)
     )
     return head + "".join(f"; {n}" for n in notes)
+
+
+def _limits_warning(metrics: dict, log: dict) -> str | None:
+    """One line naming the joints that sat at a position limit (within
+    :data:`~mami_drake.metrics.POSITION_LIMIT_TOLERANCE` of its range, or past it) or at their
+    torque limit, and for how long of the run; None when none did."""
+    import numpy as np
+
+    t = np.asarray(log["t"])
+    span = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    n_macro = int(log["n_macro"]) if "n_macro" in log else None
+    labels = [str(x) for x in np.asarray(log["phi_labels"])] if "phi_labels" in log else []
+    group = {name: ("macro" if n_macro is not None and j < n_macro else "micro") for j, name in enumerate(labels)}
+
+    def part(per_joint: dict, where: str) -> str | None:
+        hit = sorted(((v, k) for k, v in (per_joint or {}).items() if v > 0), reverse=True)
+        if not hit:
+            return None
+        (v0, j0), rest = hit[0], hit[1:]
+        kind = group.get(j0, "")
+        text = f"{kind + ' ' if kind else ''}joint {j0} at its {where} for {v0:.3g} s of {span:.3g} s"
+        return text + "".join(f", {group.get(k, '') + ' ' if group.get(k) else ''}joint {k} for {v:.3g} s"
+                              for v, k in rest)
+
+    parts = [p for p in (part(metrics.get("time_at_position_limit_per_joint_s"), "position limit"),
+                         part(metrics.get("time_in_saturation_per_joint_s"), "torque limit")) if p]
+    return "warning: " + "; ".join(parts) if parts else None
 
 
 def _cmd_reproduce(args) -> int:

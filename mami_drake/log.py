@@ -30,12 +30,17 @@ LOG_FIELDS = (
     "torque_limit",
     "saturated",
     "state_from_sensors",
+    "prismatic",
+    "phi_lower",
+    "phi_upper",
 )
 """Named arrays every run's log (``log.npz``) has; each time series has one row per sample
 time ``t``. ``n_macro`` (a scalar) splits phi's columns; ``phi_labels`` names them;
 ``payload_mass_nominal`` and ``payload_mass_true`` are the controller's and the plant's;
 ``state_from_sensors`` (a scalar) whether the controller read encoders (or an observer) instead
-of the plant's state. A log
+of the plant's state; ``prismatic`` which of phi's entries slide (their phi in m, their effort
+in N; the others turn: rad, N m); ``phi_lower``, ``phi_upper`` the joints' position limits
+(+-inf where none), in phi's order. A log
 also holds every diagnostic the run's law declares (the robust law: ``torque_robust``,
 ``alpha``, ``beta``, ``gamma``, ``delta``, ``z_norm``)."""
 
@@ -82,6 +87,10 @@ def collect_log(built: BuiltDiagram, context) -> dict:
         truth[t >= step_time - 1e-12] *= 1.0 + built.scenario.payload.step
     log["payload_mass_true_at"] = truth
     log["phi_labels"] = np.array(model.phi_labels)
+    prismatic = set(getattr(model, "prismatic_joints", ()))
+    log["prismatic"] = np.array([name in prismatic for name in model.actuator_names], dtype=bool)
+    log["phi_lower"] = np.asarray(model.phi_lower, dtype=float)
+    log["phi_upper"] = np.asarray(model.phi_upper, dtype=float)
     if built.motor_logger is not None:
         from mami_drake.plants.actuated import motor_log
 

@@ -65,6 +65,13 @@ def _n_macro(log) -> int:
     return int(log["n_macro"]) if "n_macro" in log else log["phi"].shape[1] // 2
 
 
+def _prismatic(log) -> np.ndarray:
+    """Which of phi's entries slide (phi in m, effort in N); a log without the field: none."""
+    from mami_drake.metrics import joint_kinds
+
+    return joint_kinds(log)
+
+
 def _small_joint_labels(log) -> list[str]:
     n_macro = _n_macro(log)
     if "phi_labels" in log:
@@ -180,15 +187,38 @@ def run_figure(log: dict, path: str | Path, *, key: str = "robust", title: str =
     ax.set_ylabel("end-effector error [mm, mrad]")
     ax = axes[0, 1]
     n_macro = _n_macro(log)
-    for i, label in enumerate(_small_joint_labels(log)):
-        ax.plot(t, log["phi"][:, n_macro + i], color=st["color"], ls=("-", "--", ":", "-.")[i % 4],
-                label=_joint_tex(label))
-    ax.set_ylabel("small joints [rad]")
+    slides = _prismatic(log)
+    micro_slides = slides[n_macro:]
+    if not micro_slides.any():
+        for i, label in enumerate(_small_joint_labels(log)):
+            ax.plot(t, log["phi"][:, n_macro + i], color=st["color"], ls=("-", "--", ":", "-.")[i % 4],
+                    label=_joint_tex(label))
+        ax.set_ylabel("small joints [rad]")
+    else:  # slides in mm, rotations in mrad: each joint's line names its unit
+        for i, label in enumerate(_small_joint_labels(log)):
+            unit = "mm" if micro_slides[i] else "mrad"
+            ax.plot(t, 1e3 * log["phi"][:, n_macro + i], color=st["color"], ls=("-", "--", ":", "-.")[i % 4],
+                    label=f"{_joint_tex(label)} [{unit}]")
+        units = sorted({"mm" if p else "mrad" for p in micro_slides}, key=("mm", "mrad").index)
+        ax.set_ylabel(f"small joints [{', '.join(units)}]")
     ax = axes[1, 0]
-    ax.plot(t, np.linalg.norm(log["torque"], axis=1), color=st["color"], label=r"$\|T_\phi\|$")
-    if "torque_robust" in log:
-        ax.plot(t, np.linalg.norm(log["torque_robust"], axis=1), color="k", ls="--", label=r"$\|T^r\|$")
-    ax.set_ylabel("torque [N m]")
+    if not slides.any():
+        ax.plot(t, np.linalg.norm(log["torque"], axis=1), color=st["color"], label=r"$\|T_\phi\|$")
+        if "torque_robust" in log:
+            ax.plot(t, np.linalg.norm(log["torque_robust"], axis=1), color="k", ls="--", label=r"$\|T^r\|$")
+        ax.set_ylabel("torque [N m]")
+    else:  # the revolute joints' torques [N m] and the prismatic joints' forces [N] apart
+        torque = np.asarray(log["torque"])
+        robust = np.asarray(log["torque_robust"]) if "torque_robust" in log else None
+        for sel, name, unit, ls in ((~slides, "T", "N m", "-"), (slides, "F", "N", "-.")):
+            if not sel.any():
+                continue
+            ax.plot(t, np.linalg.norm(torque[:, sel], axis=1), color=st["color"], ls=ls,
+                    label=rf"$\|{name}_\phi\|$ [{unit}]")
+            if robust is not None:
+                ax.plot(t, np.linalg.norm(robust[:, sel], axis=1), color="k", ls="--" if ls == "-" else ":",
+                        label=rf"$\|{name}^r\|$ [{unit}]")
+        ax.set_ylabel("torque [N m], force [N]" if (~slides).any() else "force [N]")
     ax = axes[1, 1]
     ax.semilogy(t, np.maximum(log["V"], 1e-16), color=st["color"], label="$V$")
     if gains is not None:
