@@ -63,7 +63,15 @@ def test_simulate_writes_log_metrics_and_plot(tmp_path, capsys):
     assert ctrl["bounds"] == "interval" and ctrl["q_scale"] == 1e4
     np.testing.assert_allclose(metrics["peak_error_x"], np.max(np.abs(log["e"][:, 0])))
     assert (out / "run.png").stat().st_size > 10_000
-    assert "peak position error" in capsys.readouterr().out
+    out_text = capsys.readouterr().out
+    assert "peak position error" in out_text
+    # The paper's mechanism turns only: every phi in rad, every effort in N m.
+    units = metrics["units"]
+    assert units["peak_small_joint_excursion"] == "rad" and units["peak_torque_norm"] == "N m"
+    assert units["peak_small_joint_excursion_per_joint"] == ["rad"] * 3
+    assert "peak_force_norm" not in metrics and "peak_small_joint_excursion_m" not in metrics
+    assert f"peak small-joint excursion {metrics['peak_small_joint_excursion']:.4g} rad, peak torque " in out_text
+    assert metrics["time_at_position_limit_s"] == 0.0
 
 
 BAD = [
