@@ -21,14 +21,20 @@ class CliError(Exception):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse prints usage otherwise)
-        raise CliError(f"{self.prog}: {message}")
+        # main prefixes "mami-drake: error: "; a subcommand's parser names its command once
+        # ("mami-drake: error: simulate: argument --controller: ...").
+        command = self.prog.removeprefix("mami-drake").strip()
+        raise CliError(f"{command}: {message}" if command else message)
 
 
 def _writable_place(path: str, *, what: str, directory: bool) -> Path:
     """``path`` if the command can write there, checked before the run (a run's results are
     not lost to a bad --out): a directory (or a file, ``directory=False``) that exists as the
-    other kind is refused, and so is a place whose nearest existing folder is not writable."""
+    other kind is refused; the directory (the file's folder) is made and a probe file written
+    in it and removed, so a place the permission bits allow but the file system refuses (/sys,
+    /proc, a read-only mount, a full disk) is refused here, in one line, not after the run."""
     import os
+    import tempfile
 
     out = Path(path)
     if directory and out.exists() and not out.is_dir():
@@ -49,6 +55,17 @@ def _writable_place(path: str, *, what: str, directory: bool) -> Path:
         raise CliError(f"{what} {path} is not writable")
     if not directory and out.exists() and not os.access(out, os.W_OK):
         raise CliError(f"{what} {path} is not writable")
+    try:
+        place.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".mami-drake-probe-", dir=place)
+        try:
+            os.write(fd, b"probe")
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise CliError(f"{what} {path}: cannot write in {place}: {reason}") from None
     return out
 
 
@@ -631,54 +648,174 @@ INTERRUPTED_EXIT = 130
 """The exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)."""
 
 
-def main(argv: list[str] | None = None) -> int:
-    from mami_drake.control.common import AssumptionViolation, SingularJacobianError
-    from mami_drake.mechanisms.base import ClosureError
-    from mami_drake.mechanisms.base import MechanismError as ModelError
-    from mami_drake.plants.exact import JointLimitExceeded
-    from mami_drake.simulation import SimulationDiverged
-    from mami_drake.studies.runner import SchedulerUnreachable
+class _InterruptFlag:
+    """Ctrl-C while a command runs: SIGINT's handler notes it (``pending``) and raises
+    KeyboardInterrupt as Python's own does. The note is what tells an interrupt apart when the
+    KeyboardInterrupt does not come out as itself: raised inside a compiled (numba) call it
+    surfaces as ``SystemError: CPUDispatcher(...) returned a result with an exception set``
+    (the KeyboardInterrupt in its chain, or not), and a library may wrap it in another error.
+    Once the command is done (``quiet``) a Ctrl-C does nothing: the one-line message is being
+    written, or the process is exiting.
 
-    args = None
+    Installed only over Python's default handler, in the main thread: a SIGINT the process was
+    started with ignored (a job in the background of a non-interactive shell) stays ignored."""
+
+    def __init__(self):
+        self.pending = False
+        self.quiet = False
+        self.previous = None
+
+    def handler(self, signum, frame):
+        if self.quiet:
+            return
+        self.pending = True
+        raise KeyboardInterrupt
+
+    def install(self) -> None:
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            return
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self.previous = signal.signal(signal.SIGINT, self.handler)
+
+    def restore(self, *, ignore: bool) -> None:
+        """Puts the previous handler back; ``ignore``: SIGINT ignored instead, for the rest of a
+        program whose command has finished (its exit: no traceback from the interpreter's
+        shutdown)."""
+        import signal
+
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, signal.SIG_IGN if ignore else self.previous)
+            self.previous = None
+
+
+def _is_interrupt(exc: BaseException, pending: bool) -> bool:
+    """Whether ``exc`` is a Ctrl-C: a KeyboardInterrupt, an error whose chain (__cause__,
+    __context__) holds one, or any error raised while an interrupt is pending (SystemError from
+    a compiled call, or what a library made of it)."""
+    if isinstance(exc, (SystemExit, GeneratorExit)):
+        return False
+    if pending:
+        return True
+    seen: set[int] = set()
+    todo = [exc]
+    while todo:
+        e = todo.pop()
+        if e is None or id(e) in seen:
+            continue
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        todo.extend((e.__cause__, e.__context__))
+    return False
+
+
+_USER_ERRORS: tuple[type[BaseException], ...] = ()
+"""The errors a user can cause (one line, exit 2), filled on the first :func:`main`."""
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    global _USER_ERRORS
+    if not _USER_ERRORS:
+        from mami_drake.control.common import AssumptionViolation, SingularJacobianError
+        from mami_drake.mechanisms.base import ClosureError
+        from mami_drake.mechanisms.base import MechanismError as ModelError
+        from mami_drake.plants.exact import JointLimitExceeded
+        from mami_drake.simulation import SimulationDiverged
+        from mami_drake.studies.runner import SchedulerUnreachable
+
+        _USER_ERRORS = (CliError, ModelError, ClosureError, AssumptionViolation, SingularJacobianError,
+                        SimulationDiverged, JointLimitExceeded, SchedulerUnreachable, ValueError,
+                        FileNotFoundError)
+    return _USER_ERRORS
+
+
+def _run(argv: list[str] | None, state: dict) -> int:
+    """Parses ``argv`` and runs its command (``state["args"]``: the parsed arguments)."""
+    _import_drake()
+    parser = build_parser()
+    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    state["args"] = args
+    if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults) or (
+        args.command in ("microstage", "certificate")
+    ):
+        from mami_drake.warmup import warm_up
+
+        # A fresh checkout compiles the kernels once; it says so first (piped output too).
+        # One run compiles only its own law's period; check runs none.
+        laws = None
+        if args.func is _cmd_simulate:
+            laws = (_scenario_from_args(args).control.law.name,)
+        elif args.func is _cmd_check:
+            laws = ()
+        warm_up(announce=sys.stderr, laws=laws)
+    return args.func(args)
+
+
+def _import_drake() -> None:
+    """Imports pydrake with SIGINT held back until it is done: pydrake's initialization catches a
+    KeyboardInterrupt, logs "Could not initialize pydrake" with a stack to stderr and fails the
+    import, so a Ctrl-C during it waits the second it takes and then interrupts as anywhere else."""
+    import signal
+
+    if "pydrake" in sys.modules or not hasattr(signal, "pthread_sigmask"):
+        import pydrake  # noqa: F401
+        return
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
-        parser = build_parser()
-        args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-        if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults) or (
-            args.command in ("microstage", "certificate")
-        ):
-            from mami_drake.warmup import warm_up
+        import pydrake.common  # noqa: F401
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
-            # A fresh checkout compiles the kernels once; it says so first (piped output too).
-            # One run compiles only its own law's period; check runs none.
-            laws = None
-            if args.func is _cmd_simulate:
-                laws = (_scenario_from_args(args).control.law.name,)
-            elif args.func is _cmd_check:
-                laws = ()
-            warm_up(announce=sys.stderr, laws=laws)
-        return args.func(args)
-    except (
-        CliError,
-        ModelError,
-        ClosureError,
-        AssumptionViolation,
-        SingularJacobianError,
-        SimulationDiverged,
-        JointLimitExceeded,
-        SchedulerUnreachable,
-        ValueError,
-        FileNotFoundError,
-    ) as exc:
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"mami-drake: error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # Ctrl-C: one line, with what a journaled study kept (studies/runner.py)
-        from mami_drake.studies.runner import interrupted_message
 
-        journal = _JOURNALS.get(getattr(args, "func", None))
-        path = Path(args.out) / journal if journal and getattr(args, "out", None) else None
-        print(f"mami-drake: {interrupted_message(path)}", file=sys.stderr)
-        return INTERRUPTED_EXIT
+def _interrupted(state: dict) -> int:
+    """The one line of a command stopped by Ctrl-C, with what a journaled study kept
+    (studies/runner.py); returns :data:`INTERRUPTED_EXIT`."""
+    args = state.get("args")
+    message = "interrupted"
+    journal = _JOURNALS.get(getattr(args, "func", None))
+    if journal and getattr(args, "out", None):
+        try:
+            from mami_drake.studies.runner import interrupted_message
+
+            message = interrupted_message(Path(args.out) / journal)
+        except Exception:  # an unreadable journal: the plain line
+            pass
+    print(f"mami-drake: {message}", file=sys.stderr, flush=True)
+    return INTERRUPTED_EXIT
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the command ``argv`` (None: the program's own arguments, ``sys.argv[1:]``) and
+    returns its exit code: 0, 2 after a one-line error (:data:`_USER_ERRORS`), 130 after a
+    one-line "interrupted" (Ctrl-C at any moment, :class:`_InterruptFlag`); an unexpected
+    internal error propagates with its traceback. Called as the program (``argv`` None), a
+    Ctrl-C after the command has finished is ignored: the process is exiting."""
+    interrupts = _InterruptFlag()
+    interrupts.install()
+    state: dict = {}
+    try:
+        try:
+            try:
+                code = _run(argv, state)
+            finally:
+                interrupts.quiet = True  # done (or failing): a Ctrl-C from here is only noted
+        except BaseException as exc:
+            interrupts.quiet = True
+            if _is_interrupt(exc, interrupts.pending):
+                return _interrupted(state)
+            if isinstance(exc, _user_errors()):
+                msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                print(f"mami-drake: error: {msg}", file=sys.stderr)
+                return 2
+            raise
+        if interrupts.pending:  # a Ctrl-C the command swallowed (e.g. in a library's except Exception)
+            return _interrupted(state)
+        return code
+    finally:
+        interrupts.restore(ignore=argv is None)
 
 
 _JOURNALS = {_cmd_montecarlo: "montecarlo.jsonl", _cmd_tradeoff: "tradeoff.jsonl", _cmd_faults: "faults.jsonl"}

@@ -1,5 +1,6 @@
 """Ctrl-C of a study, as a terminal sends it: one line, an intact journal, no worker left, and a
-``--resume`` that says how many runs it reused and completes the study."""
+``--resume`` that says how many runs it reused and completes the study; and one line with exit
+130 whenever it lands (in the imports, the warm-up, a compiled kernel's call)."""
 
 from __future__ import annotations
 
@@ -80,3 +81,101 @@ def test_ctrl_c_of_a_study_is_one_line_and_resume_reuses_the_journal(tmp_path):
     for r in kept:
         assert by_index[r["index"]] == r["result"]
     assert summary["n_runs"] == RUNS
+
+
+SIGINT_DELAYS = (0.3, 1.5, 3.0, 6.0, 10.0)
+"""When the Ctrl-C lands after the start of ``microstage --short`` [s] (warm kernel cache): in
+the imports (0.3 s: numba's and llvmlite's; 1.5 s: pydrake's, whose initialization used to log
+"Could not initialize pydrake" with a stack), loading the compiled kernels, and in the study's
+runs (numba kernels called from Drake's Calc methods; the study takes about 40 s), where a
+KeyboardInterrupt inside a compiled call used to surface as ``SystemError: CPUDispatcher(...)
+returned a result with an exception set`` and a 37-line traceback with exit 1. Before the fix
+the first two ended in a traceback (exit -2 and 1)."""
+
+
+def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path):
+    for k, delay in enumerate(SIGINT_DELAYS):
+        out = tmp_path / f"ms{k}"
+        proc = subprocess.Popen(_cli("microstage", "--short", "--out", str(out)), stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, start_new_session=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        try:
+            time.sleep(delay)
+            assert proc.poll() is None, proc.communicate()  # still running: the Ctrl-C lands in it
+            os.killpg(proc.pid, signal.SIGINT)
+            stdout, stderr = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+        lines = [x for x in stderr.strip().splitlines() if not x.startswith("compiling the controller kernels")]
+        assert proc.returncode == INTERRUPTED_EXIT, (delay, stderr)
+        assert lines == ["mami-drake: interrupted"], (delay, stderr)
+        assert stdout == ""
+
+
+@pytest.fixture
+def sigint_default():
+    """Python's own SIGINT handler for the test (this process may have SIGINT ignored, as a CI
+    started in the background does), the previous one put back after."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def _report_raising(monkeypatch, body):
+    from mami_drake import cli
+
+    monkeypatch.setattr(cli, "_cmd_report", lambda args: body())
+    return cli.main(["report"])
+
+
+def test_a_systemerror_from_a_compiled_call_is_the_interrupt(monkeypatch, capsys):
+    """numba's dispatcher returning with the KeyboardInterrupt set: a SystemError caused by it."""
+
+    def body():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("CPUDispatcher(<function reduced_state_warm>) returned a result with an "
+                              "exception set") from exc
+
+    assert _report_raising(monkeypatch, body) == INTERRUPTED_EXIT
+    assert capsys.readouterr().err.strip().splitlines() == ["mami-drake: interrupted"]
+
+
+def test_an_error_raised_while_an_interrupt_is_pending_is_the_interrupt(monkeypatch, capsys, sigint_default):
+    """The chain lost (a library re-raised its own error): SIGINT's handler noted the Ctrl-C."""
+
+    def body():
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)  # the handler runs here
+        except KeyboardInterrupt:
+            pass  # swallowed, as a library's cleanup might
+        raise RuntimeError("an error with no chain")
+
+    before = signal.getsignal(signal.SIGINT)
+    assert _report_raising(monkeypatch, body) == INTERRUPTED_EXIT
+    assert capsys.readouterr().err.strip().splitlines() == ["mami-drake: interrupted"]
+    assert signal.getsignal(signal.SIGINT) is before  # main(argv) leaves the caller's handler in place
+
+
+def test_an_interrupt_the_command_swallowed_still_ends_it_as_interrupted(monkeypatch, capsys, sigint_default):
+    def body():
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        return 0
+
+    assert _report_raising(monkeypatch, body) == INTERRUPTED_EXIT
+    assert capsys.readouterr().err.strip().splitlines() == ["mami-drake: interrupted"]
+
+
+def test_an_unrelated_internal_error_still_propagates(monkeypatch):
+    def body():
+        raise SystemError("a real bug")
+
+    with pytest.raises(SystemError, match="a real bug"):
+        _report_raising(monkeypatch, body)
