@@ -151,3 +151,42 @@ def test_failure_during_the_run_is_one_line_and_exit_2(monkeypatch, capsys, tmp_
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1
     assert "at t=0.051 s: loop of leg 2 cannot close" in err
+
+
+def test_an_argument_error_names_the_program_once(capsys):
+    assert main(["simulate", "--controller", "pid", "--out", "X"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mami-drake: error: simulate: argument --controller: invalid choice: 'pid'"), err
+    assert err.count("mami-drake") == 1
+    assert main(["launch"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mami-drake: error: argument command: invalid choice: 'launch'"), err
+    assert err.count("mami-drake") == 1
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/sys/kernel"), reason="needs a Linux /sys")
+def test_an_out_the_file_system_refuses_is_refused_before_the_run(monkeypatch, capsys):
+    """/sys passes the permission bits for root but refuses a new directory: found by making it
+    and writing a probe file, before any run (which would have lost its results)."""
+    import mami_drake.simulation
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("the run started")
+
+    monkeypatch.setattr(mami_drake.simulation, "simulate", no_run)
+    rc = main(["simulate", "--duration", "0.05", "--out", "/sys/mami-drake-test/run"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert err.startswith("mami-drake: error: --out /sys/mami-drake-test/run"), err
+    assert "cannot write in" in err or "not writable" in err, err
+
+
+def test_the_out_probe_leaves_a_writable_directory_as_it_was(tmp_path):
+    from mami_drake.cli import _writable_place
+
+    out = tmp_path / "a" / "b"
+    assert _writable_place(str(out), what="--out", directory=True) == out
+    assert out.is_dir() and list(out.iterdir()) == []  # made, the probe removed
+    html = tmp_path / "c" / "anim.html"
+    assert _writable_place(str(html), what="--html", directory=False) == html
+    assert html.parent.is_dir() and not html.exists()
