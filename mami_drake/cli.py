@@ -154,11 +154,43 @@ def _scenario_from_args(args):
     return s.validate()
 
 
+def _check_plant_payload(scenario) -> None:
+    """Refuses, before the run, a payload error that makes the plant's payload heavier than its
+    actuators can carry along the planned motion (the run would saturate, or fail mid-run when
+    the law's assumptions break, e.g. Assumption 1 of Theorem 1 at t = 0.174 s for +500 % on the
+    paper's mechanism): the torque the *plant* needs to follow the plan, with its true payload
+    (and after a payload step), against the limits. The run's own check
+    (:func:`~mami_drake.run.check_before_run`) judges the controller's model, the nominal one."""
+    p = scenario.payload
+    if p.error == 0.0 and p.step == 0.0:
+        return
+    from mami_drake.run import check_before_run
+    from mami_drake.trajectories import InfeasibleMotion, check_planned_torque
+
+    check_before_run(scenario)  # the controller's model first (workspace, conditioning): its message first
+
+    nominal, true = scenario.models()
+    limits = scenario.torque_limits(true)
+    masses = [("payload.error", true.payload_mass)]
+    if p.step_time is not None and p.step != 0.0:
+        masses.append(("payload.step", true.payload_mass * (1.0 + p.step)))
+    for field, mass in masses:
+        plant = true if mass == true.payload_mass else true.with_payload_mass(mass)
+        try:
+            check_planned_torque(plant, scenario.trajectory, limits)
+        except InfeasibleMotion as exc:
+            first = str(exc).strip().splitlines()[0]
+            raise CliError(f"{field} {getattr(p, field.split('.')[1]):g} makes the plant's payload {mass:.4g} kg "
+                           f"(nominal {nominal.payload_mass:.4g} kg), more than its actuators move along the "
+                           f"planned motion: {first}") from None
+
+
 def _cmd_simulate(args) -> int:
     from mami_drake.simulation import simulate
     from mami_drake.studies.comparison import write_run
 
     scenario = _scenario_from_args(args)
+    _check_plant_payload(scenario)
     _writable_place(args.out, what="--out", directory=True)
     if args.html:
         _writable_place(args.html, what="--html", directory=False)

@@ -212,8 +212,9 @@ def check_planned_torque(mechanism: MacroMicroMechanism, trajectory: TrajectoryP
     k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
     if ratio[k, j] > 1.0:
         joint = mechanism.actuator_names[j]
+        unit = "N" if joint in set(getattr(mechanism, "prismatic_joints", ())) else "N m"  # a slide's is a force
         raise InfeasibleMotion(
-            f"the planned motion needs {abs(torques[k, j]):.4g} N m at {joint} (limit {limits[j]:.4g} N m) at "
+            f"the planned motion needs {abs(torques[k, j]):.4g} {unit} at {joint} (limit {limits[j]:.4g} {unit}) at "
             f"t={ts[k]:.4g} s ({trajectory.describe()}): lower them, or raise the limit"
         )
 

@@ -78,6 +78,13 @@ BAD = [
     (["simulate", "--controller", "pid", "--out", "X"], "invalid choice: 'pid'"),
     (["simulate", "--duration", "two", "--out", "X"], "invalid float value: 'two'"),
     (["simulate", "--payload-error", "-1.5", "--out", "X"], "makes the plant's payload mass non-positive"),
+    # +500 %: the plant's 180 kg plate needs 13.56 N m of a small joint's 8 at t = 0 (it failed at
+    # t = 0.174 s, Assumption 1, before it was checked up front)
+    (["simulate", "--payload-error", "5", "--out", "X"],
+     "payload.error 5 makes the plant's payload 180 kg (nominal 30 kg), more than its actuators move along the "
+     "planned motion: the planned motion needs 13.56 N m at leg1_small_joint (limit 8 N m) at t=0 s"),
+    (["simulate", "--mechanism", "industrial", "--payload-error", "0.2", "--torque-limit-micro", "5", "--out", "X"],
+     "the planned motion needs 5.478 N at stage_x (limit 5 N)"),  # a slide's effort in N
     (["simulate", "--time-step", "0", "--out", "X"], "time_step must be a positive finite number"),
     (["simulate", "--time-step=-1e-3", "--out", "X"], "time_step must be a positive finite number"),
     (["simulate", "--duration", "0", "--out", "X"], "duration must be a positive finite number"),
