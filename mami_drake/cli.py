@@ -30,8 +30,8 @@ class _Parser(argparse.ArgumentParser):
 def _writable_place(path: str, *, what: str, directory: bool) -> Path:
     """``path`` if the command can write there, checked before the run (a run's results are
     not lost to a bad --out): a directory (or a file, ``directory=False``) that exists as the
-    other kind is refused; the directory (the file's folder) is made and a probe file written
-    in it and removed, so a place the permission bits allow but the file system refuses (/sys,
+    other kind is refused; the directory (the file's folder) is made, a probe file written in
+    it, and both removed again, so a place the permission bits allow but the file system refuses (/sys,
     /proc, a read-only mount, a full disk) is refused here, in one line, not after the run."""
     import os
     import tempfile
@@ -55,8 +55,12 @@ def _writable_place(path: str, *, what: str, directory: bool) -> Path:
         raise CliError(f"{what} {path} is not writable")
     if not directory and out.exists() and not os.access(out, os.W_OK):
         raise CliError(f"{what} {path} is not writable")
+    made = []  # the folders the probe makes, removed after it: nothing is left by a refused command
     try:
-        place.mkdir(parents=True, exist_ok=True)
+        for folder in reversed((place, *place.parents)):
+            if not folder.exists():
+                folder.mkdir()
+                made.append(folder)
         fd, probe = tempfile.mkstemp(prefix=".mami-drake-probe-", dir=place)
         try:
             os.write(fd, b"probe")
@@ -66,6 +70,12 @@ def _writable_place(path: str, *, what: str, directory: bool) -> Path:
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
         raise CliError(f"{what} {path}: cannot write in {place}: {reason}") from None
+    finally:
+        for folder in reversed(made):
+            try:
+                folder.rmdir()
+            except OSError:
+                break
     return out
 
 

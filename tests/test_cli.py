@@ -193,7 +193,10 @@ def test_the_out_probe_leaves_a_writable_directory_as_it_was(tmp_path):
 
     out = tmp_path / "a" / "b"
     assert _writable_place(str(out), what="--out", directory=True) == out
-    assert out.is_dir() and list(out.iterdir()) == []  # made, the probe removed
+    assert list(tmp_path.iterdir()) == []  # the folders it made for the probe removed again
+    out.mkdir(parents=True)
+    assert _writable_place(str(out), what="--out", directory=True) == out
+    assert out.is_dir() and list(out.iterdir()) == []  # an existing one kept, the probe removed
     html = tmp_path / "c" / "anim.html"
     assert _writable_place(str(html), what="--html", directory=False) == html
-    assert html.parent.is_dir() and not html.exists()
+    assert not (tmp_path / "c").exists()
