@@ -63,13 +63,28 @@ def test_simulate_writes_log_metrics_and_plot(tmp_path, capsys):
     assert ctrl["bounds"] == "interval" and ctrl["q_scale"] == 1e4
     np.testing.assert_allclose(metrics["peak_error_x"], np.max(np.abs(log["e"][:, 0])))
     assert (out / "run.png").stat().st_size > 10_000
-    assert "peak position error" in capsys.readouterr().out
+    out_text = capsys.readouterr().out
+    assert "peak position error" in out_text
+    # The paper's mechanism turns only: every phi in rad, every effort in N m.
+    units = metrics["units"]
+    assert units["peak_small_joint_excursion"] == "rad" and units["peak_torque_norm"] == "N m"
+    assert units["peak_small_joint_excursion_per_joint"] == ["rad"] * 3
+    assert "peak_force_norm" not in metrics and "peak_small_joint_excursion_m" not in metrics
+    assert f"peak small-joint excursion {metrics['peak_small_joint_excursion']:.4g} rad, peak torque " in out_text
+    assert metrics["time_at_position_limit_s"] == 0.0
 
 
 BAD = [
     (["simulate", "--controller", "pid", "--out", "X"], "invalid choice: 'pid'"),
     (["simulate", "--duration", "two", "--out", "X"], "invalid float value: 'two'"),
     (["simulate", "--payload-error", "-1.5", "--out", "X"], "makes the plant's payload mass non-positive"),
+    # +500 %: the plant's 180 kg plate needs 13.56 N m of a small joint's 8 at t = 0 (it failed at
+    # t = 0.174 s, Assumption 1, before it was checked up front)
+    (["simulate", "--payload-error", "5", "--out", "X"],
+     "payload.error 5 makes the plant's payload 180 kg (nominal 30 kg), more than its actuators move along the "
+     "planned motion: the planned motion needs 13.56 N m at leg1_small_joint (limit 8 N m) at t=0 s"),
+    (["simulate", "--mechanism", "industrial", "--payload-error", "0.2", "--torque-limit-micro", "5", "--out", "X"],
+     "the planned motion needs 5.478 N at stage_x (limit 5 N)"),  # a slide's effort in N
     (["simulate", "--time-step", "0", "--out", "X"], "time_step must be a positive finite number"),
     (["simulate", "--time-step=-1e-3", "--out", "X"], "time_step must be a positive finite number"),
     (["simulate", "--duration", "0", "--out", "X"], "duration must be a positive finite number"),
@@ -143,3 +158,45 @@ def test_failure_during_the_run_is_one_line_and_exit_2(monkeypatch, capsys, tmp_
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1
     assert "at t=0.051 s: loop of leg 2 cannot close" in err
+
+
+def test_an_argument_error_names_the_program_once(capsys):
+    assert main(["simulate", "--controller", "pid", "--out", "X"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mami-drake: error: simulate: argument --controller: invalid choice: 'pid'"), err
+    assert err.count("mami-drake") == 1
+    assert main(["launch"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mami-drake: error: argument command: invalid choice: 'launch'"), err
+    assert err.count("mami-drake") == 1
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/sys/kernel"), reason="needs a Linux /sys")
+def test_an_out_the_file_system_refuses_is_refused_before_the_run(monkeypatch, capsys):
+    """/sys passes the permission bits for root but refuses a new directory: found by making it
+    and writing a probe file, before any run (which would have lost its results)."""
+    import mami_drake.simulation
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("the run started")
+
+    monkeypatch.setattr(mami_drake.simulation, "simulate", no_run)
+    rc = main(["simulate", "--duration", "0.05", "--out", "/sys/mami-drake-test/run"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert err.startswith("mami-drake: error: --out /sys/mami-drake-test/run"), err
+    assert "cannot write in" in err or "not writable" in err, err
+
+
+def test_the_out_probe_leaves_a_writable_directory_as_it_was(tmp_path):
+    from mami_drake.cli import _writable_place
+
+    out = tmp_path / "a" / "b"
+    assert _writable_place(str(out), what="--out", directory=True) == out
+    assert list(tmp_path.iterdir()) == []  # the folders it made for the probe removed again
+    out.mkdir(parents=True)
+    assert _writable_place(str(out), what="--out", directory=True) == out
+    assert out.is_dir() and list(out.iterdir()) == []  # an existing one kept, the probe removed
+    html = tmp_path / "c" / "anim.html"
+    assert _writable_place(str(html), what="--html", directory=False) == html
+    assert not (tmp_path / "c").exists()
