@@ -198,11 +198,26 @@ def _check_plant_payload(scenario) -> None:
                            f"planned motion: {first}") from None
 
 
+def mechanism_default_scenario(mechanism: str | None):
+    """The scenario ``simulate --mechanism NAME`` starts from without ``--scenario``: the shipped
+    ``models/scenarios/NAME.yaml`` where a built-in mechanism has one (the industrial one: the
+    adaptive law on the exact plant, where the robust law's 1 kHz samples on SAP leave the light
+    stage's +20 % payload error unrejected and pin it at its 1 mm stops), else the defaults."""
+    from mami_drake.mechanisms import BUILTIN_MECHANISMS
+    from mami_drake.resources import models_dir
+    from mami_drake.scenario import Scenario, load_scenario
+
+    path = models_dir() / "scenarios" / f"{mechanism}.yaml"
+    if mechanism in BUILTIN_MECHANISMS and mechanism != "parallel" and path.is_file():
+        return load_scenario(path)
+    return Scenario()
+
+
 def _cmd_simulate(args) -> int:
     from mami_drake.simulation import simulate
     from mami_drake.studies.comparison import write_run
 
-    scenario = _scenario_from_args(args)
+    scenario = _scenario_from_args(args, base=lambda: mechanism_default_scenario(args.mechanism))
     _check_plant_payload(scenario)
     _writable_place(args.out, what="--out", directory=True)
     if args.html:
@@ -923,7 +938,8 @@ def _run(argv: list[str] | None, state: dict) -> int:
         # One run compiles only its own law's period; check runs none.
         laws = None
         if args.func is _cmd_simulate:
-            laws = (_scenario_from_args(args).control.law.name,)
+            s = _scenario_from_args(args, base=lambda: mechanism_default_scenario(args.mechanism))
+            laws = (s.control.law.name,)
         elif args.func is _cmd_check:
             laws = ()
         warm_up(announce=sys.stderr, laws=laws)

@@ -70,8 +70,8 @@ def test_industrial_run_reports_m_and_rad_and_its_stage_at_the_stops(tmp_path, c
     """The robust law at 1 kHz on SAP with +20 % payload (docs/industrial_mechanism.md) drives the
     stage's slides into their +-1 mm stops: the metrics say how long, per joint, and the CLI warns."""
     out = tmp_path / "ind"
-    assert main(["simulate", "--mechanism", "industrial", "--controller", "robust", "--duration", "0.3",
-                 "--out", str(out)]) == 0
+    assert main(["simulate", "--mechanism", "industrial", "--controller", "robust", "--plant", "sap",
+                 "--duration", "0.3", "--out", str(out)]) == 0
     captured = capsys.readouterr()
     m = json.loads((out / "metrics.json").read_text())
     log = np.load(out / "log.npz")
@@ -119,3 +119,19 @@ def test_a_saturated_joint_is_named_on_the_warning_line(tmp_path, capsys):
     assert len(err) == 1 and "at its torque limit for" in err[0], err
     first = max(("stage_x", "stage_y"), key=lambda k: sat[k])
     assert f"micro joint {first} at its torque limit for {sat[first]:.3g} s of 0.3 s" in err[0]
+
+
+def test_the_industrial_mechanisms_first_simulate_runs_well(tmp_path, capsys):
+    """``simulate --mechanism industrial`` without a scenario starts from the mechanism's shipped
+    scenario (models/scenarios/industrial.yaml: the adaptive law on the exact plant): the stage
+    stays far from its stops (the robust law on SAP above sits at them for 0.09 s of 0.3 s), no
+    limit warning, and Theorem 1's V bound holds."""
+    out = tmp_path / "ind"
+    assert main(["simulate", "--mechanism", "industrial", "--duration", "0.3", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scenario"]["control"]["law"]["law"] == "adaptive" and m["scenario"]["plant"]["kind"] == "exact"
+    assert m["time_at_position_limit_s"] == 0.0
+    assert m["peak_small_joint_excursion_m"] < 0.1e-3  # a tenth of the 1 mm stroke
+    assert m["lyapunov_check"]["holds"]
+    assert not [x for x in captured.err.splitlines() if "warning" in x]
