@@ -12,11 +12,11 @@ import json
 import sys
 from pathlib import Path
 
+from mami_drake.studies.command_line import INTERRUPTED_EXIT, CliError  # noqa: F401 (the CLI's names)
+from mami_drake.studies.command_line import add_engine_options as _add_engine_options
+from mami_drake.studies.command_line import writable_place as _writable_place
+
 __all__ = ["main", "build_parser"]
-
-
-class CliError(Exception):
-    """A user error: printed as one line, exit code 2."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -25,58 +25,6 @@ class _Parser(argparse.ArgumentParser):
         # ("mami-drake: error: simulate: argument --controller: ...").
         command = self.prog.removeprefix("mami-drake").strip()
         raise CliError(f"{command}: {message}" if command else message)
-
-
-def _writable_place(path: str, *, what: str, directory: bool) -> Path:
-    """``path`` if the command can write there, checked before the run (a run's results are
-    not lost to a bad --out): a directory (or a file, ``directory=False``) that exists as the
-    other kind is refused; the directory (the file's folder) is made, a probe file written in
-    it, and both removed again, so a place the permission bits allow but the file system refuses (/sys,
-    /proc, a read-only mount, a full disk) is refused here, in one line, not after the run."""
-    import os
-    import tempfile
-
-    out = Path(path)
-    if directory and out.exists() and not out.is_dir():
-        raise CliError(f"{what} {path} is an existing file, not a directory")
-    if not directory and out.is_dir():
-        raise CliError(f"{what} {path} is an existing directory, not a file")
-    place = out if directory else out.parent
-    existing = place
-    while not existing.exists():
-        if existing.parent == existing:
-            break
-        existing = existing.parent
-    if not existing.is_dir():
-        raise CliError(f"{what} {path}: {existing} is a file, so {place} cannot be made")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise CliError(f"{what} {path}: {existing} is not writable")
-    if directory and out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
-        raise CliError(f"{what} {path} is not writable")
-    if not directory and out.exists() and not os.access(out, os.W_OK):
-        raise CliError(f"{what} {path} is not writable")
-    made = []  # the folders the probe makes, removed after it: nothing is left by a refused command
-    try:
-        for folder in reversed((place, *place.parents)):
-            if not folder.exists():
-                folder.mkdir()
-                made.append(folder)
-        fd, probe = tempfile.mkstemp(prefix=".mami-drake-probe-", dir=place)
-        try:
-            os.write(fd, b"probe")
-        finally:
-            os.close(fd)
-            os.unlink(probe)
-    except OSError as exc:
-        reason = exc.strerror or type(exc).__name__
-        raise CliError(f"{what} {path}: cannot write in {place}: {reason}") from None
-    finally:
-        for folder in reversed(made):
-            try:
-                folder.rmdir()
-            except OSError:
-                break
-    return out
 
 
 _VECTOR_OPTIONS: set[str] = set()
@@ -585,20 +533,6 @@ def _add_verification_commands(sub) -> None:
     tr.set_defaults(func=_cmd_tradeoff)
 
 
-def _add_engine_options(p, *, resume: str | None) -> None:
-    """--processes and --scheduler (where the study's runs go), and --resume for a journaled study."""
-    p.add_argument("--processes", type=int, default=None,
-                   help="local Dask worker processes (default: one per core; 1: in this process); "
-                   "results do not depend on it")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run on the existing Dask cluster whose scheduler is ADDRESS (e.g. tcp://host:8786) "
-                   "instead of local workers (docs/cluster.md)")
-    if resume:
-        p.add_argument("--resume", action="store_true",
-                       help=f"keep the runs that {resume} holds (from an interrupted run of the same study) "
-                       "and run only the others")
-
-
 def _shortcuts():
     """The shortcut options users type most: (flag, target, argparse keywords). The target is the
     dotted path of a scenario field (``motion.duration``, ``control.law.q_scale``: a setting of the
@@ -730,9 +664,6 @@ def build_parser() -> argparse.ArgumentParser:
     _add_macro(sub)  # mami-drake macro (studies/macro.py)
     return parser
 
-
-INTERRUPTED_EXIT = 130
-"""The exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)."""
 
 
 def _add_microstage_parser(sub) -> None:

@@ -211,14 +211,15 @@ def add_parser(sub) -> None:
                    help=f"simulated time [s] (default {DEFAULT_DURATION:g}: the paper's motion)")
     p.add_argument("--payload-error", dest="payload_error", type=float, default=0.2,
                    help="relative payload error of the plant (default 0.2)")
-    from mami_drake.cli import _add_engine_options
+    from mami_drake.studies.command_line import add_engine_options as _add_engine_options
 
     _add_engine_options(p, resume=f"DIR/{JOURNAL}")
     p.set_defaults(func=_cmd_certificate)
 
 
 def _cmd_certificate(args) -> int:
-    from mami_drake.cli import INTERRUPTED_EXIT, _writable_place
+    from mami_drake.studies.command_line import INTERRUPTED_EXIT
+    from mami_drake.studies.command_line import writable_place as _writable_place
     from mami_drake.studies.runner import interrupted_message
 
     _writable_place(args.out, what="--out", directory=True)

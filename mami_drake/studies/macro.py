@@ -284,7 +284,7 @@ def _listed(kind):
 
 def add_parser(sub) -> None:
     """Registers ``mami-drake macro`` (cli.py calls this)."""
-    from mami_drake.cli import _add_engine_options
+    from mami_drake.studies.command_line import add_engine_options as _add_engine_options
 
     p = sub.add_parser("macro", help="the paper's laws on the macro robot as built, part by part "
                        "(DIR/macro.md, DIR/macro.json)")
@@ -307,7 +307,8 @@ def _flat(values):
 
 
 def _cmd_macro(args) -> int:
-    from mami_drake.cli import INTERRUPTED_EXIT, _writable_place
+    from mami_drake.studies.command_line import INTERRUPTED_EXIT
+    from mami_drake.studies.command_line import writable_place as _writable_place
     from mami_drake.studies.runner import interrupted_message
     from mami_drake.warmup import warm_up
 
@@ -331,9 +332,9 @@ def _cmd_macro(args) -> int:
 
 def main(argv=None) -> int:
     """``python -m mami_drake.studies.macro ARGS``: ``mami-drake macro ARGS``."""
-    from mami_drake.cli import main as cli_main
+    from mami_drake.studies.command_line import run_study_command
 
-    return cli_main(["macro", *_comma_joined(sys.argv[1:] if argv is None else list(argv))])
+    return run_study_command("macro", add_parser, _comma_joined(sys.argv[1:] if argv is None else list(argv)))
 
 
 _LIST_OPTIONS = ("--laws", "--payload-errors", "--cases")
