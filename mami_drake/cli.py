@@ -760,10 +760,9 @@ def _cmd_microstage(args) -> int:
     m = base.motion
     short = " (a SHORT run: the paper's motion lasts 2 s)" if duration < DEFAULT_DURATION else ""
     print(f"microstage: {len(cases)} cases of {base.mechanism} on the {base.plant.kind} plant, {duration:g} s{short}, "
-          f"motion A = {m.amplitude:g} m, f = {m.frequency:g} Hz along {tuple(m.path_direction)}",
-          file=sys.stderr, flush=True)
-    summary = run_study(args.out, cases=cases, progress=True, processes=args.processes, scheduler=args.scheduler,
-                        resume=args.resume)
+          f"motion A = {m.amplitude:g} m, f = {m.frequency:g} Hz along {tuple(m.path_direction)}", flush=True)
+    summary = run_study(args.out, cases=cases, progress=sys.stderr.isatty(), processes=args.processes,
+                        scheduler=args.scheduler, resume=args.resume)
     refused = sum(1 for row in summary.values() if row["refused"])
     print(f"microstage: {len(summary)} runs of {base.mechanism} ({duration:g} s{', short' if short else ''}), "
           f"{refused} refused; wrote {Path(args.out) / 'microstage.md'}")

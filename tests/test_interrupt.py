@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -93,10 +94,18 @@ returned a result with an exception set`` and a 37-line traceback with exit 1. B
 the first two ended in a traceback (exit -2 and 1)."""
 
 
+INTERRUPTED_LINE = re.compile(r"mami-drake: interrupted(: \d+ finished runs? kept in \S+microstage\.journal; "
+                              r"the same command with --resume runs only the rest)?")
+"""The one line: the study runs on the runner, so once its journal exists the line says what it kept."""
+
+
 def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path):
+    # In this process (--processes 1: the compiled calls run here), and at the last delay on the
+    # runner's local Dask workers, which ignore SIGINT and log nothing once the study stops.
     for k, delay in enumerate(SIGINT_DELAYS):
         out = tmp_path / f"ms{k}"
-        proc = subprocess.Popen(_cli("microstage", "--short", "--out", str(out)), stdout=subprocess.PIPE,
+        engine = () if k == len(SIGINT_DELAYS) - 1 else ("--processes", "1")
+        proc = subprocess.Popen(_cli("microstage", "--short", "--out", str(out), *engine), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, start_new_session=True,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         try:
@@ -109,8 +118,9 @@ def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path):
                 os.killpg(proc.pid, signal.SIGKILL)
         lines = [x for x in stderr.strip().splitlines() if not x.startswith("compiling the controller kernels")]
         assert proc.returncode == INTERRUPTED_EXIT, (delay, stderr)
-        assert lines == ["mami-drake: interrupted"], (delay, stderr)
-        assert stdout == ""
+        assert len(lines) == 1 and INTERRUPTED_LINE.fullmatch(lines[0]), (delay, stderr)
+        # stdout: at most the line naming the runs (mechanism, plant, duration, motion), no table
+        assert all(x.startswith("microstage: 8 cases of parallel") for x in stdout.splitlines()), stdout
 
 
 @pytest.fixture

@@ -77,7 +77,14 @@ class IgnoreInterrupt(WorkerPlugin):
         import logging
 
         logging.getLogger("distributed.worker.state_machine").addFilter(_drop_cancelled_run)
+        # And a worker whose scheduler (the calling process) has stopped logs a traceback per
+        # heartbeat until its nanny kills it: the end of the study, not an error of the worker.
+        logging.getLogger("distributed.worker").addFilter(_drop_lost_scheduler)
 
 
 def _drop_cancelled_run(record) -> bool:
     return "ended with CancelledError" not in record.getMessage()
+
+
+def _drop_lost_scheduler(record) -> bool:
+    return "Failed to communicate with scheduler during heartbeat" not in record.getMessage()
