@@ -200,3 +200,21 @@ def test_the_out_probe_leaves_a_writable_directory_as_it_was(tmp_path):
     html = tmp_path / "c" / "anim.html"
     assert _writable_place(str(html), what="--html", directory=False) == html
     assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize("mechanism", ["serial", "industrial"])
+def test_a_mechanisms_first_simulate_starts_from_its_shipped_scenario_and_runs_well(mechanism, tmp_path, capsys):
+    """``simulate --mechanism NAME`` without --scenario starts from models/scenarios/NAME.yaml
+    where one ships (the adaptive law on the exact plant for both): Theorem 1's V bound holds,
+    the torque does not chatter, no joint sits at a limit (with the parallel type's robust
+    default the serial type chatters and violates its V bound, the industrial one pins its stage
+    at its stops: docs/scenario.md). ``--controller`` still picks another law."""
+    import json
+
+    out = tmp_path / "run"
+    assert main(["simulate", "--mechanism", mechanism, "--duration", "0.2", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scenario"]["control"]["law"]["law"] == "adaptive" and m["scenario"]["mechanism"] == mechanism
+    assert m["lyapunov_check"]["holds"] and not m["chattering"]["chattering"]
+    assert m["time_at_position_limit_s"] == 0.0 and m["time_in_saturation_s"] == 0.0
+    assert "warning" not in capsys.readouterr().err
