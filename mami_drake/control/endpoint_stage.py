@@ -14,8 +14,9 @@ with the scenario's own trajectory, controller and plant::
 - :class:`~mami_drake.control.endpoint_sensor.EndpointSensor` reads the plant's true state;
 - :class:`~mami_drake.control.micro_loop.EndpointLoop` adds its correction to the law's
   torque and is the last stage before the plant; its ``period_torque`` is the law's payload
-  estimator's ``applied_torque``. Without a loop (``loop=None``) the law's torque goes to the
-  plant unchanged and the sensor only observes.
+  estimator's ``applied_torque``, its ``payload_regression`` the estimator's
+  ``endpoint_regression`` (when the estimator's regression is "endpoint"). Without a loop
+  (``loop=None``) the law's torque goes to the plant unchanged and the sensor only observes.
 
 Timing: each loop latches only its own correction at its 10 kHz samples and passes the torque
 before it through (its ``actuation`` is a feedthrough of ``law_actuation``), so the law's sample
@@ -156,6 +157,8 @@ def add_endpoint_stage(builder, stage: EndpointStage, *, scenario, controller, d
             builder.Connect(compensation.feedforward_output, loop.feedforward_input)
         if controller.applied_torque_input is not None:
             builder.Connect(loop.period_torque_output, controller.applied_torque_input)
+        if getattr(controller, "endpoint_regression_input", None) is not None:
+            builder.Connect(loop.payload_regression_output, controller.endpoint_regression_input)
         loggers["loop"] = LogVectorOutput(loop.diagnostics_output, builder, period)
     else:
         builder.Connect(controller.actuation_output, actuation_port)

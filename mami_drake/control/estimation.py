@@ -36,7 +36,7 @@ caught only where it stands out of the model's mismatch, see ``change_sigmas``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -48,23 +48,35 @@ from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
 
 __all__ = [
     "EstimatorSettings", "PayloadEstimator", "ESTIMATE_SIZE", "change_test", "estimator_constants",
-    "estimator_memory_size", "estimator_torque_slot", "estimator_midpoint", "estimator_update",
+    "estimator_memory_size", "estimator_torque_slot", "estimator_endpoint_slot", "estimator_midpoint",
+    "estimator_update", "REGRESSIONS",
 ]
 
 # The estimator's constants (estimator_constants), by name.
 EF_FORGETTING, EF_MIN_EXCITATION, EF_CONFIDENCE, EF_RADIUS_FLOOR, EF_M_LOW, EF_M_HIGH = 0, 1, 2, 3, 4, 5
 EF_DECLARED, EF_PERIOD, EF_CHANGE_C, EF_CHANGE_THRESHOLD, EF_M_NOMINAL = 6, 7, 8, 9, 10
-N_EF = 11
+EF_ENDPOINT, EF_FILTER, EF_CORRELATION = 11, 12, 13
+N_EF = 14
 # Its memory: [seen, phi_prev (n), phidot_prev (n), torque_prev (n), S, R, E, n_eff, change]:
-# the vectors start at 1 + k n (k below), the sums at 1 + 3 n + (their index below).
+# the vectors start at 1 + k n (k below), the sums at 1 + 3 n + (their index below). With the
+# "endpoint" regression it goes on (from 6 + 3 n) with the end-point loop's sample (4 n + 1,
+# written by the caller: a, torque, phi, phidot, valid) and the low-pass's two sections
+# (phi_w, y_w each: 4 n).
 EM_SEEN = 0
 EM_PHI_PREV, EM_PHIDOT_PREV, EM_TORQUE_PREV = 0, 1, 2
 EM_S, EM_R, EM_E, EM_NEFF, EM_CHANGE = 0, 1, 2, 3, 4
+REGRESSIONS = ("auto", "encoders", "endpoint")
 
 
-def estimator_memory_size(n: int) -> int:
-    """Size of the estimator's memory for n_phi = n."""
-    return 6 + 3 * n
+def estimator_memory_size(n: int, endpoint: bool = False) -> int:
+    """Size of the estimator's memory for n_phi = n (``endpoint``: with the "endpoint" regression)."""
+    return 6 + 3 * n + ((4 * n + 1) + 4 * n if endpoint else 0)
+
+
+def estimator_endpoint_slot(n: int) -> slice:
+    """Where the caller writes the end-point loop's regression sample (its ``payload_regression``,
+    4 n + 1) in the estimator's memory ("endpoint" regression only)."""
+    return slice(6 + 3 * n, 6 + 7 * n + 1)
 
 
 def estimator_torque_slot(n: int) -> slice:
@@ -101,12 +113,39 @@ class EstimatorSettings:
     change_detection: bool = True
     """Whether the change test runs at all (false: the regression only forgets, with its
     ``forgetting_time``; ``change_time`` and ``change_sigmas`` are then unused)."""
+    regression: str = "auto"
+    """Where the regression's motion and torque come from (docs/adaptive.md section 6):
+
+    - "encoders": the law's measured (phi, phidot) at its samples, and the torque held over the
+      period (or the end-point loop's ``period_torque``): the regression above;
+    - "endpoint": the end-point loop's ``payload_regression`` (control/micro_loop.py, step 7): the
+      link angles its sensor shows (the encoders' plus the deflection, transmission error and
+      ringing they miss), their acceleration and the torque the plant received over the same
+      span, both sides low-passed at ``endpoint_filter``. Needs the controller wired to an
+      end-point loop (SampledMamiController's ``endpoint_regression`` input);
+    - "auto" (the default): "endpoint" where the sampled controller takes an end-point loop's
+      torque (``applied_torque_input``, the end-point stage with a loop), else "encoders".
+
+    On a compliant macro the encoders' acceleration misses the gears' deflection dynamics, as
+    large as the motion's own (2.9 against 2.3 rad/s^2 RMS on the shoulder in the micro-stage
+    study's (b)), and the "encoders" regression ends at the declared set's edge (24 kg against the
+    true 36 kg); the "endpoint" one ends within 0.1 %."""
+    endpoint_filter: float = 10.0
+    """The "endpoint" regression's low-pass corner [Hz]: two first-order sections, each
+    y += b (x - y), b = 1 - exp(-2 pi f h), applied to both sides of the weighted regression
+    equation (linear, so the fit is unchanged by it). The reading's noise differenced twice is
+    white in the acceleration at sigma_u sqrt(6) / T^2 (2.4 m/s^2 at 1 um over a 1 ms period, as
+    large as the motion's); through the filter it is about sigma_u (2 pi f)^2 (4 mm/s^2 at 10 Hz).
+    Unfiltered the fit ends 300 % off; 2-10 Hz end within 0.1 % (offline on the study's logs;
+    10 Hz converges first)."""
 
     def __post_init__(self):
         if not isinstance(self.change_detection, bool):
             raise ValueError(f"EstimatorSettings.change_detection must be true or false, got {self.change_detection!r}")
+        if self.regression not in REGRESSIONS:
+            raise ValueError(f"EstimatorSettings.regression must be one of {REGRESSIONS}, got {self.regression!r}")
         for name in ("forgetting_time", "min_excitation", "confidence", "radius_floor", "change_time",
-                     "change_sigmas"):
+                     "change_sigmas", "endpoint_filter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"EstimatorSettings.{name} must be a positive finite number, got {v!r}")
@@ -137,7 +176,26 @@ def estimator_constants(settings: EstimatorSettings, period: float, n: int, m_no
     EF[EF_PERIOD] = period
     EF[EF_CHANGE_C], EF[EF_CHANGE_THRESHOLD] = change_test(settings, period, n)
     EF[EF_M_NOMINAL] = m_nom
+    if settings.regression == "endpoint":
+        b = 1.0 - math.exp(-2.0 * math.pi * settings.endpoint_filter * period)
+        EF[EF_ENDPOINT], EF[EF_FILTER] = 1.0, b
+        EF[EF_CORRELATION] = filter_correlation_time(b)
+    elif settings.regression != "encoders":
+        raise ValueError(f"the estimator's regression {settings.regression!r} must be resolved to 'encoders' or "
+                         "'endpoint' where it is wired (SampledMamiController resolves 'auto')")
     return EF
+
+
+def filter_correlation_time(b: float) -> float:
+    """The integrated autocorrelation time [samples] of white noise through the "endpoint"
+    regression's low-pass (two sections of coefficient b): 1 + 2 sum of its autocorrelation. The
+    fit's samples are that much less independent than their count says: the radius widens by its
+    square root."""
+    c = 1.0 - b
+    k = np.arange(int(60.0 / b) + 10)
+    g = b * b * (k + 1) * c**k  # the two sections' impulse response
+    r = np.correlate(g, g, mode="full")[g.size - 1 :]
+    return float(1.0 + 2.0 * r[1:].sum() / r[0])
 
 
 @njit(cache=True)
@@ -145,6 +203,11 @@ def estimator_midpoint(EF, mem, phi, phidot):
     """(seen, a, phi_mid, phidot_mid): the period's mean acceleration and its midpoint state,
     at which the caller evaluates the model for :func:`estimator_update`."""
     n = phi.size
+    if EF[EF_ENDPOINT] > 0.5:
+        # The end-point loop's sample (written by the caller): its acceleration and midpoint state.
+        o = 6 + 3 * n
+        return mem[o + 4 * n] > 0.5, mem[o : o + n].copy(), mem[o + 2 * n : o + 3 * n].copy(), \
+            mem[o + 3 * n : o + 4 * n].copy()
     h = EF[EF_PERIOD]
     phi_p = mem[1 + EM_PHI_PREV * n : 1 + (EM_PHI_PREV + 1) * n]
     phidot_p = mem[1 + EM_PHIDOT_PREV * n : 1 + (EM_PHIDOT_PREV + 1) * n]
@@ -159,8 +222,14 @@ def estimator_update(EF, mem, phi, phidot, a, inertia, bias, I_m, N_m):
     """One sample (see the module): (status, new memory (torque slot kept), m_hat, radius).
 
     ``a`` and the model at the period's midpoint (I~, N~, I_m, N_m) come from
-    :func:`estimator_midpoint`; at the first sample (nothing seen) they are not read."""
+    :func:`estimator_midpoint`; at the first sample (nothing seen) they are not read. With the
+    "endpoint" regression the torque is the end-point loop's sample's, both sides of the weighted
+    equation are low-passed before they enter the sums, a sample the loop flags invalid leaves
+    the sums as they are (the estimate stands), and the radius counts the filtered samples as
+    ``EF_CORRELATION`` times fewer."""
     n = phi.size
+    if EF[EF_ENDPOINT] > 0.5:
+        return _endpoint_update(EF, mem, a, inertia, bias, I_m, N_m)
     lam = EF[EF_FORGETTING]
     min_exc = EF[EF_MIN_EXCITATION]
     conf = EF[EF_CONFIDENCE]
@@ -210,6 +279,59 @@ def estimator_update(EF, mem, phi, phidot, a, inertia, bias, I_m, N_m):
     return OK, new, m_hat, radius
 
 
+@njit(cache=True)
+def _endpoint_update(EF, mem, a, inertia, bias, I_m, N_m):
+    """:func:`estimator_update` with the "endpoint" regression."""
+    n = a.size
+    lam = EF[EF_FORGETTING]
+    m_low, m_high = EF[EF_M_LOW], EF[EF_M_HIGH]
+    declared = EF[EF_DECLARED]
+    m_nom = EF[EF_M_NOMINAL]
+    b = EF[EF_FILTER]
+    new = mem.copy()
+    o = 1 + 3 * n
+    S, R, E, n_eff, change = mem[o + EM_S], mem[o + EM_R], mem[o + EM_E], mem[o + EM_NEFF], mem[o + EM_CHANGE]
+    c, threshold = EF[EF_CHANGE_C], EF[EF_CHANGE_THRESHOLD]
+    x = 6 + 3 * n  # the loop's sample
+    f = x + 4 * n + 1  # the low-pass: section 1 (phi_w, y_w), section 2 (phi_w, y_w)
+    if mem[x + 4 * n] > 0.5:
+        torque = mem[x + n : x + 2 * n]
+        L, ok = cholesky(inertia)
+        if not ok:
+            return NOT_POSITIVE_DEFINITE, new, m_nom, declared
+        phi_w = lower_solve_vec(L, mv(I_m, a) + N_m)
+        y_w = lower_solve_vec(L, torque - mv(inertia, a) - bias)
+        for sec in range(2):
+            at = f + 2 * n * sec
+            zp = mem[at : at + n] + b * (phi_w - mem[at : at + n])
+            zy = mem[at + n : at + 2 * n] + b * (y_w - mem[at + n : at + 2 * n])
+            new[at : at + n] = zp
+            new[at + n : at + 2 * n] = zy
+            phi_w, y_w = zp, zy
+        S = lam * S + dot(phi_w, phi_w)
+        R = lam * R + dot(phi_w, y_w)
+        n_eff = lam * n_eff + 1.0
+        if S >= EF[EF_MIN_EXCITATION]:
+            res = y_w - (R / S) * phi_w
+            residual = dot(res, res)
+            if E > 0.0 and n_eff * (1.0 - c) >= 1.0:
+                change = c * change + (1.0 - c) * (residual * n_eff / E)
+                if change > threshold:
+                    S, R, E, n_eff = dot(phi_w, phi_w), dot(phi_w, y_w), 0.0, 1.0
+                    res = y_w - (R / S) * phi_w
+                    residual = dot(res, res)
+                    change = 0.0
+            E = lam * E + residual
+    m_hat, radius = m_nom, declared
+    if S >= EF[EF_MIN_EXCITATION]:
+        m_hat = min(max(m_nom + R / S, m_low), m_high)
+        stderr = math.sqrt(E * EF[EF_CORRELATION] / (S * max(n_eff, 1.0) * n))
+        radius = min(EF[EF_CONFIDENCE] * stderr + EF[EF_RADIUS_FLOOR], declared)
+    new[EM_SEEN] = 1.0
+    new[o + EM_S], new[o + EM_R], new[o + EM_E], new[o + EM_NEFF], new[o + EM_CHANGE] = S, R, E, n_eff, change
+    return OK, new, m_hat, radius
+
+
 class PayloadEstimator(LeafSystem):
     """Recursive least-squares estimate of the payload mass, sampled at the control period.
 
@@ -219,6 +341,7 @@ class PayloadEstimator(LeafSystem):
         input_ports:
         - state
         - torque
+        - endpoint_regression ("endpoint" regression only)
         output_ports:
         - payload_estimate
 
@@ -226,6 +349,8 @@ class PayloadEstimator(LeafSystem):
         state: the plant's full state (q, v); only the actuated phi, phidot are read.
         torque: the controller's torque in phi's order at the sample; it is the torque held
             over the next period, so the estimator keeps it (discrete state) for the next update.
+        endpoint_regression: an end-point loop's ``payload_regression`` (control/micro_loop.py,
+            step 7), with ``settings.regression`` "endpoint" ("auto" is "encoders" here).
         payload_estimate: (m_hat, radius) [kg]: the estimate from the data up to the measured
             state now (the newest period's regression included). Before any excitation, and
             at the first sample, (m~, r m~).
@@ -246,6 +371,8 @@ class PayloadEstimator(LeafSystem):
     ):
         super().__init__()
         settings = EstimatorSettings() if settings is None else settings
+        if settings.regression == "auto":  # standalone, no end-point loop to read: the encoders'
+            settings = replace(settings, regression="encoders")
         if not (math.isfinite(period) and period > 0):
             raise ValueError(f"period must be a positive finite time [s], got {period!r}")
         r = relative_mass_uncertainty
@@ -263,9 +390,14 @@ class PayloadEstimator(LeafSystem):
         self.change_coefficient, self.change_threshold = change_test(settings, self.period, n)
         self.constants = estimator_constants(settings, self.period, n, self.m_nominal, r)
         """What :func:`estimator_update` reads."""
+        self.endpoint = settings.regression == "endpoint"
+        """Whether it regresses on an end-point loop's sample (its ``endpoint_regression`` input)."""
         self._mem = self.DeclareDiscreteState(np.zeros(self.memory_size))
         self.state_input = self.DeclareVectorInputPort("state", model.num_positions + model.num_velocities)
         self.torque_input = self.DeclareVectorInputPort("torque", n)
+        self.endpoint_input = None
+        if self.endpoint:
+            self.endpoint_input = self.DeclareVectorInputPort("endpoint_regression", 4 * n + 1)
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",
             ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
@@ -277,7 +409,8 @@ class PayloadEstimator(LeafSystem):
         self._estimate = self.DeclareCacheEntry(
             "estimate",
             ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self._calc_estimate),
-            {self.input_port_ticket(self.state_input.get_index()), self.xd_ticket()},
+            {self.input_port_ticket(self.state_input.get_index()), self.xd_ticket()}
+            | ({self.input_port_ticket(self.endpoint_input.get_index())} if self.endpoint else set()),
         )
         self.DeclarePeriodicDiscreteUpdateEvent(self.period, offset, self._update)
         self.estimate_output = self.DeclareVectorOutputPort(
@@ -290,7 +423,7 @@ class PayloadEstimator(LeafSystem):
     @property
     def memory_size(self) -> int:
         """Size of the estimator's memory (its discrete state)."""
-        return estimator_memory_size(self._n)
+        return estimator_memory_size(self._n, self.endpoint)
 
     def sample(self, memory, plant_state, *, t: float = 0.0, scratch=None) -> tuple[np.ndarray, np.ndarray]:
         """One sample of the estimator, as a pure function of its memory and the measured state.
@@ -323,6 +456,8 @@ class PayloadEstimator(LeafSystem):
     def _calc_estimate(self, context, abstract_value) -> None:
         """(new memory but the torque, (m_hat, radius)) with the sample at this time."""
         mem = context.get_discrete_state(self._mem).CopyToVector()
+        if self.endpoint:
+            mem[estimator_endpoint_slot(self._n)] = self.endpoint_input.Eval(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         abstract_value.set_value(
             self.sample(mem, self.state_input.Eval(context), t=context.get_time(), scratch=scratch)

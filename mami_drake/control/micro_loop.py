@@ -83,6 +83,21 @@ Per sample t_k (period h, from :class:`EndpointLoopSettings`):
    (low-passed over ``offset_filter_time``), i.e. the deflection the encoders cannot see,
    frozen. When readings return, the loop takes them up again.
 
+7. The payload regression's data (the ``payload_regression`` output, read by the 1 kHz law's
+   payload estimator with ``EstimatorSettings.regression`` "endpoint", docs/adaptive.md section 6).
+   The encoders (even deflection-corrected) miss the gears' deflection, transmission error and
+   torsional ringing, whose acceleration is as large as the motion's; the reading sees them. Per
+   sample the link angles at the reading's time t - L are the encoders' of that time plus, on the
+   macro joints, G_l^-1 (y - u_enc(t - L)). Over each model period, shifted to end one sample
+   before the law's instant (the law reads the loop's state before that instant's update), the
+   loop takes their trapezoidal mean P_k and the mean torque the plant received over the same
+   span, W_k (feed-forward left out, as ``period_torque``: the intervals D samples back). At the
+   window's end it gives the estimator the sample of the window before, centred on it:
+   a = (P_k - 2 P_k-1 + P_k-2) / T^2 (T the model period), the torque W_k-1, the angles P_k-1 and
+   the rate (P_k - P_k-2) / (2 T); valid once three clean windows are in (no dropout over them).
+   Its noise (the reading's, differenced twice) is what the estimator's low-pass
+   (``EstimatorSettings.endpoint_filter``) is for.
+
 The encoder pose between model updates is u_enc = u_ref + G_ref (phi - phi_ref) (first order
 in the angles moved over one model period: about |f''| |delta phi|^2 / 2, 0.1 um on the
 paper's motion).
@@ -101,9 +116,16 @@ from mami_drake.control.callbacks import weak
 from mami_drake.control.endpoint_sensor import EndpointSensorSettings, PoseKinematics
 from mami_drake.mechanisms.base import PLANAR_TASK_DIM, MacroMicroMechanism
 
-__all__ = ["EndpointLoop", "EndpointLoopSettings", "observer_gain", "DIAGNOSTICS", "diagnostics_slices"]
+__all__ = ["EndpointLoop", "EndpointLoopSettings", "observer_gain", "DIAGNOSTICS", "diagnostics_slices",
+           "regression_size"]
 
 JOINT_GROUPS = ("micro", "macro")
+
+
+def regression_size(n: int) -> int:
+    """Size of the ``payload_regression`` output for n_phi = n: (a, torque, phi, phidot) (n each) and
+    the flag valid (step 7 of the module docstring)."""
+    return 4 * n + 1
 
 
 def _positive(name: str, v) -> float:
@@ -298,6 +320,7 @@ class EndpointLoop(LeafSystem):
         - interval_actuation
         - diagnostics
         - period_torque
+        - payload_regression
 
     - ``state``: the plant state the encoders give (q, v): phi and phidot are read, the rest
       warm-starts the model's closure. With compliant macro joints, the motor-side angles.
@@ -322,6 +345,9 @@ class EndpointLoop(LeafSystem):
       left out) over a model period (``model_period``, the 1 kHz law's period): the one that
       ends with the current interval at the law's instants, else the last complete one. The
       law's payload estimator regresses on it (SampledMamiController's ``applied_torque`` input).
+    - ``payload_regression`` (:func:`regression_size`, phi order): the payload estimator's sample of
+      the end-point regression (step 7 of the module docstring): (a, torque, phi, phidot, valid);
+      SampledMamiController's ``endpoint_regression`` input.
 
     State (discrete, updated every ``settings.period`` from ``offset``): the diagnostics and
     the loop's memory: the latched correction and feed-forward, the observer's estimate (3 x 3) at t_k - L, the
@@ -371,6 +397,7 @@ class EndpointLoop(LeafSystem):
                 "(a square mobility B = G I*^-1 S)"
             )
         self._micro = np.arange(nm, n)
+        self._macro = np.arange(nm)
         bad = [j for j, _ in settings.harmonics if j >= n]
         if bad:
             raise ValueError(f"endpoint_loop.harmonics: joint index {bad[0]} is not one of the {n} joints")
@@ -416,6 +443,13 @@ class EndpointLoop(LeafSystem):
             ("harmonic", 2 * m * len(settings.harmonics)), ("harmonic_hold", 1),
             ("learnt", 2 * m * len(settings.harmonics)), ("ok", 1), ("correction", n), ("ff", n),
             ("law_seen", n),
+            # The payload regression's data (step 7): the reading's encoder angles of the last D
+            # samples, the last closed interval's torque and the D before it, the open window's
+            # sums, the last three windows' mean angles, the last two windows' mean torques, the
+            # windows counted, the samples left before the data are clean again, and the output.
+            ("phi_ring", D * n), ("reg_tau", n), ("reg_tau_ring", D * n), ("reg_psum", n), ("reg_pstart", n),
+            ("reg_tsum", n), ("reg_P", 3 * n), ("reg_W", 2 * n), ("reg_windows", 1), ("reg_bad", 1),
+            ("regression", regression_size(n)),
         ):
             lay[name] = slice(at, at + size)
             at += size
@@ -456,6 +490,8 @@ class EndpointLoop(LeafSystem):
             "diagnostics", BasicVector(size), weak(self._calc_diagnostics), tickets | {diag_ticket})
         self.period_torque_output = self.DeclareVectorOutputPort(
             "period_torque", BasicVector(n), weak(self._calc_period_torque), tickets)
+        self.payload_regression_output = self.DeclareVectorOutputPort(
+            "payload_regression", BasicVector(regression_size(n)), weak(self._calc_payload_regression), {mem_ticket})
         sl = self.diagnostics_slices()
         self._received_slices = (sl["correction"], sl["actuation_total"], sl["saturated"])
 
@@ -534,11 +570,61 @@ class EndpointLoop(LeafSystem):
         mem[lay["a_ring"]] = np.vstack([a_ring[1:], np.linalg.solve(W, added)[None, :]]).ravel()
         # The mean applied torque over each model period (the 1 kHz law's period), complete with
         # its last interval: what the law's payload estimator regresses on.
+        mem[lay["reg_tau"]] = applied - ff  # this interval's, for the payload regression (step 7)
         j = (int(round(mem[lay["count"]][0])) - 1) % s.model_every
         window = applied - ff if j == 0 else mem[lay["window_sum"]] + applied - ff
         mem[lay["window_sum"]] = window
         if j == s.model_every - 1:
             mem[lay["window_mean"]] = window / s.model_every
+
+    def _regression_sample(self, count, ok, y, u_enc_then, phi_now, mem) -> None:
+        """Step 7 at sample ``count``: the link angles the reading shows at t - L, into the open
+        window; at a window's end, the regression sample of the window before (module docstring)."""
+        s = self.settings
+        lay, m, n, D, M = self._lay, self._m, self._n, self._D, s.model_every
+        ring = mem[lay["phi_ring"]].reshape(D, n)
+        phi_then = ring[D - 1].copy() if count >= D else np.array(phi_now, dtype=float)
+        mem[lay["phi_ring"]] = np.vstack([np.asarray(phi_now, dtype=float)[None, :], ring[: D - 1]]).ravel()
+        # The angles at t - L: the encoders' (deflection-corrected) plus, on the macro joints, what
+        # the reading shows they miss, G_l^-1 (y - u_enc(t - L)) (first order).
+        p = phi_then
+        if ok:
+            G = mem[lay["G_ref"]].reshape(m, n)[:, self._macro]
+            r = y - u_enc_then
+            square = G.shape[0] == G.shape[1]
+            p[self._macro] += np.linalg.solve(G, r) if square else np.linalg.lstsq(G, r, rcond=None)[0]
+        # The torque of the interval D samples back (the one the reading's time closes).
+        tring = mem[lay["reg_tau_ring"]].reshape(D, n)
+        tau_then = tring[D - 1].copy()
+        mem[lay["reg_tau_ring"]] = np.vstack([mem[lay["reg_tau"]][None, :], tring[: D - 1]]).ravel()
+        bad = int(round(mem[lay["reg_bad"]][0]))
+        if not ok or count < D + 1:  # no reading, or no interval D back yet: the next 3 windows are not clean
+            bad = 3 * M + 1
+        mem[lay["reg_tsum"]] += tau_then
+        if (count + 1) % M == 0:
+            P_k = (mem[lay["reg_psum"]] + 0.5 * (mem[lay["reg_pstart"]] + p)) / M  # trapezoid over the window
+            W_k = mem[lay["reg_tsum"]] / M
+            P = mem[lay["reg_P"]].reshape(3, n)  # P_(k-1), P_(k-2), P_(k-3)
+            W = mem[lay["reg_W"]].reshape(2, n)  # W_(k-1), W_(k-2)
+            windows = int(round(mem[lay["reg_windows"]][0])) + 1
+            valid = windows >= 4 and bad == 0
+            H = M * self._h
+            out = mem[lay["regression"]]
+            out[:n] = (P_k - 2.0 * P[0] + P[1]) / (H * H)  # the acceleration, centred on window k-1
+            out[n : 2 * n] = W[0]  # window k-1's mean torque
+            out[2 * n : 3 * n] = P[0]  # window k-1's mean angles
+            out[3 * n : 4 * n] = (P_k - P[1]) / (2.0 * H)  # its rate
+            out[4 * n] = 1.0 if valid else 0.0
+            mem[lay["regression"]] = out
+            mem[lay["reg_P"]] = np.vstack([P_k[None, :], P[:2]]).ravel()
+            mem[lay["reg_W"]] = np.vstack([W_k[None, :], W[:1]]).ravel()
+            mem[lay["reg_windows"]] = windows
+            mem[lay["reg_pstart"]] = p
+            mem[lay["reg_psum"]] = 0.0
+            mem[lay["reg_tsum"]] = 0.0
+        else:
+            mem[lay["reg_psum"]] += p
+        mem[lay["reg_bad"]] = max(bad - 1, 0)
 
     def period_torque(self, law_phi, mem) -> np.ndarray:
         """The mean torque (phi order, feed-forward left out) over the model period that ends with
@@ -592,6 +678,7 @@ class EndpointLoop(LeafSystem):
         u_enc_then = ring[D - 1].copy() if count >= D else u_enc.copy()
         ok = bool(valid >= 0.5)
         y = np.asarray(pose, dtype=float)
+        self._regression_sample(count, ok, y, u_enc_then, meas.phi, mem)
         off = mem[lay["offset"]]
         if ok:
             off = off + self._alpha * ((y - u_enc_then) - off) if count >= D else y - u_enc_then
@@ -752,6 +839,9 @@ class EndpointLoop(LeafSystem):
         diag[tot] = applied
         diag[sat] = float(np.any(applied != total))
         output.SetFromVector(diag)
+
+    def _calc_payload_regression(self, context, output) -> None:
+        output.SetFromVector(self._memory(context)[self._lay["regression"]])
 
     def _calc_period_torque(self, context, output) -> None:
         mem = self._memory(context)

@@ -20,6 +20,7 @@ once per process (a :class:`LawNotCompiled` warning).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 import weakref
@@ -29,7 +30,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from mami_drake.control.callbacks import weak
-from mami_drake.control.estimation import estimator_torque_slot
+from mami_drake.control.estimation import estimator_endpoint_slot, estimator_torque_slot
 from mami_drake.control.observer import observe, observer_constants, observer_model_terms, observer_torque_slot
 from mami_drake.control.system import MamiController
 from mami_drake.kernels.jit import OK
@@ -56,6 +57,17 @@ def _warn_not_compiled(settings) -> None:
                       LawNotCompiled, stacklevel=4)
 
 
+def resolve_regression(settings, *, endpoint: bool):
+    """``settings`` with its payload estimator's ``regression`` "auto" resolved: "endpoint" where the
+    controller takes an end-point loop's torque (``endpoint``), else "encoders" (a copy; the
+    settings unchanged otherwise, and for a law without an estimator)."""
+    est = getattr(settings, "estimator", None) if getattr(settings, "estimates_payload", False) else None
+    if est is None or getattr(est, "regression", None) != "auto":
+        return settings
+    return dataclasses.replace(settings, estimator=dataclasses.replace(est, regression="endpoint" if endpoint
+                                                                       else "encoders"))
+
+
 class KernelFailure(RuntimeError):
     """The compiled kernel reported a failure that the Python reference does not reproduce."""
 
@@ -71,6 +83,8 @@ class SampledMamiController(LeafSystem):
         - desired
         - desired_ahead (with hold compensation)
         - encoder_noise (with encoder noise)
+        - applied_torque (applied_torque_input)
+        - endpoint_regression (the estimator's "endpoint" regression)
         output_ports:
         - actuation
         - diagnostics
@@ -81,6 +95,11 @@ class SampledMamiController(LeafSystem):
         desired: (u_d, u_d_dot, u_d_ddot) at the control instant (3 task_dim).
         desired_ahead: the same at the middle of the hold (hold compensation only).
         encoder_noise: the encoders' angle noise [rad] (n_phi; with ``sensors.noise`` > 0 only).
+        applied_torque: the torque the plant received over the last period (an end-point loop's
+            ``period_torque``), which the estimator regresses on ("encoders" regression).
+        endpoint_regression: an end-point loop's ``payload_regression`` (4 n_phi + 1), which the
+            estimator regresses on with its ``regression`` "endpoint", or "auto" with
+            ``applied_torque_input`` (EstimatorSettings.regression).
         actuation: the held torque, clipped to :attr:`torque_limits` (what the actuators
             receive), in the plant's actuator order (n_phi): ``actuation[i]`` drives
             ``phi[actuator_phi_indices[i]]`` (:attr:`actuator_phi_indices`; the parallel
@@ -125,6 +144,10 @@ class SampledMamiController(LeafSystem):
         applied_torque_input: bool = False,
     ):
         super().__init__()
+        from mami_drake.control.sensors import Sensors
+
+        observed = sensors is not None and isinstance(sensors, Sensors) and sensors.velocity == "observer"
+        settings = resolve_regression(settings, endpoint=bool(applied_torque_input) and not observed)
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
@@ -154,8 +177,6 @@ class SampledMamiController(LeafSystem):
         compensation's prediction uses the commanded torque."""
         self.actuator_phi_indices = self._actuator_phi.copy()
         """actuation[i] is the torque of phi[actuator_phi_indices[i]]."""
-        from mami_drake.control.sensors import Sensors
-
         self.sensors = Sensors() if sensors is None else sensors
         if not isinstance(self.sensors, Sensors):
             raise ValueError(f"sensors must be Sensors, got {sensors!r}")
@@ -190,6 +211,14 @@ class SampledMamiController(LeafSystem):
             # stage after this one adds to it (control/micro_loop.py): the estimator regresses
             # on it instead of on this law's own clipped command.
             self.applied_torque_input = self.DeclareVectorInputPort("applied_torque", n)
+        self.endpoint_regression_input = None
+        if self.estimator is not None and self.estimator.endpoint:
+            if self._observer is not None:
+                raise ValueError("the estimator's 'endpoint' regression does not run with the velocity observer "
+                                 "(it estimates the payload itself, docs/observer.md)")
+            # The end-point loop's regression sample (control/micro_loop.py step 7): the estimator
+            # regresses on it instead of on the encoders (EstimatorSettings.regression).
+            self.endpoint_regression_input = self.DeclareVectorInputPort("endpoint_regression", 4 * n + 1)
         self.encoder_noise_input = None
         if self.sensors.noise > 0:
             self.encoder_noise_input = self.DeclareVectorInputPort("encoder_noise", n)
@@ -352,6 +381,15 @@ class SampledMamiController(LeafSystem):
         out[model.num_positions + np.asarray(model.phi_velocity_indices)] = phidot
         return out
 
+    def _endpoint_regression(self, context) -> np.ndarray:
+        """The end-point loop's regression sample; refused, naming the port, when it is not wired."""
+        port = self.endpoint_regression_input
+        if not port.HasValue(context):
+            raise ValueError("the payload estimator's 'endpoint' regression needs the end-point loop's "
+                             "payload_regression on the controller's endpoint_regression input (EndpointStage "
+                             "wires it); set the law's estimator.regression to 'encoders' without one")
+        return port.Eval(context)
+
     def _noise(self, context):
         return None if self.encoder_noise_input is None else self.encoder_noise_input.Eval(context)
 
@@ -378,6 +416,8 @@ class SampledMamiController(LeafSystem):
         zero = np.zeros(self._n)
         applied_eval = None if self.applied_torque_input is None else self.applied_torque_input.Eval
         torque_slot = estimator_torque_slot(self._n)
+        endpoint_eval = None if self.endpoint_regression_input is None else self._endpoint_regression
+        endpoint_slot = estimator_endpoint_slot(self._n)
         system = weakref.ref(self)
 
         def update(context, discrete_state) -> None:
@@ -389,6 +429,8 @@ class SampledMamiController(LeafSystem):
             memory = value(i_mem)
             if applied_eval is not None:
                 memory[torque_slot] = applied_eval(context)
+            if endpoint_eval is not None:
+                memory[endpoint_slot] = endpoint_eval(context)
             t = context.get_time()
             if kernel(MF, MI, LF, LI, t, xs, desired, ahead, noise, value(i_act), value(i_diag), memory) != 0:
                 system().compute_period(t, xs, desired, ahead, memory.copy(), noise=noise)
@@ -404,6 +446,8 @@ class SampledMamiController(LeafSystem):
         memory = context.get_discrete_state(self._memory_state).CopyToVector()
         if self.applied_torque_input is not None:
             memory[estimator_torque_slot(self._n)] = self.applied_torque_input.Eval(context)
+        if self.endpoint_regression_input is not None:
+            memory[estimator_endpoint_slot(self._n)] = self._endpoint_regression(context)
         act, diag, mem = self.python_period(
             context.get_time(), xs, desired, ahead, memory, scratch=scratch, noise=self._noise(context)
         )
