@@ -113,23 +113,25 @@ class EstimatorSettings:
     change_detection: bool = True
     """Whether the change test runs at all (false: the regression only forgets, with its
     ``forgetting_time``; ``change_time`` and ``change_sigmas`` are then unused)."""
-    regression: str = "auto"
+    regression: str = "encoders"
     """Where the regression's motion and torque come from (docs/adaptive.md section 6):
 
-    - "encoders": the law's measured (phi, phidot) at its samples, and the torque held over the
-      period (or the end-point loop's ``period_torque``): the regression above;
+    - "encoders" (the default): the law's measured (phi, phidot) at its samples, and the torque
+      held over the period (or the end-point loop's ``period_torque``): the regression above;
     - "endpoint": the end-point loop's ``payload_regression`` (control/micro_loop.py, step 7): the
       link angles its sensor shows (the encoders' plus the deflection, transmission error and
       ringing they miss), their acceleration and the torque the plant received over the same
       span, both sides low-passed at ``endpoint_filter``. Needs the controller wired to an
       end-point loop (SampledMamiController's ``endpoint_regression`` input);
-    - "auto" (the default): "endpoint" where the sampled controller takes an end-point loop's
-      torque (``applied_torque_input``, the end-point stage with a loop), else "encoders".
+    - "auto": "endpoint" where the sampled controller takes an end-point loop's torque
+      (``applied_torque_input``, the end-point stage with a loop), else "encoders".
 
     On a compliant macro the encoders' acceleration misses the gears' deflection dynamics, as
     large as the motion's own (2.9 against 2.3 rad/s^2 RMS on the shoulder in the micro-stage
     study's (b)), and the "encoders" regression ends at the declared set's edge (24 kg against the
-    true 36 kg); the "endpoint" one ends within 0.1 %."""
+    true 36 kg at +20 %); the "endpoint" one ends within 0.02 %. It is not the default: with the
+    right mass the law's gains rise with I*(m_hat) and (b)'s peak plate error after 0.2 s at +20 %
+    goes from 1.51 to 1.60 um (RMS 0.478 to 0.483 um; -20 %: 1.51 to 1.50 um)."""
     endpoint_filter: float = 10.0
     """The "endpoint" regression's low-pass corner [Hz]: two first-order sections, each
     y += b (x - y), b = 1 - exp(-2 pi f h), applied to both sides of the weighted regression

@@ -1,0 +1,114 @@
+"""The payload estimator's "endpoint" regression (docs/adaptive.md section 6): on the end-point
+loop's link angles, which see the macro gears' deflection the encoders miss."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mami_drake.control.estimation import EstimatorSettings, PayloadEstimator, estimator_endpoint_slot
+from mami_drake.control.laws import Adaptive
+from mami_drake.control.sampled import resolve_regression
+from mami_drake.mechanisms import load_mechanism
+
+
+def test_the_regression_setting_is_checked_and_auto_resolves_where_it_is_wired():
+    with pytest.raises(ValueError, match="regression must be one of"):
+        EstimatorSettings(regression="plate")
+    with pytest.raises(ValueError, match="endpoint_filter"):
+        EstimatorSettings(endpoint_filter=0.0)
+    assert Adaptive().estimator.regression == "encoders"  # the default: (b)'s plate error (docs/adaptive.md)
+    law = Adaptive(estimator=EstimatorSettings(regression="auto"))
+    assert resolve_regression(law, endpoint=True).estimator.regression == "endpoint"
+    assert resolve_regression(law, endpoint=False).estimator.regression == "encoders"
+    assert law.estimator.regression == "auto"  # a copy: the scenario's settings are not changed
+    fixed = Adaptive()
+    assert resolve_regression(fixed, endpoint=True) is fixed
+    model = load_mechanism("parallel")
+    # The standalone estimator has no end-point loop to read: "auto" is the encoders' there.
+    assert not PayloadEstimator(model=model, period=1e-3, relative_mass_uncertainty=0.2,
+                                settings=EstimatorSettings(regression="auto")).endpoint
+
+
+def _samples(model, m_true, count, *, h=1e-3):
+    """Exact end-point samples (a, torque, phi, phidot) along a smooth motion of every joint:
+    torque = I*(m) a + N(m), with I*(m) = I~ + (m - m~) I_m (the model is affine in m)."""
+    dm = m_true - model.payload_mass
+    phi0 = np.asarray(model.phi0, dtype=float)
+    out = []
+    for k in range(count):
+        t = k * h
+        w = 2 * np.pi * np.array([0.5, 0.7, 0.6, 1.1, 0.9, 1.3])
+        amp = np.array([0.05, 0.04, 0.05, 0.02, 0.02, 0.02])
+        phi = phi0 + amp * np.sin(w * t)
+        phidot = amp * w * np.cos(w * t)
+        a = -amp * w * w * np.sin(w * t) + 0.3 * amp * w * w  # never all zero: excited from the start
+        step = model.step(phi, phidot)
+        I_m, N_m = model.payload_sensitivity(step)
+        torque = (step.inertia + dm * I_m) @ a + step.bias + dm * N_m
+        out.append(np.concatenate([a, torque, phi, phidot, [1.0]]))
+    return out
+
+
+def test_exact_samples_give_the_mass_whatever_the_filter_and_an_invalid_sample_leaves_it():
+    """The low-pass runs on both sides of the weighted equation y = dm phi: on exact data the fit
+    is the true mass to rounding (1e-9 relative, a bound far above rounding and far below any
+    modelling error), at any corner; a sample the loop flags invalid leaves the estimate as it was."""
+    model = load_mechanism("parallel")
+    m_true = 1.1 * model.payload_mass  # inside the declared set: the projection does not help
+    samples = _samples(model, m_true, 300)
+    home = model.step(np.asarray(model.phi0, dtype=float), np.zeros(model.n_phi))
+    state = np.concatenate([home.q, np.zeros(model.num_velocities)])  # only warm-starts the closure
+    for corner in (2.0, 10.0):
+        # This small synthetic motion's filtered regressor energy stays under the default
+        # excitation gate (S ~ 4e-3 after 0.3 s at 2 Hz, against 1e-2): the gate is not under test.
+        settings = EstimatorSettings(regression="endpoint", endpoint_filter=corner, min_excitation=1e-6)
+        est = PayloadEstimator(model=model, period=1e-3, relative_mass_uncertainty=0.2, settings=settings)
+        assert est.endpoint and est.memory_size == 6 + 3 * model.n_phi + 8 * model.n_phi + 1
+        mem = np.zeros(est.memory_size)
+        slot = estimator_endpoint_slot(model.n_phi)
+        for x in samples:
+            mem[slot] = x
+            mem, (m_hat, radius) = est.sample(mem, state)
+        assert abs(m_hat - m_true) / m_true < 1e-9, (corner, m_hat)
+        assert radius < 0.01 * model.payload_mass
+        held = samples[-1].copy()
+        held[-1] = 0.0  # the loop's flag: not a clean sample (a dropout)
+        held[model.n_phi : 2 * model.n_phi] += 1e3  # whatever it holds is not read
+        mem[slot] = held
+        _, (m_after, _) = est.sample(mem, state)
+        assert m_after == m_hat
+
+
+@pytest.fixture(scope="module")
+def compliant_runs():
+    """(b) of the micro-stage study (compliant exact plant, the strain-wave actuation file, the
+    1 Hz centring and the 50 Hz micro loop on the 1 um sensor) at +10 % payload error for 0.3 s:
+    the true 33 kg lies inside the declared [24, 36] kg, so the projection cannot make the estimate
+    right. With "auto" ("endpoint" in this wiring) and with the default, the encoders' regression."""
+    from mami_drake.studies.microstage import run_case, study_cases
+
+    (case,) = [c for c in study_cases(duration=0.3, payload_errors=(0.1,), paper_laws=False)
+               if c.name.startswith("macro_micro")]
+    law = case.scenario.control.law
+    assert law.estimator.regression == "encoders"
+    auto = dataclasses.replace(law, estimator=dataclasses.replace(law.estimator, regression="auto"))
+    auto_case = dataclasses.replace(case, scenario=case.scenario.replace(control={"law": auto}))
+    m_true = 1.1 * float(case.scenario.models()[0].payload_mass)
+    return {"auto": run_case(auto_case), "encoders": run_case(case), "m_true": m_true}
+
+
+def test_on_the_compliant_plant_the_endpoint_regression_finds_the_payload(compliant_runs):
+    """The estimate at the run's end (0.3 s) within 0.5 % of the true 33 kg (measured 0.1 %; the
+    offline replay of the study's 2 s logs converges to 0.05 % by 0.5 s: docs/adaptive.md section 6);
+    the requirement is 2 % by the 2 s run's end, so 0.5 % at 0.3 s is the stricter check. The
+    encoders' regression on the same run is more than 10 % off (the deflection it cannot see)."""
+    m_true = compliant_runs["m_true"]
+    m_hat = compliant_runs["auto"].metrics["m_hat_final"]
+    assert abs(m_hat - m_true) / m_true < 5e-3, m_hat
+    m_enc = compliant_runs["encoders"].metrics["m_hat_final"]
+    assert abs(m_enc - m_true) / m_true > 0.1, m_enc
+    # The plate still meets (b)'s 2 um after 0.2 s (the issue's target, not loosened).
+    assert compliant_runs["auto"].metrics["peak_position_error_after_settle"] <= 2e-6
