@@ -112,3 +112,24 @@ def test_on_the_compliant_plant_the_endpoint_regression_finds_the_payload(compli
     assert abs(m_enc - m_true) / m_true > 0.1, m_enc
     # The plate still meets (b)'s 2 um after 0.2 s (the issue's target, not loosened).
     assert compliant_runs["auto"].metrics["peak_position_error_after_settle"] <= 2e-6
+
+
+def test_the_endpoint_regression_unwired_is_refused_naming_its_port():
+    """'endpoint' on a sampled controller whose endpoint_regression input is not connected: the
+    first sample refuses it, naming the port (silently the estimate would never move)."""
+    from mami_drake.control.sampled import SampledMamiController
+
+    model = load_mechanism("parallel")
+    law = Adaptive(estimator=EstimatorSettings(regression="endpoint"))
+    controller = SampledMamiController(settings=law, model=model, period=1e-3, applied_torque_input=True)
+    assert controller.endpoint_regression_input is not None
+    home = model.step(np.asarray(model.phi0, dtype=float), np.zeros(model.n_phi))
+    context = controller.CreateDefaultContext()
+    controller.state_input.FixValue(context, np.concatenate([home.q, np.zeros(model.num_velocities)]))
+    controller.desired_input.FixValue(context, np.concatenate([model.home_pose, np.zeros(2 * model.task_dim)]))
+    controller.applied_torque_input.FixValue(context, np.zeros(model.n_phi))
+    with pytest.raises(ValueError, match="endpoint_regression"):
+        controller.CalcForcedDiscreteVariableUpdate(context, context.get_discrete_state().Clone())
+    # Without the end-point loop's torque, "auto" is the encoders' regression and declares no such input.
+    auto = Adaptive(estimator=EstimatorSettings(regression="auto"))
+    assert SampledMamiController(settings=auto, model=model, period=1e-3).endpoint_regression_input is None

@@ -107,6 +107,8 @@ MEANINGFUL = {
     ("control.law.estimator.radius_floor", "1.0e+300"): "the radius capped at the declared set's",
     ("control.law.estimator.change_time", "1.0e+300"): "no change test: its average never moves",
     ("control.law.estimator.change_sigmas", "1.0e+300"): "no change test: a threshold never reached",
+    ("control.law.estimator.endpoint_filter", "1.0e+300"): "no low-pass (b = 1): the end-point regression "
+                                                           "unfiltered (and unread with the encoders')",
 }
 """(field, value) -> why it is a run, not an error."""
 
