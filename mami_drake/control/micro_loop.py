@@ -582,23 +582,27 @@ class EndpointLoop(LeafSystem):
         window; at a window's end, the regression sample of the window before (module docstring)."""
         s = self.settings
         lay, m, n, D, M = self._lay, self._m, self._n, self._D, s.model_every
-        ring = mem[lay["phi_ring"]].reshape(D, n)
-        phi_then = ring[D - 1].copy() if count >= D else np.array(phi_now, dtype=float)
-        mem[lay["phi_ring"]] = np.vstack([np.asarray(phi_now, dtype=float)[None, :], ring[: D - 1]]).ravel()
+        ring = mem[lay["phi_ring"]].reshape(D, n)  # a view: newest first
+        p = ring[D - 1].copy() if count >= D else np.array(phi_now, dtype=float)  # phi at t - L
+        ring[1:] = ring[:-1].copy()
+        ring[0] = phi_now
         # The angles at t - L: the encoders' (deflection-corrected) plus, on the macro joints, what
         # the reading shows they miss, G_l^-1 (y - u_enc(t - L)) (first order).
-        p = phi_then
+        clean = ok and count >= D + 1  # a reading, and an interval D back (below)
         if ok:
             G = mem[lay["G_ref"]].reshape(m, n)[:, self._macro]
             r = y - u_enc_then
-            square = G.shape[0] == G.shape[1]
-            p[self._macro] += np.linalg.solve(G, r) if square else np.linalg.lstsq(G, r, rcond=None)[0]
+            try:
+                p[self._macro] += np.linalg.solve(G, r) if G.shape[0] == G.shape[1] else np.linalg.lstsq(G, r)[0]
+            except np.linalg.LinAlgError:  # a singular G_l: no angles from this reading
+                clean = False
         # The torque of the interval D samples back (the one the reading's time closes).
         tring = mem[lay["reg_tau_ring"]].reshape(D, n)
         tau_then = tring[D - 1].copy()
-        mem[lay["reg_tau_ring"]] = np.vstack([mem[lay["reg_tau"]][None, :], tring[: D - 1]]).ravel()
+        tring[1:] = tring[:-1].copy()
+        tring[0] = mem[lay["reg_tau"]]
         bad = int(round(mem[lay["reg_bad"]][0]))
-        if not ok or count < D + 1:  # no reading, or no interval D back yet: the next 3 windows are not clean
+        if not clean:  # the window and the two after it hold this sample: not clean
             bad = 3 * M + 1
         mem[lay["reg_tsum"]] += tau_then
         if (count + 1) % M == 0:
@@ -609,15 +613,16 @@ class EndpointLoop(LeafSystem):
             windows = int(round(mem[lay["reg_windows"]][0])) + 1
             valid = windows >= 4 and bad == 0
             H = M * self._h
-            out = mem[lay["regression"]]
+            out = mem[lay["regression"]]  # a view
             out[:n] = (P_k - 2.0 * P[0] + P[1]) / (H * H)  # the acceleration, centred on window k-1
             out[n : 2 * n] = W[0]  # window k-1's mean torque
             out[2 * n : 3 * n] = P[0]  # window k-1's mean angles
             out[3 * n : 4 * n] = (P_k - P[1]) / (2.0 * H)  # its rate
             out[4 * n] = 1.0 if valid else 0.0
-            mem[lay["regression"]] = out
-            mem[lay["reg_P"]] = np.vstack([P_k[None, :], P[:2]]).ravel()
-            mem[lay["reg_W"]] = np.vstack([W_k[None, :], W[:1]]).ravel()
+            P[1:] = P[:2].copy()
+            P[0] = P_k
+            W[1] = W[0]
+            W[0] = W_k
             mem[lay["reg_windows"]] = windows
             mem[lay["reg_pstart"]] = p
             mem[lay["reg_psum"]] = 0.0
