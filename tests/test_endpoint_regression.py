@@ -101,10 +101,11 @@ def compliant_runs():
 
 
 def test_on_the_compliant_plant_the_endpoint_regression_finds_the_payload(compliant_runs):
-    """The estimate at the run's end (0.3 s) within 0.5 % of the true 33 kg (measured 0.1 %; the
-    offline replay of the study's 2 s logs converges to 0.05 % by 0.5 s: docs/adaptive.md section 6);
-    the requirement is 2 % by the 2 s run's end, so 0.5 % at 0.3 s is the stricter check. The
-    encoders' regression on the same run is more than 10 % off (the deflection it cannot see)."""
+    """The estimate at the run's end (0.3 s) within 0.5 % of the true 33 kg. Measured 0.01 %; over
+    0.1-2 s every 2 s run of docs/adaptive.md section 6 stays within 0.11 %, so 0.5 % is margin for
+    rounding, not for a drift. The requirement is 2 % by the 2 s run's end, so 0.5 % at 0.3 s is
+    the stricter check. The encoders' regression on the same run is more than 10 % off: it ends
+    at the set's edge, 24 kg, 27 % off (the deflection it cannot see), so the check can fail."""
     m_true = compliant_runs["m_true"]
     m_hat = compliant_runs["auto"].metrics["m_hat_final"]
     assert abs(m_hat - m_true) / m_true < 5e-3, m_hat
