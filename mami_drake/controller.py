@@ -384,6 +384,10 @@ class MamiControllerDiagram(Diagram):
             builder.Connect(compensation.feedforward_output, loop.feedforward_input)
         if law.applied_torque_input is not None:
             builder.Connect(loop.period_torque_output, law.applied_torque_input)
+        if law.endpoint_regression_input is not None:
+            # The payload estimator's end-point regression (control/estimation.py): the link angles
+            # the loop reconstructs from the end-point reading, with the torque over each period.
+            builder.Connect(loop.payload_regression_output, law.endpoint_regression_input)
         outputs["loop_diagnostics"] = loop.diagnostics_output
         outputs["actuation"] = loop.actuation_output
         return outputs

@@ -121,6 +121,8 @@ MEANINGFUL = {
         ("harmonic_time", "the harmonics never learnt: no cancellation"),
         ("harmonic_min_frequency", "no harmonic fast enough to cancel"),
         ("offset_filter_time", "the dropout offset frozen at its start"))},
+    ("control.law.estimator.endpoint_filter", "1.0e+300"): "no low-pass (b = 1): the end-point regression "
+                                                           "unfiltered (and unread with the encoders')",
 }
 """(field, value) -> why it is a run, not an error."""
 
