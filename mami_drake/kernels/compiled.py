@@ -319,6 +319,24 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
     segy = np.empty(k1 - k0)
     ux = np.zeros(k1 - k0)
     uy = np.zeros(k1 - k0)
+    px, py, theta, ax, ay = chain_forward_into(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py,
+                                               segx, segy, ux, uy, np.empty((4, 0)), np.empty(0, dtype=np.bool_))
+    return segx, segy, px, py, theta, ax, ay, ux, uy
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def chain_forward_into(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py, segx, segy, ux, uy, turns,
+                       seen):
+    """:func:`chain_forward` writing the segments and the axes into the given arrays (index
+    i - k0; ux, uy are written on prismatic entries only) and returning (px, py, Theta, ax, ay).
+
+    ``turns`` (4 x nv: Theta, Thetadot, cos Theta, sin Theta after each joint's entry) and
+    ``seen`` (nv) cache the running turn by joint, for walks over chains of one tree at one
+    (q, v) (empty arrays: no cache). In a tree the path from the world to a joint is unique, so
+    every chain through joint j reaches it with the same running sums, computed by the same
+    additions in the same order: a cached value is the one the walk would compute, to the
+    bit, and the chains of a body's links share their trigonometry."""
+    cached = seen.size > 0
     theta = 0.0
     thetadot = 0.0
     ax = 0.0
@@ -326,9 +344,18 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
     for i in range(k0, k1):
         j = MI[o_joint + i]
         sg = MF[o_sign + i]
-        if sg == 0.0:  # prismatic
+        if cached and seen[j]:
+            theta, thetadot, c, sn = turns[0, j], turns[1, j], turns[2, j], turns[3, j]
+        else:
+            if sg != 0.0:
+                theta += sg * q[j]
+                thetadot += sg * v[j]
             c, sn = math.cos(theta), math.sin(theta)
-            dx, dy = MF[o_d + 2 * i], MF[o_d + 2 * i + 1]
+            if cached:
+                turns[0, j], turns[1, j], turns[2, j], turns[3, j] = theta, thetadot, c, sn
+                seen[j] = True
+        dx, dy = MF[o_d + 2 * i], MF[o_d + 2 * i + 1]
+        if sg == 0.0:  # prismatic
             ex, ey = MF[o_axis + 2 * i], MF[o_axis + 2 * i + 1]
             uxi = c * ex - sn * ey
             uyi = sn * ex + c * ey
@@ -345,10 +372,6 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
             ax -= w2 * sx + cor * uyi
             ay -= w2 * sy - cor * uxi
             continue
-        theta += sg * q[j]
-        thetadot += sg * v[j]
-        c, sn = math.cos(theta), math.sin(theta)
-        dx, dy = MF[o_d + 2 * i], MF[o_d + 2 * i + 1]
         sx = c * dx - sn * dy
         sy = sn * dx + c * dy
         segx[i - k0] = sx
@@ -358,7 +381,7 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
         w2 = thetadot * thetadot
         ax -= w2 * sx
         ay -= w2 * sy
-    return segx, segy, px, py, theta, ax, ay, ux, uy
+    return px, py, theta, ax, ay
 
 
 @njit(cache=True, no_cpython_wrapper=True)
@@ -410,10 +433,16 @@ def tree_dynamics_of(MF, MI, mass, izz, q, v):
     Cv = np.zeros(nv)
     jx = np.zeros((2, nv))
     w = np.zeros(nv)
+    # One set of work arrays for every body (a chain has at most nv entries), and the running
+    # turns cached by joint: the links of a leg share their trigonometry (chain_forward_into).
+    work = np.empty((4, nv))
+    turns = np.empty((4, nv))
+    seen = np.zeros(nv, dtype=np.bool_)
     for bdy in range(nb):
         k0, k1 = MI[o_start + bdy], MI[o_start + bdy + 1]
-        segx, segy, px, py, theta, ax, ay, ux, uy = chain_forward(
-            MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, 0.0, 0.0)
+        segx, segy, ux, uy = work[0], work[1], work[2], work[3]
+        px, py, theta, ax, ay = chain_forward_into(
+            MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, 0.0, 0.0, segx, segy, ux, uy, turns, seen)
         chain_jacobian(MF, MI, o_joint, o_sign, k0, k1, segx, segy, ux, uy, jx, w)
         m = mass[bdy]
         I = izz[bdy]

@@ -35,6 +35,10 @@ def mm(A, B):
     for i in range(n):
         for p in range(k):
             a = A[i, p]
+            if a == 0.0:
+                # An exact zero adds +-0 to each sum, which leaves it as it is (a sum that
+                # starts at +0 is never -0): skipped, with the same result for finite B.
+                continue
             for j in range(m):
                 C[i, j] += a * B[p, j]
     return C
@@ -47,7 +51,9 @@ def mv(A, x):
     for i in range(n):
         s = 0.0
         for p in range(k):
-            s += A[i, p] * x[p]
+            a = A[i, p]
+            if a != 0.0:  # an exact zero term leaves the sum as it is (see mm)
+                s += a * x[p]
         y[i] = s
     return y
 

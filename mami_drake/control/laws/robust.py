@@ -136,11 +136,12 @@ def robust_term(inertia, bias, Gt, P, x, sigma, form, bounds, r, m_nom, I_true, 
     delta = 0.0
     alpha = 0.0
     weighted = form == 0
-    L = np.zeros((n, n))
     if weighted:
         L, ok = cholesky(inertia)
         if not ok:
             return NOT_POSITIVE_DEFINITE, np.zeros(n), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    else:
+        L = inertia  # not read on the paper form (its direction is I~ itself)
     if bounds == 0:
         dI = I_true - inertia
         dN = N_true - bias

@@ -1,0 +1,231 @@
+"""The 1 kHz period's cost: the compiled kernel alone, the update through Drake's System API, and
+the floors they meet, interleaved in one process (issue "Fast enough to run a real stage",
+Deliver 1).
+
+Run by hand (not a test; the numbers are timings on a shared host)::
+
+    .venv/bin/python benchmarks/bench_period.py [--rounds 7] [--duration 0.3] [--replay 3]
+
+What is timed, each over every period of a ``--duration`` paper run (SAP at 1 ms, +20 %
+payload; the states, desired motion and time of each period read from that run's log), in
+``--rounds`` rounds, every case of a round interleaved period by period with the others so the
+host's load falls on all of them alike; reported: the median over all calls [us] and, per
+round, its median, so a drift shows:
+
+- ``robust kernel``: the robust law's compiled period (``SampledMamiController``'s
+  ``_control_period_into``: the model step with both closures, T^s + T^r with oracle bounds,
+  V, the clipped actuation and the diagnostics written in place), called from Python with the
+  controller's twelve arguments, as the update callback calls it;
+- ``adaptive kernel``: the adaptive law's period with its payload estimator and hold
+  compensation (three model steps, two law evaluations), its memory carried period to period;
+- ``empty njit, 12 args``: a compiled function with the same twelve arguments that returns 0:
+  the Python-to-numba call alone, the floor under a kernel called from Python;
+- ``robust update (System API)``: ``CalcForcedDiscreteVariableUpdate`` then
+  ``SetDiscreteState`` on the controller's own context, its inputs fixed to the period's logged
+  values (as a robot's loop calls it, bench_controller.robot_loop);
+- ``trivial LeafSystem update``: the same two calls on bench_controller.TrivialController (the
+  controller's ports and discrete state; its update reads both inputs and copies the logged
+  torque: no computation);
+- ``trivial + empty njit``: that trivial system whose update also calls the empty compiled
+  function with the controller's twelve arguments (its two inputs, its three state vectors):
+  the smallest thing that runs compiled code from a Python LeafSystem's update, the floor
+  under the controller's update.
+
+With ``--replay N`` also the paper run over its replay (bench_controller.py section 3: the same
+SAP plant driven by the run's logged torques; interleaved pairs, median ratio), for the
+compiled backend and the trivial LeafSystem in the controller's place.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+from bench_controller import TrivialController, _diagnostics_rows, _velocities, applied_table, replay_time
+from bench_model_step import machine_info
+from numba import njit
+
+from mami_drake.controller import make_controller
+from mami_drake.simulation import Scenario, simulate
+from mami_drake.warmup import warm_up
+
+
+@njit
+def empty_period(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation, diagnostics, memory):
+    """The kernel's signature, no work: the Python-to-numba call alone."""
+    return 0
+
+
+class TrivialWithNjit(TrivialController):
+    """TrivialController whose update also calls :func:`empty_period` with the controller's
+    twelve arguments (its inputs and its state vectors)."""
+
+    def __init__(self, controller, **kwargs):
+        super().__init__(controller, **kwargs)
+        self._args = controller.kernel
+        self._zero = np.zeros(controller._n)
+
+    def _update(self, context, discrete_state) -> None:
+        xs = self.state_input.Eval(context)
+        desired = self.desired_input.Eval(context)
+        ahead = desired if self.desired_ahead_input is None else self.desired_ahead_input.Eval(context)
+        value = discrete_state.get_mutable_value
+        MF, MI, LF, LI = self._args
+        empty_period(MF, MI, LF, LI, context.get_time(), xs, desired, ahead, self._zero, value(self._i_act),
+                     value(self._i_diag), value(self._i_act))
+
+
+def load() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
+def _system_case(system, states, desired, times, ahead=None):
+    """A closure timing one System-API update of ``system`` at period k [s]."""
+    ctx = system.CreateDefaultContext()
+    ports = [system.state_input.FixValue(ctx, states[0]), system.desired_input.FixValue(ctx, desired[0])]
+    if system.desired_ahead_input is not None:
+        ports.append(system.desired_ahead_input.FixValue(ctx, desired[0] if ahead is None else ahead[0]))
+    system.ExecuteInitializationEvents(ctx)
+    ds = system.AllocateDiscreteVariables()
+    clock = time.perf_counter
+
+    def call(k):
+        ctx.SetTime(times[k])
+        ports[0].GetMutableData().set_value(states[k])
+        ports[1].GetMutableData().set_value(desired[k])
+        t0 = clock()
+        system.CalcForcedDiscreteVariableUpdate(ctx, ds)
+        ctx.SetDiscreteState(ds)
+        return clock() - t0
+
+    return call
+
+
+def _kernel_case(controller, states, desired, ahead, times, fn=None):
+    """A closure timing one call of the controller's compiled period (or ``fn`` with its
+    arguments) at period k, its memory carried from the previous call (reset at k = 1)."""
+    MF, MI, LF, LI = controller.kernel
+    kernel = controller._control_period_into if fn is None else fn
+    n = controller._n
+    from mami_drake.control.period import diagnostics_size
+
+    act, diag = np.zeros(n), np.zeros(diagnostics_size(MI, LI))
+    mem = np.zeros(controller.memory_size)
+    noise = np.zeros(n)
+    clock = time.perf_counter
+
+    def call(k):
+        if k == 1:
+            mem[:] = 0.0
+        xs, d, a = states[k], desired[k], ahead[k]
+        t = float(times[k])
+        t0 = clock()
+        status = kernel(MF, MI, LF, LI, t, xs, d, a, noise, act, diag, mem)
+        t1 = clock()
+        assert status == 0
+        return t1 - t0
+
+    return call
+
+
+def period_cases(duration: float):
+    paper = Scenario(motion={"duration": duration})
+    adaptive = paper.with_law("adaptive")
+    log = simulate(paper).log
+    nominal = paper.models()[0]
+    traj = paper.trajectory
+    states = np.ascontiguousarray(np.column_stack([log["q"], _velocities(nominal, log)]))
+    times = np.asarray(log["t"], dtype=float)
+    desired = np.ascontiguousarray([traj.evaluate(t, nominal.home_pose) for t in times])
+    hold = adaptive.control.period  # hold compensation: the law at the middle of the hold
+    ahead = np.ascontiguousarray([traj.evaluate(t + 0.5 * hold, nominal.home_pose) for t in times])
+    robust = make_controller(paper).law  # the SampledMamiController (the LeafSystem) inside
+    adapt = make_controller(adaptive).law
+    assert robust.backend == "compiled" and adapt.backend == "compiled" and adapt.hold is not None
+    table = applied_table(paper, log)
+    kw = dict(actuation=table, diagnostics=_diagnostics_rows(robust, log), period=paper.control.period, offset=0.0)
+    trivial = TrivialController(robust, **kw)
+    trivial_njit = TrivialWithNjit(robust, **kw)
+    cases = {
+        "robust kernel": _kernel_case(robust, states, desired, desired, times),
+        "adaptive kernel (estimator, hold comp.)": _kernel_case(adapt, states, desired, ahead, times),
+        "empty njit, 12 args": _kernel_case(robust, states, desired, desired, times, fn=empty_period),
+        "robust update (System API)": _system_case(robust, states, desired, times),
+        "trivial LeafSystem update": _system_case(trivial, states, desired, times),
+        "trivial + empty njit": _system_case(trivial_njit, states, desired, times),
+    }
+    return cases, times.size
+
+
+def run_rounds(cases: dict, periods: int, rounds: int):
+    for call in cases.values():  # warm: compile the empty function, touch every path
+        for k in range(1, min(periods, 20)):
+            call(k)
+    per_round = {name: [] for name in cases}
+    every = {name: [] for name in cases}
+    for _ in range(rounds):
+        got = {name: [] for name in cases}
+        for k in range(1, periods):
+            for name, call in cases.items():
+                got[name].append(call(k))
+        for name, v in got.items():
+            per_round[name].append(1e6 * statistics.median(v))
+            every[name].extend(v)
+    return {name: 1e6 * np.array(v) for name, v in every.items()}, per_round
+
+
+def replay_ratios(duration: float, repeats: int) -> tuple[float, float]:
+    from bench_controller import trivial_floor
+
+    paper = Scenario(motion={"duration": duration})
+    log = simulate(paper).log
+    ratios = []
+    for _ in range(repeats):
+        ratios.append(simulate(paper).wall_time / replay_time(paper, log))
+    return statistics.median(ratios), trivial_floor(paper, log, repeats)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--duration", type=float, default=0.3)
+    ap.add_argument("--replay", type=int, default=0, help="paper-run / replay pairs (0: skip)")
+    ap.add_argument("--replay-duration", type=float, default=2.0)
+    args = ap.parse_args()
+    warm_up(laws=["robust", "adaptive"])
+    print(machine_info())
+    print(f"command:  python {' '.join(sys.argv)}")
+    print(f"git:      {subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True, text=True, cwd=os.path.dirname(__file__)).stdout.strip()}")
+    print(f"load before: {load()}")
+    cases, periods = period_cases(args.duration)
+    every, per_round = run_rounds(cases, periods, args.rounds)
+    print(f"load after:  {load()}")
+    print(f"\n{periods - 1} periods x {args.rounds} rounds, interleaved period by period [us]:")
+    print(f"   {'case':42s} {'median':>7s} {'p90':>7s} {'p99':>7s}   per-round medians")
+    for name, v in every.items():
+        rounds = " ".join(f"{x:5.1f}" for x in per_round[name])
+        print(f"   {name:42s} {np.median(v):7.2f} {np.percentile(v, 90):7.2f} {np.percentile(v, 99):7.2f}   {rounds}")
+    med = {name: float(np.median(v)) for name, v in every.items()}
+    print("\nratios of medians (one run):")
+    print(f"   robust kernel / empty njit call            {med['robust kernel'] / med['empty njit, 12 args']:6.2f}")
+    print(f"   robust update / trivial update             "
+          f"{med['robust update (System API)'] / med['trivial LeafSystem update']:6.2f}")
+    print(f"   robust update / trivial + empty njit       "
+          f"{med['robust update (System API)'] / med['trivial + empty njit']:6.2f}")
+    print(f"   robust update - trivial + empty njit       "
+          f"{med['robust update (System API)'] - med['trivial + empty njit']:6.2f} us (vs robust kernel - empty "
+          f"njit {med['robust kernel'] - med['empty njit, 12 args']:.2f} us)")
+    if args.replay:
+        run, trivial = replay_ratios(args.replay_duration, args.replay)
+        print(f"\npaper run ({args.replay_duration} s, compiled) / its replay: {run:.2f}; the trivial LeafSystem in "
+              f"the controller's place / replay: {trivial:.2f} ({args.replay} interleaved pairs each; load "
+              f"{load()})")
+
+
+if __name__ == "__main__":
+    main()
