@@ -135,7 +135,9 @@ def _kernel_case(controller, states, desired, ahead, times, fn=None):
 
 def period_cases(duration: float):
     paper = Scenario(motion={"duration": duration})
-    adaptive = paper.with_law("adaptive")
+    # Hold compensation needs a hold (the SAP step shorter than the control period), as in
+    # bench_controller.py section 2; the kernel's cost does not depend on the plant's step.
+    adaptive = paper.with_law("adaptive").replace(plant={"time_step": 5e-4})
     log = simulate(paper).log
     nominal = paper.models()[0]
     traj = paper.trajectory
@@ -200,7 +202,9 @@ def main() -> None:
     warm_up(laws=["robust", "adaptive"])
     print(machine_info())
     print(f"command:  python {' '.join(sys.argv)}")
-    print(f"git:      {subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True, text=True, cwd=os.path.dirname(__file__)).stdout.strip()}")
+    import mami_drake
+
+    print(f"package:  {os.path.dirname(mami_drake.__file__)} (the code timed; PYTHONPATH can point at another checkout)")
     print(f"load before: {load()}")
     cases, periods = period_cases(args.duration)
     every, per_round = run_rounds(cases, periods, args.rounds)

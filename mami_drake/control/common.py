@@ -107,7 +107,7 @@ def task_eta(step: ModelStep, desired: np.ndarray, lambda_e: float) -> np.ndarra
 
 
 # ------------------------------------------------------------------ the kernels' forms
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def augmented(U, Ud, desired, m):
     """x = (eps, eps_dot) (Eqs. 33, 35) from U = (u, u_hat), Ud = (u_dot, u_hat_dot)."""
     x = np.empty(4 * m)
@@ -119,7 +119,7 @@ def augmented(U, Ud, desired, m):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sigma_kernel(lam, Gt, H, x, desired, m):
     """(Sigma, ok) of Eq. 74 with K_v = -2 lambda, K_p = -lambda^2 (Eqs. 110-111)."""
     k = 2 * m
@@ -132,7 +132,7 @@ def sigma_kernel(lam, Gt, H, x, desired, m):
     return solve_checked_vec(Gt, rhs)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def stabilizing(lam, Gt, H, inertia, bias, x, desired, m):
     """(ok, T^s, Sigma) (Eqs. 74, 86-87)."""
     sigma, ok = sigma_kernel(lam, Gt, H, x, desired, m)

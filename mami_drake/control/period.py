@@ -69,7 +69,7 @@ CI_HOLD, CI_ESTIMATOR, CI_SENSOR, CI_SENSOR_AT = 0, 1, 2, 3
 N_CI = 4
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _block(m):
     return 2 * m + 16 * m * m + N_LAW_SCALARS  # = params.law_block_size(m)
 

@@ -74,7 +74,7 @@ KIND_PLANAR = 1
 
 
 # ------------------------------------------------------------------------ parallel closure
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _terms(geom, phi, y):
     """kinematics._terms: the residual r (6) and the per-leg parts (3 x 8)."""
     r = np.empty(6)
@@ -100,7 +100,7 @@ def _terms(geom, phi, y):
     return r, parts
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _max_abs(r):
     m = 0.0
     for v in r:
@@ -112,7 +112,7 @@ def _max_abs(r):
     return m
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _jacobian(parts):
     J = np.zeros((6, 12))
     for k in range(3):
@@ -132,7 +132,7 @@ def _jacobian(parts):
     return J
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _newton_row(parts, r, k):
     """Leg k's row of the reduced 3 x 3 system and its parts (scalars: no arrays per step)."""
     c2, s2, c3, s3, Rvx, Rvy = parts[k, 2], parts[k, 3], parts[k, 4], parts[k, 5], parts[k, 6], parts[k, 7]
@@ -141,12 +141,12 @@ def _newton_row(parts, r, k):
     return ey, -ex, -(ey * Rvy + ex * Rvx), ex * ry - ey * rx, ex, ey, rx, ry, Rvx, Rvy
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _leg_step(dx, dy, dth, ex, ey, rx, ry, Rvx, Rvy):
     return (ex * (rx + dx - Rvy * dth) + ey * (ry + dy + Rvx * dth)) / (ex * ex + ey * ey)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _newton_step(parts, r):
     """kinematics._newton_step: (step, ok). The 3 x 3 system is held in scalars (the same
     arithmetic as the Python text's arrays)."""
@@ -168,7 +168,7 @@ def _newton_step(parts, r):
     return step, True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _parallel_residual(MF, MI, phi, y):
     """newton.RESIDUAL of the parallel closure: (max |r|, r, the legs' parts)."""
     geom = MF[MI[H_F_GEOM] : MI[H_F_GEOM] + 30].reshape(3, 10)
@@ -176,23 +176,23 @@ def _parallel_residual(MF, MI, phi, y):
     return _max_abs(r), r, parts
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _parallel_direction(MF, MI, phi, y, r, parts):
     """newton.DIRECTION of the parallel closure (the closed-form 3 x 3 reduction)."""
     return _newton_step(parts, r)
 
 
 _parallel_newton = compiled_newton("parallel", _parallel_residual, _parallel_direction,
-                                   njit(cache=True)(vector_retract))
+                                   njit(cache=True, inline="always")(vector_retract))
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def parallel_solve(MF, MI, phi, y0):
     """kinematics._solve (newton.damped_newton): (status, y, r, parts, iterations)."""
     return _parallel_newton(MF, MI, phi, y0.copy(), MF[MI[H_F_TOL]], MI[H_MAXIT])
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _bias_c(parts, phidot, ydot):
     """r's acceleration at zero angular accelerations (kinematics._task_from_solution)."""
     c = np.empty(6)
@@ -210,14 +210,14 @@ def _bias_c(parts, phidot, ydot):
     return c
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _negate(a):
     """a = -a in place (1-D): the same values as ``-a``, without the new array."""
     for i in range(a.size):
         a[i] = -a[i]
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _negate_rows(A):
     """A = -A in place (2-D)."""
     for i in range(A.shape[0]):
@@ -225,7 +225,7 @@ def _negate_rows(A):
             A[i, j] = -A[i, j]
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def parallel_task(parts, phidot):
     """(ok, D (6x6), ydot (6), b (6), LU, perm) at a solved closure (Eqs. 2-3), with
     D = -(dr/dy)^-1 dr/dphi and b = -(dr/dy)^-1 c; (LU, perm) factor dr/dy for more biases."""
@@ -242,7 +242,7 @@ def parallel_task(parts, phidot):
     return True, D, ydot, b, LU, perm
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def parallel_q(MI, phi, y):
     """kinematics._q_from."""
     nq = MI[H_NQ]
@@ -279,7 +279,7 @@ def parallel_y_from_q(MF, MI, q):
     return y
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def parallel_velocity_map(MI, D, b):
     """S (nv x 6), s (nv): kinematics.generalized_velocity_map."""
     nv = MI[H_NV]
@@ -324,7 +324,7 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
     return segx, segy, px, py, theta, ax, ay, ux, uy
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def chain_forward_into(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py, segx, segy, ux, uy, turns,
                        seen):
     """:func:`chain_forward` writing the segments and the axes into the given arrays (index
@@ -384,7 +384,7 @@ def chain_forward_into(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, p
     return px, py, theta, ax, ay
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def chain_jacobian(MF, MI, o_joint, o_sign, k0, k1, segx, segy, ux, uy, J, w):
     """The chain's Jacobian, leaf to root, added into J (2 x nv: the column of a revolute
     c_l is sign_l sum_{i >= l} seg_i^perp, of a prismatic c_l its axis u_l) and its
@@ -913,7 +913,7 @@ def planar_reduced_state(MF, MI, phi, phidot, q_start, dm):
 
 
 # ------------------------------------------------------------------- the kind dispatchers
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def hint_from_q(MF, MI, q):
     """The closure's warm start from a measured plant q (y for the parallel kind, q itself)."""
     if MI[H_KIND] == KIND_PARALLEL:
@@ -930,7 +930,7 @@ def home_hint(MF, MI):
     return MF[o : o + MI[H_NQ]].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def model_step(MF, MI, phi, phidot, hint):
     """All of one step's model work (mechanism.step), for either kind."""
     if MI[H_KIND] == KIND_PARALLEL:

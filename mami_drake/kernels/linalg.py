@@ -26,7 +26,7 @@ SINGULARITY_RATIO = 1e-12  # = mami_drake.control.common.SINGULARITY_RATIO (test
 
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def mm(A, B):
     """A B (no BLAS: numba's matmul needs SciPy, and at these sizes loops are as fast)."""
     n, k = A.shape
@@ -44,7 +44,7 @@ def mm(A, B):
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def mv(A, x):
     n, k = A.shape
     y = np.zeros(n)
@@ -58,7 +58,7 @@ def mv(A, x):
     return y
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def dot(x, y):
     s = 0.0
     for i in range(x.size):
@@ -66,7 +66,7 @@ def dot(x, y):
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lu_factor(A):
     """LU with partial pivoting of a copy of A: (LU, perm, ok)."""
     n = A.shape[0]
@@ -102,7 +102,7 @@ def lu_factor(A):
     return LU, perm, ok
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lu_solve_vec(LU, perm, b):
     n = LU.shape[0]
     x = np.empty(n)
@@ -121,7 +121,7 @@ def lu_solve_vec(LU, perm, b):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lu_solve_mat(LU, perm, B):
     n, m = B.shape
     X = np.empty((n, m))
@@ -141,7 +141,7 @@ def lu_solve_mat(LU, perm, B):
     return X
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lu_det(LU, perm):
     n = LU.shape[0]
     d = 1.0
@@ -163,7 +163,7 @@ def lu_det(LU, perm):
     return sign * d
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def solve_vec(A, b):
     """(x, ok): A^-1 b by LU with partial pivoting."""
     LU, perm, ok = lu_factor(A)
@@ -172,7 +172,7 @@ def solve_vec(A, b):
     return lu_solve_vec(LU, perm, b), True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def solve_mat(A, B):
     LU, perm, ok = lu_factor(A)
     if not ok:
@@ -180,7 +180,7 @@ def solve_mat(A, B):
     return lu_solve_mat(LU, perm, B), True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def solve_checked_vec(A, b):
     """As control.common.solve_checked: (x, ok) with Hadamard's ratio test."""
     n = A.shape[0]
@@ -210,7 +210,7 @@ def solve_checked_mat(A, B):
     return X, ok
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def cholesky(A):
     """(L, ok): lower-triangular L with L L^T = A."""
     n = A.shape[0]
@@ -231,7 +231,7 @@ def cholesky(A):
     return L, True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lower_solve_vec(L, b):
     n = L.shape[0]
     x = np.empty(n)
@@ -243,7 +243,7 @@ def lower_solve_vec(L, b):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lower_solve_mat(L, B):
     n, m = B.shape
     X = np.empty((n, m))
@@ -256,7 +256,7 @@ def lower_solve_mat(L, B):
     return X
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def upper_solve_vec(L, b):
     """x with L^T x = b (L lower-triangular): the back substitution after :func:`lower_solve_vec`."""
     n = L.shape[0]
@@ -269,7 +269,7 @@ def upper_solve_vec(L, b):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def upper_solve_mat(L, B):
     """X with L^T X = B (L lower-triangular)."""
     n, m = B.shape
@@ -283,7 +283,7 @@ def upper_solve_mat(L, B):
     return X
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def norm2(x):
     s = 0.0
     for v in x.ravel():
@@ -326,7 +326,7 @@ def sym_max_eigenvalue(A):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def gerschgorin_lower(A):
     n = A.shape[0]
     m = np.inf
@@ -341,7 +341,7 @@ def gerschgorin_lower(A):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def all_finite(x):
     for v in x.ravel():
         if not math.isfinite(v):

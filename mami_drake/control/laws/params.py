@@ -49,18 +49,18 @@ def law_block_size(m: int) -> int:
     return 2 * m + 16 * m * m + N_LAW_SCALARS
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def law_lambdas(LF, m):
     return LF[0 : 2 * m]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def law_P(LF, m):
     k = 4 * m
     return LF[2 * m : 2 * m + k * k].reshape(k, k)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def law_scalar(LF, m, i):
     k = 4 * m
     return LF[2 * m + k * k + i]
