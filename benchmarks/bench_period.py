@@ -31,9 +31,16 @@ round, its median, so a drift shows:
   the smallest thing that runs compiled code from a Python LeafSystem's update, the floor
   under the controller's update.
 
+With ``--before PACKAGE`` the same kernel and System-API cases also run on another copy of the
+package importable as ``PACKAGE`` (e.g. the previous commit's ``mami_drake`` renamed: see
+docs/compiled_kernels.md), interleaved with these in the same process, so before / after is a
+ratio measured side by side. Each package keeps its own numba cache directory.
+
 With ``--replay N`` also the paper run over its replay (bench_controller.py section 3: the same
-SAP plant driven by the run's logged torques; interleaved pairs, median ratio), for the
-compiled backend and the trivial LeafSystem in the controller's place.
+SAP plant driven by the run's logged torques, no controller, no logger; interleaved pairs,
+median ratio), for the compiled backend, and its floor: the same run with the controller's
+kernel replaced by a compiled lookup of the run's own torques (bench_controller.framework_floor:
+the controller system, its ports, the desired motion and the loggers, without the law).
 """
 
 from __future__ import annotations
@@ -50,9 +57,7 @@ from bench_controller import TrivialController, _diagnostics_rows, _velocities, 
 from bench_model_step import machine_info
 from numba import njit
 
-from mami_drake.controller import make_controller
 from mami_drake.simulation import Scenario, simulate
-from mami_drake.warmup import warm_up
 
 
 @njit
@@ -133,22 +138,43 @@ def _kernel_case(controller, states, desired, ahead, times, fn=None):
     return call
 
 
-def period_cases(duration: float):
+def _controllers(pkg: str, duration: float):
+    """The robust and the adaptive SampledMamiController of package ``pkg`` for the paper run
+    (built with that package's numba cache directory in numba's config)."""
+    import importlib
+
+    import numba
+
+    saved = numba.config.CACHE_DIR  # a package's import points numba's cache at its own directory
+    jit = importlib.import_module(f"{pkg}.kernels.jit")
+    numba.config.CACHE_DIR = str(jit.CACHE_DIRECTORY)
+    try:
+        Sc = importlib.import_module(f"{pkg}.simulation").Scenario
+        make = importlib.import_module(f"{pkg}.controller").make_controller
+        importlib.import_module(f"{pkg}.warmup").warm_up(laws=["robust", "adaptive"])
+        paper = Sc(motion={"duration": duration})
+        # Hold compensation needs a hold (the SAP step shorter than the control period), as in
+        # bench_controller.py section 2; the kernel's cost does not depend on the plant's step.
+        adaptive = paper.with_law("adaptive").replace(plant={"time_step": 5e-4})
+        robust = make(paper).law  # the SampledMamiController (the LeafSystem) inside
+        adapt = make(adaptive).law
+    finally:
+        numba.config.CACHE_DIR = saved
+    assert robust.backend == "compiled" and adapt.backend == "compiled" and adapt.hold is not None
+    return robust, adapt
+
+
+def period_cases(duration: float, before: str | None = None):
     paper = Scenario(motion={"duration": duration})
-    # Hold compensation needs a hold (the SAP step shorter than the control period), as in
-    # bench_controller.py section 2; the kernel's cost does not depend on the plant's step.
-    adaptive = paper.with_law("adaptive").replace(plant={"time_step": 5e-4})
     log = simulate(paper).log
     nominal = paper.models()[0]
     traj = paper.trajectory
     states = np.ascontiguousarray(np.column_stack([log["q"], _velocities(nominal, log)]))
     times = np.asarray(log["t"], dtype=float)
     desired = np.ascontiguousarray([traj.evaluate(t, nominal.home_pose) for t in times])
-    hold = adaptive.control.period  # hold compensation: the law at the middle of the hold
+    hold = paper.control.period  # hold compensation: the law at the middle of the hold
     ahead = np.ascontiguousarray([traj.evaluate(t + 0.5 * hold, nominal.home_pose) for t in times])
-    robust = make_controller(paper).law  # the SampledMamiController (the LeafSystem) inside
-    adapt = make_controller(adaptive).law
-    assert robust.backend == "compiled" and adapt.backend == "compiled" and adapt.hold is not None
+    robust, adapt = _controllers("mami_drake", duration)
     table = applied_table(paper, log)
     kw = dict(actuation=table, diagnostics=_diagnostics_rows(robust, log), period=paper.control.period, offset=0.0)
     trivial = TrivialController(robust, **kw)
@@ -161,6 +187,11 @@ def period_cases(duration: float):
         "trivial LeafSystem update": _system_case(trivial, states, desired, times),
         "trivial + empty njit": _system_case(trivial_njit, states, desired, times),
     }
+    if before:
+        robust_b, adapt_b = _controllers(before, duration)
+        cases["robust kernel [before]"] = _kernel_case(robust_b, states, desired, desired, times)
+        cases["adaptive kernel [before]"] = _kernel_case(adapt_b, states, desired, ahead, times)
+        cases["robust update (System API) [before]"] = _system_case(robust_b, states, desired, times)
     return cases, times.size
 
 
@@ -182,14 +213,16 @@ def run_rounds(cases: dict, periods: int, rounds: int):
 
 
 def replay_ratios(duration: float, repeats: int) -> tuple[float, float]:
-    from bench_controller import trivial_floor
+    """(paper run / replay, the same run with its kernel replaced by a compiled lookup of the
+    run's torques / replay): medians of interleaved pairs (bench_controller.framework_floor)."""
+    from bench_controller import framework_floor
 
     paper = Scenario(motion={"duration": duration})
     log = simulate(paper).log
     ratios = []
     for _ in range(repeats):
         ratios.append(simulate(paper).wall_time / replay_time(paper, log))
-    return statistics.median(ratios), trivial_floor(paper, log, repeats)
+    return statistics.median(ratios), framework_floor(paper, log, repeats)
 
 
 def main() -> None:
@@ -198,15 +231,15 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=0.3)
     ap.add_argument("--replay", type=int, default=0, help="paper-run / replay pairs (0: skip)")
     ap.add_argument("--replay-duration", type=float, default=2.0)
+    ap.add_argument("--before", default=None, help="another copy of the package, by its import name")
     args = ap.parse_args()
-    warm_up(laws=["robust", "adaptive"])
     print(machine_info())
     print(f"command:  python {' '.join(sys.argv)}")
     import mami_drake
 
-    print(f"package:  {os.path.dirname(mami_drake.__file__)} (the code timed; PYTHONPATH can point at another checkout)")
+    print(f"package:  {os.path.dirname(mami_drake.__file__)} (the code timed)")
     print(f"load before: {load()}")
-    cases, periods = period_cases(args.duration)
+    cases, periods = period_cases(args.duration, args.before)
     every, per_round = run_rounds(cases, periods, args.rounds)
     print(f"load after:  {load()}")
     print(f"\n{periods - 1} periods x {args.rounds} rounds, interleaved period by period [us]:")
@@ -224,11 +257,18 @@ def main() -> None:
     print(f"   robust update - trivial + empty njit       "
           f"{med['robust update (System API)'] - med['trivial + empty njit']:6.2f} us (vs robust kernel - empty "
           f"njit {med['robust kernel'] - med['empty njit, 12 args']:.2f} us)")
+    if args.before:
+        ratio = med["robust kernel [before]"] / med["robust kernel"]
+        print(f"   before / after, robust kernel              {ratio:6.2f}")
+        print(f"   before / after, adaptive kernel            "
+              f"{med['adaptive kernel [before]'] / med['adaptive kernel (estimator, hold comp.)']:6.2f}")
+        print(f"   before / after, robust update (System API) "
+              f"{med['robust update (System API) [before]'] / med['robust update (System API)']:6.2f}")
     if args.replay:
         run, trivial = replay_ratios(args.replay_duration, args.replay)
-        print(f"\npaper run ({args.replay_duration} s, compiled) / its replay: {run:.2f}; the trivial LeafSystem in "
-              f"the controller's place / replay: {trivial:.2f} ({args.replay} interleaved pairs each; load "
-              f"{load()})")
+        print(f"\npaper run ({args.replay_duration} s, compiled) / its replay: {run:.2f}; the same run with the "
+              f"kernel replaced by a compiled lookup of its torques / replay: {trivial:.2f} ({args.replay} "
+              f"interleaved pairs each; load {load()})")
 
 
 if __name__ == "__main__":
