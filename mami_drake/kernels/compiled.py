@@ -74,7 +74,7 @@ KIND_PLANAR = 1
 
 
 # ------------------------------------------------------------------------ parallel closure
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _terms(geom, phi, y):
     """kinematics._terms: the residual r (6) and the per-leg parts (3 x 8)."""
     r = np.empty(6)
@@ -100,7 +100,7 @@ def _terms(geom, phi, y):
     return r, parts
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _max_abs(r):
     m = 0.0
     for v in r:
@@ -112,7 +112,7 @@ def _max_abs(r):
     return m
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _jacobian(parts):
     J = np.zeros((6, 12))
     for k in range(3):
@@ -132,7 +132,7 @@ def _jacobian(parts):
     return J
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _newton_row(parts, r, k):
     """Leg k's row of the reduced 3 x 3 system and its parts (scalars: no arrays per step)."""
     c2, s2, c3, s3, Rvx, Rvy = parts[k, 2], parts[k, 3], parts[k, 4], parts[k, 5], parts[k, 6], parts[k, 7]
@@ -141,12 +141,12 @@ def _newton_row(parts, r, k):
     return ey, -ex, -(ey * Rvy + ex * Rvx), ex * ry - ey * rx, ex, ey, rx, ry, Rvx, Rvy
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _leg_step(dx, dy, dth, ex, ey, rx, ry, Rvx, Rvy):
     return (ex * (rx + dx - Rvy * dth) + ey * (ry + dy + Rvx * dth)) / (ex * ex + ey * ey)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _newton_step(parts, r):
     """kinematics._newton_step: (step, ok). The 3 x 3 system is held in scalars (the same
     arithmetic as the Python text's arrays)."""
@@ -168,7 +168,7 @@ def _newton_step(parts, r):
     return step, True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _parallel_residual(MF, MI, phi, y):
     """newton.RESIDUAL of the parallel closure: (max |r|, r, the legs' parts)."""
     geom = MF[MI[H_F_GEOM] : MI[H_F_GEOM] + 30].reshape(3, 10)
@@ -176,23 +176,23 @@ def _parallel_residual(MF, MI, phi, y):
     return _max_abs(r), r, parts
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _parallel_direction(MF, MI, phi, y, r, parts):
     """newton.DIRECTION of the parallel closure (the closed-form 3 x 3 reduction)."""
     return _newton_step(parts, r)
 
 
 _parallel_newton = compiled_newton("parallel", _parallel_residual, _parallel_direction,
-                                   njit(cache=True)(vector_retract))
+                                   njit(cache=True, inline="always")(vector_retract))
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def parallel_solve(MF, MI, phi, y0):
     """kinematics._solve (newton.damped_newton): (status, y, r, parts, iterations)."""
     return _parallel_newton(MF, MI, phi, y0.copy(), MF[MI[H_F_TOL]], MI[H_MAXIT])
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _bias_c(parts, phidot, ydot):
     """r's acceleration at zero angular accelerations (kinematics._task_from_solution)."""
     c = np.empty(6)
@@ -210,14 +210,14 @@ def _bias_c(parts, phidot, ydot):
     return c
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _negate(a):
     """a = -a in place (1-D): the same values as ``-a``, without the new array."""
     for i in range(a.size):
         a[i] = -a[i]
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _negate_rows(A):
     """A = -A in place (2-D)."""
     for i in range(A.shape[0]):
@@ -225,7 +225,7 @@ def _negate_rows(A):
             A[i, j] = -A[i, j]
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def parallel_task(parts, phidot):
     """(ok, D (6x6), ydot (6), b (6), LU, perm) at a solved closure (Eqs. 2-3), with
     D = -(dr/dy)^-1 dr/dphi and b = -(dr/dy)^-1 c; (LU, perm) factor dr/dy for more biases."""
@@ -242,7 +242,7 @@ def parallel_task(parts, phidot):
     return True, D, ydot, b, LU, perm
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def parallel_q(MI, phi, y):
     """kinematics._q_from."""
     nq = MI[H_NQ]
@@ -279,7 +279,7 @@ def parallel_y_from_q(MF, MI, q):
     return y
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def parallel_velocity_map(MI, D, b):
     """S (nv x 6), s (nv): kinematics.generalized_velocity_map."""
     nv = MI[H_NV]
@@ -319,6 +319,24 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
     segy = np.empty(k1 - k0)
     ux = np.zeros(k1 - k0)
     uy = np.zeros(k1 - k0)
+    px, py, theta, ax, ay = chain_forward_into(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py,
+                                               segx, segy, ux, uy, np.empty((4, 0)), np.empty(0, dtype=np.bool_))
+    return segx, segy, px, py, theta, ax, ay, ux, uy
+
+
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
+def chain_forward_into(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py, segx, segy, ux, uy, turns,
+                       seen):
+    """:func:`chain_forward` writing the segments and the axes into the given arrays (index
+    i - k0; ux, uy are written on prismatic entries only) and returning (px, py, Theta, ax, ay).
+
+    ``turns`` (4 x nv: Theta, Thetadot, cos Theta, sin Theta after each joint's entry) and
+    ``seen`` (nv) cache the running turn by joint, for walks over chains of one tree at one
+    (q, v) (empty arrays: no cache). In a tree the path from the world to a joint is unique, so
+    every chain through joint j reaches it with the same running sums, computed by the same
+    additions in the same order: a cached value is the one the walk would compute, to the
+    bit, and the chains of a body's links share their trigonometry."""
+    cached = seen.size > 0
     theta = 0.0
     thetadot = 0.0
     ax = 0.0
@@ -326,9 +344,18 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
     for i in range(k0, k1):
         j = MI[o_joint + i]
         sg = MF[o_sign + i]
-        if sg == 0.0:  # prismatic
+        if cached and seen[j]:
+            theta, thetadot, c, sn = turns[0, j], turns[1, j], turns[2, j], turns[3, j]
+        else:
+            if sg != 0.0:
+                theta += sg * q[j]
+                thetadot += sg * v[j]
             c, sn = math.cos(theta), math.sin(theta)
-            dx, dy = MF[o_d + 2 * i], MF[o_d + 2 * i + 1]
+            if cached:
+                turns[0, j], turns[1, j], turns[2, j], turns[3, j] = theta, thetadot, c, sn
+                seen[j] = True
+        dx, dy = MF[o_d + 2 * i], MF[o_d + 2 * i + 1]
+        if sg == 0.0:  # prismatic
             ex, ey = MF[o_axis + 2 * i], MF[o_axis + 2 * i + 1]
             uxi = c * ex - sn * ey
             uyi = sn * ex + c * ey
@@ -345,10 +372,6 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
             ax -= w2 * sx + cor * uyi
             ay -= w2 * sy - cor * uxi
             continue
-        theta += sg * q[j]
-        thetadot += sg * v[j]
-        c, sn = math.cos(theta), math.sin(theta)
-        dx, dy = MF[o_d + 2 * i], MF[o_d + 2 * i + 1]
         sx = c * dx - sn * dy
         sy = sn * dx + c * dy
         segx[i - k0] = sx
@@ -358,10 +381,10 @@ def chain_forward(MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, px, py):
         w2 = thetadot * thetadot
         ax -= w2 * sx
         ay -= w2 * sy
-    return segx, segy, px, py, theta, ax, ay, ux, uy
+    return px, py, theta, ax, ay
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def chain_jacobian(MF, MI, o_joint, o_sign, k0, k1, segx, segy, ux, uy, J, w):
     """The chain's Jacobian, leaf to root, added into J (2 x nv: the column of a revolute
     c_l is sign_l sum_{i >= l} seg_i^perp, of a prismatic c_l its axis u_l) and its
@@ -410,10 +433,16 @@ def tree_dynamics_of(MF, MI, mass, izz, q, v):
     Cv = np.zeros(nv)
     jx = np.zeros((2, nv))
     w = np.zeros(nv)
+    # One set of work arrays for every body (a chain has at most nv entries), and the running
+    # turns cached by joint: the links of a leg share their trigonometry (chain_forward_into).
+    work = np.empty((4, nv))
+    turns = np.empty((4, nv))
+    seen = np.zeros(nv, dtype=np.bool_)
     for bdy in range(nb):
         k0, k1 = MI[o_start + bdy], MI[o_start + bdy + 1]
-        segx, segy, px, py, theta, ax, ay, ux, uy = chain_forward(
-            MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, 0.0, 0.0)
+        segx, segy, ux, uy = work[0], work[1], work[2], work[3]
+        px, py, theta, ax, ay = chain_forward_into(
+            MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, 0.0, 0.0, segx, segy, ux, uy, turns, seen)
         chain_jacobian(MF, MI, o_joint, o_sign, k0, k1, segx, segy, ux, uy, jx, w)
         m = mass[bdy]
         I = izz[bdy]
@@ -884,7 +913,7 @@ def planar_reduced_state(MF, MI, phi, phidot, q_start, dm):
 
 
 # ------------------------------------------------------------------- the kind dispatchers
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def hint_from_q(MF, MI, q):
     """The closure's warm start from a measured plant q (y for the parallel kind, q itself)."""
     if MI[H_KIND] == KIND_PARALLEL:
@@ -901,7 +930,7 @@ def home_hint(MF, MI):
     return MF[o : o + MI[H_NQ]].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def model_step(MF, MI, phi, phidot, hint):
     """All of one step's model work (mechanism.step), for either kind."""
     if MI[H_KIND] == KIND_PARALLEL:
