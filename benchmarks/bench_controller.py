@@ -274,6 +274,7 @@ class TrivialController(LeafSystem):
                                                                    controller.desired_ahead_input.size())
         self.encoder_noise_input = None
         self.applied_torque_input = None
+        self.endpoint_regression_input = None
         self._actuation_state = self.DeclareDiscreteState(actuation[0])
         self._diagnostics_state = self.DeclareDiscreteState(diagnostics[0])
         self._i_act, self._i_diag = int(self._actuation_state), int(self._diagnostics_state)
@@ -301,7 +302,8 @@ class TrivialController(LeafSystem):
 
 
 def _with_trivial(scenario: Scenario, log: dict, timer: list | None):
-    """A context manager: simulate() builds the TrivialController in the controller's place."""
+    """A context manager: simulate() builds the TrivialController in the law's place (inside the
+    factory's controller diagram, which calls ``make_law``)."""
     import contextlib
 
     import mami_drake.controller as factory
@@ -310,18 +312,18 @@ def _with_trivial(scenario: Scenario, log: dict, timer: list | None):
 
     @contextlib.contextmanager
     def swapped():
-        original = factory.make_controller
+        original = factory.make_law
 
         def make(s, **kwargs):
             real = original(s, **kwargs)
             return TrivialController(real, actuation=table, diagnostics=_diagnostics_rows(real, log),
                                      period=s.control.period, offset=kwargs.get("offset", 0.0), timer=timer)
 
-        factory.make_controller = make
+        factory.make_law = make
         try:
             yield
         finally:
-            factory.make_controller = original
+            factory.make_law = original
 
     return swapped()
 
@@ -370,10 +372,10 @@ def robot_loop(scenario: Scenario, runs: int) -> tuple[np.ndarray, np.ndarray]:
     the run's logged state and desired motion of each period, ``CalcForcedDiscreteVariableUpdate``
     then ``SetDiscreteState``, timed around those two Drake calls [us]; controller and trivial
     system interleaved period by period."""
-    from mami_drake.controller import make_controller
+    from mami_drake.controller import make_law
 
     log = simulate(scenario).log
-    controller = make_controller(scenario)  # the public factory: the system a robot's loop runs
+    controller = make_law(scenario)  # the factory's law: the system a robot's 1 kHz loop updates
     nominal = scenario.models()[0]
     table = applied_table(scenario, log)
     trivial = TrivialController(controller, actuation=table, diagnostics=_diagnostics_rows(controller, log),

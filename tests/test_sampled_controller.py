@@ -59,10 +59,15 @@ def test_the_same_scenario_gives_identical_logs():
 
 @pytest.mark.parametrize("plant", ["sap", "exact"])
 def test_the_controller_is_the_only_python_system_besides_the_exact_plant(plant):
+    from pydrake.systems.framework import Diagram
+
+    def leaves(diagram):
+        """Every leaf system, inside sub-diagrams too (the factory's controller is a Diagram)."""
+        for s in diagram.GetSystems():
+            yield from (leaves(s) if isinstance(s, Diagram) else (s,))
+
     built = build_diagram(Scenario(plant={"kind": plant}))
-    python = sorted(
-        type(s).__name__ for s in built.diagram.GetSystems() if type(s).__module__.startswith("mami_drake")
-    )
+    python = sorted(type(s).__name__ for s in leaves(built.diagram) if type(s).__module__.startswith("mami_drake"))
     assert python == (["SampledMamiController"] if plant == "sap" else ["ReducedPlant", "SampledMamiController"])
 
 
