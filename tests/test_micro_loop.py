@@ -253,7 +253,9 @@ def test_during_a_dropout_the_learnt_cancellation_goes_on_frozen(model):
     loop still adds W (alpha cos psi + beta sin psi); and for harmonic_time after; valid 1 (no
     dropout before): they learn. The difference of
     the torques with and without the harmonic is exactly that term (1e-12 N m)."""
-    settings = EndpointLoopSettings(harmonics=((0, 2.0e4),))
+    # The coefficients as the acceleration itself (the displacement form adds psi'^2 and psi''
+    # factors: test_the_learnt_displacement_goes_on_cancelling_below_f_min).
+    settings = EndpointLoopSettings(harmonics=((0, 2.0e4),), harmonic_displacement=False)
     loop = EndpointLoop(settings=settings, sensor=EndpointSensorSettings(), model=model)
     plain = EndpointLoop(settings=EndpointLoopSettings(), sensor=EndpointSensorSettings(), model=model)
     xs = _home_state(model)
@@ -297,3 +299,75 @@ def test_during_a_dropout_the_learnt_cancellation_goes_on_frozen(model):
         else:
             np.testing.assert_array_equal(learnt.ravel(), new[loop._lay["learnt"]])
             assert np.all(np.abs(learnt - coef).sum(axis=1)[:2] > 0)
+
+
+def _sweep_run(model, settings, *, fast=25.0, slow=5.0, amplitude=20e-6, t_fast=0.3, t_ramp=0.05, t_end=0.6):
+    """The loop against the plate of :func:`_harmonic_run` disturbed by a transmission error's
+    displacement y = a sin(psi + 0.7) in x (its acceleration y'' added to the plate's), psi the
+    harmonic's phase of joint 0's encoder angle, whose rate is ``fast`` Hz until ``t_fast``, falls
+    smoothly (a cosine ramp over ``t_ramp``) to ``slow`` Hz and stays there until ``t_end``: a
+    velocity reversal's slow stretch after a fast one. Returns (t, the plate's x error, the loop)
+    and the last memory."""
+    loop = EndpointLoop(settings=settings, sensor=EndpointSensorSettings(), model=model)
+    h = settings.period
+    c = 2.0e4
+    n = int(round(t_end / h))
+    t = np.arange(n) * h
+    # The harmonic's rate [rad/s of psi] and its integral, psi, and psi''.
+    w_f, w_s = 2.0 * math.pi * fast, 2.0 * math.pi * slow
+    r = np.clip((t - t_fast) / t_ramp, 0.0, 1.0)
+    rate = w_f + (w_s - w_f) * 0.5 * (1.0 - np.cos(math.pi * r))
+    dr = np.where((r > 0) & (r < 1), (w_s - w_f) * 0.5 * math.pi / t_ramp * np.sin(math.pi * r), 0.0)
+    psi = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * h)])
+    mem = np.zeros(loop.memory_size)
+    loop._refresh_model(_home_state(model), mem, None)
+    desired = np.concatenate([model.home_pose, np.zeros(6)])
+    p, pdot = model.home_pose.copy(), np.zeros(3)
+    reading = p.copy()
+    iq, iv = model.phi_position_indices[0], model.phi_velocity_indices[0]
+    ex = np.empty(n)
+    for k in range(n):
+        xs = _home_state(model)
+        xs[iq] += psi[k] / c
+        xs[model.num_positions + iv] = rate[k] / c
+        _, diag, mem = loop.compute(k * h, xs, np.zeros(6), desired, reading, 1.0, mem)
+        W = mem[loop._lay["W"]].reshape(3, 3)
+        acc = np.linalg.solve(W, diag[loop.diagnostics_slices()["correction"]][3:])
+        phase = psi[k] + 0.7
+        acc[0] += amplitude * (-rate[k] ** 2 * math.sin(phase) + dr[k] * math.cos(phase))  # y''
+        reading = p.copy()
+        p = p + h * pdot + 0.5 * h * h * acc
+        pdot = pdot + h * acc
+        ex[k] = p[0] - model.home_pose[0]
+    return t, ex, loop, mem
+
+
+def test_the_learnt_displacement_goes_on_cancelling_below_f_min(model):
+    """A transmission error's displacement of 20 um at 25 Hz for 0.3 s, then slowing over 0.2 s
+    (psi'' up to 1e3 rad/s^2, the paper's motion's at a reversal) to 5 Hz, half the
+    harmonic_min_frequency (the slow stretch about a velocity reversal), for 0.3 s.
+
+    - At 25 Hz the displacement form learns the displacement itself, (alpha, beta) = 20 um (sin,
+      cos) of its phase: to 1.5 um (measured 0.7 um: the continuous model of the sampled,
+      latency-compensated observer in R is a few degrees off at 25 Hz).
+    - Through the slowing, the acceleration form's coefficients stand for the cancellation at the
+      frequency they were learnt at (the observer's share R included) and point the wrong way as
+      the frequency falls: the plate's error is under half of its (measured 0.39 against 2.05 um).
+    - At 5 Hz, where the learning is held, the displacement form goes on cancelling: under a fifth
+      of the acceleration form's error, which leaves the harmonic to the observer (measured
+      0.0067 against 0.068 um: a tenth)."""
+    new = EndpointLoopSettings(harmonics=((0, 2.0e4),))
+    old = dataclasses.replace(new, harmonic_displacement=False)
+    assert new.harmonic_displacement and 5.0 <= 0.5 * new.harmonic_min_frequency
+    _, _, loop, mem = _sweep_run(model, new, t_end=0.3)
+    coef = mem[loop._lay["harmonic"]].reshape(3, 1, 2)[0, 0]
+    # The loop's psi is c phi_0 (its encoder angle, from home phi0[0]) where the disturbance's is 0.
+    lag = 0.7 - 2.0e4 * model.phi0[0]
+    np.testing.assert_allclose(coef, 20e-6 * np.array([math.sin(lag), math.cos(lag)]), rtol=0, atol=1.5e-6)
+    t, e_new, _, _ = _sweep_run(model, new, t_ramp=0.2, t_end=0.8)
+    _, e_old, _, _ = _sweep_run(model, old, t_ramp=0.2, t_end=0.8)
+    ramp, slow = (t >= 0.3) & (t < 0.5), t >= 0.55
+    assert np.abs(e_new[ramp]).max() < 0.5 * np.abs(e_old[ramp]).max()
+    peak_new, peak_old = np.abs(e_new[slow]).max(), np.abs(e_old[slow]).max()
+    assert peak_old > 1e-8  # the observer alone leaves a measurable 5 Hz error
+    assert peak_new < 0.2 * peak_old

@@ -166,10 +166,28 @@ class EndpointLoopSettings:
     their rates add, and tau = 20 ms with f_min = 5 Hz drove the paper's mechanism unstable
     (docs/micro_stage.md section 5); 30-100 ms gave the same plate error to 3 %."""
     harmonic_min_frequency: float = 10.0
-    """f_min [Hz]: a harmonic is cancelled only above f_min (faded in linearly from f_min to
-    2 f_min, its learning held below): slower than that the observer's disturbance estimate
-    already cancels it (the 40 Hz loop leaves a 15 Hz disturbance at a twelfth), and the
-    learning would not be slower than the harmonic."""
+    """f_min [Hz]: a harmonic is learnt only above f_min (its learning rate faded in linearly from
+    f_min to 2 f_min, held below): slower than that the observer's disturbance estimate already
+    cancels it (the 40 Hz loop leaves a 15 Hz disturbance at a twelfth), and the learning would
+    not be slower than the harmonic. Below f_min the cancellation itself goes on with the
+    coefficients frozen (``harmonic_displacement``), or fades out with the learning (False)."""
+    harmonic_displacement: bool = True
+    """True: each harmonic's learnt coefficients (alpha, beta) are a displacement at the plate,
+    y = alpha cos psi + beta sin psi, what a gear's transmission error is below the gears'
+    torsional mode, and the loop adds the task acceleration that cancels it,
+    a_h = -y'' = psi'^2 (alpha cos psi + beta sin psi) + psi'' (alpha sin psi - beta cos psi),
+    with psi' from the encoder's rate and psi'' from its low-passed difference
+    (``harmonic_acceleration_time``). The cancellation follows the harmonic's speed by itself (as
+    psi'^2: the learning tracks only what the torsional mode changes of the plate's amplitude,
+    not the speed's square), and it is applied at every speed, through the velocity reversals,
+    with the learning held below f_min (the learnt displacement kept, frozen). False: (alpha,
+    beta) are the acceleration itself, a_h = alpha cos psi + beta sin psi, faded out below
+    2 f_min with the learning (the loop before: docs/micro_stage.md section 7 compares them)."""
+    harmonic_acceleration_time: float = 0.01
+    """[s] The time constant of each of the two first-order low-passes (in cascade) on the
+    encoder rate's difference that gives psi'' (``harmonic_displacement``): the motion's
+    acceleration passes (a 0.5-1 Hz motion, lagged 2 x 10 ms), the motor side's ringing at the
+    gears' ~20 Hz mode is cut 17x."""
     enabled: bool = True
     """False: no end-point correction (the loop passes the law's torque through, with the
     micro lock if asked): the laws alone, on the same wiring."""
@@ -180,7 +198,8 @@ class EndpointLoopSettings:
         if self.track not in ("plate", "virtual"):
             raise ValueError(f"endpoint_loop.track must be 'plate' or 'virtual', got {self.track!r}")
         for name in ("period", "bandwidth", "damping", "observer_ratio", "model_period", "barrier_bandwidth",
-                     "lock_bandwidth", "offset_filter_time", "harmonic_time", "harmonic_min_frequency"):
+                     "lock_bandwidth", "offset_filter_time", "harmonic_time", "harmonic_min_frequency",
+                     "harmonic_acceleration_time"):
             _positive(f"endpoint_loop.{name}", getattr(self, name))
         cf = self.command_filter
         if isinstance(cf, bool) or not (isinstance(cf, (int, float)) and math.isfinite(cf) and cf >= 0):
@@ -214,7 +233,7 @@ class EndpointLoopSettings:
             if not ok:
                 raise ValueError(f"endpoint_loop.harmonics: each entry must be (a joint index >= 0, a positive "
                                  f"finite phase rate [rad per rad]), got {pair!r}")
-        for name in ("lock_micro", "lock_servo", "enabled"):
+        for name in ("lock_micro", "lock_servo", "enabled", "harmonic_displacement"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"endpoint_loop.{name} must be true or false, got {getattr(self, name)!r}")
 
@@ -402,9 +421,12 @@ class EndpointLoop(LeafSystem):
         self._kin = PoseKinematics(model)
         w = settings.omega
         self._kp, self._kd = w * w, 2.0 * settings.damping * w
+        self._wo = settings.observer_ratio * w
         self._alpha = 1.0 - math.exp(-h / settings.offset_filter_time)
         # The command low-pass: each section y += beta (input - y), beta = 1 - exp(-omega_f h).
         self._beta = 1.0 - math.exp(-2.0 * math.pi * settings.command_filter * h) if settings.command_filter else 0.0
+        # psi'' (harmonic_displacement): each of the two sections y += gamma (input - y).
+        self._gamma = 1.0 - math.exp(-h / settings.harmonic_acceleration_time)
         D = self._D
         # Memory layout.
         lay = {}
@@ -414,7 +436,8 @@ class EndpointLoop(LeafSystem):
             ("G_ref", m * n), ("W", m * m), ("inertia_diag", n), ("offset", m), ("count", 1),
             ("u_d", m), ("window_sum", n), ("window_mean", n), ("a_filter", 2 * m),
             ("harmonic", 2 * m * len(settings.harmonics)), ("harmonic_hold", 1),
-            ("learnt", 2 * m * len(settings.harmonics)), ("ok", 1), ("correction", n), ("ff", n),
+            ("learnt", 2 * m * len(settings.harmonics)), ("harmonic_rate", 3 * len(settings.harmonics)),
+            ("ok", 1), ("correction", n), ("ff", n),
             ("law_seen", n),
         ):
             lay[name] = slice(at, at + size)
@@ -628,7 +651,7 @@ class EndpointLoop(LeafSystem):
                 mem[lay["a_filter"]] = af.ravel()
                 a_cmd = af[1].copy()
             if len(self._harm_rate):
-                a_h, learnt = self._cancel_harmonics(meas, e_hat, mem)
+                a_h, learnt = self._cancel_harmonics(meas, e_hat, mem, first=count == 0)
                 a_cmd = a_cmd + a_h
                 mem[lay["learnt"]] = learnt  # kept or not when this interval closes
             correction[self._driven] = W @ a_cmd
@@ -673,9 +696,11 @@ class EndpointLoop(LeafSystem):
         )
         return applied[self._actuator_phi], diag, mem
 
-    def _cancel_harmonics(self, meas, e_hat, mem) -> tuple[np.ndarray, np.ndarray]:
+    def _cancel_harmonics(self, meas, e_hat, mem, first: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Step 4b: the task acceleration that cancels the known harmonics, and the coefficients
-        after one step of their learning (:meth:`compute` keeps them or not)."""
+        after one step of their learning (:meth:`compute` keeps them or not). With
+        ``harmonic_displacement`` it also updates psi'' (in ``mem``; ``first``: the first sample,
+        whose rate starts the difference)."""
         s = self.settings
         m = self._m
         psi = self._harm_rate * meas.phi[self._harm_joint]
@@ -690,12 +715,50 @@ class EndpointLoop(LeafSystem):
         phase = -np.sign(rate) * np.arctan2(im, re)
         coef = mem[self._lay["harmonic"]].reshape(m, len(w), 2).copy()
         c, sn = np.cos(psi), np.sin(psi)
-        out = (gate * (coef[:, :, 0] * c + coef[:, :, 1] * sn)).sum(axis=1)
-        # Gradient of e^2 / 2 on each coefficient, scaled so that each converges as exp(-t / tau).
-        k = gate * 2.0 * mag * self._h / s.harmonic_time
+        if s.harmonic_displacement:
+            # psi'': the encoder rate's difference through two first-order sections (the last
+            # rate and the filter's states in the memory; compute stores them every sample).
+            hr = mem[self._lay["harmonic_rate"]].reshape(3, len(w))  # rows: last rate, section 1, 2
+            prev = rate if first else hr[0]
+            hr[1] += self._gamma * ((rate - prev) / self._h - hr[1])
+            hr[2] += self._gamma * (hr[1] - hr[2])
+            hr[0] = rate
+            mem[self._lay["harmonic_rate"]] = hr.ravel()
+            P, A = self._displacement_response(rate, hr[2])
+            # The coefficients as a phasor C = alpha - j beta of y = Re(C e^{j psi}); the loop adds
+            # Re(A C e^{j psi}), A = R (psi'^2 - j psi''): -y'' less what the observer takes out.
+            q = A[None, :] * (coef[:, :, 0] - 1j * coef[:, :, 1])
+            out = (q.real * c - q.imag * sn).sum(axis=1)
+            # The same gradient step as below, through e's response F = P A to C.
+            F = P * A
+            phase = np.angle(F)
+            k = gate * 2.0 * self._h / (s.harmonic_time * np.maximum(np.abs(F), 1e-300))
+        else:
+            out = (gate * (coef[:, :, 0] * c + coef[:, :, 1] * sn)).sum(axis=1)
+            # Gradient of e^2 / 2 on each coefficient, scaled so that each converges as exp(-t / tau).
+            k = gate * 2.0 * mag * self._h / s.harmonic_time
         coef[:, :, 0] -= np.outer(e_hat, k * np.cos(psi + phase))
         coef[:, :, 1] -= np.outer(e_hat, k * np.sin(psi + phase))
         return out, coef.ravel()
+
+    def _displacement_response(self, rate, accel) -> tuple[np.ndarray, np.ndarray]:
+        """(P, A = R (psi'^2 - j psi'')) per harmonic (``harmonic_displacement``): A C is the
+        cancellation's phasor for a harmonic's learnt displacement phasor C, P A the plate error's
+        phasor per unit of C (the learning's gradient). psi'^2 - j psi'' takes the
+        displacement to the acceleration -y''; the observer, told the cancellation, already removes
+        all but R of the disturbance (it acts on d, not on a known input), so the cancellation that
+        leaves no error is R times the disturbance, R = N / Delta at s = j psi' (signed: R(-j w) is
+        R(j w)'s conjugate, which is why coefficients taken as the cancellation itself point the
+        wrong way after a velocity reversal) with, on the continuous per-axis model of step 3
+        (observer poles at -omega_o: l = (3 omega_o, 3 omega_o^2, omega_o^3)),
+        N = s (s^2 + (l1 + kd) s + l2 + kd l1 + kp), Delta = (s + omega_o)^3;
+        P = 1 / (kp - psi'^2 + j kd psi') the closed loop's response to a known acceleration."""
+        wo, kp, kd = self._wo, self._kp, self._kd
+        sj = 1j * np.asarray(rate, dtype=float)
+        l1, l2 = 3.0 * wo, 3.0 * wo * wo
+        R = sj * (sj * sj + (l1 + kd) * sj + l2 + kd * l1 + kp) / (sj + wo) ** 3
+        P = 1.0 / (kp + kd * sj + sj * sj)
+        return P, R * (np.square(rate) - 1j * np.asarray(accel, dtype=float))
 
     def _feedforward(self, context):
         return self.feedforward_input.Eval(context) if self.feedforward_input.HasValue(context) else None
