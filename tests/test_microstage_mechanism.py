@@ -64,7 +64,7 @@ def test_each_mechanism_runs_b_with_its_own_loops():
     )
 
     assert study_loops("parallel") == StudyLoops(CENTERING_BANDWIDTH, MICRO_BANDWIDTH, MICRO_OBSERVER_RATIO)
-    assert (CENTERING_BANDWIDTH, MICRO_BANDWIDTH, MICRO_OBSERVER_RATIO) == (1.0, 50.0, 3.0)
+    assert (CENTERING_BANDWIDTH, MICRO_BANDWIDTH, MICRO_OBSERVER_RATIO) == (1.0, 50.0, 4.0)
     industrial = study_loops("industrial")
     assert industrial == StudyLoops(centering_bandwidth=3.0, micro_bandwidth=60.0, micro_observer_ratio=5.0)
     for mechanism, loops in (("parallel", study_loops("parallel")), ("industrial", industrial)):

@@ -322,8 +322,12 @@ gives the plate error of 60 Hz (within 2 %) on 15 % less peak micro torque (6.1 
 of 8); docs/micro_stage.md section 5."""
 SHORT_DURATION = 0.25
 """The notebook's and the tests' short run [s] (just past the 0.2 s the targets start at)."""
-MICRO_OBSERVER_RATIO = EndpointLoopSettings().observer_ratio
-"""The micro loop's observer pole over its bandwidth in (b) (the loop's default, 3)."""
+MICRO_OBSERVER_RATIO = 4.0
+"""The micro loop's observer pole over its bandwidth in (b): 4 (200 Hz at 50 Hz; the loop's
+default is 3). At 3 the pair missed 2 um on plants it was not tuned to (a 1 arcmin p-p
+transmission error twice per wave-generator turn: 2.28 / 2.48 um on the paper's / a 0.12 m,
+0.6 Hz motion; friction doubled on the second motion: 2.14 um at its velocity reversal); at 4:
+docs/micro_stage.md section 7 (studies/robustness.py)."""
 
 
 @dataclass(frozen=True)

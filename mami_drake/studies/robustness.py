@@ -90,15 +90,19 @@ def plant_variant(name: str, actuation, sensor: EndpointSensorSettings):
 
 
 def variant_cases(*, mechanism: str = "parallel", motion: str = "paper", payload_error: float = 0.2,
-                  duration: float = 2.0, variants=VARIANTS):
+                  duration: float = 2.0, variants=VARIANTS, micro_loop: dict | None = None):
     """(name, scenario, stage, case) per variant: the study's (b) at ``payload_error`` on
     ``mechanism`` with ``motion`` (a key of :data:`MOTIONS`), its plant changed as the variant says
-    and its controller (compensation, loops) the nominal one."""
+    and its controller (compensation, loops) the nominal one; ``micro_loop``: fields of the micro
+    loop's EndpointLoopSettings changed (e.g. ``{"harmonic_displacement": False}``, the loop
+    before), the same for every variant."""
     if motion not in MOTIONS:
         raise ValueError(f"unknown motion {motion!r}; the known ones: {', '.join(MOTIONS)}")
     (case,) = [c for c in study_cases(duration=duration, payload_errors=(payload_error,), paper_laws=False,
                                       mechanism=mechanism) if c.name.startswith("macro_micro")]
     case = dataclasses.replace(case, scenario=case.scenario.replace(motion=dict(MOTIONS[motion])))
+    if micro_loop:
+        case = dataclasses.replace(case, loop=dataclasses.replace(case.loop, **micro_loop))
     scenario, stage = case_stage(case)
     out = []
     for v in variants:
@@ -127,7 +131,7 @@ def run_variant(scenario, stage, case, *, keep_log: bool = False):
 
 
 def run_variants(out_dir, *, mechanisms=("parallel", "industrial"), motions=tuple(MOTIONS), payload_errors=(0.2,),
-                 duration: float = 2.0, variants=VARIANTS, progress=None) -> dict:
+                 duration: float = 2.0, variants=VARIANTS, micro_loop: dict | None = None, progress=None) -> dict:
     """Runs every (mechanism, motion, payload error, variant); writes DIR/robustness.md and .json."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -136,7 +140,8 @@ def run_variants(out_dir, *, mechanisms=("parallel", "industrial"), motions=tupl
         for motion in motions:
             for pe in payload_errors:
                 for v, s, stage, case in variant_cases(mechanism=mech, motion=motion, payload_error=pe,
-                                                       duration=duration, variants=variants):
+                                                       duration=duration, variants=variants,
+                                                       micro_loop=micro_loop):
                     key = f"{mech}/{motion}/{pe:+.0%}/{v}"
                     if progress is not None:
                         print(f"robustness: {key} ...", file=progress, flush=True)
@@ -182,6 +187,8 @@ def main(argv=None) -> int:
     p.add_argument("--payload-errors", default="0.2")
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--duration", type=float, default=2.0)
+    p.add_argument("--micro-loop", default=None, metavar="JSON",
+                   help='micro-loop settings changed, e.g. \'{"harmonic_displacement": false}\' (the loop before)')
     a = p.parse_args(argv)
     if a.short:
         mechs, motions, pes = ("parallel",), ("paper",), (0.2,)
@@ -190,7 +197,8 @@ def main(argv=None) -> int:
         motions = tuple(a.motions.split(","))
         pes = tuple(float(v) for v in a.payload_errors.split(","))
     rows = run_variants(a.out, mechanisms=mechs, motions=motions, payload_errors=pes, duration=a.duration,
-                        variants=tuple(a.variants.split(",")), progress=sys.stderr)
+                        variants=tuple(a.variants.split(",")),
+                        micro_loop=None if a.micro_loop is None else json.loads(a.micro_loop), progress=sys.stderr)
     print(format_table(rows))
     return 0
 
