@@ -67,6 +67,18 @@ Per sample t_k (period h, from :class:`EndpointLoopSettings`):
    cancellation removes it where it is, without raising the loop's noise bandwidth. The
    learning holds while the reading is invalid or the torques clip, and for tau after (the
    learnt cancellation goes on, frozen).
+   With ``harmonic_displacement`` (the default) the coefficients are the harmonic's displacement
+   at the plate, not the acceleration that cancels it: the loop adds R (psi'^2 - j psi'') times
+   them (phasors), psi'^2 - j psi'' the displacement's acceleration from the encoder's rate
+   and its low-passed difference, R = N / Delta the share of a disturbance the observer leaves
+   (it is told the cancellation, so the cancellation need only take out that share; R of the
+   signed frequency, so it turns with the direction of rotation), and the learning steps through
+   P R (psi'^2 - j psi''). The coefficients then stand for the same thing at every speed and
+   in either direction (below the gears' torsional mode, where a transmission error is a
+   displacement), and the cancellation is applied at every speed, through the velocity
+   reversals, with the learning held below f_min. As the acceleration (False) they stand for
+   R(j w) w^2 at the frequency they were learnt at, fade out below 2 f_min, and come back
+   after a reversal turned by twice R's phase (about 1.1 rad at 25 Hz on the 40 Hz loop).
 5. Stroke awareness (``joints="micro"``): each micro joint has a usable stroke, the
    fraction ``stroke_fraction`` of its range about nominal. Beyond it a stiff barrier
    torque (omega_b, critically damped, on the joint's own inertia) holds the joint, the loop's

@@ -160,18 +160,22 @@ def run_variants(out_dir, *, mechanisms=("parallel", "industrial"), motions=tupl
 
 
 def format_table(rows: dict) -> str:
+    """The rows (of :func:`run_variants`, or its robustness.json) as a markdown table."""
     lines = ["| mechanism | motion | payload | plant variant | peak ‖e_xy‖ after 0.2 s [um] | at t [s] | "
-             "RMS after 0.2 s [um] | <= 2 um | wall [s] |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "RMS after 0.2 s [um] | <= 2 um | peak micro torque [N m] | torques clipped [ms] | wall [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows.values():
         head = f"| {r['mechanism']} | {r['motion']} | {r['payload_error']:+.0%} | {r['variant']} |"
         if r.get("refused"):
-            lines.append(f"{head} refused: {r['refused'].replace('|', '/')} | | | no | {r['wall_time_s']:.0f} |")
+            lines.append(f"{head} refused: {r['refused'].replace('|', '/')} | | | no | | | {r['wall_time_s']:.0f} |")
             continue
         peak = r["peak_position_error_after_settle"]
+        torque = r.get("peak_micro_torque")
+        clipped = r.get("time_saturated_s")
         lines.append(f"{head} {1e6 * peak:.3g} | {r['time_of_peak_after_settle']:.3g} | "
                      f"{1e6 * r['rms_position_error_after_settle']:.3g} | {'yes' if peak <= TARGET else 'NO'} | "
-                     f"{r['wall_time_s']:.0f} |")
+                     f"{'-' if torque is None else f'{torque:.3g}'} | "
+                     f"{'-' if clipped is None else f'{1e3 * clipped:.3g}'} | {r['wall_time_s']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
