@@ -57,6 +57,8 @@ MOTIONS = {"paper": {}, "A0.12_f0.6": {"amplitude": 0.12, "frequency": 0.6}}
 """The motions: the paper's (0.15 m at 0.5 Hz over 2 s) and a second one (0.12 m at 0.6 Hz)."""
 
 VARIANTS = ("nominal", "te1", "te2", "stiff+30%", "stiff-30%", "friction_x2", "noise_theta_10urad")
+"""The table's variants; also known: ``te1_90`` / ``te2_90``, the same errors a quarter turn of
+phase later on every joint (the phase is unknown: a second draw)."""
 
 
 def _with_te(actuation, per_motor_turn: float, amplitude: float = TE_AMPLITUDE, phases=TE_PHASES):
@@ -78,8 +80,9 @@ def plant_variant(name: str, actuation, sensor: EndpointSensorSettings):
     """(the plant's actuation, the sensor) of variant ``name`` from the nominal ones."""
     if name == "nominal":
         return actuation, sensor
-    if name in ("te1", "te2"):
-        return _with_te(actuation, 1.0 if name == "te1" else 2.0), sensor
+    if name in ("te1", "te2", "te1_90", "te2_90"):
+        phases = TE_PHASES if len(name) == 3 else tuple(p + 0.5 * math.pi for p in TE_PHASES)
+        return _with_te(actuation, 1.0 if name.startswith("te1") else 2.0, phases=phases), sensor
     if name in ("stiff+30%", "stiff-30%"):
         return scaled_actuation(actuation, stiffness=1.3 if name == "stiff+30%" else 0.7), sensor
     if name == "friction_x2":
