@@ -356,9 +356,9 @@ def test_the_learnt_displacement_goes_on_cancelling_below_f_min(model):
     - At 5 Hz, where the learning is held, the displacement form goes on cancelling: under a fifth
       of the acceleration form's error, which leaves the harmonic to the observer (measured
       0.0067 against 0.068 um: a tenth)."""
-    new = EndpointLoopSettings(harmonics=((0, 2.0e4),))
+    new = EndpointLoopSettings(harmonics=((0, 2.0e4),), harmonic_displacement=True)
     old = dataclasses.replace(new, harmonic_displacement=False)
-    assert new.harmonic_displacement and 5.0 <= 0.5 * new.harmonic_min_frequency
+    assert not EndpointLoopSettings().harmonic_displacement and 5.0 <= 0.5 * new.harmonic_min_frequency
     _, _, loop, mem = _sweep_run(model, new, t_end=0.3)
     coef = mem[loop._lay["harmonic"]].reshape(3, 1, 2)[0, 0]
     # The loop's psi is c phi_0 (its encoder angle, from home phi0[0]) where the disturbance's is 0.

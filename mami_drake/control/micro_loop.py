@@ -67,7 +67,7 @@ Per sample t_k (period h, from :class:`EndpointLoopSettings`):
    cancellation removes it where it is, without raising the loop's noise bandwidth. The
    learning holds while the reading is invalid or the torques clip, and for tau after (the
    learnt cancellation goes on, frozen).
-   With ``harmonic_displacement`` (the default) the coefficients are the harmonic's displacement
+   With ``harmonic_displacement`` (an option, off by default) the coefficients are the harmonic's displacement
    at the plate, not the acceleration that cancels it: the loop adds R (psi'^2 - j psi'') times
    them (phasors), psi'^2 - j psi'' the displacement's acceleration from the encoder's rate
    and its low-passed difference, R = N / Delta the share of a disturbance the observer leaves
@@ -183,7 +183,7 @@ class EndpointLoopSettings:
     cancels it (the 40 Hz loop leaves a 15 Hz disturbance at a twelfth), and the learning would
     not be slower than the harmonic. Below f_min the cancellation itself goes on with the
     coefficients frozen (``harmonic_displacement``), or fades out with the learning (False)."""
-    harmonic_displacement: bool = True
+    harmonic_displacement: bool = False
     """True: each harmonic's learnt coefficients (alpha, beta) are a displacement at the plate,
     y = alpha cos psi + beta sin psi, what a gear's transmission error is below the gears'
     torsional mode, and the loop adds the task acceleration that cancels it,
@@ -194,7 +194,10 @@ class EndpointLoopSettings:
     not the speed's square), and it is applied at every speed, through the velocity reversals,
     with the learning held below f_min (the learnt displacement kept, frozen). False: (alpha,
     beta) are the acceleration itself, a_h = alpha cos psi + beta sin psi, faded out below
-    2 f_min with the learning (the loop before: docs/micro_stage.md section 7 compares them)."""
+    2 f_min with the learning (the default). Measured (docs/micro_stage.md section 7): True takes
+    the paper's mechanism's (b) from 1.32 to 1.23 um with the observer at 4x, but costs the
+    industrial one 1.35 -> 1.48 um, and on a 1 arcmin transmission error it is no better than
+    False (1.90 / 1.74 against 1.73 / 1.84 um on two motions); so it is off by default."""
     harmonic_acceleration_time: float = 0.01
     """[s] The time constant of each of the two first-order low-passes (in cascade) on the
     encoder rate's difference that gives psi'' (``harmonic_displacement``): the motion's
