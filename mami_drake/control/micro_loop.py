@@ -195,7 +195,7 @@ class EndpointLoopSettings:
     with the learning held below f_min (the learnt displacement kept, frozen). False: (alpha,
     beta) are the acceleration itself, a_h = alpha cos psi + beta sin psi, faded out below
     2 f_min with the learning (the default). Measured (docs/micro_stage.md section 7): True takes
-    the paper's mechanism's (b) from 1.32 to 1.23 um with the observer at 4x, but costs the
+    the paper's mechanism's (b) from 1.31 to 1.23 um with the observer at 4x, but costs the
     industrial one 1.35 -> 1.48 um, and on a 1 arcmin transmission error it is no better than
     False (1.90 / 1.74 against 1.73 / 1.84 um on two motions); so it is off by default."""
     harmonic_acceleration_time: float = 0.01
