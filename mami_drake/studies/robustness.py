@@ -203,9 +203,11 @@ def main(argv=None) -> int:
         mechs = tuple(a.mechanisms.split(","))
         motions = tuple(a.motions.split(","))
         pes = tuple(float(v) for v in a.payload_errors.split(","))
+    micro = None if a.micro_loop is None else json.loads(a.micro_loop)
+    if micro and "harmonics" in micro:  # JSON lists to the settings' tuple of (joint, rad per rad) pairs
+        micro["harmonics"] = tuple((int(j), float(c)) for j, c in micro["harmonics"])
     rows = run_variants(a.out, mechanisms=mechs, motions=motions, payload_errors=pes, duration=a.duration,
-                        variants=tuple(a.variants.split(",")),
-                        micro_loop=None if a.micro_loop is None else json.loads(a.micro_loop), progress=sys.stderr)
+                        variants=tuple(a.variants.split(",")), micro_loop=micro, progress=sys.stderr)
     print(format_table(rows))
     return 0
 
