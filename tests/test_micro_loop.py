@@ -195,6 +195,13 @@ def test_the_shipped_gears_transmission_error_harmonics():
     act = load_actuation(strain_wave_32_path(), load_mechanism("parallel"))
     assert transmission_error_harmonics(act) == ((0, 200.0), (1, 200.0), (2, 200.0))
     assert len(transmission_error_harmonics(act, min_per_motor_turn=0.01)) == 6
+    # Once per wave-generator turn besides (not named by the file): its phase N theta, per joint in order;
+    # a harmonic the file names already is not doubled.
+    assert transmission_error_harmonics(act, per_motor_turn=(1.0,)) == (
+        (0, 200.0), (0, 100.0), (1, 200.0), (1, 100.0), (2, 200.0), (2, 100.0))
+    assert transmission_error_harmonics(act, per_motor_turn=(2.0,)) == transmission_error_harmonics(act)
+    with pytest.raises(ValueError, match="per_motor_turn"):
+        transmission_error_harmonics(act, per_motor_turn=(-1.0,))
 
 
 def _harmonic_run(model, settings, *, samples=3000, amplitude=0.5, frequency=25.0):

@@ -61,7 +61,8 @@ from mami_drake.mechanisms.base import MacroMicroMechanism
 __all__ = ["MacroCompensation", "transmission_error_harmonics"]
 
 
-def transmission_error_harmonics(actuation, *, min_per_motor_turn: float = 1.0) -> tuple[tuple[int, float], ...]:
+def transmission_error_harmonics(actuation, *, min_per_motor_turn: float = 1.0,
+                                 per_motor_turn: tuple[float, ...] = ()) -> tuple[tuple[int, float], ...]:
     """The harmonics of the gears' transmission error that an end-point loop can cancel
     (:class:`~mami_drake.control.micro_loop.EndpointLoopSettings` ``harmonics``): per joint j and
     harmonic h_k of its error (cycles per motor turn, at least ``min_per_motor_turn``: a
@@ -70,15 +71,23 @@ def transmission_error_harmonics(actuation, *, min_per_motor_turn: float = 1.0) 
 
     What the controller takes from the nominal description is the gear's geometry (a strain-wave
     gear errs twice per wave-generator turn), never the amplitudes or phases: those the loop
-    learns at the plate."""
+    learns at the plate. ``per_motor_turn``: harmonics [cycles per motor turn] to cancel on every
+    such joint besides those its description names (e.g. (1.0,): once per wave-generator turn, the
+    wave generator's eccentricity, which a datasheet's accuracy includes but the shipped files do
+    not name; docs/micro_stage.md section 7 measured it: the industrial mechanism's (b) on a
+    1 arcmin once-per-turn error, 2.66 -> 1.72 um). (): the description's alone (the study's)."""
+    extra = tuple(float(h) for h in per_motor_turn)
+    if any(not (h > 0 and np.isfinite(h)) for h in extra):
+        raise ValueError(f"per_motor_turn must be positive harmonics [cycles per motor turn], got {per_motor_turn!r}")
     out = []
     for j, joint in enumerate(actuation.joints):
         te = joint.transmission_error
         if not (te.active and joint.compliance.active):
             continue
         n = float(joint.motor.gear_ratio)
-        out += [(j, float(h) * n) for a, h in zip(te.amplitudes, te.harmonics, strict=True)
-                if a > 0 and h >= min_per_motor_turn]
+        named = [float(h) for a, h in zip(te.amplitudes, te.harmonics, strict=True)
+                 if a > 0 and h >= min_per_motor_turn]
+        out += [(j, h * n) for h in named + [h for h in extra if h not in named]]
     return tuple(out)
 
 
