@@ -15,9 +15,11 @@ transmission-error harmonics that file names) runs unchanged; only the plant cha
 - ``friction_x2``: every friction torque doubled;
 - ``noise_theta_10urad``: the end-point sensor's theta noise 10 urad (x, y 1 um as nominal).
 
-:func:`variant_cases` builds (name, scenario, stage) for a mechanism and a motion;
+:func:`variant_cases` builds (name, scenario, stage, case) for a mechanism and a motion (and,
+with ``micro_loop``, the micro loop's settings changed, e.g. the loop before);
 :func:`run_variants` runs them and writes a markdown table
-(``python -m mami_drake.studies.robustness --out DIR [--short]``).
+(``python -m mami_drake.studies.robustness --out DIR [--short] [--micro-loop JSON]``). The table,
+what it found and what changed for it: docs/micro_stage.md section 7.
 """
 
 from __future__ import annotations
