@@ -656,6 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
     diag.set_defaults(func=_cmd_diagram)
     _add_verification_commands(sub)
     _add_microstage_parser(sub)  # mami-drake microstage (studies/microstage.py)
+    _add_robustness_parser(sub)  # mami-drake robustness (studies/robustness.py)
     from mami_drake.studies.certificate import add_parser as _add_certificate
 
     _add_certificate(sub)  # mami-drake certificate (studies/certificate.py)
@@ -695,6 +696,61 @@ def _add_microstage_parser(sub) -> None:
                    help="run only these of the study's cases (e.g. macro_micro+20%%,macro_alone+20%%)")
     _add_engine_options(p, resume="DIR/microstage.journal")
     p.set_defaults(func=_cmd_microstage)
+
+
+def _add_robustness_parser(sub) -> None:
+    """``mami-drake robustness`` (mami_drake/studies/robustness.py)."""
+    from mami_drake.studies.robustness import MOTIONS, VARIANTS
+
+    p = sub.add_parser("robustness", help="(b) on plants it was not tuned to: transmission error, stiffness, "
+                       "friction, sensor noise, two motions (DIR/robustness.md)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--scenario", default=None, metavar="FILE",
+                   help="the (b) scenario (default: the shipped models/scenarios/<mechanism>_macro_micro.yaml)")
+    p.add_argument("--mechanisms", default="parallel,industrial",
+                   help="the mechanisms whose shipped (b) runs, without --scenario (default parallel,industrial)")
+    p.add_argument("--motions", default=",".join(MOTIONS), help=f"of {', '.join(MOTIONS)}")
+    p.add_argument("--payload-errors", dest="payload_errors", default="0.2", help="comma-separated (default 0.2)")
+    p.add_argument("--variants", default=",".join(VARIANTS), help=f"of {', '.join(VARIANTS)}, te1_90, te2_90")
+    p.add_argument("--duration", type=float, default=2.0, help="simulated time [s] (default 2)")
+    p.add_argument("--short", action="store_true",
+                   help="the paper's mechanism and motion at +20 %% for 0.5 s (a SHORT run; not the table's figures)")
+    _add_engine_options(p, resume="DIR/robustness.journal")
+    p.set_defaults(func=_cmd_robustness)
+
+
+def _cmd_robustness(args) -> int:
+    import math
+
+    from mami_drake.scenario import load_scenario
+    from mami_drake.studies.microstage import SETTLE_TIME, macro_micro_scenario
+    from mami_drake.studies.robustness import format_table, run_variants
+
+    try:
+        errors = tuple(float(v) for v in args.payload_errors.split(","))
+    except ValueError:
+        raise ValueError(f"--payload-errors must be comma-separated numbers, got {args.payload_errors!r}") from None
+    duration = 0.5 if args.short else args.duration
+    if not (math.isfinite(duration) and duration > SETTLE_TIME):
+        raise ValueError(f"--duration must be longer than the {SETTLE_TIME:g} s the targets start at, got {duration:g}")
+    if args.scenario:
+        s = load_scenario(args.scenario)
+        bases = {s.mechanism if "/" not in s.mechanism else Path(s.mechanism).stem: s}
+    else:
+        names = ("parallel",) if args.short else tuple(m for m in args.mechanisms.split(",") if m)
+        bases = {m: macro_micro_scenario(m) for m in names}
+    motions = ("paper",) if args.short else tuple(m for m in args.motions.split(",") if m)
+    errors = (0.2,) if args.short else errors
+    _writable_place(args.out, what="--out", directory=True)
+    rows = run_variants(args.out, bases=bases, motions=motions, payload_errors=errors, duration=duration,
+                        variants=tuple(v for v in args.variants.split(",") if v), processes=args.processes,
+                        scheduler=args.scheduler, resume=args.resume, progress=sys.stderr.isatty())
+    missed = sum(1 for r in rows.values() if r.get("refused") or r["peak_position_error_after_settle"] > 2e-6)
+    short = ", SHORT runs" if duration < 2.0 else ""
+    print(format_table(rows), end="")
+    print(f"robustness: {len(rows)} runs ({duration:g} s{short}), {missed} over 2 um or refused; "
+          f"wrote {Path(args.out) / 'robustness.md'}")
+    return 0
 
 
 def _cmd_microstage(args) -> int:
@@ -860,7 +916,7 @@ def _run(argv: list[str] | None, state: dict) -> int:
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     state["args"] = args
     if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults) or (
-        args.command in ("microstage", "certificate")
+        args.command in ("microstage", "certificate", "robustness")
     ):
         from mami_drake.warmup import warm_up
 
@@ -941,7 +997,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 _JOURNALS = {_cmd_montecarlo: "montecarlo.jsonl", _cmd_tradeoff: "tradeoff.jsonl", _cmd_faults: "faults.jsonl",
-             _cmd_microstage: "microstage.journal"}
+             _cmd_microstage: "microstage.journal", _cmd_robustness: "robustness.journal"}
 """The journal each study writes in its --out directory (what --resume reads)."""
 
 

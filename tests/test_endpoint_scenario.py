@@ -35,7 +35,7 @@ def test_the_loop_configs_defaults_are_the_loop_settings_defaults():
     come from the nominal actuation file, and enabled/correction/cancellation) and defaults."""
     config = {f.name: getattr(EndpointLoopConfig(), f.name) for f in dataclasses.fields(EndpointLoopConfig)}
     settings = {f.name: getattr(EndpointLoopSettings(), f.name) for f in dataclasses.fields(EndpointLoopSettings)}
-    own = {"enabled", "correction", "transmission_error_cancellation"}
+    own = {"enabled", "correction", "transmission_error_cancellation", "extra_harmonics"}
     assert set(config) - own == set(settings) - {"harmonics", "enabled"}
     for name in set(settings) - {"harmonics", "enabled"}:
         assert config[name] == settings[name], name

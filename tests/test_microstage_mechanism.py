@@ -31,11 +31,11 @@ def test_the_industrial_macro_alone_has_its_stage_welded_at_nominal():
 def test_each_mechanism_runs_b_with_its_own_loops():
     """(b), (d) and the fault rows take the loops of the mechanism's shipped (b) scenario (the
     industrial one: centring at 3 Hz, the micro loop at 60 Hz with its observer at 5x; the paper's
-    mechanism: 1 Hz, 50 Hz, 3x); a bandwidth given to the study (the CLI's --centering-bandwidth)
+    mechanism: 1 Hz, 50 Hz, 4x); a bandwidth given to the study (the CLI's --centering-bandwidth)
     overrides the scenario's; a description without a shipped scenario runs the paper mechanism's."""
     from mami_drake.studies.microstage import fault_cases, sap_cases, shipped_scenario_path
 
-    for mechanism, loops in (("parallel", (1.0, 50.0, 3.0)), ("industrial", (3.0, 60.0, 5.0))):
+    for mechanism, loops in (("parallel", (1.0, 50.0, 4.0)), ("industrial", (3.0, 60.0, 5.0))):
         cases = [c for c in study_cases(duration=0.3, payload_errors=(0.2, -0.2), mechanism=mechanism)
                  if c.name.startswith("macro_micro")]
         cases += sap_cases(duration=0.3, payload_errors=(0.2,), mechanism=mechanism)

@@ -116,6 +116,15 @@ class EndpointLoopConfig:
     """tau [s] of each harmonic's learnt amplitude."""
     harmonic_min_frequency: float = 10.0
     """f_min [Hz]: a harmonic is cancelled only above it (faded in from f_min to 2 f_min)."""
+    harmonic_displacement: bool = False
+    """Learn each harmonic as a displacement at the plate and keep cancelling it through a
+    velocity reversal (an option: docs/micro_stage.md section 7)."""
+    harmonic_acceleration_time: float = 0.01
+    """[s] of the low-pass on the encoder's rate difference (the displacement form's psi'')."""
+    extra_harmonics: list[float] = field(default_factory=list)
+    """Harmonics [cycles per motor turn] cancelled on every compliant macro gear besides those the
+    nominal file names, e.g. [1.0]: once per wave-generator turn (its eccentricity, inside a
+    datasheet's accuracy figure but not in the shipped files); []: none."""
     correction: bool = True
     """False: the loop adds no correction (the law's torque passes through, with the micro lock)."""
 
@@ -124,7 +133,7 @@ class EndpointLoopConfig:
         from mami_drake.control.micro_loop import EndpointLoopSettings
 
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                  if f.name not in ("enabled", "correction", "transmission_error_cancellation")}
+                  if f.name not in ("enabled", "correction", "transmission_error_cancellation", "extra_harmonics")}
         return EndpointLoopSettings(**values, enabled=self.correction,
                                     harmonics=tuple(harmonics) if self.transmission_error_cancellation else ())
 
@@ -194,7 +203,11 @@ class EndpointConfig:
                                  "that coarse measures nothing")
         for name in ("loop", "centering"):
             loop = getattr(self, name)
-            for flag in ("enabled", "correction", "transmission_error_cancellation"):
+            for h in loop.extra_harmonics:
+                if isinstance(h, bool) or not (isinstance(h, int | float) and 0 < h <= 100):
+                    raise ValueError(f"endpoint.{name}.extra_harmonics must be cycles per motor turn in (0, 100], "
+                                     f"got {h!r}")
+            for flag in ("enabled", "correction", "transmission_error_cancellation", "harmonic_displacement"):
                 _check_bool(f"endpoint.{name}.{flag}", getattr(loop, flag))
             _check_poles(f"endpoint.{name}", loop)
             _named(f"endpoint.{name}", "endpoint_loop", loop.settings)

@@ -98,11 +98,14 @@ def stage_from_scenario(scenario, model) -> EndpointStage | None:
     if not e.sensor.enabled:
         return None
     nominal = nominal_actuation(scenario, model)
-    harmonics = ()
-    if nominal is not None:
+
+    def harmonics(loop):
+        if nominal is None:
+            return ()
         from mami_drake.control.macro_compensation import transmission_error_harmonics
 
-        harmonics = transmission_error_harmonics(nominal)
+        return transmission_error_harmonics(nominal, per_motor_turn=tuple(float(h) for h in loop.extra_harmonics))
+
     compensation = None
     if e.compensation.enabled:
         from mami_drake.plants.transmission import deviated_actuation
@@ -113,8 +116,8 @@ def stage_from_scenario(scenario, model) -> EndpointStage | None:
         compensation = deviated_actuation(nominal, stiffness=e.compensation.stiffness_scale)
     return EndpointStage(
         sensor=e.sensor.settings(),
-        loop=e.loop.settings(harmonics) if e.loop.enabled else None,
-        centering=e.centering.settings(harmonics) if e.centering.enabled else None,
+        loop=e.loop.settings(harmonics(e.loop)) if e.loop.enabled else None,
+        centering=e.centering.settings(harmonics(e.centering)) if e.centering.enabled else None,
         compensation=compensation,
         locked_group=scenario.plant.welded,
     )

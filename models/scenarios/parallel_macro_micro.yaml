@@ -10,8 +10,8 @@
 #   stiffness predicts, with the nominal friction and rotor feed-forward (compensation);
 # - a 1 Hz macro loop on the virtual end effector that keeps the micro joints near nominal
 #   (centering), well below the gears' ~20 Hz torsional mode;
-# - the 50 Hz micro loop at 10 kHz on the end-point sensor (loop), cancelling the gears'
-#   transmission error at twice per wave-generator turn (amplitude and phase learnt).
+# - the 50 Hz micro loop at 10 kHz on the end-point sensor (loop), its observer at 4x, cancelling
+#   the gears' transmission error at twice per wave-generator turn (amplitude and phase learnt).
 # The figure: metrics.json's endpoint.peak_position_error_after_settle (||e_xy|| after 0.2 s).
 mechanism: parallel
 plant:
@@ -41,4 +41,8 @@ endpoint:
     enabled: true
     joints: micro
     bandwidth: 50.0
-    observer_ratio: 3.0
+    # The observer at 4x the bandwidth (200 Hz; the loop's default is 3): at 3 the pair missed
+    # 2 um on plants it was not tuned to (a 1 arcmin p-p transmission error twice per
+    # wave-generator turn: 2.28 / 2.48 um on the paper's / a 0.12 m, 0.6 Hz motion; friction
+    # doubled on the second motion: 2.14 um); at 4 every row holds (docs/micro_stage.md section 7).
+    observer_ratio: 4.0
