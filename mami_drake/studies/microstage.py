@@ -146,14 +146,23 @@ def macro_alone_scenario(base: Scenario, bandwidth: float = MACRO_BANDWIDTH) -> 
     if bandwidth != 0:
         loop.bandwidth = float(bandwidth)
     centering = dataclasses.asdict(centering_defaults())
-    return base.replace(plant={"welded": "micro"}, endpoint={"loop": dataclasses.asdict(loop), "centering": centering})
+    a = base.replace(plant={"welded": "micro"}, endpoint={"loop": dataclasses.asdict(loop), "centering": centering})
+    return _encoder_regression(a)
+
+
+def _encoder_regression(s: Scenario) -> Scenario:
+    """``s`` with its law's payload estimate regressed on the encoders (the law of (a) and (c) as
+    the paper has it; (b) regresses on the micro loop's end-point reconstruction)."""
+    if not s.control.law.estimates_payload or s.control.law.estimator.regression == "encoders":
+        return s
+    return s.with_law(estimator=dataclasses.replace(s.control.law.estimator, regression="encoders"))
 
 
 def laws_alone_scenario(base: Scenario) -> Scenario:
     """(c) from a macro-micro scenario: the law alone (no compensation, no end-point loop; the
     sensor only measures the plate) on the same plant."""
-    return base.replace(endpoint={"loop": {"enabled": False}, "centering": {"enabled": False},
-                                  "compensation": {"enabled": False}})
+    return _encoder_regression(base.replace(endpoint={"loop": {"enabled": False}, "centering": {"enabled": False},
+                                                      "compensation": {"enabled": False}}))
 
 
 def rigid_scenario(base: Scenario) -> Scenario:

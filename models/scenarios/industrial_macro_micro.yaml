@@ -20,7 +20,11 @@ payload:
 motion:
   duration: 2.0
 control:
-  law: !Adaptive {}
+  # The adaptive law, its payload estimate regressed on the link angles the micro loop rebuilds
+  # from the end-point reading (the encoders miss the gears' deflection: regressed on them the
+  # estimate ends at its bound, 24 kg for a true 36 kg; docs/adaptive.md section 6).
+  law: !Adaptive
+    estimator: {regression: endpoint}
 simulator:
   integration_scheme: runge_kutta5
   accuracy: 1.0e-10
@@ -37,3 +41,7 @@ endpoint:
     joints: micro
     bandwidth: 60.0
     observer_ratio: 5.0
+    # Also cancel a once-per-wave-generator-turn error (the wave generator's eccentricity: inside
+    # the datasheet's accuracy figure, not in the shipped file): on a 1 arcmin p-p one, (b) 2.66 ->
+    # 1.72 um (docs/micro_stage.md section 7).
+    extra_harmonics: [1.0]

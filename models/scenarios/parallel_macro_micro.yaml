@@ -22,7 +22,11 @@ payload:
 motion:
   duration: 2.0
 control:
-  law: !Adaptive {}
+  # The adaptive law, its payload estimate regressed on the link angles the micro loop rebuilds
+  # from the end-point reading (the encoders miss the gears' deflection: regressed on them the
+  # estimate ends at its bound, 24 kg for a true 36 kg; docs/adaptive.md section 6).
+  law: !Adaptive
+    estimator: {regression: endpoint}
 simulator:
   # The realistic plant's integrator: the gears' modes and the transmission error's ripple are
   # smooth, and the fifth-order scheme resolves them in a fifth of RK3's steps at the same
