@@ -10,7 +10,8 @@ from mami_drake.cli import main
 from mami_drake.simulation import Scenario
 from mami_drake.viz.diagram import diagram_dot, draw_diagram
 
-NAMES = ("paper_trajectory", "robust_controller", "plant", "scene_graph", "log_state", "log_desired")
+NAMES = ("robust_controller", "plant", "scene_graph", "log_state", "log_desired")
+"""The planned motion's source sits inside the controller's box (make_controller's Diagram)."""
 needs_dot = pytest.mark.skipif(
     shutil.which("dot") is None, reason="Graphviz 'dot' is not installed (apt-get install graphviz)"
 )

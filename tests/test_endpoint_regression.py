@@ -87,17 +87,20 @@ def compliant_runs():
     """(b) of the micro-stage study (compliant exact plant, the strain-wave actuation file, the
     1 Hz centring and the 50 Hz micro loop on the 1 um sensor) at +10 % payload error for 0.3 s:
     the true 33 kg lies inside the declared [24, 36] kg, so the projection cannot make the estimate
-    right. With "auto" ("endpoint" in this wiring) and with the default, the encoders' regression."""
+    right. With "auto" ("endpoint" in this wiring, the shipped (b)'s) and with the estimator's own
+    default, the encoders' regression."""
     from mami_drake.studies.microstage import run_case, study_cases
 
     (case,) = [c for c in study_cases(duration=0.3, payload_errors=(0.1,), paper_laws=False)
                if c.name.startswith("macro_micro")]
     law = case.scenario.control.law
-    assert law.estimator.regression == "encoders"
+    assert law.estimator.regression == "endpoint"  # the shipped (b)'s
     auto = dataclasses.replace(law, estimator=dataclasses.replace(law.estimator, regression="auto"))
     auto_case = dataclasses.replace(case, scenario=case.scenario.replace(control={"law": auto}))
+    enc = dataclasses.replace(law, estimator=dataclasses.replace(law.estimator, regression="encoders"))
+    enc_case = dataclasses.replace(case, scenario=case.scenario.replace(control={"law": enc}))
     m_true = 1.1 * float(case.scenario.models()[0].payload_mass)
-    return {"auto": run_case(auto_case), "encoders": run_case(case), "m_true": m_true}
+    return {"auto": run_case(auto_case), "encoders": run_case(enc_case), "m_true": m_true}
 
 
 def test_on_the_compliant_plant_the_endpoint_regression_finds_the_payload(compliant_runs):

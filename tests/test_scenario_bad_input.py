@@ -120,7 +120,10 @@ MEANINGFUL = {
     **{(f"endpoint.{loop}.{name}", "1.0e+300"): why for loop in ("loop", "centering") for name, why in (
         ("harmonic_time", "the harmonics never learnt: no cancellation"),
         ("harmonic_min_frequency", "no harmonic fast enough to cancel"),
-        ("offset_filter_time", "the dropout offset frozen at its start"))},
+        ("offset_filter_time", "the dropout offset frozen at its start"),
+        ("harmonic_acceleration_time", "the displacement form's psi'' frozen (the form is off by default)"))},
+    ("endpoint.loop.extra_harmonics", "[]"): "no extra harmonic: the default",
+    ("endpoint.centering.extra_harmonics", "[]"): "no extra harmonic: the default",
     ("control.law.estimator.endpoint_filter", "1.0e+300"): "no low-pass (b = 1): the end-point regression "
                                                            "unfiltered (and unread with the encoders')",
 }
