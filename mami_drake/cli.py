@@ -815,7 +815,8 @@ def _cmd_microstage(args) -> int:
         cases = [known[c] for c in wanted]
     m = base.motion
     short = " (a SHORT run: the paper's motion lasts 2 s)" if duration < DEFAULT_DURATION else ""
-    print(f"microstage: {len(cases)} cases of {base.mechanism} on the {base.plant.kind} plant, {duration:g} s{short}, "
+    plants = "/".join(dict.fromkeys(c.scenario.plant.kind for c in cases))
+    print(f"microstage: {len(cases)} cases of {base.mechanism} on the {plants} plant, {duration:g} s{short}, "
           f"motion A = {m.amplitude:g} m, f = {m.frequency:g} Hz along {tuple(m.path_direction)}", flush=True)
     summary = run_study(args.out, cases=cases, progress=sys.stderr.isatty(), processes=args.processes,
                         scheduler=args.scheduler, resume=args.resume)
