@@ -711,7 +711,8 @@ def _add_robustness_parser(sub) -> None:
                    help="the mechanisms whose shipped (b) runs, without --scenario (default parallel,industrial)")
     p.add_argument("--motions", default=",".join(MOTIONS), help=f"of {', '.join(MOTIONS)}")
     p.add_argument("--payload-errors", dest="payload_errors", default="0.2", help="comma-separated (default 0.2)")
-    p.add_argument("--variants", default=",".join(VARIANTS), help=f"of {', '.join(VARIANTS)}, te1_90, te2_90")
+    known = f"of {', '.join(VARIANTS)}, te1_90, te2_90".replace("%", "%%")  # argparse %-formats help
+    p.add_argument("--variants", default=",".join(VARIANTS), help=known)
     p.add_argument("--duration", type=float, default=2.0, help="simulated time [s] (default 2)")
     p.add_argument("--short", action="store_true",
                    help="the paper's mechanism and motion at +20 %% for 0.5 s (a SHORT run; not the table's figures)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -218,3 +219,23 @@ def test_a_mechanisms_first_simulate_starts_from_its_shipped_scenario_and_runs_w
     assert m["lyapunov_check"]["holds"] and not m["chattering"]["chattering"]
     assert m["time_at_position_limit_s"] == 0.0 and m["time_in_saturation_s"] == 0.0
     assert "warning" not in capsys.readouterr().err
+
+
+def _subcommands():
+    from mami_drake.cli import build_parser
+
+    parser = build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return sorted(action.choices)
+
+
+@pytest.mark.parametrize("command", _subcommands())
+def test_every_subcommand_help_prints(command, capsys):
+    # argparse formats each help string with %: a literal "%" in a help text (e.g. "stiff+30%")
+    # makes --help itself fail with "unsupported format character".
+    from mami_drake.cli import build_parser
+
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args([command, "--help"])
+    assert exc.value.code == 0
+    assert f"usage: mami-drake {command}" in capsys.readouterr().out
