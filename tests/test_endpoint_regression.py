@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mami_drake.control.estimation import EstimatorSettings, PayloadEstimator, estimator_endpoint_slot
+from mami_drake.control.estimation import N_EB, EstimatorSettings, PayloadEstimator, estimator_endpoint_slot
 from mami_drake.control.laws import Adaptive
 from mami_drake.control.sampled import resolve_regression
 from mami_drake.mechanisms import load_mechanism
@@ -66,7 +66,7 @@ def test_exact_samples_give_the_mass_whatever_the_filter_and_an_invalid_sample_l
         # excitation gate (S ~ 4e-3 after 0.3 s at 2 Hz, against 1e-2): the gate is not under test.
         settings = EstimatorSettings(regression="endpoint", endpoint_filter=corner, min_excitation=1e-6)
         est = PayloadEstimator(model=model, period=1e-3, relative_mass_uncertainty=0.2, settings=settings)
-        assert est.endpoint and est.memory_size == 6 + 3 * model.n_phi + 8 * model.n_phi + 1
+        assert est.endpoint and est.memory_size == 6 + 3 * model.n_phi + 8 * model.n_phi + 1 + N_EB
         mem = np.zeros(est.memory_size)
         slot = estimator_endpoint_slot(model.n_phi)
         for x in samples:
@@ -137,3 +137,64 @@ def test_the_endpoint_regression_unwired_is_refused_naming_its_port():
     # Without the end-point loop's torque, "auto" is the encoders' regression and declares no such input.
     auto = Adaptive(estimator=EstimatorSettings(regression="auto"))
     assert SampledMamiController(settings=auto, model=model, period=1e-3).endpoint_regression_input is None
+
+
+@pytest.mark.parametrize("noise", ["reading", "torque"])
+def test_the_batch_radius_measures_how_the_residual_averages_out(noise):
+    """The "endpoint" regression's radius, "batch" against "filter" (EstimatorSettings.radius_noise),
+    on 4 s of the synthetic motion with one kind of noise:
+
+    - "reading": white noise on the reconstructed angles (1 urad), so the acceleration carries it
+      differenced twice, as the end-point reading's noise is: its spectrum vanishes at zero
+      frequency and it averages out of the fit far faster than white noise. "filter" takes it as
+      white before the low-pass and overstates the radius (measured 6x); "batch" sees it;
+    - "torque": white noise on the torque (0.2 N m), white before the low-pass, where "filter"'s
+      model is right: the two radii agree within the batch means' own scatter (20 blocks: the
+      variance to about +-30 %, the radius to +-16 % at one sigma; 0.6-1.4 is over two sigma
+      either side, with the blocks' 6 % bias at 0.2 s).
+
+    Either way the 3-sigma radius covers the estimate's error."""
+    model = load_mechanism("parallel")
+    n = model.n_phi
+    m_true = 1.1 * model.payload_mass
+    count = 4000
+    rng = np.random.default_rng(7)
+    samples = _samples(model, m_true, count)
+    if noise == "reading":
+        w = rng.normal(0.0, 1e-6, (count + 2, n))
+        for k, x in enumerate(samples):
+            x[:n] += (w[k + 2] - 2.0 * w[k + 1] + w[k]) / 1e-6  # the second difference over h = 1 ms
+    else:
+        for x in samples:
+            x[n : 2 * n] += rng.normal(0.0, 0.2, n)
+    home = model.step(np.asarray(model.phi0, dtype=float), np.zeros(n))
+    state = np.concatenate([home.q, np.zeros(model.num_velocities)])
+    radius, error = {}, {}
+    for kind in ("batch", "filter"):
+        settings = EstimatorSettings(regression="endpoint", min_excitation=1e-6, radius_noise=kind)
+        est = PayloadEstimator(model=model, period=1e-3, relative_mass_uncertainty=0.2, settings=settings)
+        mem = np.zeros(est.memory_size)
+        slot = estimator_endpoint_slot(n)
+        for x in samples:
+            mem[slot] = x
+            mem, (m_hat, radius[kind]) = est.sample(mem, state)
+        error[kind] = abs(m_hat - m_true)
+        assert error[kind] <= radius[kind], (kind, error[kind], radius[kind])
+    assert error["batch"] == error["filter"]  # the radius model does not touch the estimate
+    if noise == "reading":
+        assert radius["batch"] < radius["filter"] / 3.0, radius
+    else:
+        assert 0.6 < radius["batch"] / radius["filter"] < 1.4, radius
+
+
+def test_radius_settings_refused():
+    with pytest.raises(ValueError, match="radius_noise"):
+        EstimatorSettings(radius_noise="white")
+    with pytest.raises(ValueError, match="radius_min_blocks"):
+        EstimatorSettings(radius_min_blocks=1)
+    with pytest.raises(ValueError, match="radius_block"):
+        EstimatorSettings(radius_block=0.0)
+    model = load_mechanism("parallel")
+    with pytest.raises(ValueError, match="whole number of control periods"):
+        PayloadEstimator(model=model, period=1e-3, relative_mass_uncertainty=0.2,
+                         settings=EstimatorSettings(regression="endpoint", radius_block=0.0105))

@@ -49,28 +49,35 @@ from mami_drake.mechanisms.base import ClosureError, MacroMicroMechanism
 __all__ = [
     "EstimatorSettings", "PayloadEstimator", "ESTIMATE_SIZE", "change_test", "estimator_constants",
     "estimator_memory_size", "estimator_torque_slot", "estimator_endpoint_slot", "estimator_midpoint",
-    "estimator_update", "REGRESSIONS",
+    "estimator_update", "REGRESSIONS", "RADIUS_NOISE",
 ]
 
 # The estimator's constants (estimator_constants), by name.
 EF_FORGETTING, EF_MIN_EXCITATION, EF_CONFIDENCE, EF_RADIUS_FLOOR, EF_M_LOW, EF_M_HIGH = 0, 1, 2, 3, 4, 5
 EF_DECLARED, EF_PERIOD, EF_CHANGE_C, EF_CHANGE_THRESHOLD, EF_M_NOMINAL = 6, 7, 8, 9, 10
 EF_ENDPOINT, EF_FILTER, EF_CORRELATION = 11, 12, 13
-N_EF = 14
+EF_BLOCK, EF_MIN_BLOCKS = 14, 15
+N_EF = 16
 # Its memory: [seen, phi_prev (n), phidot_prev (n), torque_prev (n), S, R, E, n_eff, change]:
 # the vectors start at 1 + k n (k below), the sums at 1 + 3 n + (their index below). With the
 # "endpoint" regression it goes on (from 6 + 3 n) with the end-point loop's sample (4 n + 1,
 # written by the caller: a, torque, phi, phidot, valid) and the low-pass's two sections
-# (phi_w, y_w each: 4 n).
+# (phi_w, y_w each: 4 n), then the radius's batch means (EB_*: N_EB).
 EM_SEEN = 0
 EM_PHI_PREV, EM_PHIDOT_PREV, EM_TORQUE_PREV = 0, 1, 2
 EM_S, EM_R, EM_E, EM_NEFF, EM_CHANGE = 0, 1, 2, 3, 4
 REGRESSIONS = ("auto", "encoders", "endpoint")
+RADIUS_NOISE = ("batch", "filter")
+# The "endpoint" regression's batch means of the score phi_w . r_w (radius_noise "batch"): the
+# open block's score sum, regressor energy and sample count, then the closed blocks' sum of
+# squared score sums, their regressor energy and their count.
+EB_SCORE, EB_ENERGY, EB_SAMPLES, EB_SQUARES, EB_ENERGY_CLOSED, EB_BLOCKS = 0, 1, 2, 3, 4, 5
+N_EB = 6
 
 
 def estimator_memory_size(n: int, endpoint: bool = False) -> int:
     """Size of the estimator's memory for n_phi = n (``endpoint``: with the "endpoint" regression)."""
-    return 6 + 3 * n + ((4 * n + 1) + 4 * n if endpoint else 0)
+    return 6 + 3 * n + ((4 * n + 1) + 4 * n + N_EB if endpoint else 0)
 
 
 def estimator_endpoint_slot(n: int) -> slice:
@@ -129,9 +136,11 @@ class EstimatorSettings:
     On a compliant macro the encoders' acceleration misses the gears' deflection dynamics, as
     large as the motion's own (2.9 against 2.3 rad/s^2 RMS on the shoulder in the micro-stage
     study's (b)), and the "encoders" regression ends at the declared set's edge (24 kg against the
-    true 36 kg at +20 %); the "endpoint" one ends within 0.02 %. It is not the default: with the
-    right mass the law's gains rise with I*(m_hat) and (b)'s peak plate error after 0.2 s at +20 %
-    goes from 1.51 to 1.60 um (RMS 0.478 to 0.483 um; -20 %: 1.51 to 1.50 um)."""
+    true 36 kg at +20 %); the "endpoint" one ends within 0.02 %. It is not the default, which
+    keeps every run without an end-point loop as it was; the shipped macro-micro scenarios set it.
+    Its radius is ``radius_noise``'s: with "filter" it stayed at the declared 6 kg all run, and the
+    robust term at the declared set cost (b) on plants it was not tuned to (friction doubled:
+    2.18 um against 1.42 with "batch"; docs/adaptive.md section 6)."""
     endpoint_filter: float = 10.0
     """The "endpoint" regression's low-pass corner [Hz]: two first-order sections, each
     y += b (x - y), b = 1 - exp(-2 pi f h), applied to both sides of the weighted regression
@@ -140,14 +149,45 @@ class EstimatorSettings:
     large as the motion's); through the filter it is about sigma_u (2 pi f)^2 (4 mm/s^2 at 10 Hz).
     Unfiltered the fit ends 300 % off; 2-10 Hz end within 0.1 % (offline on the study's logs;
     10 Hz converges first)."""
+    radius_noise: str = "batch"
+    """How the "endpoint" regression's radius counts the residual's correlation:
+
+    - "batch": from the data, by batch means of the score z_k = phi_w,k . r_w,k (the filtered
+      regressor times the fit's residual): the estimate's error is sum z / S, and its variance
+      is the long-run variance of z, estimated as kappa S with kappa = (sum over closed blocks
+      of (sum z)^2) / (sum over them of |phi_w|^2), blocks of ``radius_block``; until
+      ``radius_min_blocks`` blocks have closed, "filter" below. The residual is mostly the
+      reading's noise differenced twice, whose spectrum vanishes at zero frequency: it averages
+      out of the regression far faster than white noise would, and "filter" overstates the
+      radius about tenfold (3 sigma 8-13 kg where the estimate is within 0.8 kg, the
+      micro-stage study's (b) with friction doubled), which keeps the robust term at the
+      declared radius all run;
+    - "filter": the residual taken as white before the low-pass: its variance E / (n_eff n)
+      times the filter's integrated autocorrelation time (64 samples at 10 Hz).
+
+    The radius is a statistical claim either way; every run checks it against the true mass
+    (metrics.json ``estimate_check.interval_holds``)."""
+    radius_block: float = 0.2
+    """The batch means' block [s] ("batch"): long against the low-pass's correlation (its
+    integrated autocorrelation time is 64 samples at 10 Hz), so the blocks' score sums are
+    nearly independent and each holds nearly all of its share of the long-run variance. For a
+    residual white before the filter, a block of 0.2 s holds 88 % of it (the radius 94 %), 0.1 s
+    only 76 %."""
+    radius_min_blocks: int = 3
+    """Closed blocks before the batch-means radius is used ("batch"); "filter"'s until then."""
 
     def __post_init__(self):
         if not isinstance(self.change_detection, bool):
             raise ValueError(f"EstimatorSettings.change_detection must be true or false, got {self.change_detection!r}")
         if self.regression not in REGRESSIONS:
             raise ValueError(f"EstimatorSettings.regression must be one of {REGRESSIONS}, got {self.regression!r}")
+        if self.radius_noise not in RADIUS_NOISE:
+            raise ValueError(f"EstimatorSettings.radius_noise must be one of {RADIUS_NOISE}, got {self.radius_noise!r}")
+        b = self.radius_min_blocks
+        if isinstance(b, bool) or not isinstance(b, int) or b < 2:
+            raise ValueError(f"EstimatorSettings.radius_min_blocks must be a whole number >= 2, got {b!r}")
         for name in ("forgetting_time", "min_excitation", "confidence", "radius_floor", "change_time",
-                     "change_sigmas", "endpoint_filter"):
+                     "change_sigmas", "endpoint_filter", "radius_block"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"EstimatorSettings.{name} must be a positive finite number, got {v!r}")
@@ -182,6 +222,12 @@ def estimator_constants(settings: EstimatorSettings, period: float, n: int, m_no
         b = 1.0 - math.exp(-2.0 * math.pi * settings.endpoint_filter * period)
         EF[EF_ENDPOINT], EF[EF_FILTER] = 1.0, b
         EF[EF_CORRELATION] = filter_correlation_time(b)
+        if settings.radius_noise == "batch":
+            block = settings.radius_block / period
+            if block < 1.0 or abs(block - round(block)) > 1e-9 * block:
+                raise ValueError(f"EstimatorSettings.radius_block {settings.radius_block:g} s must be a whole "
+                                 f"number of control periods ({period:g} s)")
+            EF[EF_BLOCK], EF[EF_MIN_BLOCKS] = float(round(block)), float(settings.radius_min_blocks)
     elif settings.regression != "encoders":
         raise ValueError(f"the estimator's regression {settings.regression!r} must be resolved to 'encoders' or "
                          "'endpoint' where it is wired (SampledMamiController resolves 'auto')")
@@ -296,6 +342,7 @@ def _endpoint_update(EF, mem, a, inertia, bias, I_m, N_m):
     c, threshold = EF[EF_CHANGE_C], EF[EF_CHANGE_THRESHOLD]
     x = 6 + 3 * n  # the loop's sample
     f = x + 4 * n + 1  # the low-pass: section 1 (phi_w, y_w), section 2 (phi_w, y_w)
+    g = f + 4 * n  # the radius's batch means (EB_*)
     if mem[x + 4 * n] > 0.5:
         torque = mem[x + n : x + 2 * n]
         L, ok = cholesky(inertia)
@@ -323,11 +370,27 @@ def _endpoint_update(EF, mem, a, inertia, bias, I_m, N_m):
                     res = y_w - (R / S) * phi_w
                     residual = dot(res, res)
                     change = 0.0
+                    for k in range(N_EB):  # the residual before the change says nothing of the one after
+                        new[g + k] = 0.0
             E = lam * E + residual
+            if EF[EF_BLOCK] > 0.0:
+                # The batch means of the score (radius_noise "batch").
+                new[g + EB_SCORE] += dot(phi_w, res)
+                new[g + EB_ENERGY] += dot(phi_w, phi_w)
+                new[g + EB_SAMPLES] += 1.0
+                if new[g + EB_SAMPLES] >= EF[EF_BLOCK] - 0.5:
+                    new[g + EB_SQUARES] += new[g + EB_SCORE] ** 2
+                    new[g + EB_ENERGY_CLOSED] += new[g + EB_ENERGY]
+                    new[g + EB_BLOCKS] += 1.0
+                    new[g + EB_SCORE], new[g + EB_ENERGY], new[g + EB_SAMPLES] = 0.0, 0.0, 0.0
     m_hat, radius = m_nom, declared
     if S >= EF[EF_MIN_EXCITATION]:
         m_hat = min(max(m_nom + R / S, m_low), m_high)
-        stderr = math.sqrt(E * EF[EF_CORRELATION] / (S * max(n_eff, 1.0) * n))
+        if EF[EF_BLOCK] > 0.0 and new[g + EB_BLOCKS] >= EF[EF_MIN_BLOCKS] - 0.5 and new[g + EB_ENERGY_CLOSED] > 0.0:
+            kappa = new[g + EB_SQUARES] / new[g + EB_ENERGY_CLOSED]  # the score's long-run variance per unit S
+            stderr = math.sqrt(kappa / S)
+        else:
+            stderr = math.sqrt(E * EF[EF_CORRELATION] / (S * max(n_eff, 1.0) * n))
         radius = min(EF[EF_CONFIDENCE] * stderr + EF[EF_RADIUS_FLOOR], declared)
     new[EM_SEEN] = 1.0
     new[o + EM_S], new[o + EM_R], new[o + EM_E], new[o + EM_NEFF], new[o + EM_CHANGE] = S, R, E, n_eff, change
