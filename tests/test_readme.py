@@ -1,4 +1,5 @@
-"""The README is the front page: its commands, its snippet, its pictures and links work."""
+"""The README is the front door and docs/ the rooms: the commands, the snippet, the pictures,
+the links and the tables work, and each page says what it should."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+DOCS = sorted((ROOT / "docs").glob("*.md"))
+PAGES = [ROOT / "README.md", ROOT / "CHANGELOG.md", *DOCS]
 
 
 def _block_after(marker: str) -> str:
@@ -56,59 +59,173 @@ def test_api_snippet_runs_and_prints_a_small_error():
     assert 0 < bound < 0.1
 
 
-def test_every_picture_exists():
-    images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", README)
-    assert len(images) >= 4
-    for rel in images:
-        path = ROOT / rel
-        assert path.is_file(), f"README.md shows {rel}, which does not exist"
+def _section(text: str, heading: str) -> str:
+    """The body of the ``## heading`` section of ``text`` (up to the next ``## ``)."""
+    i = text.index(f"\n## {heading}\n")
+    j = text.find("\n## ", i + 1)
+    return text[i:] if j < 0 else text[i:j]
+
+
+def test_the_readme_is_a_door_of_at_most_300_lines():
+    assert len(README.splitlines()) <= 300
+
+
+def test_quick_start_has_exactly_the_two_commands():
+    blocks = re.findall(r"^```[a-z]*\n(.*?)\n```", _section(README, "Quick start"), flags=re.S | re.M)
+    assert len(blocks) == 2, blocks
+    assert [len(b.splitlines()) for b in blocks] == [1, 1]
+    assert "mami-drake reproduce --out results" in blocks[0] and "pytest" in blocks[1]
+
+
+def _parser():
+    from mami_drake.cli import build_parser
+
+    return build_parser()
+
+
+def _subcommands(parser) -> dict:
+    import argparse
+
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return sub.choices
+
+
+def test_every_command_in_the_table_parses_and_every_command_is_in_the_table():
+    import shlex
+
+    table = _section(README, "Commands")
+    commands = re.findall(r"^\| `(mami-drake [^`]+)` \|", table, flags=re.M)
+    assert len(commands) >= 10
+    parser = _parser()
+    for command in commands:
+        argv = shlex.split(command)[1:]
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit:
+            pytest.fail(f"README.md's command table: {command!r} does not parse")
+        assert args.command == argv[0]
+    listed = {shlex.split(c)[1] for c in commands}
+    assert listed == set(_subcommands(parser)), "README.md's command table and `mami-drake --help` differ"
+
+
+def test_first_result_is_one_short_command_with_its_cold_and_warm_time_measured():
+    body = _block_after("<!-- first-result -->")
+    assert body.splitlines() == [".venv/bin/mami-drake microstage --short --out ms"]
+    args = _parser().parse_args(body.split()[1:])
+    assert args.short
+    section = _section(README, "First results in under 5 minutes")
+    cold, warm = (float(v) for v in re.findall(r"\*\*(\d+(?:\.\d+)?) s (?:cold|warm)\*\*", section))
+    assert 0 < warm < cold < 300  # the heading's promise, cold
+    assert re.search(r"load average [0-9.]+", section)
+
+
+def test_sap_is_expanded_at_its_first_use_and_the_glossary_defines_the_terms():
+    first = README.index("SAP")
+    assert "Semi-Analytic Primal" in README[first - 200:first + 200]
+    glossary = _section(README, "Glossary")
+    for term in ("**Macro / micro.**", "**Virtual end effector.**", "**SAP.**", "**Exact plant.**", "**The hold.**"):
+        assert term in glossary, term
+    assert "zero configuration" in _section(README, "The controller on a robot")
+    assert "+0.3 m in x and in y" in _section(README, "The controller on a robot")
+
+
+def test_release_history_lives_in_the_changelog():
+    # docs pages written before this rule may still narrate theirs; the README and the pages it
+    # was split into may not
+    split = ["README.md", *(f"docs/{n}.md" for n in ("comparison", "sampled_controller", "macro_micro_results",
+                                                      "mechanisms", "macro_robot", "architecture", "simulation",
+                                                      "verification", "studies", "corrections", "performance",
+                                                      "tradeoff", "figures"))]
+    pattern = re.compile(r"(previous|last|this) release|\b[0-9a-f]{7}\b(?![0-9a-f])|main [0-9a-f]{7}")
+    for rel in split:
+        text = (ROOT / rel).read_text()
+        text = text.replace('"SAP 1 ms (previous release)"', "")  # the comparison's own column label, quoted
+        found = pattern.findall(text)
+        assert not found, f"{rel} narrates release history ({found}): CHANGELOG.md holds it"
+    assert "previous release" in (ROOT / "CHANGELOG.md").read_text().lower() or "release before" in (
+        ROOT / "CHANGELOG.md").read_text()
+
+
+def _images(text: str) -> list[str]:
+    return re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_every_picture_exists(page):
+    for rel in _images(page.read_text()):
+        path = page.parent / rel
+        assert path.is_file(), f"{page.name} shows {rel}, which does not exist"
         assert path.stat().st_size > 5000, f"{rel} is suspiciously small"
-    assert "docs/figures/diagram.png" in images
 
 
-def test_every_picture_traces_to_a_command_in_the_readme():
+def test_the_readme_shows_one_picture_and_the_docs_the_rest():
+    assert _images(README) == ["docs/figures/diagram.png"]
+    shown = {Path(rel).name for page in DOCS for rel in _images(page.read_text())}
+    assert len(shown) >= 10
+
+
+def test_every_picture_traces_to_a_command_on_its_page():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("readme_figures", ROOT / "tools" / "readme_figures.py")
     figures = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(figures)
-    images = [Path(rel).name for rel in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", README)]
-    untraced = [name for name in images if name not in figures.FIGURES]
-    assert untraced == [], f"README.md shows {untraced}, which tools/readme_figures.py does not trace"
-    for name in images:
-        command = figures.OUTPUTS[figures.FIGURES[name][0]]
-        assert f"`{command}`" in README, f"{name}: its command {command!r} is not in README.md"
+    for page in PAGES:
+        text = page.read_text()
+        images = [Path(rel).name for rel in _images(text)]
+        untraced = [name for name in images if name not in figures.FIGURES]
+        assert untraced == [], f"{page.name} shows {untraced}, which tools/readme_figures.py does not trace"
+        for name in images:
+            command = figures.OUTPUTS[figures.FIGURES[name][0]]
+            assert f"`{command}`" in text, f"{page.name}: {name}'s command {command!r} is not on the page"
 
 
-def test_local_links_and_anchors_resolve():
-    links = re.findall(r"\]\(([^)#]+\.md|[^)#:]+)(#[^)]*)?\)", README)
-    assert links
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_local_links_and_anchors_resolve(page):
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    links = re.findall(r"\]\(([^)#\s]+)(#[^)]*)?\)", text)
     for target, anchor in links:
-        if target.startswith("http"):
+        if target.startswith(("http://", "https://", "mailto:")):
             continue
-        path = ROOT / target
-        assert path.exists(), f"README.md links to {target}, which does not exist"
-        if anchor:
-            headings = re.findall(r"^#+ (.+)$", path.read_text() if path.is_file() else "", flags=re.M)
-            assert anchor[1:] in {_slug(h) for h in headings}, f"no heading for {target}{anchor}"
-    own = re.findall(r"\]\((#[^)]+)\)", README)
-    slugs = {_slug(h) for h in re.findall(r"^#+ (.+)$", README, flags=re.M)}
+        path = (page.parent / target).resolve()
+        assert path.exists(), f"{page.name} links to {target}, which does not exist"
+        if anchor and path.suffix == ".md":
+            headings = re.findall(r"^#+ (.+)$", path.read_text(), flags=re.M)
+            assert anchor[1:] in {_slug(h) for h in headings}, f"{page.name}: no heading for {target}{anchor}"
+    own = re.findall(r"\]\((#[^)]+)\)", text)
+    slugs = {_slug(h) for h in re.findall(r"^#+ (.+)$", page.read_text(), flags=re.M)}
     for anchor in own:
-        assert anchor[1:] in slugs, anchor
+        assert anchor[1:] in slugs, f"{page.name}: {anchor}"
 
 
-def test_tables_are_rectangular():
-    for table in re.findall(r"((?:^\|.*\|\n)+)", README, flags=re.M):
+def test_every_page_is_reachable_from_the_readme():
+    linked = {Path(t).name for t in re.findall(r"\]\(docs/([^)#]+)", README)}
+    assert {p.name for p in DOCS} <= linked, sorted({p.name for p in DOCS} - linked)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_tables_are_rectangular(page):
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    for table in re.findall(r"((?:^\|.*\|\n)+)", text, flags=re.M):
         rows = table.strip().splitlines()
-        widths = {row.count("|") for row in rows}
-        assert len(widths) == 1, f"ragged table starting {rows[0][:60]!r}"
+        widths = {len(re.findall(r"(?<!\\)\|", row.replace("`|`", ""))) for row in rows}
+        assert len(widths) == 1, f"{page.name}: ragged table starting {rows[0][:60]!r}"
 
 
-def test_front_page_sections_and_corrections():
-    for section in ("## Quick start", "## The paper's comparison", "## The API in ten lines",
-                    "## Where the printed paper was corrected"):
-        assert section in README
-    corrections = README[README.index("## Where the printed paper was corrected"):]
+def test_the_corrections_page_lists_each_correction():
+    corrections = (ROOT / "docs" / "corrections.md").read_text()
     for item in ("Eqs. 110-111", "Eq. 114", "Eq. 92", "Eq. 162", "Proposition 4", "Eqs. 96, 105",
-                 "Assumption 1", "docs/theorem1.md"):
+                 "Assumption 1", "theorem1.md"):
         assert item in corrections, item
+    assert "docs/corrections.md" in README
+
+
+def test_the_architecture_page_names_every_package_module():
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    package = ROOT / "mami_drake"
+    for path in sorted(package.rglob("*.py")):
+        if path.name == "__init__.py":
+            continue
+        assert path.name in text or path.stem in text, f"docs/architecture.md does not name {path.relative_to(ROOT)}"
+    for folder in sorted(p for p in package.iterdir() if p.is_dir() and (p / "__init__.py").exists()):
+        assert f"{folder.name}/" in text, folder.name
