@@ -386,9 +386,7 @@ def _cmd_check(args) -> int:
           f"lambda = {tuple(gains.lambdas)}, s = {gains.q_scale:g} (from {source})")
     print(f"  delta_m = {d['delta_m']:.6g}, 1/(4 delta_m) = {d['v_ultimate']:.6g}, V0 = {d['V0']:.6g}, "
           f"V_max = {d['V_max']:.6g}, V_final = {d['V_final']:.6g}")
-    print(f"  V bound (Eq. 94):      {_bound_text(d['holds'], d['v_margin'], '', d['atol'])}, "
-          f"worst relative violation {d['worst_relative_violation']:.6g} "
-          f"({'<=' if d['holds'] else '>'} rtol {d['rtol']:g})")
+    print(f"  V bound (Eq. 94):      {_v_bound_text(d)}")
     print(f"  eps envelope (Cor. 1): {_bound_text(d['eps_envelope_holds'], d['eps_envelope_margin'], ' m')}; "
           f"the projected envelope: {_headroom(d['eps_projected_margin'], ' m')}")
     print(f"  dV/dt (Eq. 161):       a sufficient condition, not the verdict: met at "
@@ -413,6 +411,21 @@ def _headroom(margin: float, unit: str, where: str = "at the closest sample") ->
     return f"{-margin:.6g}{unit} above the bound {where}"
 
 
+def _v_bound_text(d: dict) -> str:
+    """The V bound's verdict in words (``d``: :func:`~mami_drake.analysis.check_lyapunov_log`'s
+    dict): with a margin, the margin (absolute and relative); above the raw bound but within the
+    tolerances, by how much; violated, the worst relative violation against rtol."""
+    worst, rtol = d["worst_relative_violation"], d["rtol"]
+    text = _bound_text(d["holds"], d["v_margin"], "", d["atol"])
+    if not d["holds"]:
+        return f"{text}, worst relative violation {worst:.6g} (> rtol {rtol:g})"
+    if d["v_margin"] >= 0:
+        return f"{text}, smallest relative margin {max(-worst, 0.0):.6g}"
+    if worst <= 0:
+        return f"{text}, within atol"
+    return f"{text}, {worst:.6g} relative (<= rtol {rtol:g})"
+
+
 def _bound_text(holds: bool, margin: float, unit: str, atol: float | None = None) -> str:
     """'holds' or 'VIOLATED' with the headroom; a value above the raw bound by no more than
     the check's tolerances (floating-point atol, the user's rtol) holds "within tolerance"."""
@@ -421,7 +434,7 @@ def _bound_text(holds: bool, margin: float, unit: str, atol: float | None = None
     if margin >= 0:
         return f"holds, {_headroom(margin, unit)}"
     tol = f" (atol {atol:.3g})" if atol is not None else ""
-    return f"holds within tolerance{tol}, {_headroom(margin, unit)}"
+    return f"holds within tolerance{tol}: {-margin:.6g}{unit} above the raw bound at the closest sample"
 
 
 def _cmd_faults(args) -> int:
@@ -431,7 +444,7 @@ def _cmd_faults(args) -> int:
     _writable_place(args.out, what="--out", directory=True)
     if not args.plant:
         base = base.replace(plant={"kind": "exact"})
-    results = run_faults(base=base, processes=args.processes, scheduler=args.scheduler, progress=sys.stderr.isatty(),
+    results = run_faults(base=base, processes=args.processes, scheduler=args.scheduler, progress=True,
                          journal=Path(args.out) / "faults.jsonl", resume=args.resume)
     paths = write_faults(results, args.out)
     refused = sum(1 for d in results if not d["survived"])
@@ -452,7 +465,7 @@ def _cmd_montecarlo(args) -> int:
         scheduler=args.scheduler,
         payload_range=args.payload_range,
         max_offset=args.max_offset,
-        progress=sys.stderr.isatty(),
+        progress=True,
         journal=Path(args.out) / "montecarlo.jsonl",
         resume=args.resume,
     )
@@ -477,7 +490,7 @@ def _cmd_tradeoff(args) -> int:
         payload_errors=args.payload_errors,
         processes=args.processes,
         scheduler=args.scheduler,
-        progress=sys.stderr.isatty(),
+        progress=True,
         journal=Path(args.out) / "tradeoff.jsonl",
         resume=args.resume,
     )
@@ -744,7 +757,7 @@ def _cmd_robustness(args) -> int:
     _writable_place(args.out, what="--out", directory=True)
     rows = run_variants(args.out, bases=bases, motions=motions, payload_errors=errors, duration=duration,
                         variants=tuple(v for v in args.variants.split(",") if v), processes=args.processes,
-                        scheduler=args.scheduler, resume=args.resume, progress=sys.stderr.isatty())
+                        scheduler=args.scheduler, resume=args.resume, progress=True)
     missed = sum(1 for r in rows.values() if r.get("refused") or r["peak_position_error_after_settle"] > 2e-6)
     short = ", SHORT runs" if duration < 2.0 else ""
     print(format_table(rows), end="")
@@ -818,7 +831,12 @@ def _cmd_microstage(args) -> int:
     plants = "/".join(dict.fromkeys(c.scenario.plant.kind for c in cases))
     print(f"microstage: {len(cases)} cases of {base.mechanism} on the {plants} plant, {duration:g} s{short}, "
           f"motion A = {m.amplitude:g} m, f = {m.frequency:g} Hz along {tuple(m.path_direction)}", flush=True)
-    summary = run_study(args.out, cases=cases, progress=sys.stderr.isatty(), processes=args.processes,
+    from mami_drake.warmup import warm_up
+
+    _writable_place(args.out, what="--out", directory=True)
+    # Only the laws the cases run (a cold cache compiles each law's period: a minute or two apiece).
+    warm_up(announce=sys.stderr, laws=sorted({c.scenario.control.law.name for c in cases}))
+    summary = run_study(args.out, cases=cases, progress=True, processes=args.processes,
                         scheduler=args.scheduler, resume=args.resume)
     refused = sum(1 for row in summary.values() if row["refused"])
     print(f"microstage: {len(summary)} runs of {base.mechanism} ({duration:g} s{', short' if short else ''}), "
@@ -919,17 +937,25 @@ def _run(argv: list[str] | None, state: dict) -> int:
     if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults) or (
         args.command in ("microstage", "certificate", "robustness")
     ):
-        from mami_drake.warmup import warm_up
-
         # A fresh checkout compiles the kernels once; it says so first (piped output too).
         # One run compiles only its own law's period; check runs none.
-        laws = None
-        if args.func is _cmd_simulate:
-            s = _scenario_from_args(args, base=lambda: mechanism_default_scenario(args.mechanism))
-            laws = (s.control.law.name,)
-        elif args.func is _cmd_check:
-            laws = ()
-        warm_up(announce=sys.stderr, laws=laws)
+        from mami_drake.warmup import compile_progress, warm_up
+
+        with compile_progress(sys.stderr):  # every kernel compiled says so, here or on its first use
+            laws = None
+            # Bad input is refused before anything compiles: a place the run cannot write (the
+            # command checks it again where it writes), simulate's scenario and payload.
+            if getattr(args, "out", None) is not None:
+                _writable_place(args.out, what="--out", directory=True)
+            if args.func is _cmd_simulate:
+                s = _scenario_from_args(args, base=lambda: mechanism_default_scenario(args.mechanism))
+                _check_plant_payload(s)
+                laws = (s.control.law.name,)
+            elif args.func is _cmd_check:
+                laws = ()
+            if args.func is not _cmd_microstage:  # it warms its cases' laws itself, once it knows them
+                warm_up(announce=sys.stderr, laws=laws)
+            return args.func(args)
     return args.func(args)
 
 

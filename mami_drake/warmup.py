@@ -8,10 +8,16 @@ once (docs/compiled_kernels.md).
 
 It lives above the control layer, whose laws it compiles: the kernels (the lowest layer)
 import nothing above them.
+
+A cold cache is not silent: :func:`compile_progress` writes a line when numba starts compiling
+a kernel (with the time it took on the project's 2-core machine, :data:`ESTIMATES_S`) and one
+when it has finished, whether the stream is a terminal or a pipe. The CLI keeps it on for the
+whole command, so a kernel that compiles on its first use (after the warm-up) says so too.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -24,15 +30,117 @@ from mami_drake.kernels import compiled as K
 from mami_drake.kernels.jit import is_cached
 from mami_drake.mechanisms import load_mechanism
 
-__all__ = ["warm_up"]
+__all__ = ["ESTIMATES_S", "compile_progress", "warm_up", "warmed_laws"]
+
+
+ESTIMATES_S = {
+    "control_period_into": 95.0,
+    "model_step": 40.0,
+    "tree_dynamics": 15.0,
+    "reduced_state": 30.0,
+    "reduced_state_warm": 30.0,
+    "plant_derivative": 30.0,
+    "actuated_plant_derivative": 45.0,
+}
+"""Roughly how long numba takes to compile each kernel [s of wall time], by its function's name
+(a law's control period is ``control_period_into__<law>``), measured cold on a 2-core VM at a
+load average of about 3; a loaded machine takes longer in proportion. A kernel not listed gets
+no estimate."""
+
+
+def _kernel_name(dispatcher) -> str:
+    py = getattr(dispatcher, "py_func", None)
+    return getattr(py, "__name__", None) or getattr(dispatcher, "__name__", "a kernel")
+
+
+def _estimate(name: str) -> float | None:
+    return ESTIMATES_S.get(name, ESTIMATES_S.get(name.split("__")[0]))
+
+
+def _describe(name: str) -> str:
+    """A kernel's name as a user reads it: a law's period by its law."""
+    base, _, law = name.partition("__")
+    return f"the {law} law's control period ({name})" if base == "control_period_into" and law else name
+
+
+class _CompileLines:
+    """numba's "numba:compile" listener: a line when an outermost compile starts and when it ends
+    (a kernel's callees compile inside it, and are not lines of their own)."""
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.depth = 0
+        self.started = 0.0
+        self.name = ""
+        self.count = 0
+
+    def on_start(self, event):
+        if self.depth == 0:
+            self.name = _kernel_name(event.data["dispatcher"])
+            self.started = time.perf_counter()
+            self.count += 1
+            estimate = _estimate(self.name)
+            about = f"about {estimate:.0f} s on 2 cores" if estimate is not None else "no estimate"
+            print(f"compiling {_describe(self.name)} ({about}; once, then cached)...", file=self.stream,
+                  flush=True)
+        self.depth += 1
+
+    def on_end(self, event):
+        self.depth -= 1
+        if self.depth == 0:
+            print(f"compiled {self.name} in {time.perf_counter() - self.started:.0f} s", file=self.stream,
+                  flush=True)
+
+
+_ACTIVE: list[_CompileLines] = []
+
+
+@contextlib.contextmanager
+def compile_progress(stream):
+    """Within it, every kernel numba compiles (not one it loads from its cache) is announced on
+    ``stream`` with its estimate, and its time once compiled; nested uses share the outer lines."""
+    if _ACTIVE or stream is None:
+        yield
+        return
+    from numba.core import event
+
+    class Listener(event.Listener):
+        def on_start(self, ev):
+            lines.on_start(ev)
+
+        def on_end(self, ev):
+            lines.on_end(ev)
+
+    lines = _CompileLines(stream)
+    listener = Listener()
+    _ACTIVE.append(lines)
+    event.register("numba:compile", listener)
+    try:
+        yield
+    finally:
+        event.unregister("numba:compile", listener)
+        _ACTIVE.remove(lines)
+
+
+_WARMED: set[str] | None = None
+"""The laws whose periods :func:`warm_up` has compiled or loaded in this process (None: none yet)."""
+
+
+def warmed_laws() -> tuple[str, ...] | None:
+    """The laws :func:`warm_up` has prepared in this process, sorted; None if it has not run. The
+    study runner warms these (or every law, None) before it starts workers: a command that
+    warmed the laws its runs use does not compile the others."""
+    return None if _WARMED is None else tuple(sorted(_WARMED))
 
 
 def warm_up(*, announce=None, laws=None) -> float:
     """Compiles (or loads from numba's cache) the kernel entry points; returns the seconds taken.
 
     Args:
-        announce: a file (e.g. ``sys.stderr``) to which one line is written before compiling
-            when the cache is cold; None: silent.
+        announce: a file (e.g. ``sys.stderr``) to which a line is written before compiling
+            when the cache is cold (naming what will compile), then a line as each kernel starts
+            compiling (with its estimate) and one as it ends (:func:`compile_progress`); None:
+            silent.
         laws: the names of the laws whose control period to compile (each is its own entry
             point, about a minute of CPU each when cold); None: every registered law with a
             kernel. The mechanism's kernels are compiled in any case; a law left out compiles
@@ -46,11 +154,19 @@ def warm_up(*, announce=None, laws=None) -> float:
         raise ValueError(f"warm_up: no registered law named {', '.join(map(repr, unknown))} (registered: "
                          f"{', '.join(sorted(LAWS))})")
     chosen = [c for c in LAWS.values() if c.kernel is not None and (laws is None or c.name in laws)]
-    if announce is not None and (kernels.cache_is_warm() is False
-                                 or any(is_cached(compiled_period(c)) is False for c in chosen)):
-        print("compiling the controller kernels (first run after an install or an edit; a few minutes "
-              "on 2 cores)...", file=announce, flush=True)
+    global _WARMED
+    _WARMED = (_WARMED or set()) | {c.name for c in chosen}
+    cold = [c.name for c in chosen if is_cached(compiled_period(c)) is False]
+    if announce is not None and (kernels.cache_is_warm() is False or cold):
+        todo = ["the mechanism's kernels"] if kernels.cache_is_warm() is False else []
+        todo += [f"the {name} law's period" for name in cold]
+        print(f"compiling the controller kernels (first run after an install or an edit): {', '.join(todo)}; "
+              "a line per kernel follows", file=announce, flush=True)
+    with compile_progress(announce):
+        return _warm_up(chosen)
 
+
+def _warm_up(chosen) -> float:
     start = time.perf_counter()
     model = load_mechanism("parallel")
     kernel = model.compiled_kernel()

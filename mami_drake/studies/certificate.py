@@ -226,7 +226,7 @@ def _cmd_certificate(args) -> int:
     try:
         records = certificate_study(args.out, duration=args.duration, payload_error=args.payload_error,
                                     processes=args.processes, scheduler=args.scheduler, resume=args.resume,
-                                    progress=sys.stderr.isatty())
+                                    progress=True)
     except KeyboardInterrupt:  # one line, with what the journal kept (as cli.main says it for its studies)
         print(f"mami-drake: {interrupted_message(Path(args.out) / JOURNAL)}", file=sys.stderr)
         return INTERRUPTED_EXIT

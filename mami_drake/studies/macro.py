@@ -321,7 +321,7 @@ def _cmd_macro(args) -> int:
     try:
         rows = run_macro(args.out, cases=cases, laws=laws, payload_errors=payload_errors, duration=args.duration,
                          processes=args.processes, scheduler=args.scheduler, resume=args.resume,
-                         progress=sys.stderr.isatty())
+                         progress=True)
     except KeyboardInterrupt:  # one line, with what the journal kept (as cli.main says it for its studies)
         print(f"mami-drake: {interrupted_message(Path(args.out) / JOURNAL)}", file=sys.stderr)
         return INTERRUPTED_EXIT

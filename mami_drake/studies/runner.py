@@ -46,6 +46,8 @@ import json
 import logging
 import os
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -117,36 +119,73 @@ def default_processes() -> int:
         return os.cpu_count() or 1
 
 
-class Progress:
-    """tqdm on stderr when enabled (a counter if tqdm is missing)."""
+PIPED_INTERVAL_S = 10.0
+"""How often a study's progress is written as a line when stderr is not a terminal [s]."""
 
-    def __init__(self, total: int, *, enabled: bool, desc: str, unit: str = "run", initial: int = 0):
+
+class Progress:
+    """A study's progress on stderr when enabled: tqdm's bar on a terminal; when stderr is a pipe
+    or a file, a line every :data:`PIPED_INTERVAL_S` seconds (done / total, the time so far and an
+    estimate of the rest) and one at the end. A counter on a terminal if tqdm is missing."""
+
+    def __init__(self, total: int, *, enabled: bool, desc: str, unit: str = "run", initial: int = 0,
+                 stream=None, interval: float | None = None):
         self._bar = None
         self._n = initial
+        self._initial = initial
         self._total = total
         self._enabled = enabled
         self._desc = desc
         self._unit = unit
-        if enabled:
+        self._stream = sys.stderr if stream is None else stream
+        self._started = time.perf_counter()
+        self._stop = None
+        isatty = getattr(self._stream, "isatty", None)
+        self._piped = enabled and not (callable(isatty) and isatty())
+        if enabled and not self._piped:
             try:
                 from tqdm import tqdm
 
-                self._bar = tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stderr)
+                self._bar = tqdm(total=total, initial=initial, desc=desc, unit=unit, file=self._stream)
             except ImportError:
                 self._bar = None
+        elif self._piped:
+            self._stop = threading.Event()
+            period = PIPED_INTERVAL_S if interval is None else interval
+            self._ticker = threading.Thread(target=self._tick, args=(period,), daemon=True,
+                                            name=f"progress-{desc}")
+            self._ticker.start()
+
+    def line(self) -> str:
+        """The piped progress line: ``desc: 3/8 runs, 42 s, about 70 s left``."""
+        elapsed = time.perf_counter() - self._started
+        text = f"{self._desc}: {self._n}/{self._total} {self._unit}s, {elapsed:.0f} s"
+        done = self._n - self._initial
+        if 0 < done and self._n < self._total:
+            text += f", about {elapsed / done * (self._total - self._n):.0f} s left"
+        return text
+
+    def _tick(self, period: float) -> None:
+        while not self._stop.wait(period):
+            print(self.line(), file=self._stream, flush=True)
 
     def update(self, n: int = 1) -> None:
         self._n += n
         if self._bar is not None:
             self._bar.update(n)
-        elif self._enabled:
-            print(f"\r{self._desc}: {self._n}/{self._total} {self._unit}s", end="", file=sys.stderr, flush=True)
+        elif self._enabled and not self._piped:
+            print(f"\r{self._desc}: {self._n}/{self._total} {self._unit}s", end="", file=self._stream, flush=True)
 
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+        elif self._piped:
+            self._stop.set()
+            self._ticker.join()
+            print(f"{self.line()} (done)" if self._n >= self._total else self.line(), file=self._stream,
+                  flush=True)
         elif self._enabled:
-            print(file=sys.stderr)
+            print(file=self._stream)
 
 
 @contextmanager
@@ -189,9 +228,9 @@ def engine(*, processes: int | None = None, scheduler: str | None = None,
         return
     # Compile (or load) the kernels here, so the workers load them from numba's cache
     # instead of each compiling them.
-    from mami_drake.warmup import warm_up
+    from mami_drake.warmup import warm_up, warmed_laws
 
-    warm_up()
+    warm_up(laws=warmed_laws())  # what this process warmed already (a command's own laws), else every law
     nanny = logging.getLogger("distributed.nanny")
     level = nanny.level
     try:
