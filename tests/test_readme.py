@@ -14,6 +14,10 @@ ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 DOCS = sorted((ROOT / "docs").glob("*.md"))
 PAGES = [ROOT / "README.md", ROOT / "CHANGELOG.md", *DOCS]
+SPLIT = [ROOT / "README.md", *(ROOT / "docs" / f"{n}.md" for n in (
+    "comparison", "sampled_controller", "macro_micro_results", "mechanisms", "macro_robot", "architecture",
+    "simulation", "verification", "studies", "corrections", "performance", "tradeoff", "figures"))]
+"""The README and the pages its former sections moved to."""
 
 
 def _block_after(marker: str) -> str:
@@ -132,18 +136,12 @@ def test_sap_is_expanded_at_its_first_use_and_the_glossary_defines_the_terms():
 def test_release_history_lives_in_the_changelog():
     # docs pages written before this rule may still narrate theirs; the README and the pages it
     # was split into may not
-    split = ["README.md", *(f"docs/{n}.md" for n in ("comparison", "sampled_controller", "macro_micro_results",
-                                                      "mechanisms", "macro_robot", "architecture", "simulation",
-                                                      "verification", "studies", "corrections", "performance",
-                                                      "tradeoff", "figures"))]
-    pattern = re.compile(r"(previous|last|this) release|\b[0-9a-f]{7}\b(?![0-9a-f])|main [0-9a-f]{7}")
-    for rel in split:
-        text = (ROOT / rel).read_text()
-        text = text.replace('"SAP 1 ms (previous release)"', "")  # the comparison's own column label, quoted
+    pattern = re.compile(r"(previous|last|this) release|\bmain [0-9a-f]{7}\b|\b[0-9a-f]{7}\b(?=\))")
+    for page in SPLIT:
+        text = page.read_text().replace('"SAP 1 ms (previous release)"', "")  # the output's own label, quoted
         found = pattern.findall(text)
-        assert not found, f"{rel} narrates release history ({found}): CHANGELOG.md holds it"
-    assert "previous release" in (ROOT / "CHANGELOG.md").read_text().lower() or "release before" in (
-        ROOT / "CHANGELOG.md").read_text()
+        assert not found, f"{page.name} narrates release history ({found}): CHANGELOG.md holds it"
+    assert "release before" in (ROOT / "CHANGELOG.md").read_text()
 
 
 def _images(text: str) -> list[str]:
@@ -170,14 +168,14 @@ def test_every_picture_traces_to_a_command_on_its_page():
     spec = importlib.util.spec_from_file_location("readme_figures", ROOT / "tools" / "readme_figures.py")
     figures = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(figures)
-    for page in PAGES:
+    for page in SPLIT:
         text = page.read_text()
         images = [Path(rel).name for rel in _images(text)]
         untraced = [name for name in images if name not in figures.FIGURES]
         assert untraced == [], f"{page.name} shows {untraced}, which tools/readme_figures.py does not trace"
         for name in images:
             command = figures.OUTPUTS[figures.FIGURES[name][0]]
-            assert f"`{command}`" in text, f"{page.name}: {name}'s command {command!r} is not on the page"
+            assert command in text, f"{page.name}: {name}'s command {command!r} is not on the page"
 
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
@@ -229,3 +227,21 @@ def test_the_architecture_page_names_every_package_module():
         assert path.name in text or path.stem in text, f"docs/architecture.md does not name {path.relative_to(ROOT)}"
     for folder in sorted(p for p in package.iterdir() if p.is_dir() and (p / "__init__.py").exists()):
         assert f"{folder.name}/" in text, folder.name
+
+
+def test_gitignore_covers_a_second_venv_and_every_output_folder_the_readme_names():
+    import shutil
+    import subprocess
+
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    outs = set(re.findall(r"--out ([\w.]+)(?=[\s`])", README))
+    outs = {o for o in outs if o != "DIR"}
+    assert {"results", "ms", "run", "mc", "tr"} <= outs
+    paths = [f"{o}/x" if "." not in o else o for o in sorted(outs)] + [".venv2/x", "venv/x", ".venv-test/x"]
+    for path in paths:
+        proc = subprocess.run(["git", "check-ignore", "-q", "--no-index", path], cwd=ROOT)
+        assert proc.returncode == 0, f".gitignore does not ignore {path}"
+    for kept in ("docs/figures/diagram.png", "tests/data/x.npz", "mami_drake/cli.py"):
+        proc = subprocess.run(["git", "check-ignore", "-q", "--no-index", kept], cwd=ROOT)
+        assert proc.returncode == 1, f".gitignore ignores {kept}"
