@@ -601,7 +601,7 @@ def _shortcuts():
          dict(type=float, help="each micro actuator's torque limit [N m] (default: the mechanism's; inf: none)")),
         ("--controller-backend", "control.backend",
          dict(choices=CONTROLLER_BACKENDS, help="the compiled kernel (default), the Python law in the same wiring, "
-              "or the previous release's wiring (docs/compiled_kernels.md)")),
+              "or the reference wiring, kept as a test oracle (docs/compiled_kernels.md)")),
         ("--integrator-accuracy", "simulator.accuracy",
          dict(type=float, help="exact plant: target accuracy of Drake's error-controlled integrator")),
         ("--initial-offset", "motion.initial_offset",

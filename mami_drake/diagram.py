@@ -11,7 +11,7 @@ The diagram::
 
 The sampled wiring (every backend but "reference") runs the deployable controller of
 :func:`~mami_drake.controller.make_controller` behind Drake's C++ trajectory source; the
-"reference" wiring, the previous release's, runs the feedthrough MamiController behind
+"reference" wiring (a test oracle) runs the feedthrough MamiController behind
 zero-order holds and Drake's Saturation. The controller's model has the nominal payload; the
 plant's payload is off by ``payload_error``. Nothing here knows the mechanism's sizes or parts.
 """
@@ -324,7 +324,7 @@ def _build_sampled_diagram(s: Scenario, *, meshcat=None, endpoint=None) -> Built
             models=(controller_model, plant_model),
             offset=sample_offset,
             desired_shift=shift,
-            # With a sample at every SAP step, the first step is the previous release's
+            # With a sample at every SAP step, the first step is the reference wiring's
             # feedthrough evaluation: at the desired motion of t = 0, not of the next step.
             initial_desired=(
                 s.trajectory.evaluate(0.0, controller_model.home_pose) if s.plant.kind == "sap" and not s.held else None

@@ -42,8 +42,8 @@ EFFORT_UNITS = {False: "N m", True: "N"}
 
 
 def joint_kinds(log: dict) -> np.ndarray:
-    """Which of phi's entries are prismatic (the log's ``prismatic``; a log without it, from a
-    release before it, is of revolute joints)."""
+    """Which of phi's entries are prismatic (the log's ``prismatic``; a log without it, written
+    before the field existed, is of revolute joints)."""
     n = log["phi"].shape[1]
     if "prismatic" not in log:
         return np.zeros(n, dtype=bool)

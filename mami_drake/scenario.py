@@ -20,8 +20,8 @@ scenario is constructed or loaded and again in :func:`mami_drake.run.check_befor
 object changed by hand after construction is checked before it runs.
 
 A bad file gets a one-line :class:`ScenarioError` naming the file and the field by its full
-path (``motion.duration``, ``control.law.q_scale``). The flat form of the previous release
-(``payload_error: 0.2``) is refused with the nested path to write instead.
+path (``motion.duration``, ``control.law.q_scale``). The older flat form
+(``payload_error: 0.2``, CHANGELOG.md) is refused with the nested path to write instead.
 """
 
 from __future__ import annotations
@@ -202,7 +202,7 @@ class ControlConfig:
     """How the controller runs: "compiled" (one compiled kernel call per control period,
     in :class:`~mami_drake.control.sampled.SampledMamiController`, with the trajectory in
     C++ systems; the Python law where no kernel exists), "python" (the same wiring with the
-    Python law) or "reference" (the previous release's wiring: the feedthrough
+    Python law) or "reference" (the reference wiring: the feedthrough
     :class:`~mami_drake.control.system.MamiController`, zero-order holds and the Python
     trajectory source). The exact plant with a continuous controller always runs the last."""
 
@@ -739,7 +739,7 @@ FLAT_FIELDS = {
     "torque_limit_macro": "limits: {torque_macro: ...}",
     "torque_limit_micro": "limits: {torque_micro: ...}",
 }
-"""The previous release's flat fields -> where each lives now (for the refusal of the flat form;
+"""The older flat fields -> where each lives now (for the refusal of the flat form;
 ``plant: sap`` became ``plant: {kind: sap}``)."""
 
 

@@ -233,7 +233,7 @@ JUDGES = {
 }
 """The plants the comparison is judged on, all under a 1 kHz controller: the exact plant (the
 micron judge), SAP at 0.1 ms (Drake's own physics, first order in its step) and SAP at 1 ms
-with the controller at every plant step (the previous release's setting)."""
+with the controller at every plant step (no hold, as the comparison first ran)."""
 
 JUDGE_EXCLUDES = {"exact": ("minimum_torque",), "sap_0.1ms": ("minimum_torque",)}
 """Proposition 2 runs its small joints out of their range within 0.5 s (README): SAP's stops

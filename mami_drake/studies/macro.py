@@ -1,4 +1,4 @@
-"""The paper's laws, unchanged, on the macro robot as it is built (issue 18, Deliver 5, first half).
+"""The paper's laws, unchanged, on the macro robot as it is built, part by part.
 
 Each case runs a law (adaptive; robust with interval bounds) on the exact plant at a payload
 error of +-20 % with an actuation (plants/transmission.py) built up part by part from the

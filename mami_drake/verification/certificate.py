@@ -52,7 +52,7 @@ accuracy 1e-8). With the exact model under continuous control the logged error o
 run is 3e-11 m (docs/hold_compensation.md §3): all of it integration error; 1e-9 is 30x that."""
 
 AFTER = 0.2
-"""The targets compare peaks after this time [s] (issue 19)."""
+"""The targets compare peaks after this time [s] (after the first hold's transient)."""
 
 LAWS = ("adaptive", "robust_interval", "robust_oracle")
 
@@ -251,7 +251,7 @@ class CertificateCheck:
         holds: ||e_xy(t_k)|| <= envelope_k at every sample.
         margin: min_k (envelope_k - ||e_xy,k||) [m].
         peak_envelope, peak_measured: over the whole run; peak_envelope_after,
-            peak_measured_after, ratio_after: after AFTER seconds (the issue's targets).
+            peak_measured_after, ratio_after: after AFTER seconds (what the targets compare).
         decisive: "L1", "ellipsoid" or "sampled Theorem 1": the envelope that is lowest at the
             peak after AFTER.
         l1_gain, l1_gain_error, ellipsoid_gain: the channel's exact peak gain (1/lambda^2) with
