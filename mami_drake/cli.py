@@ -836,12 +836,36 @@ def _cmd_microstage(args) -> int:
     _writable_place(args.out, what="--out", directory=True)
     # Only the laws the cases run (a cold cache compiles each law's period: a minute or two apiece).
     warm_up(announce=sys.stderr, laws=sorted({c.scenario.control.law.name for c in cases}))
+    _warm_plant_kernels(cases)
     summary = run_study(args.out, cases=cases, progress=True, processes=args.processes,
                         scheduler=args.scheduler, resume=args.resume)
     refused = sum(1 for row in summary.values() if row["refused"])
     print(f"microstage: {len(summary)} runs of {base.mechanism} ({duration:g} s{', short' if short else ''}), "
           f"{refused} refused; wrote {Path(args.out) / 'microstage.md'}")
     return 0
+
+
+def _warm_plant_kernels(cases) -> None:
+    """On a cold cache, one 2 ms run of the last exact-plant case here: it compiles the plant's
+    kernels (the actuated plant's derivative, which :func:`~mami_drake.warmup.warm_up` does not
+    build) once, in this process and with its progress lines, instead of in every worker at
+    once, silently. A refused run here is left to the study's own run of that case to report."""
+    from mami_drake.kernels.jit import is_cached
+    from mami_drake.plants.actuation_kernel import actuated_plant_derivative
+
+    exact = [c for c in cases if c.scenario.plant.kind == "exact"]
+    if not exact or is_cached(actuated_plant_derivative) is not False:
+        return
+    from mami_drake.simulation import simulate
+    from mami_drake.studies.runner import RUN_ERRORS
+
+    case = exact[-1]
+    print(f"compiling the plant's kernels: a 2 ms run of {case.name} in this process, so that the study's "
+          "workers load them", file=sys.stderr, flush=True)
+    try:
+        simulate(case.scenario.replace(motion={"duration": 2e-3}))
+    except RUN_ERRORS:  # a refused run: the study runs the case itself and reports it
+        pass
 
 
 class _InterruptFlag:

@@ -34,18 +34,18 @@ __all__ = ["ESTIMATES_S", "compile_progress", "warm_up", "warmed_laws"]
 
 
 ESTIMATES_S = {
-    "control_period_into": 95.0,
-    "model_step": 40.0,
-    "tree_dynamics": 15.0,
-    "reduced_state": 30.0,
-    "reduced_state_warm": 30.0,
-    "plant_derivative": 30.0,
-    "actuated_plant_derivative": 45.0,
+    "control_period_into (first)": 300.0,
+    "control_period_into": 100.0,
+    "plant_derivative": 45.0,
+    "actuated_plant_derivative": 120.0,
+    "model_step": 10.0,
+    "tree_dynamics": 5.0,
 }
-"""Roughly how long numba takes to compile each kernel [s of wall time], by its function's name
-(a law's control period is ``control_period_into__<law>``), measured cold on a 2-core VM at a
-load average of about 3; a loaded machine takes longer in proportion. A kernel not listed gets
-no estimate."""
+"""Roughly how long numba takes to compile each kernel [s of wall time], by its function's name,
+measured cold on the project's 2-core VM at a load average of 4-6 (other jobs running). A law's
+control period is ``control_period_into__<law>``; the first one a process compiles also compiles
+what every period shares (the mechanism's step, the estimator, the observer), hence its own
+entry. A kernel not listed gets no estimate."""
 
 
 def _kernel_name(dispatcher) -> str:
@@ -53,8 +53,11 @@ def _kernel_name(dispatcher) -> str:
     return getattr(py, "__name__", None) or getattr(dispatcher, "__name__", "a kernel")
 
 
-def _estimate(name: str) -> float | None:
-    return ESTIMATES_S.get(name, ESTIMATES_S.get(name.split("__")[0]))
+def _estimate(name: str, first_period: bool = False) -> float | None:
+    base = name.split("__")[0]
+    if first_period and base == "control_period_into":
+        return ESTIMATES_S["control_period_into (first)"]
+    return ESTIMATES_S.get(name, ESTIMATES_S.get(base))
 
 
 def _describe(name: str) -> str:
@@ -73,14 +76,16 @@ class _CompileLines:
         self.started = 0.0
         self.name = ""
         self.count = 0
+        self.periods = 0
 
     def on_start(self, event):
         if self.depth == 0:
             self.name = _kernel_name(event.data["dispatcher"])
             self.started = time.perf_counter()
             self.count += 1
-            estimate = _estimate(self.name)
-            about = f"about {estimate:.0f} s on 2 cores" if estimate is not None else "no estimate"
+            estimate = _estimate(self.name, first_period=self.periods == 0)
+            self.periods += self.name.startswith("control_period_into")
+            about = f"about {estimate:.0f} s on 2 shared cores" if estimate is not None else "no estimate"
             print(f"compiling {_describe(self.name)} ({about}; once, then cached)...", file=self.stream,
                   flush=True)
         self.depth += 1

@@ -53,6 +53,8 @@ def test_compile_progress_writes_a_line_per_outermost_kernel_and_its_time():
 def test_a_law_period_is_named_by_its_law_with_its_estimate():
     assert warmup._describe("control_period_into__adaptive").startswith("the adaptive law's control period")
     assert warmup._estimate("control_period_into__adaptive") == warmup.ESTIMATES_S["control_period_into"]
+    first = warmup._estimate("control_period_into__adaptive", first_period=True)
+    assert first == warmup.ESTIMATES_S["control_period_into (first)"] > warmup.ESTIMATES_S["control_period_into"]
     assert warmup._estimate("no_such_kernel") is None
 
 

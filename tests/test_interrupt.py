@@ -22,6 +22,17 @@ STUDY = ["montecarlo", "--runs", str(RUNS), "--duration", "0.2", "--seed", "2"]
 KEPT_BEFORE_CTRL_C = 2  # journal records to wait for: the study is under way, far from done
 
 
+_PROGRESS = re.compile(r"[\w ]+: \d+/\d+ \w+, \d+ s(, about \d+ s left)?( \(done\))?")
+"""A study's piped progress line (studies/runner.py's Progress)."""
+
+
+def _messages(stderr: str) -> list[str]:
+    """stderr's lines without the progress ones: the piped progress of a study and the kernels'
+    compile lines (warmup.compile_progress)."""
+    return [x for x in stderr.strip().splitlines()
+            if not _PROGRESS.fullmatch(x) and not x.startswith(("compiling ", "compiled "))]
+
+
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-c", "import sys; from mami_drake.cli import main; sys.exit(main())", *args]
 
@@ -60,7 +71,7 @@ def test_ctrl_c_of_a_study_is_one_line_and_resume_reuses_the_journal(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == INTERRUPTED_EXIT, stderr
-    lines = stderr.strip().splitlines()
+    lines = _messages(stderr)
     assert len(lines) == 1, stderr
     kept = _records(journal)
     assert KEPT_BEFORE_CTRL_C <= len(kept) < RUNS
@@ -116,7 +127,7 @@ def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path):
         finally:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
-        lines = [x for x in stderr.strip().splitlines() if not x.startswith("compiling the controller kernels")]
+        lines = _messages(stderr)
         assert proc.returncode == INTERRUPTED_EXIT, (delay, stderr)
         assert len(lines) == 1 and INTERRUPTED_LINE.fullmatch(lines[0]), (delay, stderr)
         # stdout: at most the line naming the runs (mechanism, plant, duration, motion), no table
