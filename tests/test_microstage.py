@@ -1,7 +1,7 @@
 """The micro-stage study's wiring: the 10 kHz micro loop on the end-point sensor, on the exact plant.
 
 These run on the paper's ideal actuators (the rigid plant, ~10 s a run) for a quarter second;
-the compliant macro's numbers come from ``mami-drake microstage`` (README, docs/micro_stage.md).
+the compliant macro's numbers come from ``mami-drake microstage`` (docs/macro_micro_results.md, docs/micro_stage.md).
 """
 
 import numpy as np

@@ -155,7 +155,7 @@ def test_sap_closure_error_shrinks_as_h_squared(closure_errors):
 @pytest.mark.parametrize("time_step", [1e-3, 1e-4])
 def test_sap_reports_the_mean_rate_of_the_step_before_the_sample(time_step):
     """SAP's step q_(k+1) = q_k + h v_(k+1): the logged rate is (phi_k - phi_(k-1)) / h, half a
-    step older than the angles (README: why SAP at 1 ms adds 0.19-0.27 mm). The exact plant's
+    step older than the angles (docs/comparison.md: why SAP at 1 ms adds 0.19-0.27 mm). The exact plant's
     rate is the one at the sample, and differs from that difference by the acceleration's h/2."""
     from mami_drake.simulation import Scenario, simulate
 

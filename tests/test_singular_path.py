@@ -87,7 +87,7 @@ def test_the_near_singular_path_is_survived_on_the_exact_plant(law):
     r = simulate(NEAR.with_law(law))
     e = np.linalg.norm(r.log["e"][:, :2], axis=1)
     # On the paper's path the same laws peak at 0.88 mm (robust, interval bounds) and 8.4 um
-    # (adaptive) (README fault table); near the singular pose the error stays within 1.5 times
+    # (adaptive) (docs/simulation.md, the fault table); near the singular pose the error stays within 1.5 times
     # those, unsaturated, with the small joints far inside their +-0.5 rad range.
     bound = {"robust": 1.5 * 0.88e-3, "adaptive": 1.5 * 8.4e-6}[law.name]
     assert np.all(np.isfinite(e)) and e.max() < bound, e.max()

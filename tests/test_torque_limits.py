@@ -15,7 +15,7 @@ from mami_drake.simulation import Scenario, build_diagram, simulate
 
 def test_defaults_come_from_the_mechanism():
     # The parallel mechanism's defaults are sized at about twice what the paper's motion needs
-    # (README): its feedforward torque (trajectories.planned_torque), macro and micro groups.
+    # (docs/simulation.md, "Faults"): its feedforward torque (trajectories.planned_torque), macro and micro groups.
     from mami_drake.trajectories import planned_torque
 
     mech = load_mechanism("parallel")
