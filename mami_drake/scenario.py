@@ -140,7 +140,7 @@ class MotionConfig:
     path_direction: list[float] = field(default_factory=lambda: [1.0, 1.0, 0.0])
     """d (dx, dy per metre of A, dtheta [rad] per metre of A): the paper's (1, 1, 0) (Eqs.
     117-119); (0, 1, 0) moves the plate along y, toward the pose where leg 1 stretches straight
-    (a singular pose of G_l; README hard cases)."""
+    (a singular pose of G_l; docs/simulation.md, hard cases)."""
     duration: float = 2.0
     """Simulated time [s]; the planned motion lasts this long too (section 3.4: 2 s)."""
     initial_offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])

@@ -236,7 +236,7 @@ micron judge), SAP at 0.1 ms (Drake's own physics, first order in its step) and 
 with the controller at every plant step (no hold, as the comparison first ran)."""
 
 JUDGE_EXCLUDES = {"exact": ("minimum_torque",), "sap_0.1ms": ("minimum_torque",)}
-"""Proposition 2 runs its small joints out of their range within 0.5 s (README): SAP's stops
+"""Proposition 2 runs its small joints out of their range within 0.5 s (docs/comparison.md): SAP's stops
 hold them at 1 ms, where it stays in the table; without stops (the exact plant) its closure
 turns singular, and at 0.1 ms it only costs time."""
 

@@ -16,7 +16,7 @@ same control-rate budget (a 1 kHz law and a 10 kHz end-point loop):
 :class:`~mami_drake.control.endpoint_stage.EndpointStage`); :func:`run_case` runs it through
 :func:`~mami_drake.run.simulate` (every up-front check, the scenario's diagram) and measures it;
 :func:`run_study` (``mami-drake microstage --out DIR``) writes the table, the logs' summaries
-and the figures that the README section "What the micro stage buys" quotes.
+and the figures that docs/macro_micro_results.md quotes.
 """
 
 from __future__ import annotations
