@@ -121,6 +121,10 @@ def test_first_result_is_one_short_command_with_its_cold_and_warm_time_measured(
     cold, warm = (float(v) for v in re.findall(r"\*\*(\d+(?:\.\d+)?) s (?:cold|warm)\*\*", section))
     assert 0 < warm < cold < 300  # the heading's promise, cold
     assert re.search(r"load average [0-9.]+", section)
+    from mami_drake.studies.microstage import SHORT_DURATION, study_cases
+
+    assert f"first {SHORT_DURATION:g} s" in section
+    assert f"({len(study_cases(duration=SHORT_DURATION))} runs)" in section
 
 
 def test_sap_is_expanded_at_its_first_use_and_the_glossary_defines_the_terms():
