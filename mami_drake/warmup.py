@@ -34,10 +34,10 @@ __all__ = ["ESTIMATES_S", "compile_progress", "warm_up", "warmed_laws"]
 
 
 ESTIMATES_S = {
-    "control_period_into (first)": 300.0,
-    "control_period_into": 100.0,
-    "plant_derivative": 45.0,
-    "actuated_plant_derivative": 120.0,
+    "control_period_into (first)": 250.0,
+    "control_period_into": 80.0,
+    "plant_derivative": 40.0,
+    "actuated_plant_derivative": 20.0,
     "model_step": 10.0,
     "tree_dynamics": 5.0,
 }
