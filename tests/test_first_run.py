@@ -154,3 +154,17 @@ def test_the_v_bound_line_says_what_happened():
     assert text.endswith("2e-07 above the raw bound at the closest sample, 4e-07 relative (<= rtol 1e-06)")
     text = cli._v_bound_text(_d(holds=False, v_margin=-0.1, worst_relative_violation=0.02))
     assert text == "VIOLATED, 0.1 above the bound at the closest sample, worst relative violation 0.02 (> rtol 1e-06)"
+
+
+def test_the_monte_carlo_speaks_when_piped(capsys, tmp_path, monkeypatch):
+    """Its progress is a line every few seconds and one at the end when stderr is not a
+    terminal (capsys is not one), where it used to print nothing until the end."""
+    import mami_drake.studies.runner as runner
+
+    monkeypatch.setattr(runner, "PIPED_INTERVAL_S", 0.5)
+    rc = cli.main(["montecarlo", "--runs", "2", "--duration", "0.05", "--processes", "1", "--out",
+                   str(tmp_path / "mc")])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    progress = [x for x in err.splitlines() if x.startswith("monte carlo: ")]
+    assert progress and progress[-1].startswith("monte carlo: 2/2 runs, ") and progress[-1].endswith("(done)"), err
