@@ -835,9 +835,7 @@ def _cmd_microstage(args) -> int:
 
     _writable_place(args.out, what="--out", directory=True)
     # Only the laws the cases run (a cold cache compiles each law's period: a minute or two apiece).
-    # (and not the ideal exact plant's derivative: the cases run the actuated plant, whose kernels
-    # _warm_plant_kernels compiles; a case on ideal actuators compiles it on its first use).
-    warm_up(announce=sys.stderr, laws=sorted({c.scenario.control.law.name for c in cases}), reduced_plant=False)
+    warm_up(announce=sys.stderr, laws=sorted({c.scenario.control.law.name for c in cases}))
     _warm_plant_kernels(cases)
     summary = run_study(args.out, cases=cases, progress=True, processes=args.processes,
                         scheduler=args.scheduler, resume=args.resume)

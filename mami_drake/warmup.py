@@ -138,7 +138,7 @@ def warmed_laws() -> tuple[str, ...] | None:
     return None if _WARMED is None else tuple(sorted(_WARMED))
 
 
-def warm_up(*, announce=None, laws=None, reduced_plant: bool = True) -> float:
+def warm_up(*, announce=None, laws=None) -> float:
     """Compiles (or loads from numba's cache) the kernel entry points; returns the seconds taken.
 
     Args:
@@ -146,9 +146,6 @@ def warm_up(*, announce=None, laws=None, reduced_plant: bool = True) -> float:
             when the cache is cold (naming what will compile), then a line as each kernel starts
             compiling (with its estimate) and one as it ends (:func:`compile_progress`); None:
             silent.
-        reduced_plant: also compile the exact plant's derivative with ideal actuators
-            (:class:`~mami_drake.plants.exact.ReducedPlant`); a study whose runs are all on the
-            actuated plant (``microstage``) does not need it.
         laws: the names of the laws whose control period to compile (each is its own entry
             point, about a minute of CPU each when cold); None: every registered law with a
             kernel. The mechanism's kernels are compiled in any case; a law left out compiles
@@ -171,10 +168,10 @@ def warm_up(*, announce=None, laws=None, reduced_plant: bool = True) -> float:
         print(f"compiling the controller kernels (first run after an install or an edit): {', '.join(todo)}; "
               "a line per kernel follows", file=announce, flush=True)
     with compile_progress(announce):
-        return _warm_up(chosen, reduced_plant)
+        return _warm_up(chosen)
 
 
-def _warm_up(chosen, reduced_plant: bool) -> float:
+def _warm_up(chosen) -> float:
     start = time.perf_counter()
     model = load_mechanism("parallel")
     kernel = model.compiled_kernel()
@@ -191,8 +188,7 @@ def _warm_up(chosen, reduced_plant: bool) -> float:
         period_into(MF, MI, LF, LI, 0.0, xs, desired, desired, np.zeros(n), np.zeros(n), np.zeros(
             sum(s for _, s in c.diagnostics_layout)), np.zeros(c.memory_size))
     q0 = xs[: model.num_positions]
-    if reduced_plant:
-        K.plant_derivative(MF, MI, np.concatenate([model.phi0, np.zeros(n)]), np.zeros(n), q0, 0.0)
+    K.plant_derivative(MF, MI, np.concatenate([model.phi0, np.zeros(n)]), np.zeros(n), q0, 0.0)
     K.reduced_state_warm(MF, MI, model.phi0, np.zeros(n), q0, 0.0)
     kernel.step(model.phi0, np.zeros(n), kernel.home_hint())
     return time.perf_counter() - start

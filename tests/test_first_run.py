@@ -89,30 +89,6 @@ def test_microstage_warms_only_the_laws_of_its_cases(monkeypatch, tmp_path):
     assert calls == [["adaptive", "robust"]]  # the study's cases, not every registered law
 
 
-def test_microstage_skips_the_ideal_plants_derivative(monkeypatch, tmp_path):
-    """Its cases run the actuated exact plant: warm_up leaves plant_derivative (ReducedPlant's)
-    alone, and the 2 ms run compiles the actuated plant's kernels (the study's runs use them)."""
-    import mami_drake.kernels.compiled as K
-
-    seen = {}
-
-    def record(**kw):
-        seen.update(kw)
-        raise Stop
-
-    monkeypatch.setattr(warmup, "warm_up", record)
-    with pytest.raises(Stop):
-        cli.main(["microstage", "--short", "--out", str(tmp_path / "ms")])
-    assert seen["reduced_plant"] is False
-
-    calls = []
-    monkeypatch.setattr(K, "plant_derivative", lambda *a: calls.append(a))
-    warmup.__dict__["_warm_up"]([], False)
-    assert calls == []
-    warmup.__dict__["_warm_up"]([], True)
-    assert len(calls) == 1
-
-
 def _no_warm_up(**kw):
     raise AssertionError("warmed up before refusing the input")
 
