@@ -117,10 +117,10 @@ def test_first_result_is_one_short_command_with_its_cold_and_warm_time_measured(
     assert body.splitlines() == [".venv/bin/mami-drake microstage --short --out ms"]
     args = _parser().parse_args(body.split()[1:])
     assert args.short
-    section = _section(README, "First results in under 5 minutes")
+    section = _section(README, "First results in minutes")
     cold, warm = (float(v) for v in re.findall(r"\*\*(\d+(?:\.\d+)?) s (?:cold|warm)\*\*", section))
-    assert 0 < warm < cold < 300  # the heading's promise, cold
-    assert re.search(r"load average [0-9.]+", section)
+    assert 0 < warm < 300 and warm < cold < 900  # minutes: under 5 once compiled
+    assert len(re.findall(r"load average\s+[0-9.]+", section)) == 2  # each figure with its machine's load
     from mami_drake.studies.microstage import SHORT_DURATION, study_cases
 
     assert f"first {SHORT_DURATION:g} s" in section
