@@ -1,4 +1,4 @@
-"""The paper's laws, unchanged, on the macro robot as it is built (issue 18, Deliver 5, first half).
+"""The paper's laws, unchanged, on the macro robot as it is built, part by part.
 
 Each case runs a law (adaptive; robust with interval bounds) on the exact plant at a payload
 error of +-20 % with an actuation (plants/transmission.py) built up part by part from the
@@ -321,7 +321,7 @@ def _cmd_macro(args) -> int:
     try:
         rows = run_macro(args.out, cases=cases, laws=laws, payload_errors=payload_errors, duration=args.duration,
                          processes=args.processes, scheduler=args.scheduler, resume=args.resume,
-                         progress=sys.stderr.isatty())
+                         progress=True)
     except KeyboardInterrupt:  # one line, with what the journal kept (as cli.main says it for its studies)
         print(f"mami-drake: {interrupted_message(Path(args.out) / JOURNAL)}", file=sys.stderr)
         return INTERRUPTED_EXIT
