@@ -198,3 +198,30 @@ def test_radius_settings_refused():
     with pytest.raises(ValueError, match="whole number of control periods"):
         PayloadEstimator(model=model, period=1e-3, relative_mass_uncertainty=0.2,
                          settings=EstimatorSettings(regression="endpoint", radius_block=0.0105))
+
+
+@pytest.mark.slow
+def test_on_the_compliant_plant_the_batch_radius_leaves_the_declared_set_and_covers_the_truth():
+    """The shipped (b) at +10 % (true 33 kg, inside the declared [24, 36]) for 0.8 s: from the
+    third closed 0.2 s block (0.6 s) the radius is the batch means' (docs/adaptive.md section 6):
+    measured 1.25 kg at the switch and 0.12 kg at 0.8 s, against the declared 6 kg; the check asks
+    under a quarter of it. The interval m_hat +- radius holds the truth at every sample from 0.6 s
+    on (the estimate is within 7 g of it): the statistical claim the robust term rests on, on this
+    run. With "filter" the same run's radius is 1.04 kg at 0.8 s; the check asks "batch" under half
+    of that (measured 0.12)."""
+    from mami_drake.run import simulate
+    from mami_drake.studies.microstage import macro_micro_scenario
+
+    base = macro_micro_scenario("parallel").replace(payload={"error": 0.1}, motion={"duration": 0.8})
+    law = base.control.law
+    assert law.estimator.regression == "endpoint" and law.estimator.radius_noise == "batch"  # the shipped (b)'s
+    declared = 0.2 * float(base.models()[0].payload_mass)
+    m_true = 1.1 * float(base.models()[0].payload_mass)
+    r = simulate(base)
+    t, m_hat, radius = r.log["t"], r.log["m_hat"], r.log["radius"]
+    late = t >= 0.6 - 1e-9
+    assert radius[late].max() < 0.25 * declared, radius[late].max()
+    assert np.all(np.abs(m_hat[late] - m_true) <= radius[late]), np.abs(m_hat[late] - m_true).max()
+    filt = dataclasses.replace(law, estimator=dataclasses.replace(law.estimator, radius_noise="filter"))
+    r_f = simulate(base.replace(control={"law": filt}))
+    assert radius[-1] < 0.5 * r_f.log["radius"][-1], (radius[-1], r_f.log["radius"][-1])

@@ -50,3 +50,9 @@ endpoint:
     # wave-generator turn: 2.28 / 2.48 um on the paper's / a 0.12 m, 0.6 Hz motion; friction
     # doubled on the second motion: 2.14 um); at 4 every row holds (docs/micro_stage.md section 7).
     observer_ratio: 4.0
+    # The cancellation's coefficients are the harmonic's displacement at the plate, kept through
+    # the velocity reversals (the loop's default learns the cancelling acceleration, faded out
+    # below 20 Hz): on a 1 arcmin p-p error twice per wave-generator turn on the 0.12 m, 0.6 Hz
+    # motion, (b) 2.05 -> 1.64 um (docs/micro_stage.md section 8). The industrial mechanism keeps
+    # the default: there it costs 2.08 -> 4.27 um on the same error.
+    harmonic_displacement: true
