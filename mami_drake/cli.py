@@ -315,7 +315,11 @@ def _cmd_diagram(args) -> int:
 
 
 CHECK_VIOLATED_EXIT = 3
-"""Exit code of ``mami-drake check`` when the log was read but violates the V bound."""
+"""Exit code of ``mami-drake check`` when the log was read but violates the V bound (or the
+certificate's envelope)."""
+CHECK_NOT_CERTIFIED_EXIT = 4
+"""Exit code of ``mami-drake check`` when the certificate's hypothesis failed (the true payload
+outside the admitted interval, the relay inequality on the log) or the log is inconsistent."""
 
 
 def _floats(count: int | None):
@@ -398,12 +402,17 @@ def _cmd_check(args) -> int:
     if not d["assumptions_hold"]:
         print(f"  torque saturated from t = {d['saturated_from']:.6g} s: Theorem 1 does not apply from there")
     print(f"  Theorem 1 V bound: {'holds' if d['holds'] else 'VIOLATED'} (rtol {d['rtol']:g})")
-    from mami_drake.verification.certificate import certificate_for_log_file, certificate_lines
+    from mami_drake.verification.certificate import certificate_exit, certificate_for_log_file, certificate_lines
 
     metrics = path.parent / "metrics.json"
     cert = certificate_for_log_file(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
     print("\n".join(certificate_lines(cert)))
-    return 0 if d["holds"] and (cert is None or cert.get("holds") is not False) else CHECK_VIOLATED_EXIT
+    code = certificate_exit(cert)
+    if cert is not None and cert.get("status") == "log inconsistent":
+        return CHECK_NOT_CERTIFIED_EXIT  # the log itself is not to be trusted, V bound included
+    if not d["holds"]:
+        return CHECK_VIOLATED_EXIT
+    return code
 
 
 def _headroom(margin: float, unit: str, where: str = "at the closest sample") -> str:
@@ -491,7 +500,8 @@ def _add_verification_commands(sub) -> None:
     chk = sub.add_parser(
         "check",
         help="check a logged run (log.npz) against Theorem 1 / Corollary 1 and print the margins",
-        description="Exit 0 if the V bound (Eq. 94) holds, 3 if it is violated, 2 on a bad file or option. "
+        description="Exit 0 if the V bound (Eq. 94) and the a-posteriori certificate hold, 3 if either is "
+        "violated, 4 if a hypothesis of the certificate failed or the log is inconsistent, 2 on a bad file or option. "
         "Gains: --q-scale/--lambdas, else the metrics.json beside the log, else the defaults.",
     )
     chk.add_argument("log", help="a log.npz with t, eps, eps_dot (and optionally V)")

@@ -386,7 +386,10 @@ def test_a_true_payload_outside_the_interval_is_caught():
     c = check_certificate_log(simulate(s).log, settings_from_scenario(s))
     assert not c.interval_holds
     assert not c.holds
-    assert c.verdict.startswith("violated")
+    # A failed hypothesis is its own verdict (not "violated", not "holds"): the envelope it
+    # claims does not apply.
+    assert c.status == "hypothesis failed"
+    assert c.verdict.startswith("hypothesis failed (the true payload left the admitted interval): not certified")
     assert c.margin < 0
 
 
@@ -446,9 +449,10 @@ def test_the_certificate_predicts_itself_for_other_gains(runs):
 def test_metrics_json_and_mami_drake_check_carry_the_verdict(runs, tmp_path, capsys):
     import json
 
-    from mami_drake.cli import CHECK_VIOLATED_EXIT, main
+    from mami_drake.cli import CHECK_NOT_CERTIFIED_EXIT, main
     from mami_drake.simulation import SimulationResult
     from mami_drake.studies.comparison import write_run
+    from mami_drake.verification.certificate import INTER_SAMPLE_NOTE
 
     s, log, c = runs["adaptive+"]
     metrics = write_run(SimulationResult(s, log, {"peak_position_error": 0.0}, 0.0, None), tmp_path / "run")
@@ -457,14 +461,24 @@ def test_metrics_json_and_mami_drake_check_carry_the_verdict(runs, tmp_path, cap
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["certificate"]["holds"] is True
     assert main(["check", str(tmp_path / "run" / "log.npz")]) == 0
     out = capsys.readouterr().out
-    assert "certificate (adaptive, L1)" in out and "certificate: holds" in out
-    # The same log with the error inflated past the envelope (x 3 after 0.2 s): exit 3, VIOLATED.
+    assert "certificate (a posteriori: from this run's logged torques and states; adaptive, L1)" in out
+    assert "certificate: holds" in out
+    assert INTER_SAMPLE_NOTE in out  # only the samples are certified, and it says so
+    # The tightest margin is printed with where it is, after t = 0 (the t = 0 term is the
+    # integrator's 1e-9 m by construction).
+    d = metrics["certificate"]
+    assert d["margin_k"] >= 1 and d["margin_t"] == pytest.approx(d["margin_k"] * H, rel=1e-9)
+    gap = c.envelope[1:] - c.measured[1:]
+    assert d["margin_tight"] == pytest.approx(float(gap.min()), rel=1e-12)
+    assert f"tightest margin {d['margin_tight']:.3g} m at t = {d['margin_t']:.6g} s (sample {d['margin_k']}" in out
+    # The same log with the error inflated (x 3): not the model's pose at the logged joints
+    # minus the plan any more, so the log is refused as inconsistent: exit 4, not "violated".
     bad = dict(log)
     bad["eps"] = np.array(log["eps"]) * 3.0
     bad["eps_dot"] = np.array(log["eps_dot"]) * 3.0
     np.savez(tmp_path / "run" / "log.npz", **bad)
-    assert main(["check", str(tmp_path / "run" / "log.npz")]) == CHECK_VIOLATED_EXIT
-    assert "certificate: VIOLATED" in capsys.readouterr().out
+    assert main(["check", str(tmp_path / "run" / "log.npz")]) == CHECK_NOT_CERTIFIED_EXIT
+    assert "certificate: LOG INCONSISTENT (the logged eps is not the model's pose" in capsys.readouterr().out
 
 
 def test_choose_gains_takes_the_admitted_candidate_with_the_smallest_worst_certificate():
@@ -481,3 +495,140 @@ def test_choose_gains_takes_the_admitted_candidate_with_the_smallest_worst_certi
     assert choose_gains(rows) == (50, 2e4)
     with pytest.raises(ValueError, match="no candidate"):
         choose_gains([row(80, 2e4, 1e-5, ok=False)])
+
+
+# ------------------------------------------------------------------ the defects of issue 28
+
+
+def test_a_tampered_cached_certificate_is_refused_and_recomputed(plate_channel, tmp_path, monkeypatch):
+    """A cached certificate is re-verified when it is read. With the two multipliers halved (a
+    point the verifier refuses), or c* halved, or the ellipsoid's gamma halved, the file is
+    refused with a warning and the certificate computed afresh: the same one as before."""
+    import json
+
+    from mami_drake.verification.sampled_theorem1 import sampled_theorem1
+    from mami_drake.verification.sdp import CachedCertificateRefused
+
+    monkeypatch.setenv("MAMI_CERTIFICATE_CACHE", str(tmp_path))
+    args = (PAPER_LAMBDAS, 2e4, H, interval_robust_constant(0.2), (0.42, 0.037), 0.0156)
+    cert = sampled_theorem1(*args)
+    (path,) = tmp_path.glob("sampled-theorem1-*.json")
+    good = json.loads(path.read_text())
+    for field, change in (("mu1", lambda v: [0.5 * x for x in v]), ("c_star", lambda v: 0.5 * v),
+                          ("a", lambda v: 2.0 * v)):
+        path.write_text(json.dumps({**good, field: change(good[field])}))
+        with pytest.warns(CachedCertificateRefused, match="cached certificate refused"):
+            again = sampled_theorem1(*args)
+        assert again == cert, field
+        assert json.loads(path.read_text()) == good  # rewritten with the verified certificate
+    # An untouched file is read without a warning.
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CachedCertificateRefused)
+        assert sampled_theorem1(*args) == cert
+    _, phi, G, C = plate_channel
+    ell = best_ellipsoid(phi, G, C)
+    (epath,) = tmp_path.glob("ellipsoid-*.json")
+    egood = json.loads(epath.read_text())
+    epath.write_text(json.dumps({**egood, "gamma": 0.5 * egood["gamma"]}))
+    with pytest.warns(CachedCertificateRefused, match="LMI 2"):
+        assert best_ellipsoid(phi, G, C) == ell
+
+
+def test_the_relay_constant_is_checked_against_the_design():
+    """c* of a sampled Theorem 1 certificate must be the design's (1 / (4 (1 + r)) for interval
+    bounds, 1/4 for oracle bounds): c* x 0.5 is refused."""
+    import dataclasses
+
+    from mami_drake.verification.certificate import check_relay_constant, design_relay_constant
+    from mami_drake.verification.sampled_theorem1 import SampledTheorem1
+
+    c = interval_robust_constant(0.2)
+    assert design_relay_constant("robust_interval", 0.2) == c and design_relay_constant("robust_oracle", None) == 0.25
+    cert = SampledTheorem1(lambdas=PAPER_LAMBDAS, q_scale=2e4, h=H, c_star=c, t=1.0, n=(0.0,) * 6, mu1=(1.0, 1.0),
+                           mu2=1.0, a=1e-3, u_ref=(1.0, 1.0), d_ref=1.0, ultimate=1.0, solver="Clarabel",
+                           verified_exactly=True)
+    check_relay_constant(cert, "robust_interval", 0.2)
+    with pytest.raises(CertificateRefused, match="below the design"):
+        check_relay_constant(dataclasses.replace(cert, c_star=0.5 * c), "robust_interval", 0.2)
+    with pytest.raises(CertificateRefused, match="below the design"):
+        check_relay_constant(dataclasses.replace(cert, c_star=0.5 * 0.25), "robust_oracle", None)
+    # The interval law's constant (0.208) is below the oracle law's 1/4: refused for the oracle law.
+    with pytest.raises(CertificateRefused):
+        check_relay_constant(cert, "robust_oracle", None)
+
+
+@pytest.mark.slow
+def test_a_halved_relay_constant_in_the_run_check_is_refused(runs, monkeypatch):
+    """The run's check refuses a sampled Theorem 1 certificate with c* x 0.5 (its envelope would be
+    lower): the run keeps its L1 and ellipsoid envelopes and says why."""
+    import dataclasses
+
+    import mami_drake.verification.sampled_theorem1 as st1
+
+    real = st1.sampled_theorem1
+    monkeypatch.setattr(st1, "sampled_theorem1",
+                        lambda *a, **k: dataclasses.replace(real(*a, **k), c_star=0.5 * a[3]))
+    s, log, honest = runs["interval+"]
+    c = check_certificate_log(log, settings_from_scenario(s))
+    assert c.envelope_sampled_theorem1 is None and "below the design" in c.sampled_theorem1_refused
+    assert c.decisive == "L1" and c.holds
+    assert np.all(c.envelope >= honest.envelope)  # never the lower, unverified envelope
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("kind", "low", "high"), [("interval+", 0.6, 0.75), ("interval-", 0.8, 0.95),
+                                                   ("oracle-", 0.2, 0.6)])
+def test_the_relay_inequality_is_checked_on_the_log(runs, kind, low, high):
+    """The sampled Theorem 1's hypothesis y_k^T u1_k <= c*_k at the true mass, checked by the run's
+    check itself: it holds and is not vacuous (0.69 / 0.87 of c*_k on the interval runs, 0.36 on
+    the oracle one, as measured; bands of about +-0.1 around them)."""
+    _, _, c = runs[kind]
+    assert c.relay_holds is True
+    assert low <= c.relay_use <= high
+
+
+@pytest.mark.slow
+def test_a_true_payload_outside_the_interval_fails_the_hypothesis_even_when_the_envelope_is_not_exceeded(
+        runs, tmp_path, capsys):
+    """The issue's case: the true payload outside the admitted interval, the claimed envelope not
+    exceeded. It read "holds (...)" and exited 0; now its own verdict and exit 4."""
+    from mami_drake.cli import CHECK_NOT_CERTIFIED_EXIT, main
+    from mami_drake.simulation import SimulationResult
+    from mami_drake.studies.comparison import write_run
+
+    s, log, _ = runs["interval+"]
+    bad = dict(log)
+    bad["payload_mass_true_at"] = np.asarray(log["payload_mass_nominal"]) * np.full(len(log["t"]), 1.25)
+    c = check_certificate_log(bad, settings_from_scenario(s))
+    assert c.holds and not c.interval_holds
+    assert c.status == "hypothesis failed"
+    assert c.verdict == ("hypothesis failed (the true payload left the admitted interval): not certified "
+                         "(the claimed envelope is not exceeded)")
+    write_run(SimulationResult(s, bad, {"peak_position_error": 0.0}, 0.0, None), tmp_path / "run")
+    assert main(["check", str(tmp_path / "run" / "log.npz")]) == CHECK_NOT_CERTIFIED_EXIT
+    assert "certificate: HYPOTHESIS FAILED" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_the_logs_internal_consistency_is_checked(runs):
+    """eps against the state (the model's pose at the logged joints minus the plan), and the plan
+    against the scenario's: eps x 0.1 (the issue's log that "held" at 22.9x), eps_dot x (1 + 1e-3),
+    or a scenario whose amplitude or frequency is 1 % off the logged u_d, are refused; the honest
+    log's deviations are ~1e-13 (the closure solve), 1e4 below STATE_TOLERANCE."""
+    from dataclasses import replace
+
+    from mami_drake.verification.certificate import STATE_TOLERANCE
+
+    s, log, c = runs["adaptive+"]
+    assert c.consistent and max(c.deviations.values()) < 1e-4 * STATE_TOLERANCE
+    settings = settings_from_scenario(s)
+    for name, factor in (("eps", 0.1), ("eps_dot", 1.0 + 1e-3)):
+        bad = {**log, name: np.asarray(log[name]) * factor}
+        b = check_certificate_log(bad, settings, ellipsoid=False)
+        assert b.status == "log inconsistent", name
+        assert b.verdict.startswith(f"log inconsistent (the logged {name} is not the model's pose"), b.verdict
+    for field in ("amplitude", "frequency"):
+        b = check_certificate_log(log, replace(settings, **{field: 1.01 * getattr(settings, field)}), ellipsoid=False)
+        assert b.status == "log inconsistent" and "is not the scenario's plan" in b.verdict, field

@@ -330,11 +330,22 @@ def write_montecarlo(result: MonteCarloResult, out_dir: str | Path) -> list[Path
         f"- worst envelope margin: {result.worst_envelope_margin:.4g} m (raw, over all samples)",
         f"- worst relative V margin after t0: {result.worst_relative_margin:.4g}",
         f"- worst relative envelope margin after t0: {result.worst_envelope_relative_margin:.4g}",
-        f"- certificate (docs/certificate.md): {sum(r.get('certificate', {}).get('holds') is True for r in ok)} hold, "
-        f"{sum(r.get('certificate', {}).get('holds') is False for r in ok)} violated, "
-        f"{sum(r.get('certificate', {}).get('holds') is None for r in ok)} not applicable",
+        f"- certificate, a posteriori (docs/certificate.md): {_count_status(ok, 'holds')} hold, "
+        f"{_count_status(ok, 'violated')} violated, {_count_status(ok, 'hypothesis failed')} hypothesis failed, "
+        f"{_count_status(ok, 'log inconsistent')} log inconsistent, "
+        f"{_count_status(ok, 'not applicable')} not applicable",
         "",
     ] + [f"- run {r['index']} failed: {r['failed']}" for r in failed]
     md = out / "montecarlo.md"
     md.write_text("\n".join(lines) + "\n")
     return [js, md, fig]
+
+
+def _count_status(rows, status: str) -> int:
+    """How many runs' certificates have ``status`` (a record without one, "not computed", counts as
+    not applicable)."""
+    def of(r):
+        c = r.get("certificate", {})
+        return c.get("status", "not applicable" if c.get("holds") is None else
+                     ("holds" if c["holds"] else "violated"))
+    return sum(of(r) == status for r in rows)

@@ -208,13 +208,14 @@ def continuous_envelopes(t, eps, eps_dot, lambdas, q_scale: float, c: float) -> 
 
 
 def model_terms(model, phi: np.ndarray, phidot: np.ndarray, q: np.ndarray | None = None) -> dict:
-    """The nominal model's G~, I*, N, I_m, N_m at each logged (phi, phidot), batched (N, ...).
+    """The nominal model's G~, I*, N, I_m, N_m and the poses U = (u, u_hat), U_dot at each logged
+    (phi, phidot), batched (N, ...).
 
     Uses the compiled model step where the mechanism has one (the compiled step is checked
     against the mechanism's own at build), else the mechanism's :meth:`step`.
     """
     n = phi.shape[0]
-    names = ("G_tilde", "inertia", "bias", "I_m", "N_m")
+    names = ("G_tilde", "inertia", "bias", "I_m", "N_m", "U", "U_dot")
     out = {k: [] for k in names}
     kernel = None
     try:
@@ -236,9 +237,122 @@ def model_terms(model, phi: np.ndarray, phidot: np.ndarray, q: np.ndarray | None
         if not done:
             st = model.step(phi[k], phidot[k])
             I_m, N_m = model.payload_sensitivity(st)
-            for name, val in zip(names, (st.G_tilde, st.inertia, st.bias, I_m, N_m), strict=True):
+            U = np.concatenate([st.actual.u, st.virtual.u])
+            U_dot = np.concatenate([st.actual.u_dot, st.virtual.u_dot])
+            for name, val in zip(names, (st.G_tilde, st.inertia, st.bias, I_m, N_m, U, U_dot), strict=True):
                 out[name].append(np.asarray(val, dtype=float))
     return {k: np.array(v) for k, v in out.items()}
+
+
+PLAN_TOLERANCE = 1e-9
+"""[m] The logged u_d against the plan of the run's scenario, u_d(0) + A d (1 - cos 2 pi f t)
+(Eqs. 117-119): the diagram's source evaluates that formula (its sine differs from NumPy's in the
+last bit, ~1e-17 m at A = 0.15 m), so 1e-9 m is 1e8 ulps of room and ~1e-8 of the amplitude: a
+plan whose rates differ by more than ~1e-8 relative from the scenario's is caught."""
+
+STATE_TOLERANCE = 1e-9
+"""[m, m/s] The logged eps, eps_dot against the model's pose at the logged joint state minus the
+plan (eps = (f(phi) - u_d, f(phi_l, phi_s0) - u_d), Eqs. 33, 35): the same closure solve the
+controller ran, to its tolerance (~1e-13 m measured on the paper's runs); 1e-9 m is the
+certificate's own integrator term (INTEGRATOR_ERROR_BOUND), and a log whose error was rescaled
+by even 1e-6 of a micrometre-scale error fails it."""
+
+RELAY_ROUNDING = 1e-9
+"""Relative raise of c*_k when it is compared with y_k^T u1_k on the log (the product of a 12x12
+P with x and of the model's terms, each ~1e-15 relative)."""
+
+INTER_SAMPLE_NOTE = ("certified at the samples t_k = k h only; the motion between samples is "
+                     "not bounded by this certificate")
+"""What every printed certificate says of the time between samples (docs/certificate.md §5)."""
+
+
+def design_relay_constant(law: str, r: float | None) -> float:
+    """The relay constant the law's design gives (Eq. (161) refined, docs/certificate.md §4):
+    1 / (4 (1 + r)) with interval bounds of radius r, 1/4 with oracle bounds."""
+    if law == "robust_interval":
+        if r is None or not (math.isfinite(r) and 0 < r < 1):
+            raise ValueError(f"the interval law's relative mass uncertainty must be in (0, 1), got {r!r}")
+        return interval_robust_constant(r)
+    if law == "robust_oracle":
+        return 0.25
+    raise ValueError(f"no relay constant for the {law} law (the robust weighted laws have one)")
+
+
+def check_relay_constant(cert, law: str, r: float | None) -> None:
+    """Refuses (:class:`~.sdp.CertificateRefused`) a sampled Theorem 1 certificate whose c* is below
+    the design's (:func:`design_relay_constant`): its envelope would charge the relay less than the
+    law's inequality y^T u1 <= c* allows (a c* x 0.5 is refused)."""
+    from mami_drake.verification.sdp import CertificateRefused
+
+    design = design_relay_constant(law, r)
+    if not cert.c_star >= design * (1.0 - 1e-15):
+        raise CertificateRefused(f"the certificate's relay constant c* = {cert.c_star:.6g} is below the design's "
+                                 f"{design:.6g} ({law}, r = {r})")
+
+
+def plan_of(settings: CertificateSettings, t: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(u_d, u_d_dot) of the settings' plan at the times t (Eqs. 117-119): u_d = origin + A d (1 - cos w t)."""
+    w = 2.0 * math.pi * settings.frequency
+    d = np.asarray(settings.direction, dtype=float)
+    t = np.asarray(t, dtype=float)[:, None]
+    return (np.asarray(origin, dtype=float) + settings.amplitude * d * (1.0 - np.cos(w * t)),
+            settings.amplitude * w * d * np.sin(w * t))
+
+
+def log_consistency(log: Mapping, settings: CertificateSettings, terms: dict) -> tuple[str | None, dict]:
+    """The log's internal consistency (docs/certificate.md §5): (None or the first failure, the
+    deviations). Checked:
+
+    - the plan: the logged u_d is the plan of the run's scenario (the amplitude, frequency and
+      direction the hold-remainder bound's rates are computed from), within PLAN_TOLERANCE;
+    - eps against the state: eps = (f(phi) - u_d, f(phi_l, phi_s0) - u_d) and eps_dot likewise
+      (Eqs. 33, 35), with f the model's pose at the logged joint state (``terms["U"]``,
+      ``terms["U_dot"]``), within STATE_TOLERANCE.
+    """
+    t = np.asarray(log["t"], dtype=float)
+    u_d = np.asarray(log["u_d"], dtype=float)
+    eps = np.asarray(log["eps"], dtype=float)
+    eps_dot = np.asarray(log["eps_dot"], dtype=float)
+    m = u_d.shape[1]
+    if eps.shape[1] != 2 * m or terms["U"].shape != eps.shape:
+        raise ValueError(f"log fields eps {eps.shape}, u_d {u_d.shape} do not fit the model's task ({m})")
+    plan, plan_dot = plan_of(settings, t, u_d[0])
+    dev = {"plan": float(np.max(np.abs(u_d - plan)))}
+    ud2 = np.hstack([u_d, u_d])
+    ud2_dot = np.hstack([plan_dot, plan_dot])
+    dev["eps"] = float(np.max(np.abs(eps - (terms["U"] - ud2))))
+    dev["eps_dot"] = float(np.max(np.abs(eps_dot - (terms["U_dot"] - ud2_dot))))
+    if not dev["plan"] <= PLAN_TOLERANCE:
+        k = int(np.argmax(np.max(np.abs(u_d - plan), axis=1)))
+        return (f"the logged u_d is not the scenario's plan (A = {settings.amplitude:g} m, f = "
+                f"{settings.frequency:g} Hz): off by {dev['plan']:.3g} m at t = {t[k]:.4g} s"), dev
+    for name in ("eps", "eps_dot"):
+        if not dev[name] <= STATE_TOLERANCE:
+            ref = eps if name == "eps" else eps_dot
+            k = int(np.argmax(np.max(np.abs(ref - ((terms["U"] - ud2) if name == "eps" else
+                                                   (terms["U_dot"] - ud2_dot))), axis=1)))
+            return (f"the logged {name} is not the model's pose at the logged joint state minus the plan: off by "
+                    f"{dev[name]:.3g} at t = {t[k]:.4g} s"), dev
+    return None, dev
+
+
+def relay_on_log(settings: CertificateSettings, terms: dict, T_s, T_r, m_nom: float, m_true: float,
+                 eps, eps_dot) -> np.ndarray:
+    """y_k^T u1_k at the true mass on every hold of a robust run (y = B^T P x_k with the law's P,
+    Eq. 85; u1_k = p(m_true; t_k), docs/certificate.md §9.1): the Appendix's inequality the
+    sampled Theorem 1 rests on, y^T u1 <= c*, checked on the log."""
+    from mami_drake.analysis import lyapunov_P
+    from mami_drake.control.gains import FeedbackGains
+    from mami_drake.verification.inputs import payload_input
+
+    n = eps.shape[0]
+    j = np.arange(n - 1)
+    start = {k: v[j] for k, v in terms.items()}
+    u1 = payload_input(start, T_s[j], T_r[j], m_nom, np.full(n - 1, m_nom), m_true)
+    P = np.asarray(lyapunov_P(FeedbackGains(tuple(settings.lambdas), settings.q_scale)))
+    x = np.hstack([eps, eps_dot])[j]
+    y = (x @ P.T)[:, u1.shape[1]:]
+    return np.einsum("ki,ki->k", y, u1)
 
 
 @dataclass(frozen=True)
@@ -258,6 +372,14 @@ class CertificateCheck:
             its error bound, and the verified ellipsoid's (>= the L1, by definition).
         input_bound_peak, hold_remainder: max_j W_j and the a-priori H [m/s^2].
         interval_holds: whether the true mass was inside the admitted interval at every sample.
+        consistent, inconsistency, deviations: whether the log is internally consistent
+            (:func:`log_consistency`), the first failure, and the deviations measured.
+        relay_holds, relay_use: for the robust laws, whether y_k^T u1_k <= c*_k at the true mass
+            on every hold (:func:`relay_on_log`), and the largest ratio.
+        margin_tight, margin_t, margin_k: the tightest margin after t = 0 and where it is (at t = 0 the envelope is
+            the measured error plus INTEGRATOR_ERROR_BOUND by construction).
+        min_ratio, min_ratio_t: the smallest envelope / measured after t = 0 and where.
+        tier: "a posteriori": the envelope is built from this run's logged torques and states.
     """
 
     law: str
@@ -290,22 +412,55 @@ class CertificateCheck:
     measured: np.ndarray | None = field(default=None, repr=False)
     inputs: InputBounds | None = field(default=None, repr=False)
     continuous: dict | None = field(default=None, repr=False)
+    consistent: bool | None = None
+    inconsistency: str | None = None
+    deviations: dict | None = None
+    relay_holds: bool | None = None
+    relay_use: float | None = None
+    margin_tight: float | None = None
+    margin_t: float | None = None
+    margin_k: int | None = None
+    min_ratio: float | None = None
+    min_ratio_t: float | None = None
+    sampled_theorem1_refused: str | None = None
+    tier: str = "a posteriori"
+
+    @property
+    def status(self) -> str:
+        """"not applicable", "log inconsistent", "hypothesis failed" (the true payload left the
+        admitted interval, or the relay inequality failed on the log), "violated" or "holds"."""
+        if not self.applicable:
+            return "not applicable"
+        if self.consistent is False:
+            return "log inconsistent"
+        if self.interval_holds is False or self.relay_holds is False:
+            return "hypothesis failed"
+        return "holds" if self.holds else "violated"
 
     @property
     def verdict(self) -> str:
-        if not self.applicable:
+        st = self.status
+        if st == "not applicable":
             return f"not applicable ({self.reason})"
-        word = "holds" if self.holds else "violated"
-        return word if self.interval_holds else f"{word} ({self.reason})"
+        if st == "log inconsistent":
+            return f"log inconsistent ({self.inconsistency}): not certified"
+        if st == "hypothesis failed":
+            what = self.reason or "a hypothesis of the certificate failed"
+            seen = "exceeded" if not self.holds else "not exceeded"
+            return f"hypothesis failed ({what}): not certified (the claimed envelope is {seen})"
+        return st
 
     def as_dict(self) -> dict:
         out = {}
         for k in ("law", "applicable", "reason", "holds", "margin", "peak_envelope", "peak_measured",
                   "peak_envelope_after", "peak_measured_after", "ratio_after", "decisive", "l1_gain",
                   "l1_gain_error", "ellipsoid_gain", "input_bound_peak", "hold_remainder", "interval_holds",
-                  "continuous_envelope_after", "continuous_ratio_after", "sampled_theorem1_after"):
+                  "continuous_envelope_after", "continuous_ratio_after", "sampled_theorem1_after",
+                  "consistent", "inconsistency", "deviations", "relay_holds", "relay_use", "margin_tight",
+                  "margin_t", "margin_k", "min_ratio", "min_ratio_t", "sampled_theorem1_refused", "tier"):
             v = getattr(self, k)
             out[k] = float(v) if isinstance(v, float | np.floating) else v
+        out["status"] = self.status
         out["verdict"] = self.verdict
         return out
 
@@ -366,7 +521,7 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
         return _not_applicable(law, "the controller read sensors, not the state")
     if "saturated" in log and np.any(np.asarray(log["saturated"], dtype=bool)):
         return _not_applicable(law, "the torque saturated")
-    for name in ("t", "eps", "eps_dot", "phi", "phidot", "torque", "torque_robust"):
+    for name in ("t", "eps", "eps_dot", "phi", "phidot", "torque", "torque_robust", "u_d"):
         if name not in log:
             raise ValueError(f"log has no field {name!r} (the certificate needs it)")
     t = np.asarray(log["t"], dtype=float)
@@ -403,6 +558,7 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
         model = Scenario(mechanism=settings.mechanism,
                          payload={"nominal_mass": settings.nominal_payload_mass}).models()[0]
     terms = model_terms(model, phi, phidot, np.asarray(log["q"], dtype=float) if "q" in log else None)
+    inconsistency, deviations = log_consistency(log, settings, terms)
     # Hold j = [t_j, t_(j+1)], j = 0..n-2, torque of row j; evaluate p at both ends.
     j = np.arange(n - 1)
     start = {k: v[j] for k, v in terms.items()}
@@ -441,12 +597,18 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
         env_ell = ell.envelope(np.array([eps[0, 0], eps_dot[0, 0], eps[0, 1], eps_dot[0, 1]]), W)
         env_ell = env_ell + kick_part + INTEGRATOR_ERROR_BOUND
         env = np.minimum(env_l1, env_ell)
-    env_thm1 = thm1 = thm1_inputs = None
+    env_thm1 = thm1 = thm1_inputs = refused = None
+    relay_ok = relay_use = None
     if sampled_theorem1 and law in ("robust_interval", "robust_oracle"):
-        thm1, env_thm1, thm1_inputs = _sampled_theorem1_envelope(
+        thm1, env_thm1, thm1_inputs, refused = _sampled_theorem1_envelope(
             settings, law, h, terms, T_s, T_r, m_nom, m_hat, radius, m_true, eps, eps_dot, jerk_w, snap_w)
         if env_thm1 is not None:
             env = np.minimum(env, env_thm1)
+            # Its hypothesis on this run: y_k^T u1_k <= c*_k at the true mass, every hold.
+            c_k = thm1_inputs.get("c_star", np.full(n - 1, thm1.c_star))
+            yu = relay_on_log(settings, terms, T_s, T_r, m_nom, float(m_true_at[0]), eps, eps_dot)
+            relay_use = float(np.max(yu / c_k))
+            relay_ok = bool(np.all(yu <= c_k * (1.0 + RELAY_ROUNDING)))
     measured = np.linalg.norm(eps[:, :2], axis=1)
     after = t >= AFTER - 1e-12
     k_peak = int(np.flatnonzero(after)[np.argmax(env[after])]) if after.any() else int(np.argmax(env))
@@ -455,13 +617,25 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
     pe_after = float(env[after].max()) if after.any() else None
     pm_after = float(measured[after].max()) if after.any() else None
     holds = bool(np.all(measured <= env))
+    # The tightest margin after t = 0 (at t = 0 the envelope is the measured error plus the
+    # integrator term by construction) and the smallest envelope / measured ratio, with where.
+    gap = env[1:] - measured[1:]
+    k_m = 1 + int(np.argmin(gap))
+    with np.errstate(divide="ignore"):
+        ratio = np.where(measured[1:] > 0, env[1:] / np.maximum(measured[1:], 1e-300), np.inf)
+    k_r = 1 + int(np.argmin(ratio))
+    reason = None
+    if not inside:
+        reason = "the true payload left the admitted interval"
+    elif relay_ok is False:
+        reason = f"the relay inequality y^T u1 <= c* fails on the log (largest ratio {relay_use:.4g})"
     # Theorem 1 on e_xy, continuous time (reported beside the sampled certificate, not in the
     # verdict: the hold is outside its proof). The refined constant is the interval law's.
     c_star = interval_robust_constant(settings.relative_mass_uncertainty) if law == "robust_interval" else 0.25
     cont = continuous_envelopes(t, eps, eps_dot, settings.lambdas, settings.q_scale, c_star)
     ce_after = float(cont["theorem1_xy"][after].max()) if after.any() else None
     return CertificateCheck(
-        law=law, applicable=True, reason=None if inside else "the true payload left the admitted interval",
+        law=law, applicable=True, reason=reason,
         holds=holds, margin=float(np.min(env - measured)),
         peak_envelope=float(env.max()), peak_measured=float(measured.max()), peak_envelope_after=pe_after,
         peak_measured_after=pm_after, ratio_after=_ratio(pe_after, pm_after),
@@ -472,7 +646,9 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
         sampled_theorem1_after=float(env_thm1[after].max()) if env_thm1 is not None and after.any() else None,
         measured=measured, inputs=inputs,
         continuous_envelope_after=ce_after, continuous_ratio_after=_ratio(ce_after, pm_after),
-        continuous=cont,
+        continuous=cont, consistent=inconsistency is None, inconsistency=inconsistency, deviations=deviations,
+        relay_holds=relay_ok, relay_use=relay_use, margin_tight=float(gap[k_m - 1]), margin_t=float(t[k_m]),
+        margin_k=k_m, min_ratio=float(ratio[k_r - 1]), min_ratio_t=float(t[k_r]), sampled_theorem1_refused=refused,
     )
 
 
@@ -537,17 +713,18 @@ def _sampled_theorem1_envelope(settings, law, h, terms, T_s, T_r, m_nom, m_hat, 
     try:
         cert = sampled_theorem1(lams, settings.q_scale, h, c_star, [_bucket(float(np.median(u))) for u in U_g],
                                 _bucket(float(np.median(u2))))
-    except CertificateRefused:
-        # No verified point: the run keeps its L1 and ellipsoid envelopes (a refused SDP is
-        # never used; docs/certificate.md §9.1).
-        return None, None, inputs
+        check_relay_constant(cert, law, settings.relative_mass_uncertainty)
+    except CertificateRefused as exc:
+        # No verified point, or one whose c* is not the design's: the run keeps its L1 and
+        # ellipsoid envelopes (a refused certificate is never used; docs/certificate.md §9.1).
+        return None, None, inputs, str(exc)
     # The relay constant at each sample's state (interval bounds; the oracle keeps 1/4).
     c_k = None
     if law == "robust_interval":
         c_k = interval_robust_constant_at(settings.relative_mass_uncertainty, payload_share(start, m_nom))
         inputs["c_star"] = c_k
     x0 = np.concatenate([eps[0], eps_dot[0]])
-    return cert, cert.envelope(x0, U_g, u2, rho, c_k) + INTEGRATOR_ERROR_BOUND, inputs
+    return cert, cert.envelope(x0, U_g, u2, rho, c_k) + INTEGRATOR_ERROR_BOUND, inputs, None
 
 
 def certificate_record(log: Mapping, scenario, model=None) -> dict:
@@ -571,16 +748,44 @@ def certificate_for_log_file(log: Mapping, metrics: Mapping | None) -> dict | No
 
 
 def certificate_lines(d: dict | None) -> list[str]:
-    """What ``mami-drake check`` prints of a certificate record."""
+    """What ``mami-drake check`` prints of an a-posteriori certificate record."""
     if d is None:
-        return ["  certificate:           not computed (no metrics.json with the run's scenario beside the log)"]
+        return ["  certificate (a posteriori): not computed (no metrics.json with the run's scenario beside the log)"]
     if not d.get("applicable"):
-        return [f"  certificate:           {d['verdict']}"]
-    return [
-        f"  certificate ({d['law']}, {d['decisive']}): envelope peak {d['peak_envelope']:.4g} m vs measured "
-        f"{d['peak_measured']:.4g} m"
+        return [f"  certificate (a posteriori): {d['verdict']}"]
+    lines = [
+        f"  certificate (a posteriori: from this run's logged torques and states; {d['law']}, {d['decisive']}): "
+        f"envelope peak {d['peak_envelope']:.4g} m vs measured {d['peak_measured']:.4g} m"
         + (f"; after {AFTER:g} s {d['peak_envelope_after']:.4g} vs {d['peak_measured_after']:.4g} m "
-           f"({d['ratio_after']:.3g}x)" if d.get("ratio_after") is not None else "")
-        + f"; margin {d['margin']:.3g} m",
-        f"  certificate: {d['verdict'].upper() if not d['holds'] else d['verdict']}",
+           f"({d['ratio_after']:.3g}x)" if d.get("ratio_after") is not None else ""),
     ]
+    if d.get("margin_t") is not None:
+        lines.append(f"  certificate: tightest margin {d['margin_tight']:.3g} m at t = {d['margin_t']:.6g} s "
+                     f"(sample {d['margin_k']}; at t = 0 it is {INTEGRATOR_ERROR_BOUND:g} m by construction); "
+                     f"smallest envelope / measured {d['min_ratio']:.4g} at t = {d['min_ratio_t']:.6g} s")
+    if d.get("relay_use") is not None:
+        lines.append(f"  certificate: relay inequality y^T u1 <= c* on the log: "
+                     f"{'holds' if d['relay_holds'] else 'FAILS'}, largest ratio {d['relay_use']:.4g}")
+    if d.get("sampled_theorem1_refused"):
+        lines.append(f"  certificate: sampled Theorem 1 refused ({d['sampled_theorem1_refused']})")
+    lines.append(f"  certificate: {INTER_SAMPLE_NOTE}")
+    status = d.get("status", "holds" if d.get("holds") else "violated")
+    verdict = d["verdict"]
+    if status != "holds" and verdict.startswith(status):  # the status word shouts, the reason reads
+        verdict = status.upper() + verdict[len(status):]
+    lines.append(f"  certificate: {verdict}")
+    return lines
+
+
+CHECK_EXIT = {"holds": 0, "not applicable": 0, "violated": 3, "hypothesis failed": 4, "log inconsistent": 4}
+"""Exit code of ``mami-drake check`` per certificate status: a failed hypothesis or an inconsistent
+log is not a certified run (4), a violated envelope 3."""
+
+
+def certificate_exit(d: dict | None) -> int:
+    """The exit code of a certificate record (:data:`CHECK_EXIT`; 0 for no record)."""
+    if d is None:
+        return 0
+    if "status" not in d:  # a "not computed" record
+        return 0 if d.get("holds") is not False else 3
+    return CHECK_EXIT[d["status"]]

@@ -312,12 +312,42 @@ def _key(**kw) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:32]
 
 
+def _load_verified(path, **expected) -> SampledTheorem1 | None:
+    """The cached certificate of ``path`` if it is the one asked for (its lambdas, q_scale, h,
+    c_star and reference levels equal ``expected``: a file whose c* or levels were edited is
+    refused), passes :func:`verify_sampled_theorem1` (float and exact: a file whose multipliers
+    or rate were edited is refused) and states its own ultimate bound; else None, with a
+    :class:`~.sdp.CachedCertificateRefused` warning (the caller computes it afresh)."""
+    from mami_drake.verification.sdp import refuse_cached
+
+    try:
+        d = json.loads(path.read_text())
+        d["lambdas"], d["n"], d["mu1"], d["u_ref"] = (tuple(float(v) for v in d[k])
+                                                      for k in ("lambdas", "n", "mu1", "u_ref"))
+        cert = SampledTheorem1(**d)
+        for name, want in expected.items():
+            if getattr(cert, name) != want:
+                raise CertificateRefused(f"its {name} is {getattr(cert, name)!r}, not the {want!r} asked for")
+        verify_sampled_theorem1(cert)
+        c = float(cert.constant(np.array(cert.u_ref)[:, None], np.array([cert.d_ref]))[0])
+        if not math.isclose(cert.ultimate, math.sqrt(2.0 * c / cert.a), rel_tol=1e-12):
+            raise CertificateRefused(f"its ultimate bound {cert.ultimate!r} is not its constants' "
+                                     f"{math.sqrt(2.0 * c / cert.a)!r}")
+        if cert.solver != SOLVER_NAME or not cert.verified_exactly:
+            raise CertificateRefused(f"solver {cert.solver!r}, verified_exactly {cert.verified_exactly!r}")
+    except (OSError, ValueError, TypeError, KeyError, CertificateRefused) as exc:
+        refuse_cached(path, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        return None
+    return cert
+
+
 def sampled_theorem1(lambdas, q_scale: float, h: float, c_star: float, u_ref, d_ref: float, *,
                      use_cache: bool = True) -> SampledTheorem1:
     """The verified certificate with the smallest ultimate bound over the rate a (a scan of
     a / (h delta_m) towards 1, delta_m the continuous decay rate of Theorem 1); cached on disk.
     ``u_ref``: the reference level of ||u1_g|| per group of :func:`component_groups` (a number:
-    the same for every group).
+    the same for every group). A cached file is re-verified when read (:func:`_load_verified`);
+    one that fails is refused and the certificate computed afresh.
 
     Raises:
         CertificateRefused: no rate gave a point that passed :func:`verify_sampled_theorem1`.
@@ -333,9 +363,10 @@ def sampled_theorem1(lambdas, q_scale: float, h: float, c_star: float, u_ref, d_
     key = _key(lambdas=lambdas, q_scale=q_scale, h=h, c_star=c_star, u_ref=u_ref, d_ref=d_ref)
     path = cache_dir() / f"sampled-theorem1-{key}.json"
     if use_cache and path.is_file():
-        d = json.loads(path.read_text())
-        d["lambdas"], d["n"], d["mu1"], d["u_ref"] = (tuple(d[k]) for k in ("lambdas", "n", "mu1", "u_ref"))
-        return SampledTheorem1(**d)
+        cert = _load_verified(path, lambdas=lambdas, q_scale=float(q_scale), h=float(h), c_star=float(c_star),
+                              u_ref=u_ref, d_ref=float(d_ref))
+        if cert is not None:
+            return cert
     from mami_drake.analysis import lyapunov_constants
     from mami_drake.control.gains import FeedbackGains
 

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
+    "CachedCertificateRefused",
     "CertificateRefused",
     "EllipsoidCertificate",
     "best_ellipsoid",
@@ -59,6 +60,19 @@ to 1e-4 in log a; the gain is flat there (it changes by < 1e-6 relative)."""
 
 class CertificateRefused(RuntimeError):
     """An SDP solution failed independent verification (the message says which check)."""
+
+
+class CachedCertificateRefused(UserWarning):
+    """A cached certificate file failed its re-verification on load: it is not used, and the
+    certificate is computed afresh (and the file rewritten)."""
+
+
+def refuse_cached(path: Path, why: str) -> None:
+    """Warns that the cache file ``path`` was refused (:class:`CachedCertificateRefused`)."""
+    import warnings
+
+    warnings.warn(f"{path}: cached certificate refused ({why}); computed afresh", CachedCertificateRefused,
+                  stacklevel=3)
 
 
 @dataclass(frozen=True)
@@ -291,11 +305,29 @@ def _key(phi, gamma_in, C) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:32]
 
 
+def _load_ellipsoid(path: Path, phi, gamma_in, C) -> EllipsoidCertificate | None:
+    """The cached certificate of ``path``, re-verified against (Phi, Gamma, C) as when it was
+    computed (:func:`verify_ellipsoid`, float and exact; gain = sqrt(gamma)); None (with a
+    :class:`CachedCertificateRefused` warning) when the file is unreadable or fails."""
+    try:
+        d = json.loads(path.read_text())
+        d["P"] = tuple(tuple(float(v) for v in r) for r in d["P"])
+        cert = EllipsoidCertificate(**d)
+        verify_ellipsoid(phi, gamma_in, C, cert.P_array(), cert.gamma, cert.a)
+        if not (cert.gain == math.sqrt(cert.gamma) and cert.solver == SOLVER_NAME and cert.verified_exactly):
+            raise CertificateRefused(f"its gain {cert.gain!r} is not sqrt(gamma) = {math.sqrt(cert.gamma)!r}")
+    except (OSError, ValueError, TypeError, KeyError, CertificateRefused) as exc:
+        refuse_cached(path, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        return None
+    return cert
+
+
 def best_ellipsoid(phi: np.ndarray, gamma_in: np.ndarray, C: np.ndarray, *, use_cache: bool = True
                    ) -> EllipsoidCertificate:
     """The verified ellipsoid with the smallest gain sqrt(gamma) over the rate a (golden section).
 
-    Cached on disk (:func:`cache_dir`) under a hash of (Phi, Gamma, C, solver, margin).
+    Cached on disk (:func:`cache_dir`) under a hash of (Phi, Gamma, C, solver, margin), and
+    re-verified when read back (a file that fails is refused and recomputed).
 
     Raises:
         CertificateRefused: no rate gave a solution that passed :func:`verify_ellipsoid`.
@@ -305,9 +337,9 @@ def best_ellipsoid(phi: np.ndarray, gamma_in: np.ndarray, C: np.ndarray, *, use_
     C = np.asarray(C, dtype=float)
     path = cache_dir() / f"ellipsoid-{_key(phi, gamma_in, C)}.json"
     if use_cache and path.is_file():
-        d = json.loads(path.read_text())
-        d["P"] = tuple(tuple(r) for r in d["P"])
-        return EllipsoidCertificate(**d)
+        cert = _load_ellipsoid(path, phi, gamma_in, C)
+        if cert is not None:
+            return cert
     # Normalize the input so that the SDP is well scaled: w = s u, s ~ 1 / ||Gamma|| a power of
     # two, so that Gamma s and P s^2 are exact in floating point and the scaled certificate
     # verified below is exactly the unscaled one.
