@@ -632,3 +632,30 @@ def test_the_logs_internal_consistency_is_checked(runs):
     for field in ("amplitude", "frequency"):
         b = check_certificate_log(log, replace(settings, **{field: 1.01 * getattr(settings, field)}), ellipsoid=False)
         assert b.status == "log inconsistent" and "is not the scenario's plan" in b.verdict, field
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["adaptive+", "adaptive-"])
+def test_the_hold_remainder_is_derived_and_bounds_the_logged_remainder(runs, kind):
+    """The hold remainder's bound without an empirical factor (docs/certificate.md §2.2). After
+    0.2 s on the adaptive runs the logged input is the compensated hold remainder (P_j ~ 1e-3 of
+    it). The derivation charged w'' with the plan's snap alone and e^(3) with the plan's jerk
+    alone; with those (factor 1) the logged remainder exceeds the bound by 6.2 / 7.0 % (the
+    issue's 3-9 %). What it missed: w'' = e^(4) + 2 lambda e^(3) + lambda^2 e'' (the gains' part,
+    2 lambda J = 132 m/s^4 against the snap's 20.7), and the model's drift under the held torque in
+    e^(3) (0.64 / 0.72 m/s^3, 10-11 % of the plan's jerk). With both, the bound is 2.6e-5 m/s^2 and
+    the logged remainder uses 0.70 / 0.69 of it (factor 3 gave 5.2e-5)."""
+    from mami_drake.verification.inputs import plan_rates
+
+    s, log, c = runs[kind]
+    settings = settings_from_scenario(s)
+    ch = sampled_channel(settings.lambdas_xy, H, 4)
+    w, _ = _logged_input(log, ch)
+    after = np.asarray(log["t"])[:-1] >= 0.2 - 1e-12
+    jerk, snap = plan_rates(settings.amplitude, settings.frequency, settings.direction)
+    lam, tau = 10.0, H / 2
+    factor_one = 2 * lam * jerk * tau**2 / 2 + lam**2 * jerk * tau**3 / 6 + snap * H**2 / 24
+    assert 1.03 <= w[after].max() / factor_one <= 1.09  # the old derivation is short: the finding
+    assert 0.6 <= w[after].max() / c.inputs.H <= 1.0  # the derived bound holds and is not vacuous
+    assert 0.05 <= c.inputs.drift / jerk <= 0.2
+    assert c.inputs.H < 0.6 * 5.2e-5  # tighter than the empirical factor 3

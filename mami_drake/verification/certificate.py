@@ -25,7 +25,6 @@ import numpy as np
 
 from mami_drake.verification.channel import sampled_channel
 from mami_drake.verification.inputs import (
-    PLAN_RATE_FACTOR,
     SMOOTH_MARGIN,
     SUBINTERVALS,
     InputBounds,
@@ -215,7 +214,7 @@ def model_terms(model, phi: np.ndarray, phidot: np.ndarray, q: np.ndarray | None
     against the mechanism's own at build), else the mechanism's :meth:`step`.
     """
     n = phi.shape[0]
-    names = ("G_tilde", "inertia", "bias", "I_m", "N_m", "U", "U_dot")
+    names = ("G_tilde", "inertia", "bias", "I_m", "N_m", "U", "U_dot", "H_tilde_phidot")
     out = {k: [] for k in names}
     kernel = None
     try:
@@ -239,7 +238,8 @@ def model_terms(model, phi: np.ndarray, phidot: np.ndarray, q: np.ndarray | None
             I_m, N_m = model.payload_sensitivity(st)
             U = np.concatenate([st.actual.u, st.virtual.u])
             U_dot = np.concatenate([st.actual.u_dot, st.virtual.u_dot])
-            for name, val in zip(names, (st.G_tilde, st.inertia, st.bias, I_m, N_m, U, U_dot), strict=True):
+            for name, val in zip(names, (st.G_tilde, st.inertia, st.bias, I_m, N_m, U, U_dot, st.H_tilde_phidot),
+                                 strict=True):
                 out[name].append(np.asarray(val, dtype=float))
     return {k: np.array(v) for k, v in out.items()}
 
@@ -474,6 +474,34 @@ def _not_applicable(law: str, reason: str) -> CertificateCheck:
     return CertificateCheck(law=law, applicable=False, reason=reason, holds=None)
 
 
+DRIFT_MARGIN = 1e-2
+"""Relative raise of the held-torque drift's largest hold mean for its supremum within a hold: the
+drift moves at the plan's rates (2 pi f ~ 3 /s, 3e-3 per 1 ms hold); 1e-2 is 3x that."""
+
+
+def held_torque_drift(start: dict, end: dict, T_s: np.ndarray, m_nom: float, m_hat: np.ndarray, h: float,
+                      rows=slice(0, 2)) -> tuple[float, float]:
+    """(sup ||u^(3)_held||, sup ||u^(4)_held||) on ``rows``: how fast the task acceleration the held
+    stabilizing torque gives on the controller's model (at m_hat) drifts over a hold,
+    u''_held = G~ I(m_hat)^-1 (T^s_j - N(m_hat)) + H~ phidot, from its values at the hold's two
+    ends (the states x_j and x_(j+1), the same torque T^s_j): the hold means, their largest raised
+    by DRIFT_MARGIN; the second rate from consecutive holds' means, likewise. This is what a bound
+    on e^(3) by the plan's jerk alone misses (docs/certificate.md §2.2)."""
+    def acc(st):
+        dm = (m_hat - m_nom)[:, None, None]
+        I_hat = st["inertia"] + dm * st["I_m"]
+        N_hat = st["bias"] + dm[:, :, 0] * st["N_m"]
+        a = np.linalg.solve(I_hat, (T_s - N_hat)[..., None])[..., 0]
+        return np.einsum("kij,kj->ki", st["G_tilde"], a)[:, rows] + st["H_tilde_phidot"][:, rows]
+
+    rate = (acc(end) - acc(start)) / h
+    d1 = float(np.max(np.linalg.norm(rate, axis=1))) * (1.0 + DRIFT_MARGIN)
+    d2 = 0.0
+    if len(rate) > 1:
+        d2 = float(np.max(np.linalg.norm(np.diff(rate, axis=0), axis=1)) / h) * (1.0 + DRIFT_MARGIN)
+    return d1, d2
+
+
 def plate_error_system(ch):
     """The x and y channels of ``ch`` as one system of the plate position error: (Phi, Gamma, C)
     with the state (e_x, e_x', e_y, e_y'), the input w_xy and the output e_xy."""
@@ -568,21 +596,32 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
     P1 = payload_bounds(end, T_s[j], T_r[j], m_nom, m_hat[j], radius[j], m_true)
     P = np.maximum(P0, P1) * (1.0 + SMOOTH_MARGIN)
     jerk, snap = plan_rates(settings.amplitude, settings.frequency, settings.direction)
-    jerk_w, snap_w = PLAN_RATE_FACTOR * jerk, PLAN_RATE_FACTOR * snap
-    H = hold_remainder_bound(lambdas_xy=settings.lambdas_xy, h=h, compensated=settings.compensated,
-                             jerk=jerk_w, snap=snap_w)
+    # The rates of e under a held torque (docs/certificate.md §2.2, derived): e^(3) = u^(3)_held -
+    # u_d^(3), so |e^(3)| <= the plan's jerk + the model's drift under the held T^s, and likewise
+    # one order up.
+    drift, drift_rate = held_torque_drift(start, end, T_s[j], m_nom, m_hat[j], h)
+    jerk_w, snap_w = jerk + drift, snap + drift_rate
     c_pred = prediction_factor(settings.lambdas_xy, h, settings.compensated)
     R = np.maximum(robust_term_effect(start, T_r[j], m_nom, m_hat[j]),
                    robust_term_effect(end, T_r[j], m_nom, m_hat[j])) * (1.0 + SMOOTH_MARGIN)
-    W = P * (1.0 + c_pred) + c_pred * R + H
-    # Spread: sup |w - wbar| <= h sup |w'|, w' = (the held-torque motion's rate) - K x'.
     lam = max(settings.lambdas_xy)
     e_n = np.linalg.norm(eps[:, :2], axis=1)
     ed_n = np.linalg.norm(eps_dot[:, :2], axis=1)
     e_max, ed_max = np.maximum(e_n[j], e_n[j + 1]), np.maximum(ed_n[j], ed_n[j + 1])
+    # sup |e''| over the run's holds, for the hold-mean's midpoint term (lambda^2 e'' in w''):
+    # e'' = w + K x with |w| <= W, and W contains that term, hence the division (exact solve).
+    H0 = hold_remainder_bound(lambdas_xy=settings.lambdas_xy, h=h, compensated=settings.compensated,
+                              jerk=jerk_w, snap=snap_w)
+    accel = float(np.max(P * (1.0 + c_pred) + c_pred * R + H0 + lam**2 * e_max + 2.0 * lam * ed_max)) / \
+        (1.0 - lam**2 * h * h / 24.0)
+    H = hold_remainder_bound(lambdas_xy=settings.lambdas_xy, h=h, compensated=settings.compensated,
+                             jerk=jerk_w, snap=snap_w, accel=accel)
+    W = P * (1.0 + c_pred) + c_pred * R + H
+    # Spread: sup |w - wbar| <= h sup |w'|, w' = (the held-torque motion's rate) - K x'.
     edd = W + lam**2 * e_max + 2.0 * lam * ed_max
     D = h * (jerk_w + lam**2 * ed_max + 2.0 * lam * edd)
-    inputs = InputBounds(P=P, H=H, W=W, R=R, D=D, jerk_bound=jerk_w, snap_bound=snap_w, prediction_factor=c_pred)
+    inputs = InputBounds(P=P, H=H, W=W, R=R, D=D, jerk_bound=jerk_w, snap_bound=snap_w, prediction_factor=c_pred,
+                         accel_bound=accel, drift=drift)
     ch = sampled_channel(settings.lambdas_xy, h, n)
     xi0x = np.array([eps[0, 0], eps_dot[0, 0]])
     xi0y = np.array([eps[0, 1], eps_dot[0, 1]])
@@ -601,7 +640,7 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
     relay_ok = relay_use = None
     if sampled_theorem1 and law in ("robust_interval", "robust_oracle"):
         thm1, env_thm1, thm1_inputs, refused = _sampled_theorem1_envelope(
-            settings, law, h, terms, T_s, T_r, m_nom, m_hat, radius, m_true, eps, eps_dot, jerk_w, snap_w)
+            settings, law, h, terms, T_s, T_r, m_nom, m_hat, radius, m_true, eps, eps_dot)
         if env_thm1 is not None:
             env = np.minimum(env, env_thm1)
             # Its hypothesis on this run: y_k^T u1_k <= c*_k at the true mass, every hold.
@@ -662,8 +701,7 @@ def _bucket(x: float) -> float:
     return 2.0 ** (round(4.0 * math.log2(x)) / 4.0) if x > 0 else 0.0
 
 
-def _sampled_theorem1_envelope(settings, law, h, terms, T_s, T_r, m_nom, m_hat, radius, m_true, eps, eps_dot,
-                               jerk_w, snap_w):
+def _sampled_theorem1_envelope(settings, law, h, terms, T_s, T_r, m_nom, m_hat, radius, m_true, eps, eps_dot):
     """Theorem 1 under the hold (:mod:`.sampled_theorem1`) for a logged robust run: the
     certificate and its envelope on ||e_xy|| (docs/certificate.md §9)."""
     from mami_drake.verification.inputs import payload_input
@@ -694,15 +732,25 @@ def _sampled_theorem1_envelope(settings, law, h, terms, T_s, T_r, m_nom, m_hat, 
             payload_input(start, T_s[j], T_r[j], m_nom, m_hat[j], float(m))
         delta = np.maximum(delta, np.linalg.norm(d, axis=1))
     delta = delta + SMOOTH_MARGIN * U
-    # The hold remainder on all six components: e and e_bar both track u_d, whose heading is
-    # constant on the paper's path, so the plan's rates are sqrt(2) those of the plate's xy.
-    H6 = hold_remainder_bound(lambdas_xy=(lam, lam), h=h, compensated=settings.compensated,
-                              jerk=math.sqrt(2.0) * jerk_w, snap=math.sqrt(2.0) * snap_w)
-    u2 = H6 + delta
+    # The hold remainder on all six components: e and e_bar both track u_d, so the plan's rates
+    # are sqrt(2) those of u_d (all of it: (x, y, theta)), plus the model's drift under the held T^s
+    # on all six components (docs/certificate.md §2.2).
+    jerk, snap = plan_rates(settings.amplitude, settings.frequency, settings.direction)
+    dxy = math.hypot(float(settings.direction[0]), float(settings.direction[1]))
+    full = float(np.linalg.norm(settings.direction)) / dxy if dxy > 0 else 1.0
+    d1, d2 = held_torque_drift(start, end, T_s[j], m_nom, m_hat[j], h, rows=every)
+    jerk_w = math.sqrt(2.0) * full * jerk + d1
+    snap_w = math.sqrt(2.0) * full * snap + d2
     e_n, ed_n = np.linalg.norm(eps, axis=1), np.linalg.norm(eps_dot, axis=1)
     e_max, ed_max = np.maximum(e_n[j], e_n[j + 1]), np.maximum(ed_n[j], ed_n[j + 1])
+    H6_0 = hold_remainder_bound(lambdas_xy=(lam, lam), h=h, compensated=settings.compensated, jerk=jerk_w,
+                                snap=snap_w)
+    accel6 = float(np.max(U + H6_0 + delta + lam**2 * e_max + 2.0 * lam * ed_max)) / (1.0 - lam**2 * h * h / 24.0)
+    H6 = hold_remainder_bound(lambdas_xy=(lam, lam), h=h, compensated=settings.compensated, jerk=jerk_w,
+                              snap=snap_w, accel=accel6)
+    u2 = H6 + delta
     edd = U + u2 + lam**2 * e_max + 2.0 * lam * ed_max
-    D = h * (math.sqrt(2.0) * jerk_w + lam**2 * ed_max + 2.0 * lam * edd)
+    D = h * (jerk_w + lam**2 * ed_max + 2.0 * lam * edd)
     ch = sampled_channel((lam, min(lams)), h, 1)
     rho = THM1_SPREAD_FACTOR * math.hypot(ch.rho_e, ch.rho_v) * D
     c_star = interval_robust_constant(settings.relative_mass_uncertainty) if law == "robust_interval" else 0.25

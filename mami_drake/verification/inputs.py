@@ -44,12 +44,6 @@ SMOOTH_MARGIN = 1e-3
 the plan's rate (2 pi f ~ 3 /s, 3e-3 per 1 ms hold) and its curvature over a hold is O(h^2)
 of that (~1e-5 relative); 1e-3 covers both with a factor > 10 to spare."""
 
-PLAN_RATE_FACTOR = 3.0
-"""The rate of the held-torque motion's task acceleration, bounded by the plan's jerk times this
-factor (the model's drift under a held torque: G~, I*, N move with the configuration at the
-plan's speed). The bound tests in tests/test_certificate.py check it against logged runs."""
-
-
 @dataclass(frozen=True)
 class InputBounds:
     """Per hold j (n of them): P_j (payload residual and robust term, m/s^2), the hold's
@@ -65,6 +59,10 @@ class InputBounds:
     jerk_bound: float
     snap_bound: float
     prediction_factor: float
+    accel_bound: float = 0.0
+    """sup |e''| over the holds, the midpoint term's lambda^2 e'' (:func:`hold_remainder_bound`)."""
+    drift: float = 0.0
+    """sup ||u^(3)_held||: the model's drift under the held torque, in jerk_bound beside the plan's."""
 
 
 def _xy_norm(G, u, rows=slice(0, 2)):
@@ -165,24 +163,33 @@ def robust_term_effect(steps: dict, T_r: np.ndarray, m_nominal: float, m_hat: np
     return _xy_norm(steps["G_tilde"], np.linalg.solve(I_hat, T_r[..., None])[..., 0])
 
 
-def hold_remainder_bound(*, lambdas_xy, h: float, compensated: bool, jerk: float, snap: float) -> float:
-    """A-priori bound on the hold-mean of the hold remainder (docs/certificate.md §2.2).
+def hold_remainder_bound(*, lambdas_xy, h: float, compensated: bool, jerk: float, snap: float,
+                         accel: float = 0.0) -> float:
+    """A-priori bound on the hold-mean of the hold remainder (docs/certificate.md §2.2), from bounds
+    on the error's rates over a hold: ``jerk`` >= |e^(3)|, ``snap`` >= |e^(4)|, ``accel`` >= |e''|.
 
-    With compensation the law is evaluated at the state predicted for the hold's middle
+    Under a held torque e^(3) = u^(3)_held - u_d^(3): the plan's jerk plus the model's own drift
+    under the held torque (:func:`~.certificate.held_torque_drift`); not a factor of the plan's
+    jerk. With compensation the law is evaluated at the state predicted for the hold's middle
     t_m = t_j + h/2 from (x_j, the model's acceleration a_j); at the true middle state, T^s
-    makes the remainder vanish (Eq. 74). What is left:
+    makes the remainder vanish (Eq. (74)). What is left:
 
     - the prediction's error from the acceleration's drift over tau = h/2: <= jerk tau^2 / 2 in
       eps' and jerk tau^3 / 6 in eps, which the gains turn into 2 lambda jerk tau^2 / 2 +
       lambda^2 jerk tau^3 / 6;
-    - the hold-mean against the middle value (midpoint rule): <= snap h^2 / 24.
+    - the hold-mean against the middle value (midpoint rule): <= sup |w''| h^2 / 24, with
+      w'' = e^(4) + 2 lambda e^(3) + lambda^2 e'' (w = e'' + 2 lambda e' + lambda^2 e, Eqs. (110-111)):
+      (snap + 2 lambda jerk + lambda^2 accel) h^2 / 24. The gains' part 2 lambda jerk is 6x the
+      plan's snap on the paper's run at lambda = 10; the bound that charged the snap alone (times
+      an empirical factor of 3) was short of the logged remainder by 3-9 % with the factor 1.
 
     Without compensation the law is evaluated at t_j, and the remainder's mean is first order:
     jerk h / 2 (docs/hold_compensation.md §1), plus the same second-order terms.
     """
     lam = max(float(v) for v in lambdas_xy)
     tau = h / 2.0
-    second = 2.0 * lam * jerk * tau**2 / 2.0 + lam**2 * jerk * tau**3 / 6.0 + snap * h * h / 24.0
+    second = (2.0 * lam * jerk * tau**2 / 2.0 + lam**2 * jerk * tau**3 / 6.0
+              + (snap + 2.0 * lam * jerk + lam**2 * accel) * h * h / 24.0)
     return second + (0.0 if compensated else jerk * h / 2.0)
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from mami_drake.verification.certificate import AFTER, CertificateCheck, CertificateSettings
 from mami_drake.verification.channel import sampled_channel
-from mami_drake.verification.inputs import PLAN_RATE_FACTOR, hold_remainder_bound, plan_rates, prediction_factor
+from mami_drake.verification.inputs import hold_remainder_bound, prediction_factor
 
 __all__ = ["LAMBDA_H_MAX", "choose_gains", "choose_lambda", "gain_table", "predicted_envelope", "predicted_peak"]
 
@@ -39,9 +39,11 @@ def predicted_envelope(reference: CertificateCheck, settings: CertificateSetting
     """The envelope the certificate would give with lambda_x = lambda_y = ``lam``, from the
     reference run's payload-and-robust input P_j (module docstring), starting on the plan."""
     h = settings.period
-    jerk, snap = plan_rates(settings.amplitude, settings.frequency, settings.direction)
+    # The error's rates under the hold are the plan's and the model's (the reference run's derived
+    # bounds, which do not depend on the gains); sup |e''| is the reference's.
+    b = reference.inputs
     H = hold_remainder_bound(lambdas_xy=(lam, lam), h=h, compensated=settings.compensated,
-                             jerk=PLAN_RATE_FACTOR * jerk, snap=PLAN_RATE_FACTOR * snap)
+                             jerk=b.jerk_bound, snap=b.snap_bound, accel=b.accel_bound)
     c_pred = prediction_factor((lam, lam), h, settings.compensated)
     W = reference.inputs.P * (1.0 + c_pred) + c_pred * reference.inputs.R + H
     ch = sampled_channel((lam, lam), h, W.size)
