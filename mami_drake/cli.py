@@ -407,12 +407,32 @@ def _cmd_check(args) -> int:
     metrics = path.parent / "metrics.json"
     cert = certificate_for_log_file(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
     print("\n".join(certificate_lines(cert)))
+    prior = _a_priori_comparison(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
+    print("\n".join(prior))
     code = certificate_exit(cert)
+    if code == 0 and any(line.startswith("  certificate (a priori): VIOLATED") for line in prior):
+        code = CHECK_VIOLATED_EXIT
     if cert is not None and cert.get("status") == "log inconsistent":
         return CHECK_NOT_CERTIFIED_EXIT  # the log itself is not to be trusted, V bound included
     if not d["holds"]:
         return CHECK_VIOLATED_EXIT
     return code
+
+
+def _cmd_certify(args) -> int:
+    from mami_drake.verification.a_priori import a_priori_certificate, a_priori_lines
+
+    scenario = _scenario_from_args(args)
+    print("\n".join(a_priori_lines(a_priori_certificate(scenario))))
+    return 0
+
+
+def _a_priori_comparison(log: dict, metrics: dict | None) -> list[str]:
+    """``check``'s lines comparing the run with its scenario's a-priori certificate (none when the
+    scenario has none: another law, plant or loop)."""
+    from mami_drake.verification.a_priori import a_priori_for_log_file
+
+    return a_priori_for_log_file(log, metrics)
 
 
 def _headroom(margin: float, unit: str, where: str = "at the closest sample") -> str:
@@ -530,6 +550,17 @@ def _add_verification_commands(sub) -> None:
     _add_engine_options(fl, resume="DIR/faults.jsonl")
     fl.add_argument("--out", required=True, help="output directory")
     fl.set_defaults(func=_cmd_faults)
+
+    ce = sub.add_parser(
+        "certify",
+        help="the a-priori certificate of a scenario, from the scenario alone (no simulation)",
+        description="Prints the a-priori certificate (docs/certificate.md §10) of the scenario's run without "
+        "simulating it: the plan, the declared payload set, the gains and the hold. Exit 0 when it is computed, "
+        "2 on a bad scenario or one it does not cover (the robust weighted law, exact plant, sampled, "
+        "uncompensated).",
+    )
+    _add_scenario_options(ce, with_controller=True)
+    ce.set_defaults(func=_cmd_certify)
 
     tr = sub.add_parser("tradeoff", help="the scale s of Q against bound, error, torque and chattering")
     _add_scenario_options(tr, with_controller=False)
@@ -926,7 +957,8 @@ def _run(argv: list[str] | None, state: dict) -> int:
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     state["args"] = args
-    if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults) or (
+    if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_certify, _cmd_montecarlo, _cmd_tradeoff,
+                     _cmd_faults) or (
         args.command in ("microstage", "certificate", "robustness")
     ):
         from mami_drake.warmup import warm_up
@@ -937,7 +969,7 @@ def _run(argv: list[str] | None, state: dict) -> int:
         if args.func is _cmd_simulate:
             s = _scenario_from_args(args, base=lambda: mechanism_default_scenario(args.mechanism))
             laws = (s.control.law.name,)
-        elif args.func is _cmd_check:
+        elif args.func in (_cmd_check, _cmd_certify):
             laws = ()
         warm_up(announce=sys.stderr, laws=laws)
     return args.func(args)

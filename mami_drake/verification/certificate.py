@@ -474,6 +474,16 @@ def _not_applicable(law: str, reason: str) -> CertificateCheck:
     return CertificateCheck(law=law, applicable=False, reason=reason, holds=None)
 
 
+def first_order_feedback_term(W0, lam: float, h: float, e_max, ed_max):
+    """The feedback's share of an uncompensated hold's first-order remainder (docs/certificate.md
+    §2.2). The law is evaluated at t_j, where the remainder r = u''_held - u_d'' - K x vanishes; over
+    the hold r' = (drift) - u_d^(3) + 2 lambda e'' + lambda^2 e', so its mean carries
+    (2 lambda |e''| + lambda^2 |e'|) h / 2 beside the plan's jerk h / 2. With |e''| <= W + lambda^2 |e| +
+    2 lambda |e'| and W = W0 + this term, solved exactly: (lambda^2 e' + 2 lambda (W0 + lambda^2 e +
+    2 lambda e')) (h / 2) / (1 - lambda h)."""
+    return (lam**2 * ed_max + 2.0 * lam * (W0 + lam**2 * e_max + 2.0 * lam * ed_max)) * (h / 2.0) / (1.0 - lam * h)
+
+
 DRIFT_MARGIN = 1e-2
 """Relative raise of the held-torque drift's largest hold mean for its supremum within a hold: the
 drift moves at the plan's rates (2 pi f ~ 3 /s, 3e-3 per 1 ms hold); 1e-2 is 3x that."""
@@ -617,6 +627,8 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
     H = hold_remainder_bound(lambdas_xy=settings.lambdas_xy, h=h, compensated=settings.compensated,
                              jerk=jerk_w, snap=snap_w, accel=accel)
     W = P * (1.0 + c_pred) + c_pred * R + H
+    if not settings.compensated:
+        W = W + first_order_feedback_term(W, lam, h, e_max, ed_max)
     # Spread: sup |w - wbar| <= h sup |w'|, w' = (the held-torque motion's rate) - K x'.
     edd = W + lam**2 * e_max + 2.0 * lam * ed_max
     D = h * (jerk_w + lam**2 * ed_max + 2.0 * lam * edd)
@@ -749,6 +761,8 @@ def _sampled_theorem1_envelope(settings, law, h, terms, T_s, T_r, m_nom, m_hat, 
     H6 = hold_remainder_bound(lambdas_xy=(lam, lam), h=h, compensated=settings.compensated, jerk=jerk_w,
                               snap=snap_w, accel=accel6)
     u2 = H6 + delta
+    if not settings.compensated:
+        u2 = u2 + first_order_feedback_term(U + u2, lam, h, e_max, ed_max)
     edd = U + u2 + lam**2 * e_max + 2.0 * lam * ed_max
     D = h * (jerk_w + lam**2 * ed_max + 2.0 * lam * edd)
     ch = sampled_channel((lam, min(lams)), h, 1)
