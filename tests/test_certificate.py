@@ -464,6 +464,8 @@ def test_metrics_json_and_mami_drake_check_carry_the_verdict(runs, tmp_path, cap
     assert "certificate (a posteriori: from this run's logged torques and states; adaptive, L1)" in out
     assert "certificate: holds" in out
     assert INTER_SAMPLE_NOTE in out  # only the samples are certified, and it says so
+    # check compares the run with both tiers; the adaptive law has no a-priori tier yet, and says so.
+    assert "certificate (a priori): not computed (no a-priori certificate for the adaptive law yet" in out
     # The tightest margin is printed with where it is, after t = 0 (the t = 0 term is the
     # integrator's 1e-9 m by construction).
     d = metrics["certificate"]
@@ -608,7 +610,16 @@ def test_a_true_payload_outside_the_interval_fails_the_hypothesis_even_when_the_
                          "(the claimed envelope is not exceeded)")
     write_run(SimulationResult(s, bad, {"peak_position_error": 0.0}, 0.0, None), tmp_path / "run")
     assert main(["check", str(tmp_path / "run" / "log.npz")]) == CHECK_NOT_CERTIFIED_EXIT
-    assert "certificate: HYPOTHESIS FAILED" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "certificate: HYPOTHESIS FAILED" in out
+    # The honest run: both tiers printed, the a-priori one against this run.
+    write_run(SimulationResult(s, log, {"peak_position_error": 0.0}, 0.0, None), tmp_path / "honest")
+    assert main(["check", str(tmp_path / "honest" / "log.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "certificate (a posteriori: from this run's logged torques and states; robust_interval" in out
+    assert "certificate (a priori: from the scenario alone; robust_interval)" in out
+    assert "hypotheses on this run: tube held, beta inside, input bounds inside" in out
+    assert "certificate (a priori): holds" in out
 
 
 @pytest.mark.slow
@@ -659,3 +670,83 @@ def test_the_hold_remainder_is_derived_and_bounds_the_logged_remainder(runs, kin
     assert 0.6 <= w[after].max() / c.inputs.H <= 1.0  # the derived bound holds and is not vacuous
     assert 0.05 <= c.inputs.drift / jerk <= 0.2
     assert c.inputs.H < 0.6 * 5.2e-5  # tighter than the empirical factor 3
+
+
+# ------------------------------------------------------------------ the a-priori tier (issue 28)
+
+
+@pytest.fixture(scope="module")
+def unseen_runs():
+    """Runs the certificates were not tuned to: other payloads and initial offsets."""
+    from mami_drake.control.laws import Robust
+
+    out = {}
+    for kind, bounds, err, off in (("interval-13", "interval", -0.13, (-0.004, 0.001, -0.008)),
+                                   ("oracle+07", "oracle", 0.07, (0.003, -0.002, 0.005))):
+        s = _scenario(payload={"error": err}, motion={"initial_offset": list(off)}).with_law(Robust(bounds=bounds))
+        log = simulate(s).log
+        out[kind] = (s, log, check_certificate_log(log, settings_from_scenario(s)))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("kind", "low", "high"), [("interval+", 6.0, 9.0), ("oracle-", 18.0, 30.0),
+                                                   ("interval-13", 7.5, 12.0), ("oracle+07", 7.5, 12.0)])
+def test_the_a_priori_envelope_bounds_every_sample_of_the_runs(runs, unseen_runs, kind, low, high):
+    """The a-priori certificate (docs/certificate.md §10), computed from the scenario alone, is
+    above the measured ||e_xy|| at every sample of the paper's runs and of two runs it was not
+    tuned to (other payloads, 3-8 mm initial offsets), and its hypotheses hold on each (the
+    tube, beta, the run's own input bounds inside the a-priori ones). Its largest window ratio
+    (max over [t0, 2 s], t0 = 0.2..1.5 s) is the finding: 7.4x (interval, +20 %), 23.7x (oracle,
+    -20 %), 9.7x / 9.6x on the unseen runs, against the issue's targets of 5x and 3x, which it
+    misses (the robust term at its bound; docs/certificate.md §10.3). Bands of about +-25 %."""
+    from mami_drake.verification.a_priori import a_priori_certificate, check_a_priori_on_run
+
+    s, log, post = {**runs, **unseen_runs}[kind]
+    ap = a_priori_certificate(s)
+    assert ap.tier == "a priori" and post.tier == "a posteriori"
+    r = check_a_priori_on_run(ap, log, post)
+    measured = np.linalg.norm(np.asarray(log["eps"])[:, :2], axis=1)
+    assert np.all(measured <= ap.envelope), f"worst {float(np.max(measured - ap.envelope)):.3g} m"
+    assert r["holds"] and r["hypotheses_hold"], r
+    assert low <= r["ratio"] <= high, r
+    target = 5.0 if kind.startswith("interval") else 3.0
+    assert r["ratio"] > target  # the target is missed: the finding, reported (update the docs if it moves)
+    assert r["post_ratio"] < r["ratio"]  # the a-posteriori tier, which reads the log, is tighter
+
+
+@pytest.mark.slow
+def test_a_priori_hypotheses_are_checked_on_the_run(runs):
+    """A run whose beta left the a-priori bound (the logged beta x 10) fails the a-priori
+    hypothesis: its own verdict, and `check` says so."""
+    from mami_drake.verification.a_priori import a_priori_certificate, check_a_priori_on_run
+
+    s, log, post = runs["interval+"]
+    ap = a_priori_certificate(s)
+    bad = {**log, "beta": np.asarray(log["beta"]) * 10.0}
+    r = check_a_priori_on_run(ap, bad, post)
+    assert not r["beta_inside"] and not r["hypotheses_hold"]
+
+
+def test_certify_prints_the_a_priori_certificate_without_simulating(tmp_path, capsys, monkeypatch):
+    """`mami-drake certify --scenario S` computes the a-priori tier from the scenario alone: the
+    simulator is not called (it raises here). A law it does not cover: one line, exit 2."""
+    import mami_drake.simulation as simulation
+    from mami_drake.cli import main
+    from mami_drake.control.laws import Adaptive, Robust
+    from mami_drake.scenario import dump_scenario
+
+    def no_run(*a, **k):
+        raise AssertionError("certify simulated")
+
+    monkeypatch.setattr(simulation, "simulate", no_run)
+    path = tmp_path / "s.yaml"
+    path.write_text(dump_scenario(_scenario(motion={"duration": 0.3}).with_law(Robust(bounds="interval"))))
+    assert main(["certify", "--scenario", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("certificate (a priori: from the scenario alone, before any run; robust_interval")
+    assert "only" in out and "between samples is not bounded" in out
+    path.write_text(dump_scenario(_scenario(motion={"duration": 0.3}).with_law(Adaptive())))
+    assert main(["certify", "--scenario", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no a-priori certificate for the adaptive law" in err[0]

@@ -433,6 +433,10 @@ def a_priori_for_log_file(log, metrics) -> list[str]:
     if not metrics or "scenario" not in metrics:
         return ["  certificate (a priori): not computed (no metrics.json with the run's scenario beside the log)"]
     try:
+        law = settings_from_metrics(metrics["scenario"]).law
+        if law not in LAWS:
+            raise ValueError(f"no a-priori certificate for the {law} law yet (the robust weighted law, oracle or "
+                             "interval bounds)")
         scenario = scenario_of_record(metrics["scenario"])
         ap = a_priori_certificate(scenario)
         post = check_certificate_log(log, settings_from_metrics(metrics["scenario"]))
