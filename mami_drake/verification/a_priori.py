@@ -441,7 +441,8 @@ def a_priori_for_log_file(log, metrics) -> list[str]:
         ap = a_priori_certificate(scenario)
         post = check_certificate_log(log, settings_from_metrics(metrics["scenario"]))
     except (ValueError, KeyError, TypeError) as exc:
-        return [f"  certificate (a priori): not computed ({str(exc).splitlines()[0] if str(exc) else exc!r})"]
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        return [f"  certificate (a priori): not computed ({msg})"]
     r = check_a_priori_on_run(ap, log, post)
     hyp = r["hypotheses_hold"]
     word = ("holds" if r["holds"] else "VIOLATED") if hyp else "HYPOTHESIS FAILED"
