@@ -114,6 +114,8 @@ class APriori:
     peak_after: float
     ultimate: float
     settings: APrioriSettings
+    certificate: object = field(default=None, repr=False)
+    """The verified :class:`~.sampled_theorem1.SampledTheorem1` the envelope uses."""
     tier: str = "a priori"
 
     def as_dict(self) -> dict:
@@ -356,7 +358,7 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
     return APriori(law=cs.law, t=t, envelope=env, eps_bound=eps_b, eps_dot_bound=epsd_b, U_groups=Ug, u2=u2,
                    beta_bound=beta_bound,
                    c_star=c_k, tube_holds=tube, peak_after=float(env[after].max()), ultimate=cert.ultimate,
-                   settings=settings)
+                   settings=settings, certificate=cert)
 
 
 def window_ratio(t, bound, measured, t0s=None, t_end: float = 2.0) -> tuple[float, float]:
