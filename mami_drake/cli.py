@@ -421,9 +421,14 @@ def _cmd_check(args) -> int:
 
 def _cmd_certify(args) -> int:
     from mami_drake.verification.a_priori import a_priori_certificate, a_priori_lines
+    from mami_drake.verification.sdp import CertificateRefused
 
     scenario = _scenario_from_args(args)
-    print("\n".join(a_priori_lines(a_priori_certificate(scenario))))
+    try:
+        ap = a_priori_certificate(scenario)
+    except CertificateRefused as exc:
+        raise CliError(f"no verified a-priori certificate for this scenario: {exc}") from None
+    print("\n".join(a_priori_lines(ap)))
     return 0
 
 

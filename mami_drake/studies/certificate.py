@@ -187,7 +187,8 @@ def certificate_study(out, *, duration: float = DEFAULT_DURATION, payload_error:
     lines = [
         f"# Certificates of the paper's run (exact plant, 1 kHz, payload error {payload_error:+g}, {duration:g} s)",
         "",
-        "Peaks after 0.2 s [um]. The certificate is the smallest of the run's envelopes (docs/certificate.md).",
+        "Peaks after 0.2 s [um]. The a-posteriori certificate (from each run's logged torques and states) is the "
+        "smallest of the run's envelopes (docs/certificate.md).",
         "",
         "| law | verdict | measured | certified | ratio | decisive | Theorem 1 under the hold | "
         "Theorem 1 on e_xy (continuous) |",
@@ -234,5 +235,7 @@ def _cmd_certificate(args) -> int:
         ratio = "" if d.get("ratio_after") is None else f", {d['ratio_after']:.3g}x after 0.2 s ({d['decisive']})"
         print(f"{name}: {d['verdict']}{ratio}")
     print(f"wrote {Path(args.out) / 'certificate_envelopes.png'}")
-    return 0 if all(d.get("holds") is not False for d in records.values()) else 3
+    from mami_drake.verification.certificate import certificate_exit
+
+    return max(certificate_exit(d) for d in records.values())  # 3 violated, 4 a hypothesis failed
 

@@ -431,6 +431,7 @@ def a_priori_for_log_file(log, metrics) -> list[str]:
     metrics.json beside it: the a-priori envelope against the run's error at every sample, the
     a-priori hypotheses on the run, and the window ratios of both tiers."""
     from mami_drake.verification.certificate import check_certificate_log, settings_from_metrics
+    from mami_drake.verification.sdp import CertificateRefused
 
     if not metrics or "scenario" not in metrics:
         return ["  certificate (a priori): not computed (no metrics.json with the run's scenario beside the log)"]
@@ -442,7 +443,7 @@ def a_priori_for_log_file(log, metrics) -> list[str]:
         scenario = scenario_of_record(metrics["scenario"])
         ap = a_priori_certificate(scenario)
         post = check_certificate_log(log, settings_from_metrics(metrics["scenario"]))
-    except (ValueError, KeyError, TypeError) as exc:
+    except (ValueError, KeyError, TypeError, CertificateRefused) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         return [f"  certificate (a priori): not computed ({msg})"]
     r = check_a_priori_on_run(ap, log, post)
