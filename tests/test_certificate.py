@@ -691,14 +691,14 @@ def unseen_runs():
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("kind", "low", "high"), [("interval+", 6.0, 9.0), ("oracle-", 18.0, 30.0),
-                                                   ("interval-13", 7.5, 12.0), ("oracle+07", 7.5, 12.0)])
+                                                   ("interval-13", 11.0, 19.0), ("oracle+07", 8.0, 13.0)])
 def test_the_a_priori_envelope_bounds_every_sample_of_the_runs(runs, unseen_runs, kind, low, high):
     """The a-priori certificate (docs/certificate.md §10), computed from the scenario alone, is
     above the measured ||e_xy|| at every sample of the paper's runs and of two runs it was not
     tuned to (other payloads, 3-8 mm initial offsets), and its hypotheses hold on each (the
     tube, beta, the run's own input bounds inside the a-priori ones). Its largest window ratio
-    (max over [t0, 2 s], t0 = 0.2..1.5 s) is the finding: 7.4x (interval, +20 %), 23.7x (oracle,
-    -20 %), 9.7x / 9.6x on the unseen runs, against the issue's targets of 5x and 3x, which it
+    (max over [t0, 2 s], t0 = 0.2..1.5 s) is the finding: 7.4x (interval, +20 %), 24.0x (oracle,
+    -20 %), 15.0x / 10.4x on the unseen runs, against the issue's targets of 5x and 3x, which it
     misses (the robust term at its bound; docs/certificate.md §10.3). Bands of about +-25 %."""
     from mami_drake.verification.a_priori import a_priori_certificate, check_a_priori_on_run
 

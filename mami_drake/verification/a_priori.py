@@ -70,18 +70,18 @@ class APrioriSettings:
     """E' [m/s]: |eps_dot| stays below this; it widens Sigma by ||G~^-1|| 2 lambda E'. Checked
     likewise."""
     sigma_tube: float = 0.5
-    """[rad/s^2] ||Sigma_run - Sigma_plan|| at the samples: the stabilizing acceleration's feedback part
+    """[rad/s^2] ||Sigma_run - Sigma_plan|| at the samples beyond the initial offset's free response
+    (whose share G~^-1 K x_free is computed exactly): the stabilizing acceleration's feedback part
     G~^-1 K x (Eq. 74), which widens v = I_m Sigma + N_m. A bound through the certificate's own
     ellipsoid is 10^3 x too loose (X is weak along e_bar's rates, and ||G~^-1|| ~ 40 through the
-    small joints), so it is a hypothesis, checked on the run (Sigma_run = I~^-1 (T^s - N~) from the
-    log, :func:`check_a_priori_on_run`)."""
+    small joints), so it is a hypothesis, checked on the run through its consequence: the run's
+    own input bounds inside the a-priori ones (:func:`check_a_priori_on_run`)."""
     beta_tube_interval: float = 0.5
-    """beta_run <= beta_plan (1 + model_margin) + this, interval bounds (beta of Eq. 79 / the weighted
-    interval beta grows with ||Sigma||); checked on the run against the logged beta. The paper's
-    runs need 0.04-0.14, with a 4-8 mm initial offset 0.31."""
+    """beta_run <= beta_plan (1 + model_margin) + (gamma / alpha) ||G~^-1 K x_free|| (1 + model_margin)
+    + this, interval bounds (beta of Eq. 79 / the weighted interval beta grows with ||Sigma||, at the
+    rate gamma / alpha); checked on the run against the logged beta."""
     beta_tube_oracle: float = 2.5
-    """The same for oracle bounds (beta grows with ||Sigma|| and, through delta, with the rates):
-    the paper's runs need 1.05-1.06, with a 3-5 mm initial offset 2.1."""
+    """The same for oracle bounds (beta grows with ||Sigma|| and, through delta, with the rates)."""
     model_margin: float = 0.05
     """Relative raise of every model-derived bound for the run's states being off the plan's (the
     small joints deflect by up to 4e-3 rad on the paper's runs, the plate by the error). Checked on
@@ -185,8 +185,8 @@ def _residual_bounds(terms, v, m_nom, m_lo, m_hi, rows):
     return B, A
 
 
-def _recursion(cert, terms, scenario, n, h, lam, mu, settings, beta, beta_tube, alpha_k, P, Ag, Bg, Cg, A6, B6, C6,
-               H6, move, c_k, rho):
+def _recursion(cert, terms, scenario, n, h, lam, mu, dS_k, beta_bound, alpha_k, P, Ag, Bg, Cg, A6, B6, C6,
+               H6, move, c_k, rho, settings):
     """The a-priori V recursion of :func:`a_priori_certificate` for one verified certificate:
     (v, U_groups, u2, max (X^-1)_00, max (X^-1)_11)."""
     X = cert.blocks()
@@ -217,8 +217,8 @@ def _recursion(cert, terms, scenario, n, h, lam, mu, settings, beta, beta_tube, 
     for k in range(n - 1):
         eb = min(settings.tube_error, math.sqrt(2.0 * v[k] * inv00))
         edb = min(settings.tube_rate, math.sqrt(2.0 * v[k] * inv11))
-        dS = settings.sigma_tube
-        b_k = beta[k] * (1.0 + mu) + beta_tube
+        dS = dS_k[k]
+        b_k = beta_bound[k]
         tr_k = b_k * min(1.0, alpha_k[k] * b_k * z_gain[k] * (1.0 + mu) * math.sqrt(v[k]))
         Ug[:, k] = Ag[:, k] + Cg[:, k] * dS + Bg[:, k] * tr_k
         U6 = A6[k] + C6[k] * dS + B6[k] * tr_k
@@ -305,7 +305,19 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
     Cg = Bg * dm_max * LIm
     B6, A6, C6 = B_all * (1.0 + mu), A_all * (1.0 + mu), B_all * (1.0 + mu) * dm_max * LIm
     beta_tube = settings.beta_tube_oracle if oracle else settings.beta_tube_interval
-    beta_bound = beta * (1.0 + mu) + beta_tube
+    # The initial offset's free response (exact in the linear channel, Phi^k xi_0 per component)
+    # through the feedback: its part of Sigma's deviation, G~^-1 K x_free, is known a priori; the
+    # rest is the declared sigma_tube.
+    from mami_drake.verification.channel import expm_channel
+
+    off = np.asarray(scenario.motion.initial_offset, dtype=float)
+    e0 = np.concatenate([off, off])
+    xf = np.array([[expm_channel(float(li), float(tk)) @ np.array([e0[i], 0.0]) for i, li in enumerate(lams)]
+                   for tk in t])  # (n, components, 2)
+    Kx = -(np.asarray(lams) ** 2) * xf[:, :, 0] - 2.0 * np.asarray(lams) * xf[:, :, 1]
+    dS_free = np.linalg.norm(np.linalg.solve(terms["G_tilde"], Kx[..., None])[..., 0], axis=1)
+    dS_k = settings.sigma_tube + dS_free * (1.0 + mu)
+    beta_bound = beta * (1.0 + mu) + slope * dS_free * (1.0 + mu) + beta_tube
     # The relay constant: the state's payload share along the plan, raised by the margin.
     if oracle:
         c_k = np.full(n - 1, design_relay_constant(cs.law, None))
@@ -329,7 +341,7 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
     GIn = np.linalg.norm(GI, ord=2, axis=(1, 2))
     move = np.linalg.norm(GI[1:] - GI[:-1], ord=2, axis=(1, 2)) / GIn[:-1]  # relative change per hold
     move = np.maximum(move, np.concatenate([move[1:], move[-1:]])) * (1.0 + mu) + 1e-3  # + SMOOTH_MARGIN
-    accel6 = float(np.max((A6 + C6 * settings.sigma_tube + B6 * beta_bound)[:-1])) + \
+    accel6 = float(np.max((A6 + C6 * dS_k + B6 * beta_bound)[:-1])) + \
         lam**2 * settings.tube_error + 2.0 * lam * settings.tube_rate
     H6 = hold_remainder_bound(lambdas_xy=(lam, lam), h=h, compensated=False, jerk=jerk6, snap=snap6, accel=accel6)
     D = h * (jerk6 + lam**2 * settings.tube_rate + 2.0 * lam * accel6)
@@ -344,8 +356,8 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
     best = None
     for _ in range(2):  # the SDP at reference levels, then again at the recursion's own medians
         cert = sampled_theorem1(lams, cs.q_scale, h, c_design, *levels)
-        res = _recursion(cert, terms, scenario, n, h, lam, mu, settings, beta, beta_tube, alpha_k, P, Ag, Bg, Cg,
-                         A6, B6, C6, H6, move, c_k, rho)
+        res = _recursion(cert, terms, scenario, n, h, lam, mu, dS_k, beta_bound, alpha_k, P, Ag, Bg, Cg,
+                         A6, B6, C6, H6, move, c_k, rho, settings)
         if best is None or res[0][-1] < best[0][-1] or np.max(res[0]) < np.max(best[0]):
             best = (*res, cert)
         levels = ([_bucket(float(np.median(u))) for u in res[1]], _bucket(float(np.median(res[2]))))
