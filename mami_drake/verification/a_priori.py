@@ -2,17 +2,17 @@
 
 The a-posteriori certificate (:mod:`.certificate`) bounds a run's error with that run's logged
 torques and states. This one needs only what is known before the motion (docs/certificate.md
-§10): the plan (Eqs. 117-119), the declared payload set (or, with oracle bounds, the true payload
+§10): the plan (Eqs. (117-119)), the declared payload set (or, with oracle bounds, the true payload
 the oracle law is given), the law's gains and the hold. It is Theorem 1 under the hold
 (:mod:`.sampled_theorem1`, the same verified SDP) with every input bound taken from the plan
 instead of the log:
 
 - the model at the plan's states: the inverse kinematics of u_d with the small joints at nominal,
   the rates from u_d_dot, u_d_ddot (:func:`~mami_drake.trajectories.planned_torque`'s construction),
-  and the stabilizing acceleration Sigma = the plan's joint acceleration, widened by the feedback
-  G~^-1 K x that a tube |eps| <= E, |eps_dot| <= E' adds (Eq. 74);
+  and the stabilizing acceleration Sigma = the plan's joint acceleration, displaced by the feedback
+  G~^-1 K x of the initial offset's free response (exact) and a declared tube beyond it (Eq. (74));
 - the robust term by its bound instead of its logged value: ||L~^-1 T^r|| = beta ||sat(z)|| <=
-  beta min(1, ||z||), beta at the plan (Eq. 79 / the weighted law's interval beta) and
+  beta min(1, ||z||), beta at the plan (Eq. (79) / the weighted law's interval beta) and
   ||z|| <= alpha beta ||L~^-1 G~^T|| ||B^T P x||, with ||B^T P x|| <= (s / t) sqrt(2 V_k max_i X_i,vv)
   from the certificate's own V at the sample (B^T X = (t / s) B^T P, docs/certificate.md §9.1):
   the recursion bounds V_k before it uses it, so the argument is an induction over the samples;
@@ -24,11 +24,11 @@ instead of the log:
   G~ I^-1, and the initial state from the scenario's initial offset (at rest, the small joints
   at nominal: eps(0) = (offset, offset), eps_dot(0) = 0).
 
-Two hypotheses are not proven here and are checked instead: the run's error stays in the tube
-(checked against the a-priori envelope itself, on every component, :attr:`APriori.tube_holds`),
-and the model terms at the run's states are within ``model_margin`` of the plan's (the input
-bounds at the run's own states, which the a-posteriori certificate computes, never exceed the
-a-priori ones: :func:`check_a_priori_on_run`, on every sample of every run checked).
+Its hypotheses (:class:`APrioriSettings`) are not proven here and are checked on a run instead
+(:func:`check_a_priori_on_run`, on every sample): the run's error stays in the tube, its beta
+stays inside the a-priori bound, and the model terms at the run's states are within
+``model_margin`` of the plan's (the input bounds at the run's own states, which the a-posteriori
+certificate computes, never exceed the a-priori ones).
 """
 
 from __future__ import annotations
@@ -72,14 +72,15 @@ class APrioriSettings:
     sigma_tube: float = 0.5
     """[rad/s^2] ||Sigma_run - Sigma_plan|| at the samples beyond the initial offset's free response
     (whose share G~^-1 K x_free is computed exactly): the stabilizing acceleration's feedback part
-    G~^-1 K x (Eq. 74), which widens v = I_m Sigma + N_m. A bound through the certificate's own
+    G~^-1 K x (Eq. (74)), which widens v = I_m Sigma + N_m. A bound through the certificate's own
     ellipsoid is 10^3 x too loose (X is weak along e_bar's rates, and ||G~^-1|| ~ 40 through the
     small joints), so it is a hypothesis, checked on the run through its consequence: the run's
     own input bounds inside the a-priori ones (:func:`check_a_priori_on_run`)."""
     beta_tube_interval: float = 0.5
-    """beta_run <= beta_plan (1 + model_margin) + (gamma / alpha) ||G~^-1 K x_free|| (1 + model_margin)
-    + this, interval bounds (beta of Eq. 79 / the weighted interval beta grows with ||Sigma||, at the
-    rate gamma / alpha); checked on the run against the logged beta."""
+    """beta_run <= (beta_plan + (gamma / alpha) ||G~^-1 K x_free|| + the rise of beta at the plan
+    displaced by the initial offset's free response) (1 + model_margin) + this, interval bounds (beta
+    of Eq. (79) / the weighted interval beta grows with ||Sigma||, and the oracle's delta with the
+    rates); checked on the run against the logged beta."""
     beta_tube_oracle: float = 2.5
     """The same for oracle bounds (beta grows with ||Sigma|| and, through delta, with the rates)."""
     model_margin: float = 0.05
@@ -128,7 +129,7 @@ class APriori:
 def plan_states(model, settings, n: int, h: float):
     """(t, phi, phidot, phiddot, u_d, u_d_dot, u_d_ddot) at the n control samples t_k = k h of the
     plan, the small joints at nominal (the inverse kinematics of u_d; u_dot = G_l phidot_l,
-    u_ddot = G_l phiddot_l + Gdot phidot, Eqs. 2-3)."""
+    u_ddot = G_l phiddot_l + Gdot phidot, Eqs. (2-3))."""
     t = np.arange(n) * h
     w = 2.0 * math.pi * settings.frequency
     d = np.asarray(settings.direction, dtype=float)
@@ -276,7 +277,7 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
     P = np.asarray(lyapunov_P(gains), dtype=float)
     # Sigma: the plan's joint acceleration; its feedback part G~^-1 K x is within sigma_tube
     # (APrioriSettings), beta within beta_tube of the plan's.
-    # beta at the plan (the law's own function, Eq. 79 / the weighted interval beta) and its slope
+    # beta at the plan (the law's own function, Eq. (79) / the weighted interval beta) and its slope
     # gamma / alpha in ||Sigma||; the robust term's direction factors at the plan.
     beta, slope, alpha_k = np.zeros(n), np.zeros(n), np.zeros(n)
     x0 = np.zeros(2 * len(lams))
@@ -317,7 +318,23 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
     Kx = -(np.asarray(lams) ** 2) * xf[:, :, 0] - 2.0 * np.asarray(lams) * xf[:, :, 1]
     dS_free = np.linalg.norm(np.linalg.solve(terms["G_tilde"], Kx[..., None])[..., 0], axis=1)
     dS_k = settings.sigma_tube + dS_free * (1.0 + mu)
-    beta_bound = beta * (1.0 + mu) + slope * dS_free * (1.0 + mu) + beta_tube
+    # beta at the plan displaced by the free response: phidot + G~^-1 eps_dot_free (U_dot = G~ phidot)
+    # and Sigma + G~^-1 K x_free (the oracle's delta grows with the rates through N_m); the larger of
+    # it and the plan's, with the slope gamma / alpha for the rest of Sigma's deviation.
+    dphid = np.linalg.solve(terms["G_tilde"], xf[:, :, 1][..., None])[..., 0]
+    dsig = np.linalg.solve(terms["G_tilde"], Kx[..., None])[..., 0]
+    moved = np.any(np.abs(dphid) > 0)
+    beta_free = beta.copy()
+    if moved:
+        terms_f = model_terms(nominal, phi, phid + dphid)
+        for k in range(n):
+            I0, N0 = terms_f["inertia"][k], terms_f["bias"][k]
+            out = robust_term(I0, N0, terms_f["G_tilde"][k], P, x0, phidd[k] + dsig[k], 0, 0 if oracle else 1,
+                              float(r), m_nom, I0 + (m_true - m_nom) * terms_f["I_m"][k],
+                              N0 + (m_true - m_nom) * terms_f["N_m"][k], terms_f["I_m"][k], terms_f["N_m"][k])
+            if int(out[0]) == 0:
+                beta_free[k] = float(out[3])
+    beta_bound = (beta + slope * dS_free + np.maximum(beta_free - beta, 0.0)) * (1.0 + mu) + beta_tube
     # The relay constant: the state's payload share along the plan, raised by the margin.
     if oracle:
         c_k = np.full(n - 1, design_relay_constant(cs.law, None))

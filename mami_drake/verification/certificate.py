@@ -246,7 +246,7 @@ def model_terms(model, phi: np.ndarray, phidot: np.ndarray, q: np.ndarray | None
 
 PLAN_TOLERANCE = 1e-9
 """[m] The logged u_d against the plan of the run's scenario, u_d(0) + A d (1 - cos 2 pi f t)
-(Eqs. 117-119): the diagram's source evaluates that formula (its sine differs from NumPy's in the
+(Eqs. (117-119)): the diagram's source evaluates that formula (its sine differs from NumPy's in the
 last bit, ~1e-17 m at A = 0.15 m), so 1e-9 m is 1e8 ulps of room and ~1e-8 of the amplitude: a
 plan whose rates differ by more than ~1e-8 relative from the scenario's is caught."""
 
@@ -291,7 +291,7 @@ def check_relay_constant(cert, law: str, r: float | None) -> None:
 
 
 def plan_of(settings: CertificateSettings, t: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(u_d, u_d_dot) of the settings' plan at the times t (Eqs. 117-119): u_d = origin + A d (1 - cos w t)."""
+    """(u_d, u_d_dot) of the settings' plan at the times t (Eqs. (117-119)): u_d = origin + A d (1 - cos w t)."""
     w = 2.0 * math.pi * settings.frequency
     d = np.asarray(settings.direction, dtype=float)
     t = np.asarray(t, dtype=float)[:, None]
@@ -306,7 +306,7 @@ def log_consistency(log: Mapping, settings: CertificateSettings, terms: dict) ->
     - the plan: the logged u_d is the plan of the run's scenario (the amplitude, frequency and
       direction the hold-remainder bound's rates are computed from), within PLAN_TOLERANCE;
     - eps against the state: eps = (f(phi) - u_d, f(phi_l, phi_s0) - u_d) and eps_dot likewise
-      (Eqs. 33, 35), with f the model's pose at the logged joint state (``terms["U"]``,
+      (Eqs. (33, 35)), with f the model's pose at the logged joint state (``terms["U"]``,
       ``terms["U_dot"]``), within STATE_TOLERANCE.
     """
     t = np.asarray(log["t"], dtype=float)
@@ -339,7 +339,7 @@ def log_consistency(log: Mapping, settings: CertificateSettings, terms: dict) ->
 def relay_on_log(settings: CertificateSettings, terms: dict, T_s, T_r, m_nom: float, m_true: float,
                  eps, eps_dot) -> np.ndarray:
     """y_k^T u1_k at the true mass on every hold of a robust run (y = B^T P x_k with the law's P,
-    Eq. 85; u1_k = p(m_true; t_k), docs/certificate.md §9.1): the Appendix's inequality the
+    Eq. (85); u1_k = p(m_true; t_k), docs/certificate.md §9.1): the Appendix's inequality the
     sampled Theorem 1 rests on, y^T u1 <= c*, checked on the log."""
     from mami_drake.analysis import lyapunov_P
     from mami_drake.control.gains import FeedbackGains
