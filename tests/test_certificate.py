@@ -698,7 +698,7 @@ def test_the_a_priori_envelope_bounds_every_sample_of_the_runs(runs, unseen_runs
     tuned to (other payloads, 3-8 mm initial offsets), and its hypotheses hold on each (the
     tube, beta, the run's own input bounds inside the a-priori ones). Its largest window ratio
     (max over [t0, 2 s], t0 = 0.2..1.5 s) is the finding: 7.4x (interval, +20 %), 24.0x (oracle,
-    -20 %), 15.0x / 10.4x on the unseen runs, against the issue's targets of 5x and 3x, which it
+    -20 %), 15.0x / 10.6x on the unseen runs, against the issue's targets of 5x and 3x, which it
     misses (the robust term at its bound; docs/certificate.md §10.3). Bands of about +-25 %."""
     from mami_drake.verification.a_priori import a_priori_certificate, check_a_priori_on_run
 
