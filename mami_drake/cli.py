@@ -315,7 +315,11 @@ def _cmd_diagram(args) -> int:
 
 
 CHECK_VIOLATED_EXIT = 3
-"""Exit code of ``mami-drake check`` when the log was read but violates the V bound."""
+"""Exit code of ``mami-drake check`` when the log was read but violates the V bound (or the
+certificate's envelope)."""
+CHECK_NOT_CERTIFIED_EXIT = 4
+"""Exit code of ``mami-drake check`` when the certificate's hypothesis failed (the true payload
+outside the admitted interval, the relay inequality on the log) or the log is inconsistent."""
 
 
 def _floats(count: int | None):
@@ -396,12 +400,42 @@ def _cmd_check(args) -> int:
     if not d["assumptions_hold"]:
         print(f"  torque saturated from t = {d['saturated_from']:.6g} s: Theorem 1 does not apply from there")
     print(f"  Theorem 1 V bound: {'holds' if d['holds'] else 'VIOLATED'} (rtol {d['rtol']:g})")
-    from mami_drake.verification.certificate import certificate_for_log_file, certificate_lines
+    from mami_drake.verification.certificate import certificate_exit, certificate_for_log_file, certificate_lines
 
     metrics = path.parent / "metrics.json"
     cert = certificate_for_log_file(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
     print("\n".join(certificate_lines(cert)))
-    return 0 if d["holds"] and (cert is None or cert.get("holds") is not False) else CHECK_VIOLATED_EXIT
+    prior = _a_priori_comparison(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
+    print("\n".join(prior))
+    code = certificate_exit(cert)
+    if code == 0 and any(line.startswith("  certificate (a priori): VIOLATED") for line in prior):
+        code = CHECK_VIOLATED_EXIT
+    if cert is not None and cert.get("status") == "log inconsistent":
+        return CHECK_NOT_CERTIFIED_EXIT  # the log itself is not to be trusted, V bound included
+    if not d["holds"]:
+        return CHECK_VIOLATED_EXIT
+    return code
+
+
+def _cmd_certify(args) -> int:
+    from mami_drake.verification.a_priori import a_priori_certificate, a_priori_lines
+    from mami_drake.verification.sdp import CertificateRefused
+
+    scenario = _scenario_from_args(args)
+    try:
+        ap = a_priori_certificate(scenario)
+    except CertificateRefused as exc:
+        raise CliError(f"no verified a-priori certificate for this scenario: {exc}") from None
+    print("\n".join(a_priori_lines(ap)))
+    return 0
+
+
+def _a_priori_comparison(log: dict, metrics: dict | None) -> list[str]:
+    """``check``'s lines comparing the run with its scenario's a-priori certificate (none when the
+    scenario has none: another law, plant or loop)."""
+    from mami_drake.verification.a_priori import a_priori_for_log_file
+
+    return a_priori_for_log_file(log, metrics)
 
 
 def _headroom(margin: float, unit: str, where: str = "at the closest sample") -> str:
@@ -504,7 +538,8 @@ def _add_verification_commands(sub) -> None:
     chk = sub.add_parser(
         "check",
         help="check a logged run (log.npz) against Theorem 1 / Corollary 1 and print the margins",
-        description="Exit 0 if the V bound (Eq. 94) holds, 3 if it is violated, 2 on a bad file or option. "
+        description="Exit 0 if the V bound (Eq. 94) and the a-posteriori certificate hold, 3 if either is "
+        "violated, 4 if a hypothesis of the certificate failed or the log is inconsistent, 2 on a bad file or option. "
         "Gains: --q-scale/--lambdas, else the metrics.json beside the log, else the defaults.",
     )
     chk.add_argument("log", help="a log.npz with t, eps, eps_dot (and optionally V)")
@@ -533,6 +568,17 @@ def _add_verification_commands(sub) -> None:
     _add_engine_options(fl, resume="DIR/faults.jsonl")
     fl.add_argument("--out", required=True, help="output directory")
     fl.set_defaults(func=_cmd_faults)
+
+    ce = sub.add_parser(
+        "certify",
+        help="the a-priori certificate of a scenario, from the scenario alone (no simulation)",
+        description="Prints the a-priori certificate (docs/certificate.md §10) of the scenario's run without "
+        "simulating it: the plan, the declared payload set, the gains and the hold. Exit 0 when it is computed, "
+        "2 on a bad scenario or one it does not cover (the robust weighted law, exact plant, sampled, "
+        "uncompensated).",
+    )
+    _add_scenario_options(ce, with_controller=True)
+    ce.set_defaults(func=_cmd_certify)
 
     tr = sub.add_parser("tradeoff", help="the scale s of Q against bound, error, torque and chattering")
     _add_scenario_options(tr, with_controller=False)
@@ -959,7 +1005,8 @@ def _run(argv: list[str] | None, state: dict) -> int:
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     state["args"] = args
-    if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_montecarlo, _cmd_tradeoff, _cmd_faults) or (
+    if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_certify, _cmd_montecarlo, _cmd_tradeoff,
+                     _cmd_faults) or (
         args.command in ("microstage", "certificate", "robustness")
     ):
         # A fresh checkout compiles the kernels once; it says so first (piped output too).
@@ -976,7 +1023,7 @@ def _run(argv: list[str] | None, state: dict) -> int:
                 s = _scenario_from_args(args, base=lambda: mechanism_default_scenario(args.mechanism))
                 _check_plant_payload(s)
                 laws = (s.control.law.name,)
-            elif args.func is _cmd_check:
+            elif args.func in (_cmd_check, _cmd_certify):
                 laws = ()
             if args.func is not _cmd_microstage:  # it warms its cases' laws itself, once it knows them
                 warm_up(announce=sys.stderr, laws=laws)
