@@ -392,7 +392,7 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
 
 def window_ratio(t, bound, measured, t0s=None, t_end: float = 2.0) -> tuple[float, float]:
     """(largest ratio, its t0) of max bound / max measured over the windows [t0, t_end], t0 from 0.2 s
-    to 1.5 s in 0.1 s steps (issue 28: no single instant carries the figure)."""
+    to 1.5 s in 0.1 s steps (so that no single instant carries the figure)."""
     t = np.asarray(t)
     t0s = np.round(np.arange(0.2, 1.5 + 1e-9, 0.1), 10) if t0s is None else t0s
     best = (0.0, float("nan"))
