@@ -101,7 +101,7 @@ def initial_state(scenario, model) -> np.ndarray:
 
 
 def make_law(scenario, *, models=None, offset: float = 0.0, initial_desired=None,
-             applied_torque_input: bool = False):
+             applied_torque_input: bool = False, forced_at_samples: float | None = None):
     """The sampled 1 kHz law of ``scenario`` alone
     (:class:`~mami_drake.control.sampled.SampledMamiController`): the law, its control period,
     hold compensation, torque limits and encoder models.
@@ -114,6 +114,8 @@ def make_law(scenario, *, models=None, offset: float = 0.0, initial_desired=None
             evaluated (at initialization); None: the ``desired`` input.
         applied_torque_input: declare the ``applied_torque`` input (the payload estimator
             regresses on it, e.g. an end-point loop's period torque, instead of its own torque).
+        forced_at_samples: a forced update runs the law only at its own instants, within this
+            time [s] (SampledMamiController; None: at every forced update).
 
     Raises:
         ValueError: the scenario's controller is not a sampled one (the "reference" backend or
@@ -141,6 +143,7 @@ def make_law(scenario, *, models=None, offset: float = 0.0, initial_desired=None
         backend="python" if s.control.backend == "python" else "compiled",
         initial_desired=initial_desired,
         applied_torque_input=applied_torque_input,
+        forced_at_samples=forced_at_samples,
     )
     law.set_name(f"{s.control.law.name}_controller")
     return law
@@ -229,8 +232,12 @@ class MamiControllerDiagram(Diagram):
         self.actuator_phi_indices = tuple(controller_model.actuator_phi_indices)
         builder = DiagramBuilder()
         has_loop = stage is not None and stage.loop is not None
+        # With an end-point loop a loop by hand forces every 10 kHz sample: the law then updates
+        # at its own instants only (within half a loop period: the two clocks' rounding).
+        forced = 0.5 * stage.loop.period if has_loop else None
         law = builder.AddSystem(make_law(s, models=(controller_model, plant_model), offset=offset,
-                                         initial_desired=initial_desired, applied_torque_input=has_loop))
+                                         initial_desired=initial_desired, applied_torque_input=has_loop,
+                                         forced_at_samples=forced))
         self.law = law
         exported_in = {}
 
@@ -324,7 +331,8 @@ class MamiControllerDiagram(Diagram):
             c = s.endpoint.compensation
             compensation = builder.AddSystem(MacroCompensation(
                 model=model, actuation=stage.compensation, rotor_feedback=c.rotor_feedback,
-                observer_ratio=c.observer_ratio, period=s.control.period))
+                observer_ratio=c.observer_ratio, period=s.control.period,
+                forced_at_samples=0.5 * stage.loop.period if stage.loop is not None else None))
             compensation.set_name("macro_compensation")
             export_in(compensation.motor_state_input, "encoders")
             connect_desired(compensation.desired_input)

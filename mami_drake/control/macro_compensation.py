@@ -125,12 +125,13 @@ class MacroCompensation(LeafSystem):
     :class:`~mami_drake.plants.transmission.Actuation`), deflection, friction, inertia (which
     parts to compute), rotor_feedback (which acceleration the rotor term multiplies),
     observer_ratio (the disturbance observer's bandwidth over each joint's mode; None: off),
-    period (the observer's update period [s]).
+    period (the observer's update period [s]), forced_at_samples (a forced update runs the
+    observer only within this time [s] of its instants j period; None: at every one).
     """
 
     def __init__(self, *, model: MacroMicroMechanism, actuation, deflection: bool = True, friction: bool = True,
                  inertia: bool = True, rotor_feedback: bool = False, observer_ratio: float | None = None,
-                 period: float = 1e-3):
+                 period: float = 1e-3, forced_at_samples: float | None = None):
         super().__init__()
         from mami_drake.plants.actuated import state_indices
 
@@ -195,6 +196,15 @@ class MacroCompensation(LeafSystem):
         if self._obs:
             self._z = self.DeclareDiscreteState(n)
             self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update_observer)
+            # A loop by hand (forced updates): the observer's update at its own instants j period only.
+            self._forced_tolerance = forced_at_samples
+            self.DeclareForcedDiscreteUpdateEvent(self._forced_observer)
+        # B a once per context (both outputs read it): from the encoders and the motion or the law's torque.
+        tickets = {self.input_port_ticket(p.get_index())
+                   for p in (self.motor_state_input, self.desired_input, self.law_actuation_input)}
+        self._rotor_cache = self.DeclareCacheEntry(
+            "rotor_torque",
+            ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros(n)), calc=self._calc_rotor), tickets)
         self.link_state_output = self.DeclareVectorOutputPort("link_state", BasicVector(nx), self._calc_link)
         self.feedforward_output = self.DeclareVectorOutputPort("feedforward", BasicVector(n), self._calc_feedforward)
 
@@ -217,6 +227,11 @@ class MacroCompensation(LeafSystem):
         g, J, h = self._g, self._J, self._period
         z_next = z + h * (-g * z - g * g * J * thetadot - g * J * a)
         state.get_mutable_vector(self._z).SetFromVector(np.where(g > 0, z_next, 0.0))
+
+    def _forced_observer(self, context, state) -> None:
+        t, tol = context.get_time(), self._forced_tolerance
+        if tol is None or abs(t - round(t / self._period) * self._period) <= tol:
+            self._update_observer(context, state)
 
     def friction_torque(self, thetadot) -> np.ndarray:
         """F(theta_dot) per joint in phi's order (0 where no friction is modelled)."""
@@ -279,6 +294,13 @@ class MacroCompensation(LeafSystem):
     def _rotor_of(self, context, xs) -> np.ndarray | None:
         if not np.any(self._rotor > 0):
             return None
+        return self._rotor_cache.Eval(context)
+
+    def _calc_rotor(self, context, value) -> None:
+        xs = np.asarray(self.motor_state_input.Eval(context), dtype=float)
+        value.set_value(self._rotor_now(context, xs))
+
+    def _rotor_now(self, context, xs) -> np.ndarray:
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         if self.rotor_feedback:
             return self.rotor_torque(xs, None, scratch, law_actuation=self.law_actuation_input.Eval(context))

@@ -532,6 +532,67 @@ class EndpointLoop(LeafSystem):
             "payload_regression", BasicVector(regression_size(n)), weak(self._calc_payload_regression), {mem_ticket})
         sl = self.diagnostics_slices()
         self._received_slices = (sl["correction"], sl["actuation_total"], sl["saturated"])
+        # The same update on demand, for a loop that is not Drake's Simulator (a robot's 10 kHz loop).
+        self.DeclareForcedDiscreteUpdateEvent(weak(self._update))
+        self._pack_compiled()
+
+    def _pack_compiled(self) -> None:
+        """The compiled sample (:mod:`mami_drake.kernels.endpoint`) where the loop and its mechanism
+        have one: ``self.compiled`` is (MF, MI, LF, LI), else None (the Python path: the
+        mechanism has no compiled step, ``harmonic_displacement``, or macro joints that do not
+        match the task's coordinates, which the regression's square solve needs)."""
+        from mami_drake.kernels.mechanism import KernelUnavailable
+
+        self.compiled = None
+        s, n, m = self.settings, self._n, self._m
+        if self._kin.kernel is None or s.harmonic_displacement or len(self._macro) != m:
+            return
+        if sorted(self._actuator_phi.tolist()) != list(range(n)):
+            return
+        from mami_drake.kernels.endpoint import NUM_SCALARS, pack_loop
+        from mami_drake.plants.actuated import state_indices
+
+        try:
+            kernel = self.model.compiled_kernel()
+        except KernelUnavailable:
+            return
+        iq, iv = state_indices(self.model)
+        scalars = np.zeros(NUM_SCALARS)
+        scalars[:] = [self._h, self.sensor.latency, self._alpha, self._beta, self._kp, self._kd, s.harmonic_time,
+                      s.harmonic_min_frequency, 2.0 * math.pi * s.lock_bandwidth, 2.0 * math.pi * s.barrier_bandwidth]
+        LF, LI = pack_loop(
+            n=n, m=m, D=self._D, every=s.model_every, harm_joint=self._harm_joint, nmacro=len(self._macro),
+            nq=self.model.num_positions, enabled=s.enabled, command_filter=bool(s.command_filter),
+            lock_micro=s.lock_micro, lock_servo=s.lock_servo, micro_joints=s.joints == "micro",
+            virtual=s.track == "virtual", driven=self._driven, actuator_phi=self._actuator_phi, iq=iq, iv=iv,
+            layout=self._lay, scalars=scalars, A=self._A, Bu=self._Bu, Lg=self._L, limits=self.torque_limits,
+            phi0=self._phi0, stroke_lower=self.stroke_lower, stroke_upper=self.stroke_upper,
+            fade_lower=self._fade_lower, fade_upper=self._fade_upper, harm_rate=self._harm_rate)
+        self.compiled = (kernel.MF, kernel.MI, LF, LI)
+        self._zeros = np.zeros(n)
+
+    def compiled_compute(self, plant_state, law_actuation, desired, pose, valid, memory, *, feedforward=None,
+                         law_interval=None):
+        """:meth:`compute` on the compiled path (same arguments and result: (actuation,
+        diagnostics, new memory)); ValueError where the loop has none or the sample fails."""
+        if self.compiled is None:
+            raise ValueError("this loop has no compiled path (EndpointLoop.compiled is None)")
+        from mami_drake.kernels.endpoint import loop_step
+
+        MF, MI, LF, LI = self.compiled
+        mem = np.array(memory, dtype=float)
+        diag = np.zeros(sum(s for _, s in self.diagnostics_layout))
+        out = np.zeros(self._n)
+        zero = self._zeros
+        law_actuation = np.asarray(law_actuation, float)
+        status = loop_step(MF, MI, LF, LI, np.asarray(plant_state, dtype=float), law_actuation,
+                           law_actuation if law_interval is None else np.asarray(law_interval, float), True,
+                           np.asarray(desired, float), np.asarray(pose, float), float(valid),
+                           zero if feedforward is None else np.asarray(feedforward, float), feedforward is not None,
+                           mem, diag, out)
+        if status != 0:
+            raise ValueError(f"the compiled end-point sample failed (status {status})")
+        return out, diag, mem
 
     # ------------------------------------------------------------------ layout helpers
     def diagnostics_slices(self) -> dict[str, slice]:
@@ -883,6 +944,13 @@ class EndpointLoop(LeafSystem):
         return context.get_discrete_state(self._memory_state).value()
 
     def _calc_actuation(self, context, output) -> None:
+        if self.compiled is not None:
+            from mami_drake.kernels.endpoint import loop_received
+
+            _, _, LF, LI = self.compiled
+            loop_received(LF, LI, self.law_actuation_input.Eval(context), self._memory(context),
+                          output.get_mutable_value())
+            return
         applied, _ = self.received(self._law_phi(self.law_actuation_input.Eval(context)), self._memory(context))
         output.SetFromVector(applied[self._actuator_phi])
 
@@ -906,13 +974,33 @@ class EndpointLoop(LeafSystem):
     def _interval_law(self, context, mem) -> np.ndarray:
         return self._law_phi(self._interval_input(context, mem))
 
+    def _compiled_outputs(self, context):
+        """(actuation, interval_actuation, diagnostics, period_torque) of the compiled path."""
+        from mami_drake.kernels.endpoint import loop_outputs
+
+        _, _, LF, LI = self.compiled
+        n = self._n
+        has_interval = self.law_interval_input.HasValue(context)
+        interval = self.law_interval_input.Eval(context) if has_interval else self._zeros
+        diag = context.get_discrete_state(self._diagnostics_state).value()
+        out = (np.empty(n), np.empty(n), np.empty(diag.size), np.empty(n))
+        loop_outputs(LF, LI, self.law_actuation_input.Eval(context), interval, has_interval, self._memory(context),
+                     diag, *out)
+        return out
+
     def _calc_interval_actuation(self, context, output) -> None:
+        if self.compiled is not None:
+            output.SetFromVector(self._compiled_outputs(context)[1])
+            return
         mem = self._memory(context)
         applied, _ = self.received(self._interval_law(context, mem), mem)
         output.SetFromVector(applied[self._actuator_phi])
 
     def _calc_diagnostics(self, context, output) -> None:
         """The last sample's diagnostics, with what the plant receives over the current interval."""
+        if self.compiled is not None:
+            output.SetFromVector(self._compiled_outputs(context)[2])
+            return
         diag = context.get_discrete_state(self._diagnostics_state).CopyToVector()
         mem = self._memory(context)
         law = self._interval_law(context, mem)
@@ -927,10 +1015,15 @@ class EndpointLoop(LeafSystem):
         output.SetFromVector(self._memory(context)[self._lay["regression"]])
 
     def _calc_period_torque(self, context, output) -> None:
+        if self.compiled is not None:
+            output.SetFromVector(self._compiled_outputs(context)[3])
+            return
         mem = self._memory(context)
         output.SetFromVector(self.period_torque(self._interval_law(context, mem), mem))
 
     def _update(self, context, discrete_state) -> None:
+        if self.compiled is not None and self._compiled_update(context, discrete_state):
+            return
         xs, law, d, pose, valid = self._inputs(context)
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         memory = self._memory(context)
@@ -939,6 +1032,24 @@ class EndpointLoop(LeafSystem):
                                     feedforward=self._feedforward(context), law_interval=interval)
         discrete_state.get_mutable_vector(self._diagnostics_state).SetFromVector(diag)
         discrete_state.get_mutable_vector(self._memory_state).SetFromVector(mem)
+
+    def _compiled_update(self, context, discrete_state) -> bool:
+        """The sample on the compiled path, written into ``discrete_state`` (which holds the
+        current state); False when it fails (the caller runs the reference, which decides)."""
+        from mami_drake.kernels.endpoint import loop_step
+
+        MF, MI, LF, LI = self.compiled
+        zero = self._zeros
+        has_interval = self.law_interval_input.HasValue(context)
+        has_ff = self.feedforward_input.HasValue(context)
+        status = loop_step(
+            MF, MI, LF, LI, self.state_input.Eval(context), self.law_actuation_input.Eval(context),
+            self.law_interval_input.Eval(context) if has_interval else zero, has_interval,
+            self.desired_input.Eval(context), self.pose_input.Eval(context), float(self.valid_input.Eval(context)[0]),
+            self.feedforward_input.Eval(context) if has_ff else zero, has_ff,
+            discrete_state.get_mutable_value(int(self._memory_state)),
+            discrete_state.get_mutable_value(int(self._diagnostics_state)), np.empty(self._n))
+        return status == 0
 
     def _initialize(self, context, discrete_state) -> None:
         """Before the first sample nothing is latched (the plant receives the law's torque, no

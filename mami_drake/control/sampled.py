@@ -126,6 +126,9 @@ class SampledMamiController(LeafSystem):
             none, see :attr:`backend`) or "python".
         initial_desired: the desired motion at which the held value before the first sample
             is evaluated (at initialization, at the initial state); None: the desired input.
+        forced_at_samples: None: a forced update (``CalcForcedDiscreteVariableUpdate``) always
+            updates; a time [s] below half the period: only at the instants offset + j period
+            within it (the law inside a faster controller forced at every one of its samples).
     """
 
     def __init__(
@@ -142,6 +145,7 @@ class SampledMamiController(LeafSystem):
         torque_limits=None,
         sensors=None,
         applied_torque_input: bool = False,
+        forced_at_samples: float | None = None,
     ):
         super().__init__()
         from mami_drake.control.sensors import Sensors
@@ -235,8 +239,15 @@ class SampledMamiController(LeafSystem):
         )
         self._fast_update = None if self.kernel is None else self._compiled_update()
         self.DeclarePeriodicDiscreteUpdateEvent(self.period, float(offset), weak(self._update))
-        # The same update on demand, for a loop that is not Drake's Simulator (a robot's).
-        self.DeclareForcedDiscreteUpdateEvent(weak(self._update))
+        # The same update on demand, for a loop that is not Drake's Simulator (a robot's). Inside a
+        # faster controller that forces every update of its own samples (an end-point stage's
+        # 10 kHz loop), only at this law's own instants offset + j period (within
+        # forced_at_samples [s]: the two clocks' rounding) and held in between.
+        if forced_at_samples is not None and not (0.0 < float(forced_at_samples) < 0.5 * self.period):
+            raise ValueError(f"forced_at_samples must be in (0, period / 2), got {forced_at_samples!r}")
+        self.forced_at_samples = None if forced_at_samples is None else float(forced_at_samples)
+        self._offset = float(offset)
+        self.DeclareForcedDiscreteUpdateEvent(weak(self._forced_update))
         # The held value over [0, offset) is the law at the initial state (an initialization
         # event, so it also holds in contexts that Drake's RandomSimulation resets).
         self._initial_desired = None if initial_desired is None else np.array(initial_desired, dtype=float)
@@ -436,6 +447,19 @@ class SampledMamiController(LeafSystem):
                 system().compute_period(t, xs, desired, ahead, memory.copy(), noise=noise)
 
         return update
+
+    def is_sample_instant(self, t: float) -> bool:
+        """Whether ``t`` is one of the periodic instants offset + j period (j >= 0), within
+        ``forced_at_samples`` (every ``t`` is, without it)."""
+        tol = self.forced_at_samples
+        if tol is None:
+            return True
+        j = round((t - self._offset) / self.period)
+        return j >= 0 and abs(t - (self._offset + j * self.period)) <= tol
+
+    def _forced_update(self, context, discrete_state) -> None:
+        if self.is_sample_instant(context.get_time()):
+            self._update(context, discrete_state)
 
     def _update(self, context, discrete_state) -> None:
         if self._fast_update is not None:
