@@ -52,6 +52,8 @@ times B (on the paper's mechanism B / I*_jj ~ 0.14 of at most the 20 % payload e
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
@@ -205,8 +207,66 @@ class MacroCompensation(LeafSystem):
         self._rotor_cache = self.DeclareCacheEntry(
             "rotor_torque",
             ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros(n)), calc=self._calc_rotor), tickets)
+        self._pack_compiled()
+        # Both outputs at once on the compiled path (one call per context).
+        every = {self.input_port_ticket(p.get_index())
+                 for p in (self.motor_state_input, self.applied_input, self.desired_input, self.law_actuation_input)}
+        if self._z is not None:
+            every.add(self.discrete_state_ticket(self._z))
+        self._outputs_cache = self.DeclareCacheEntry(
+            "compiled_outputs",
+            ValueProducer(allocate=lambda: AbstractValue.Make((np.zeros(nx), np.zeros(n))),
+                          calc=self._calc_compiled_outputs), every)
         self.link_state_output = self.DeclareVectorOutputPort("link_state", BasicVector(nx), self._calc_link)
         self.feedforward_output = self.DeclareVectorOutputPort("feedforward", BasicVector(n), self._calc_feedforward)
+
+    def _pack_compiled(self) -> None:
+        """``self.compiled`` = (MF, MI, CF, CI) for :func:`~mami_drake.kernels.endpoint.compensation_outputs`,
+        or None (the Python path: a rotor term without the mechanism's compiled step, or a
+        desired acceleration whose G~ is not square)."""
+        from mami_drake.kernels.endpoint import C_COMPLIANCE, C_FRICTION, pack_compensation
+        from mami_drake.kernels.mechanism import KernelUnavailable
+
+        self.compiled = None
+        n, m = self._n, self._m
+        rotor = bool(np.any(self._rotor > 0))
+        try:
+            kernel = self.model.compiled_kernel()
+        except KernelUnavailable:
+            return
+        if rotor and (self._kin is None or (not self.rotor_feedback and n != 2 * m)):
+            return
+        if sorted(self._actuator_phi.tolist()) != list(range(n)):
+            return
+        friction = np.zeros((n, C_FRICTION))
+        for j in self._frictional:
+            fr = self._joints[j].friction
+            friction[j] = [1.0, fr.coulomb, fr.static_torque, fr.stribeck_velocity, fr.regularization_velocity,
+                           fr.viscous]
+        compliance = np.zeros((n, C_COMPLIANCE))
+        for j in self._compliant:
+            c = self._joints[j].compliance
+            k1, k2, k3, d1, d2 = c.curve()
+            t1, t2 = c.limit_torques if len(c.stiffness) == 3 else (math.inf, math.inf)
+            compliance[j] = [1.0, len(c.stiffness), k1, k2, k3, t1, t2, d1, d2]
+        CF, CI = pack_compensation(
+            n=n, m=m, nq=self._nq, rotor=rotor, feedback=self.rotor_feedback, observer=bool(self._obs),
+            iq=self._iq, iv=self._iv, actuator_phi=self._actuator_phi, B=self._rotor, g=self._g, J=self._J,
+            friction=friction, compliance=compliance)
+        self.compiled = (kernel.MF, kernel.MI, CF, CI)
+
+    def _calc_compiled_outputs(self, context, value) -> None:
+        from mami_drake.kernels.endpoint import compensation_outputs
+
+        link, ff = value.get_mutable_value()
+        MF, MI, CF, CI = self.compiled
+        z = self._g if self._z is None else context.get_discrete_state(self._z).value()
+        status = compensation_outputs(MF, MI, CF, CI, self.motor_state_input.Eval(context),
+                                      self.applied_input.Eval(context), self.desired_input.Eval(context),
+                                      self.law_actuation_input.Eval(context), z, link, ff)
+        if status != 0:  # the reference decides (the mechanism's Python step, or its error)
+            link[:] = self._python_link(context)
+            ff[:] = self._python_feedforward(context)
 
     def _home_inertia(self) -> np.ndarray:
         """diag I*(phi0) of the controller's model at home, at rest."""
@@ -307,14 +367,26 @@ class MacroCompensation(LeafSystem):
         return self.rotor_torque(xs, self.desired_input.Eval(context), scratch)
 
     def _calc_link(self, context, output) -> None:
+        if self.compiled is not None:
+            output.SetFromVector(self._outputs_cache.Eval(context)[0])
+            return
+        output.SetFromVector(self._python_link(context))
+
+    def _python_link(self, context) -> np.ndarray:
         xs = np.array(self.motor_state_input.Eval(context), dtype=float)
         theta, thetadot = self._phi_of(xs)
         applied = np.empty(self._n)
         applied[self._actuator_phi] = self.applied_input.Eval(context)
         xs[self._iq] = self.link_angles(theta, thetadot, applied, self._rotor_of(context, xs))
-        output.SetFromVector(xs)
+        return xs
 
     def _calc_feedforward(self, context, output) -> None:
+        if self.compiled is not None:
+            output.SetFromVector(self._outputs_cache.Eval(context)[1])
+            return
+        output.SetFromVector(self._python_feedforward(context))
+
+    def _python_feedforward(self, context) -> np.ndarray:
         xs = np.asarray(self.motor_state_input.Eval(context), dtype=float)
         _, thetadot = self._phi_of(xs)
         f = self.friction_torque(thetadot)
@@ -323,4 +395,4 @@ class MacroCompensation(LeafSystem):
             f = f + rotor
         if self._z is not None:
             f = f - self.observer_estimate(context.get_discrete_state(self._z).value(), thetadot)
-        output.SetFromVector(f[self._actuator_phi])
+        return f[self._actuator_phi]

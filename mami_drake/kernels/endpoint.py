@@ -587,3 +587,115 @@ def loop_outputs(LF, LI, law_actuation, law_interval, has_interval, mem, diag_st
         for i in range(n):
             partial = mem[o_ws + i] if j_open > 0 else 0.0
             period_torque[i] = (partial + applied[i] - mem[off_ff + i]) / every
+
+
+# --------------------------------------------------------------------- the macro compensation
+# Integer header CI[0:C_HEADER], then the index arrays; floats CF: per joint the rotor B, the
+# observer's g and J, the friction (active, fc, fs, vs, vr, viscous) and the compliance (active,
+# slopes, K1, K2, K3, T1, T2, delta1, delta2).
+C_N, C_M, C_NQ, C_ROTOR, C_FEEDBACK, C_OBSERVER, C_I_IQ, C_I_IV, C_I_ACT = range(9)
+C_HEADER = 9
+C_FRICTION = 6
+C_COMPLIANCE = 9
+
+
+def pack_compensation(*, n, m, nq, rotor, feedback, observer, iq, iv, actuator_phi, B, g, J, friction,
+                      compliance) -> tuple[np.ndarray, np.ndarray]:
+    """(CF, CI) of a MacroCompensation (it packs its own joints: ``friction`` (n, C_FRICTION),
+    ``compliance`` (n, C_COMPLIANCE) rows, zero rows where a part is off)."""
+    header = np.array([n, m, nq, rotor, feedback, observer, C_HEADER, C_HEADER + n, C_HEADER + 2 * n],
+                      dtype=np.int64)
+    CI = np.concatenate([header, np.asarray(iq, dtype=np.int64), np.asarray(iv, dtype=np.int64),
+                         np.asarray(actuator_phi, dtype=np.int64)])
+    CF = np.concatenate([np.asarray(a, dtype=float).ravel() for a in (B, g, J, friction, compliance)])
+    return CF, CI
+
+
+@njit(cache=True)
+def _friction(CF, n, j, v):
+    """Friction.torque at one joint's velocity v (0 where it has none)."""
+    o = 3 * n + C_FRICTION * j
+    if CF[o] == 0.0:
+        return 0.0
+    fc, fs, vs, vr, visc = CF[o + 1], CF[o + 2], CF[o + 3], CF[o + 4], CF[o + 5]
+    level = fc + (fs - fc) * math.exp(-((v / vs) ** 2))
+    return level * math.tanh(v / vr) + visc * v
+
+
+@njit(cache=True)
+def _deflection(CF, n, j, torque):
+    """Compliance.deflection of joint j at a static transmission torque."""
+    o = 3 * n + C_FRICTION * n + C_COMPLIANCE * j
+    k1, k2, k3, t1, t2, d1, d2 = CF[o + 2], CF[o + 3], CF[o + 4], CF[o + 5], CF[o + 6], CF[o + 7], CF[o + 8]
+    a = abs(torque)
+    if CF[o + 1] == 1.0:
+        return math.copysign(a / k1, torque)
+    if a <= t1:
+        d = a / k1
+    elif a <= t2:
+        d = d1 + (a - t1) / k2
+    else:
+        d = d2 + (a - t2) / k3
+    return math.copysign(d, torque)
+
+
+@njit(cache=True)
+def compensation_outputs(MF, MI, CF, CI, xs, applied, desired, law_actuation, z, link_state, feedforward):
+    """MacroCompensation's ``link_state`` and ``feedforward`` at once (its ``_calc_link``,
+    ``_calc_feedforward``; ``z`` the observer's state, ignored without one). Returns 0, or
+    STEP_FAILED where the mechanism's compiled step fails or a matrix is singular (the caller runs
+    the reference)."""
+    n, m, nq = CI[C_N], CI[C_M], CI[C_NQ]
+    iq, iv, act = CI[C_I_IQ], CI[C_I_IV], CI[C_I_ACT]
+    theta, thetadot = np.empty(n), np.empty(n)
+    for i in range(n):
+        theta[i] = xs[CI[iq + i]]
+        thetadot[i] = xs[nq + CI[iv + i]]
+    rotor = np.zeros(n)
+    if CI[C_ROTOR]:
+        hint = K.hint_from_q(MF, MI, xs[:nq].copy())
+        out = K.model_step(MF, MI, theta, thetadot, hint)
+        if out[0] != 0:
+            return STEP_FAILED
+        rhs = np.empty(n)
+        if CI[C_FEEDBACK]:
+            # a = I*^-1 (T_law - N): the joint acceleration the law's torque asks for.
+            A = out[8]
+            tau = np.zeros(n)
+            for i in range(n):
+                tau[CI[act + i]] = law_actuation[i]
+            for i in range(n):
+                rhs[i] = tau[i] - out[9][i]
+        else:
+            # phiddot_d = G~^-1 ((u_d_ddot, u_d_ddot) - H~ phidot).
+            A = out[5]
+            for i in range(n):
+                rhs[i] = desired[2 * m + i % m] - out[7][i]
+        LU, perm, ok = lu_factor(A)
+        if not ok:
+            return STEP_FAILED
+        acc = lu_solve_vec(LU, perm, rhs)
+        for i in range(n):
+            rotor[i] = CF[i] * acc[i]
+    applied_phi = np.empty(n)
+    for i in range(n):
+        applied_phi[CI[act + i]] = applied[i]
+    f = np.empty(n)
+    for j in range(n):
+        f[j] = _friction(CF, n, j, thetadot[j])
+        if CI[C_ROTOR]:
+            f[j] = f[j] + rotor[j]
+    for i in range(xs.size):
+        link_state[i] = xs[i]
+    for j in range(n):
+        if CF[3 * n + C_FRICTION * n + C_COMPLIANCE * j] != 0.0:
+            link_state[CI[iq + j]] = theta[j] - _deflection(CF, n, j, applied_phi[j] - f[j])
+    for j in range(n):
+        ff = f[j]
+        if CI[C_OBSERVER]:
+            g, J = CF[n + j], CF[2 * n + j]
+            ff = ff - ((z[j] + g * J * thetadot[j]) if g > 0 else 0.0)
+        f[j] = ff
+    for i in range(n):
+        feedforward[i] = f[CI[act + i]]
+    return 0
