@@ -209,15 +209,19 @@ class MamiControllerDiagram(Diagram):
         - feedforward (with the compensation)
 
     Attributes: the systems inside (``law``, ``compensation``, ``centering``, ``loop``, ``freshness``;
-    None when absent), ``model`` (the controller's), ``stage`` (the
+    None when absent; where the end-point stage's 10 kHz side runs as one compiled system,
+    ``stage_step``, an :class:`~mami_drake.control.endpoint_step.EndpointStageStep`, the last
+    four are the parts it is made of, outside the diagram), ``model`` (the controller's), ``stage`` (the
     :class:`~mami_drake.control.endpoint_stage.EndpointStage` or None), ``torque_limits`` (phi
     order), ``actuator_phi_indices``, and a handle per exported port (``encoders_input``, ...,
     ``actuation_output``; None when absent).
     """
 
     def __init__(self, scenario, *, models=None, offset: float = 0.0, desired_shift: float = 0.0,
-                 initial_desired=None, stage=None):
+                 initial_desired=None, stage=None, reference: bool = False):
         super().__init__()
+        self.reference = bool(reference)
+        self.stage_step = None
         from mami_drake.control.endpoint_stage import stage_from_scenario
 
         s = scenario
@@ -329,11 +333,24 @@ class MamiControllerDiagram(Diagram):
             from mami_drake.control.macro_compensation import MacroCompensation
 
             c = s.endpoint.compensation
-            compensation = builder.AddSystem(MacroCompensation(
+            compensation = MacroCompensation(
                 model=model, actuation=stage.compensation, rotor_feedback=c.rotor_feedback,
                 observer_ratio=c.observer_ratio, period=s.control.period,
-                forced_at_samples=0.5 * stage.loop.period if stage.loop is not None else None))
+                forced_at_samples=0.5 * stage.loop.period if stage.loop is not None else None)
+        if stage.loop is not None and not self.reference:
+            from mami_drake.control.endpoint_step import fusable
+
+            loop = EndpointLoop(settings=stage.loop, sensor=stage.sensor, model=model, torque_limits=limits)
+            centering = None if stage.centering is None else EndpointLoop(
+                settings=stage.centering, sensor=stage.sensor, model=model, torque_limits=limits)
+            if fusable(loop, centering, compensation):
+                return self._add_fused(builder, stage, law, loop, centering, compensation, export_in,
+                                       connect_desired)
+        if compensation is not None:
+            compensation = builder.AddSystem(compensation)
             compensation.set_name("macro_compensation")
+            if self.reference:
+                compensation.compiled = None
             export_in(compensation.motor_state_input, "encoders")
             connect_desired(compensation.desired_input)
             builder.Connect(law.actuation_output, compensation.law_actuation_input)  # rotor feedback
@@ -366,6 +383,8 @@ class MamiControllerDiagram(Diagram):
                                               torque_limits=limits))
         loop.set_name(f"endpoint_loop_{loop_settings.joints}")
         self.loop = loop
+        if self.reference:
+            loop.compiled = None
         connect_encoders(loop.state_input)
         law_port = law.actuation_output
         centering = None
@@ -374,6 +393,8 @@ class MamiControllerDiagram(Diagram):
             centering = builder.AddSystem(EndpointLoop(settings=stage.centering, sensor=stage.sensor, model=model,
                                                        torque_limits=limits))
             centering.set_name(f"endpoint_centering_{stage.centering.joints}")
+            if self.reference:
+                centering.compiled = None
             connect_encoders(centering.state_input)
             builder.Connect(law.actuation_output, centering.law_actuation_input)
             connect_desired(centering.desired_input)
@@ -401,8 +422,42 @@ class MamiControllerDiagram(Diagram):
         return outputs
 
 
+    def _add_fused(self, builder, stage, law, loop, centering, compensation, export_in, connect_desired) -> dict:
+        """The end-point stage's 10 kHz side as one system (control/endpoint_step.py), wired as
+        the separate systems are; returns the outputs to export."""
+        from mami_drake.control.endpoint_step import EndpointStageStep
+
+        freshness = EndpointFreshness(latency=stage.sensor.latency, period=stage.sensor.period)
+        step = builder.AddSystem(EndpointStageStep(loop=loop, centering=centering, compensation=compensation,
+                                                   freshness=freshness))
+        step.set_name("endpoint_stage_step")
+        self.loop, self.centering, self.compensation, self.freshness = loop, centering, compensation, freshness
+        self.stage_step = step
+        export_in(step.encoders_input, "encoders")
+        export_in(step.pose_input, "endpoint_pose")
+        export_in(step.valid_input, "endpoint_valid")
+        export_in(step.stamp_input, "endpoint_stamp")
+        connect_desired(step.desired_input)
+        builder.Connect(law.actuation_output, step.law_actuation_input)
+        if compensation is not None:
+            builder.Connect(step.law_reading_output, law.state_input)
+        else:
+            export_in(law.state_input, "encoders")
+        if law.applied_torque_input is not None:
+            builder.Connect(step.period_torque_output, law.applied_torque_input)
+        if law.endpoint_regression_input is not None:
+            builder.Connect(step.payload_regression_output, law.endpoint_regression_input)
+        outputs = {"actuation": step.actuation_output, "loop_diagnostics": step.loop_diagnostics_output}
+        if compensation is not None:
+            outputs["law_reading"] = step.law_reading_output
+            outputs["feedforward"] = step.feedforward_output
+        if centering is not None:
+            outputs["centering_diagnostics"] = step.centering_diagnostics_output
+        return outputs
+
+
 def make_controller(scenario, *, models=None, offset: float = 0.0, desired_shift: float = 0.0,
-                    initial_desired=None, stage=None) -> MamiControllerDiagram:
+                    initial_desired=None, stage=None, reference: bool = False) -> MamiControllerDiagram:
     """The whole controller of ``scenario`` as one Diagram (see the module docstring for its ports).
 
     Args:
@@ -418,9 +473,13 @@ def make_controller(scenario, *, models=None, offset: float = 0.0, desired_shift
             sample is evaluated; None: its ``desired`` input.
         stage: an :class:`~mami_drake.control.endpoint_stage.EndpointStage` in place of the
             scenario's ``endpoint`` group (a study's variant); None: the scenario's.
+        reference: the end-point stage as its separate systems on their Python paths (the
+            reference the tests compare with); False: its 10 kHz side as one compiled system
+            (:class:`~mami_drake.control.endpoint_step.EndpointStageStep`) where its parts
+            have compiled paths, else the separate systems.
 
     Raises:
         ValueError: the scenario's controller is not a sampled one.
     """
     return MamiControllerDiagram(scenario, models=models, offset=offset, desired_shift=desired_shift,
-                                 initial_desired=initial_desired, stage=stage)
+                                 initial_desired=initial_desired, stage=stage, reference=reference)

@@ -971,6 +971,14 @@ class EndpointLoop(LeafSystem):
             return mem[lay["law_seen"]][self._actuator_phi]
         return self.law_actuation_input.Eval(context)
 
+    def derived_interval(self, law_actuation, mem) -> np.ndarray:
+        """:meth:`_interval_input` with ``law_interval`` unconnected (actuator order): the law's
+        torque over the current interval, from ``law_actuation`` and the memory."""
+        count = int(round(mem[self._lay["count"]][0]))
+        if count >= 1 and (count - 1) % self.settings.model_every != 0:
+            return mem[self._lay["law_seen"]][self._actuator_phi]
+        return np.asarray(law_actuation, dtype=float)
+
     def _interval_law(self, context, mem) -> np.ndarray:
         return self._law_phi(self._interval_input(context, mem))
 

@@ -26,7 +26,8 @@ from mami_drake.kernels import compiled as K
 from mami_drake.kernels.jit import njit
 from mami_drake.kernels.linalg import lu_factor, lu_solve_mat, lu_solve_vec
 
-__all__ = ["LOOP_LAYOUT", "loop_received", "loop_step", "pack_loop"]
+__all__ = ["LOOP_LAYOUT", "compensation_outputs", "loop_outputs", "loop_received", "loop_step", "pack_compensation",
+           "pack_loop", "stage_outputs", "stage_step"]
 
 # Integer header LI[0:L_HEADER]: sizes, flags, then offsets into LI (index arrays) and LF (floats).
 (L_N, L_M, L_D, L_EVERY, L_NH, L_NMACRO, L_NQ, L_ENABLED, L_FILTER, L_LOCK, L_SERVO, L_MICRO, L_VIRTUAL,
@@ -698,4 +699,95 @@ def compensation_outputs(MF, MI, CF, CI, xs, applied, desired, law_actuation, z,
         f[j] = ff
     for i in range(n):
         feedforward[i] = f[CI[act + i]]
+    return 0
+
+
+# --------------------------------------------------------------------- the whole 10 kHz stage
+@njit(cache=True)
+def _actuator_order(LI, phi_vector):
+    n = LI[L_N]
+    act = LI[L_I_ACT]
+    out = np.empty(n)
+    for i in range(n):
+        out[i] = phi_vector[LI[act + i]]
+    return out
+
+
+@njit(cache=True)
+def _loop_input(LFc, LIc, has_centering, law, mem_c):
+    """The torque before the last loop (actuator order): the centring loop's ``actuation`` (clip
+    of the law's torque + its latched correction) and its ``interval_actuation``, or the law's
+    torque itself without a centring loop."""
+    if not has_centering:
+        return law.copy(), law.copy()
+    n = LIc[L_N]
+    applied, total = np.empty(n), np.empty(n)
+    _received(LFc, LIc, _law_phi(LIc, law), mem_c, applied, total)
+    now = _actuator_order(LIc, applied)
+    _received(LFc, LIc, loop_interval_law(LIc, law, law, False, mem_c), mem_c, applied, total)
+    return now, _actuator_order(LIc, applied)
+
+
+@njit(cache=True)
+def _applied(LFl, LIl, loop_law, mem_l):
+    n = LIl[L_N]
+    applied, total = np.empty(n), np.empty(n)
+    _received(LFl, LIl, _law_phi(LIl, loop_law), mem_l, applied, total)
+    return _actuator_order(LIl, applied)
+
+
+@njit(cache=True)
+def stage_step(MF, MI, CF, CI, has_compensation, LFc, LIc, has_centering, LFl, LIl, max_lead, max_age, t, xs, law,
+               desired, pose, valid, stamp, mem_c, diag_c, mem_l, diag_l):
+    """One 10 kHz sample of the end-point stage as the separate systems take it at one instant
+    (each reads the values before the instant's events): the reading's freshness
+    (EndpointFreshness), the compensation's outputs at the loops' latched torque
+    (MacroCompensation), the centring loop's sample, then the last loop's on the centring loop's
+    torque before this sample. ``mem_*``, ``diag_*`` (the current state) are updated in place.
+    Returns 0 or STEP_FAILED (the state then partly written: the caller runs the reference)."""
+    age = t - stamp
+    fresh = -max_lead <= age <= max_age
+    v = valid if fresh else 0.0
+    loop_law, loop_interval = _loop_input(LFc, LIc, has_centering, law, mem_c)
+    n = LIl[L_N]
+    link = xs.copy()
+    ff = np.zeros(n)
+    if has_compensation:
+        applied = _applied(LFl, LIl, loop_law, mem_l)
+        if compensation_outputs(MF, MI, CF, CI, xs, applied, desired, law, np.zeros(n), link, ff) != 0:
+            return STEP_FAILED
+    out = np.empty(n)
+    if has_centering:
+        if loop_step(MF, MI, LFc, LIc, link, law, law, False, desired, pose, v, ff, False, mem_c, diag_c, out) != 0:
+            return STEP_FAILED
+    return loop_step(MF, MI, LFl, LIl, link, loop_law, loop_interval, has_centering, desired, pose, v, ff,
+                     has_compensation, mem_l, diag_l, out)
+
+
+@njit(cache=True)
+def stage_outputs(MF, MI, CF, CI, has_compensation, LFc, LIc, has_centering, LFl, LIl, xs, law, desired, mem_c,
+                  state_c, mem_l, state_l, actuation, link, feedforward, loop_diagnostics, centering_diagnostics,
+                  period_torque, regression):
+    """Every output of the stage at the current state and inputs (the separate systems' ports):
+    the plant's torque, the law's reading and the feed-forward, both loops' diagnostics, the
+    period torque and the payload regression's sample. Returns 0 or STEP_FAILED (the
+    compensation's step failed: the caller runs the reference)."""
+    n = LIl[L_N]
+    loop_law, loop_interval = _loop_input(LFc, LIc, has_centering, law, mem_c)
+    interval_out = np.empty(n)
+    loop_outputs(LFl, LIl, loop_law, loop_interval, has_centering, mem_l, state_l, actuation, interval_out,
+                 loop_diagnostics, period_torque)
+    if has_centering:
+        scratch_a, scratch_b = np.empty(n), np.empty(n)
+        loop_outputs(LFc, LIc, law, law, False, mem_c, state_c, scratch_a, scratch_b, centering_diagnostics,
+                     np.empty(n))
+    o = _at(LIl, M_REG)
+    for i in range(regression.size):
+        regression[i] = mem_l[o + i]
+    if has_compensation:
+        return compensation_outputs(MF, MI, CF, CI, xs, actuation, desired, law, np.zeros(n), link, feedforward)
+    for i in range(xs.size):
+        link[i] = xs[i]
+    for i in range(n):
+        feedforward[i] = 0.0
     return 0

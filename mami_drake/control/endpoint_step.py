@@ -1,0 +1,265 @@
+"""The end-point stage's 10 kHz side as one system: one compiled call per sample.
+
+:class:`EndpointStageStep` does at each 10 kHz sample what the stage's separate systems do
+together at that instant (:class:`~mami_drake.controller.EndpointFreshness`,
+:class:`~mami_drake.control.macro_compensation.MacroCompensation`, the centring
+:class:`~mami_drake.control.micro_loop.EndpointLoop` and the last one), each reading the values
+before the instant's events, in one call of :func:`mami_drake.kernels.endpoint.stage_step`; its
+outputs come from one call of :func:`~mami_drake.kernels.endpoint.stage_outputs` per context, in
+a cache entry. The separate systems stay what it is made of and its reference: it holds them
+(not in a diagram) for their settings, their packed arrays and their Python methods, which run
+where a compiled call fails (the mechanism's compiled step does not close, a singular matrix)
+and raise the reference's error; the tests compare the two sample by sample. The 1 kHz law stays
+its own system (its kernel, :class:`~mami_drake.control.sampled.SampledMamiController`): it reads
+``law_reading``, ``period_torque`` and ``payload_regression`` and drives ``law_actuation``.
+
+Nothing here knows a mechanism's sizes or parts: the loops and the compensation pack
+themselves through the mechanism interface (:meth:`EndpointLoop._pack_compiled`,
+:meth:`MacroCompensation._pack_compiled`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
+
+from mami_drake.control.callbacks import weak
+
+__all__ = ["EndpointStageStep", "fusable"]
+
+
+def fusable(loop, centering, compensation) -> bool:
+    """Whether :class:`EndpointStageStep` can run these parts: each has its compiled path, the
+    compensation has no disturbance observer (its own 1 kHz state), and a centring loop before
+    the last loop has the same joints' count and period."""
+    parts = [p for p in (loop, centering, compensation) if p is not None]
+    if any(getattr(p, "compiled", None) is None for p in parts):
+        return False
+    if compensation is not None and compensation._z is not None:
+        return False
+    return centering is None or centering.settings.period == loop.settings.period
+
+
+class EndpointStageStep(LeafSystem):
+    """The end-point stage's 10 kHz side in one system (module docstring).
+
+    .. pydrake_system::
+
+        name: EndpointStageStep
+        input_ports:
+        - encoders
+        - law_actuation
+        - desired
+        - endpoint_pose
+        - endpoint_valid
+        - endpoint_stamp
+        output_ports:
+        - actuation
+        - law_reading (with the compensation)
+        - feedforward (with the compensation)
+        - loop_diagnostics
+        - centering_diagnostics (with a centring loop)
+        - period_torque
+        - payload_regression
+
+    Inputs: ``encoders`` (the plant's state as the encoders give it), ``law_actuation`` (the
+    1 kHz law's held torque, actuator order), ``desired`` (u_d, u_d_dot, u_d_ddot),
+    ``endpoint_pose``, ``endpoint_valid``, ``endpoint_stamp`` (the end-point sensor's reading, flag
+    and time stamp). Outputs: as the separate systems' ports of the same names (``actuation``:
+    the last loop's; ``law_reading`` / ``feedforward``: the compensation's ``link_state`` /
+    ``feedforward``; ``period_torque``, ``payload_regression``: the last loop's).
+
+    State (discrete, updated every loop period from t = 0, and by a forced update): each loop's
+    diagnostics and memory (EndpointLoop's), the centring loop's first when it has one.
+
+    Args: loop, centering (or None), compensation (or None): the stage's parts, built as
+    :class:`~mami_drake.controller.MamiControllerDiagram` builds them; freshness: the
+    :class:`~mami_drake.controller.EndpointFreshness` whose bounds it applies. The parts must be
+    :func:`fusable`.
+    """
+
+    def __init__(self, *, loop, centering, compensation, freshness):
+        super().__init__()
+        if not fusable(loop, centering, compensation):
+            raise ValueError("EndpointStageStep needs parts with compiled paths (fusable)")
+        self.loop, self.centering, self.compensation = loop, centering, compensation
+        self.max_lead, self.max_age = freshness.max_lead, freshness.max_age
+        model = loop.model
+        self.model = model
+        n, m = model.n_phi, model.task_dim
+        nx = model.num_positions + model.num_velocities
+        self._n, self._nx = n, nx
+        MF, MI, LFl, LIl = loop.compiled
+        LFc, LIc = (LFl, LIl) if centering is None else centering.compiled[2:]
+        CF, CI = (np.zeros(1), np.zeros(1, dtype=np.int64)) if compensation is None else compensation.compiled[2:]
+        self._args = (MF, MI, CF, CI, compensation is not None, LFc, LIc, centering is not None, LFl, LIl)
+        self.encoders_input = self.DeclareVectorInputPort("encoders", nx)
+        self.law_actuation_input = self.DeclareVectorInputPort("law_actuation", n)
+        self.desired_input = self.DeclareVectorInputPort("desired", 3 * m)
+        self.pose_input = self.DeclareVectorInputPort("endpoint_pose", m)
+        self.valid_input = self.DeclareVectorInputPort("endpoint_valid", 1)
+        self.stamp_input = self.DeclareVectorInputPort("endpoint_stamp", 1)
+        sizes = [sum(s for _, s in loop.diagnostics_layout), loop.memory_size]
+        self._loop_diag = self.DeclareDiscreteState(sizes[0])
+        self._loop_mem = self.DeclareDiscreteState(sizes[1])
+        if centering is not None:
+            self._cent_diag = self.DeclareDiscreteState(sum(s for _, s in centering.diagnostics_layout))
+            self._cent_mem = self.DeclareDiscreteState(centering.memory_size)
+        else:  # unused: the compiled call's placeholders
+            self._cent_diag = self._cent_mem = None
+            self._placeholder = (np.zeros(loop.memory_size), np.zeros(sizes[0]))
+        self._groups = [int(g) for g in (self._loop_diag, self._loop_mem, self._cent_diag, self._cent_mem)
+                        if g is not None]
+        h = loop.settings.period
+        self.DeclarePeriodicDiscreteUpdateEvent(h, 0.0, weak(self._update))
+        self.DeclareForcedDiscreteUpdateEvent(weak(self._update))
+        self.DeclareInitializationDiscreteUpdateEvent(weak(self._initialize))
+        self._scratch = self.DeclareCacheEntry(
+            "model_scratch",
+            ValueProducer(allocate=lambda: AbstractValue.Make(model.make_scratch()), calc=lambda c, v: None),
+            {self.nothing_ticket()},
+        )
+        diag_sizes = (sizes[0], 0 if centering is None else sum(s for _, s in centering.diagnostics_layout))
+        reg = loop.payload_regression_output.size()
+
+        def allocate():
+            return AbstractValue.Make((np.zeros(n), np.zeros(nx), np.zeros(n), np.zeros(diag_sizes[0]),
+                                       np.zeros(diag_sizes[1]), np.zeros(n), np.zeros(reg)))
+
+        tickets = {self.input_port_ticket(p.get_index())
+                   for p in (self.encoders_input, self.law_actuation_input, self.desired_input)}
+        tickets |= {self.discrete_state_ticket(g) for g in (self._loop_diag, self._loop_mem, self._cent_diag,
+                                                            self._cent_mem) if g is not None}
+        self._outputs = self.DeclareCacheEntry("outputs", ValueProducer(allocate=allocate, calc=self._calc_outputs),
+                                               tickets)
+
+        def port(name, size, k):
+            return self.DeclareVectorOutputPort(
+                name, BasicVector(size), lambda c, o: o.SetFromVector(self._outputs.Eval(c)[k]),
+                {self._outputs.ticket()})
+
+        self.actuation_output = port("actuation", n, 0)
+        self.law_reading_output = self.feedforward_output = self.centering_diagnostics_output = None
+        if compensation is not None:
+            self.law_reading_output = port("law_reading", nx, 1)
+            self.feedforward_output = port("feedforward", n, 2)
+        self.loop_diagnostics_output = port("loop_diagnostics", diag_sizes[0], 3)
+        if centering is not None:
+            self.centering_diagnostics_output = port("centering_diagnostics", diag_sizes[1], 4)
+        self.period_torque_output = port("period_torque", n, 5)
+        self.payload_regression_output = port("payload_regression", reg, 6)
+
+    # ------------------------------------------------------------------ the state
+    def _states(self, get):
+        """(mem_c, diag_c, mem_l, diag_l) through ``get(group)`` (placeholders without centring)."""
+        if self.centering is None:
+            mem_c, diag_c = self._placeholder
+        else:
+            mem_c, diag_c = get(int(self._cent_mem)), get(int(self._cent_diag))
+        return mem_c, diag_c, get(int(self._loop_mem)), get(int(self._loop_diag))
+
+    def _inputs(self, context):
+        return (self.encoders_input.Eval(context), self.law_actuation_input.Eval(context),
+                self.desired_input.Eval(context), self.pose_input.Eval(context),
+                float(self.valid_input.Eval(context)[0]), float(self.stamp_input.Eval(context)[0]))
+
+    def _update(self, context, discrete_state) -> None:
+        from mami_drake.kernels.endpoint import stage_step
+
+        xs, law, d, pose, valid, stamp = self._inputs(context)
+        t = context.get_time()
+        mem_c, diag_c, mem_l, diag_l = self._states(discrete_state.get_mutable_value)
+        if stage_step(*self._args, self.max_lead, self.max_age, t, xs, law, d, pose, valid, stamp,
+                      mem_c, diag_c, mem_l, diag_l) != 0:
+            self._reference_update(context, discrete_state)
+
+    def _calc_outputs(self, context, value) -> None:
+        from mami_drake.kernels.endpoint import stage_outputs
+
+        out = value.get_mutable_value()
+        mem_c, diag_c, mem_l, diag_l = self._states(lambda g: context.get_discrete_state(g).value())
+        xs = self.encoders_input.Eval(context)
+        law = self.law_actuation_input.Eval(context)
+        d = self.desired_input.Eval(context)
+        if stage_outputs(*self._args, xs, law, d, mem_c, diag_c, mem_l, diag_l, *out) != 0:
+            # The compensation's compiled step failed: its Python path (the loops' outputs are written).
+            link, ff = self._reference_compensation(context, xs, out[0], d, law)
+            out[1][:] = link
+            out[2][:] = ff
+
+    # ------------------------------------------------------------------ the reference (Python) path
+    def _reference_compensation(self, context, xs, applied, desired, law):
+        """The compensation's ``link_state`` and ``feedforward`` on its Python path."""
+        comp = self.compensation
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        xs = np.array(xs, dtype=float)
+        theta, thetadot = comp._phi_of(xs)
+        rotor = None
+        if np.any(comp._rotor > 0):
+            rotor = comp.rotor_torque(xs, None if comp.rotor_feedback else desired, scratch,
+                                      law_actuation=law if comp.rotor_feedback else None)
+        applied_phi = np.empty(self._n)
+        applied_phi[comp._actuator_phi] = applied
+        link = xs.copy()
+        link[comp._iq] = comp.link_angles(theta, thetadot, applied_phi, rotor)
+        f = comp.friction_torque(thetadot)
+        if rotor is not None:
+            f = f + rotor
+        return link, f[comp._actuator_phi]
+
+    def _reference_update(self, context, discrete_state) -> None:
+        """The sample on the parts' Python paths (what the separate systems' updates do)."""
+        xs, law, d, pose, valid, stamp = self._inputs(context)
+        t = context.get_time()
+        age = t - stamp
+        v = valid if -self.max_lead <= age <= self.max_age else 0.0
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        mem_c, _, mem_l, _ = self._states(lambda g: context.get_discrete_state(g).CopyToVector())
+        loop, cent = self.loop, self.centering
+        if cent is None:
+            loop_law, loop_interval = np.array(law), loop.derived_interval(law, mem_l)
+        else:
+            loop_law = cent.received(cent._law_phi(law), mem_c)[0][cent._actuator_phi]
+            ilaw = cent._law_phi(cent.derived_interval(law, mem_c))
+            loop_interval = cent.received(ilaw, mem_c)[0][cent._actuator_phi]
+        link, ff = np.array(xs, dtype=float), None
+        if self.compensation is not None:
+            applied = loop.received(loop._law_phi(loop_law), mem_l)[0][loop._actuator_phi]
+            link, ff = self._reference_compensation(context, xs, applied, d, law)
+        if cent is not None:
+            _, diag, mem = cent.compute(t, link, law, d, pose, v, mem_c, scratch=scratch,
+                                        law_interval=cent.derived_interval(law, mem_c))
+            discrete_state.get_mutable_vector(self._cent_diag).SetFromVector(diag)
+            discrete_state.get_mutable_vector(self._cent_mem).SetFromVector(mem)
+        _, diag, mem = loop.compute(t, link, loop_law, d, pose, v, mem_l, scratch=scratch, feedforward=ff,
+                                    law_interval=loop_interval)
+        discrete_state.get_mutable_vector(self._loop_diag).SetFromVector(diag)
+        discrete_state.get_mutable_vector(self._loop_mem).SetFromVector(mem)
+
+    def _initialize(self, context, discrete_state) -> None:
+        """As the separate loops' initialization: nothing latched, each loop's model at the
+        encoders it reads (the law's reading, at the zero state), its diagnostics' ``valid`` 1."""
+        scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+        zero_c, zero_l = (None if self.centering is None else np.zeros(self.centering.memory_size),
+                          np.zeros(self.loop.memory_size))
+        xs = np.array(self.encoders_input.Eval(context), dtype=float)
+        law = self.law_actuation_input.Eval(context)
+        link = xs
+        if self.compensation is not None:
+            applied = np.array(law, dtype=float)
+            if self.centering is not None:
+                c = self.centering
+                applied = c.received(c._law_phi(applied), zero_c)[0][c._actuator_phi]
+            applied = self.loop.received(self.loop._law_phi(applied), zero_l)[0][self.loop._actuator_phi]
+            link, _ = self._reference_compensation(context, xs, applied, self.desired_input.Eval(context), law)
+        for loop, diag_g, mem_g in ((self.centering, self._cent_diag, self._cent_mem),
+                                    (self.loop, self._loop_diag, self._loop_mem)):
+            if loop is None:
+                continue
+            mem = np.zeros(loop.memory_size)
+            loop._refresh_model(link, mem, scratch)
+            diag = np.zeros(sum(s for _, s in loop.diagnostics_layout))
+            diag[loop.diagnostics_slices()["valid"]] = 1.0
+            discrete_state.get_mutable_vector(diag_g).SetFromVector(diag)
+            discrete_state.get_mutable_vector(mem_g).SetFromVector(mem)
