@@ -229,7 +229,7 @@ def run(mechanism: str = "parallel", rounds: int = 5, steps: int = 2000) -> dict
             times[name] += block[name]
             per_round[name].append(1e6 * float(np.median(block[name])))
     return {"times": times, "per_round": per_round, "mechanism": mechanism, "steps": steps, "rounds": rounds,
-            "period_us": 1e6 * h}
+            "period_us": 1e6 * h, "law_every": round(s.control.period / h)}
 
 
 def report(res: dict, uptime: str) -> str:
@@ -246,6 +246,19 @@ def report(res: dict, uptime: str) -> str:
     for how in ("by hand", "in a Simulator"):
         b, t = stats[f"(b) {how}"], stats[f"trivial {how}"]
         lines.append(f"(b) / trivial {how}: median {b[0] / t[0]:.2f}x, p99 {b[1] / t[1]:.2f}x")
+    # The law's instants (every model period) against the other samples: where the tail comes from.
+    every = res["law_every"]
+    for name in ("(b) by hand", "trivial by hand"):
+        a = 1e6 * np.asarray(res["times"][name]).reshape(res["rounds"], res["steps"])
+        law = a[:, every - 1 :: every].ravel()
+        rest = np.delete(a, np.s_[every - 1 :: every], axis=1).ravel()
+        lines.append(f"{name}: at the law's instants median {np.median(law):.1f}, p99 {np.percentile(law, 99):.1f}; "
+                     f"between them median {np.median(rest):.1f}, p99 {np.percentile(rest, 99):.1f}, "
+                     f"p99.9 {np.percentile(rest, 99.9):.1f} us")
+    pcts = (50, 90, 95, 98, 99, 99.5, 99.9)
+    for name in ("(b) by hand", "trivial by hand"):
+        a = 1e6 * np.asarray(res["times"][name])
+        lines.append(f"{name} percentiles " + ", ".join(f"p{p:g} {np.percentile(a, p):.0f}" for p in pcts))
     b = stats["(b) by hand"]
     lines.append(f"real-time margin by hand: p99.9 {b[2]:.1f} us of the {res['period_us']:g} us period "
                  f"({res['period_us'] / b[2]:.2f}x)")
