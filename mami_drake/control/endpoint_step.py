@@ -5,8 +5,12 @@ together at that instant (:class:`~mami_drake.controller.EndpointFreshness`,
 :class:`~mami_drake.control.macro_compensation.MacroCompensation`, the centring
 :class:`~mami_drake.control.micro_loop.EndpointLoop` and the last one), each reading the values
 before the instant's events, in one call of :func:`mami_drake.kernels.endpoint.stage_step`; its
-outputs come from one call of :func:`~mami_drake.kernels.endpoint.stage_outputs` per context, in
-a cache entry. The separate systems stay what it is made of and its reference: it holds them
+outputs from two calls per context, in cache entries: the loops'
+(:func:`~mami_drake.kernels.endpoint.stage_loop_outputs`, a feedthrough of the law's torque
+alone, as the separate loops' ports are, so that a plant whose encoders depend on its actuation
+closes no algebraic loop) and the compensation's
+(:func:`~mami_drake.kernels.endpoint.stage_compensation_outputs`). The separate systems stay
+what it is made of and its reference: it holds them
 (not in a diagram) for their settings, their packed arrays and their Python methods, which run
 where a compiled call fails (the mechanism's compiled step does not close, a singular matrix)
 and raise the reference's error; the tests compare the two sample by sample. The 1 kHz law stays
@@ -122,33 +126,38 @@ class EndpointStageStep(LeafSystem):
         )
         diag_sizes = (sizes[0], 0 if centering is None else sum(s for _, s in centering.diagnostics_layout))
         reg = loop.payload_regression_output.size()
+        state_tickets = {self.discrete_state_ticket(g) for g in (self._loop_diag, self._loop_mem, self._cent_diag,
+                                                                 self._cent_mem) if g is not None}
+        law_ticket = self.input_port_ticket(self.law_actuation_input.get_index())
+        # The loops' outputs: a feedthrough of the law's torque alone (as the separate loops'), so
+        # that a plant whose encoders depend on its actuation closes no algebraic loop through them.
+        self._loop_outputs = self.DeclareCacheEntry(
+            "loop_outputs",
+            ValueProducer(allocate=lambda: AbstractValue.Make((np.zeros(n), np.zeros(diag_sizes[0]),
+                                                               np.zeros(diag_sizes[1]), np.zeros(n), np.zeros(reg))),
+                          calc=self._calc_loop_outputs), state_tickets | {law_ticket})
+        # The compensation's: the encoders, the motion and the law's torque as well.
+        tickets = state_tickets | {self.input_port_ticket(p.get_index())
+                                   for p in (self.encoders_input, self.law_actuation_input, self.desired_input)}
+        self._compensation_outputs = self.DeclareCacheEntry(
+            "compensation_outputs",
+            ValueProducer(allocate=lambda: AbstractValue.Make((np.zeros(nx), np.zeros(n))),
+                          calc=self._calc_compensation_outputs), tickets)
 
-        def allocate():
-            return AbstractValue.Make((np.zeros(n), np.zeros(nx), np.zeros(n), np.zeros(diag_sizes[0]),
-                                       np.zeros(diag_sizes[1]), np.zeros(n), np.zeros(reg)))
-
-        tickets = {self.input_port_ticket(p.get_index())
-                   for p in (self.encoders_input, self.law_actuation_input, self.desired_input)}
-        tickets |= {self.discrete_state_ticket(g) for g in (self._loop_diag, self._loop_mem, self._cent_diag,
-                                                            self._cent_mem) if g is not None}
-        self._outputs = self.DeclareCacheEntry("outputs", ValueProducer(allocate=allocate, calc=self._calc_outputs),
-                                               tickets)
-
-        def port(name, size, k):
+        def port(name, size, entry, k):
             return self.DeclareVectorOutputPort(
-                name, BasicVector(size), lambda c, o: o.SetFromVector(self._outputs.Eval(c)[k]),
-                {self._outputs.ticket()})
+                name, BasicVector(size), lambda c, o: o.SetFromVector(entry.Eval(c)[k]), {entry.ticket()})
 
-        self.actuation_output = port("actuation", n, 0)
+        self.actuation_output = port("actuation", n, self._loop_outputs, 0)
         self.law_reading_output = self.feedforward_output = self.centering_diagnostics_output = None
         if compensation is not None:
-            self.law_reading_output = port("law_reading", nx, 1)
-            self.feedforward_output = port("feedforward", n, 2)
-        self.loop_diagnostics_output = port("loop_diagnostics", diag_sizes[0], 3)
+            self.law_reading_output = port("law_reading", nx, self._compensation_outputs, 0)
+            self.feedforward_output = port("feedforward", n, self._compensation_outputs, 1)
+        self.loop_diagnostics_output = port("loop_diagnostics", diag_sizes[0], self._loop_outputs, 1)
         if centering is not None:
-            self.centering_diagnostics_output = port("centering_diagnostics", diag_sizes[1], 4)
-        self.period_torque_output = port("period_torque", n, 5)
-        self.payload_regression_output = port("payload_regression", reg, 6)
+            self.centering_diagnostics_output = port("centering_diagnostics", diag_sizes[1], self._loop_outputs, 2)
+        self.period_torque_output = port("period_torque", n, self._loop_outputs, 3)
+        self.payload_regression_output = port("payload_regression", reg, self._loop_outputs, 4)
 
     # ------------------------------------------------------------------ the state
     def _states(self, get):
@@ -174,19 +183,28 @@ class EndpointStageStep(LeafSystem):
                       mem_c, diag_c, mem_l, diag_l) != 0:
             self._reference_update(context, discrete_state)
 
-    def _calc_outputs(self, context, value) -> None:
-        from mami_drake.kernels.endpoint import stage_outputs
+    def _calc_loop_outputs(self, context, value) -> None:
+        from mami_drake.kernels.endpoint import stage_loop_outputs
 
-        out = value.get_mutable_value()
         mem_c, diag_c, mem_l, diag_l = self._states(lambda g: context.get_discrete_state(g).value())
+        _, _, _, _, _, LFc, LIc, has_centering, LFl, LIl = self._args
+        stage_loop_outputs(LFc, LIc, has_centering, LFl, LIl, self.law_actuation_input.Eval(context), mem_c, diag_c,
+                           mem_l, diag_l, *value.get_mutable_value())
+
+    def _calc_compensation_outputs(self, context, value) -> None:
+        from mami_drake.kernels.endpoint import stage_compensation_outputs
+
+        link, ff = value.get_mutable_value()
+        mem_c, _, mem_l, _ = self._states(lambda g: context.get_discrete_state(g).value())
+        MF, MI, CF, CI, _, LFc, LIc, has_centering, LFl, LIl = self._args
         xs = self.encoders_input.Eval(context)
         law = self.law_actuation_input.Eval(context)
         d = self.desired_input.Eval(context)
-        if stage_outputs(*self._args, xs, law, d, mem_c, diag_c, mem_l, diag_l, *out) != 0:
-            # The compensation's compiled step failed: its Python path (the loops' outputs are written).
-            link, ff = self._reference_compensation(context, xs, out[0], d, law)
-            out[1][:] = link
-            out[2][:] = ff
+        if stage_compensation_outputs(MF, MI, CF, CI, LFc, LIc, has_centering, LFl, LIl, xs, law, d, mem_c, mem_l,
+                                      link, ff) != 0:
+            # The compensation's compiled step failed: its Python path.
+            applied = self._loop_outputs.Eval(context)[0]
+            link[:], ff[:] = self._reference_compensation(context, xs, applied, d, law)
 
     # ------------------------------------------------------------------ the reference (Python) path
     def _reference_compensation(self, context, xs, applied, desired, law):

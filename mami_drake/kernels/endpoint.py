@@ -27,7 +27,7 @@ from mami_drake.kernels.jit import njit
 from mami_drake.kernels.linalg import lu_factor, lu_solve_mat, lu_solve_vec
 
 __all__ = ["LOOP_LAYOUT", "compensation_outputs", "loop_outputs", "loop_received", "loop_step", "pack_compensation",
-           "pack_loop", "stage_outputs", "stage_step"]
+           "pack_loop", "stage_compensation_outputs", "stage_loop_outputs", "stage_step"]
 
 # Integer header LI[0:L_HEADER]: sizes, flags, then offsets into LI (index arrays) and LF (floats).
 (L_N, L_M, L_D, L_EVERY, L_NH, L_NMACRO, L_NQ, L_ENABLED, L_FILTER, L_LOCK, L_SERVO, L_MICRO, L_VIRTUAL,
@@ -765,13 +765,11 @@ def stage_step(MF, MI, CF, CI, has_compensation, LFc, LIc, has_centering, LFl, L
 
 
 @njit(cache=True)
-def stage_outputs(MF, MI, CF, CI, has_compensation, LFc, LIc, has_centering, LFl, LIl, xs, law, desired, mem_c,
-                  state_c, mem_l, state_l, actuation, link, feedforward, loop_diagnostics, centering_diagnostics,
-                  period_torque, regression):
-    """Every output of the stage at the current state and inputs (the separate systems' ports):
-    the plant's torque, the law's reading and the feed-forward, both loops' diagnostics, the
-    period torque and the payload regression's sample. Returns 0 or STEP_FAILED (the
-    compensation's step failed: the caller runs the reference)."""
+def stage_loop_outputs(LFc, LIc, has_centering, LFl, LIl, law, mem_c, state_c, mem_l, state_l, actuation,
+                       loop_diagnostics, centering_diagnostics, period_torque, regression):
+    """The loops' outputs at the current state and law torque (the separate loops' ports): the
+    plant's torque, both loops' diagnostics, the period torque and the payload regression's
+    sample. A feedthrough of the law's torque alone, as the separate loops' (no plant input)."""
     n = LIl[L_N]
     loop_law, loop_interval = _loop_input(LFc, LIc, has_centering, law, mem_c)
     interval_out = np.empty(n)
@@ -784,10 +782,14 @@ def stage_outputs(MF, MI, CF, CI, has_compensation, LFc, LIc, has_centering, LFl
     o = _at(LIl, M_REG)
     for i in range(regression.size):
         regression[i] = mem_l[o + i]
-    if has_compensation:
-        return compensation_outputs(MF, MI, CF, CI, xs, actuation, desired, law, np.zeros(n), link, feedforward)
-    for i in range(xs.size):
-        link[i] = xs[i]
-    for i in range(n):
-        feedforward[i] = 0.0
-    return 0
+
+
+@njit(cache=True)
+def stage_compensation_outputs(MF, MI, CF, CI, LFc, LIc, has_centering, LFl, LIl, xs, law, desired, mem_c, mem_l,
+                               link, feedforward):
+    """The compensation's outputs (``law_reading``, ``feedforward``) at the torque the loops
+    apply now. Returns 0 or STEP_FAILED (its compiled step failed: the caller runs the reference)."""
+    n = LIl[L_N]
+    loop_law, _ = _loop_input(LFc, LIc, has_centering, law, mem_c)
+    applied = _applied(LFl, LIl, loop_law, mem_l)
+    return compensation_outputs(MF, MI, CF, CI, xs, applied, desired, law, np.zeros(n), link, feedforward)
