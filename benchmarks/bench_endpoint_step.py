@@ -27,7 +27,10 @@ What is timed per 10 kHz sample k (time k h), from Python around the Drake calls
 - ``trivial by hand`` / ``trivial in a Simulator``: :class:`TrivialStep`, a Python LeafSystem
   with the controller's input ports, a discrete state of the same total size, a 10 kHz periodic
   and a forced update that read every input and copy one into the state, and a state output
-  port; the same calls. The floor of any Python system driven this way.
+  port; the same calls. The floor of any Python system driven this way;
+- ``stage kernel alone``: the fused stage's compiled sample (``kernels.endpoint.stage_step``)
+  called from Python with the sample's inputs on private copies of its state: the compiled share
+  of the stage's update (the law's 1 kHz kernel is timed in bench_period.py).
 
 Reported: median, p99 and p99.9 [us] over every sample of every round, the per-round medians
 (a drift shows), the real-time margin (p99.9 against the 100 us period), the ratio of each
@@ -193,6 +196,42 @@ class Driver:
         return clock() - t0
 
 
+class StageKernel:
+    """The fused stage's compiled sample alone (``kernels.endpoint.stage_step``), called from Python
+    on private copies of the stage's state with the sample's inputs and the law's torque held at
+    its initial value: what the stage's update spends in compiled code, without Drake."""
+
+    def __init__(self, controller, data):
+        self.controller = controller
+        self.step_system = controller.stage_step
+        self.data = data
+        self.restart()
+
+    def restart(self) -> None:
+        c, d = self.controller, self.data
+        ctx = c.CreateDefaultContext()
+        ctx.SetTime(d["t"][0])
+        Driver._ports(self, ctx)  # the same fixed inputs
+        c.ExecuteInitializationEvents(ctx)
+        sc = self.step_system.GetMyContextFromRoot(ctx)
+        self.state = [a.copy() for a in self.step_system._states(lambda g: sc.get_discrete_state(g).value())]
+        self.law = c.law.actuation_output.Eval(c.law.GetMyContextFromRoot(ctx)).copy()
+
+    @property
+    def system(self):
+        return self.controller
+
+    def step(self, k: int) -> float:
+        from mami_drake.kernels.endpoint import stage_step
+
+        st, d = self.step_system, self.data
+        clock = time.perf_counter
+        t0 = clock()
+        stage_step(*st._args, st.max_lead, st.max_age, d["t"][k], d["encoders"][k], self.law, d["desired"][k],
+                   d["pose"][k], 1.0, d["stamp"][k][0], *self.state)
+        return clock() - t0
+
+
 def controller_for(mechanism: str):
     from mami_drake.controller import make_controller
     from mami_drake.studies.microstage import macro_micro_scenario
@@ -213,6 +252,8 @@ def run(mechanism: str = "parallel", rounds: int = 5, steps: int = 2000) -> dict
         "trivial by hand": Driver(TrivialStep(controller, h), data, simulator=False),
         "trivial in a Simulator": Driver(TrivialStep(controller, h), data, simulator=True),
     }
+    if controller.stage_step is not None:
+        cases["stage kernel alone"] = StageKernel(controller_for(mechanism)[1], data)
     times = {name: [] for name in cases}
     per_round = {name: [] for name in cases}
     for k in range(1, min(steps, WARM_UP) + 1):  # every compiled function loaded, every cache allocated
