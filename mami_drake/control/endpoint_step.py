@@ -36,13 +36,14 @@ __all__ = ["EndpointStageStep", "fusable"]
 def fusable(loop, centering, compensation) -> bool:
     """Whether :class:`EndpointStageStep` can run these parts: each has its compiled path, the
     compensation has no disturbance observer (its own 1 kHz state), and a centring loop before
-    the last loop has the same joints' count and period."""
+    the last loop has its period and model period (both refresh the model from one step)."""
     parts = [p for p in (loop, centering, compensation) if p is not None]
     if any(getattr(p, "compiled", None) is None for p in parts):
         return False
     if compensation is not None and compensation._z is not None:
         return False
-    return centering is None or centering.settings.period == loop.settings.period
+    return centering is None or (centering.settings.period == loop.settings.period
+                                 and centering.settings.model_every == loop.settings.model_every)
 
 
 class EndpointStageStep(LeafSystem):

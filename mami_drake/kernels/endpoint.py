@@ -194,14 +194,24 @@ def _close_interval(LF, LI, law, mem):
 
 
 @njit(cache=True)
-def _refresh_model(MF, MI, LF, LI, xs, phi, phidot, mem):
-    """u_ref, phi_ref, G_ref, W and I*'s diagonal at the encoders (the mechanism's compiled step)."""
-    n, m, nq = LI[L_N], LI[L_M], LI[L_NQ]
+def model_terms(MF, MI, LI, xs):
+    """(ok, u, G, I*) of the controller's model at the encoders ``xs`` (EndpointLoop's
+    PoseKinematics: the mechanism's compiled step warm-started from the state's positions)."""
+    n, nq = LI[L_N], LI[L_NQ]
+    iq, iv = LI[L_I_IQ], LI[L_I_IV]
+    phi, phidot = np.empty(n), np.empty(n)
+    for i in range(n):
+        phi[i] = xs[LI[iq + i]]
+        phidot[i] = xs[nq + LI[iv + i]]
     hint = K.hint_from_q(MF, MI, xs[:nq].copy())
     out = K.model_step(MF, MI, phi, phidot, hint)
-    if out[0] != 0:
-        return False
-    U, G, inertia = out[4], out[5], out[8]
+    return out[0] == 0, out[4], out[5], out[8]
+
+
+@njit(cache=True)
+def _refresh_model(LF, LI, phi, U, G, inertia, mem):
+    """u_ref, phi_ref, G_ref, W and I*'s diagonal from the model's terms at the encoders."""
+    n, m = LI[L_N], LI[L_M]
     drv = LI[L_I_DRIVEN]
     B = np.zeros((m, m))
     if LI[L_LOCK]:
@@ -364,6 +374,21 @@ def loop_step(MF, MI, LF, LI, xs, law_actuation, law_interval, has_interval, des
     """EndpointLoop.compute at one sample: ``mem`` (a copy of the memory) updated in place, the
     diagnostics into ``diag``, the actuation (actuator order) into ``out``. Returns 0, or
     STEP_FAILED (``mem`` then partly written: the caller discards it and runs the reference)."""
+    count = int(round(mem[_at(LI, M_COUNT)]))
+    if count % LI[L_EVERY] == 0:
+        ok, U, G, inertia = model_terms(MF, MI, LI, xs)
+        if not ok:
+            return STEP_FAILED
+    else:
+        ok, U, G, inertia = True, np.empty(0), np.empty((0, 0)), np.empty((0, 0))
+    return loop_step_with(MF, MI, LF, LI, xs, law_actuation, law_interval, has_interval, desired, pose, valid,
+                          feedforward, has_feedforward, mem, diag, out, U, G, inertia)
+
+
+@njit(cache=True)
+def loop_step_with(MF, MI, LF, LI, xs, law_actuation, law_interval, has_interval, desired, pose, valid, feedforward,
+                   has_feedforward, mem, diag, out, U, G, inertia):
+    """:func:`loop_step` with the model's terms at ``xs`` given (read at a refresh sample only)."""
     n, m, D, every, nh = LI[L_N], LI[L_M], LI[L_D], LI[L_EVERY], LI[L_NH]
     nq, nmacro = LI[L_NQ], LI[L_NMACRO]
     sc = LI[L_F_SCAL]
@@ -379,7 +404,7 @@ def loop_step(MF, MI, LF, LI, xs, law_actuation, law_interval, has_interval, des
         if not _close_interval(LF, LI, interval, mem):
             return STEP_FAILED
     if count % every == 0:
-        if not _refresh_model(MF, MI, LF, LI, xs, phi, phidot, mem):
+        if not _refresh_model(LF, LI, phi, U, G, inertia, mem):
             return STEP_FAILED
     act = LI[L_I_ACT]
     ff = np.zeros(n)
@@ -757,11 +782,24 @@ def stage_step(MF, MI, CF, CI, has_compensation, LFc, LIc, has_centering, LFl, L
         if compensation_outputs(MF, MI, CF, CI, xs, applied, desired, law, np.zeros(n), link, ff) != 0:
             return STEP_FAILED
     out = np.empty(n)
-    if has_centering:
-        if loop_step(MF, MI, LFc, LIc, link, law, law, False, desired, pose, v, ff, False, mem_c, diag_c, out) != 0:
+    # Both loops read the same encoders (the law's reading) and refresh their model at the same
+    # samples: the mechanism's step once for both.
+    count = int(round(mem_l[_at(LIl, M_COUNT)]))
+    if count % LIl[L_EVERY] == 0:
+        ok, U, G, inertia = model_terms(MF, MI, LIl, link)
+        if not ok:
             return STEP_FAILED
-    return loop_step(MF, MI, LFl, LIl, link, loop_law, loop_interval, has_centering, desired, pose, v, ff,
-                     has_compensation, mem_l, diag_l, out)
+    else:
+        U, G, inertia = np.empty(0), np.empty((0, 0)), np.empty((0, 0))
+    if has_centering:
+        count_c = int(round(mem_c[_at(LIc, M_COUNT)]))
+        if count_c % LIc[L_EVERY] == 0 and count_c % LIl[L_EVERY] != 0 or count_c != count:
+            return STEP_FAILED  # not the separate loops' lockstep: the reference decides
+        if loop_step_with(MF, MI, LFc, LIc, link, law, law, False, desired, pose, v, ff, False, mem_c, diag_c, out,
+                          U, G, inertia) != 0:
+            return STEP_FAILED
+    return loop_step_with(MF, MI, LFl, LIl, link, loop_law, loop_interval, has_centering, desired, pose, v, ff,
+                          has_compensation, mem_l, diag_l, out, U, G, inertia)
 
 
 @njit(cache=True)
