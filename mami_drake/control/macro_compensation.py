@@ -261,9 +261,19 @@ class MacroCompensation(LeafSystem):
         link, ff = value.get_mutable_value()
         MF, MI, CF, CI = self.compiled
         z = self._g if self._z is None else context.get_discrete_state(self._z).value()
+        zero = np.zeros(self._n)
+
+        def read(port, needed, size):
+            # Each input as the Python path reads it: only where its output needs it (an
+            # unconnected one then raises there, naming the port); zeros where it is not read.
+            return port.Eval(context) if needed or port.HasValue(context) else np.zeros(size)
+
+        rotor = bool(np.any(self._rotor > 0))
         status = compensation_outputs(MF, MI, CF, CI, self.motor_state_input.Eval(context),
-                                      self.applied_input.Eval(context), self.desired_input.Eval(context),
-                                      self.law_actuation_input.Eval(context), z, link, ff)
+                                      read(self.applied_input, False, self._n),
+                                      read(self.desired_input, rotor and not self.rotor_feedback, 3 * self._m),
+                                      read(self.law_actuation_input, rotor and self.rotor_feedback, self._n),
+                                      zero if self._z is None else z, link, ff)
         if status != 0:  # the reference decides (the mechanism's Python step, or its error)
             link[:] = self._python_link(context)
             ff[:] = self._python_feedforward(context)
@@ -368,6 +378,7 @@ class MacroCompensation(LeafSystem):
 
     def _calc_link(self, context, output) -> None:
         if self.compiled is not None:
+            self.applied_input.Eval(context)  # link_state reads it (raises, naming it, where unconnected)
             output.SetFromVector(self._outputs_cache.Eval(context)[0])
             return
         output.SetFromVector(self._python_link(context))
