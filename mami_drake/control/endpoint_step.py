@@ -114,8 +114,9 @@ class EndpointStageStep(LeafSystem):
         else:  # unused: the compiled call's placeholders
             self._cent_diag = self._cent_mem = None
             self._placeholder = (np.zeros(loop.memory_size), np.zeros(sizes[0]))
-        self._groups = [int(g) for g in (self._loop_diag, self._loop_mem, self._cent_diag, self._cent_mem)
-                        if g is not None]
+        self._i_loop_diag, self._i_loop_mem = int(self._loop_diag), int(self._loop_mem)
+        if centering is not None:
+            self._i_cent_diag, self._i_cent_mem = int(self._cent_diag), int(self._cent_mem)
         h = loop.settings.period
         self.DeclarePeriodicDiscreteUpdateEvent(h, 0.0, weak(self._update))
         self.DeclareForcedDiscreteUpdateEvent(weak(self._update))
@@ -149,7 +150,10 @@ class EndpointStageStep(LeafSystem):
             return self.DeclareVectorOutputPort(
                 name, BasicVector(size), lambda c, o: o.SetFromVector(entry.Eval(c)[k]), {entry.ticket()})
 
-        self.actuation_output = port("actuation", n, self._loop_outputs, 0)
+        # The plant's torque by its own compiled call (the loops' latched torque on the law's): what
+        # a loop by hand reads every sample, without the diagnostics' cache entry.
+        self.actuation_output = self.DeclareVectorOutputPort(
+            "actuation", BasicVector(n), weak(self._calc_actuation), state_tickets | {law_ticket})
         self.law_reading_output = self.feedforward_output = self.centering_diagnostics_output = None
         if compensation is not None:
             self.law_reading_output = port("law_reading", nx, self._compensation_outputs, 0)
@@ -178,11 +182,23 @@ class EndpointStageStep(LeafSystem):
         from mami_drake.kernels.endpoint import stage_step
 
         xs, law, d, pose, valid, stamp = self._inputs(context)
-        t = context.get_time()
-        mem_c, diag_c, mem_l, diag_l = self._states(discrete_state.get_mutable_value)
-        if stage_step(*self._args, self.max_lead, self.max_age, t, xs, law, d, pose, valid, stamp,
-                      mem_c, diag_c, mem_l, diag_l) != 0:
+        value = discrete_state.get_mutable_value
+        if self.centering is None:
+            mem_c, diag_c = self._placeholder
+        else:
+            mem_c, diag_c = value(self._i_cent_mem), value(self._i_cent_diag)
+        if stage_step(*self._args, self.max_lead, self.max_age, context.get_time(), xs, law, d, pose, valid, stamp,
+                      mem_c, diag_c, value(self._i_loop_mem), value(self._i_loop_diag)) != 0:
             self._reference_update(context, discrete_state)
+
+    def _calc_actuation(self, context, output) -> None:
+        from mami_drake.kernels.endpoint import stage_actuation
+
+        _, _, _, _, _, LFc, LIc, has_centering, LFl, LIl = self._args
+        state = context.get_discrete_state
+        mem_c = self._placeholder[0] if self._cent_mem is None else state(self._cent_mem).value()
+        stage_actuation(LFc, LIc, has_centering, LFl, LIl, self.law_actuation_input.Eval(context), mem_c,
+                        state(self._loop_mem).value(), output.get_mutable_value())
 
     def _calc_loop_outputs(self, context, value) -> None:
         from mami_drake.kernels.endpoint import stage_loop_outputs

@@ -27,7 +27,8 @@ from mami_drake.kernels.jit import njit
 from mami_drake.kernels.linalg import lu_factor, lu_solve_mat, lu_solve_vec
 
 __all__ = ["LOOP_LAYOUT", "compensation_outputs", "loop_outputs", "loop_received", "loop_step", "pack_compensation",
-           "pack_loop", "stage_compensation_outputs", "stage_loop_outputs", "stage_step"]
+           "pack_loop", "stage_actuation", "stage_compensation_outputs", "stage_loop_outputs",
+           "stage_step"]
 
 # Integer header LI[0:L_HEADER]: sizes, flags, then offsets into LI (index arrays) and LF (floats).
 (L_N, L_M, L_D, L_EVERY, L_NH, L_NMACRO, L_NQ, L_ENABLED, L_FILTER, L_LOCK, L_SERVO, L_MICRO, L_VIRTUAL,
@@ -820,6 +821,23 @@ def stage_loop_outputs(LFc, LIc, has_centering, LFl, LIl, law, mem_c, state_c, m
     o = _at(LIl, M_REG)
     for i in range(regression.size):
         regression[i] = mem_l[o + i]
+
+
+@njit(cache=True)
+def stage_actuation(LFc, LIc, has_centering, LFl, LIl, law, mem_c, mem_l, out):
+    """The plant's torque alone (``actuation``, actuator order, into ``out``): the last loop's
+    clip of the centring loop's torque (or the law's) plus its latched correction, as
+    :func:`stage_loop_outputs` gives it, without the diagnostics."""
+    if has_centering:
+        n = LIc[L_N]
+        applied, total = np.empty(n), np.empty(n)
+        _received(LFc, LIc, _law_phi(LIc, law), mem_c, applied, total)
+        loop_law = _actuator_order(LIc, applied)
+    else:
+        loop_law = law
+    a = _applied(LFl, LIl, loop_law, mem_l)
+    for i in range(a.size):
+        out[i] = a[i]
 
 
 @njit(cache=True)
