@@ -383,7 +383,9 @@ class EndpointLoop(LeafSystem):
       the end-point regression (step 7 of the module docstring): (a, torque, phi, phidot, valid);
       SampledMamiController's ``endpoint_regression`` input.
 
-    State (discrete, updated every ``settings.period`` from ``offset``): the diagnostics and
+    State (discrete, updated every ``settings.period`` from ``offset``, and by a forced update: a
+    loop by hand forces each sample; the compiled sample, :attr:`compiled`, where the mechanism has
+    a compiled step, :meth:`compute` the reference): the diagnostics and
     the loop's memory: the latched correction and feed-forward, the observer's estimate (3 x 3) at t_k - L, the
     applied task accelerations of the last D + 1 samples, the encoder poses of the last D,
     the model's reference (u_ref, phi_ref, G_ref, W, the joints' inertia diagonal), the
