@@ -29,6 +29,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
 from mami_drake.control.callbacks import weak
+from mami_drake.kernels.endpoint import stage_actuation, stage_compensation_outputs, stage_loop_outputs, stage_step
 
 __all__ = ["EndpointStageStep", "fusable"]
 
@@ -179,8 +180,6 @@ class EndpointStageStep(LeafSystem):
                 float(self.valid_input.Eval(context)[0]), float(self.stamp_input.Eval(context)[0]))
 
     def _update(self, context, discrete_state) -> None:
-        from mami_drake.kernels.endpoint import stage_step
-
         xs, law, d, pose, valid, stamp = self._inputs(context)
         value = discrete_state.get_mutable_value
         if self.centering is None:
@@ -192,8 +191,6 @@ class EndpointStageStep(LeafSystem):
             self._reference_update(context, discrete_state)
 
     def _calc_actuation(self, context, output) -> None:
-        from mami_drake.kernels.endpoint import stage_actuation
-
         _, _, _, _, _, LFc, LIc, has_centering, LFl, LIl = self._args
         state = context.get_discrete_state
         mem_c = self._placeholder[0] if self._cent_mem is None else state(self._cent_mem).value()
@@ -201,16 +198,12 @@ class EndpointStageStep(LeafSystem):
                         state(self._loop_mem).value(), output.get_mutable_value())
 
     def _calc_loop_outputs(self, context, value) -> None:
-        from mami_drake.kernels.endpoint import stage_loop_outputs
-
         mem_c, diag_c, mem_l, diag_l = self._states(lambda g: context.get_discrete_state(g).value())
         _, _, _, _, _, LFc, LIc, has_centering, LFl, LIl = self._args
         stage_loop_outputs(LFc, LIc, has_centering, LFl, LIl, self.law_actuation_input.Eval(context), mem_c, diag_c,
                            mem_l, diag_l, *value.get_mutable_value())
 
     def _calc_compensation_outputs(self, context, value) -> None:
-        from mami_drake.kernels.endpoint import stage_compensation_outputs
-
         link, ff = value.get_mutable_value()
         mem_c, _, mem_l, _ = self._states(lambda g: context.get_discrete_state(g).value())
         MF, MI, CF, CI, _, LFc, LIc, has_centering, LFl, LIl = self._args
