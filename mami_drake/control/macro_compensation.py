@@ -52,6 +52,8 @@ times B (on the paper's mechanism B / I*_jj ~ 0.14 of at most the 20 % payload e
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
@@ -125,12 +127,13 @@ class MacroCompensation(LeafSystem):
     :class:`~mami_drake.plants.transmission.Actuation`), deflection, friction, inertia (which
     parts to compute), rotor_feedback (which acceleration the rotor term multiplies),
     observer_ratio (the disturbance observer's bandwidth over each joint's mode; None: off),
-    period (the observer's update period [s]).
+    period (the observer's update period [s]), forced_at_samples (a forced update runs the
+    observer only within this time [s] of its instants j period; None: at every one).
     """
 
     def __init__(self, *, model: MacroMicroMechanism, actuation, deflection: bool = True, friction: bool = True,
                  inertia: bool = True, rotor_feedback: bool = False, observer_ratio: float | None = None,
-                 period: float = 1e-3):
+                 period: float = 1e-3, forced_at_samples: float | None = None):
         super().__init__()
         from mami_drake.plants.actuated import state_indices
 
@@ -195,8 +198,85 @@ class MacroCompensation(LeafSystem):
         if self._obs:
             self._z = self.DeclareDiscreteState(n)
             self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update_observer)
+            # A loop by hand (forced updates): the observer's update at its own instants j period only.
+            self._forced_tolerance = forced_at_samples
+            self.DeclareForcedDiscreteUpdateEvent(self._forced_observer)
+        # B a once per context (both outputs read it): from the encoders and the motion or the law's torque.
+        tickets = {self.input_port_ticket(p.get_index())
+                   for p in (self.motor_state_input, self.desired_input, self.law_actuation_input)}
+        self._rotor_cache = self.DeclareCacheEntry(
+            "rotor_torque",
+            ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros(n)), calc=self._calc_rotor), tickets)
+        self._pack_compiled()
+        # Both outputs at once on the compiled path (one call per context).
+        every = {self.input_port_ticket(p.get_index())
+                 for p in (self.motor_state_input, self.applied_input, self.desired_input, self.law_actuation_input)}
+        if self._z is not None:
+            every.add(self.discrete_state_ticket(self._z))
+        self._outputs_cache = self.DeclareCacheEntry(
+            "compiled_outputs",
+            ValueProducer(allocate=lambda: AbstractValue.Make((np.zeros(nx), np.zeros(n))),
+                          calc=self._calc_compiled_outputs), every)
         self.link_state_output = self.DeclareVectorOutputPort("link_state", BasicVector(nx), self._calc_link)
         self.feedforward_output = self.DeclareVectorOutputPort("feedforward", BasicVector(n), self._calc_feedforward)
+
+    def _pack_compiled(self) -> None:
+        """``self.compiled`` = (MF, MI, CF, CI) for :func:`~mami_drake.kernels.endpoint.compensation_outputs`,
+        or None (the Python path: a rotor term without the mechanism's compiled step, or a
+        desired acceleration whose G~ is not square)."""
+        from mami_drake.kernels.endpoint import C_COMPLIANCE, C_FRICTION, pack_compensation
+        from mami_drake.kernels.mechanism import KernelUnavailable
+
+        self.compiled = None
+        n, m = self._n, self._m
+        rotor = bool(np.any(self._rotor > 0))
+        try:
+            kernel = self.model.compiled_kernel()
+        except KernelUnavailable:
+            return
+        if rotor and (self._kin is None or (not self.rotor_feedback and n != 2 * m)):
+            return
+        if sorted(self._actuator_phi.tolist()) != list(range(n)):
+            return
+        friction = np.zeros((n, C_FRICTION))
+        for j in self._frictional:
+            fr = self._joints[j].friction
+            friction[j] = [1.0, fr.coulomb, fr.static_torque, fr.stribeck_velocity, fr.regularization_velocity,
+                           fr.viscous]
+        compliance = np.zeros((n, C_COMPLIANCE))
+        for j in self._compliant:
+            c = self._joints[j].compliance
+            k1, k2, k3, d1, d2 = c.curve()
+            t1, t2 = c.limit_torques if len(c.stiffness) == 3 else (math.inf, math.inf)
+            compliance[j] = [1.0, len(c.stiffness), k1, k2, k3, t1, t2, d1, d2]
+        CF, CI = pack_compensation(
+            n=n, m=m, nq=self._nq, rotor=rotor, feedback=self.rotor_feedback, observer=bool(self._obs),
+            iq=self._iq, iv=self._iv, actuator_phi=self._actuator_phi, B=self._rotor, g=self._g, J=self._J,
+            friction=friction, compliance=compliance)
+        self.compiled = (kernel.MF, kernel.MI, CF, CI)
+
+    def _calc_compiled_outputs(self, context, value) -> None:
+        from mami_drake.kernels.endpoint import compensation_outputs
+
+        link, ff = value.get_mutable_value()
+        MF, MI, CF, CI = self.compiled
+        z = self._g if self._z is None else context.get_discrete_state(self._z).value()
+        zero = np.zeros(self._n)
+
+        def read(port, needed, size):
+            # Each input as the Python path reads it: only where its output needs it (an
+            # unconnected one then raises there, naming the port); zeros where it is not read.
+            return port.Eval(context) if needed or port.HasValue(context) else np.zeros(size)
+
+        rotor = bool(np.any(self._rotor > 0))
+        status = compensation_outputs(MF, MI, CF, CI, self.motor_state_input.Eval(context),
+                                      read(self.applied_input, False, self._n),
+                                      read(self.desired_input, rotor and not self.rotor_feedback, 3 * self._m),
+                                      read(self.law_actuation_input, rotor and self.rotor_feedback, self._n),
+                                      zero if self._z is None else z, link, ff)
+        if status != 0:  # the reference decides (the mechanism's Python step, or its error)
+            link[:] = self._python_link(context)
+            ff[:] = self._python_feedforward(context)
 
     def _home_inertia(self) -> np.ndarray:
         """diag I*(phi0) of the controller's model at home, at rest."""
@@ -217,6 +297,11 @@ class MacroCompensation(LeafSystem):
         g, J, h = self._g, self._J, self._period
         z_next = z + h * (-g * z - g * g * J * thetadot - g * J * a)
         state.get_mutable_vector(self._z).SetFromVector(np.where(g > 0, z_next, 0.0))
+
+    def _forced_observer(self, context, state) -> None:
+        t, tol = context.get_time(), self._forced_tolerance
+        if tol is None or abs(t - round(t / self._period) * self._period) <= tol:
+            self._update_observer(context, state)
 
     def friction_torque(self, thetadot) -> np.ndarray:
         """F(theta_dot) per joint in phi's order (0 where no friction is modelled)."""
@@ -279,20 +364,40 @@ class MacroCompensation(LeafSystem):
     def _rotor_of(self, context, xs) -> np.ndarray | None:
         if not np.any(self._rotor > 0):
             return None
+        return self._rotor_cache.Eval(context)
+
+    def _calc_rotor(self, context, value) -> None:
+        xs = np.asarray(self.motor_state_input.Eval(context), dtype=float)
+        value.set_value(self._rotor_now(context, xs))
+
+    def _rotor_now(self, context, xs) -> np.ndarray:
         scratch = self._scratch.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
         if self.rotor_feedback:
             return self.rotor_torque(xs, None, scratch, law_actuation=self.law_actuation_input.Eval(context))
         return self.rotor_torque(xs, self.desired_input.Eval(context), scratch)
 
     def _calc_link(self, context, output) -> None:
+        if self.compiled is not None:
+            self.applied_input.Eval(context)  # link_state reads it (raises, naming it, where unconnected)
+            output.SetFromVector(self._outputs_cache.Eval(context)[0])
+            return
+        output.SetFromVector(self._python_link(context))
+
+    def _python_link(self, context) -> np.ndarray:
         xs = np.array(self.motor_state_input.Eval(context), dtype=float)
         theta, thetadot = self._phi_of(xs)
         applied = np.empty(self._n)
         applied[self._actuator_phi] = self.applied_input.Eval(context)
         xs[self._iq] = self.link_angles(theta, thetadot, applied, self._rotor_of(context, xs))
-        output.SetFromVector(xs)
+        return xs
 
     def _calc_feedforward(self, context, output) -> None:
+        if self.compiled is not None:
+            output.SetFromVector(self._outputs_cache.Eval(context)[1])
+            return
+        output.SetFromVector(self._python_feedforward(context))
+
+    def _python_feedforward(self, context) -> np.ndarray:
         xs = np.asarray(self.motor_state_input.Eval(context), dtype=float)
         _, thetadot = self._phi_of(xs)
         f = self.friction_torque(thetadot)
@@ -301,4 +406,4 @@ class MacroCompensation(LeafSystem):
             f = f + rotor
         if self._z is not None:
             f = f - self.observer_estimate(context.get_discrete_state(self._z).value(), thetadot)
-        output.SetFromVector(f[self._actuator_phi])
+        return f[self._actuator_phi]
