@@ -66,6 +66,8 @@ def _loop_variants(stage):
     loop, centering = stage.loop, stage.centering
     return {
         "micro loop, harmonics": (loop, None),
+        "harmonics, acceleration form": (dataclasses.replace(loop, harmonic_displacement=False), None),
+        "harmonics, displacement form": (dataclasses.replace(loop, harmonic_displacement=True), None),
         "centring loop": (centering, None),
         "macro loop, micro locked": (dataclasses.replace(centering, lock_micro=True, track="plate",
                                                          command_filter=0.0, bandwidth=5.0), None),
@@ -74,7 +76,8 @@ def _loop_variants(stage):
     }
 
 
-@pytest.mark.parametrize("variant", ["micro loop, harmonics", "centring loop", "macro loop, micro locked",
+@pytest.mark.parametrize("variant", ["micro loop, harmonics", "harmonics, acceleration form",
+                                     "harmonics, displacement form", "centring loop", "macro loop, micro locked",
                                      "stroke barrier, clipped"])
 def test_the_compiled_loop_sample_is_the_reference(shipped, variant):
     s, model, stage = shipped
@@ -124,6 +127,8 @@ def test_the_compiled_loop_sample_is_the_reference(shipped, variant):
     assert seen["dropout"] == 5
     if variant.startswith("stroke"):  # the branches this variant is for were taken
         assert seen["limit"] == 200 and seen["clipped"] > 0
+    if settings.harmonic_displacement:  # psi'' was filtered (the displacement form's own state)
+        assert np.max(np.abs(mem_r[loop._lay["harmonic_rate"]])) > 0
     if settings.harmonics:  # the harmonics' learning ran (kept where nothing clips: the hold)
         assert np.max(np.abs(mem_r[loop._lay["learnt"]])) > 0
         if not variant.startswith("stroke"):  # there every sample clips: the learning is held throughout

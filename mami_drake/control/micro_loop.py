@@ -541,13 +541,13 @@ class EndpointLoop(LeafSystem):
     def _pack_compiled(self) -> None:
         """The compiled sample (:mod:`mami_drake.kernels.endpoint`) where the loop and its mechanism
         have one: ``self.compiled`` is (MF, MI, LF, LI), else None (the Python path: the
-        mechanism has no compiled step, ``harmonic_displacement``, or macro joints that do not
+        mechanism has no compiled step, or macro joints that do not
         match the task's coordinates, which the regression's square solve needs)."""
         from mami_drake.kernels.mechanism import KernelUnavailable
 
         self.compiled = None
         s, n, m = self.settings, self._n, self._m
-        if self._kin.kernel is None or s.harmonic_displacement or len(self._macro) != m:
+        if self._kin.kernel is None or len(self._macro) != m:
             return
         if sorted(self._actuator_phi.tolist()) != list(range(n)):
             return
@@ -561,7 +561,8 @@ class EndpointLoop(LeafSystem):
         iq, iv = state_indices(self.model)
         scalars = np.zeros(NUM_SCALARS)
         scalars[:] = [self._h, self.sensor.latency, self._alpha, self._beta, self._kp, self._kd, s.harmonic_time,
-                      s.harmonic_min_frequency, 2.0 * math.pi * s.lock_bandwidth, 2.0 * math.pi * s.barrier_bandwidth]
+                      s.harmonic_min_frequency, 2.0 * math.pi * s.lock_bandwidth, 2.0 * math.pi * s.barrier_bandwidth,
+                      1.0 if s.harmonic_displacement else 0.0, self._wo, self._gamma]
         LF, LI = pack_loop(
             n=n, m=m, D=self._D, every=s.model_every, harm_joint=self._harm_joint, nmacro=len(self._macro),
             nq=self.model.num_positions, enabled=s.enabled, command_filter=bool(s.command_filter),

@@ -35,9 +35,10 @@ __all__ = ["LOOP_LAYOUT", "compensation_outputs", "loop_outputs", "loop_received
  L_I_DRIVEN, L_I_ACT, L_I_HJOINT, L_I_IQ, L_I_IV, L_I_LAY,
  L_F_SCAL, L_F_A, L_F_BU, L_F_LG, L_F_LIM, L_F_PHI0, L_F_SLO, L_F_SHI, L_F_FLO, L_F_FHI, L_F_HRATE) = range(30)
 L_HEADER = 30
-# The scalars at LF[LI[L_F_SCAL]:]: h, L, alpha, beta, kp, kd, harmonic_time, f_min, 2 pi lock bw, 2 pi barrier bw.
-S_H, S_LAT, S_ALPHA, S_BETA, S_KP, S_KD, S_HTIME, S_FMIN, S_WL, S_WB = range(10)
-NUM_SCALARS = 10
+# The scalars at LF[LI[L_F_SCAL]:]: h, L, alpha, beta, kp, kd, harmonic_time, f_min, 2 pi lock bw, 2 pi barrier bw,
+# then the displacement form's (harmonic_displacement: 1 or 0; omega_o; gamma, the psi'' filter's coefficient).
+S_H, S_LAT, S_ALPHA, S_BETA, S_KP, S_KD, S_HTIME, S_FMIN, S_WL, S_WB, S_DISP, S_WO, S_GAMMA = range(13)
+NUM_SCALARS = 13
 
 LOOP_LAYOUT = ("x", "a_ring", "u_enc_ring", "u_ref", "phi_ref", "G_ref", "W", "inertia_diag", "offset", "count",
                "u_d", "window_sum", "window_mean", "a_filter", "harmonic", "harmonic_hold", "learnt",
@@ -340,13 +341,18 @@ def _regression_sample(LF, LI, count, ok, y, u_enc_then, phi, mem):
 
 
 @njit(cache=True)
-def _cancel_harmonics(LF, LI, phi, phidot, e_hat, mem, out, learnt):
-    """EndpointLoop._cancel_harmonics, the acceleration form (``harmonic_displacement`` off)."""
+def _cancel_harmonics(LF, LI, phi, phidot, e_hat, mem, out, learnt, first):
+    """EndpointLoop._cancel_harmonics, both forms (the acceleration form, or with
+    ``harmonic_displacement`` the displacement form, which also updates psi'' in ``mem``;
+    ``first``: the first sample, whose rate starts the difference)."""
     m, nh = LI[L_M], LI[L_NH]
     sc, hj, hr = LI[L_F_SCAL], LI[L_I_HJOINT], LI[L_F_HRATE]
     kp, kd, h = LF[sc + S_KP], LF[sc + S_KD], LF[sc + S_H]
     f_min, htime = LF[sc + S_FMIN], LF[sc + S_HTIME]
+    displacement = LF[sc + S_DISP] > 0.5
+    wo, gamma = LF[sc + S_WO], LF[sc + S_GAMMA]
     oh = _at(LI, M_HARM)
+    orate = _at(LI, M_HRATE)  # rows (last rate, section 1, section 2) of nh each
     for i in range(m):
         out[i] = 0.0
     for k in range(nh):
@@ -359,12 +365,33 @@ def _cancel_harmonics(LF, LI, phi, phidot, e_hat, mem, out, learnt):
         mag = math.hypot(re, im)
         phase = -np.sign(rate) * math.atan2(im, re)
         c, sn = math.cos(psi), math.sin(psi)
-        kk = gate * 2.0 * mag * h / htime
+        if displacement:
+            prev = rate if first else mem[orate + k]
+            s1 = mem[orate + nh + k]
+            s1 += gamma * ((rate - prev) / h - s1)
+            s2 = mem[orate + 2 * nh + k]
+            s2 += gamma * (s1 - s2)
+            mem[orate + k], mem[orate + nh + k], mem[orate + 2 * nh + k] = rate, s1, s2
+            # EndpointLoop._displacement_response: R at s = j psi', P, A = R (psi'^2 - j psi'').
+            sj = 1j * rate
+            l1, l2 = 3.0 * wo, 3.0 * wo * wo
+            R = sj * (sj * sj + (l1 + kd) * sj + l2 + kd * l1 + kp) / (sj + wo) ** 3
+            P = 1.0 / (kp + kd * sj + sj * sj)
+            A = R * (rate * rate - 1j * s2)
+            F = P * A
+            phase = math.atan2(F.imag, F.real)
+            kk = gate * 2.0 * h / (htime * max(abs(F), 1e-300))
+        else:
+            kk = gate * 2.0 * mag * h / htime
         cp, sp = math.cos(psi + phase), math.sin(psi + phase)
         for i in range(m):
             a = mem[oh + (i * nh + k) * 2]
             b = mem[oh + (i * nh + k) * 2 + 1]
-            out[i] += gate * (a * c + b * sn)
+            if displacement:
+                q = A * (a - 1j * b)
+                out[i] += q.real * c - q.imag * sn
+            else:
+                out[i] += gate * (a * c + b * sn)
             learnt[(i * nh + k) * 2] = a - e_hat[i] * (kk * cp)
             learnt[(i * nh + k) * 2 + 1] = b - e_hat[i] * (kk * sp)
 
@@ -501,7 +528,7 @@ def loop_step_with(MF, MI, LF, LI, xs, law_actuation, law_interval, has_interval
             a_h = np.empty(m)
             ol = _at(LI, M_LEARNT)
             learnt = np.empty(2 * m * nh)
-            _cancel_harmonics(LF, LI, phi, phidot, xp[0], mem, a_h, learnt)
+            _cancel_harmonics(LF, LI, phi, phidot, xp[0], mem, a_h, learnt, count == 0)
             for i in range(m):
                 a_cmd[i] = a_cmd[i] + a_h[i]
             for i in range(2 * m * nh):
