@@ -9,7 +9,7 @@
 # - centring at 3 Hz: at 1 Hz the SCARA's own error at the motion's deceleration (0.77 s, +20 %
 #   payload) exceeds the stage's usable 0.8 mm and the stage sits at its stroke; at 3 Hz it uses
 #   0.24 mm, still well below the SCARA's 17-37 Hz motor-side modes;
-# - the micro loop at 60 Hz with its observer at 5x (300 Hz): at 50 Hz / 3x the plate keeps the
+# - the micro loop at 70 Hz with its observer at 5x (350 Hz): at 50 Hz / 3x the plate keeps the
 #   gears' transmission error at 15-40 Hz.
 mechanism: industrial
 plant:
@@ -39,7 +39,12 @@ endpoint:
   loop:
     enabled: true
     joints: micro
-    bandwidth: 60.0
+    # 70 Hz (observer 350 Hz): at 60 Hz a 1 arcmin p-p transmission error twice per wave-generator
+    # turn left 2.08 / 2.21 um on the paper's / the 0.12 m, 0.6 Hz motion (2.04 um at -20 % for a
+    # second phase draw); at 70 Hz 1.77 / 1.84 / 1.81 um, and the nominal plant 1.43 -> 1.49 um
+    # (+20 %), 1.55 -> 1.69 um (-20 %): the 1 um sensor's noise through the faster loop
+    # (docs/micro_stage.md section 8). 80 Hz: 1.81 um on the first, nominal 1.62 um.
+    bandwidth: 70.0
     observer_ratio: 5.0
     # Also cancel a once-per-wave-generator-turn error (the wave generator's eccentricity: inside
     # the datasheet's accuracy figure, not in the shipped file): on a 1 arcmin p-p one, (b) 2.66 ->
