@@ -206,21 +206,21 @@ def test_the_rotor_term_is_b_times_the_acceleration_the_law_commands(industrial,
 
 def test_the_industrial_macro_micro_pair_holds_the_plate_within_its_stroke():
     """(b) on the SCARA on its own gears (0.25 s, +20 %, exact plant), with the mechanism's own
-    loops (its shipped scenario's: 3 Hz centring, the micro loop at 60 Hz with its observer
+    loops (its shipped scenario's: 3 Hz centring, the micro loop at 70 Hz with its observer
     at 5x): the run finishes (the stage stays inside its +-1 mm / +-5 mrad range), never reaches
     its usable stroke (0.8 of the range), no actuator clips (each joint at its own limit: the
     SCARA's 157 / 56 / 18 N m, the stage's 100 N, 100 N, 2 N m), and the plate error after 0.2 s is
     within the issue's 2 um target (the bound the design is argued to: with the rotors fed forward
     the macro alone is within 35 um after 0.2 s; what the micro loop leaves is the 1 um sensor noise
-    through its bandwidth, 0.49 um RMS of ||e_xy|| on the loop's per-axis model, whose peak over a
-    0.05 s window is 1.1 um on average, and the gears' transmission error it cancels; measured
-    1.16 um over 0.2-0.25 s, docs/industrial_mechanism.md)."""
+    through its bandwidth (at 60 Hz, 0.49 um RMS of ||e_xy|| on the loop's per-axis model, whose
+    peak over a 0.05 s window is 1.1 um on average), and the gears' transmission error it cancels;
+    measured 1.16 um over 0.2-0.25 s at 60 Hz, docs/industrial_mechanism.md)."""
     from mami_drake.studies.microstage import run_case
 
     case = next(c for c in study_cases(duration=0.25, payload_errors=(0.2,), mechanism="industrial")
                 if c.name == "macro_micro+20%")
     e = case.scenario.endpoint
-    assert (e.loop.bandwidth, e.loop.observer_ratio, e.centering.bandwidth) == (60.0, 5.0, 3.0)
+    assert (e.loop.bandwidth, e.loop.observer_ratio, e.centering.bandwidth) == (70.0, 5.0, 3.0)
     m = run_case(case).metrics
     assert m["time_at_stroke_limit_s"] == 0.0 and m["time_saturated_s"] == 0.0
     assert m["micro_stroke_used_m"] < 0.8 * m["micro_stroke_available_m"]
