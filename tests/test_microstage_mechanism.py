@@ -30,12 +30,12 @@ def test_the_industrial_macro_alone_has_its_stage_welded_at_nominal():
 
 def test_each_mechanism_runs_b_with_its_own_loops():
     """(b), (d) and the fault rows take the loops of the mechanism's shipped (b) scenario (the
-    industrial one: centring at 3 Hz, the micro loop at 60 Hz with its observer at 5x; the paper's
+    industrial one: centring at 3 Hz, the micro loop at 70 Hz with its observer at 5x; the paper's
     mechanism: 1 Hz, 50 Hz, 4x); a bandwidth given to the study (the CLI's --centering-bandwidth)
     overrides the scenario's; a description without a shipped scenario runs the paper mechanism's."""
     from mami_drake.studies.microstage import fault_cases, sap_cases, shipped_scenario_path
 
-    for mechanism, loops in (("parallel", (1.0, 50.0, 4.0)), ("industrial", (3.0, 60.0, 5.0))):
+    for mechanism, loops in (("parallel", (1.0, 50.0, 4.0)), ("industrial", (3.0, 70.0, 5.0))):
         cases = [c for c in study_cases(duration=0.3, payload_errors=(0.2, -0.2), mechanism=mechanism)
                  if c.name.startswith("macro_micro")]
         cases += sap_cases(duration=0.3, payload_errors=(0.2,), mechanism=mechanism)
@@ -48,7 +48,8 @@ def test_each_mechanism_runs_b_with_its_own_loops():
     (b,) = [c for c in study_cases(duration=0.3, payload_errors=(0.2,), mechanism="industrial",
                                    centering_bandwidth=2.0) if c.name == "macro_micro+20%"]
     assert b.scenario.endpoint.centering.bandwidth == 2.0
-    assert shipped_scenario_path("serial").name == "parallel_macro_micro.yaml"
+    assert shipped_scenario_path("serial").name == "serial_macro_micro.yaml"
+    assert shipped_scenario_path("my_robot").name == "parallel_macro_micro.yaml"  # a description without one
 
 
 def test_the_shipped_macro_alone_scenarios_are_the_ones_the_study_derives():
@@ -57,6 +58,7 @@ def test_the_shipped_macro_alone_scenarios_are_the_ones_the_study_derives():
     from mami_drake.scenario import load_scenario
     from mami_drake.studies.microstage import macro_alone_scenario, macro_micro_scenario, shipped_scenario_path
 
-    for mechanism in ("parallel", "industrial"):
+    for mechanism in ("parallel", "industrial", "serial", "parallel-drake"):
+        assert shipped_scenario_path(mechanism, "macro_alone").name == f"{mechanism}_macro_alone.yaml"
         shipped = load_scenario(shipped_scenario_path(mechanism, "macro_alone"))
         assert shipped == macro_alone_scenario(macro_micro_scenario(mechanism)), mechanism

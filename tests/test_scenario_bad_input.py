@@ -126,6 +126,10 @@ MEANINGFUL = {
     ("endpoint.centering.extra_harmonics", "[]"): "no extra harmonic: the default",
     ("control.law.estimator.endpoint_filter", "1.0e+300"): "no low-pass (b = 1): the end-point regression "
                                                            "unfiltered (and unread with the encoders')",
+    ("control.law.estimator.radius_block", "1.0e+300"): "no batch-means block ever closes: the filter's radius "
+                                                        "throughout (and unread with the encoders')",
+    ("control.law.estimator.radius_min_blocks", "1.0e+300"): "never enough blocks: the filter's radius "
+                                                             "throughout (and unread with the encoders')",
 }
 """(field, value) -> why it is a run, not an error."""
 
