@@ -221,6 +221,7 @@ class MamiControllerDiagram(Diagram):
                  initial_desired=None, stage=None, reference: bool = False):
         super().__init__()
         self.reference = bool(reference)
+        self._offset = float(offset)
         self.stage_step = None
         from mami_drake.control.endpoint_stage import stage_from_scenario
 
@@ -282,7 +283,7 @@ class MamiControllerDiagram(Diagram):
         if law.encoder_noise_input is not None:
             export_in(law.encoder_noise_input, "encoder_noise")
         outputs = {}
-        self.compensation = self.centering = self.loop = self.freshness = None
+        self.compensation = self.centering = self.loop = self.freshness = self.servo = None
         if stage is None:
             export_in(law.state_input, "encoders")
             outputs["actuation"] = law.actuation_output
@@ -323,11 +324,13 @@ class MamiControllerDiagram(Diagram):
         Wiring (the law's sample of t_k reaches the plant at t_k through both loops: each latches
         only its own correction; control/micro_loop.py, "Timing")::
 
-            encoders -> [compensation] -> law -> [centering] -> loop -> actuation
+            encoders -> [compensation] -> law -> [servo] -> [centering] -> loop -> actuation
         """
         from mami_drake.control.micro_loop import EndpointLoop
 
         outputs = {}
+        servo = self._add_servo(builder, stage, s, law, model, connect_desired)
+        law_torque = law.actuation_output if servo is None else servo.actuation_output
         compensation = None
         if stage.compensation is not None:
             from mami_drake.control.macro_compensation import MacroCompensation
@@ -345,7 +348,7 @@ class MamiControllerDiagram(Diagram):
                 settings=stage.centering, sensor=stage.sensor, model=model, torque_limits=limits)
             if fusable(loop, centering, compensation):
                 return self._add_fused(builder, stage, law, loop, centering, compensation, export_in,
-                                       connect_desired)
+                                       connect_desired, law_torque)
         if compensation is not None:
             compensation = builder.AddSystem(compensation)
             compensation.set_name("macro_compensation")
@@ -353,9 +356,11 @@ class MamiControllerDiagram(Diagram):
                 compensation.compiled = None
             export_in(compensation.motor_state_input, "encoders")
             connect_desired(compensation.desired_input)
-            builder.Connect(law.actuation_output, compensation.law_actuation_input)  # rotor feedback
+            builder.Connect(law_torque, compensation.law_actuation_input)  # rotor feedback
             encoders = compensation.link_state_output
             builder.Connect(encoders, law.state_input)
+            if servo is not None:
+                builder.Connect(encoders, servo.reading_input)
             outputs["law_reading"] = encoders
             outputs["feedforward"] = compensation.feedforward_output
         else:
@@ -386,7 +391,7 @@ class MamiControllerDiagram(Diagram):
         if self.reference:
             loop.compiled = None
         connect_encoders(loop.state_input)
-        law_port = law.actuation_output
+        law_port = law_torque
         centering = None
         if stage.centering is not None:
             # The first loop adds its correction to the law's torque; the second reads the sum.
@@ -396,7 +401,7 @@ class MamiControllerDiagram(Diagram):
             if self.reference:
                 centering.compiled = None
             connect_encoders(centering.state_input)
-            builder.Connect(law.actuation_output, centering.law_actuation_input)
+            builder.Connect(law_torque, centering.law_actuation_input)
             connect_desired(centering.desired_input)
             export_in(centering.pose_input, "endpoint_pose")
             builder.Connect(freshness.valid_output, centering.valid_input)
@@ -422,7 +427,27 @@ class MamiControllerDiagram(Diagram):
         return outputs
 
 
-    def _add_fused(self, builder, stage, law, loop, centering, compensation, export_in, connect_desired) -> dict:
+    def _add_servo(self, builder, stage, s, law, model, connect_desired):
+        """The motor-side joint loops (``endpoint.servo``; control/joint_servo.py) between the law
+        and the end-point stage, or None; its ``reading`` is connected with the law's."""
+        cfg = s.endpoint.servo
+        if not cfg.joints:
+            return None
+        from mami_drake.control.joint_servo import JointServo
+
+        if stage.compensation is None:
+            raise ValueError("endpoint.servo needs endpoint.compensation (the nominal actuation)")
+        servo = builder.AddSystem(JointServo(
+            model=model, actuation=stage.compensation, settings=cfg.settings(s.control.period),
+            offset=self._offset, forced_at_samples=0.5 * stage.loop.period if stage.loop is not None else None))
+        servo.set_name("joint_servo")
+        connect_desired(servo.desired_input, control=True)
+        builder.Connect(law.actuation_output, servo.law_actuation_input)
+        self.servo = servo
+        return servo
+
+    def _add_fused(self, builder, stage, law, loop, centering, compensation, export_in, connect_desired,
+                   law_torque) -> dict:
         """The end-point stage's 10 kHz side as one system (control/endpoint_step.py), wired as
         the separate systems are; returns the outputs to export."""
         from mami_drake.control.endpoint_step import EndpointStageStep
@@ -438,7 +463,9 @@ class MamiControllerDiagram(Diagram):
         export_in(step.valid_input, "endpoint_valid")
         export_in(step.stamp_input, "endpoint_stamp")
         connect_desired(step.desired_input)
-        builder.Connect(law.actuation_output, step.law_actuation_input)
+        builder.Connect(law_torque, step.law_actuation_input)
+        if self.servo is not None:
+            builder.Connect(step.law_reading_output, self.servo.reading_input)
         if compensation is not None:
             builder.Connect(step.law_reading_output, law.state_input)
         else:

@@ -66,7 +66,7 @@ ALTERED = Scenario(
     # Inactive too (an end-point stage needs the sampled controller): the loops' settings changed.
     endpoint={"sensor": {"noise": [2e-6, 2e-6, 1e-5], "dropouts": [[0.1, 0.02]], "seed": 7},
               "loop": {"bandwidth": 30.0, "model_period": 2e-3}, "centering": {"bandwidth": 2.0},
-              "compensation": {"stiffness_scale": 1.3}},
+              "compensation": {"stiffness_scale": 1.3}, "servo": {"ratio": 0.3}},
     # An inactive change (encoders need the sampled controller; this scenario's is continuous).
     sensors=Sensors(filter_time=0.01, encoders="link", observer=dataclasses.replace(Sensors().observer,
                                                                                      bandwidth=100.0)),

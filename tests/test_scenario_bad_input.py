@@ -123,6 +123,7 @@ MEANINGFUL = {
         ("offset_filter_time", "the dropout offset frozen at its start"),
         ("harmonic_acceleration_time", "the displacement form's psi'' frozen (the form is off by default)"))},
     ("endpoint.loop.extra_harmonics", "[]"): "no extra harmonic: the default",
+    ("endpoint.servo.joints", "[]"): "no joint loop: the default",
     ("endpoint.centering.extra_harmonics", "[]"): "no extra harmonic: the default",
     ("control.law.estimator.endpoint_filter", "1.0e+300"): "no low-pass (b = 1): the end-point regression "
                                                            "unfiltered (and unread with the encoders')",

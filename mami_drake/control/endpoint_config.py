@@ -37,6 +37,7 @@ from pathlib import Path
 __all__ = [
     "CompensationConfig",
     "EndpointConfig",
+    "JointServoConfig",
     "EndpointLoopConfig",
     "EndpointSensorConfig",
     "centering_defaults",
@@ -165,6 +166,26 @@ class CompensationConfig:
 
 
 @dataclass
+class JointServoConfig:
+    """A motor-side position loop on chosen macro joints
+    (:class:`~mami_drake.control.joint_servo.JointServo`, where each field is argued): the loop an
+    industrial drive runs on its encoder, for a joint whose friction the law's task-space
+    stiffness cannot hold (docs/micro_stage.md section 6)."""
+
+    joints: list[str] = field(default_factory=list)
+    """The model's actuator names of the joints with a loop; []: none (the default)."""
+    ratio: float = 0.25
+    """Each loop's bandwidth over its joint's first torsional mode on K1."""
+    damping: float = 0.7
+    """Each loop's damping ratio."""
+
+    def settings(self, period: float):
+        from mami_drake.control.joint_servo import JointServoSettings
+
+        return JointServoSettings(joints=tuple(self.joints), ratio=self.ratio, damping=self.damping, period=period)
+
+
+@dataclass
 class EndpointConfig:
     """The end-point sensor and what the controller builds on it (module docstring)."""
 
@@ -172,6 +193,7 @@ class EndpointConfig:
     compensation: CompensationConfig = field(default_factory=CompensationConfig)
     centering: EndpointLoopConfig = field(default_factory=centering_defaults)
     loop: EndpointLoopConfig = field(default_factory=EndpointLoopConfig)
+    servo: JointServoConfig = field(default_factory=JointServoConfig)
 
     @property
     def active(self) -> bool:
@@ -228,6 +250,12 @@ class EndpointConfig:
             raise ValueError(f"endpoint.compensation.actuation: actuation file not found: {c.actuation}")
         if c.observer_ratio is not None and not c.rotor_feedback:
             raise ValueError("endpoint.compensation.observer_ratio needs endpoint.compensation.rotor_feedback: true")
+        if not isinstance(self.servo.joints, list | tuple):
+            raise ValueError(f"endpoint.servo.joints must be a list of actuator names, got {self.servo.joints!r}")
+        self.servo.settings(control_period)
+        if self.servo.joints and not c.enabled:
+            raise ValueError("endpoint.servo.joints needs endpoint.compensation (its loop reads the "
+                             "deflection-corrected encoders and the nominal actuation's rotor and stiffness)")
         uses = [name for name, on in (("loop", self.loop.enabled), ("centering", self.centering.enabled),
                                       ("compensation", c.enabled)) if on]
         if uses and not self.sensor.enabled:

@@ -159,18 +159,19 @@ def _encoder_regression(s: Scenario) -> Scenario:
 
 
 def laws_alone_scenario(base: Scenario) -> Scenario:
-    """(c) from a macro-micro scenario: the law alone (no compensation, no end-point loop; the
-    sensor only measures the plate) on the same plant."""
+    """(c) from a macro-micro scenario: the law alone (no compensation, no drives' loops, no
+    end-point loop; the sensor only measures the plate) on the same plant."""
     return _encoder_regression(base.replace(endpoint={"loop": {"enabled": False}, "centering": {"enabled": False},
-                                                      "compensation": {"enabled": False}}))
+                                                      "compensation": {"enabled": False}, "servo": {"joints": []}}))
 
 
 def rigid_scenario(base: Scenario) -> Scenario:
-    """A scenario on the paper's ideal actuators: no compliance, friction or compensation (and the
-    project's default integrator)."""
+    """A scenario on the paper's ideal actuators: no compliance, friction, compensation or drives'
+    loops (and the project's default integrator)."""
     from mami_drake.scenario import default_simulator_config
 
-    return base.replace(plant={"actuation": "ideal"}, endpoint={"compensation": {"enabled": False}},
+    return base.replace(plant={"actuation": "ideal"}, endpoint={"compensation": {"enabled": False},
+                                                                "servo": {"joints": []}},
                         simulator=default_simulator_config())
 
 
@@ -194,7 +195,8 @@ def _micro_label(s: Scenario) -> str:
     cancels = e.loop.transmission_error_cancellation and s.plant.actuation != "ideal"
     return (f"(b) macro-micro: the same, a {e.centering.bandwidth:g} Hz macro loop on the virtual end effector "
             f"+ {e.loop.bandwidth:g} Hz micro loop at 10 kHz"
-            + (" cancelling the gears' transmission error" if cancels else ""))
+            + (" cancelling the gears' transmission error" if cancels else "")
+            + (", the drives' joint loops" if e.servo.joints else ""))
 
 
 def study_cases(*, duration: float = DEFAULT_DURATION, payload_errors=(0.2, -0.2), actuation=None,
@@ -240,6 +242,7 @@ def _macro_alone_case(base: Scenario, bandwidth: float, *, name: str) -> Microst
     a = macro_alone_scenario(base, bandwidth)
     what = "no end-point loop" if bandwidth == 0 else f"{bandwidth:g} Hz end-point loop"
     ff = " + deflection/friction FF" if a.endpoint.compensation.enabled else ""
+    ff += " + drives' joint loops" if a.endpoint.servo.joints else ""
     return MicrostageCase(name, a, label=f"(a) macro alone: micro welded, {a.control.law.name}{ff} + {what}")
 
 

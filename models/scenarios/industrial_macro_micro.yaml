@@ -50,3 +50,10 @@ endpoint:
     # the datasheet's accuracy figure, not in the shipped file): on a 1 arcmin p-p one, (b) 2.66 ->
     # 1.72 um (docs/micro_stage.md section 7).
     extra_harmonics: [1.0]
+  # The drives' own position loop on each macro joint's encoder, at a quarter of the joint's
+  # first torsional mode (shoulder 4.8, elbow 7.6, quill 18.3 Hz): with every friction doubled the
+  # law's task-space stiffness let the elbow and the quill stick (10 mrad behind, the stage at its
+  # stroke, 1.8 mm); with the loops 1.42 um, and the nominal plant 1.49 -> 1.43 um, (a) 104 -> 75 um
+  # (+20 %, paper motion, 2 s; docs/micro_stage.md section 6). (a) inherits it from this file.
+  servo:
+    joints: [scara_joint_1, scara_joint_2, scara_joint_3]

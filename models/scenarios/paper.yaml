@@ -141,6 +141,8 @@ endpoint:
   centering: {enabled: false}
   # The last loop before the plant: the 10 kHz micro loop (b) or a macro end-point loop (a).
   loop: {enabled: false}
+  # The macro drives' own position loops on their encoders (the model's actuator names; []: none).
+  servo: {joints: []}
 
 # --- Drake's SimulatorConfig, applied with ApplySimulatorConfig to every run ----------
 # On the exact plant it is the integrator (one setting for simulate, Monte Carlo and the
