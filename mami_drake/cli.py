@@ -722,7 +722,102 @@ def build_parser() -> argparse.ArgumentParser:
     from mami_drake.studies.macro import add_parser as _add_macro
 
     _add_macro(sub)  # mami-drake macro (studies/macro.py)
+    _add_lcm_parsers(sub)  # mami-drake robot / control (mami_drake/robot/, docs/robot.md)
     return parser
+
+
+def _add_lcm_parsers(sub) -> None:
+    """``mami-drake robot`` and ``mami-drake control``: the two processes over LCM (docs/robot.md)."""
+    from mami_drake.robot.settings import DEFAULT_URL, WatchdogSettings
+
+    w = WatchdogSettings()
+    for name, helptext, out, limit, limit_help in (
+        ("robot", "the scenario's plant, sensors and 10 kHz end-point stage in real time over LCM (docs/robot.md)",
+         "results/robot", "command_timeout", "hold when the command applied is older than this [s]"),
+        ("control", "the scenario's 1 kHz controller over LCM, against mami-drake robot or a lab's robot "
+         "(docs/robot.md)", "results/control", "status_timeout", "hold when no status came for this long [s]"),
+    ):
+        p = sub.add_parser(name, help=helptext)
+        _add_scenario_options(p, with_controller=True)
+        p.add_argument("--lcm-url", dest="lcm_url", default=DEFAULT_URL,
+                       help=f"the LCM URL (default {DEFAULT_URL}: this host only; docs/robot.md)")
+        p.add_argument("--out", default=out, help=f"output directory (default {out})")
+        flag = "--" + limit.replace("_", "-")
+        p.add_argument(flag, dest=limit, type=float, default=getattr(w, limit), help=limit_help)
+        p.add_argument("--wire-delay", dest="wire_delay", type=float, default=0.0,
+                       help="test: hold every message received for this long [s]")
+        p.add_argument("--wire-drop", dest="wire_drop", type=float, default=0.0,
+                       help="test: lose this fraction of the messages received")
+        p.set_defaults(func=_cmd_robot if name == "robot" else _cmd_control)
+
+
+def _lcm_settings(args):
+    from mami_drake.robot.settings import LinkSettings, WatchdogSettings, WireFaults
+
+    link = LinkSettings(url=args.lcm_url)
+    limits = {k: getattr(args, k) for k in ("command_timeout", "status_timeout") if hasattr(args, k)}
+    return link, WatchdogSettings(**limits), WireFaults(delay=args.wire_delay, drop=args.wire_drop)
+
+
+def _stop_on_sigterm() -> None:
+    """SIGTERM stops the command as Ctrl-C does (its log written, one line)."""
+    import signal
+    import threading
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, stop)
+
+
+def _cmd_robot(args) -> int:
+    from mami_drake.robot.robot_side import run_robot
+
+    scenario = _scenario_from_args(args)
+    link, watchdog, faults = _lcm_settings(args)
+    _writable_place(args.out, what="--out", directory=True)
+    args.interrupt_message = f"robot stopped (interrupted); log kept in {Path(args.out) / 'robot.npz'}"
+    _stop_on_sigterm()
+    try:
+        r = run_robot(scenario, link=link, watchdog=watchdog, faults=faults, out=Path(args.out),
+                      say=lambda line: print(line, flush=True))
+    except TimeoutError as exc:
+        raise CliError(f"robot: {exc}; log kept in {Path(args.out) / 'robot.npz'}") from None
+    except KeyboardInterrupt:
+        if not (Path(args.out) / "robot.npz").exists():
+            args.interrupt_message = "robot stopped (interrupted) before it ran: no log"
+        raise
+    held = f"; held since {r['hold_reason']}" if r["holding"] else ""
+    print(f"robot: {r['steps']} periods of {r['period'] * 1e3:g} ms to t = {r['t_end']:.3f} s, "
+          f"{r['late_commands']} late commands, {r['overruns']} overruns{held}; wrote {args.out}", flush=True)
+    return 3 if r["holding"] else 0
+
+
+def _cmd_control(args) -> int:
+    from mami_drake.robot.control_side import run_control
+
+    scenario = _scenario_from_args(args)
+    link, watchdog, faults = _lcm_settings(args)
+    _writable_place(args.out, what="--out", directory=True)
+    args.interrupt_message = f"control stopped (interrupted); log kept in {Path(args.out) / 'log.npz'}"
+    _stop_on_sigterm()
+    try:
+        r = run_control(scenario, link=link, watchdog=watchdog, faults=faults, out=Path(args.out),
+                        say=lambda line: print(line, flush=True))
+    except TimeoutError as exc:
+        raise CliError(f"control: {exc}; log kept in {Path(args.out) / 'log.npz'}") from None
+    except KeyboardInterrupt:
+        if not (Path(args.out) / "log.npz").exists():
+            args.interrupt_message = "control stopped (interrupted) before it ran: no log"
+        raise
+    m = r.get("metrics") or {}
+    err = m.get("peak_position_error")
+    figure = "" if err is None else f", peak position error {err * 1e3:.4g} mm"
+    print(f"control: {r['samples']} samples to t = {r['t_end'] or 0:.3f} s{figure}, {r['missed_deadlines']} missed "
+          f"deadlines, {r['skipped']} incomplete samples, {r['endpoint_dropouts']} end-point dropouts"
+          f"{'; held: ' + r['trip_reason'] if r['tripped'] else ''}; wrote {args.out}", flush=True)
+    return 3 if r["tripped"] else 0
 
 
 
@@ -1006,7 +1101,7 @@ def _run(argv: list[str] | None, state: dict) -> int:
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     state["args"] = args
     if args.func in (_cmd_simulate, _cmd_reproduce, _cmd_check, _cmd_certify, _cmd_montecarlo, _cmd_tradeoff,
-                     _cmd_faults) or (
+                     _cmd_faults, _cmd_robot, _cmd_control) or (
         args.command in ("microstage", "certificate", "robustness")
     ):
         # A fresh checkout compiles the kernels once; it says so first (piped output too).
@@ -1023,6 +1118,9 @@ def _run(argv: list[str] | None, state: dict) -> int:
                 s = _scenario_from_args(args, base=lambda: mechanism_default_scenario(args.mechanism))
                 _check_plant_payload(s)
                 laws = (s.control.law.name,)
+            elif args.func in (_cmd_robot, _cmd_control):
+                _lcm_settings(args)  # a bad URL or limit is refused before anything compiles
+                laws = (_scenario_from_args(args).control.law.name,)
             elif args.func in (_cmd_check, _cmd_certify):
                 laws = ()
             if args.func is not _cmd_microstage:  # it warms its cases' laws itself, once it knows them
@@ -1051,7 +1149,7 @@ def _interrupted(state: dict) -> int:
     """The one line of a command stopped by Ctrl-C, with what a journaled study kept
     (studies/runner.py); returns :data:`INTERRUPTED_EXIT`."""
     args = state.get("args")
-    message = "interrupted"
+    message = getattr(args, "interrupt_message", None) or "interrupted"
     journal = _JOURNALS.get(getattr(args, "func", None))
     if journal and getattr(args, "out", None):
         try:

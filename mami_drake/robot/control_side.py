@@ -89,6 +89,7 @@ class ControlSide:
         self._state = self.context.get_discrete_state().Clone()
         self._slices = law.diagnostics_slices()
         self._endpoint_max_age = None if stage is None else stage.sensor.latency + 0.5 * self.period
+        self._warm_up()
         self.statuses = Inbox(lcm, link.status_channel, lcmt_iiwa_status, clock=clock, faults=faults)
         self.stages = Inbox(lcm, link.stage_channel, mami_stage_t, clock=clock, faults=faults) if self.has_stage \
             else None
@@ -106,6 +107,26 @@ class ControlSide:
         self.rows = {name: [] for name in ("t", "encoders", "reading", "u_d", "diagnostics", "actuation",
                                            "status_arrival", "command_sent", "compute", "deadline_missed",
                                            "endpoint_pose", "endpoint_valid", "endpoint_used", "endpoint_stamp")}
+
+    def _warm_up(self) -> None:
+        """One law update on a scratch context at the initial state, before anything is received:
+        the first real sample then does not load the compiled kernels (tens of ms)."""
+        from mami_drake.controller import initial_state
+
+        context = self.context.Clone()
+        x = initial_state(self.scenario, self.model)
+        self.diagram.GetInputPort("reading").FixValue(context, x)
+        n = self.model.n_phi
+        if self.has_stage:
+            self.diagram.GetInputPort("applied_torque").FixValue(context, np.zeros(n))
+            if self.law.endpoint_regression_input is not None:
+                size = self.law.endpoint_regression_input.size()
+                self.diagram.GetInputPort("endpoint_regression").FixValue(context, np.zeros(size))
+        self.diagram.ExecuteInitializationEvents(context)
+        state = context.get_discrete_state().Clone()
+        context.SetTime(self.period)
+        self.diagram.CalcForcedDiscreteVariableUpdate(context, state)
+        self.law.actuation_output.Eval(self.law.GetMyContextFromRoot(context))
 
     # ------------------------------------------------------------------ receiving
     def receive(self) -> None:
@@ -305,6 +326,7 @@ def run_control(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watc
 
     lcm = DrakeLcm(link.url)
     ctl = ControlSide(scenario, lcm=lcm, link=link, watchdog=watchdog, faults=faults, clock=time.monotonic)
+    say(f"mami-drake control: waiting for a status on {link.url}")
     start = time.monotonic()
     tripped_at = None
     metrics = None

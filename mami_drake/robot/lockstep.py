@@ -69,6 +69,15 @@ def run_lockstep(scenario, *, delay_periods: int = 1, to_robot: WireFaults = Wir
     controller_turn()
     lcm.HandleSubscriptions(0)
     robot.receive()
+    while robot.command is None:  # as the real-time robot: its status of t = 0 until a first command
+        if clock["now"] > watchdog.start_timeout:
+            raise TimeoutError(f"no command within {watchdog.start_timeout:g} s")
+        clock["now"] += h
+        robot.publish()
+        controller_turn()
+        lcm.HandleSubscriptions(0)
+        robot.receive()
+    start = clock["now"]
     robot.initialize_at_first_command()
     robot_alive = True
     while not robot.done and not (ctl.tripped and now() - trip > watchdog.stop_after):
@@ -83,7 +92,7 @@ def run_lockstep(scenario, *, delay_periods: int = 1, to_robot: WireFaults = Wir
             if delay_periods == 1:
                 controller_turn()  # answers after the robot chose: its command acts from the next period
             robot.advance()
-            clock["now"] = robot.time
+            clock["now"] = start + robot.time
             robot.publish()
         else:
             clock["now"] += h

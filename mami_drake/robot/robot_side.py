@@ -122,7 +122,8 @@ class RobotSide:
         built = SimpleNamespace(exact_plant=parts.exact, plant=parts.plant, sap_actuation=parts.sap_actuation,
                                 controller_model=cm, plant_model=pm, sap=parts.sap, early_holds=[])
         self._built = built
-        ApplySimulatorConfig(simulator_config_for(built, s), self.simulator)
+        self._config = simulator_config_for(built, s)
+        ApplySimulatorConfig(self._config, self.simulator)
         self.simulator.set_target_realtime_rate(0.0)  # the real-time loop paces the steps
         self.context = self.simulator.get_mutable_context()
         set_initial_state(built, self.context, s)
@@ -133,6 +134,7 @@ class RobotSide:
         self._hold_torque.FixValue(self.context, np.zeros(n))
         self._command.FixValue(self.context, np.zeros(n))
         self.simulator.Initialize()
+        self._warm_up()
         self._payload_stepped = s.payload.step_time is None
         clock = (lambda: self.context.get_time()) if clock is None else clock
         self.clock = clock
@@ -179,6 +181,14 @@ class RobotSide:
         builder.Connect(step.period_torque_output, packer.period_torque_input)
         builder.Connect(step.payload_regression_output, packer.payload_regression_input)
         publishers.append((packer.stage_output, self.link.stage_channel, mami_stage_t))
+
+    def _warm_up(self) -> None:
+        """Two control periods on a scratch copy of the context (nothing published): the first
+        real step then does not load the compiled kernels."""
+        scratch = Simulator(self.diagram, self.context.Clone())
+        ApplySimulatorConfig(self._config, scratch)
+        scratch.Initialize()
+        scratch.AdvanceTo(2 * self.period)
 
     # ------------------------------------------------------------------ the step
     @property
@@ -333,6 +343,7 @@ def run_robot(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watchd
     robot = RobotSide(scenario, lcm=lcm, link=link, watchdog=watchdog, hold=hold, faults=faults,
                       clock=time.monotonic)
     h = robot.period
+    say(f"mami-drake robot: at the initial state, publishing on {link.url}; waiting for a command")
     overruns = 0
     wall0 = None
     try:
@@ -345,6 +356,7 @@ def run_robot(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watchd
                 raise TimeoutError(f"no command on {link.command_channel} within {watchdog.start_timeout:g} s "
                                    f"(is mami-drake control running on {link.url}?)")
         robot.initialize_at_first_command()
+        say(f"mami-drake robot: first command received on {link.url}: running {scenario.motion.duration:g} s")
         wall0 = robot.rows["publish_wall"][-1]  # the status the first command answered: t = 0
         was_holding = False
         while not robot.done:
