@@ -150,6 +150,61 @@ def test_robot_killed_the_controller_holds(paper):
     assert np.all(np.isfinite(log["torque"]))
 
 
+@pytest.fixture(scope="module")
+def macro_micro():
+    """The pair (b): its 10 kHz stage in the robot side, the adaptive law in the control side."""
+    s = load_scenario(paper_scenario_path().parent / "parallel_macro_micro.yaml").replace(motion={"duration": 0.05})
+    from mami_drake.simulation import simulate
+
+    return s, simulate(s), run_lockstep(s, delay_periods=0)
+
+
+def test_macro_micro_split_matches_the_one_process_run_after_its_first_sample(macro_micro):
+    """(b) split over LCM (the stage's law_reading, period_torque and payload_regression in a
+    mami_stage_t): the one difference is the first sample, where one process initializes the
+    law and the stage together (the stage's reading at t = 0 includes the law's first torque;
+    the robot's first reading is taken before any command): 12 % on the first torque, decaying
+    (measured 0.17 % after 10 ms, 0.04 % after 50 ms). Bounds: 3 % from 10 ms, 0.5 % from 40 ms."""
+    s, ref, r = macro_micro
+    assert r.robot.stage_step is not None and r.control.has_stage
+    log, ref = r.control.log(), ref.log
+    n = min(len(log["t"]), len(ref["t"]))
+    assert n == int(round(s.motion.duration / s.control.period)) + 1
+    rel = np.abs(log["torque"][:n] - ref["torque"][:n]).max(axis=1) / np.abs(ref["torque"][:n]).max(axis=1)
+    assert rel[0] > 0.05  # the first sample's difference is real (not a test that cannot fail)
+    assert rel[10:].max() < 0.03 and rel[40:].max() < 0.005
+    assert not r.robot.holding and not r.control.tripped and r.robot.late_commands == 0
+
+
+def test_stale_or_out_of_order_endpoint_sample_is_a_dropout(macro_micro):
+    """An end-point reading over the wire counts only when it is valid, fresh (no older than the
+    sensor's latency plus half a control period at its status) and newer than the last one."""
+    from mami_drake.robot.lcmtypes import mami_endpoint_t
+
+    _, _, r = macro_micro
+    ctl = r.control
+    t = 1.0
+    latency = ctl.stage.sensor.latency
+
+    def reading(sequence, age, valid=True):
+        msg = mami_endpoint_t()
+        msg.sequence, msg.sample_utime, msg.valid = sequence, int(round((t - age) * 1e6)), valid
+        msg.pose = [0.0, 0.0, 0.0]
+        return msg
+
+    before = ctl.endpoint_dropouts
+    ctl._last_sequence = 100
+    cases = [(reading(101, latency), True), (reading(101, latency), False),  # repeated
+             (reading(100, latency), False),  # out of order
+             (reading(102, latency + ctl.period), False),  # stale
+             (reading(103, latency, valid=False), False),  # the sensor's own dropout
+             (reading(104, latency), True)]
+    for msg, used in cases:
+        ctl._log_endpoint(t, msg)
+        assert ctl.rows["endpoint_used"][-1] is used
+    assert ctl.endpoint_dropouts - before == 3  # repeated, out of order, stale (the invalid one is the sensor's)
+
+
 # ---------------------------------------------------------------------------- two processes, UDP
 
 def _start(command, scenario_text, out, *extra):

@@ -182,10 +182,11 @@ class ControlSide:
         self.context.SetTime(t)
         self.diagram.GetInputPort("reading").FixValue(self.context, reading)
         if self.last_utime is None:
-            self.diagram.ExecuteInitializationEvents(self.context)  # the law at the first reading
-        else:
-            self.diagram.CalcForcedDiscreteVariableUpdate(self.context, self._state)
-            self.context.SetDiscreteState(self._state)
+            # The law's held value before its first sample (at the first reading), then that sample,
+            # as a Simulator runs them at the start.
+            self.diagram.ExecuteInitializationEvents(self.context)
+        self.diagram.CalcForcedDiscreteVariableUpdate(self.context, self._state)
+        self.context.SetDiscreteState(self._state)
         torque = np.array(self.law.actuation_output.Eval(self._law_context), dtype=float)
         self.lcm.Publish(self.link.command_channel, command_message(utime, torque).encode())
         sent = self.clock()
