@@ -248,6 +248,15 @@ class ControlSide:
                                 f"ms) after t = {self.last_utime / US if self.last_utime is not None else 0:.4f} s")
         return self.tripped
 
+    def run_ended(self, now: float) -> bool:
+        """Whether the statuses stopped because the robot's run ended: silent for
+        ``status_timeout`` after a status within ``status_timeout`` of the scenario's duration
+        (a robot lost in its last ``status_timeout`` looks the same, and its run was over)."""
+        if self.tripped or self.last_status_arrival is None or self.last_utime is None:
+            return False
+        end = self.scenario.motion.duration - self.watchdog.status_timeout
+        return self.last_utime / US >= end and now - self.last_status_arrival > self.watchdog.status_timeout
+
     def publish_hold(self) -> None:
         pose = np.zeros(self.model.n_phi) if self.last_phi is None else self.last_phi
         utime = 0 if self.last_utime is None else self.last_utime
@@ -340,6 +349,8 @@ def run_control(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watc
             if ctl.last_status_arrival is None and now - start > watchdog.start_timeout:
                 raise TimeoutError(f"no status on {link.status_channel} within {watchdog.start_timeout:g} s "
                                    f"(is mami-drake robot running on {link.url}?)")
+            if ctl.run_ended(now):
+                break
             if ctl.check_watchdog(now):
                 if tripped_at is None:
                     tripped_at = now

@@ -317,7 +317,10 @@ def write_log(out: Path, name: str, log: dict, summary: dict) -> Path:
 
 
 def _wait_until(lcm, deadline: float, handle) -> None:
-    """Handles LCM until the monotonic ``deadline`` (sub-millisecond remainders slept)."""
+    """Handles LCM until the monotonic ``deadline`` (sub-millisecond remainders slept); at least
+    once, also past the deadline (a late step still reads what arrived)."""
+    lcm.HandleSubscriptions(0)
+    handle()
     while True:
         remaining = deadline - time.monotonic()
         if remaining <= 0:
@@ -357,7 +360,7 @@ def run_robot(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watchd
                                    f"(is mami-drake control running on {link.url}?)")
         robot.initialize_at_first_command()
         say(f"mami-drake robot: first command received on {link.url}: running {scenario.motion.duration:g} s")
-        wall0 = robot.rows["publish_wall"][-1]  # the status the first command answered: t = 0
+        wall0 = time.monotonic()  # t = 0: the steps start now
         was_holding = False
         while not robot.done:
             robot.receive()
@@ -367,8 +370,13 @@ def run_robot(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watchd
                 was_holding = True
             robot.advance()
             deadline = wall0 + robot.time
-            if time.monotonic() > deadline:
-                overruns += 1  # the step ended after its instant: the status goes out late
+            late = time.monotonic() - deadline
+            if late > 0:
+                # The step ended after its instant: the status goes out late, and the schedule
+                # slips by as much (a late robot does not rush its next statuses out).
+                overruns += 1
+                wall0 += late
+                deadline += late
             _wait_until(lcm, deadline, robot.receive)
             robot.publish(time.monotonic())
     finally:
