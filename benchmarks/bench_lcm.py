@@ -165,10 +165,16 @@ def main() -> int:
         f["figure_one_process"] = simulate(s).metrics["peak_position_error"]
         f["figure_memq_one_period"] = compute_metrics(run_lockstep(s, delay_periods=1).control.log())[
             "peak_position_error"]
+        # every command one period later still (a wire delay of 1.5 periods): what a late command costs
+        from mami_drake.robot.settings import WireFaults
+
+        late = run_lockstep(s, delay_periods=1, to_robot=WireFaults(delay=1.5 * s.control.period))
+        f["figure_memq_two_periods"] = compute_metrics(late.control.log())["peak_position_error"]
     f["stage"] = stage_cost(s)
     (out / "bench_lcm.json").write_text(json.dumps(f, indent=2) + "\n")
     print(f"machine: {before}\n     after: {after}")
-    print(f"scenario {args.scenario}, {args.duration:g} s, URL {args.url}")
+    print(f"scenario {args.scenario}, {args.duration:g} s, URL {args.url}; the robot's {robot_summary['steps']} "
+          f"periods took {robot_summary['wall_time']:.2f} s of wall time")
     print("[us] p50 / p99 / p99.9 / max")
     for key in ("control_period", "robot_period", "status_latency", "command_latency", "round_trip",
                 "law_sample_cost", "robot_period_cost"):
@@ -184,8 +190,8 @@ def main() -> int:
               f"{g['stage_sample_cost'] * 1e6:.1f} us each, profiler included)")
     line = f"  peak position error: over LCM {f['figure_over_lcm'] * 1e3:.4f} mm"
     if "figure_one_process" in f:
-        line += (f", one process {f['figure_one_process'] * 1e3:.4f} mm, memq with one period of latency "
-                 f"{f['figure_memq_one_period'] * 1e3:.4f} mm")
+        line += (f", one process {f['figure_one_process'] * 1e3:.4f} mm; memq with one period of latency "
+                 f"{f['figure_memq_one_period'] * 1e3:.4f} mm, with two {f['figure_memq_two_periods'] * 1e3:.4f} mm")
     print(line)
     return 0
 

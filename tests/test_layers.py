@@ -33,6 +33,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("mami_drake.log", "mami_drake.metrics", "mami_drake.endpoint_metrics"),
     ("mami_drake.run",),
     ("mami_drake.simulation",),
+    ("mami_drake.robot",),  # the two processes over LCM (docs/robot.md)
     ("mami_drake.analysis",),
     ("mami_drake.verification", "mami_drake.viz"),
     ("mami_drake.studies",),

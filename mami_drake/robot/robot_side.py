@@ -348,7 +348,7 @@ def run_robot(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watchd
     h = robot.period
     say(f"mami-drake robot: at the initial state, publishing on {link.url}; waiting for a command")
     overruns = 0
-    wall0 = None
+    wall0 = wall_start = None
     try:
         start = time.monotonic()
         while robot.command is None:  # the initial state, its status every period, until a command
@@ -361,6 +361,7 @@ def run_robot(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watchd
         robot.initialize_at_first_command()
         say(f"mami-drake robot: first command received on {link.url}: running {scenario.motion.duration:g} s")
         wall0 = time.monotonic()  # t = 0: the steps start now
+        wall_start = wall0
         was_holding = False
         while not robot.done:
             robot.receive()
@@ -382,6 +383,6 @@ def run_robot(scenario, *, link: LinkSettings = LinkSettings(), watchdog: Watchd
     finally:
         summary = robot.summary()
         summary.update(overruns=overruns, period=h, url=link.url,
-                       wall_time=None if wall0 is None else time.monotonic() - wall0)
+                       wall_time=None if wall_start is None else time.monotonic() - wall_start)
         write_log(Path(out), "robot", robot.log(), summary)
     return summary
