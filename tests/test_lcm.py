@@ -280,3 +280,16 @@ def test_two_processes_on_udp_kill_one(tmp_path, victim):
         assert other.returncode == 3, (o_out, o_err)
         assert "no status" in o_out and "holding" in o_out, o_out
         assert (tmp_path / "c" / "log.npz").exists()
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["robot", "--lcm-url", "tcpq://localhost:7700"], "unknown LCM provider"),
+    (["control", "--lcm-url", "udpm://239.255.76.67"], "names its multicast group and port"),
+    (["control", "--wire-drop", "1.5"], "wire drop"),
+])
+def test_bad_lcm_input_is_one_line_and_exit_2(argv, words, capsys):
+    from mami_drake.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and words in err, err
