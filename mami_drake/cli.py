@@ -739,11 +739,14 @@ def _add_lcm_parsers(sub) -> None:
     ):
         p = sub.add_parser(name, help=helptext)
         _add_scenario_options(p, with_controller=True)
-        p.add_argument("--lcm-url", dest="lcm_url", default=DEFAULT_URL,
+        p.add_argument("--lcm-url", dest="lcm_url", default=None,
                        help=f"the LCM URL (default {DEFAULT_URL}: this host only; docs/robot.md)")
+        p.add_argument("--lcm-config", dest="lcm_config", default=None, metavar="FILE",
+                       help="a YAML file of settings (link:, watchdog:, hold:; docs/robot.md); the options override it")
         p.add_argument("--out", default=out, help=f"output directory (default {out})")
         flag = "--" + limit.replace("_", "-")
-        p.add_argument(flag, dest=limit, type=float, default=getattr(w, limit), help=limit_help)
+        p.add_argument(flag, dest=limit, type=float, default=None,
+                       help=f"{limit_help} (default {getattr(w, limit):g})")
         p.add_argument("--wire-delay", dest="wire_delay", type=float, default=0.0,
                        help="test: hold every message received for this long [s]")
         p.add_argument("--wire-drop", dest="wire_drop", type=float, default=0.0,
@@ -752,11 +755,20 @@ def _add_lcm_parsers(sub) -> None:
 
 
 def _lcm_settings(args):
-    from mami_drake.robot.settings import LinkSettings, WatchdogSettings, WireFaults
+    """(link, watchdog, hold, faults): ``--lcm-config``'s groups (else the defaults), the options on top."""
+    import dataclasses
 
-    link = LinkSettings(url=args.lcm_url)
-    limits = {k: getattr(args, k) for k in ("command_timeout", "status_timeout") if hasattr(args, k)}
-    return link, WatchdogSettings(**limits), WireFaults(delay=args.wire_delay, drop=args.wire_drop)
+    from mami_drake.robot.settings import CONFIG_GROUPS, WireFaults, load_lcm_config
+
+    groups = {name: cls() for name, cls in CONFIG_GROUPS.items()}
+    if args.lcm_config is not None:
+        groups = load_lcm_config(args.lcm_config)
+    link, watchdog = groups["link"], groups["watchdog"]
+    if args.lcm_url is not None:
+        link = dataclasses.replace(link, url=args.lcm_url)
+    limits = {k: getattr(args, k) for k in ("command_timeout", "status_timeout") if getattr(args, k, None) is not None}
+    watchdog = dataclasses.replace(watchdog, **limits)
+    return link, watchdog, groups["hold"], WireFaults(delay=args.wire_delay, drop=args.wire_drop)
 
 
 def _stop_on_sigterm() -> None:
@@ -775,12 +787,12 @@ def _cmd_robot(args) -> int:
     from mami_drake.robot.robot_side import run_robot
 
     scenario = _scenario_from_args(args)
-    link, watchdog, faults = _lcm_settings(args)
+    link, watchdog, hold, faults = _lcm_settings(args)
     _writable_place(args.out, what="--out", directory=True)
     args.interrupt_message = f"robot stopped (interrupted); log kept in {Path(args.out) / 'robot.npz'}"
     _stop_on_sigterm()
     try:
-        r = run_robot(scenario, link=link, watchdog=watchdog, faults=faults, out=Path(args.out),
+        r = run_robot(scenario, link=link, watchdog=watchdog, hold=hold, faults=faults, out=Path(args.out),
                       say=lambda line: print(line, flush=True))
     except TimeoutError as exc:
         raise CliError(f"robot: {exc}; log kept in {Path(args.out) / 'robot.npz'}") from None
@@ -798,7 +810,7 @@ def _cmd_control(args) -> int:
     from mami_drake.robot.control_side import run_control
 
     scenario = _scenario_from_args(args)
-    link, watchdog, faults = _lcm_settings(args)
+    link, watchdog, _, faults = _lcm_settings(args)
     _writable_place(args.out, what="--out", directory=True)
     args.interrupt_message = f"control stopped (interrupted); log kept in {Path(args.out) / 'log.npz'}"
     _stop_on_sigterm()

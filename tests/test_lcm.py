@@ -293,3 +293,23 @@ def test_bad_lcm_input_is_one_line_and_exit_2(argv, words, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and words in err, err
+
+
+def test_lcm_config_file_sets_the_settings_and_a_bad_one_is_one_line(tmp_path, capsys):
+    from mami_drake.cli import main
+    from mami_drake.robot.settings import load_lcm_config
+
+    good = tmp_path / "lcm.yaml"
+    good.write_text("watchdog: {status_timeout: 0.02}\nhold: {damping: 50.0}\nlink: {url: 'memq://'}\n")
+    groups = load_lcm_config(good)
+    assert groups["watchdog"] == WatchdogSettings(status_timeout=0.02)
+    assert groups["hold"].damping == 50.0 and groups["hold"].stiffness == 2000.0
+    assert groups["link"].url == "memq://"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("watchdog: {status_timeut: 0.02}\n")
+    assert main(["control", "--lcm-config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "status_timeut" in err
+    bad.write_text("watchdog: {status_timeout: -1}\n")
+    assert main(["robot", "--lcm-config", str(bad)]) == 2
+    assert "watchdog.status_timeout" in capsys.readouterr().err

@@ -8,12 +8,15 @@ process.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import typing
 from dataclasses import dataclass
+from pathlib import Path
 from urllib.parse import urlsplit
 
 __all__ = ["DEFAULT_URL", "URL_SCHEMES", "HoldSettings", "LinkSettings", "WatchdogSettings", "WireFaults",
-           "check_url"]
+           "check_url", "load_lcm_config"]
 
 DEFAULT_URL = "udpm://239.255.76.67:7667?ttl=0"
 """LCM's own default group and port with ``ttl=0``: the packets never leave this host."""
@@ -126,3 +129,34 @@ class WireFaults:
     @property
     def active(self) -> bool:
         return self.delay > 0 or self.drop > 0
+
+
+CONFIG_GROUPS = {"link": LinkSettings, "watchdog": WatchdogSettings, "hold": HoldSettings}
+"""The groups of an ``--lcm-config`` file, each a settings class's fields (any subset)."""
+
+
+def _mutable(cls):
+    """A plain dataclass with ``cls``'s fields, types and defaults (Drake's YAML loader fills
+    objects in place: a frozen class cannot be its schema)."""
+    hints = typing.get_type_hints(cls)
+    fields = [(f.name, hints[f.name], dataclasses.field(default=f.default)) for f in dataclasses.fields(cls)]
+    return dataclasses.make_dataclass(f"{cls.__name__}Config", fields)
+
+
+def load_lcm_config(path: str | Path) -> dict:
+    """The settings of an ``--lcm-config`` YAML file (``link:``, ``watchdog:``, ``hold:``, each a
+    subset of its class's fields), read by ``yaml_load_typed``: group name -> frozen settings
+    (the defaults where the file is silent). Raises ValueError naming the file and the problem."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    mirrors = {name: _mutable(cls) for name, cls in CONFIG_GROUPS.items()}
+    schema = dataclasses.make_dataclass("LcmConfig", [(name, m, dataclasses.field(default_factory=m))
+                                                      for name, m in mirrors.items()])
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--lcm-config {path}: no such file")
+    try:
+        loaded = yaml_load_typed(schema=schema, filename=str(path))
+    except RuntimeError as exc:
+        raise ValueError(f"--lcm-config {path}: {str(exc).strip().splitlines()[0]}") from None
+    return {name: cls(**dataclasses.asdict(getattr(loaded, name))) for name, cls in CONFIG_GROUPS.items()}
