@@ -236,12 +236,30 @@ class _Lines:
         return False
 
 
+def _udp_multicast_works(url: str) -> bool:
+    """Whether this host delivers LCM's UDP multicast to itself (a host without a multicast
+    route, e.g. no network at all, does not: LCM's docs, "UDP Multicast Setup")."""
+    from pydrake.lcm import DrakeLcm
+
+    try:
+        a, b = DrakeLcm(url), DrakeLcm(url)
+    except RuntimeError:
+        return False
+    got = []
+    b.Subscribe("MAMI_PROBE", got.append)
+    a.Publish("MAMI_PROBE", b"probe")
+    b.HandleSubscriptions(500)
+    return bool(got)
+
+
 @pytest.mark.parametrize("victim", ["control", "robot"])
 def test_two_processes_on_udp_kill_one(tmp_path, victim):
     """Both commands on localhost UDP (a URL of its own port, so that parallel runs do not
     meet); SIGTERM to one mid-run: it exits 130 with one line naming its kept log; the other
     holds, says so in one line, and exits 3 with its log."""
     url = f"udpm://239.255.76.67:{7700 + os.getpid() % 200}?ttl=0"
+    if not _udp_multicast_works(url):
+        pytest.skip("this host has no multicast route: LCM's UDP cannot reach itself (the memq tests ran)")
     text = "{motion: {duration: 20.0}}"  # long: the kill comes first
     robot = _start("robot", text, tmp_path / "r", "--lcm-url", url)
     control = _start("control", text, tmp_path / "c", "--lcm-url", url)
