@@ -193,8 +193,6 @@ class ControlSide:
         arrival = entry["arrival"]
         missed = (sent - arrival) > self.period
         self.missed_deadlines += int(missed)
-        if (self.last_utime is not None and utime - self.last_utime > 1.5 * self.period * US):
-            pass  # a gap: the samples it skipped were never complete (counted in skipped / the status inbox)
         self.last_utime = utime
         self.samples += 1
         act = np.asarray(self.model.actuator_phi_indices)
