@@ -176,6 +176,27 @@ def test_macro_micro_split_matches_the_one_process_run_after_its_first_sample(ma
     assert not r.robot.holding and not r.control.tripped and r.robot.late_commands == 0
 
 
+def test_the_drives_joint_loops_run_in_the_control_process():
+    """The industrial (b) runs the drives' joint loops (endpoint.servo) beside its law: over LCM
+    they sit in the control process, on the law's reading, and the command is the law's torque
+    plus theirs; the split then matches one process after the first sample's difference (1.1 %
+    here) has decayed, which the stiff joint loops stretch: measured 0.15 % at 10 ms, 0.77 % at
+    40 ms, 0.17 % at 60 ms, 0.03 % at 80 ms (without the loops 0.16 % at 40 ms). Bounds: 3 % from
+    10 ms, 0.5 % from 60 ms."""
+    from mami_drake.simulation import simulate
+
+    s = load_scenario(paper_scenario_path().parent / "industrial_macro_micro.yaml").replace(motion={"duration": 0.08})
+    assert s.endpoint.servo.joints
+    ref, r = simulate(s).log, run_lockstep(s, delay_periods=0)
+    assert r.control.servo is not None
+    log = r.control.log()
+    n = min(len(log["t"]), len(ref["t"]))
+    assert n == int(round(s.motion.duration / s.control.period)) + 1
+    rel = np.abs(log["torque"][:n] - ref["torque"][:n]).max(axis=1) / np.abs(ref["torque"][:n]).max(axis=1)
+    assert rel[10:].max() < 0.03 and rel[60:].max() < 0.005
+    assert not r.robot.holding and not r.control.tripped
+
+
 def test_stale_or_out_of_order_endpoint_sample_is_a_dropout(macro_micro):
     """An end-point reading over the wire counts only when it is valid, fresh (no older than the
     sensor's latency plus half a control period at its status) and newer than the last one."""

@@ -73,7 +73,21 @@ class ControlSide:
         if law.desired_ahead_input is not None:
             builder.Connect(traj.outputs["desired_ahead"], law.desired_ahead_input)
         builder.ExportOutput(traj.outputs["desired"], "desired")
-        builder.ExportInput(law.state_input, "reading")
+        reading = builder.ExportInput(law.state_input, "reading")
+        # The drives' joint loops (endpoint.servo) run at the law's rate on the law's reading, here
+        # beside the law; the command is the law's torque plus theirs (as make_controller wires it).
+        self.servo = None
+        actuation = law.actuation_output
+        if s.endpoint.servo.joints:
+            from mami_drake.control.joint_servo import JointServo
+
+            servo = builder.AddSystem(JointServo(model=cm, actuation=stage.compensation,
+                                                 settings=s.endpoint.servo.settings(self.period)))
+            builder.ConnectInput(reading, servo.reading_input)
+            builder.Connect(traj.outputs["desired"], servo.desired_input)
+            builder.Connect(law.actuation_output, servo.law_actuation_input)
+            self.servo, actuation = servo, servo.actuation_output
+        builder.ExportOutput(actuation, "actuation")
         for port, name in ((law.applied_torque_input, "applied_torque"),
                            (law.endpoint_regression_input, "endpoint_regression"),
                            (law.encoder_noise_input, "encoder_noise")):
@@ -84,6 +98,7 @@ class ControlSide:
         self.context = self.diagram.CreateDefaultContext()
         self._law_context = law.GetMyMutableContextFromRoot(self.context)
         self._desired = self.diagram.GetOutputPort("desired")
+        self._actuation = self.diagram.GetOutputPort("actuation")
         if law.encoder_noise_input is not None:  # a simulation's encoder noise: none on the wire
             self.diagram.GetInputPort("encoder_noise").FixValue(self.context, np.zeros(cm.n_phi))
         self._state = self.context.get_discrete_state().Clone()
@@ -126,7 +141,7 @@ class ControlSide:
         state = context.get_discrete_state().Clone()
         context.SetTime(self.period)
         self.diagram.CalcForcedDiscreteVariableUpdate(context, state)
-        self.law.actuation_output.Eval(self.law.GetMyContextFromRoot(context))
+        self._actuation.Eval(context)
 
     # ------------------------------------------------------------------ receiving
     def receive(self) -> None:
@@ -187,7 +202,7 @@ class ControlSide:
             self.diagram.ExecuteInitializationEvents(self.context)
         self.diagram.CalcForcedDiscreteVariableUpdate(self.context, self._state)
         self.context.SetDiscreteState(self._state)
-        torque = np.array(self.law.actuation_output.Eval(self._law_context), dtype=float)
+        torque = np.array(self._actuation.Eval(self.context), dtype=float)
         self.lcm.Publish(self.link.command_channel, command_message(utime, torque).encode())
         sent = self.clock()
         arrival = entry["arrival"]
