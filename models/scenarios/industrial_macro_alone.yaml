@@ -29,3 +29,6 @@ endpoint:
     lock_servo: false
     bandwidth: 5.0
     transmission_error_cancellation: false
+  # The drives' own position loops, as in the pair's file (the same drives for both).
+  servo:
+    joints: [scara_joint_1, scara_joint_2, scara_joint_3]
