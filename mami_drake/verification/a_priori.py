@@ -1,6 +1,6 @@
 """The a-priori certificate: a bound on ||e_xy(t_k)|| from the scenario alone, before any run.
 
-The a-posteriori certificate (:mod:`.certificate`) bounds a run's error with that run's logged
+The a-posteriori certificate (:mod:`mami_drake.verification.certificate`) bounds a run's error with that run's logged
 torques and states. This one needs only what is known before the motion (docs/certificate.md
 §10): the plan (Eqs. (117-119)), the declared payload set (or, with oracle bounds, the true payload
 the oracle law is given), the law's gains and the hold. It is Theorem 1 under the hold

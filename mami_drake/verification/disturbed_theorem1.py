@@ -56,7 +56,8 @@ PARTS = ("rotor", "friction", "deflection_and_rest", "endpoint_loop", "centering
   friction are taken out: the link lagging the motor by the deflection (the law's I*, N at the
   reading, not at the link), the gears' damping and transmission error, the current loop's lag,
   a welded joint's reaction, and the integration and differencing error;
-X
+- ``endpoint_loop``, ``centering_loop``: the end-point loops' corrections added to the law's
+  torque (the last loop's and the centring loop's), which the law's model does not hold;
 - ``latch_and_clip``: the law's held torque less what of it reached the plant: the loops'
   clipping of the sum at the torque limits, and any delay of the law's torque on its way through
   the 10 kHz loops (none since the loops pass the law's current torque through: rounding alone on

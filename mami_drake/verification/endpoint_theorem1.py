@@ -49,7 +49,7 @@ def theorem1_check(log: dict, s) -> dict:
 
 def theorem1_disturbed_check(log: dict, s, *, c_scale: float = 1.0) -> dict:
     """Theorem 1 as a bounded-disturbance bound (docs/micro_stage.md section 4) on the law's own
-    (eps, eps_dot), with c from the disturbance w measured on the plant's rows (the thm_ fields):
+    (eps, eps_dot), with c from the disturbance w measured on the plant's rows (the ``thm_*`` fields):
     c, ||I*^-1 w||_max and where it peaks, V_inf, whether V stays under the bound, the worst
     V / bound. ``c_scale`` scales c (a counter-check only)."""
     from mami_drake.verification.disturbed_theorem1 import check_disturbed_theorem1
