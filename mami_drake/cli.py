@@ -407,7 +407,17 @@ def _cmd_check(args) -> int:
     print("\n".join(certificate_lines(cert)))
     prior = _a_priori_comparison(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
     print("\n".join(prior))
+    from mami_drake.verification.endpoint_a_priori import endpoint_a_priori_for_log_file
+
+    pair = endpoint_a_priori_for_log_file(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
+    if pair is not None:
+        print("\n".join(pair))
     code = certificate_exit(cert)
+    if pair is not None and code == 0:
+        if pair[-1].startswith("  certificate (a priori, (b)): HYPOTHESIS FAILED"):
+            code = CHECK_NOT_CERTIFIED_EXIT
+        elif pair[-1].startswith("  certificate (a priori, (b)): VIOLATED"):
+            code = CHECK_VIOLATED_EXIT
     if code == 0 and any(line.startswith("  certificate (a priori): VIOLATED") for line in prior):
         code = CHECK_VIOLATED_EXIT
     if cert is not None and cert.get("status") == "log inconsistent":
@@ -422,6 +432,12 @@ def _cmd_certify(args) -> int:
     from mami_drake.verification.sdp import CertificateRefused
 
     scenario = _scenario_from_args(args)
+    if scenario.endpoint.sensor.enabled and scenario.endpoint.loop.enabled:
+        # The macro-micro pair (b): the plate's a-priori envelope (docs/certificate.md §11).
+        from mami_drake.verification.endpoint_a_priori import endpoint_a_priori_certificate, endpoint_a_priori_lines
+
+        print("\n".join(endpoint_a_priori_lines(endpoint_a_priori_certificate(scenario))))
+        return 0
     try:
         ap = a_priori_certificate(scenario)
     except CertificateRefused as exc:
@@ -572,8 +588,9 @@ def _add_verification_commands(sub) -> None:
     ce = sub.add_parser(
         "certify",
         help="the a-priori certificate of a scenario, from the scenario alone (no simulation)",
-        description="Prints the a-priori certificate (docs/certificate.md §10) of the scenario's run without "
-        "simulating it: the plan, the declared payload set, the gains and the hold. Exit 0 when it is computed, "
+        description="Prints the a-priori certificate (docs/certificate.md §10; a macro-micro pair (b): §11) of the "
+        "scenario's run without simulating it: the plan, the declared payload set, the gains and the hold (for (b): "
+        "the micro loop, the sensor's specification and the actuation file). Exit 0 when it is computed, "
         "2 on a bad scenario or one it does not cover (the robust weighted law, exact plant, sampled, "
         "uncompensated).",
     )
