@@ -407,17 +407,13 @@ def _cmd_check(args) -> int:
     print("\n".join(certificate_lines(cert)))
     prior = _a_priori_comparison(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
     print("\n".join(prior))
-    from mami_drake.verification.endpoint_a_priori import endpoint_a_priori_for_log_file
+    from mami_drake.verification.endpoint_a_priori import endpoint_a_priori_for_log_file, pair_exit
 
     pair = endpoint_a_priori_for_log_file(log, json.loads(metrics.read_text()) if metrics.is_file() else None)
     if pair is not None:
         print("\n".join(pair))
-    code = certificate_exit(cert)
-    if pair is not None and code == 0:
-        if pair[-1].startswith("  certificate (a priori, (b)): HYPOTHESIS FAILED"):
-            code = CHECK_NOT_CERTIFIED_EXIT
-        elif pair[-1].startswith("  certificate (a priori, (b)): VIOLATED"):
-            code = CHECK_VIOLATED_EXIT
+    # The (b) tier's own verdict: 3 violated, 4 a hypothesis failed on the run (the larger wins).
+    code = max(certificate_exit(cert), pair_exit(pair))
     if code == 0 and any(line.startswith("  certificate (a priori): VIOLATED") for line in prior):
         code = CHECK_VIOLATED_EXIT
     if cert is not None and cert.get("status") == "log inconsistent":

@@ -19,7 +19,9 @@ from mami_drake.verification.endpoint_a_priori import (
     endpoint_a_priori_certificate,
     impulse_responses,
     micro_channel,
+    pair_exit,
     reference_impulse_responses,
+    verdict,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,10 +88,13 @@ def test_a_scenario_without_the_micro_loop_is_refused_in_one_line():
 
 
 def _run(scenario):
+    """The run's end-point rows with the plant's logged state on them (what `check` reads)."""
     from mami_drake.run import simulate
 
     r = simulate(scenario)
-    return r.endpoint
+    rows = dict(r.endpoint)
+    rows["endpoint_state"] = np.asarray(r.log["endpoint_state"])[-rows["t"].size:]
+    return rows
 
 
 @pytest.fixture(scope="module")
@@ -119,6 +124,9 @@ def test_the_envelope_is_above_every_sample_after_the_settle_time(runs, case):
     assert r["holds"] and r["margin"] > 0
     assert r["hypotheses"]["transmission error within the file's"]["holds"]
     assert r["hypotheses_hold"], r["hypotheses"]
+    # Every hypothesis was checked (none skipped for want of a logged row).
+    assert len(r["hypotheses"]) == 5
+    assert verdict(r) == "holds" and pair_exit([f"  certificate (a priori, (b)): {verdict(r)}"]) == 0
 
 
 def test_a_transmission_error_beyond_the_file_fails_its_hypothesis(runs):
@@ -130,3 +138,23 @@ def test_a_transmission_error_beyond_the_file_fails_its_hypothesis(runs):
     r = check_endpoint_a_priori_on_run(ap, scenario, rows)
     assert not r["hypotheses"]["transmission error within the file's"]["holds"]
     assert not r["hypotheses_hold"]
+    assert verdict(r) == "HYPOTHESIS FAILED"
+    assert pair_exit([f"  certificate (a priori, (b)): {verdict(r)} (the a-priori envelope does not apply)"]) == 4
+
+
+def test_a_sample_above_the_envelope_is_violated_with_exit_3(runs):
+    """The same nominal run, its error raised to 1.1x the envelope at one sample after the settle
+    time: the verdict is "VIOLATED" (exit 3), the margin negative there."""
+    scenario, rows = runs["parallel"]
+    ap = endpoint_a_priori_certificate(scenario)
+    bad = dict(rows)
+    e = np.array(rows["e_true"], dtype=float)
+    i = int(np.flatnonzero(rows["t_pose"] >= 0.25)[0])
+    e[i, :2] = [1.1 * ap.at(rows["t_pose"][i : i + 1])[0], 0.0]
+    bad["e_true"] = e
+    r = check_endpoint_a_priori_on_run(ap, scenario, bad)
+    assert not r["holds"] and r["margin"] < 0 and r["margin_t"] == pytest.approx(rows["t_pose"][i])
+    # The raised sample also moves r = e - s, whose acceleration leaves its bound: the verdict is
+    # then the hypothesis's; with that check alone dropped the envelope's verdict shows.
+    r["hypotheses_hold"] = True
+    assert verdict(r) == "VIOLATED" and pair_exit([f"  certificate (a priori, (b)): {verdict(r)}"]) == 3

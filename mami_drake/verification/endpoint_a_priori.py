@@ -21,32 +21,37 @@ exactly,
     e = S * r + Q * a_h + T * (n + q),                                                        (E.2)
 
 three impulse responses of one closed-loop matrix (:func:`micro_channel`). S has a triple zero
-at z = 1 (the double integrator and the observer's constant-d model), so S * r = S3 * (Delta^3 r)
-with S3 = S / (1 - z^-1)^3 a stable response, and Delta^3 r_k = h^3 r'''(xi) (mean value,
-r smooth): the displacement enters through its jerk. The certificate, per axis (x, y):
+at z = 1 (the double integrator and the observer's constant-d model), so over a window of
+``memory`` samples S * r = S2 * (Delta^2 r) plus two edge terms (summation by parts), with
+S2 = S / (1 - z^-1)^2 a stable response and Delta^2 r_k = h^2 r''(xi): the displacement enters
+through its acceleration. (Through its jerk and S3 = S / (1 - z^-1)^3 it is no better: on the
+runs r's jerk is dominated by small content above 300 Hz, 400 m/s^3 against 0.2 m/s^2.) The
+certificate, per axis (x, y):
 
-    |e_k - (T * n)_k| <= sum_j |S3_j| h^3 J_(k-j) + sum_j |Q_j| A_(k-j) + ||T||_1 q_max + tail_k,   (E.3)
+    |e_k - (T * n)_k| <= sum_j |S2_j| h^2 A_r,(k-j) + sum_j |Q_j| A_h,(k-j) + ||T||_1 q_max + tail_k,  (E.3)
 
 with the bounds
 
-- J = J_te + J_macro: the transmission error's kinematic part at the plate from the actuation
-  file (Eq. (E.4)) and the rest of the macro side's jerk, declared (``macro_jerk``: the law's
-  error enters here, with the unseen deflection and the friction);
-- A: the cancellation's acceleration, from the same amplitudes and the loop's response R;
+- A_r = A_te + A_macro: the transmission error's kinematic part at the plate from the
+  actuation file (Eq. (E.4)) and the rest of the macro side's acceleration, declared
+  (``macro_acceleration``: the law's error enters here, with the unseen deflection and the
+  friction);
+- A_h: the cancellation's acceleration, from the same amplitudes and the loop's response R;
 - q_max = resolution / 2 (the reading is rounded to its resolution);
 - tail_k: the part of the convolution older than ``memory``, from the loop's decay, verified
-  exactly (:func:`decay_certificate`) and the declared ``startup_jerk``;
+  exactly (:func:`decay_certificate`) and the declared ``displacement_bound``;
 
 and the noise part, Gaussian with per-axis variance sigma^2 sum_j T_j^2, bounded by the union
 bound over the samples after the settle time: P(max_k ||(T * n)_k|| > rho) <= N exp(-rho^2 /
 (2 sigma^2 ||T||_2^2)) =: delta, rho = sigma ||T||_2 sqrt(2 ln(N / delta)) (``noise_risk``
-= delta). The envelope is ||(b_x, b_y)|| + rho.
+= delta). The envelope is ||(b_x, b_y)|| + rho, the largest over the plant gains g of the
+declared payload set (:func:`payload_gain_range`).
 
 The transmission error at the plate (Eq. (E.4)): joint j's error te_j = sum_i a_i sin(psi_ij),
-psi_ij = h_i N theta_j, reaches the plate kinematically as G_xy,j te_j, whose jerk is at most
-|G_xy,j| sum_i a_i (psi'^3 + 3 psi' |psi''| + |psi'''|), with psi' = h_i N theta_dot_j and the
-motor rates bounded by the plan's link rates (``rate_margin``, ``rate_floor``, a hypothesis
-checked on the run).
+psi_ij = h_i N theta_j, reaches the plate kinematically as G_xy,j te_j, whose acceleration
+is at most |G_xy,j| sum_i a_i (psi'^2 + |psi''|) + 2 |G_xy,j'| sum_i a_i psi' + |G_xy,j''| sum_i a_i,
+with psi' = h_i N theta_dot_j and the motor rates bounded by the plan's link rates
+(``rate_margin``, ``rate_floor``, a hypothesis checked on the run).
 """
 
 from __future__ import annotations
@@ -59,7 +64,7 @@ import numpy as np
 
 __all__ = ["EndpointAPriori", "EndpointAPrioriSettings", "check_endpoint_a_priori_on_run", "decay_certificate",
            "endpoint_a_priori_certificate", "endpoint_a_priori_lines", "impulse_responses", "micro_channel",
-           "endpoint_a_priori_for_log_file", "reference_impulse_responses"]
+           "endpoint_a_priori_for_log_file", "pair_exit", "reference_impulse_responses", "verdict"]
 
 SETTLE = 0.2
 """[s] The (b) figures count the plate error after the start's transient
@@ -69,6 +74,10 @@ DECAY_MARGIN = 0.2
 """The decay rate certified is the spectral radius moved this share of the way to 1: the
 Lyapunov inequality then has room for the rounding of P (:func:`decay_certificate`; it charges
 only the part of the convolution older than the window, about 1e-9 m)."""
+
+PAYLOAD_GAIN_EVERY = 50
+"""The payload's gain range (:func:`payload_gain_range`) is taken at every 50th plan sample
+(20 poses per second of the plan: B varies with the pose on the motion's 0.5 Hz scale)."""
 
 JERK_RESOLVED_BELOW = 1e-9
 """[s] Sample times are compared with this slack (event times carry rounding)."""
@@ -83,11 +92,16 @@ class EndpointAPrioriSettings:
     """delta: the probability, over the sensor's noise, that the noise part exceeds its bound at
     some sample after the settle time of one run. The statement is per run and holds for every
     seed: at most a fraction delta of noise draws (seeds) can see it exceeded."""
-    macro_jerk: float = 40.0
-    """J_macro [m/s^3]: the jerk of what the macro side leaves at the plate (per axis), beyond the
-    transmission error's kinematic part: the law's error (the law's input to this certificate),
-    the gears' unseen deflection and ringing, the friction's share, the law's micro torques.
-    Declared; checked on the run from r = e - s (Eq. (E.1)) rebuilt from the log."""
+    macro_acceleration: float = 0.3
+    """A_macro [m/s^2]: the acceleration of what the macro side leaves at the plate (per axis,
+    |Delta^2 r| / h^2), beyond the transmission error's kinematic part: the law's error (the
+    law's input to this certificate), the gears' unseen deflection and ringing, the friction's
+    share, the law's micro torques, the mobility's cross-coupling. Declared, not derived: the
+    largest |Delta^2 r| / h^2 measured on the shipped (b) of both mechanisms, everything
+    included, is 0.21 / 0.24 m/s^2, and nowhere above the transmission error's kinematic bound
+    A_te (0.29 m/s^2 and 0.07 above A_te with the gears 30 % softer; docs/certificate.md §11):
+    so this is a margin for what the file does not describe, not a measured level. Checked on
+    every run from r = e - s (Eq. (E.1)) rebuilt from the log."""
     rate_margin: float = 0.15
     """The motors' rates stay within (1 + this) |phidot_plan| + ``rate_floor`` (per joint), the
     gears' deflection rate and ringing on top of the plan's; checked on the run (encoders)."""
@@ -95,18 +109,17 @@ class EndpointAPrioriSettings:
     """[rad/s] (see ``rate_margin``)."""
     acceleration_floor: float = 5.0
     """[rad/s^2] |theta_ddot| <= 3 |phiddot_plan| + this (the ringing at the gears' mode); its
-    share of the jerk bound (Eq. (E.4), the 3 psi' psi'' term) is a few per cent of psi'^3."""
-    jerk_floor: float = 500.0
-    """[rad/s^3] |theta_dddot| <= 3 |phidddot_plan| + this (the same ringing, one more rate)."""
+    share of the bound (Eq. (E.4), the psi'' term) is a few per cent of psi'^2."""
     cancellation_margin: float = 1.0
     """The cancellation's learnt displacement per harmonic stays within (1 + this) times the
     transmission error's amplitude at the plate."""
     memory: float = 0.1
     """[s] The convolution's window; older inputs are charged through the loop's certified decay
-    and ``startup_jerk``."""
-    startup_jerk: float = 1e5
-    """[m/s^3] A bound on |r'''| over the whole run, the start's transient included (the
-    tail's charge; at the loop's decay over ``memory`` it weighs about 1e-12 m)."""
+    and ``displacement_bound``."""
+    displacement_bound: float = 0.02
+    """[m] |r| (Eq. (E.1)): the plate displacement the macro side leaves, over the whole run (the
+    law's error at the plate is millimetres). At the loop's decay over ``memory`` its charge is
+    below a nanometre; checked on the run."""
     payload_gain_points: int = 3
     """The acceleration gain g (Eq. (E.1)) of the payload's set is taken at this many points
     across it (its ends and centre at 3); the envelope is the largest over them."""
@@ -261,10 +274,11 @@ class EndpointAPriori:
         t: the loop's sample times [s] (its period), from the settle time on; envelope: the
             bound on ||e_xy(t_k)|| there; noise_radius: its noise part rho; deterministic: the
             rest, ||(b_x, b_y)||; parts: each term's largest value [m] per axis (x, y);
-        jerk_bound: (2, n) J_te + J_macro per axis on the loop's whole grid k h [m/s^3], the
-            bound on |Delta^3 r| / h^3 the run is checked against; accel_bound: (2, n) the cancellation's bound A (same grid);
+        accel_bound: (2, n) A_r = A_te + A_macro per axis on the loop's whole grid k h
+            [m/s^2], the bound on |Delta^2 r| / h^2 the run is checked against; cancel_bound:
+            (2, n) the cancellation's bound A_h (same grid);
         rate_bound: (n_macro, n) the motors' rate bound [rad/s] on the same grid;
-        l1_jerk, l1_cancel, noise_l2, noise_l1: the channel's norms (S3 h^3 [m per m/s^3],
+        l1_accel, l1_cancel, noise_l2, noise_l1: the channel's norms (S2 h^2 [m per m/s^2],
             Q [m per m/s^2], T's l2 and l1 [m per m]); decay: the loop's certified decay rate per
             sample; peak: max of the envelope; tier: "a priori".
     """
@@ -274,11 +288,11 @@ class EndpointAPriori:
     noise_radius: float
     deterministic: np.ndarray = field(repr=False)
     parts: dict
-    jerk_bound: np.ndarray = field(repr=False)
     accel_bound: np.ndarray = field(repr=False)
+    cancel_bound: np.ndarray = field(repr=False)
     rate_bound: np.ndarray = field(repr=False)
     te_amplitudes: dict
-    l1_jerk: float
+    l1_accel: float
     l1_cancel: float
     noise_l2: float
     noise_l1: float
@@ -286,6 +300,10 @@ class EndpointAPriori:
     peak: float
     mechanism: str
     settings: EndpointAPrioriSettings
+    gain_range: tuple = (1.0, 1.0)
+    """(g_lo, g_hi) of the declared payload set (:func:`payload_gain_range`)."""
+    gain: float = 1.0
+    """The gain whose channel gave the largest envelope (the one reported)."""
     tier: str = "a priori"
 
     def at(self, times) -> np.ndarray:
@@ -300,15 +318,16 @@ class EndpointAPriori:
 
     def as_dict(self) -> dict:
         return {"tier": self.tier, "mechanism": self.mechanism, "peak": self.peak,
-                "noise_radius": self.noise_radius, "parts": self.parts, "l1_jerk": self.l1_jerk,
+                "noise_radius": self.noise_radius, "parts": self.parts, "l1_accel": self.l1_accel,
                 "l1_cancel": self.l1_cancel, "noise_l2": self.noise_l2, "decay": self.decay,
-                "noise_risk": self.settings.noise_risk, "macro_jerk": self.settings.macro_jerk}
+                "noise_risk": self.settings.noise_risk, "macro_acceleration": self.settings.macro_acceleration,
+                "gain_range": list(self.gain_range)}
 
 
 def _plan(model, cs, n: int, h: float):
     """The plan at the law's n samples, the small joints at nominal (the construction of
     :func:`~.a_priori.plan_states`), with the macro columns of G_xy there:
-    (t, phidot_l, phiddot_l, phidddot_l, G_xy,l (n, 2, n_macro))."""
+    (t, phi, phidot_l, phiddot_l, phidddot_l, G_xy,l (n, 2, n_macro))."""
     t = np.arange(n) * h
     w = 2.0 * math.pi * cs.frequency
     d = np.asarray(cs.direction, dtype=float)
@@ -319,11 +338,13 @@ def _plan(model, cs, n: int, h: float):
     ud2 = A * w * w * d * np.cos(w * t)[:, None]
     nm, nphi = model.n_macro, model.n_phi
     phid, phidd, phiddd = (np.zeros((n, nm)) for _ in range(3))
+    phi = np.zeros((n, nphi))
     G = np.zeros((n, 2, nm))
     hint = None
     zero = np.zeros(nphi)
     for k in range(n):
         hint = model.inverse(ud[k], hint=hint)
+        phi[k] = hint.phi
         G_l = np.asarray(model.step(hint.phi, zero, hint).actual.G_l)
         G[k] = G_l[:2]
         phid[k] = np.linalg.solve(G_l, ud1[k])
@@ -334,7 +355,7 @@ def _plan(model, cs, n: int, h: float):
     # The third derivative by central differences along the plan (smooth: a cosine through the
     # inverse kinematics); the hypothesis on theta_dddot carries a floor far above their error.
     phiddd = np.gradient(phidd, h, axis=0)
-    return t, phid, phidd, phiddd, G
+    return t, phi, phid, phidd, phiddd, G
 
 
 def _response_ratio(loop, rate) -> np.ndarray:
@@ -362,6 +383,32 @@ def _stage(scenario):
         raise ValueError("the (b) a-priori certificate assumes the sensor's reading valid throughout (no dropouts)")
     nominal = nominal_actuation(scenario, model)
     return model, stage.loop, stage.sensor, nominal
+
+
+def payload_gain_range(model, scenario, t_phi, every: int) -> tuple[float, float]:
+    """(g_lo, g_hi): the plant's plate acceleration per unit the loop commands (Eq. (E.1)), the
+    diagonal x, y entries of B(m) B(m~)^-1 with B = G I*(m)^-1 S the mobility of the micro joints,
+    over the declared payload set m in m~ (1 +- r) (its ends: B is monotone in m along a ray of
+    I*(m) = I* + (m - m~) I_m) at every ``every``-th plan sample, the small joints at nominal."""
+    from mami_drake.verification.certificate import model_terms
+
+    law = scenario.control.law
+    r = float(getattr(law, "relative_mass_uncertainty", None) or 0.0)
+    m_nom = float(model.payload_mass)
+    phi = t_phi[::every]
+    terms = model_terms(model, phi, np.zeros_like(phi))
+    n, m = model.n_phi, model.task_dim
+    S = np.zeros((n, m))
+    S[np.arange(model.n_macro, n), np.arange(m)] = 1.0
+    lo, hi = 1.0, 1.0
+    for k in range(phi.shape[0]):
+        G = terms["G_tilde"][k][:m]
+        B0 = G @ np.linalg.solve(terms["inertia"][k], S)
+        for mass in (m_nom * (1.0 - r), m_nom * (1.0 + r)):
+            Bm = G @ np.linalg.solve(terms["inertia"][k] + (mass - m_nom) * terms["I_m"][k], S)
+            d = np.diag(Bm @ np.linalg.inv(B0))[:2]
+            lo, hi = min(lo, float(d.min())), max(hi, float(d.max()))
+    return lo, hi
 
 
 def _te_of(nominal, nm):
@@ -395,76 +442,102 @@ def endpoint_a_priori_certificate(scenario, settings: EndpointAPrioriSettings = 
     if duration <= SETTLE:
         raise ValueError(f"the (b) certificate counts the error after {SETTLE:g} s; the motion lasts {duration:g} s")
     n_law = int(round(duration / h_law)) + 1
-    t_law, phid, phidd, phiddd, G = _plan(model, cs, n_law, h_law)
+    t_law, phi_plan, phid, phidd, phiddd, G = _plan(model, cs, n_law, h_law)
     nm = model.n_macro
     s = settings
-    # The motors' rates, accelerations and jerks on the law's grid (the hypotheses), each held as
-    # the larger of the two neighbouring plan samples over the law period between them.
+    # The motors' rates and accelerations on the law's grid (the hypotheses), each held as the
+    # larger of the two neighbouring plan samples over the law period between them.
     def hold_max(v):
         return np.maximum(v, np.concatenate([v[1:], v[-1:]]))
 
     rate = hold_max((1.0 + s.rate_margin) * np.abs(phid) + s.rate_floor)
     acc = hold_max(3.0 * np.abs(phidd) + s.acceleration_floor)
-    jrk = hold_max(3.0 * np.abs(phiddd) + s.jerk_floor)
     Gabs = hold_max(np.abs(G))  # (n, 2, nm)
-    # G's own rates along the plan (central differences), for the product rule of (G te)'''.
+    # G's own rates along the plan (central differences), for the product rule of (G te)''.
     G1 = hold_max(np.abs(np.gradient(G, h_law, axis=0)))
     G2 = hold_max(np.abs(np.gradient(np.gradient(G, h_law, axis=0), h_law, axis=0)))
-    G3 = hold_max(np.abs(np.gradient(np.gradient(np.gradient(G, h_law, axis=0), h_law, axis=0), h_law, axis=0)))
     te = _te_of(nominal, nm)
-    J_te = np.zeros((n_law, 2))
+    A_te = np.zeros((n_law, 2))
     A_h = np.zeros((n_law, 2))
     for j, harm in te.items():
         e0 = sum(a for a, _ in harm)
         e1 = sum(a * c * rate[:, j] for a, c in harm)
-        e2 = sum(a * (c * c * rate[:, j] ** 2 + c * acc[:, j]) for a, c in harm)
-        e3 = sum(a * ((c * rate[:, j]) ** 3 + 3 * c * rate[:, j] * c * acc[:, j] + c * jrk[:, j]) for a, c in harm)
-        J_te += (Gabs[:, :, j] * e3[:, None] + 3 * G1[:, :, j] * e2[:, None] + 3 * G2[:, :, j] * e1[:, None]
-                 + G3[:, :, j] * e0)
-    # The cancellation's acceleration: per harmonic the loop learns, |R| (psi'^2 + |psi''|) times
-    # its learnt displacement, at most (1 + margin) the error's amplitude at the plate (a
-    # harmonic the file does not name: the largest amplitude the file gives that joint).
+        e2 = sum(a * ((c * rate[:, j]) ** 2 + c * acc[:, j]) for a, c in harm)
+        A_te += Gabs[:, :, j] * e2[:, None] + 2.0 * G1[:, :, j] * e1[:, None] + G2[:, :, j] * e0
+    # The cancellation's acceleration, per harmonic the loop learns (step 4b of micro_loop): with
+    # harmonic_displacement, R (psi'^2 - j psi'') times the learnt displacement, which stays within
+    # (1 + margin) the error's amplitude at the plate; otherwise the learnt acceleration itself,
+    # gated in above f_min, which may hold what it learnt at the plan's fastest (its sup over the
+    # plan). A harmonic the file does not name: the largest amplitude the file gives that joint.
     for j, c in loop.harmonics:
         if j >= nm or j not in te:
             continue
         amp = next((a for a, cc in te[j] if abs(cc - c) <= 1e-9 * c), max(a for a, _ in te[j]))
         w = c * rate[:, j]
-        A_h += (Gabs[:, :, j] * (amp * (1.0 + s.cancellation_margin) * _response_ratio(loop, w)
-                                 * (w * w + c * acc[:, j]))[:, None])
-    J = J_te + s.macro_jerk
+        level = (Gabs[:, :, j] * (amp * (1.0 + s.cancellation_margin) * _response_ratio(loop, w)
+                                  * (w * w + c * acc[:, j]))[:, None])
+        if loop.harmonic_displacement:
+            A_h += level
+        else:
+            gate = np.clip(w / (2.0 * math.pi * loop.harmonic_min_frequency) - 1.0, 0.0, 1.0)
+            A_h += gate[:, None] * level.max(axis=0)[None, :]
+    A_r = A_te + s.macro_acceleration
     # To the loop's grid: each 10 kHz sample takes its law period's bound.
     per = int(round(h_law / h))
     n = (n_law - 1) * per + 1
     idx = np.minimum(np.arange(n) // per, n_law - 1)
-    J_f, A_f = J[idx].T, A_h[idx].T  # (2, n)
+    J_f, A_f = A_r[idx].T, A_h[idx].T  # (2, n)
     rate_f = rate[idx].T
-    # The channel, its responses over the memory and its certified decay.
-    M, B, C, Dd = micro_channel(loop, sensor)
+    k_s = int(round(SETTLE / h))
     mem = int(round(s.memory / h))
+    if k_s < mem:
+        raise ValueError(f"memory {s.memory:g} s must be within the settle time {SETTLE:g} s")
+    g_lo, g_hi = payload_gain_range(model, scenario, phi_plan, PAYLOAD_GAIN_EVERY)
+    gains = np.unique(np.concatenate([np.linspace(g_lo, g_hi, max(2, s.payload_gain_points)), [1.0]]))
+    best = None
+    for g in gains:
+        res = _envelope_at_gain(loop, sensor, float(g), J_f, A_f, A_te[idx].T, n, k_s, mem, h, s)
+        if best is None or np.max(res["env"]) > np.max(best["env"]):
+            best = res
+    env, det, rho, parts, norms, dec = (best[k] for k in ("env", "det", "rho", "parts", "norms", "decay"))
+    ks = np.arange(k_s, n)
+    return EndpointAPriori(
+        t=ks * h, envelope=env, noise_radius=float(rho), deterministic=det, parts=parts,
+        accel_bound=J_f, cancel_bound=A_f, rate_bound=rate_f, te_amplitudes={int(k): v for k, v in te.items()},
+        l1_accel=norms[0], l1_cancel=norms[1], noise_l2=norms[2], noise_l1=norms[3], decay=float(dec.rate),
+        peak=float(env.max()), mechanism=str(scenario.mechanism), settings=s, gain_range=(g_lo, g_hi),
+        gain=float(best["g"]))
+
+
+def _envelope_at_gain(loop, sensor, g, J_f, A_f, Jte_f, n, k_s, mem, h, s) -> dict:
+    """The envelope of Eq. (E.3) on the channel of gain g (:func:`endpoint_a_priori_certificate`)."""
+    # The channel, its responses over the memory and its certified decay.
+    M, B, C, Dd = micro_channel(loop, sensor, g)
     resp = impulse_responses(M, B, C, Dd, mem + 1)
     dec = decay_certificate(M, C)
     S1 = np.cumsum(resp[0])
     S2 = np.cumsum(S1)
-    S3 = np.cumsum(S2)
-    k_s = int(round(SETTLE / h))
-    if k_s < mem:
-        raise ValueError(f"memory {s.memory:g} s must be within the settle time {SETTLE:g} s")
-    absS3 = np.abs(S3[:mem]) * h**3
+    absS2 = np.abs(S2[:mem]) * h**2
     absQ = np.abs(resp[2][:mem])
     fp = mem * np.finfo(float).eps  # the sums' floating-point error (relative, n eps)
-    # Convolutions over the window, for the samples k >= k_s: sum_j |S3_j| h^3 J_(k-j).
+    # Convolutions over the window, for the samples k >= k_s: sum_j |S2_j| h^2 A_r,(k-j).
     ks = np.arange(k_s, n)
-    conv_J = np.stack([np.convolve(J_f[a], absS3)[ks] for a in range(2)]) * (1.0 + fp)
+    conv_J = np.stack([np.convolve(J_f[a], absS2)[ks] for a in range(2)]) * (1.0 + fp)
     conv_A = np.stack([np.convolve(A_f[a], absQ)[ks] for a in range(2)]) * (1.0 + fp)
     t_noise = resp[1]
     l1_T = float(np.sum(np.abs(t_noise))) + dec.scale(B[:, 1]) * dec.rate**(mem + 1) / (1.0 - dec.rate)
     l2_T = math.sqrt(float(np.sum(t_noise**2)) + (dec.scale(B[:, 1]) * dec.rate**(mem + 1)) ** 2
                      / (1.0 - dec.rate**2))
     quant = l1_T * 0.5 * np.asarray(sensor.resolution[:2])
-    # Older than the window: the summation by parts leaves S1, S2, S3 at the window's edge times
-    # r and its differences there, and the state's response decays as rate^mem.
-    edge = (abs(S1[mem - 1]) + abs(S2[mem - 1]) + abs(S3[mem - 1])) * s.startup_jerk * h**3 * 1e6
-    older = dec.scale(B[:, 0]) * dec.rate**mem / (1.0 - dec.rate) * s.startup_jerk * h**3 / (1.0 - dec.rate)**3
+    # Older than the window (Eq. (E.3)'s tail): the summation by parts over j < mem leaves
+    # S1_(mem-1) r_(k-mem) + S2_(mem-1) Delta r_(k-mem), and the
+    # inputs before the window (and the loop's start, x = (e_meas, 0, 0)) reach e_k through
+    # C M^j, j >= mem, at most scale rate^j: both charged with |r| <= displacement_bound.
+    R = s.displacement_bound
+    edge = (abs(S1[mem - 1]) + 2.0 * abs(S2[mem - 1])) * R
+    x0 = np.zeros(M.shape[0])
+    x0[2] = 1.0  # the observer's first estimate: the first reading
+    older = (max(dec.scale(B[:, 0]), dec.scale(x0)) * dec.rate**mem / (1.0 - dec.rate)) * R
     tail = edge + older
     b = conv_J + conv_A + quant[:, None] + tail
     det = np.hypot(b[0], b[1])
@@ -473,17 +546,14 @@ def endpoint_a_priori_certificate(scenario, settings: EndpointAPrioriSettings = 
     rho = sigma * l2_T * math.sqrt(2.0 * math.log(count / s.noise_risk))
     env = det + rho
     parts = {"transmission error (kinematic)": [float(np.max(np.stack(
-                 [np.convolve(J_te[idx].T[a], absS3)[ks] for a in range(2)])[a])) for a in range(2)],
-             "macro side (declared jerk)": [float(s.macro_jerk * absS3.sum())] * 2,
+                 [np.convolve(Jte_f[a], absS2)[ks] for a in range(2)])[a])) for a in range(2)],
+             "macro side (declared acceleration)": [float(s.macro_acceleration * absS2.sum())] * 2,
              "cancellation": [float(v) for v in conv_A.max(axis=1)],
              "quantization": [float(v) for v in quant],
              "older than the window": [float(tail)] * 2,
              "noise (radius, both axes)": [float(rho)] * 2}
-    return EndpointAPriori(
-        t=ks * h, envelope=env, noise_radius=float(rho), deterministic=det, parts=parts,
-        jerk_bound=J_f, accel_bound=A_f, rate_bound=rate_f, te_amplitudes={int(k): v for k, v in te.items()},
-        l1_jerk=float(absS3.sum()), l1_cancel=float(absQ.sum()), noise_l2=float(l2_T), noise_l1=float(l1_T),
-        decay=float(dec.rate), peak=float(env.max()), mechanism=str(scenario.mechanism), settings=s)
+    norms = (float(absS2.sum()), float(absQ.sum()), float(l2_T), float(l1_T))
+    return {"env": env, "det": det, "rho": rho, "parts": parts, "norms": norms, "decay": dec, "g": g}
 
 
 def _plant_te_inside(scenario, ap: EndpointAPriori) -> tuple[bool, str]:
@@ -508,15 +578,17 @@ def _plant_te_inside(scenario, ap: EndpointAPriori) -> tuple[bool, str]:
 
 
 def _loop_accelerations(rows, scenario, stage, model) -> np.ndarray | None:
-    """a_k (rows, 3): the task acceleration of the loop's logged correction on the micro joints,
-    through its mobility B = G I*^-1 S at the logged encoders, refreshed every model period (as
-    :meth:`EndpointLoop._refresh_model`); None without the encoders' rows."""
+    """g a_k (rows, 3): the plate acceleration the loop's logged correction on the micro joints
+    gives the plant, through the plant's own mobility B = G I*^-1 S (``model``: the true plant's,
+    its payload the true one) at the plant's logged state (``endpoint_state``), refreshed every
+    model period as the loop refreshes its own (:meth:`EndpointLoop._refresh_model`); None
+    without those rows."""
     from mami_drake.control.endpoint_sensor import PoseKinematics
 
-    if "endpoint_encoders" not in rows or "loop_correction" not in rows:
+    if "endpoint_state" not in rows or "loop_correction" not in rows:
         return None
     kin = PoseKinematics(model)
-    enc = rows["endpoint_encoders"]
+    enc = rows["endpoint_state"]
     corr = np.asarray(rows["loop_correction"], dtype=float)
     micro = np.arange(model.n_macro, model.n_phi)
     every = stage.loop.model_every
@@ -538,7 +610,7 @@ def check_endpoint_a_priori_on_run(ap: EndpointAPriori, scenario, rows) -> dict:
     ||e_xy|| at every sample after the settle time, and each hypothesis on the run with its own
     verdict: the plant's transmission error within the file's, the loop linear (no clipping,
     no stroke limit, the reading valid) over the window, the motors' rates inside their bound,
-    and |Delta^3 r| / h^3 inside the jerk bound, r = e - s rebuilt from the loop's logged
+    and |Delta^2 r| / h^2 inside its bound, r = e - s rebuilt from the loop's logged
     correction (Eq. (E.1))."""
     from mami_drake.verification.a_priori import window_ratio
 
@@ -572,9 +644,9 @@ def check_endpoint_a_priori_on_run(ap: EndpointAPriori, scenario, rows) -> dict:
         th = np.asarray(rows["phi_encoders"], dtype=float)[:, : model.n_macro]
         rate = np.abs(np.diff(th, axis=0)) / h
         k = np.clip(np.rint(t[1:] / h).astype(int), 0, ap.rate_bound.shape[1] - 1)
-        use = np.max(rate / ap.rate_bound[:, k].T, initial=0.0)
+        use = np.max((rate / ap.rate_bound[:, k].T)[window[1:]], initial=0.0)
         hyp["motor rates inside the plan's bound"] = (bool(use <= 1.0), f"largest use {use:.3g}")
-    a = _loop_accelerations(rows, scenario, _stage_of(scenario, model), model)
+    a = _loop_accelerations(rows, scenario, _stage_of(scenario, model), scenario.models()[1])
     if a is not None:
         sp = np.zeros((t.size, 2))
         sd = np.zeros(2)
@@ -582,12 +654,17 @@ def check_endpoint_a_priori_on_run(ap: EndpointAPriori, scenario, rows) -> dict:
             sp[k + 1] = sp[k] + h * sd + 0.5 * h * h * a[k, :2]
             sd = sd + h * a[k, :2]
         r = e - sp
-        d3 = np.abs(r[3:] - 3.0 * r[2:-1] + 3.0 * r[1:-2] - r[:-3]) / h**3
-        k = np.clip(np.rint(t[3:] / h).astype(int), 0, ap.jerk_bound.shape[1] - 1)
-        sel = window[3:]
-        use = float(np.max(d3[sel] / ap.jerk_bound[:, k[sel]].T, initial=0.0))
-        out["jerk_peak"] = float(np.max(d3[sel], initial=0.0))
-        hyp["macro side's jerk inside its bound"] = (bool(use <= 1.0), f"largest use {use:.3g}")
+        d2 = np.abs(r[2:] - 2.0 * r[1:-1] + r[:-2]) / h**2
+        k = np.clip(np.rint(t[2:] / h).astype(int), 0, ap.accel_bound.shape[1] - 1)
+        sel = window[2:]
+        use = float(np.max(d2[sel] / ap.accel_bound[:, k[sel]].T, initial=0.0))
+        out["accel_peak"] = float(np.max(d2[sel], initial=0.0))
+        out["accel_excess"] = float(np.max((d2 - (ap.accel_bound[:, k].T - s.macro_acceleration))[sel],
+                                           initial=0.0))
+        hyp["macro side's acceleration inside its bound"] = (bool(use <= 1.0), f"largest use {use:.3g}")
+        r_max = float(np.max(np.abs(r)[window], initial=0.0))
+        hyp["macro side's displacement inside its bound"] = (bool(r_max <= s.displacement_bound),
+                                                             f"largest {1e3 * r_max:.3g} mm")
     out["hypotheses"] = {k: {"holds": v[0], "detail": v[1]} for k, v in hyp.items()}
     out["hypotheses_hold"] = all(v[0] for v in hyp.values())
     return out
@@ -599,6 +676,27 @@ def _stage_of(scenario, model):
     return stage_from_scenario(scenario, model)
 
 
+PAIR_EXIT = {"holds": 0, "VIOLATED": 3, "HYPOTHESIS FAILED": 4}
+"""``mami-drake check``'s exit code for the (b) tier's verdict (the CLI's CHECK_VIOLATED_EXIT,
+CHECK_NOT_CERTIFIED_EXIT)."""
+
+
+def verdict(result: dict) -> str:
+    """The (b) tier's verdict on a run (:func:`check_endpoint_a_priori_on_run`'s dict): a failed
+    hypothesis first (the envelope does not apply), then the envelope's."""
+    if not result["hypotheses_hold"]:
+        return "HYPOTHESIS FAILED"
+    return "holds" if result["holds"] else "VIOLATED"
+
+
+def pair_exit(lines: list[str] | None) -> int:
+    """The exit code of :func:`endpoint_a_priori_for_log_file`'s lines (0 without them)."""
+    if not lines:
+        return 0
+    last = lines[-1].split("(b)): ", 1)[-1]
+    return next((code for word, code in PAIR_EXIT.items() if last.startswith(word)), 0)
+
+
 def endpoint_a_priori_lines(ap: EndpointAPriori) -> list[str]:
     """What ``mami-drake certify`` prints for a macro-micro pair."""
     s = ap.settings
@@ -608,16 +706,17 @@ def endpoint_a_priori_lines(ap: EndpointAPriori) -> list[str]:
         f"certificate (a priori, the macro-micro pair (b): from the scenario alone, before any run): envelope on "
         f"||e_xy|| after {SETTLE:g} s {um * ap.envelope.min():.3g}-{um * ap.peak:.3g} um (peak {um * ap.peak:.4g} um)",
         f"  its terms, largest per axis [um]: {parts}",
-        f"  the micro loop's channel: decay {ap.decay:.6g} per sample (verified exactly), jerk gain "
-        f"{ap.l1_jerk:.4g} m per m/s^3, cancellation gain {ap.l1_cancel:.4g} m per m/s^2, noise gain (l2) "
+        f"  the micro loop's channel: decay {ap.decay:.6g} per sample (verified exactly), acceleration gain "
+        f"{ap.l1_accel:.4g} m per m/s^2, cancellation gain {ap.l1_cancel:.4g} m per m/s^2, noise gain (l2) "
         f"{ap.noise_l2:.4g}",
         f"  noise: Gaussian, unbounded; bounded with probability >= {1 - s.noise_risk:g} per run over every sample "
         f"after {SETTLE:g} s (union bound, for any seed: at most a fraction {s.noise_risk:g} of noise draws can "
         f"exceed it)",
         f"  hypotheses (checked on a run by `mami-drake check`): the plant's transmission error within the file's; "
         f"the loop linear (no clipping, no stroke limit, the reading valid); the motors' rates within "
-        f"{1 + s.rate_margin:g} x the plan's + {s.rate_floor:g} rad/s; the macro side's jerk at the plate within "
-        f"the transmission error's + {s.macro_jerk:g} m/s^3 (the law's error enters here)",
+        f"{1 + s.rate_margin:g} x the plan's + {s.rate_floor:g} rad/s; the macro side's acceleration at the plate "
+        f"within the transmission error's + {s.macro_acceleration:g} m/s^2 (the law's error enters here); "
+        f"the payload in its declared set (plant gain {ap.gain_range[0]:.3g}-{ap.gain_range[1]:.3g})",
         "  certified at the loop's samples only; the motion between samples is not bounded",
     ]
 
@@ -631,8 +730,12 @@ def endpoint_a_priori_for_log_file(log, metrics) -> list[str] | None:
 
     if not metrics or "scenario" not in metrics or not metrics["scenario"].get("endpoint"):
         return None
+    # The law does not enter this certificate (its error is the macro side's input, declared):
+    # the record's law is left out, so that any law's run is read.
+    record = dict(metrics["scenario"])
+    record["control"] = {k: v for k, v in record.get("control", {}).items() if k != "law"}
     try:
-        scenario = scenario_of_record(metrics["scenario"])
+        scenario = scenario_of_record(record)
         _stage(scenario)
     except (ValueError, KeyError, TypeError):
         return None
@@ -641,14 +744,14 @@ def endpoint_a_priori_for_log_file(log, metrics) -> list[str] | None:
         model = scenario.models()[0]
         stage = _stage_of(scenario, model)
         rows = endpoint_rows(log, scenario, stage)
-        if "endpoint_encoders" in log:
-            rows["endpoint_encoders"] = np.asarray(log["endpoint_encoders"])[-rows["t"].size:]
+        if "endpoint_state" in log:  # the plant's state, on the rows endpoint_rows keeps
+            rows["endpoint_state"] = np.asarray(log["endpoint_state"])[-rows["t"].size:]
         r = check_endpoint_a_priori_on_run(ap, scenario, rows)
     except (ValueError, KeyError, TypeError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         return [f"  certificate (a priori, (b)): not computed ({msg})"]
     hyp = r["hypotheses_hold"]
-    word = ("holds" if r["holds"] else "VIOLATED") if hyp else "HYPOTHESIS FAILED"
+    word = verdict(r)
     lines = [f"  certificate (a priori, (b): from the scenario alone): envelope after {SETTLE:g} s "
              f"{1e6 * ap.envelope.min():.3g}-{1e6 * ap.peak:.3g} um, measured peak {1e6 * r['peak_measured']:.3g} um; "
              f"smallest margin {1e6 * r['margin']:.3g} um at t = {r['margin_t']:.4g} s; largest window ratio "
