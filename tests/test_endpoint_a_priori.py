@@ -158,3 +158,29 @@ def test_a_sample_above_the_envelope_is_violated_with_exit_3(runs):
     # then the hypothesis's; with that check alone dropped the envelope's verdict shows.
     r["hypotheses_hold"] = True
     assert verdict(r) == "VIOLATED" and pair_exit([f"  certificate (a priori, (b)): {verdict(r)}"]) == 3
+
+
+def test_certify_prints_the_pairs_certificate_without_simulating(tmp_path, capsys, monkeypatch):
+    """`mami-drake certify --scenario` on the shipped (b): the pair's tier, from the scenario
+    alone (the simulator raises here), with the noise's probability and the samples-only note;
+    a micro loop it does not cover (a command filter): one line, exit 2."""
+    import mami_drake.run as run
+    import mami_drake.simulation as simulation
+    from mami_drake.cli import main
+    from mami_drake.scenario import dump_scenario
+
+    def no_run(*a, **k):
+        raise AssertionError("certify simulated")
+
+    monkeypatch.setattr(simulation, "simulate", no_run)
+    monkeypatch.setattr(run, "simulate", no_run)
+    assert main(["certify", "--scenario", str(SCENARIOS["parallel"])]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("certificate (a priori, the macro-micro pair (b): from the scenario alone")
+    assert "probability >= 0.999" in out and "between samples is not bounded" in out
+    path = tmp_path / "filtered.yaml"
+    s = load_scenario(SCENARIOS["parallel"]).replace(endpoint={"loop": {"command_filter": 100.0}})
+    path.write_text(dump_scenario(s))
+    assert main(["certify", "--scenario", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "command filter" in err[0]

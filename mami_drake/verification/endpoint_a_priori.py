@@ -107,8 +107,11 @@ class EndpointAPrioriSettings:
     gears' deflection rate and ringing on top of the plan's; checked on the run (encoders)."""
     rate_floor: float = 0.02
     """[rad/s] (see ``rate_margin``)."""
+    acceleration_factor: float = 3.0
+    """|theta_ddot| <= this x |phiddot_plan| + ``acceleration_floor`` (the motors' acceleration
+    carries the gears' ringing on top of the plan's)."""
     acceleration_floor: float = 5.0
-    """[rad/s^2] |theta_ddot| <= 3 |phiddot_plan| + this (the ringing at the gears' mode); its
+    """[rad/s^2] (see ``acceleration_factor``: the ringing at the gears' mode); its
     share of the bound (Eq. (E.4), the psi'' term) is a few per cent of psi'^2."""
     cancellation_margin: float = 1.0
     """The cancellation's learnt displacement per harmonic stays within (1 + this) times the
@@ -451,7 +454,7 @@ def endpoint_a_priori_certificate(scenario, settings: EndpointAPrioriSettings = 
         return np.maximum(v, np.concatenate([v[1:], v[-1:]]))
 
     rate = hold_max((1.0 + s.rate_margin) * np.abs(phid) + s.rate_floor)
-    acc = hold_max(3.0 * np.abs(phidd) + s.acceleration_floor)
+    acc = hold_max(s.acceleration_factor * np.abs(phidd) + s.acceleration_floor)
     Gabs = hold_max(np.abs(G))  # (n, 2, nm)
     # G's own rates along the plan (central differences), for the product rule of (G te)''.
     G1 = hold_max(np.abs(np.gradient(G, h_law, axis=0)))
