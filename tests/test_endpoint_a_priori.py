@@ -93,7 +93,8 @@ def _run(scenario):
 
     r = simulate(scenario)
     rows = dict(r.endpoint)
-    rows["endpoint_state"] = np.asarray(r.log["endpoint_state"])[-rows["t"].size:]
+    for key in ("endpoint_state", "endpoint_encoders"):
+        rows[key] = np.asarray(r.log[key])[-rows["t"].size:]
     return rows
 
 
@@ -125,7 +126,7 @@ def test_the_envelope_is_above_every_sample_after_the_settle_time(runs, case):
     assert r["hypotheses"]["transmission error within the file's"]["holds"]
     assert r["hypotheses_hold"], r["hypotheses"]
     # Every hypothesis was checked (none skipped for want of a logged row).
-    assert len(r["hypotheses"]) == 5
+    assert len(r["hypotheses"]) == 6
     assert verdict(r) == "holds" and pair_exit([f"  certificate (a priori, (b)): {verdict(r)}"]) == 0
 
 

@@ -79,6 +79,12 @@ PAYLOAD_GAIN_EVERY = 50
 """The payload's gain range (:func:`payload_gain_range`) is taken at every 50th plan sample
 (20 poses per second of the plan: B varies with the pose on the motion's 0.5 Hz scale)."""
 
+RECONSTRUCTION_TOLERANCE = 2e-3
+"""The cancellation's acceleration rebuilt from a log (the loop's applied a_k less its feedback
+command) carries the mobility's refresh alignment, about 1e-3 of the largest |a_k| (0.009 m/s^2
+where the industrial run's bound, and the loop's cancellation, are 0, against |a_k| up to 10
+m/s^2); it is compared with its bound to within this share of the run's largest |a_k| per axis."""
+
 JERK_RESOLVED_BELOW = 1e-9
 """[s] Sample times are compared with this slack (event times carry rounding)."""
 
@@ -123,9 +129,11 @@ class EndpointAPrioriSettings:
     """[m] |r| (Eq. (E.1)): the plate displacement the macro side leaves, over the whole run (the
     law's error at the plate is millimetres). At the loop's decay over ``memory`` its charge is
     below a nanometre; checked on the run."""
-    payload_gain_points: int = 3
+    payload_gain_points: int = 5
     """The acceleration gain g (Eq. (E.1)) of the payload's set is taken at this many points
-    across it (its ends and centre at 3); the envelope is the largest over them."""
+    evenly across it, and at 1; the envelope is the largest over them (a grid, not a proof
+    between its points: the channel's norms vary smoothly with g, 9.5e-6 to 8.1e-6 m per m/s^2
+    from g = 0.88 to 1)."""
 
 
 def micro_channel(loop, sensor, g: float = 1.0):
@@ -391,8 +399,9 @@ def _stage(scenario):
 def payload_gain_range(model, scenario, t_phi, every: int) -> tuple[float, float]:
     """(g_lo, g_hi): the plant's plate acceleration per unit the loop commands (Eq. (E.1)), the
     diagonal x, y entries of B(m) B(m~)^-1 with B = G I*(m)^-1 S the mobility of the micro joints,
-    over the declared payload set m in m~ (1 +- r) (its ends: B is monotone in m along a ray of
-    I*(m) = I* + (m - m~) I_m) at every ``every``-th plan sample, the small joints at nominal."""
+    over the declared payload set m in m~ (1 +- r), taken at its two ends (B(m) is a rational
+    function of m through I*(m) = I* + (m - m~) I_m; the ends are not proven to be its extremes),
+    at every ``every``-th plan sample, the small joints at nominal."""
     from mami_drake.verification.certificate import model_terms
 
     law = scenario.control.law
@@ -450,8 +459,8 @@ def endpoint_a_priori_certificate(scenario, settings: EndpointAPrioriSettings = 
     s = settings
     # The motors' rates and accelerations on the law's grid (the hypotheses), each held as the
     # larger of the two neighbouring plan samples over the law period between them.
-    def hold_max(v):
-        return np.maximum(v, np.concatenate([v[1:], v[-1:]]))
+    def hold_max(v):  # also the period before: |Delta^2 r_k| spans the two samples before t_k
+        return np.maximum(np.maximum(v, np.concatenate([v[1:], v[-1:]])), np.concatenate([v[:1], v[:-1]]))
 
     rate = hold_max((1.0 + s.rate_margin) * np.abs(phid) + s.rate_floor)
     acc = hold_max(s.acceleration_factor * np.abs(phidd) + s.acceleration_floor)
@@ -528,8 +537,9 @@ def _envelope_at_gain(loop, sensor, g, J_f, A_f, Jte_f, n, k_s, mem, h, s) -> di
     conv_J = np.stack([np.convolve(J_f[a], absS2)[ks] for a in range(2)]) * (1.0 + fp)
     conv_A = np.stack([np.convolve(A_f[a], absQ)[ks] for a in range(2)]) * (1.0 + fp)
     t_noise = resp[1]
-    l1_T = float(np.sum(np.abs(t_noise))) + dec.scale(B[:, 1]) * dec.rate**(mem + 1) / (1.0 - dec.rate)
-    l2_T = math.sqrt(float(np.sum(t_noise**2)) + (dec.scale(B[:, 1]) * dec.rate**(mem + 1)) ** 2
+    # The responses beyond index mem: the j-th is C M^(j-1) b, at most scale(b) rate^(j-1).
+    l1_T = float(np.sum(np.abs(t_noise))) + dec.scale(B[:, 1]) * dec.rate**mem / (1.0 - dec.rate)
+    l2_T = math.sqrt(float(np.sum(t_noise**2)) + (dec.scale(B[:, 1]) * dec.rate**mem) ** 2
                      / (1.0 - dec.rate**2))
     quant = l1_T * 0.5 * np.asarray(sensor.resolution[:2])
     # Older than the window (Eq. (E.3)'s tail): the summation by parts over j < mem leaves
@@ -540,9 +550,11 @@ def _envelope_at_gain(loop, sensor, g, J_f, A_f, Jte_f, n, k_s, mem, h, s) -> di
     edge = (abs(S1[mem - 1]) + 2.0 * abs(S2[mem - 1])) * R
     x0 = np.zeros(M.shape[0])
     x0[2] = 1.0  # the observer's first estimate: the first reading
-    older = (max(dec.scale(B[:, 0]), dec.scale(x0)) * dec.rate**mem / (1.0 - dec.rate)) * R
+    older = (max(dec.scale(B[:, 0]), dec.scale(x0)) * dec.rate**(mem - 1) / (1.0 - dec.rate)) * R
+    # The cancellation's inputs older than the window, at its largest bound.
+    older_h = dec.scale(B[:, 2]) * dec.rate**(mem - 1) / (1.0 - dec.rate) * np.max(A_f, axis=1)
     tail = edge + older
-    b = conv_J + conv_A + quant[:, None] + tail
+    b = conv_J + conv_A + quant[:, None] + tail + older_h[:, None]
     det = np.hypot(b[0], b[1])
     sigma = max(float(sensor.noise[0]), float(sensor.noise[1]))
     count = n - k_s
@@ -553,7 +565,7 @@ def _envelope_at_gain(loop, sensor, g, J_f, A_f, Jte_f, n, k_s, mem, h, s) -> di
              "macro side (declared acceleration)": [float(s.macro_acceleration * absS2.sum())] * 2,
              "cancellation": [float(v) for v in conv_A.max(axis=1)],
              "quantization": [float(v) for v in quant],
-             "older than the window": [float(tail)] * 2,
+             "older than the window": [float(tail + v) for v in older_h],
              "noise (radius, both axes)": [float(rho)] * 2}
     norms = (float(absS2.sum()), float(absQ.sum()), float(l2_T), float(l1_T))
     return {"env": env, "det": det, "rho": rho, "parts": parts, "norms": norms, "decay": dec, "g": g}
@@ -580,18 +592,18 @@ def _plant_te_inside(scenario, ap: EndpointAPriori) -> tuple[bool, str]:
     return worst == 0.0, where
 
 
-def _loop_accelerations(rows, scenario, stage, model) -> np.ndarray | None:
+def _loop_accelerations(rows, scenario, stage, model, key: str = "endpoint_state") -> np.ndarray | None:
     """g a_k (rows, 3): the plate acceleration the loop's logged correction on the micro joints
     gives the plant, through the plant's own mobility B = G I*^-1 S (``model``: the true plant's,
     its payload the true one) at the plant's logged state (``endpoint_state``), refreshed every
-    model period as the loop refreshes its own (:meth:`EndpointLoop._refresh_model`); None
-    without those rows."""
+    model period as the loop refreshes its own (:meth:`EndpointLoop._refresh_model`); with the
+    nominal model and ``key="endpoint_encoders"``, the loop's own a_k. None without those rows."""
     from mami_drake.control.endpoint_sensor import PoseKinematics
 
-    if "endpoint_state" not in rows or "loop_correction" not in rows:
+    if key not in rows or "loop_correction" not in rows:
         return None
     kin = PoseKinematics(model)
-    enc = rows["endpoint_state"]
+    enc = rows[key]
     corr = np.asarray(rows["loop_correction"], dtype=float)
     micro = np.arange(model.n_macro, model.n_phi)
     every = stage.loop.model_every
@@ -665,6 +677,18 @@ def check_endpoint_a_priori_on_run(ap: EndpointAPriori, scenario, rows) -> dict:
         out["accel_excess"] = float(np.max((d2 - (ap.accel_bound[:, k].T - s.macro_acceleration))[sel],
                                            initial=0.0))
         hyp["macro side's acceleration inside its bound"] = (bool(use <= 1.0), f"largest use {use:.3g}")
+        # The cancellation: a_h = a (the loop's own, its model at the encoders) less the feedback
+        # command -kp e_hat - kd e_dot_hat - d_hat of its logged estimates (step 4 of micro_loop).
+        own = _loop_accelerations(rows, scenario, _stage_of(scenario, model), model, key="endpoint_encoders")
+        if own is not None and "loop_e_estimate" in rows:
+            kp, kd = loop.omega**2, 2.0 * loop.damping * loop.omega
+            a_fb = -kp * rows["loop_e_estimate"] - kd * rows["loop_e_dot_estimate"] - rows["loop_disturbance"]
+            a_h = np.abs(own - a_fb)[:, :2]
+            kk = np.clip(np.rint(t / h).astype(int), 0, ap.cancel_bound.shape[1] - 1)
+            room = ap.cancel_bound[:, kk].T + RECONSTRUCTION_TOLERANCE * np.max(np.abs(own[:, :2])[window], axis=0)
+            use_h = float(np.max((a_h / np.maximum(room, 1e-300))[window], initial=0.0))
+            out["cancellation_peak"] = float(np.max(a_h[window], initial=0.0))
+            hyp["the cancellation's acceleration inside its bound"] = (bool(use_h <= 1.0), f"largest use {use_h:.3g}")
         r_max = float(np.max(np.abs(r)[window], initial=0.0))
         hyp["macro side's displacement inside its bound"] = (bool(r_max <= s.displacement_bound),
                                                              f"largest {1e3 * r_max:.3g} mm")
@@ -747,8 +771,9 @@ def endpoint_a_priori_for_log_file(log, metrics) -> list[str] | None:
         model = scenario.models()[0]
         stage = _stage_of(scenario, model)
         rows = endpoint_rows(log, scenario, stage)
-        if "endpoint_state" in log:  # the plant's state, on the rows endpoint_rows keeps
-            rows["endpoint_state"] = np.asarray(log["endpoint_state"])[-rows["t"].size:]
+        for key in ("endpoint_state", "endpoint_encoders"):  # on the rows endpoint_rows keeps
+            if key in log:
+                rows[key] = np.asarray(log[key])[-rows["t"].size:]
         r = check_endpoint_a_priori_on_run(ap, scenario, rows)
     except (ValueError, KeyError, TypeError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
