@@ -185,3 +185,17 @@ def test_certify_prints_the_pairs_certificate_without_simulating(tmp_path, capsy
     assert main(["certify", "--scenario", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "command filter" in err[0]
+
+
+def test_the_a_posteriori_certificate_is_not_applicable_on_compliant_gears():
+    """On a plant with compliant gears the law reads the encoders corrected for the deflection,
+    not the logged link state, so the a-posteriori certificate (of the rigid exact dynamics) is
+    not applicable: said so, exit 0 for it, not "log inconsistent" (exit 4) as before."""
+    from mami_drake.run import simulate
+    from mami_drake.verification.certificate import CHECK_EXIT, check_certificate_log, settings_from_scenario
+
+    s = load_scenario(SCENARIOS["industrial"]).replace(motion={"duration": 0.02})
+    r = simulate(s)
+    c = check_certificate_log(r.log, settings_from_scenario(s), ellipsoid=False, sampled_theorem1=False)
+    assert not c.applicable and "compliant gears" in c.reason
+    assert CHECK_EXIT[c.status] == 0

@@ -559,6 +559,11 @@ def check_certificate_log(log: Mapping, settings: CertificateSettings, model=Non
         return _not_applicable(law, "the controller read sensors, not the state")
     if "saturated" in log and np.any(np.asarray(log["saturated"], dtype=bool)):
         return _not_applicable(law, "the torque saturated")
+    if "compliant_joints" in log and np.asarray(log["compliant_joints"]).size > 0:
+        # The law then reads the encoders corrected for the deflection, not the logged link
+        # state, and the plant is not Eq. (1): eps is no function of the logged phi.
+        return _not_applicable(law, "compliant gears: the certificate is of the rigid exact dynamics (the "
+                                    "disturbed Theorem 1 and the (b) a-priori certificate apply)")
     for name in ("t", "eps", "eps_dot", "phi", "phidot", "torque", "torque_robust", "u_d"):
         if name not in log:
             raise ValueError(f"log has no field {name!r} (the certificate needs it)")
