@@ -34,7 +34,7 @@ def test_every_page_and_every_module_is_on_the_site():
     assert listed - pages == set(), "docs/index.md lists pages that do not exist"
     api = (DOCS / "api.md").read_text()
     documented = set(re.findall(r"^\.\. automodule:: ([\w.]+)$", api, flags=re.M))
-    assert set(_modules()) - documented == set(), "modules missing from docs/api.md"
+    assert set(_modules()) - documented == set(), "modules missing from docs/api.md (python tools/docs_api.py)"
     assert documented - set(_modules()) == set(), "docs/api.md names modules that do not exist"
 
 
