@@ -20,6 +20,15 @@ round, its median, so a drift shows:
   compensation (three model steps, two law evaluations), its memory carried period to period;
 - ``empty njit, 12 args``: a compiled function with the same twelve arguments that returns 0:
   the Python-to-numba call alone, the floor under a kernel called from Python;
+- ``111 allocations, 12 args``: the same call making and freeing as many heap arrays (6 floats
+  each) as the robust period does per call (counted by bench_period_allocations.py), with no
+  other work: what the period's allocations cost by themselves (numba's ``NRT_MemInfo_alloc``,
+  ``malloc``, ``free`` and the reference counts around each);
+- ``64 sincos pairs, 12 args``: the same call computing as many (sin, cos) pairs as the robust
+  period does on the paper run: 10 per closure residual (the plate's yaw and three angles of
+  each leg) times 5 residuals (the actual closure converges in one Newton iteration from the
+  measured q, the virtual one in two: 2 + 3), 4 for the warm start from q and 10 for the tree
+  dynamics (one per joint turn, cached by joint), with no other work;
 - ``robust update (System API)``: ``CalcForcedDiscreteVariableUpdate`` then
   ``SetDiscreteState`` on the controller's own context, its inputs fixed to the period's logged
   values (as a robot's loop calls it, bench_controller.robot_loop);
@@ -46,6 +55,7 @@ the controller system, its ports, the desired motion and the loggers, without th
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import subprocess
@@ -63,6 +73,38 @@ from mami_drake.simulation import Scenario, simulate
 @njit
 def empty_period(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation, diagnostics, memory):
     """The kernel's signature, no work: the Python-to-numba call alone."""
+    return 0
+
+
+ALLOCATIONS = 111  # the robust period's heap arrays per call (benchmarks/bench_period_allocations.py)
+
+
+@njit
+def allocating_period(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation, diagnostics, memory):
+    """The kernel's signature and its allocations, no arithmetic: ALLOCATIONS arrays of 6 floats
+    made and freed one after another (each read once, so none is optimized away)."""
+    s = 0.0
+    for i in range(ALLOCATIONS):
+        a = np.empty(6)
+        a[0] = xs[i % xs.size]
+        s += a[0]
+    actuation[0] = s
+    return 0
+
+
+SINCOS = 64  # the robust period's (sin, cos) pairs per call on the paper run (see the docstring)
+
+
+@njit
+def trigonometric_period(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation, diagnostics, memory):
+    """The kernel's signature and its trigonometry, no other work: SINCOS (sin, cos) pairs of
+    distinct angles (each result used, so none is optimized away)."""
+    s = 0.0
+    a = xs[0]
+    for _ in range(SINCOS):
+        s += math.cos(a) + math.sin(a)
+        a += 0.01
+    actuation[0] = s
     return 0
 
 
@@ -183,6 +225,10 @@ def period_cases(duration: float, before: str | None = None):
         "robust kernel": _kernel_case(robust, states, desired, desired, times),
         "adaptive kernel (estimator, hold comp.)": _kernel_case(adapt, states, desired, ahead, times),
         "empty njit, 12 args": _kernel_case(robust, states, desired, desired, times, fn=empty_period),
+        f"{ALLOCATIONS} allocations, 12 args": _kernel_case(robust, states, desired, desired, times,
+                                                         fn=allocating_period),
+        f"{SINCOS} sincos pairs, 12 args": _kernel_case(robust, states, desired, desired, times,
+                                                      fn=trigonometric_period),
         "robust update (System API)": _system_case(robust, states, desired, times),
         "trivial LeafSystem update": _system_case(trivial, states, desired, times),
         "trivial + empty njit": _system_case(trivial_njit, states, desired, times),
@@ -250,6 +296,12 @@ def main() -> None:
     med = {name: float(np.median(v)) for name, v in every.items()}
     print("\nratios of medians (one run):")
     print(f"   robust kernel / empty njit call            {med['robust kernel'] / med['empty njit, 12 args']:6.2f}")
+    alloc = med[f"{ALLOCATIONS} allocations, 12 args"] - med["empty njit, 12 args"]
+    print(f"   {ALLOCATIONS} allocations alone (over the empty call)      {alloc:6.2f} us "
+          f"({alloc / (med['robust kernel'] - med['empty njit, 12 args']):.0%} of the robust kernel's own time)")
+    trig = med[f"{SINCOS} sincos pairs, 12 args"] - med["empty njit, 12 args"]
+    print(f"   {SINCOS} sincos pairs alone (over the empty call)       {trig:6.2f} us "
+          f"({trig / (med['robust kernel'] - med['empty njit, 12 args']):.0%} of the robust kernel's own time)")
     print(f"   robust update / trivial update             "
           f"{med['robust update (System API)'] / med['trivial LeafSystem update']:6.2f}")
     print(f"   robust update / trivial + empty njit       "

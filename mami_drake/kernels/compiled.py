@@ -183,7 +183,7 @@ def _parallel_direction(MF, MI, phi, y, r, parts):
 
 
 _parallel_newton = compiled_newton("parallel", _parallel_residual, _parallel_direction,
-                                   njit(cache=True, inline="always")(vector_retract))
+                                   njit(cache=True, inline="always")(vector_retract), inline=True)
 
 
 @njit(cache=True, no_cpython_wrapper=True, inline="always")
@@ -256,7 +256,7 @@ def parallel_q(MI, phi, y):
     return q
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def parallel_y_from_q(MF, MI, q):
     """kinematics._y_list_from_positions."""
     o = MI[H_I_QSLOT]
@@ -405,7 +405,7 @@ def chain_jacobian(MF, MI, o_joint, o_sign, k0, k1, segx, segy, ux, uy, J, w):
         w[j] += sg
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def tree_dynamics_of(MF, MI, mass, izz, q, v):
     """(M, C v) of a planar tree of revolute joints about the vertical and prismatic joints
     along the plane, gravity-free.
@@ -438,9 +438,9 @@ def tree_dynamics_of(MF, MI, mass, izz, q, v):
     work = np.empty((4, nv))
     turns = np.empty((4, nv))
     seen = np.zeros(nv, dtype=np.bool_)
+    segx, segy, ux, uy = work[0], work[1], work[2], work[3]  # the rows' views, made once
     for bdy in range(nb):
         k0, k1 = MI[o_start + bdy], MI[o_start + bdy + 1]
-        segx, segy, ux, uy = work[0], work[1], work[2], work[3]
         px, py, theta, ax, ay = chain_forward_into(
             MF, MI, o_joint, o_sign, o_d, o_axis, k0, k1, q, v, 0.0, 0.0, segx, segy, ux, uy, turns, seen)
         chain_jacobian(MF, MI, o_joint, o_sign, k0, k1, segx, segy, ux, uy, jx, w)
@@ -460,7 +460,7 @@ def tree_dynamics_of(MF, MI, mass, izz, q, v):
     return M, Cv
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def tree_dynamics(MF, MI, q, v):
     """(M, C v) of the mechanism's tree (the reflected rotor inertias on M's diagonal)."""
     nb = MI[H_NB]
@@ -483,7 +483,7 @@ def payload_tree_dynamics(MF, MI, q, v):
     )
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def reduced_dynamics(MF, MI, q, S, s, phidot):
     """(I*, N, v): I* = S^T M S (symmetrized), N = S^T (C v + M s), v = S phidot (Eq. 1).
 

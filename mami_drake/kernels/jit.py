@@ -163,9 +163,11 @@ def njit(*args, **kwargs):
     return _njit(*args, **kwargs)
 
 
-def specialize(template, name: str, **bindings):
+def specialize(template, name: str, inline: bool = False, **bindings):
     """``template`` (a plain Python function) compiled with its globals ``bindings`` bound
-    (e.g. ``LAW=robust_kernel``), cached under ``template``'s name + ``__`` + ``name``.
+    (e.g. ``LAW=robust_kernel``), cached under ``template``'s name + ``__`` + ``name``;
+    ``inline``: numba ``inline="always"`` (inlined into its compiled callers, see
+    docs/compiled_kernels.md).
 
     ``template.py_func`` of the result is the bound Python function (the interpreted text)."""
     if not name.isidentifier():
@@ -177,7 +179,7 @@ def specialize(template, name: str, **bindings):
     fn.__qualname__ = f"{template.__qualname__}__{name}"
     fn.__module__ = template.__module__
     fn.__doc__ = template.__doc__
-    return njit(cache=True)(fn)
+    return njit(cache=True, inline="always")(fn) if inline else njit(cache=True)(fn)
 
 
 def is_cached(dispatcher) -> bool | None:

@@ -72,9 +72,10 @@ def vector_retract(F, I, y, t, step):
     return y - t * step
 
 
-def compiled_newton(name: str, residual, direction, retract):
-    """:func:`damped_newton` compiled with the given (compiled) problem functions."""
-    return specialize(damped_newton, name, RESIDUAL=residual, DIRECTION=direction, RETRACT=retract)
+def compiled_newton(name: str, residual, direction, retract, inline: bool = False):
+    """:func:`damped_newton` compiled with the given (compiled) problem functions (``inline``:
+    inlined into its compiled callers)."""
+    return specialize(damped_newton, name, inline, RESIDUAL=residual, DIRECTION=direction, RETRACT=retract)
 
 
 def python_newton(residual, direction, retract):

@@ -110,7 +110,7 @@ class Robust(LawSettingsBase):
         return KernelLaw(self, model, true_model=true_model)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def robust_term(inertia, bias, Gt, P, x, sigma, form, bounds, r, m_nom, I_true, N_true, I_m, N_m):
     """T^r and its bound functions (Eqs. 79, 88-91, 96, 105, 107; docs/paper-errata.md §3.9):
     (status, T^r, alpha, beta, gamma, delta, z_norm, info).
