@@ -98,6 +98,9 @@ def _scenario_from_args(args, *, base=None):
         s = base() if base is not None else Scenario()
     if getattr(args, "scenario_text", None) is not None:
         s = scenario_from_text(args.scenario_text, where="--scenario-text", defaults=s)
+    if getattr(args, "motion", None) is not None:
+        # One planned motion (docs/motions.md): the YAML of the scenario's motion field.
+        s = scenario_from_text(f"motion: {args.motion}", where="--motion", defaults=s)
     s = copy.deepcopy(s)
     if getattr(args, "controller", None) is not None:
         s = s.with_law(args.controller)
@@ -110,6 +113,9 @@ def _scenario_from_args(args, *, base=None):
         for name in parents:
             owner = getattr(owner, name)
         if dataclasses.is_dataclass(owner) and leaf not in {f.name for f in dataclasses.fields(owner)}:
+            if parents == ["motion"]:
+                raise CliError(f"option {flag} does not apply to the {type(owner).__name__} motion (the paper's "
+                               "motion's option; set the planned motion's fields in --motion)")
             raise CliError(f"option {flag} does not apply to the {owner.name} controller")
         setattr(owner, leaf, list(value) if isinstance(value, tuple) else value)
     return s.validate()
@@ -674,6 +680,9 @@ def _add_scenario_options(p, *, with_controller: bool):
     p.add_argument("--scenario-text", dest="scenario_text", default=None, metavar="YAML",
                    help="scenario fields as YAML, on top of --scenario, e.g. "
                    "'{simulator: {integration_scheme: runge_kutta5}, sensors: {velocity: filtered}}'")
+    p.add_argument("--motion", default=None, metavar="YAML",
+                   help="the planned motion, the YAML of the scenario's motion field (docs/motions.md), e.g. "
+                   "'!Circle {radius: 0.05, feed: 0.1}' or '!PointToPoint {poses: [[0,0,0],[0.01,0,0]]}'")
     for flag, _, kwargs in _SHORTCUTS:
         _vector_option(p, flag, dest=_dest(flag), default=None, **kwargs)
 
@@ -842,7 +851,7 @@ def _cmd_microstage(args) -> int:
     if not base.endpoint.sensor.enabled or not base.endpoint.loop.enabled:
         raise ValueError("microstage needs a macro-micro scenario (endpoint.sensor and endpoint.loop enabled; e.g. "
                          "models/scenarios/parallel_macro_micro.yaml)")
-    duration = base.motion.duration
+    duration = base.duration
     if not (math.isfinite(duration) and duration > SETTLE_TIME):
         raise ValueError(f"--duration must be longer than the {SETTLE_TIME:g} s the targets start at, got {duration:g}")
     centering = args.centering_bandwidth
@@ -876,8 +885,10 @@ def _cmd_microstage(args) -> int:
     m = base.motion
     short = " (a SHORT run: the paper's motion lasts 2 s)" if duration < DEFAULT_DURATION else ""
     plants = "/".join(dict.fromkeys(c.scenario.plant.kind for c in cases))
+    motion = (f"motion A = {m.amplitude:g} m, f = {m.frequency:g} Hz along {tuple(m.path_direction)}"
+              if hasattr(m, "amplitude") else f"motion {base.trajectory.describe()}")
     print(f"microstage: {len(cases)} cases of {base.mechanism} on the {plants} plant, {duration:g} s{short}, "
-          f"motion A = {m.amplitude:g} m, f = {m.frequency:g} Hz along {tuple(m.path_direction)}", flush=True)
+          f"{motion}", flush=True)
     from mami_drake.warmup import warm_up
 
     _writable_place(args.out, what="--out", directory=True)

@@ -85,11 +85,12 @@ DESIRED_MOTIONS = ("internal", "input")
 def initial_closure(scenario, model) -> ClosureSolution:
     """The assembled configuration at t = 0: the end effector at home plus the initial
     offset, small joints at nominal, at rest (the mechanism's inverse kinematics)."""
-    u0 = model.home_pose + np.asarray(scenario.motion.initial_offset, dtype=float)
+    offset = scenario.initial_offset  # the paper's motion.initial_offset; a plan's start plus its own
+    u0 = model.home_pose + np.asarray(offset, dtype=float)
     try:
         return model.inverse(u0)
     except ClosureError as exc:
-        where = f"the initial offset {tuple(scenario.motion.initial_offset)} is outside the workspace: "
+        where = f"the initial offset {tuple(offset)} is outside the workspace: "
         raise exc.prefixed(where) from exc
 
 
@@ -253,18 +254,18 @@ class MamiControllerDiagram(Diagram):
 
         # The desired motion: the scenario's planned motion inside, or an input.
         if s.control.desired_motion == "internal":
-            from mami_drake.trajectories import PaperTrajectorySource
+            from mami_drake.motions import add_motion_source
 
             shifts = {"desired": 0.0, "desired_control": desired_shift}
             if s.compensates_hold:
                 shifts["desired_ahead"] = desired_shift + 0.5 * s.control.period
-            traj = PaperTrajectorySource(builder, s.trajectory, controller_model.home_pose, shifts)
+            traj = add_motion_source(builder, s.trajectory, controller_model.home_pose, shifts)
 
             def connect_desired(port, control=False):
-                builder.Connect(traj.outputs["desired_control" if control else "desired"], port)
+                builder.Connect(traj["desired_control" if control else "desired"], port)
 
             def connect_ahead(port):
-                builder.Connect(traj.outputs["desired_ahead"], port)
+                builder.Connect(traj["desired_ahead"], port)
         else:
             if desired_shift:
                 raise ValueError("a desired-motion input takes no time shift (the caller gives the motion it wants)")
@@ -290,7 +291,7 @@ class MamiControllerDiagram(Diagram):
             outputs.update(self._add_stage(builder, stage, s, law, controller_model, limits, export_in,
                                            connect_desired))
         if traj is not None:
-            outputs["desired"] = traj.outputs["desired"]
+            outputs["desired"] = traj["desired"]
         outputs["diagnostics"] = law.diagnostics_output
         exported_out = {name: builder.ExportOutput(port, name) for name, port in outputs.items()}
         builder.BuildInto(self)

@@ -203,7 +203,7 @@ def simulate(scenario: Scenario, *, meshcat=None, keep_diagram: bool = False, en
         if s.payload.step_time is not None:
             simulator.AdvanceTo(s.payload.step_time)
             set_payload_mass(built, context, built.plant_model.payload_mass * (1.0 + s.payload.step))
-        simulator.AdvanceTo(s.motion.duration)
+        simulator.AdvanceTo(s.duration)
     except RuntimeError as exc:
         if "smaller than minimum allowed" not in str(exc):
             raise

@@ -45,7 +45,19 @@ from mami_drake.control.endpoint_config import EndpointConfig
 from mami_drake.control.laws import LAWS, ControllerSettings, Robust, law_settings_class
 from mami_drake.control.sensors import Sensors
 from mami_drake.mechanisms import PLANAR_TASK_DIM, load_mechanism
-from mami_drake.trajectories import TrajectoryParameters
+from mami_drake.motions import (
+    MOTION_KINDS,
+    Circle,
+    Contour,
+    Line,
+    MotionError,
+    PointToPoint,
+    Raster,
+    Rectangle,
+    Waypoints,
+    make_motion,
+)
+from mami_drake.trajectories import TrajectoryParameters  # noqa: F401 (the paper plan's type, re-exported)
 
 __all__ = [
     "Scenario",
@@ -147,6 +159,11 @@ class MotionConfig:
     """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
 
 
+MotionSettings = typing.Union[MotionConfig, Waypoints, PointToPoint, Line, Circle, Rectangle, Raster, Contour]  # noqa: UP007
+"""The tagged union of the planned-motion kinds (YAML ``motion: !Circle {...}``; untagged: the
+paper's MotionConfig, the union's first member; :mod:`mami_drake.motions`, docs/motions.md)."""
+
+
 @dataclass
 class PayloadConfig:
     """The payload: the controller's nominal mass, the plant's error about it, a step mid-run."""
@@ -242,8 +259,9 @@ class Scenario:
     """A built-in mechanism ("parallel", "parallel-drake", "serial", "industrial") or a description path."""
     plant: PlantConfig = field(default_factory=PlantConfig)
     """The simulated plant (SAP or exact), its step and its actuation."""
-    motion: MotionConfig = field(default_factory=MotionConfig)
-    """The desired motion (Eqs. 117-119), its duration and the start."""
+    motion: MotionSettings = field(default_factory=MotionConfig)
+    """The desired motion, its duration and the start: the paper's (Eqs. 117-119, untagged) or
+    one of the kinds of :mod:`mami_drake.motions` (``!Circle``, ``!Line``, ...)."""
     payload: PayloadConfig = field(default_factory=PayloadConfig)
     """The payload error and an optional payload step."""
     limits: LimitsConfig = field(default_factory=LimitsConfig)
@@ -268,6 +286,8 @@ class Scenario:
             value = getattr(self, f.name)
             if isinstance(value, Mapping) and dataclasses.is_dataclass(hints[f.name]):
                 setattr(self, f.name, _group_from_mapping(hints[f.name], value, f.name))
+            elif isinstance(value, Mapping) and f.name == "motion":  # untagged: the paper's motion
+                setattr(self, f.name, _group_from_mapping(MotionConfig, value, f.name))
         if isinstance(self.control, ControlConfig) and isinstance(self.control.law, str):
             self.control.law = law_settings_class(self.control.law)()
         self.validate()
@@ -287,19 +307,23 @@ class Scenario:
                 raise ValueError(f"{name} must be {cls.__name__} (or a mapping of its fields), got {value!r}")
         if not isinstance(self.simulator, SimulatorConfig):
             raise ValueError(f"simulator must be Drake's SimulatorConfig, got {self.simulator!r}")
+        if not isinstance(self.motion, (MotionConfig, *MOTION_KINDS)):
+            kinds = ", ".join(c.__name__ for c in (MotionConfig, *MOTION_KINDS))
+            raise ValueError(f"motion must be one of {kinds} (or a mapping of MotionConfig's fields), got "
+                             f"{self.motion!r}")
         _check_mechanism(self.mechanism)
         _check_motion(self.motion)
         _check_plant(self.plant)
         _check_control(self.control)
-        _check_payload(self.payload, self.motion.duration)
+        _check_payload(self.payload, self.duration)
         _check_limits(self.limits)
         _revalidate(self.sensors)
         self.endpoint.check(control_period=self.control.period)
         _check_simulator(self.simulator)
         p, c = self.plant, self.control
         for name, value in (("plant.time_step", p.time_step), ("control.period", c.period)):
-            if value > self.motion.duration:
-                raise ValueError(f"{name} {value} is longer than the duration {self.motion.duration}")
+            if value > self.duration:
+                raise ValueError(f"{name} {value} is longer than the duration {self.duration}")
         if p.kind == "sap":
             ratio = c.period / p.time_step
             if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
@@ -307,7 +331,7 @@ class Scenario:
                     f"control.period {c.period} must be a whole number of SAP plant steps "
                     f"(plant.time_step {p.time_step})"
                 )
-        f = self.motion.frequency
+        f = self.motion.frequency if isinstance(self.motion, MotionConfig) else 0.0
         if f > 0.5 / c.period:
             raise ValueError(
                 f"motion.frequency {f:g} Hz is above half the control rate (1 / (2 control.period) = "
@@ -367,9 +391,9 @@ class Scenario:
             raise ValueError(
                 f"sensors.noise {s.noise:g} rad is not below pi (an encoder that noisy measures nothing)"
             )
-        if s.filter_time > self.motion.duration:
+        if s.filter_time > self.duration:
             raise ValueError(
-                f"sensors.filter_time {s.filter_time:g} s is longer than the duration {self.motion.duration:g} s "
+                f"sensors.filter_time {s.filter_time:g} s is longer than the duration {self.duration:g} s "
                 "(the filtered velocity would never settle)"
             )
         w = s.observer.bandwidth
@@ -433,6 +457,8 @@ class Scenario:
                 value = dataclasses.asdict(value)
             d[f.name] = value
         d["control"]["law"] = {"law": self.control.law.name, **dataclasses.asdict(self.control.law)}
+        if not isinstance(self.motion, MotionConfig):
+            d["motion"] = {"kind": type(self.motion).__name__, **d["motion"]}
         return d
 
     def __eq__(self, other):
@@ -509,9 +535,27 @@ class Scenario:
         return self.control.law.feedback_gains(PLANAR_TASK_DIM)
 
     @property
-    def trajectory(self) -> TrajectoryParameters:
-        m = self.motion
-        return TrajectoryParameters(m.amplitude, m.frequency, m.duration, tuple(m.path_direction))
+    def trajectory(self):
+        """The planned motion (:func:`mami_drake.motions.make_motion`, the one factory every
+        source, check and figure reads it from): :class:`TrajectoryParameters` for the paper's
+        motion, a :class:`~mami_drake.motions.PlannedPath` for the other kinds."""
+        return make_motion(self.motion)
+
+    @property
+    def duration(self) -> float:
+        """The run's simulated time [s]: ``motion.duration``, or (a planned kind's None) the plan's
+        own length, its last dwell included."""
+        d = self.motion.duration
+        return float(self.trajectory.duration) if d is None else d
+
+    @property
+    def initial_offset(self) -> list[float]:
+        """The plate's pose at t = 0 off home (dx [m], dy [m], dtheta [rad]): the paper's
+        ``motion.initial_offset`` as it is; for a planned kind the plan's start plus its
+        ``initial_offset`` (which is the plate's offset from the plan's start)."""
+        if isinstance(self.motion, MotionConfig):
+            return self.motion.initial_offset
+        return [float(a) + float(b) for a, b in zip(self.trajectory.start, self.motion.initial_offset, strict=True)]
 
     def models(self):
         """(controller's model, plant's model): the nominal and the true payload.
@@ -613,7 +657,25 @@ def _check_plant(p: PlantConfig) -> None:
         raise ValueError(f"plant.actuation must be a file path, 'ideal' or null, got {p.actuation!r}")
 
 
-def _check_motion(m: MotionConfig) -> None:
+def _check_motion(m) -> None:
+    if not isinstance(m, MotionConfig):
+        if m.duration is not None:
+            _positive("motion.duration", m.duration)
+        v = m.initial_offset
+        ok = isinstance(v, (list, tuple)) and len(v) == PLANAR_TASK_DIM and all(_number(x) for x in v)
+        if not ok or not np.all(np.isfinite(np.asarray(v, dtype=float))):
+            raise ValueError(f"motion.initial_offset must be 3 finite numbers (dx, dy, dtheta), got {v!r}")
+        try:
+            plan = make_motion(m)
+        except MotionError as exc:
+            raise ValueError(f"{_first_line(exc)} (!{type(m).__name__})") from None
+        duration = plan.duration if m.duration is None else m.duration
+        if duration > MAX_DURATION:
+            raise ValueError(
+                f"motion.duration {duration:g} s is longer than the limit of {MAX_DURATION:g} s (a run keeps "
+                "every sample of its log in memory; split a longer study into runs)"
+            )
+        return
     _positive("motion.duration", m.duration)
     if m.duration > MAX_DURATION:
         raise ValueError(
@@ -775,7 +837,7 @@ def load_scenario(path: str | Path, *, defaults: Scenario | None = None) -> Scen
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"cannot read scenario file {path}: {exc}") from None
-    scenario = scenario_from_text(text, where=str(path), defaults=defaults)
+    scenario = scenario_from_text(text, where=str(path), defaults=defaults, folder=path.parent)
     return _resolve_paths(scenario, path.parent)
 
 
@@ -794,11 +856,14 @@ def _resolve_paths(scenario: Scenario, folder: Path) -> Scenario:
     if mechanism.lower().endswith((".yaml", ".yml")):
         scenario.mechanism = resolved(mechanism)
     scenario.plant.actuation = resolved(scenario.plant.actuation)
+    if isinstance(scenario.motion, Contour):
+        scenario.motion.file = resolved(scenario.motion.file)
     scenario.endpoint.compensation.actuation = resolved(scenario.endpoint.compensation.actuation)
     return scenario.validate()
 
 
-def scenario_from_text(text: str, *, where: str = "<scenario>", defaults: Scenario | None = None) -> Scenario:
+def scenario_from_text(text: str, *, where: str = "<scenario>", defaults: Scenario | None = None,
+                       folder: Path | None = None) -> Scenario:
     """The Scenario in YAML text (see :func:`load_scenario`): the fields the text sets, on top
     of ``defaults`` (default: ``Scenario()``), merged by ``yaml_load_typed(defaults=...)``: a
     group (``simulator: {accuracy: 1e-9}``) sets only the fields it names, a law of the same
@@ -815,6 +880,12 @@ def scenario_from_text(text: str, *, where: str = "<scenario>", defaults: Scenar
         scenario = yaml_load_typed(schema=Scenario, data=text, defaults=defaults)
     except Exception as exc:  # Drake's RuntimeError or a conversion's ValueError: name the field
         raise ScenarioError(f"{where}: {_loader_message(data, exc)}") from None
+    if folder is not None and isinstance(scenario.motion, Contour):
+        # A contour file named relative to the scenario file (read when the plan is validated).
+        f = scenario.motion.file
+        if isinstance(f, str) and f and not Path(f).is_absolute() and not Path(f).is_file():
+            if (Path(folder) / f).is_file():
+                scenario.motion.file = str((Path(folder) / f).resolve())
     try:
         return scenario.validate()
     except (ValueError, TypeError, OverflowError) as exc:
@@ -928,6 +999,8 @@ def _shape_problem(data, cls, path: tuple) -> str | None:
         sub_name = ".".join(sub)
         if cls is ControlConfig and key == "law":
             problem = _law_problem(value, sub)
+        elif cls is Scenario and key == "motion":
+            problem = _motion_problem(value, sub)
         elif tp is SimulatorConfig:
             problem = _simulator_problem(value, sub)
         elif dataclasses.is_dataclass(tp):
@@ -969,6 +1042,28 @@ def _law_problem(value, path: tuple) -> str | None:
     law = by_tag[tag]
     mapping = {k: v for k, v in value.items() if k != "_tag"}
     problem = _shape_problem(mapping, law, path)
+    return None if problem is None else f"{problem} ({tag})"
+
+
+def _motion_tags() -> str:
+    return ", ".join(f"!{cls.__name__}" for cls in MOTION_KINDS)
+
+
+def _motion_problem(value, path: tuple) -> str | None:
+    """The shape of ``motion``: an untagged mapping (the paper's MotionConfig) or a mapping tagged
+    with a kind of :mod:`mami_drake.motions`."""
+    name = ".".join(path)
+    if not isinstance(value, dict):
+        return (f"field '{name}' must be a mapping of MotionConfig's fields or a tagged motion "
+                f"({_motion_tags()}), got {_shown(value)}")
+    by_tag = {f"!{cls.__name__}": cls for cls in MOTION_KINDS}
+    tag = value.get("_tag")
+    if tag is None:
+        return _shape_problem(value, MotionConfig, path)
+    if tag not in by_tag:
+        return f"field '{name}' has an unknown tag {tag}; choose from {_motion_tags()} (untagged: the paper's motion)"
+    mapping = {k: v for k, v in value.items() if k != "_tag"}
+    problem = _shape_problem(mapping, by_tag[tag], path)
     return None if problem is None else f"{problem} ({tag})"
 
 

@@ -16,7 +16,7 @@ from pydrake.systems.analysis import SimulatorConfig
 
 from mami_drake.cli import main
 from mami_drake.control.laws import LAWS
-from mami_drake.scenario import ControlConfig
+from mami_drake.scenario import ControlConfig, MotionConfig
 from mami_drake.simulation import Scenario
 
 VALUES = [".nan", "-1", "0", "1.0e+300", "abc", ".inf"]
@@ -37,6 +37,8 @@ def _leaves(cls=Scenario, path=(), tag=None):
         if cls is ControlConfig and f.name == "law":
             for law in LAWS.values():
                 yield from _leaves(law, (*path, "law"), f"!{law.__name__}")
+        elif cls is Scenario and f.name == "motion":  # the union's untagged member (tests/test_motions.py: the rest)
+            yield from _leaves(MotionConfig, (*path, f.name), tag)
         elif dataclasses.is_dataclass(tp) or tp is SimulatorConfig:
             yield from _leaves(tp, (*path, f.name), tag)
         else:

@@ -94,9 +94,10 @@ def _describe(s: Scenario, payload_errors=None) -> str:
     """One line naming the scenario's settings; ``payload_errors``: the several a table holds."""
     payload = (f"payload error {s.payload.error:+.0%}" if payload_errors is None
                else "payload errors " + ", ".join(f"{pe:+.0%}" for pe in payload_errors))
+    motion = (f"f = {s.motion.frequency:g} Hz, A = {s.motion.amplitude:g} m" if hasattr(s.motion, "frequency")
+              else s.trajectory.describe())
     return (
-        f"{mechanism_title(s.mechanism)} mechanism, {payload}, f = {s.motion.frequency:g} Hz, "
-        f"A = {s.motion.amplitude:g} m, control period {s.control.period:g} s, "
+        f"{mechanism_title(s.mechanism)} mechanism, {payload}, {motion}, control period {s.control.period:g} s, "
         + (f"SAP plant h = {s.plant.time_step:g} s" if s.plant.kind == "sap" else f"exact plant ({s.control.sampling})")
         + (f", s = {s.control.law.q_scale:g}" if isinstance(s.control.law, Robust) else "")
     )

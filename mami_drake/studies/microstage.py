@@ -62,9 +62,9 @@ class MicrostageCase:
     def __post_init__(self):
         if not isinstance(self.scenario, Scenario):
             raise ValueError(f"scenario must be a Scenario, got {self.scenario!r}")
-        if self.scenario.motion.duration <= SETTLE_TIME:
+        if self.scenario.duration <= SETTLE_TIME:
             raise ValueError(
-                f"the duration {self.scenario.motion.duration:g} s must be longer than the {SETTLE_TIME:g} s the "
+                f"the duration {self.scenario.duration:g} s must be longer than the {SETTLE_TIME:g} s the "
                 "targets start at"
             )
         if not self.scenario.endpoint.sensor.enabled:
@@ -302,9 +302,10 @@ def _run_case_task(task) -> dict:
     """One case on a worker (picklable): runs it, saves its log to DIR/<name>.npz, returns its row."""
     case, out = task
     row = {"label": case.label, "payload_error": case.scenario.payload.error,
-           "duration": case.scenario.motion.duration, "mechanism": case.scenario.mechanism,
+           "duration": case.scenario.duration, "mechanism": case.scenario.mechanism,
            "plant": case.scenario.plant.kind,
-           "motion": {k: getattr(case.scenario.motion, k) for k in ("amplitude", "frequency", "path_direction")}}
+           "motion": ({k: getattr(case.scenario.motion, k) for k in ("amplitude", "frequency", "path_direction")}
+                      if hasattr(case.scenario.motion, "amplitude") else case.scenario.to_dict()["motion"])}
     start = time.perf_counter()
     try:
         r = run_case(case)

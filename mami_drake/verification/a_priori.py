@@ -267,7 +267,7 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
         raise ValueError(f"the true payload {m_true:g} kg is outside the declared set {m_nom:g} kg +- {r:.0%}: "
                          "the certificate's hypothesis fails before the run")
     h = cs.period
-    n = int(round(scenario.motion.duration / h)) + 1
+    n = int(round(scenario.duration / h)) + 1
     t, phi, phid, phidd, *_ = plan_states(nominal, cs, n, h)
     terms = model_terms(nominal, phi, phid)
     lams = tuple(float(v) for v in cs.lambdas)

@@ -792,6 +792,10 @@ def _sampled_theorem1_envelope(settings, law, h, terms, T_s, T_r, m_nom, m_hat, 
 def certificate_record(log: Mapping, scenario, model=None) -> dict:
     """The ``certificate`` entry of a run's metrics.json: :meth:`CertificateCheck.as_dict`, or a
     verdict "not computed (...)" naming a log that lacks what the certificate reads."""
+    if not hasattr(scenario.motion, "amplitude"):  # a planned kind (mami_drake.motions)
+        return {"applicable": False, "holds": None,
+                "verdict": f"not computed (the certificate's plan rates are the paper's motion's; this run's is "
+                           f"!{type(scenario.motion).__name__})"}
     try:
         return check_certificate_log(log, settings_from_scenario(scenario), model).as_dict()
     except ValueError as exc:
