@@ -728,9 +728,11 @@ def build_parser() -> argparse.ArgumentParser:
     from mami_drake.studies.certificate import add_parser as _add_certificate
 
     _add_certificate(sub)  # mami-drake certificate (studies/certificate.py)
+    from mami_drake.studies.iso9283 import add_parser as _add_iso9283
     from mami_drake.studies.macro import add_parser as _add_macro
 
     _add_macro(sub)  # mami-drake macro (studies/macro.py)
+    _add_iso9283(sub)  # mami-drake iso9283 (studies/iso9283.py)
     return parser
 
 

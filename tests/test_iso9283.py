@@ -1,0 +1,100 @@
+"""The ISO 9283 study's geometry and figures of merit (mami_drake/studies/iso9283.py), without
+simulating: the test square and its poses, the cycles' draws, the rests a pose run is measured
+in, and AP/RP/AT/RT against their definitions on synthetic data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mami_drake.mechanisms import load_mechanism
+from mami_drake.motions import PointToPoint, make_motion
+from mami_drake.scenario import load_scenario
+from mami_drake.studies.iso9283 import (
+    IsoSettings,
+    iso_poses,
+    iso_tasks,
+    path_figures,
+    pose_figures,
+    rest_intervals,
+    test_square,
+)
+from mami_drake.trajectories import check_workspace
+
+test_square.__test__ = False  # a function of the module, not a test
+
+
+@pytest.mark.parametrize("mechanism", ["parallel", "industrial"])
+def test_the_test_square_is_reachable_and_no_larger_than_stated(mechanism):
+    model = load_mechanism(mechanism)
+    settings = IsoSettings()
+    center, side = test_square(model, settings)
+    assert 0.0 < side <= settings.max_side
+    # Its corners (the margin's worth inside what was found) are reachable: a plan through them passes.
+    h = 0.5 * side
+    corners = [[x, y, 0.0] for x, y in ((-h, -h), (h, -h), (h, h), (-h, h), (-h, -h))]
+    check_workspace(model, make_motion(PointToPoint(poses=corners, dwell=0.0)))
+
+
+def test_the_five_poses_are_the_centre_and_the_diagonals_at_ten_percent():
+    poses = iso_poses([0.01, -0.02], 0.2)
+    np.testing.assert_array_equal(poses[0], [0.01, -0.02])
+    corner = np.array([0.01 - 0.1, -0.02 - 0.1])
+    diagonal = np.hypot(0.2, 0.2)
+    # P2 is 10 % of the diagonal in from its corner, on the diagonal.
+    assert np.hypot(*(poses[1] - corner)) == pytest.approx(0.1 * diagonal, rel=1e-12)
+    assert len({tuple(np.round(p, 12)) for p in poses}) == 5
+
+
+def test_a_pose_run_rests_at_each_pose_once():
+    cfg = PointToPoint(poses=[[0, 0, 0], [0.01, 0, 0], [0.01, 0.01, 0], [0, 0, 0]], dwell=0.1)
+    rests = rest_intervals(make_motion(cfg))
+    assert len(rests) == 4
+    assert all(t1 - t0 == pytest.approx(0.1, abs=1e-12) for t0, t1 in rests)
+
+
+def test_the_cycles_differ_in_seed_payload_and_friction_within_the_stated_sets():
+    base = load_scenario("models/scenarios/parallel_macro_micro.yaml")
+    settings = IsoSettings(cycles=6, path_cycles=1, path_speeds=(1.0,))
+    tasks = [t for t in iso_tasks("b", base, settings) if t[1] == "pose"]
+    r = base.control.law.relative_mass_uncertainty
+    seeds = [t[3].seed for t in tasks]
+    payloads = [t[3].payload.error for t in tasks]
+    frictions = [t[3].plant.deviation.friction for t in tasks]
+    assert len(set(seeds)) == 6 and len(set(payloads)) == 6 and len(set(frictions)) == 6
+    assert all(abs(p) <= r for p in payloads)
+    assert all(abs(f - 1.0) <= settings.friction_tolerance for f in frictions)
+    assert all(t[3].payload_within_declared_set for t in tasks)
+    # Same settings, same tasks (reproducible draws).
+    again = [t for t in iso_tasks("b", base, settings) if t[1] == "pose"]
+    assert [t[3] for t in again] == [t[3] for t in tasks]
+
+
+def test_ap_and_rp_follow_their_definitions():
+    rng = np.random.default_rng(5)
+    poses = iso_poses([0.0, 0.0], 0.1)
+    commanded = poses[[1, 2, 3, 4, 0]]
+    bias = rng.normal(scale=2e-6, size=(5, 2))
+    cycles = [{"attained": (commanded + bias + rng.normal(scale=1e-7, size=(5, 2))).tolist(),
+               "stabilization": [0.01] * 5, "overshoot": [0.0] * 5} for _ in range(30)]
+    fig = pose_figures(cycles, poses)
+    att = np.array([c["attained"] for c in cycles])
+    for j in range(5):  # ISO 9283 7.2.1 and 7.2.2, written out
+        bary = att[:, j].mean(axis=0)
+        assert fig["AP"][j] == pytest.approx(np.hypot(*(bary - commanded[j])), rel=1e-12)
+        lj = np.hypot(*(att[:, j] - bary).T)
+        assert fig["RP"][j] == pytest.approx(lj.mean() + 3 * lj.std(ddof=1), rel=1e-12)
+    # The bias is AP, the scatter RP: AP ~ |bias| (2.8 um expected), RP ~ 0.1 um x (1.25 + 3 x 0.65).
+    assert fig["AP_max"] > 5 * fig["RP_max"]
+
+
+def test_at_is_the_mean_contour_error_and_rt_its_spread():
+    rng = np.random.default_rng(2)
+    t = np.linspace(0.0, 1.0, 500)
+    mean = 3e-6 * np.sin(2 * np.pi * t)
+    runs = [{"deviation": (mean + rng.normal(scale=1e-7, size=t.size)).tolist(), "peak": 0.0} for _ in range(10)]
+    fig = path_figures(runs)
+    # AT: 3 um plus the 10-cycle mean's noise (1e-7 / sqrt(10) x ~3.5 sigma at the worst of 500 samples).
+    assert fig["AT"] == pytest.approx(3e-6, abs=2e-7)
+    assert 1e-7 < fig["RT"] < 1e-6  # mean |dev| + 3 sigma of a 0.1 um scatter: ~0.3-0.5 um
+    assert path_figures(runs[:1])["RT"] is None
