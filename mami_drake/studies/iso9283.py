@@ -42,6 +42,8 @@ __all__ = ["IsoSettings", "add_parser", "iso_poses", "iso_tasks", "run_iso", "te
 JOURNAL = "iso9283.journal"
 CLOSE_UP = 2e-3
 """[m] The corner close-up's reach around the corner."""
+UNSETTLED_MARGIN = 1e-3
+"""[s] A stabilization time this close to the dwell's end is "not inside the band by the end"."""
 TRACE_POINTS = 1500
 """Samples a run's thinned traces keep (figures only; the figures of merit use every sample)."""
 
@@ -281,9 +283,11 @@ def _run_task(task) -> dict:
 # ----------------------------------------------------------------------------- the figures of merit
 
 
-def pose_figures(results: list[dict], poses) -> dict:
+def pose_figures(results: list[dict], poses, dwell: float | None = None) -> dict:
     """AP, RP per pose and their maxima [m] (ISO 9283 7.2.1, 7.2.2, in the plane), the
-    stabilization time and overshoot (their maxima over the cycles)."""
+    stabilization time and overshoot (their maxima over the cycles). A stabilization whose last
+    sample outside the band is within :data:`UNSETTLED_MARGIN` of the dwell's end never settled:
+    ``unsettled`` counts those (pose, cycle) pairs."""
     ok = [r for r in results if not r.get("refused")]
     if not ok:
         return {"refused": [r["refused"] for r in results]}
@@ -295,9 +299,11 @@ def pose_figures(results: list[dict], poses) -> dict:
     rp = lij.mean(axis=0) + 3.0 * (lij.std(axis=0, ddof=1) if len(ok) > 1 else 0.0)
     stab = np.array([r["stabilization"] for r in ok])
     over = np.array([r["overshoot"] for r in ok])
+    unsettled = int(np.count_nonzero(stab >= dwell - UNSETTLED_MARGIN)) if dwell is not None else 0
     return {"cycles": len(ok), "AP": ap.tolist(), "RP": rp.tolist(), "AP_max": float(ap.max()),
             "RP_max": float(rp.max()), "stabilization_max": float(stab.max()),
             "stabilization_mean": float(stab.mean()), "overshoot_max": float(over.max()),
+            "unsettled": unsettled, "settle_count": int(stab.size),
             "refused": [r["refused"] for r in results if r.get("refused")]}
 
 
@@ -342,7 +348,7 @@ def run_iso(out_dir, scenarios: dict, settings: IsoSettings = IsoSettings(), *, 
         mine = [(task, res) for task, res in zip(tasks, results, strict=True) if task[0] == label]
         geo = next(task[4] for task, _ in mine if task[1] == "pose")
         row = {"square": {"side": geo["side"], "poses": geo["poses"]}}
-        row["pose"] = pose_figures([res for task, res in mine if task[1] == "pose"], geo["poses"])
+        row["pose"] = pose_figures([res for task, res in mine if task[1] == "pose"], geo["poses"], settings.dwell)
         for test in dict.fromkeys(task[1] for task, _ in mine if task[1] not in ("pose", "corner")):
             row[test] = path_figures([res for task, res in mine if task[1] == test])
         corner = [res for task, res in mine if task[1] == "corner"][0]
@@ -385,9 +391,15 @@ def format_report(summary: dict) -> str:
     rows.append(("AP (max over P1..P5) [um]", [_um(get(k, "pose", "AP_max")) for k in labels], "-"))
     rows.append(("RP (max over P1..P5) [um]", [_um(get(k, "pose", "RP_max")) for k in labels], "< 37"))
     band = f"{1e6 * st['band']:g}"
-    rows.append((f"stabilization time to +-{band} um (max) [ms]",
-                 [("-" if get(k, "pose", "stabilization_max") is None else
-                   f"{1e3 * get(k, 'pose', 'stabilization_max'):.4g}") for k in labels], "-"))
+    def stab(k):
+        v, n, m = get(k, "pose", "stabilization_max"), get(k, "pose", "unsettled"), get(k, "pose", "settle_count")
+        if v is None:
+            return "-"
+        if n:
+            return f"> {1e3 * st['dwell']:g} (outside at the dwell's end in {n} of {m})"
+        return f"{1e3 * v:.4g}"
+
+    rows.append((f"stabilization time to +-{band} um (max) [ms]", [stab(k) for k in labels], "-"))
     rows.append(("position overshoot (max) [um]", [_um(get(k, "pose", "overshoot_max")) for k in labels], "-"))
     tests = [t for t in summary["scenarios"][labels[0]] if "@" in t]
     for t in tests:
@@ -417,11 +429,50 @@ def format_report(summary: dict) -> str:
     ]
     for name, values, anchor in rows:
         lines.append(f"| {name} | " + " | ".join(values) + f" | {anchor} |")
+    lines += _comparison(summary)
     refused = {k: summary["scenarios"][k]["pose"].get("refused") for k in labels}
     for k, v in refused.items():
         if v:
             lines.append(f"\n{k}: {len(v)} pose cycle(s) refused: {v[0]}")
     return "\n".join(lines) + "\n"
+
+
+GOALS = {"RP": 0.5e-6, "AP": 1e-6, "stabilization": 20e-3, "AT": 2e-6}
+"""The pair's (b) goals: RP <= 0.5 um, AP <= 1 um, stabilization to +-1 um <= 20 ms, AT on the
+100 mm circle at 100 mm/s <= 2 um; and (b) at least RATIO_GOAL times better than (a) on each."""
+RATIO_GOAL = 100.0
+
+
+def _comparison(summary: dict) -> list[str]:
+    """The "why a micro stage" table for each (NAME_macro_alone, NAME_macro_micro) pair of columns."""
+    labels = list(summary["scenarios"])
+    st = summary["settings"]
+    out = []
+    for a in labels:
+        if not a.endswith("_macro_alone") or a.replace("_macro_alone", "_macro_micro") not in labels:
+            continue
+        b = a.replace("_macro_alone", "_macro_micro")
+        sa, sb = summary["scenarios"][a], summary["scenarios"][b]
+        circle = "circle_large@1"
+        items = [
+            ("RP [um]", sa["pose"].get("RP_max"), sb["pose"].get("RP_max"), GOALS["RP"], 1e6),
+            ("AP [um]", sa["pose"].get("AP_max"), sb["pose"].get("AP_max"), GOALS["AP"], 1e6),
+            (f"stabilization to +-{1e6 * st['band']:g} um [ms]",
+             None if sa["pose"].get("unsettled") else sa["pose"].get("stabilization_max"),
+             None if sb["pose"].get("unsettled") else sb["pose"].get("stabilization_max"), GOALS["stabilization"], 1e3),
+            (f"AT, {1e3 * st['large_circle_diameter']:g} mm circle at {1e3 * st['rated_speed']:g} mm/s [um]",
+             sa.get(circle, {}).get("AT"), sb.get(circle, {}).get("AT"), GOALS["AT"], 1e6),
+        ]
+        out += ["", f"## Why a micro stage: {a} (a) against {b} (b)", "",
+                "| criterion | (a) | (b) | (a) / (b) | goal for (b) | met |", "|---|---|---|---|---|---|"]
+        for name, va, vb, goal, scale in items:
+            fa = "never (outside the band at a dwell's end)" if va is None else f"{scale * va:.3g}"
+            fb = "never (outside the band at a dwell's end)" if vb is None else f"{scale * vb:.3g}"
+            ratio = "-" if va is None or vb is None or vb == 0 else f"{va / vb:.3g}"
+            met = (vb is not None and vb <= goal) and (va is None or (vb > 0 and va / vb >= RATIO_GOAL))
+            out.append(f"| {name} | {fa} | {fb} | {ratio} | <= {scale * goal:g}, and 100x (a) | "
+                       f"{'yes' if met else 'no'} |")
+    return out
 
 
 def _figures(out: Path, tasks, results, summary) -> None:
