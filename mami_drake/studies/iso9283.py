@@ -42,6 +42,8 @@ __all__ = ["IsoSettings", "add_parser", "iso_poses", "iso_tasks", "run_iso", "te
 JOURNAL = "iso9283.journal"
 CLOSE_UP = 2e-3
 """[m] The corner close-up's reach around the corner."""
+FLOOR_WINDOW = 0.1
+"""[s] The end of a dwell over which the error at rest (the floor) is measured."""
 UNSETTLED_MARGIN = 1e-3
 """[s] A stabilization time this close to the dwell's end is "not inside the band by the end"."""
 TRACE_POINTS = 1500
@@ -253,10 +255,11 @@ def _run_task(task) -> dict:
             nxt = nxt / np.linalg.norm(nxt)
             normal = np.array([-nxt[1], nxt[0]])
             k0 = int(np.argmin(d))
-            after = slice(k0, None)
-            along = (xy[after] - c) @ nxt
-            seg = along <= 0.5 * np.linalg.norm(corners[k + 1] - c)
-            co.append(float(np.max(np.abs((xy[after][seg] - c) @ normal))))
+            along = (xy[k0:] - c) @ nxt
+            half = 0.5 * np.linalg.norm(corners[k + 1] - c)
+            beyond = np.flatnonzero(along > half)
+            seg = slice(0, beyond[0] if beyond.size else along.size)  # from the corner to the side's middle
+            co.append(float(np.max(np.abs((xy[k0:][seg] - c) @ normal))))
             if k == 1:
                 near = d < CLOSE_UP
                 step = max(1, int(near.sum() // TRACE_POINTS))
@@ -288,9 +291,11 @@ def pose_figures(results: list[dict], poses, dwell: float | None = None) -> dict
     stabilization time and overshoot (their maxima over the cycles). A stabilization whose last
     sample outside the band is within :data:`UNSETTLED_MARGIN` of the dwell's end never settled:
     ``unsettled`` counts those (pose, cycle) pairs."""
+    missing = sum(1 for r in results if r.get("missing"))
+    results = [r for r in results if not r.get("missing")]
     ok = [r for r in results if not r.get("refused")]
     if not ok:
-        return {"refused": [r["refused"] for r in results]}
+        return {"refused": [r["refused"] for r in results], "missing": missing}
     att = np.array([r["attained"] for r in ok])  # (cycles, 5, 2) in the P2..P5, P1 order
     commanded = np.asarray(poses)[[1, 2, 3, 4, 0]]
     bary = att.mean(axis=0)
@@ -300,19 +305,27 @@ def pose_figures(results: list[dict], poses, dwell: float | None = None) -> dict
     stab = np.array([r["stabilization"] for r in ok])
     over = np.array([r["overshoot"] for r in ok])
     unsettled = int(np.count_nonzero(stab >= dwell - UNSETTLED_MARGIN)) if dwell is not None else 0
+    # The floor at rest: ||e_xy|| over the last FLOOR_WINDOW of cycle 0's first dwell (its trace).
+    floor = {}
+    trace = next((r.get("trace") for r in ok if r.get("trace")), None)
+    if trace is not None:
+        tt, ee = np.asarray(trace["t"]), np.asarray(trace["e"])
+        late = tt >= tt[-1] - FLOOR_WINDOW
+        floor = {"floor_rms": float(np.sqrt(np.mean(ee[late] ** 2))), "floor_peak": float(ee[late].max())}
     return {"cycles": len(ok), "AP": ap.tolist(), "RP": rp.tolist(), "AP_max": float(ap.max()),
             "RP_max": float(rp.max()), "stabilization_max": float(stab.max()),
             "stabilization_mean": float(stab.mean()), "overshoot_max": float(over.max()),
-            "unsettled": unsettled, "settle_count": int(stab.size),
+            "unsettled": unsettled, "settle_count": int(stab.size), "missing": missing, **floor,
             "refused": [r["refused"] for r in results if r.get("refused")]}
 
 
 def path_figures(results: list[dict]) -> dict:
     """AT, RT [m] of one path at one speed: the cycles' mean contour error at each sample, its
     largest magnitude (AT), and the largest mean-plus-3-sigma spread about it (RT)."""
-    ok = [r for r in results if not r.get("refused")]
+    missing = sum(1 for r in results if r.get("missing"))
+    ok = [r for r in results if not r.get("refused") and not r.get("missing")]
     if not ok:
-        return {"refused": [r["refused"] for r in results]}
+        return {"refused": [r["refused"] for r in results if r.get("refused")], "missing": missing}
     n = min(len(r["deviation"]) for r in ok)
     dev = np.array([r["deviation"][:n] for r in ok])
     mean = dev.mean(axis=0)
@@ -321,15 +334,18 @@ def path_figures(results: list[dict]) -> dict:
     if len(ok) > 1:
         spread = np.abs(dev - mean)
         rt = float(np.max(spread.mean(axis=0) + 3.0 * spread.std(axis=0, ddof=1)))
-    return {"cycles": len(ok), "AT": at, "RT": rt, "peak": float(max(r["peak"] for r in ok))}
+    return {"cycles": len(ok), "AT": at, "RT": rt, "peak": float(max(r["peak"] for r in ok)), "missing": missing}
 
 
 # ----------------------------------------------------------------------------- the study
 
 
 def run_iso(out_dir, scenarios: dict, settings: IsoSettings = IsoSettings(), *, processes: int | None = 1,
-            scheduler: str | None = None, resume: bool = False, progress: bool = False) -> dict:
-    """Runs the tests of every scenario (label -> Scenario) and writes the report in ``out_dir``."""
+            scheduler: str | None = None, resume: bool = False, progress: bool = False,
+            report_only: bool = False) -> dict:
+    """Runs the tests of every scenario (label -> Scenario) and writes the report in ``out_dir``.
+    ``report_only``: runs nothing, reports what the journal holds (a run not in it is "missing":
+    the figures count only the cycles that ran, and say how many are missing)."""
     from mami_drake.scenario import dump_scenario
     from mami_drake.studies.runner import Journal, map_journaled
 
@@ -340,9 +356,15 @@ def run_iso(out_dir, scenarios: dict, settings: IsoSettings = IsoSettings(), *, 
         (out / f"scenario_{label}.yaml").write_text(dump_scenario(s))
         tasks += iso_tasks(label, s, settings)
     params = {"settings": asdict(settings), "scenarios": {k: s.to_dict() for k, s in scenarios.items()}}
-    with Journal(out / JOURNAL, "iso9283", params, resume=resume) as book:
-        results = map_journaled(_run_task, tasks, book, processes=processes, scheduler=scheduler,
-                                progress=progress, desc="iso9283")
+    if report_only:
+        if not (out / JOURNAL).is_file():
+            raise ValueError(f"--report-only: no journal {out / JOURNAL} to report from")
+        with Journal(out / JOURNAL, "iso9283", params, resume=True) as book:
+            results = [book.done.get(i, {"missing": True}) for i in range(len(tasks))]
+    else:
+        with Journal(out / JOURNAL, "iso9283", params, resume=resume) as book:
+            results = map_journaled(_run_task, tasks, book, processes=processes, scheduler=scheduler,
+                                    progress=progress, desc="iso9283")
     summary = {"settings": asdict(settings), "scenarios": {}}
     for label in scenarios:
         mine = [(task, res) for task, res in zip(tasks, results, strict=True) if task[0] == label]
@@ -352,7 +374,8 @@ def run_iso(out_dir, scenarios: dict, settings: IsoSettings = IsoSettings(), *, 
         for test in dict.fromkeys(task[1] for task, _ in mine if task[1] not in ("pose", "corner")):
             row[test] = path_figures([res for task, res in mine if task[1] == test])
         corner = [res for task, res in mine if task[1] == "corner"][0]
-        row["corner"] = ({"refused": corner["refused"]} if corner.get("refused") else
+        row["corner"] = ({"refused": corner.get("refused") or "not run"} if corner.get("refused") or
+                         corner.get("missing") else
                          {"round_off_max": float(max(corner["round_off"])),
                           "overshoot_max": float(max(corner["overshoot"]))})
         row["wall_time_s"] = float(sum(res.get("wall_time_s", 0.0) for _, res in mine))
@@ -387,7 +410,11 @@ def format_report(summary: dict) -> str:
             d = d[p]
         return d
 
-    rows.append(("pose cycles", [str(get(k, "pose", "cycles")) for k in labels], "-"))
+    def cycles(k):
+        n, m = get(k, "pose", "cycles"), get(k, "pose", "missing")
+        return f"{n} ({m} not run)" if m else str(n)
+
+    rows.append(("pose cycles", [cycles(k) for k in labels], "-"))
     rows.append(("AP (max over P1..P5) [um]", [_um(get(k, "pose", "AP_max")) for k in labels], "-"))
     rows.append(("RP (max over P1..P5) [um]", [_um(get(k, "pose", "RP_max")) for k in labels], "< 37"))
     band = f"{1e6 * st['band']:g}"
@@ -401,6 +428,8 @@ def format_report(summary: dict) -> str:
 
     rows.append((f"stabilization time to +-{band} um (max) [ms]", [stab(k) for k in labels], "-"))
     rows.append(("position overshoot (max) [um]", [_um(get(k, "pose", "overshoot_max")) for k in labels], "-"))
+    rows.append((f"||e_xy|| at rest, last {1e3 * FLOOR_WINDOW:g} ms of a dwell: RMS / peak [um]",
+                 [f"{_um(get(k, 'pose', 'floor_rms'))} / {_um(get(k, 'pose', 'floor_peak'))}" for k in labels], "-"))
     tests = [t for t in summary["scenarios"][labels[0]] if "@" in t]
     for t in tests:
         name, frac = t.split("@")
@@ -466,13 +495,18 @@ def _comparison(summary: dict) -> list[str]:
         out += ["", f"## Why a micro stage: {a} (a) against {b} (b)", "",
                 "| criterion | (a) | (b) | (a) / (b) | goal for (b) | met |", "|---|---|---|---|---|---|"]
         for name, va, vb, goal, scale in items:
-            fa = "never (outside the band at a dwell's end)" if va is None else f"{scale * va:.3g}"
-            fb = "never (outside the band at a dwell's end)" if vb is None else f"{scale * vb:.3g}"
+            none = "never (outside the band at a dwell's end)" if name.startswith("stab") else "not run"
+            fa = none if va is None else f"{scale * va:.3g}"
+            fb = none if vb is None else f"{scale * vb:.3g}"
             ratio = "-" if va is None or vb is None or vb == 0 else f"{va / vb:.3g}"
             met = (vb is not None and vb <= goal) and (va is None or (vb > 0 and va / vb >= RATIO_GOAL))
             out.append(f"| {name} | {fa} | {fb} | {ratio} | <= {scale * goal:g}, and 100x (a) | "
                        f"{'yes' if met else 'no'} |")
     return out
+
+
+def _ran(res: dict) -> bool:
+    return not res.get("refused") and not res.get("missing")
 
 
 def _figures(out: Path, tasks, results, summary) -> None:
@@ -488,7 +522,7 @@ def _figures(out: Path, tasks, results, summary) -> None:
         fig, axes = plt.subplots(len(paths), 1, figsize=(8, 2.2 * len(paths)), squeeze=False)
         for ax, test in zip(axes[:, 0], paths, strict=True):
             for (lab, tname, cyc, *_), res in zip(tasks, results, strict=True):
-                if tname == test and cyc == 0 and not res.get("refused"):
+                if tname == test and cyc == 0 and _ran(res):
                     t = np.asarray(res["t"])
                     ax.plot(t - t[0], 1e6 * np.asarray(res["deviation"]), lw=0.8, label=lab)
             ax.set_ylabel("contour error [um]")
@@ -504,7 +538,7 @@ def _figures(out: Path, tasks, results, summary) -> None:
     band = summary["settings"]["band"]
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for (lab, tname, cyc, *_), res in zip(tasks, results, strict=True):
-        if tname == "pose" and cyc == 0 and not res.get("refused") and res.get("trace"):
+        if tname == "pose" and cyc == 0 and _ran(res) and res.get("trace"):
             ax.semilogy(1e3 * np.asarray(res["trace"]["t"]), 1e6 * np.maximum(res["trace"]["e"], 1e-12), lw=0.8,
                         label=lab)
     ax.axhline(1e6 * band, color="k", ls="--", lw=0.8, label=f"band +-{1e6 * band:g} um")
@@ -521,7 +555,7 @@ def _figures(out: Path, tasks, results, summary) -> None:
     for i, lab in enumerate(labels):
         poses = np.asarray(summary["scenarios"][lab]["square"]["poses"])[[1, 2, 3, 4, 0]]
         att = np.array([res["attained"] for (la, tname, *_), res in zip(tasks, results, strict=True)
-                        if la == lab and tname == "pose" and not res.get("refused")])
+                        if la == lab and tname == "pose" and _ran(res)])
         for j in range(5):
             ax = axes[i, j]
             if att.size:
@@ -541,7 +575,7 @@ def _figures(out: Path, tasks, results, summary) -> None:
     fig, axes = plt.subplots(1, len(labels), figsize=(4 * len(labels), 4), squeeze=False)
     for ax, lab in zip(axes[0], labels, strict=True):
         for (la, tname, *_), res in zip(tasks, results, strict=True):
-            if la == lab and tname == "corner" and not res.get("refused") and res.get("close_up"):
+            if la == lab and tname == "corner" and _ran(res) and res.get("close_up"):
                 ax.plot(1e6 * np.asarray(res["close_up"]["x"]), 1e6 * np.asarray(res["close_up"]["y"]), lw=0.8,
                         label="attained")
         ax.plot([-2000, 0, 0], [0, 0, 2000], "k--", lw=0.8, label="commanded")
@@ -570,6 +604,8 @@ def add_parser(sub) -> None:
                    help="3 pose cycles, 2 cycles of each path at 100 %% only (a SHORT run; not the standard's)")
     p.add_argument("--cycles", type=int, default=None, help="pose cycles (default 30)")
     p.add_argument("--path-cycles", type=int, default=None, help="cycles of each path (default 10)")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: the report of what DIR/iso9283.journal holds (an interrupted study's)")
     add_engine_options(p, resume=f"DIR/{JOURNAL}")
     p.set_defaults(func=_cmd_iso)
 
@@ -598,7 +634,7 @@ def _cmd_iso(args) -> int:
         scenarios[label] = s
     writable_place(args.out, what="--out", directory=True)
     summary = run_iso(args.out, scenarios, settings, processes=args.processes, scheduler=args.scheduler,
-                      resume=args.resume, progress=True)
+                      resume=args.resume, progress=True, report_only=args.report_only)
     print(format_report(summary), end="")
     print(f"iso9283: wrote {Path(args.out) / 'iso9283.md'}" + (" (SHORT runs)" if args.short else ""))
     return 0
