@@ -42,6 +42,8 @@ __all__ = ["IsoSettings", "add_parser", "iso_poses", "iso_tasks", "run_iso", "te
 JOURNAL = "iso9283.journal"
 CLOSE_UP = 2e-3
 """[m] The corner close-up's reach around the corner."""
+CLOSE_UP_MIN = 5.0
+"""[um] The smallest half-width of the close-up's window (4 x the larger of CR and CO otherwise)."""
 FLOOR_WINDOW = 0.1
 """[s] The end of a dwell over which the error at rest (the floor) is measured."""
 UNSETTLED_MARGIN = 1e-3
@@ -578,7 +580,12 @@ def _figures(out: Path, tasks, results, summary) -> None:
             if la == lab and tname == "corner" and _ran(res) and res.get("close_up"):
                 ax.plot(1e6 * np.asarray(res["close_up"]["x"]), 1e6 * np.asarray(res["close_up"]["y"]), lw=0.8,
                         label="attained")
-        ax.plot([-2000, 0, 0], [0, 0, 2000], "k--", lw=0.8, label="commanded")
+        ax.plot([-1e6 * CLOSE_UP, 0, 0], [0, 0, 1e6 * CLOSE_UP], "k--", lw=0.8, label="commanded")
+        corner = summary["scenarios"][lab].get("corner", {})
+        reach = max(corner.get("round_off_max", 0.0), corner.get("overshoot_max", 0.0))
+        half = min(1e6 * CLOSE_UP, max(CLOSE_UP_MIN, 4.0 * 1e6 * reach))  # [um] the window scales with the error
+        ax.set_xlim(-half, half)
+        ax.set_ylim(-half, half)
         ax.set_title(f"{lab}: corner close-up", fontsize=9)
         ax.set_xlabel("x - corner [um]")
         ax.set_ylabel("y - corner [um]")
@@ -604,6 +611,8 @@ def add_parser(sub) -> None:
                    help="3 pose cycles, 2 cycles of each path at 100 %% only (a SHORT run; not the standard's)")
     p.add_argument("--cycles", type=int, default=None, help="pose cycles (default 30)")
     p.add_argument("--path-cycles", type=int, default=None, help="cycles of each path (default 10)")
+    p.add_argument("--pose-speed", type=float, default=None,
+                   help="[m/s] of the pose moves (default 0.5)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: the report of what DIR/iso9283.journal holds (an interrupted study's)")
     add_engine_options(p, resume=f"DIR/{JOURNAL}")
@@ -623,6 +632,10 @@ def _cmd_iso(args) -> int:
             if v < 1:
                 raise CliError(f"--{name.replace('_', '-')} must be at least 1, got {v}")
             settings = dataclasses.replace(settings, **{name: v})
+    if args.pose_speed is not None:
+        if not (args.pose_speed > 0 and args.pose_speed < float("inf")):
+            raise CliError(f"--pose-speed must be a positive number of m/s, got {args.pose_speed}")
+        settings = dataclasses.replace(settings, pose_speed=args.pose_speed)
     scenarios = {}
     for path in args.scenario:
         s = load_scenario(path)
