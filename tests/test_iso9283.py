@@ -98,3 +98,47 @@ def test_at_is_the_mean_contour_error_and_rt_its_spread():
     assert fig["AT"] == pytest.approx(3e-6, abs=2e-7)
     assert 1e-7 < fig["RT"] < 1e-6  # mean |dev| + 3 sigma of a 0.1 um scatter: ~0.3-0.5 um
     assert path_figures(runs[:1])["RT"] is None
+
+
+def _summary(a_rp, b_rp, b_unsettled=0):
+    settings = IsoSettings()
+    from dataclasses import asdict
+
+    def row(rp, unsettled):
+        return {"square": {"side": 0.2, "poses": iso_poses([0, 0], 0.2).tolist()},
+                "pose": {"cycles": 3, "AP_max": rp / 2, "RP_max": rp, "stabilization_max": 0.01,
+                         "unsettled": unsettled, "settle_count": 15, "missing": 0},
+                "circle_large@1": {"AT": rp, "RT": rp}, "corner": {"round_off_max": rp, "overshoot_max": rp}}
+
+    return {"settings": asdict(settings), "scenarios": {"p_macro_alone": row(a_rp, 15),
+                                                        "p_macro_micro": row(b_rp, b_unsettled)}}
+
+
+def test_the_comparison_says_met_only_for_the_goal_and_the_hundredfold():
+    from mami_drake.studies.iso9283 import format_report
+
+    text = format_report(_summary(a_rp=100e-6, b_rp=0.4e-6))
+    rp = next(line for line in text.splitlines() if line.startswith("| RP [um]"))
+    assert rp.endswith("| yes |") and "| 250 |" in rp  # 100 / 0.4
+    # A (b) under the goal but less than 100x better than (a) misses.
+    rp = next(line for line in format_report(_summary(a_rp=20e-6, b_rp=0.4e-6)).splitlines()
+              if line.startswith("| RP [um]"))
+    assert rp.endswith("| no |")
+    # A stabilization that never settles is said so, and misses.
+    text = format_report(_summary(a_rp=100e-6, b_rp=0.4e-6, b_unsettled=2))
+    st = next(line for line in text.splitlines() if line.startswith("| stabilization to"))
+    assert "never" in st and st.endswith("| no |")
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--cycles", "0"], "--cycles must be at least 1"),
+    (["--pose-speed", "-1"], "--pose-speed must be a positive number"),
+    (["--report-only"], "no journal"),
+])
+def test_bad_iso_options_are_one_line(tmp_path, capsys, argv, message):
+    from mami_drake.cli import main
+
+    rc = main(["iso9283", "--scenario", "models/scenarios/parallel_macro_micro.yaml", "--out", str(tmp_path / "o"),
+               *argv])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and message in err and "\n" not in err
