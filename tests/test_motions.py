@@ -324,3 +324,24 @@ def test_a_contour_file_is_read_relative_to_its_scenario(tmp_path):
     s = load_scenario(tmp_path / "s.yaml")
     assert s.motion.file == str((tmp_path / "c.csv").resolve())
     assert s.trajectory.duration > 0.5  # 10 mm at 20 mm/s plus two dwells
+
+
+@pytest.mark.parametrize("backend", ["compiled", "reference"])
+def test_a_run_follows_the_plan_its_log_records(backend):
+    # The diagram's source is the plan's own evaluation: the logged u_d equals plan.evaluate at
+    # the logged times bit for bit (both wirings), the run starts at the plan's start and lasts
+    # the plan's length, and the plate arrives (within 5 % of the 18 mm line: the robust law at a
+    # +20 % payload error keeps a tracking error of a tenth of a millimetre, not zero).
+    from mami_drake.run import simulate
+
+    motion = Line(start=[0.005, 0.0, 0.0], end=[0.02, 0.01, 0.0], feed=0.05, dwell=0.02)
+    s = Scenario(plant={"kind": "exact"}, motion=motion, control={"backend": backend})
+    r = simulate(s)
+    plan, home = s.trajectory, s.models()[0].home_pose
+    t, u_d = r.log["t"], r.log["u_d"]
+    assert t[-1] == pytest.approx(plan.duration, abs=s.control.period)
+    expected = np.array([plan.evaluate(float(tk), home)[:3] for tk in t])
+    np.testing.assert_array_equal(u_d, expected)
+    np.testing.assert_allclose(r.log["u"][0], home + plan.start, rtol=0, atol=1e-9)  # the closure's tolerance
+    length = float(np.hypot(0.015, 0.01))
+    assert np.linalg.norm(r.log["u"][-1, :2] - u_d[-1, :2]) < 0.05 * length
