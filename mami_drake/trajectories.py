@@ -7,6 +7,8 @@
 
 with exact derivatives, about an origin (a mechanism's home pose); more generally
 u_d = u_0 + A d (1 - cos(2 pi f t)) along a direction d (the paper's d = (1, 1, 0)).
+The checks read a plan's ``duration``, ``evaluate`` and ``describe`` only, so they take any plan
+of :mod:`mami_drake.motions` as well (docs/motions.md).
 Before a run, :func:`check_workspace` checks through the mechanism's inverse kinematics that
 the planned motion stays in the workspace with the small joints at nominal,
 :func:`check_conditioning` that it keeps away from a singular pose of G_l, and
@@ -95,7 +97,9 @@ class TrajectoryParameters:
 
 
 class PaperTrajectory(LeafSystem):
-    """Source of the desired trajectory of Eqs. 117-119.
+    """Source of the desired trajectory of Eqs. 117-119, or of any plan of
+    :func:`mami_drake.motions.make_motion` (it calls ``parameters.evaluate``): the reference
+    wiring's source.
 
     .. pydrake_system::
 
