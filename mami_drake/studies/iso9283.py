@@ -372,6 +372,8 @@ def run_iso(out_dir, scenarios: dict, settings: IsoSettings = IsoSettings(), *, 
         mine = [(task, res) for task, res in zip(tasks, results, strict=True) if task[0] == label]
         geo = next(task[4] for task, _ in mine if task[1] == "pose")
         row = {"square": {"side": geo["side"], "poses": geo["poses"]}}
+        row["pose_cycles"] = [{k: res.get(k) for k in ("seed", "payload_error", "friction", "refused")}
+                              for task, res in mine if task[1] == "pose" and not res.get("missing")]
         row["pose"] = pose_figures([res for task, res in mine if task[1] == "pose"], geo["poses"], settings.dwell)
         for test in dict.fromkeys(task[1] for task, _ in mine if task[1] not in ("pose", "corner")):
             row[test] = path_figures([res for task, res in mine if task[1] == test])
