@@ -405,7 +405,7 @@ def chain_jacobian(MF, MI, o_joint, o_sign, k0, k1, segx, segy, ux, uy, J, w):
         w[j] += sg
 
 
-@njit(cache=True, no_cpython_wrapper=True, inline="always")
+@njit(cache=True, no_cpython_wrapper=True)
 def tree_dynamics_of(MF, MI, mass, izz, q, v):
     """(M, C v) of a planar tree of revolute joints about the vertical and prismatic joints
     along the plane, gravity-free.
@@ -460,7 +460,7 @@ def tree_dynamics_of(MF, MI, mass, izz, q, v):
     return M, Cv
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def tree_dynamics(MF, MI, q, v):
     """(M, C v) of the mechanism's tree (the reflected rotor inertias on M's diagonal)."""
     nb = MI[H_NB]
@@ -483,7 +483,7 @@ def payload_tree_dynamics(MF, MI, q, v):
     )
 
 
-@njit(cache=True, no_cpython_wrapper=True, inline="always")
+@njit(cache=True, no_cpython_wrapper=True)
 def reduced_dynamics(MF, MI, q, S, s, phidot):
     """(I*, N, v): I* = S^T M S (symmetrized), N = S^T (C v + M s), v = S phidot (Eq. 1).
 
