@@ -163,17 +163,46 @@ def test_the_embedded_cluster_listens_on_localhost_only():
         assert not exposed, f"listening beyond loopback: {exposed}"
 
 
+_TLS_CHECK = """
+import sys
+import dask
+import pytest
+from distributed import LocalCluster
+from distributed.security import Security
+from mami_drake.studies.runner import SchedulerUnreachable, engine, map_runs
+
+key, cert = sys.argv[1], sys.argv[2]
+config = {"distributed.comm.tls.ca-file": cert, "distributed.comm.require-encryption": True}
+for role in ("client", "scheduler", "worker"):
+    config[f"distributed.comm.tls.{role}.cert"] = cert
+    config[f"distributed.comm.tls.{role}.key"] = key
+with dask.config.set(config):
+    security = Security()
+with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tls", host="127.0.0.1",
+                  security=security, dashboard_address="127.0.0.1:0") as cluster:
+    address = cluster.scheduler_address
+    assert address.startswith("tls://"), address
+    with dask.config.set(config):
+        assert map_runs(abs, [-1, -2, 3], scheduler=address) == [1, 2, 3]
+    # the same address without the certificates: a TLS server that a plain client cannot use
+    with pytest.raises(SchedulerUnreachable, match="cannot reach the Dask scheduler"), engine(scheduler=address):
+        pass
+print("tls ok")
+"""
+
+
 def test_a_tls_scheduler_is_reached_with_the_certificates_of_dasks_config(tmp_path):
     """docs/cluster.md's way to secure a shared cluster: TLS, the client's certificate in Dask's
-    configuration; ``--scheduler tls://...`` connects with it, and without it is refused."""
+    configuration; ``--scheduler tls://...`` connects with it, and without it is refused.
+
+    Run in a fresh interpreter, as a user's ``--scheduler`` run is: in the test session's own
+    process, after the earlier test files, the in-process TLS cluster stalled for minutes (twice,
+    at this test, in whole-suite runs; alone it passes in 3 s); once, in a fresh interpreter
+    too, the test took 235 s, and 1.4 s on the next run. Cause not found. The 600 s limit turns a
+    hang into a failure and lets a stall of that kind pass."""
     import shutil
     import subprocess
-
-    import dask
-    from distributed import LocalCluster
-    from distributed.security import Security
-
-    from mami_drake.studies.runner import SchedulerUnreachable, engine, map_runs
+    import sys
 
     openssl = shutil.which("openssl")
     if openssl is None:
@@ -181,21 +210,9 @@ def test_a_tls_scheduler_is_reached_with_the_certificates_of_dasks_config(tmp_pa
     key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
     subprocess.run([openssl, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out",
                     str(cert), "-days", "1", "-subj", "/CN=localhost"], check=True, capture_output=True)
-    config = {"distributed.comm.tls.ca-file": str(cert), "distributed.comm.require-encryption": True}
-    for role in ("client", "scheduler", "worker"):
-        config[f"distributed.comm.tls.{role}.cert"] = str(cert)
-        config[f"distributed.comm.tls.{role}.key"] = str(key)
-    with dask.config.set(config):
-        security = Security()
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tls", host="127.0.0.1",
-                      security=security, dashboard_address="127.0.0.1:0") as cluster:
-        address = cluster.scheduler_address
-        assert address.startswith("tls://")
-        with dask.config.set(config):
-            assert map_runs(abs, [-1, -2, 3], scheduler=address) == [1, 2, 3]
-        # the same address without the certificates: a TLS server that a plain client cannot use
-        with pytest.raises(SchedulerUnreachable, match="cannot reach the Dask scheduler"), engine(scheduler=address):
-            pass
+    out = subprocess.run([sys.executable, "-c", _TLS_CHECK, str(key), str(cert)], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0 and out.stdout.strip().endswith("tls ok"), out.stderr[-3000:]
 
 
 def test_the_embedded_clusters_teardown_leaves_the_nannys_logging_as_it_was():
