@@ -25,7 +25,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     # lowest first; the entries of one tuple are one layer (they may import each other, without cycles)
     ("mami_drake.resources", "mami_drake.kernels"),
     ("mami_drake.mechanisms",),
-    ("mami_drake.plants", "mami_drake.trajectories"),
+    ("mami_drake.plants", "mami_drake.trajectories", "mami_drake.motions"),  # motions: the planned motions
     ("mami_drake.control",),
     ("mami_drake.controller", "mami_drake.warmup"),
     ("mami_drake.scenario",),
