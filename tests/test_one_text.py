@@ -17,7 +17,7 @@ import pytest
 from conftest import close
 
 from mami_drake.control.laws import LAWS, Adaptive, Robust
-from mami_drake.control.laws.params import law_block_size
+from mami_drake.control.laws.params import LI_CONTROLLER_F, LI_CONTROLLER_I, law_head_size, pack_law_block
 from mami_drake.control.period import compiled_period, control_period
 from mami_drake.control.sampled import SampledMamiController
 from mami_drake.control.sensors import Sensors
@@ -36,11 +36,20 @@ def states(model, rng, count):
         yield out, np.concatenate([rs.solution.q, rs.v])
 
 
-def test_the_law_block_size_is_the_periods():
-    from mami_drake.control.period import _block
-
-    for m in (1, 2, 3):
-        assert _block(m) == law_block_size(m)
+@pytest.mark.parametrize("name", list(LAWS))
+def test_each_law_packs_its_own_parameters_after_the_shared_head(models, name):
+    """The law block is (lambdas, P) then the law's own floats; LI says where the
+    controller's blocks start, so the period reads past any law's block."""
+    settings_class = LAWS[name]
+    nominal, true = models
+    settings = settings_class()
+    LF, LI = pack_law_block(settings, nominal, true_model=true)
+    own_f, own_i = settings_class.kernel.parameters(settings, nominal, true)
+    m = nominal.task_dim
+    assert LI[LI_CONTROLLER_F] == LF.size == law_head_size(m) + len(own_f)
+    assert LI[LI_CONTROLLER_I] == LI.size
+    np.testing.assert_array_equal(LF[law_head_size(m):], np.asarray(own_f, dtype=float))
+    np.testing.assert_array_equal(LI[LI.size - len(own_i):], np.asarray(own_i, dtype=np.int64))
 
 
 @pytest.mark.parametrize("name", list(LAWS))

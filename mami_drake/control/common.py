@@ -22,8 +22,6 @@ __all__ = [
     "solve_checked",
     "augmented_error",
     "commanded_acceleration",
-    "stabilizing_torque",
-    "task_eta",
     "augmented",
     "sigma_kernel",
     "stabilizing",
@@ -88,22 +86,6 @@ def commanded_acceleration(
     if not ok:
         solve_checked(step.G_tilde, np.zeros(2 * m), "G~ (Eq. 38)", t)  # raises, naming G~ and the time
     return sigma
-
-
-def stabilizing_torque(
-    step: ModelStep, desired: np.ndarray, gains: FeedbackGains, t: float | None = None, *, error=None
-) -> tuple[np.ndarray, np.ndarray]:
-    """(T^s, Sigma) with T^s = N~ + I~ Sigma (Eqs. 86-87)."""
-    sigma = commanded_acceleration(step, desired, gains, t, error=error)
-    return step.bias + mv(np.ascontiguousarray(step.inertia), sigma), sigma
-
-
-def task_eta(step: ModelStep, desired: np.ndarray, lambda_e: float) -> np.ndarray:
-    """eta = u_dd_d - 2 lambda e_dot - lambda^2 e (the resolved-acceleration task law)."""
-    m = step.task_dim
-    e = step.actual.u - desired[0:m]
-    e_dot = step.actual.u_dot - desired[m : 2 * m]
-    return desired[2 * m : 3 * m] - 2.0 * lambda_e * e_dot - lambda_e**2 * e
 
 
 # ------------------------------------------------------------------ the kernels' forms

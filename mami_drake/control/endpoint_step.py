@@ -39,7 +39,7 @@ def fusable(loop, centering, compensation) -> bool:
     compensation has no disturbance observer (its own 1 kHz state), and a centring loop before
     the last loop has its period and model period (both refresh the model from one step)."""
     parts = [p for p in (loop, centering, compensation) if p is not None]
-    if any(getattr(p, "compiled", None) is None for p in parts):
+    if any(p.compiled is None for p in parts):
         return False
     if compensation is not None and compensation._z is not None:
         return False

@@ -36,7 +36,7 @@ from mami_drake.control.estimation import (
     estimator_midpoint,
     estimator_update,
 )
-from mami_drake.control.laws.params import LI_NDIAG, N_LAW_INTS, N_LAW_SCALARS, law_block_size, law_P, pack_law_block
+from mami_drake.control.laws.params import LI_CONTROLLER_F, LI_CONTROLLER_I, LI_NDIAG, law_P, pack_law_block
 from mami_drake.control.observer import (
     N_OF,
     observer_constants,
@@ -60,18 +60,13 @@ from mami_drake.kernels.linalg import all_finite, dot, mv, solve_vec
 
 __all__ = ["compiled_period", "pack_controller", "CI_HOLD", "CI_ESTIMATOR", "CI_SENSOR", "CI_SENSOR_AT"]
 
-# The controller's block of LF, from its start (law_block_size(m)).
+# The controller's block of LF, from LI[LI_CONTROLLER_F]: tau, then EF, then n limits, SF, OF.
 CF_TAU = 0
-CF_EF = 1
-CF_LIMITS = CF_EF + N_EF  # then n limits, then SF, then OF
-# The controller's block of LI, from N_LAW_INTS.
-CI_HOLD, CI_ESTIMATOR, CI_SENSOR, CI_SENSOR_AT = 0, 1, 2, 3
-N_CI = 4
-
-
-@njit(cache=True, inline="always")
-def _block(m):
-    return 2 * m + 16 * m * m + N_LAW_SCALARS  # = params.law_block_size(m)
+CF_EF = CF_TAU + 1
+CF_LIMITS = CF_EF + N_EF
+# The controller's block of LI, from LI[LI_CONTROLLER_I], named in order.
+CI_HOLD, CI_ESTIMATOR, CI_SENSOR, CI_SENSOR_AT = range(4)
+N_CI = CI_SENSOR_AT + 1
 
 
 def pack_controller(settings, model, *, true_model=None, hold: float | None, period: float, torque_limits,
@@ -94,13 +89,13 @@ def pack_controller(settings, model, *, true_model=None, hold: float | None, per
             OF = observer_constants(sensors.observer, sensors.quantum, sensors.noise, period, m_nom, n)
     tau = 0.0 if hold is None else 0.5 * hold
     LF = np.concatenate([LF_law, [tau], EF, limits, SF, OF])
-    LI = np.zeros(N_LAW_INTS + N_CI, dtype=np.int64)
-    LI[:N_LAW_INTS] = LI_law
-    LI[N_LAW_INTS + CI_HOLD] = 0 if hold is None else 1
-    LI[N_LAW_INTS + CI_ESTIMATOR] = 1 if has_estimator else 0
-    LI[N_LAW_INTS + CI_SENSOR] = mode
-    LI[N_LAW_INTS + CI_SENSOR_AT] = sensor_at
-    assert law_block_size(model.task_dim) == LF_law.size
+    ci = LI_law[LI_CONTROLLER_I]
+    LI = np.concatenate([LI_law, np.zeros(N_CI, dtype=np.int64)])
+    LI[ci + CI_HOLD] = 0 if hold is None else 1
+    LI[ci + CI_ESTIMATOR] = 1 if has_estimator else 0
+    LI[ci + CI_SENSOR] = mode
+    LI[ci + CI_SENSOR_AT] = sensor_at
+    assert LI_law[LI_CONTROLLER_F] == LF_law.size and ci == LI_law.size
     return LF, LI
 
 
@@ -112,13 +107,14 @@ def period_begin(MF, MI, LF, LI, xs, desired, mem, noise):
     n = MI[H_NPHI]
     m = MI[H_TASK]
     nq = MI[H_NQ]
-    c = _block(m)
+    c = LI[LI_CONTROLLER_F]
+    ci = LI[LI_CONTROLLER_I]
     EF = LF[c + CF_EF : c + CF_EF + N_EF]
     SF = LF[c + CF_LIMITS + n : c + CF_LIMITS + n + N_SF]
     OF = LF[c + CF_LIMITS + n + N_SF : c + CF_LIMITS + n + N_SF + N_OF]
-    mode = LI[N_LAW_INTS + CI_SENSOR]
-    so = LI[N_LAW_INTS + CI_SENSOR_AT]
-    has_estimator = LI[N_LAW_INTS + CI_ESTIMATOR] == 1
+    mode = LI[ci + CI_SENSOR]
+    so = LI[ci + CI_SENSOR_AT]
+    has_estimator = LI[ci + CI_ESTIMATOR] == 1
     phi = np.empty(n)
     phidot = np.empty(n)
     for i in range(n):
@@ -185,7 +181,7 @@ def period_begin(MF, MI, LF, LI, xs, desired, mem, noise):
 
 
 @njit(cache=True)
-def period_hold(MF, MI, LF, phi, phidot, y, inertia, bias, torque, acc, ahead):
+def period_hold(MF, MI, LF, LI, phi, phidot, y, inertia, bias, torque, acc, ahead):
     """The hold compensation's model step at the state predicted for the middle of the hold
     (docs/hold_compensation.md): (status, U, Gt, Ud, H, I~, N~, I_m, N_m, h_ll) there."""
     m = MI[H_TASK]
@@ -193,7 +189,7 @@ def period_hold(MF, MI, LF, phi, phidot, y, inertia, bias, torque, acc, ahead):
         z = np.zeros((inertia.shape[0], inertia.shape[0]))
         return (NON_FINITE, np.zeros(2 * m), np.zeros((2 * m, phi.size)), np.zeros(2 * m), np.zeros(2 * m), z, bias,
                 z, bias, np.zeros(m))
-    tau = LF[_block(m) + CF_TAU]
+    tau = LF[LI[LI_CONTROLLER_F] + CF_TAU]
     if acc.size == 0:
         acc, ok = solve_vec(inertia, torque - bias)
     phi_m = phi + tau * phidot + (0.5 * tau * tau) * acc
@@ -210,9 +206,10 @@ def period_end(MI, LF, LI, torque, ldiag, U, x, V, new_mem, actuation, diagnosti
     (clipped) in the estimator's and the observer's torque slots."""
     n = MI[H_NPHI]
     m = MI[H_TASK]
-    c = _block(m)
+    c = LI[LI_CONTROLLER_F]
+    ci = LI[LI_CONTROLLER_I]
     limits = LF[c + CF_LIMITS : c + CF_LIMITS + n]
-    so = LI[N_LAW_INTS + CI_SENSOR_AT]
+    so = LI[ci + CI_SENSOR_AT]
     diagnostics[:n] = torque
     diagnostics[n : n + m] = U[:m]
     diagnostics[n + m : n + 2 * m] = U[m:]
@@ -229,11 +226,11 @@ def period_end(MI, LF, LI, torque, ldiag, U, x, V, new_mem, actuation, diagnosti
         if a > limits[amap[i]]:
             a = limits[amap[i]]
         actuation[i] = a
-    if LI[N_LAW_INTS + CI_ESTIMATOR] == 1:
+    if LI[ci + CI_ESTIMATOR] == 1:
         # Anti-windup: the estimator regresses on the torque the plant receives.
         for i in range(n):
             new_mem[1 + EM_TORQUE_PREV * n + i] = min(max(torque[i], -limits[i]), limits[i])
-    if LI[N_LAW_INTS + CI_SENSOR] == SENSOR_OBSERVER:
+    if LI[ci + CI_SENSOR] == SENSOR_OBSERVER:
         # The observer's next prediction's torque: what the plant receives.
         at = so + 2 + 2 * n + (2 * n + 1) * (2 * n + 1)
         for i in range(n):
@@ -259,9 +256,9 @@ def control_period_into(MF, MI, LF, LI, t, xs, desired, ahead, noise, actuation,
         LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, desired, m_hat, radius)
     if status != OK:
         return status
-    if LI[N_LAW_INTS + CI_HOLD] == 1:
+    if LI[LI[LI_CONTROLLER_I] + CI_HOLD] == 1:
         status, U2, Gt2, Ud2, H2, I2, N2, Im2, Nm2, hll2 = period_hold(
-            MF, MI, LF, phi, phidot, y, inertia, bias, torque, acc, ahead)
+            MF, MI, LF, LI, phi, phidot, y, inertia, bias, torque, acc, ahead)
         if status != OK:
             return status
         status, torque, ldiag, acc, info = LAW(  # noqa: F821

@@ -61,8 +61,8 @@ def resolve_regression(settings, *, endpoint: bool):
     """``settings`` with its payload estimator's ``regression`` "auto" resolved: "endpoint" where the
     controller takes an end-point loop's torque (``endpoint``), else "encoders" (a copy; the
     settings unchanged otherwise, and for a law without an estimator)."""
-    est = getattr(settings, "estimator", None) if getattr(settings, "estimates_payload", False) else None
-    if est is None or getattr(est, "regression", None) != "auto":
+    est = settings.estimator if settings.estimates_payload else None
+    if est is None or est.regression != "auto":
         return settings
     return dataclasses.replace(settings, estimator=dataclasses.replace(est, regression="endpoint" if endpoint
                                                                        else "encoders"))

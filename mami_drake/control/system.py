@@ -114,7 +114,7 @@ class MamiController(LeafSystem):
             self.desired_ahead_input = self.DeclareVectorInputPort("desired_ahead", 3 * m)
         # The law's own inputs (e.g. the adaptive law's payload estimate): one port each.
         self.law_inputs = {
-            name: self.DeclareVectorInputPort(name, size) for name, size in getattr(self.law, "inputs", ())
+            name: self.DeclareVectorInputPort(name, size) for name, size in self.law.inputs
         }
         self._scratch = self.DeclareCacheEntry(
             "model_scratch",

@@ -48,26 +48,46 @@ from mami_drake.kernels.linalg import (  # noqa: F401 - re-exported for the kern
 )
 from mami_drake.kernels.newton import compiled_newton, vector_retract
 
-# Layout of the integer header MI[0:HEADER] (offsets into MF / MI), see packing.py.
-H_KIND, H_NQ, H_NV, H_NPHI, H_NMACRO, H_TASK, H_MAXIT, H_NB = 0, 1, 2, 3, 4, 5, 6, 7
-H_F_GEOM, H_F_YHOME, H_F_W, H_F_TOL, H_F_MASS, H_F_IZZ, H_F_CSIGN, H_F_CD = 8, 9, 10, 11, 12, 13, 14, 15
-H_I_QSLOT, H_I_VSLOT, H_I_PHIX, H_I_PHIDOTX, H_I_CSTART, H_I_CJOINT, H_I_ACT = 16, 17, 18, 19, 20, 21, 22
-H_F_PHI0 = 23
-# The planar kind (any planar tree with point-to-point loop closures, e.g. a generic
-# mechanism description): unit-payload masses, reflected rotor inertias, the points
-# (end-effector origin, then P_k, Q_k of each loop) with their chains, the passive
-# coordinates, the home closure, the home yaw.
-H_F_MASSU, H_F_IZZU, H_F_ROTOR = 24, 25, 26
-H_NPOINTS, H_NLOOPS, H_NPAS = 27, 28, 29
-H_I_PSTART, H_I_PJOINT, H_F_PSIGN, H_F_PD, H_F_PBASE = 30, 31, 32, 33, 34
-H_I_PASQ, H_I_PASV, H_F_QHOME, H_F_THETA0 = 35, 36, 37, 38
-# Prismatic joints: each chain entry's home axis (x, y) (zero for a revolute entry, whose sign
-# is +-1; a prismatic entry has sign 0), for the tree's chains and the points' chains.
-H_F_CAXIS, H_F_PAXIS = 39, 40
-# Joint springs and dampers (the planar kind; H_NSPRING = H_JFORCES = 0 without them): per
-# spring its q and v indices, stiffness and nominal position, and the damping per velocity.
-H_JFORCES, H_NSPRING, H_I_SPRQ, H_I_SPRV, H_F_SPRK, H_F_SPRQ0, H_F_DAMP = 41, 42, 43, 44, 45, 46, 47
-HEADER = 48
+# The integer header MI[0:HEADER]: sizes, then slots holding offsets into MF (``H_F_*``) or MI
+# (``H_I_*``), named in order (a slot's number is its place in this list; Packer fills them).
+(
+    # Sizes every kind has.
+    H_KIND, H_NQ, H_NV, H_NPHI, H_NMACRO, H_TASK, H_MAXIT, H_NB,
+    # The parallel kind's geometry and home, the tree's dynamics, the actuator map, phi0.
+    H_F_GEOM, H_F_YHOME, H_F_W, H_F_TOL, H_F_MASS, H_F_IZZ, H_F_CSIGN, H_F_CD,
+    H_I_QSLOT, H_I_VSLOT, H_I_PHIX, H_I_PHIDOTX, H_I_CSTART, H_I_CJOINT, H_I_ACT,
+    H_F_PHI0,
+    # The planar kind (any planar tree with point-to-point loop closures, e.g. a generic
+    # mechanism description): unit-payload masses, reflected rotor inertias, the points
+    # (end-effector origin, then P_k, Q_k of each loop) with their chains, the passive
+    # coordinates, the home closure, the home yaw.
+    H_F_MASSU, H_F_IZZU, H_F_ROTOR,
+    H_NPOINTS, H_NLOOPS, H_NPAS,
+    H_I_PSTART, H_I_PJOINT, H_F_PSIGN, H_F_PD, H_F_PBASE,
+    H_I_PASQ, H_I_PASV, H_F_QHOME, H_F_THETA0,
+    # Prismatic joints: each chain entry's home axis (x, y) (zero for a revolute entry, whose sign
+    # is +-1; a prismatic entry has sign 0), for the tree's chains and the points' chains.
+    H_F_CAXIS, H_F_PAXIS,
+    # Joint springs and dampers (the planar kind; H_NSPRING = H_JFORCES = 0 without them): per
+    # spring its q and v indices, stiffness and nominal position, and the damping per velocity.
+    H_JFORCES, H_NSPRING, H_I_SPRQ, H_I_SPRV, H_F_SPRK, H_F_SPRQ0, H_F_DAMP,
+) = range(48)
+HEADER = H_F_DAMP + 1
+HEADER_NAMES = tuple(
+    name for name, value in sorted(
+        ((k, v) for k, v in dict(globals()).items() if k.startswith("H_") and isinstance(v, int)), key=lambda kv: kv[1]
+    )
+)
+"""The header's slot names in slot order (for :func:`header_view` and the tests)."""
+
+
+def header_view(MI):
+    """The header of ``MI`` as a pydrake ``namedview`` (``.H_NQ`` ...), for reading a packed
+    mechanism in Python."""
+    from pydrake.common.containers import namedview
+
+    return namedview("MechanismHeader", HEADER_NAMES)(np.asarray(MI[:HEADER]))
+
 
 KIND_PARALLEL = 0
 KIND_PLANAR = 1

@@ -23,6 +23,7 @@ import math
 import numpy as np
 
 from mami_drake.kernels import compiled as K
+from mami_drake.kernels import gear
 from mami_drake.kernels.jit import njit
 from mami_drake.kernels.linalg import lu_factor, lu_solve_mat, lu_solve_vec
 
@@ -34,11 +35,11 @@ __all__ = ["LOOP_LAYOUT", "compensation_outputs", "loop_outputs", "loop_received
 (L_N, L_M, L_D, L_EVERY, L_NH, L_NMACRO, L_NQ, L_ENABLED, L_FILTER, L_LOCK, L_SERVO, L_MICRO, L_VIRTUAL,
  L_I_DRIVEN, L_I_ACT, L_I_HJOINT, L_I_IQ, L_I_IV, L_I_LAY,
  L_F_SCAL, L_F_A, L_F_BU, L_F_LG, L_F_LIM, L_F_PHI0, L_F_SLO, L_F_SHI, L_F_FLO, L_F_FHI, L_F_HRATE) = range(30)
-L_HEADER = 30
+L_HEADER = L_F_HRATE + 1
 # The scalars at LF[LI[L_F_SCAL]:]: h, L, alpha, beta, kp, kd, harmonic_time, f_min, 2 pi lock bw, 2 pi barrier bw,
 # then the displacement form's (harmonic_displacement: 1 or 0; omega_o; gamma, the psi'' filter's coefficient).
 S_H, S_LAT, S_ALPHA, S_BETA, S_KP, S_KD, S_HTIME, S_FMIN, S_WL, S_WB, S_DISP, S_WO, S_GAMMA = range(13)
-NUM_SCALARS = 13
+NUM_SCALARS = S_GAMMA + 1
 
 LOOP_LAYOUT = ("x", "a_ring", "u_enc_ring", "u_ref", "phi_ref", "G_ref", "W", "inertia_diag", "offset", "count",
                "u_d", "window_sum", "window_mean", "a_filter", "harmonic", "harmonic_hold", "learnt",
@@ -648,7 +649,7 @@ def loop_outputs(LF, LI, law_actuation, law_interval, has_interval, mem, diag_st
 # observer's g and J, the friction (active, fc, fs, vs, vr, viscous) and the compliance (active,
 # slopes, K1, K2, K3, T1, T2, delta1, delta2).
 C_N, C_M, C_NQ, C_ROTOR, C_FEEDBACK, C_OBSERVER, C_I_IQ, C_I_IV, C_I_ACT = range(9)
-C_HEADER = 9
+C_HEADER = C_I_ACT + 1
 C_FRICTION = 6
 C_COMPLIANCE = 9
 
@@ -667,30 +668,19 @@ def pack_compensation(*, n, m, nq, rotor, feedback, observer, iq, iv, actuator_p
 
 @njit(cache=True)
 def _friction(CF, n, j, v):
-    """Friction.torque at one joint's velocity v (0 where it has none)."""
+    """Friction.torque at one joint's velocity v (0 where it has none; gear.friction_torque)."""
     o = 3 * n + C_FRICTION * j
     if CF[o] == 0.0:
         return 0.0
-    fc, fs, vs, vr, visc = CF[o + 1], CF[o + 2], CF[o + 3], CF[o + 4], CF[o + 5]
-    level = fc + (fs - fc) * math.exp(-((v / vs) ** 2))
-    return level * math.tanh(v / vr) + visc * v
+    return gear.friction_torque(v, CF[o + 1], CF[o + 2], CF[o + 3], CF[o + 5], CF[o + 4])
 
 
 @njit(cache=True)
 def _deflection(CF, n, j, torque):
-    """Compliance.deflection of joint j at a static transmission torque."""
+    """Compliance.deflection of joint j at a static transmission torque (gear.deflection)."""
     o = 3 * n + C_FRICTION * n + C_COMPLIANCE * j
-    k1, k2, k3, t1, t2, d1, d2 = CF[o + 2], CF[o + 3], CF[o + 4], CF[o + 5], CF[o + 6], CF[o + 7], CF[o + 8]
-    a = abs(torque)
-    if CF[o + 1] == 1.0:
-        return math.copysign(a / k1, torque)
-    if a <= t1:
-        d = a / k1
-    elif a <= t2:
-        d = d1 + (a - t1) / k2
-    else:
-        d = d2 + (a - t2) / k3
-    return math.copysign(d, torque)
+    return gear.deflection(torque, CF[o + 1] == 1.0, CF[o + 2], CF[o + 3], CF[o + 4], CF[o + 5], CF[o + 6],
+                           CF[o + 7], CF[o + 8])
 
 
 @njit(cache=True)

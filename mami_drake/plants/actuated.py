@@ -70,6 +70,8 @@ import math
 import numpy as np
 from pydrake.systems.framework import BasicVector
 
+from mami_drake.kernels.gear import stiffness_torque as _stiffness_torque
+from mami_drake.kernels.gear import transmission_error as _transmission_error
 from mami_drake.mechanisms.base import MacroMicroMechanism, as_vector
 from mami_drake.plants.actuation_kernel import (
     P_B,
@@ -80,8 +82,6 @@ from mami_drake.plants.actuation_kernel import (
     P_K2,
     P_K3,
     P_N,
-    _stiffness_torque,
-    _transmission_error,
     actuated_plant_derivative,
     actuated_xdot,
     actuated_xdot_shifted,

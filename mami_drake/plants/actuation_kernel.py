@@ -27,6 +27,9 @@ import numpy as np
 from numba import njit
 
 from mami_drake.kernels.compiled import H_I_ACT, H_NPHI, NON_FINITE, OK, reduced_state_warm
+from mami_drake.kernels.gear import friction_torque as _friction_torque
+from mami_drake.kernels.gear import stiffness_torque as _stiffness_torque
+from mami_drake.kernels.gear import transmission_error as _transmission_error
 from mami_drake.kernels.linalg import all_finite, cholesky, lower_solve_vec, upper_solve_vec
 from mami_drake.plants.transmission import P
 
@@ -35,42 +38,6 @@ __all__ = ["actuated_plant_derivative", "actuated_xdot", "actuated_xdot_shifted"
 P_B, P_N, P_K1, P_K2, P_K3, P_D1, P_D2 = P["B"], P["N"], P["K1"], P["K2"], P["K3"], P["d1"], P["d2"]
 P_DAMP, P_FC, P_FS, P_VS, P_VISC, P_VREG = P["D"], P["Fc"], P["Fs"], P["vs"], P["b"], P["vreg"]
 P_RATE = P["rate"]
-
-
-@njit(cache=True)
-def _stiffness_torque(delta, K1, K2, K3, d1, d2):
-    """K(delta) of the odd, piecewise-linear curve (slopes K1, K2, K3 past deflections d1, d2)."""
-    a = abs(delta)
-    if a <= d1:
-        m = K1 * a
-    elif a <= d2:
-        m = K1 * d1 + K2 * (a - d1)
-    else:
-        m = K1 * d1 + K2 * (d2 - d1) + K3 * (a - d2)
-    return m if delta >= 0.0 else -m
-
-
-@njit(cache=True)
-def _friction_torque(v, Fc, Fs, vs, b, vreg):
-    """(F_c + (F_s - F_c) exp(-(v / v_s)^2)) tanh(v / v_reg) + b v."""
-    level = Fc + (Fs - Fc) * math.exp(-((v / vs) ** 2))
-    return level * math.tanh(v / vreg) + b * v
-
-
-@njit(cache=True)
-def _transmission_error(theta_m, te_row):
-    """(e, de/dtheta_m) of sum a_k sin(h_k theta_m + p_k); te_row = (amplitudes, harmonics, phases)."""
-    e = 0.0
-    de = 0.0
-    for k in range(te_row.shape[1]):
-        a = te_row[0, k]
-        if a == 0.0:
-            continue
-        h = te_row[1, k]
-        arg = h * theta_m + te_row[2, k]
-        e += a * math.sin(arg)
-        de += a * h * math.cos(arg)
-    return e, de
 
 
 @njit(cache=True)

@@ -26,6 +26,9 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 
+from mami_drake.kernels.gear import friction_torque as _friction_torque
+from mami_drake.kernels.gear import stiffness_torque as _stiffness_torque
+from mami_drake.kernels.gear import transmission_error as _transmission_error
 from mami_drake.plants.actuation_kernel import (  # the gear's parts, one text with the exact plant's
     P_D1,
     P_D2,
@@ -39,9 +42,6 @@ from mami_drake.plants.actuation_kernel import (  # the gear's parts, one text w
     P_VISC,
     P_VREG,
     P_VS,
-    _friction_torque,
-    _stiffness_torque,
-    _transmission_error,
 )
 from mami_drake.plants.transmission import Actuation, P, actuation_tables
 

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mami_drake.kernels import gear
+
 __all__ = [
     "ARCMIN",
     "Actuation",
@@ -59,6 +61,15 @@ __all__ = [
 
 ARCMIN = math.pi / (180.0 * 60.0)
 """One arcminute [rad]."""
+
+
+def _elementwise(f, x) -> np.ndarray:
+    """f (a scalar function) at every element of ``x``, in its shape (a 0-d array for a scalar)."""
+    x = np.asarray(x, dtype=float)
+    out = np.empty(x.shape)
+    for i in np.ndindex(x.shape):
+        out[i] = f(float(x[i]))
+    return out
 
 
 class ActuationError(ValueError):
@@ -159,29 +170,22 @@ class Compliance:
         return k1, k2, k3, d1, d1 + (t2 - t1) / k2
 
     def torque(self, delta) -> np.ndarray:
-        """The elastic torque K(delta) [N m] at deflections ``delta`` [rad] (reference)."""
-        k1, k2, k3, d1, d2 = self.curve()
-        delta = np.asarray(delta, dtype=float)
-        a = np.abs(delta)
-        t1 = k1 * d1 if math.isfinite(d1) else 0.0
-        t2 = t1 + k2 * (d2 - d1) if math.isfinite(d2) else 0.0
-        mag = np.where(a <= d1, k1 * a, np.where(a <= d2, t1 + k2 * (a - d1), t2 + k3 * (a - d2)))
-        return np.sign(delta) * mag
+        """The elastic torque K(delta) [N m] at deflections ``delta`` [rad]
+        (:func:`mami_drake.kernels.gear.stiffness_torque`)."""
+        curve = self.curve()
+        return _elementwise(lambda d: gear.stiffness_torque.py_func(d, *curve), delta)
 
     def deflection(self, torque: float) -> float:
-        """The deflection at a static transmission torque [rad] (the catalogue's formula)."""
+        """The deflection at a static transmission torque [rad] (the catalogue's formula,
+        :func:`mami_drake.kernels.gear.deflection`)."""
+        return gear.deflection.py_func(float(torque), *self.deflection_arguments())
+
+    def deflection_arguments(self) -> tuple[bool, float, float, float, float, float, float, float]:
+        """(linear, K1, K2, K3, T1, T2, delta1, delta2): :func:`~mami_drake.kernels.gear.deflection`'s
+        arguments after the torque (T1 = T2 = inf for a linear gear)."""
         k1, k2, k3, d1, d2 = self.curve()
-        a = abs(float(torque))
-        if len(self.stiffness) == 1:
-            return math.copysign(a / k1, torque)
-        t1, t2 = self.limit_torques
-        if a <= t1:
-            d = a / k1
-        elif a <= t2:
-            d = d1 + (a - t1) / k2
-        else:
-            d = d2 + (a - t2) / k3
-        return math.copysign(d, torque)
+        t1, t2 = self.limit_torques if len(self.stiffness) == 3 else (math.inf, math.inf)
+        return len(self.stiffness) == 1, k1, k2, k3, t1, t2, d1, d2
 
 
 @dataclass(frozen=True)
@@ -230,12 +234,16 @@ class Friction:
     def active(self) -> bool:
         return self.coulomb > 0 or self.static_torque > 0 or self.viscous > 0
 
+    def coefficients(self) -> tuple[float, float, float, float, float]:
+        """(F_c, F_s, v_s, b, v_reg): :func:`~mami_drake.kernels.gear.friction_torque`'s arguments
+        after the velocity."""
+        return (float(self.coulomb), self.static_torque, float(self.stribeck_velocity), float(self.viscous),
+                float(self.regularization_velocity))
+
     def torque(self, v) -> np.ndarray:
-        """tau_f at velocities ``v`` [N m] (reference)."""
-        v = np.asarray(v, dtype=float)
-        fc, fs = float(self.coulomb), self.static_torque
-        level = fc + (fs - fc) * np.exp(-((v / self.stribeck_velocity) ** 2))
-        return level * np.tanh(v / self.regularization_velocity) + self.viscous * v
+        """tau_f at velocities ``v`` [N m] (:func:`mami_drake.kernels.gear.friction_torque`)."""
+        c = self.coefficients()
+        return _elementwise(lambda x: gear.friction_torque.py_func(x, *c), v)
 
 
 @dataclass(frozen=True)
@@ -273,13 +281,13 @@ class TransmissionError:
         return any(v > 0 for v in self.amplitudes)
 
     def error(self, theta_m) -> tuple[np.ndarray, np.ndarray]:
-        """(e, de/dtheta_m) at motor angles ``theta_m`` [rad] (reference)."""
+        """(e, de/dtheta_m) at motor angles ``theta_m`` [rad]
+        (:func:`mami_drake.kernels.gear.transmission_error`)."""
+        row = np.array([self.amplitudes, self.harmonics, self.phases], dtype=float).reshape(3, -1)
         theta_m = np.asarray(theta_m, dtype=float)
-        e = np.zeros_like(theta_m)
-        de = np.zeros_like(theta_m)
-        for a, h, p in zip(self.amplitudes, self.harmonics, self.phases, strict=True):
-            e = e + a * np.sin(h * theta_m + p)
-            de = de + a * h * np.cos(h * theta_m + p)
+        e, de = np.empty(theta_m.shape), np.empty(theta_m.shape)
+        for i in np.ndindex(theta_m.shape):
+            e[i], de[i] = gear.transmission_error.py_func(float(theta_m[i]), row)
         return e, de
 
 

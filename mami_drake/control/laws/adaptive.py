@@ -28,7 +28,7 @@ from mami_drake.control.common import augmented, stabilizing
 from mami_drake.control.estimation import EstimatorSettings, PayloadEstimator
 from mami_drake.control.gains import DEFAULT_Q_SCALE, FeedbackGains
 from mami_drake.control.laws.base import KernelLaw, LawSettingsBase, register_law
-from mami_drake.control.laws.params import LAW_M_NOMINAL, LI_NDIAG, LawKernel, law_lambdas, law_P, law_scalar
+from mami_drake.control.laws.params import LI_NDIAG, LawKernel, law_lambdas, law_own, law_P
 from mami_drake.control.laws.robust import Robust, robust_term
 from mami_drake.kernels.jit import BAD_ESTIMATE, SINGULAR_JACOBIAN, njit
 from mami_drake.kernels.linalg import solve_vec
@@ -77,6 +77,15 @@ class Adaptive(LawSettingsBase):
         )
 
 
+# The adaptive law's own float in LF (its ``LawKernel.parameters``).
+A_NOMINAL_MASS = 0
+
+
+def adaptive_parameters(settings, model, true_model):
+    """The adaptive law's own setting: the nominal payload mass m~ (the estimate's origin)."""
+    return (float(model.payload_mass),), ()
+
+
 @njit(cache=True)
 def adaptive_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, desired, m_hat, radius):
     """T^s on the model at m_hat plus T^r with interval bounds of radius rho about m_hat (see
@@ -89,7 +98,7 @@ def adaptive_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, desired
     if not (math.isfinite(m_hat) and m_hat > 0 and math.isfinite(radius) and radius >= 0):
         return BAD_ESTIMATE, np.zeros(n), diag, none, 0.0
     # Certainty equivalence: the model at m_hat (I*, N affine in m).
-    dm = m_hat - law_scalar(LF, m, LAW_M_NOMINAL)
+    dm = m_hat - law_own(LF, m, A_NOMINAL_MASS)
     I_hat = inertia + dm * I_m
     N_hat = bias + dm * N_m
     x = augmented(U, Ud, desired, m)
@@ -113,4 +122,5 @@ Adaptive.kernel = LawKernel(
     diagnostics=(("torque_robust", "n"), ("m_hat", 1), ("radius", 1), ("alpha", 1), ("beta", 1), ("z_norm", 1)),
     reads_estimate=True,
     singular=("G~ (Eq. 38)", "I* at m_hat", "I* at m_hat"),
+    parameters=adaptive_parameters,
 )

@@ -65,8 +65,8 @@ class ControlLaw(Protocol):
     diagnostics: tuple[tuple[str, int], ...]
     """(name, size) of every diagnostic the law returns, in a fixed order."""
     inputs: tuple[tuple[str, int], ...]
-    """(name, size) of the law's own inputs, passed as keyword arguments (optional: most
-    laws have none; the adaptive law reads its payload estimate)."""
+    """(name, size) of the law's own inputs, passed as keyword arguments (most laws have none:
+    ``()``; the adaptive law reads its payload estimate)."""
 
     def __call__(self, step: ModelStep, desired: np.ndarray, t: float, **inputs) -> LawOutput: ...
 

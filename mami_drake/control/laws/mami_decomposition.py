@@ -26,15 +26,14 @@ from typing import ClassVar
 import numpy as np
 
 from mami_drake.control.laws.base import KernelLaw, register_law
-from mami_drake.control.laws.params import (
-    LAW_LAMBDA_E,
-    LAW_LAMBDA_VIRTUAL,
-    LI_NDIAG,
-    LI_NMACRO,
-    LawKernel,
-    law_scalar,
+from mami_drake.control.laws.params import LI_NDIAG, LI_NMACRO, LawKernel, law_own
+from mami_drake.control.laws.task_space import (
+    TS_LAMBDA_E,
+    TS_LAMBDA_VIRTUAL,
+    TaskSpaceSettings,
+    task_error_law,
+    task_space_parameters,
 )
-from mami_drake.control.laws.task_space import TaskSpaceSettings, task_error_law
 from mami_drake.kernels.jit import OK, SINGULAR_JACOBIAN, njit
 from mami_drake.kernels.linalg import mm, mv, solve_checked_mat, solve_checked_vec
 
@@ -46,8 +45,8 @@ def mami_decomposition_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_l
     """Propositions 3-4 (Eqs. 8-12), see the module docstring and params.KERNEL_ARGUMENTS."""
     m = U.size // 2
     nm = LI[LI_NMACRO]
-    lam_e = law_scalar(LF, m, LAW_LAMBDA_E)
-    lam_v = law_scalar(LF, m, LAW_LAMBDA_VIRTUAL)
+    lam_e = law_own(LF, m, TS_LAMBDA_E)
+    lam_v = law_own(LF, m, TS_LAMBDA_VIRTUAL)
     G = np.ascontiguousarray(Gt[:m])
     e, e_dot, eta = task_error_law(U, Ud, desired, lam_e, m)
     G_l = np.ascontiguousarray(G[:, :nm])
@@ -82,6 +81,7 @@ class MamiDecomposition(TaskSpaceSettings):
     kernel: ClassVar[LawKernel] = LawKernel(
         mami_decomposition_kernel, reads_h_ll=True,
         singular=("G_l (Eq. 8)", "I + G_hat_l G_l^-1 (Eq. 11)", "G_s (Eq. 9)"),
+        parameters=task_space_parameters,
     )
 
     def build(self, model, *, true_model=None):

@@ -12,8 +12,8 @@ from typing import ClassVar
 import numpy as np
 
 from mami_drake.control.laws.base import KernelLaw, register_law
-from mami_drake.control.laws.params import LAW_LAMBDA_E, LI_NDIAG, LawKernel, law_scalar
-from mami_drake.control.laws.task_space import TaskSpaceSettings, task_error_law
+from mami_drake.control.laws.params import LI_NDIAG, LawKernel, law_own
+from mami_drake.control.laws.task_space import TS_LAMBDA_E, TaskSpaceSettings, task_error_law, task_space_parameters
 from mami_drake.kernels.jit import OK, SINGULAR_JACOBIAN, njit
 from mami_drake.kernels.linalg import mm, mv, solve_checked_vec, solve_mat
 
@@ -27,7 +27,7 @@ def minimum_torque_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, d
     m = U.size // 2
     n = inertia.shape[0]
     G = np.ascontiguousarray(Gt[:m])
-    e, e_dot, eta = task_error_law(U, Ud, desired, law_scalar(LF, m, LAW_LAMBDA_E), m)
+    e, e_dot, eta = task_error_law(U, Ud, desired, law_own(LF, m, TS_LAMBDA_E), m)
     Iinv, ok0 = solve_mat(inertia, np.eye(n))
     A = mm(G, Iinv)
     rhs = eta - H[:m] + mv(A, bias)
@@ -44,7 +44,9 @@ class MinimumTorque(TaskSpaceSettings):
     name: ClassVar[str] = "minimum_torque"
     label: ClassVar[str] = "min-norm torque (Prop. 2)"
     augmented_error_law: ClassVar[bool] = False
-    kernel: ClassVar[LawKernel] = LawKernel(minimum_torque_kernel, singular=("I~", "G I~^-1 G^T... (Eq. 7)"))
+    kernel: ClassVar[LawKernel] = LawKernel(
+        minimum_torque_kernel, singular=("I~", "G I~^-1 G^T... (Eq. 7)"), parameters=task_space_parameters
+    )
 
     def build(self, model, *, true_model=None):
         return KernelLaw(self, model)

@@ -1,15 +1,20 @@
-"""A law's settings as its kernel reads them: the law block of ``LF`` (floats) and ``LI``
-(integers), named once here, and :class:`LawKernel`, what a law registers to run compiled.
+"""A law's settings as its kernel reads them: the law blocks of ``LF`` (floats) and ``LI``
+(integers), and :class:`LawKernel`, what a law registers to run compiled.
 
 A law's numerics are one array function (numba ``njit``) in the law's own module, with the
 signature of :data:`KERNEL_ARGUMENTS`; the Python :class:`KernelLaw` and the compiled control
 period (:mod:`mami_drake.control.period`) both call it, so the law is written once. Its
 ``.py_func`` is the same text interpreted (the tests compare the two at 1e-12).
 
-``LF``'s law block: ``[lambdas (2m), P (4m x 4m, Eq. 85), r, m~, oracle dm, lambda_e,
-lambda_virtual]``; ``LI``'s: ``[form, bounds, diagnostics size, n_macro]``. The controller's
-block (:mod:`mami_drake.control.period`) follows each, so a law reads the same offsets in
-either array.
+Every law shares the head of the block; what is the law's own it packs itself (its
+``LawKernel.parameters``) and reads by its own names, so adding a law touches only its
+module::
+
+    LF: [lambdas (2m), P (4m x 4m, Eq. 85) | the law's own floats]
+    LI: [CONTROLLER_F, CONTROLLER_I, NDIAG, NMACRO | the law's own ints]
+
+``CONTROLLER_F`` and ``CONTROLLER_I`` say where the controller's blocks start (the sampled
+period's, :mod:`mami_drake.control.period`, which follow the law's in the same arrays).
 """
 
 from __future__ import annotations
@@ -23,9 +28,8 @@ from pydrake.math import RealContinuousLyapunovEquation
 from mami_drake.kernels.jit import ASSUMPTION_VIOLATION, BAD_ESTIMATE, NOT_POSITIVE_DEFINITE, SINGULAR_JACOBIAN, njit
 
 __all__ = [
-    "KERNEL_ARGUMENTS", "LawKernel", "law_block_size", "law_lambdas", "law_P", "law_scalar", "pack_law_block",
-    "LAW_R", "LAW_M_NOMINAL", "LAW_ORACLE_DM", "LAW_LAMBDA_E", "LAW_LAMBDA_VIRTUAL", "N_LAW_SCALARS",
-    "LI_FORM", "LI_BOUNDS", "LI_NDIAG", "LI_NMACRO", "N_LAW_INTS",
+    "KERNEL_ARGUMENTS", "LawKernel", "law_head_size", "law_lambdas", "law_P", "law_own", "law_own_int",
+    "pack_law_block", "LI_CONTROLLER_F", "LI_CONTROLLER_I", "LI_NDIAG", "LI_NMACRO", "N_LAW_INTS",
 ]
 
 KERNEL_ARGUMENTS = ("LF", "LI", "Gt", "U", "Ud", "H", "inertia", "bias", "I_m", "N_m", "h_ll", "desired", "m_hat",
@@ -37,16 +41,14 @@ sensitivity I_m, N_m, h_ll (Gdot phidot with the micro rates zeroed, Eqs. 8-9); 
 It returns (status, torque (phi's order), the law's diagnostics, the acceleration it commands
 on its own model (empty: I~^-1 (T - N~)), info (a number the failure's message names))."""
 
-# The law block's scalars (after lambdas and P) and integers.
-LAW_R, LAW_M_NOMINAL, LAW_ORACLE_DM, LAW_LAMBDA_E, LAW_LAMBDA_VIRTUAL = 0, 1, 2, 3, 4
-N_LAW_SCALARS = 5
-LI_FORM, LI_BOUNDS, LI_NDIAG, LI_NMACRO = 0, 1, 2, 3
-N_LAW_INTS = 4
+# The head of LI's law block, named in order (the law's own ints follow).
+LI_CONTROLLER_F, LI_CONTROLLER_I, LI_NDIAG, LI_NMACRO = range(4)
+N_LAW_INTS = LI_NMACRO + 1
 
 
-def law_block_size(m: int) -> int:
-    """Size of LF's law block for a task of dimension m."""
-    return 2 * m + 16 * m * m + N_LAW_SCALARS
+def law_head_size(m: int) -> int:
+    """Size of the head of LF's law block (lambdas, P) for a task of dimension m."""
+    return 2 * m + 16 * m * m
 
 
 @njit(cache=True, inline="always")
@@ -61,9 +63,21 @@ def law_P(LF, m):
 
 
 @njit(cache=True, inline="always")
-def law_scalar(LF, m, i):
+def law_own(LF, m, i):
+    """The law's own float i (the i-th of its ``LawKernel.parameters``)."""
     k = 4 * m
     return LF[2 * m + k * k + i]
+
+
+@njit(cache=True, inline="always")
+def law_own_int(LI, i):
+    """The law's own int i (the i-th of its ``LawKernel.parameters``)."""
+    return LI[N_LAW_INTS + i]
+
+
+def no_parameters(settings, model, true_model):
+    """The ``parameters`` of a law with none of its own (lambdas and P only)."""
+    return (), ()
 
 
 @dataclass(frozen=True)
@@ -76,6 +90,10 @@ class LawKernel:
         reads_estimate: whether it reads the payload estimate (m_hat, radius).
         reads_h_ll: whether it reads h_ll (costly on the Python path: computed only then).
         singular: what each SINGULAR_JACOBIAN ``info`` (0, 1, ...) names, for the message.
+        parameters: ``(settings, model, true_model) -> (floats, ints)``, the law's own
+            settings in the order its kernel reads them (:func:`law_own`,
+            :func:`law_own_int`); ``model`` is the controller's, ``true_model`` the plant's
+            (None unless the law has an oracle).
     """
 
     function: object
@@ -83,6 +101,7 @@ class LawKernel:
     reads_estimate: bool = False
     reads_h_ll: bool = False
     singular: tuple[str, ...] = ("G~ (Eq. 38)",)
+    parameters: object = no_parameters
 
     def diagnostics_layout(self, n_phi: int) -> tuple[tuple[str, int], ...]:
         return tuple((name, n_phi if size == "n" else int(size)) for name, size in self.diagnostics)
@@ -90,22 +109,19 @@ class LawKernel:
 
 def pack_law_block(settings, model, *, true_model=None) -> tuple[np.ndarray, np.ndarray]:
     """(LF, LI) law blocks of ``settings`` on ``model`` (the controller's); ``true_model``: the
-    plant's (the oracle's payload offset)."""
+    plant's (the oracle's payload offset). LI's ``CONTROLLER_F`` and ``CONTROLLER_I`` point past
+    the blocks (where :func:`mami_drake.control.period.pack_controller` appends its own)."""
     m = model.task_dim
+    kernel = type(settings).kernel
     gains = settings.feedback_gains(m)
     P = RealContinuousLyapunovEquation(gains.A_hat, gains.Q)  # Eq. 85, as MamiController.P
-    scalars = np.zeros(N_LAW_SCALARS)
-    scalars[LAW_R] = getattr(settings, "relative_mass_uncertainty", 0.0)
-    scalars[LAW_M_NOMINAL] = float(model.payload_mass)
-    scalars[LAW_ORACLE_DM] = 0.0 if true_model is None else float(true_model.payload_mass) - float(model.payload_mass)
-    scalars[LAW_LAMBDA_E] = getattr(settings, "lambda_e", 0.0)
-    scalars[LAW_LAMBDA_VIRTUAL] = getattr(settings, "lambda_virtual", 0.0)
-    LF = np.concatenate([np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(), scalars])
-    assert LF.size == law_block_size(m)
-    LI = np.zeros(N_LAW_INTS, dtype=np.int64)
-    LI[LI_FORM] = 1 if settings.form == "paper" else 0  # a law with one form: the weighted one
-    LI[LI_BOUNDS] = 0 if settings.bounds == "oracle" else 1
-    LI[LI_NDIAG] = sum(size for _, size in type(settings).kernel.diagnostics_layout(model.n_phi))
+    own_f, own_i = kernel.parameters(settings, model, true_model)
+    LF = np.concatenate([np.asarray(gains.lambdas, dtype=float), np.asarray(P, dtype=float).ravel(),
+                         np.asarray(own_f, dtype=float)])
+    LI = np.concatenate([np.zeros(N_LAW_INTS, dtype=np.int64), np.asarray(own_i, dtype=np.int64)])
+    LI[LI_CONTROLLER_F] = LF.size
+    LI[LI_CONTROLLER_I] = LI.size
+    LI[LI_NDIAG] = sum(size for _, size in kernel.diagnostics_layout(model.n_phi))
     LI[LI_NMACRO] = model.n_macro
     return LF, LI
 

@@ -13,8 +13,8 @@ from typing import ClassVar
 import numpy as np
 
 from mami_drake.control.laws.base import KernelLaw, register_law
-from mami_drake.control.laws.params import LAW_LAMBDA_E, LI_NDIAG, LawKernel, law_scalar
-from mami_drake.control.laws.task_space import TaskSpaceSettings, task_error_law
+from mami_drake.control.laws.params import LI_NDIAG, LawKernel, law_own
+from mami_drake.control.laws.task_space import TS_LAMBDA_E, TaskSpaceSettings, task_error_law, task_space_parameters
 from mami_drake.kernels.jit import OK, SINGULAR_JACOBIAN, njit
 from mami_drake.kernels.linalg import mm, mv, solve_checked_vec
 
@@ -27,7 +27,7 @@ def resolved_acceleration_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, 
     (Eqs. 4-5; see params.KERNEL_ARGUMENTS)."""
     m = U.size // 2
     G = np.ascontiguousarray(Gt[:m])
-    e, e_dot, eta = task_error_law(U, Ud, desired, law_scalar(LF, m, LAW_LAMBDA_E), m)
+    e, e_dot, eta = task_error_law(U, Ud, desired, law_own(LF, m, TS_LAMBDA_E), m)
     rhs = eta - H[:m]
     sol, ok = solve_checked_vec(mm(G, G.T), rhs)
     xi = mv(G.T, sol)
@@ -42,7 +42,9 @@ class ResolvedAcceleration(TaskSpaceSettings):
     name: ClassVar[str] = "resolved_acceleration"
     label: ClassVar[str] = "resolved acceleration (Luh 1980)"
     augmented_error_law: ClassVar[bool] = False
-    kernel: ClassVar[LawKernel] = LawKernel(resolved_acceleration_kernel, singular=("G G^T (Eq. 5)",))
+    kernel: ClassVar[LawKernel] = LawKernel(
+        resolved_acceleration_kernel, singular=("G G^T (Eq. 5)",), parameters=task_space_parameters
+    )
 
     def build(self, model, *, true_model=None):
         return KernelLaw(self, model)

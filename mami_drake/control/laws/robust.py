@@ -30,18 +30,7 @@ import numpy as np
 from mami_drake.control.common import augmented, stabilizing
 from mami_drake.control.gains import DEFAULT_Q_SCALE, FeedbackGains
 from mami_drake.control.laws.base import KernelLaw, LawSettingsBase, register_law
-from mami_drake.control.laws.params import (
-    LAW_M_NOMINAL,
-    LAW_ORACLE_DM,
-    LAW_R,
-    LI_BOUNDS,
-    LI_FORM,
-    LI_NDIAG,
-    LawKernel,
-    law_lambdas,
-    law_P,
-    law_scalar,
-)
+from mami_drake.control.laws.params import LI_NDIAG, LawKernel, law_lambdas, law_own, law_own_int, law_P
 from mami_drake.kernels.jit import ASSUMPTION_VIOLATION, NOT_POSITIVE_DEFINITE, OK, SINGULAR_JACOBIAN, njit
 from mami_drake.kernels.linalg import (
     cholesky,
@@ -206,6 +195,19 @@ def robust_term(inertia, bias, Gt, P, x, sigma, form, bounds, r, m_nom, I_true, 
     return OK, torque, alpha, beta, gamma, delta, z_norm, 0.0
 
 
+# The robust law's own floats and ints in LF / LI (its ``LawKernel.parameters``), named in order.
+R_RELATIVE_UNCERTAINTY, R_NOMINAL_MASS, R_ORACLE_DM = range(3)
+R_FORM, R_BOUNDS = range(2)
+
+
+def robust_parameters(settings, model, true_model):
+    """The robust law's own settings: floats (r, m~, the oracle's payload offset m - m~), ints
+    (form: 1 paper, 0 weighted; bounds: 0 oracle, 1 interval)."""
+    dm = 0.0 if true_model is None else float(true_model.payload_mass) - float(model.payload_mass)
+    floats = (float(settings.relative_mass_uncertainty), float(model.payload_mass), dm)
+    return floats, (1 if settings.form == "paper" else 0, 0 if settings.bounds == "oracle" else 1)
+
+
 @njit(cache=True)
 def robust_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, desired, m_hat, radius):
     """Theorem 1's T^s + T^r (see params.KERNEL_ARGUMENTS); diagnostics (T^r, alpha, beta,
@@ -219,12 +221,12 @@ def robust_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, desired, 
     ok, T_s, sigma = stabilizing(law_lambdas(LF, m), Gt, H, inertia, bias, x, desired, m)
     if not ok:
         return SINGULAR_JACOBIAN, T_s, diag, none, 0.0
-    dm = law_scalar(LF, m, LAW_ORACLE_DM)
+    dm = law_own(LF, m, R_ORACLE_DM)
     I_true = inertia + dm * I_m
     N_true = bias + dm * N_m
     status, T_r, alpha, beta, gamma, delta, z_norm, info = robust_term(
-        inertia, bias, Gt, law_P(LF, m), x, sigma, LI[LI_FORM], LI[LI_BOUNDS], law_scalar(LF, m, LAW_R),
-        law_scalar(LF, m, LAW_M_NOMINAL), I_true, N_true, I_m, N_m,
+        inertia, bias, Gt, law_P(LF, m), x, sigma, law_own_int(LI, R_FORM), law_own_int(LI, R_BOUNDS),
+        law_own(LF, m, R_RELATIVE_UNCERTAINTY), law_own(LF, m, R_NOMINAL_MASS), I_true, N_true, I_m, N_m,
     )
     diag[:n] = T_r
     diag[n], diag[n + 1], diag[n + 2], diag[n + 3], diag[n + 4] = alpha, beta, gamma, delta, z_norm
@@ -235,4 +237,5 @@ Robust.kernel = LawKernel(
     robust_kernel,
     diagnostics=(("torque_robust", "n"), ("alpha", 1), ("beta", 1), ("gamma", 1), ("delta", 1), ("z_norm", 1)),
     singular=("G~ (Eq. 38)", "the true plant's I* (oracle bounds)", "I~"),
+    parameters=robust_parameters,
 )

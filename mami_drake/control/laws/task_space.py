@@ -48,11 +48,21 @@ class TaskSpaceSettings(LawSettingsBase):
         return FeedbackGains((self.lambda_e,) * task_dim + (self.lambda_virtual,) * task_dim, DEFAULT_Q_SCALE)
 
 
+# A task-space law's own floats in LF (its ``LawKernel.parameters``), named in order.
+TS_LAMBDA_E, TS_LAMBDA_VIRTUAL = range(2)
+
+
+def task_space_parameters(settings, model, true_model):
+    """The own floats of a task-space law: (lambda_e, lambda_virtual) (Eqs. 115-116)."""
+    return (float(settings.lambda_e), float(settings.lambda_virtual)), ()
+
+
 class FunctionLaw:
     """A law without diagnostics of its own: ``torque = fn(step, desired, settings, t)`` (a
     plug-in's Python form; it runs on the Python path only)."""
 
     diagnostics = ()
+    inputs = ()
 
     def __init__(self, fn, settings):
         self.fn = fn
