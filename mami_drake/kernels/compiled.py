@@ -188,6 +188,14 @@ def _newton_step(parts, r):
     return step, True
 
 
+closure_terms = njit(cache=True)(_terms.py_func)
+""":func:`_terms` callable from Python (the parallel kinematics' closure: one text)."""
+closure_jacobian = njit(cache=True)(_jacobian.py_func)
+""":func:`_jacobian` callable from Python."""
+closure_newton_step = njit(cache=True)(_newton_step.py_func)
+""":func:`_newton_step` callable from Python."""
+
+
 @njit(cache=True, inline="always")
 def _parallel_residual(MF, MI, phi, y):
     """newton.RESIDUAL of the parallel closure: (max |r|, r, the legs' parts)."""

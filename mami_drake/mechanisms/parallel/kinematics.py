@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mami_drake.kernels import compiled as K
 from mami_drake.kernels.jit import CLOSURE_NO_CONVERGENCE, CLOSURE_SINGULAR, CLOSURE_STALLED, NON_FINITE, OK
 from mami_drake.kernels.newton import python_newton
 from mami_drake.mechanisms.base import ClosureError, ClosureSolution
@@ -77,7 +78,7 @@ def _direction(kin, _, phi, y, r, parts):
 
 
 def _retract(kin, _, y, t, step):
-    return [yi - t * si for yi, si in zip(y, step, strict=True)]
+    return [yi - t * float(si) for yi, si in zip(y, step, strict=True)]
 
 
 _NEWTON = python_newton(_residual, _direction, _retract)
@@ -90,9 +91,9 @@ class MamiKinematics:
     """Closure kinematics, read from a loaded :class:`MamiPlant`.
 
     The geometry is extracted once from the plant's default (home) context; after
-    construction no Drake call is made. The per-step work is scalar arithmetic on
-    Python floats plus a handful of NumPy calls per closure (``benchmarks/
-    bench_model_step.py`` times it).
+    construction no Drake call is made. Each Newton iteration makes two compiled calls (the
+    residual and the structured step, the kernel's own text), and a solved closure's Jacobians
+    a handful of NumPy calls (``benchmarks/bench_model_step.py`` times it).
     """
 
     def __init__(self, mami: MamiPlant, *, tolerance: float = 1e-13, max_iterations: int = 50):
@@ -149,13 +150,14 @@ class MamiKinematics:
         self._v_index_v = mami.vertex_joint.velocity_start()
         self.num_positions = plant.num_positions()
         self.num_velocities = plant.num_velocities()
-        # Plain-float copies of the geometry for the per-step scalar math: on 3-element
-        # arrays every NumPy call costs ~1 us of overhead, math.cos/sin on floats ~50 ns.
+        # The geometry per leg (bx, by, L1, L2, L3, h1, h2, h3, vx, vy), and as the 3 x 10
+        # array the closure's compiled text reads.
         self._geometry = tuple(
             (*map(float, self.base[k]), *map(float, self.lengths[k]), *map(float, self.home_angles[k]),
              *map(float, self.vertices_P[k]))
             for k in range(NUM_LEGS)
         )
+        self._geometry_array = np.array(self._geometry)
         self._q_slots = (
             tuple(int(i) for i in self._q_index_l),
             tuple(int(i) for i in self._q_index_s),
@@ -189,16 +191,14 @@ class MamiKinematics:
 
     # ----------------------------------------------------------------- internals
     #
-    # The per-step path works on plain Python floats (lists of 6): a Newton iteration
-    # (residual, structured solve of dr/dy, backtracking) makes no NumPy call at all, and
-    # the Jacobians D, b of a solved closure take one 6x12 array, one inverse and three
-    # products. At these sizes NumPy's per-call overhead (~1-4 us) dominates the
-    # arithmetic, so fewer calls is what makes the step fast. The residual and Jacobian
-    # entries are formed in the same order of operations as the array formulation they
-    # replace; the results agree with it to rounding (~1e-15 relative).
+    # The closure's residual, Jacobian and structured Newton step are the compiled kernel's
+    # (kernels/compiled.py, ``closure_terms``, ``closure_jacobian``, ``closure_newton_step``):
+    # one text, called here from the Python Newton iteration (kernels/newton.py) with its
+    # arrays. What stays here is the reference for the rest: the task Jacobians by NumPy's
+    # inverse (the kernel factors by its own LU), checked against the kernel in tests.
 
     def _terms(self, phi, y):
-        """The residual r(y, phi) and the link vectors it is made of, in plain floats.
+        """The residual r(y, phi) and the link vectors it is made of.
 
         With alpha_k = (h_k1 + q_l,k, h_k2 + q_l,k + q_e,k, h_k3 + q_l,k + q_e,k + q_s,k)
         the absolute angles of leg k's proximal, distal and small links (h: home angles),
@@ -209,38 +209,16 @@ class MamiKinematics:
             phi, y: sequences of 6 floats.
 
         Returns:
-            (r, parts): r, the 6 residuals, leg by leg (x, y) [m]; parts[k] =
+            (r, parts): r (6,), the residuals, leg by leg (x, y) [m]; parts (3 x 8), per leg
             (L1 cos a1, L1 sin a1, L2 cos a2, L2 sin a2, L3 cos a3, L3 sin a3, (R v_k)_x,
             (R v_k)_y), what :meth:`_jacobian`, :meth:`_newton_step` and the bias term need.
+            A non-finite iterate gives NaN (Newton then backs off).
         """
-        cos, sin = math.cos, math.sin
-        try:
-            ct, st = cos(y[5]), sin(y[5])
-            cx, cy = y[3], y[4]
-            r = []
-            parts = []
-            for k, (bx, by, L1, L2, L3, h1, h2, h3, vx, vy) in enumerate(self._geometry):
-                ql, qe, qs = phi[k], y[k], phi[NUM_LEGS + k]
-                a1 = h1 + ql
-                a2 = h2 + ql + qe
-                a3 = h3 + ql + qe + qs
-                c1, s1 = L1 * cos(a1), L1 * sin(a1)
-                c2, s2 = L2 * cos(a2), L2 * sin(a2)
-                c3, s3 = L3 * cos(a3), L3 * sin(a3)
-                Rvx = ct * vx - st * vy
-                Rvy = st * vx + ct * vy
-                r.append(bx + (c1 + c2 + c3) - cx - Rvx)
-                r.append(by + (s1 + s2 + s3) - cy - Rvy)
-                parts.append((c1, s1, c2, s2, c3, s3, Rvx, Rvy))
-        except ValueError:  # math.cos(inf): a diverged iterate; NaN makes Newton back off.
-            nan = math.nan
-            return [nan] * 6, [(nan,) * 8] * NUM_LEGS
-        return r, parts
+        return K.closure_terms(self._geometry_array, np.asarray(phi, dtype=float), np.asarray(y, dtype=float))
 
     def _residual_parts(self, phi, y):
-        """Residual r (6,) as an array, and the per-leg parts of :meth:`_terms`."""
-        r, parts = self._terms(phi, y)
-        return np.array(r), parts
+        """Residual r (6,) and the per-leg parts of :meth:`_terms`."""
+        return self._terms(phi, y)
 
     @staticmethod
     def _jacobian(parts) -> np.ndarray:
@@ -253,23 +231,11 @@ class MamiKinematics:
             dr_k/dq_e,k = d_e,  dr_k/dp_c = -I,  dr_k/dtheta = -(R v_k)^perp,
             dr_k/dphi_l,k = d_l,  dr_k/dphi_s,k = d_s.
         """
-        rows = []
-        for k, (c1, s1, c2, s2, c3, s3, Rvx, Rvy) in enumerate(parts):
-            ds_x, ds_y = -s3, c3
-            de_x, de_y = ds_x + -s2, ds_y + c2
-            dl_x, dl_y = de_x + -s1, de_y + c1
-            row_x = [0.0, 0.0, 0.0, -1.0, 0.0, Rvy, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-            row_y = [0.0, 0.0, 0.0, 0.0, -1.0, -Rvx, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-            row_x[k], row_y[k] = de_x, de_y
-            row_x[6 + k], row_y[6 + k] = dl_x, dl_y
-            row_x[9 + k], row_y[9 + k] = ds_x, ds_y
-            rows.append(row_x)
-            rows.append(row_y)
-        return np.array(rows)
+        return K.closure_jacobian(parts)
 
     @staticmethod
     def _newton_step(parts, r):
-        """dy = (dr/dy)^-1 r, using the structure of dr/dy (pure Python, no NumPy call).
+        """dy = (dr/dy)^-1 r, using the structure of dr/dy.
 
         Leg k's two rows read d_e,k dq_e,k - dp_c + p_k dtheta = r_k, with d_e,k as in
         :meth:`_jacobian` and p_k = -(R v_k)^perp. Dotting them with n_k = d_e,k^perp
@@ -278,34 +244,13 @@ class MamiKinematics:
             -n_k . dp_c + (n_k . p_k) dtheta = n_k . r_k,       k = 1..3,
 
         solved by Cramer's rule; then dq_e,k = d_e,k . (r_k + dp_c - p_k dtheta) / |d_e,k|^2.
-        This is exact in exact arithmetic and ~3x cheaper than ``np.linalg.solve`` on the
-        6x6 matrix (whose per-call overhead dominates at this size).
 
         Raises:
             np.linalg.LinAlgError: dr/dy is singular.
         """
-        A = []  # rows (a_x, a_y, a_theta) of the reduced 3x3 system
-        g = []  # its right-hand side
-        legs = []
-        for k, (_, _, c2, s2, c3, s3, Rvx, Rvy) in enumerate(parts):
-            ex, ey = -s3 + -s2, c3 + c2  # d_e,k; n_k = (-ey, ex); p_k = (Rvy, -Rvx)
-            rx, ry = r[2 * k], r[2 * k + 1]
-            A.append((ey, -ex, -(ey * Rvy + ex * Rvx)))
-            g.append(ex * ry - ey * rx)
-            legs.append((ex, ey, rx, ry, Rvx, Rvy))
-        (a, b, c), (d, e, f), (p, q, s) = A
-        # Cofactors of the 3x3 matrix [[a, b, c], [d, e, f], [p, q, s]].
-        C11, C12, C13 = e * s - f * q, f * p - d * s, d * q - e * p
-        det = a * C11 + b * C12 + c * C13
-        if det == 0.0 or det != det:
+        step, ok = K.closure_newton_step(parts, r)
+        if not ok:
             raise np.linalg.LinAlgError("singular closure Jacobian")
-        g1, g2, g3 = g
-        dx = (C11 * g1 + (c * q - b * s) * g2 + (b * f - c * e) * g3) / det
-        dy = (C12 * g1 + (a * s - c * p) * g2 + (c * d - a * f) * g3) / det
-        dth = (C13 * g1 + (b * p - a * q) * g2 + (a * e - b * d) * g3) / det
-        step = [0.0, 0.0, 0.0, dx, dy, dth]
-        for k, (ex, ey, rx, ry, Rvx, Rvy) in enumerate(legs):
-            step[k] = (ex * (rx + dx - Rvy * dth) + ey * (ry + dy + Rvx * dth)) / (ex * ex + ey * ey)
         return step
 
     def _jacobians(self, parts):
@@ -476,7 +421,7 @@ class MamiKinematics:
         slots (the same order)."""
         (l1, l2, l3), (s1, s2, s3), (e1, e2, e3), v = self._q_slots
         return {
-            "geometry": np.array(self._geometry),
+            "geometry": self._geometry_array.copy(),
             "q_slots": np.array([l1, l2, l3, s1, s2, s3, e1, e2, e3, v], dtype=np.int64),
             "v_slots": np.array([*self._v_index_l, *self._v_index_s, *self._v_index_e, self._v_index_v],
                                 dtype=np.int64),
