@@ -19,9 +19,10 @@ frozen: a scenario is validated at one place, :meth:`Scenario.validate`, which r
 scenario is constructed or loaded and again in :func:`mami_drake.run.check_before_run`, so an
 object changed by hand after construction is checked before it runs.
 
-A bad file gets a one-line :class:`ScenarioError` naming the file and the field by its full
-path (``motion.duration``, ``control.law.q_scale``). The older flat form
-(``payload_error: 0.2``, CHANGELOG.md) is refused with the nested path to write instead.
+Drake's loader is the schema; a bad file gets a one-line :class:`ScenarioError` naming the
+file and the field by its full path (``motion.duration``, ``control.law.q_scale``), found by
+the one error wrapper below. The older flat form (``payload_error: 0.2``, CHANGELOG.md) is
+refused with the nested path to write instead.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import dataclasses
 import functools
 import math
 import re
+import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -100,7 +102,7 @@ class ScenarioError(ValueError):
 # ----------------------------------------------------------------------------- the groups
 
 
-@dataclass
+@dataclass(kw_only=True)
 class PlantDeviationConfig:
     """How the simulated plant's actuation differs from its file: a plant the controller was not
     tuned to (the controller's nominal stays the file: ``endpoint.compensation.actuation``)."""
@@ -119,8 +121,21 @@ class PlantDeviationConfig:
         return (self.stiffness, self.friction, self.transmission_error, self.transmission_error_phase) != (
             1.0, 1.0, 1.0, 0.0)
 
+    def check(self) -> None:
+        """Each factor within MAX_DEVIATION of 1 (friction and transmission error may be 0), the
+        phase within one turn either way."""
+        for name in ("stiffness", "friction", "transmission_error"):
+            v = getattr(self, name)
+            low = 1.0 / MAX_DEVIATION if name == "stiffness" else 0.0
+            if not (_number(v) and low <= v <= MAX_DEVIATION):
+                raise ValueError(f"plant.deviation.{name} must be a factor in [{low:g}, {MAX_DEVIATION:g}], got {v!r}")
+        phase = self.transmission_error_phase
+        if not (_number(phase) and abs(phase) <= 2 * math.pi):
+            raise ValueError(f"plant.deviation.transmission_error_phase must be an angle in [-2 pi, 2 pi] [rad], "
+                             f"got {phase!r}")
 
-@dataclass
+
+@dataclass(kw_only=True)
 class PlantConfig:
     """The simulated plant."""
 
@@ -140,8 +155,20 @@ class PlantConfig:
     """A joint group welded at its initial angles in the exact plant: "micro" (the macro robot
     alone, a 3-DOF robot with 3 actuators; a mechanical lock, not a servo) or "macro"; None: none."""
 
+    def check(self) -> None:
+        _one_of("plant.kind", self.kind, PLANTS)
+        _positive("plant.time_step", self.time_step)
+        if self.welded is not None:
+            _one_of("plant.welded", self.welded, ("micro", "macro"))
+        if self.welded is not None and self.kind != "exact":
+            raise ValueError(f"plant.welded {self.welded!r} welds joints of the exact plant only "
+                             f"(plant.kind {self.kind!r})")
+        self.deviation.check()
+        if self.actuation is not None and not (isinstance(self.actuation, str) and self.actuation):
+            raise ValueError(f"plant.actuation must be a file path, 'ideal' or null, got {self.actuation!r}")
 
-@dataclass
+
+@dataclass(kw_only=True)
 class MotionConfig:
     """The planned motion u_d = u_0 + A d (1 - cos 2 pi f t) (Eqs. 117-119) and the start."""
 
@@ -158,13 +185,20 @@ class MotionConfig:
     initial_offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """End-effector pose offset (dx [m], dy [m], dtheta [rad]) at t = 0, small joints at nominal."""
 
+    def check(self) -> None:
+        """The values alone (the workspace and the control rate: :meth:`Scenario.validate`)."""
+        _check_duration(self.duration)
+        _positive("motion.frequency", self.frequency)
+        for name in ("path_direction", "initial_offset"):
+            _check_pose(f"motion.{name}", getattr(self, name))
+
 
 MotionSettings = typing.Union[MotionConfig, Waypoints, PointToPoint, Line, Circle, Rectangle, Raster, Contour]  # noqa: UP007
 """The tagged union of the planned-motion kinds (YAML ``motion: !Circle {...}``; untagged: the
 paper's MotionConfig, the union's first member; :mod:`mami_drake.motions`, docs/motions.md)."""
 
 
-@dataclass
+@dataclass(kw_only=True)
 class PayloadConfig:
     """The payload: the controller's nominal mass, the plant's error about it, a step mid-run."""
 
@@ -179,8 +213,25 @@ class PayloadConfig:
     """The step's relative size: the plant's payload mass becomes (1 + this) times what it was
     (+0.2: a payload of a fifth of the plate's mass picked up; -0.2: dropped)."""
 
+    def check(self, *, duration: float) -> None:
+        """The values, and the step inside a run of ``duration`` [s]."""
+        if self.nominal_mass is not None:
+            _positive("payload.nominal_mass", self.nominal_mass)
+        if not (_number(self.error) and math.isfinite(self.error)):
+            raise ValueError(f"payload.error must be a finite number, got {self.error!r}")
+        if self.error <= -1.0:
+            raise ValueError(f"payload.error {self.error!r} makes the plant's payload mass non-positive")
+        st, step = self.step_time, self.step
+        if not (_number(step) and math.isfinite(step) and step > -1.0):
+            raise ValueError(f"payload.step must be a finite number > -1 (a relative change), got {step!r}")
+        if st is not None:
+            if not (_number(st) and math.isfinite(st)) or not 0.0 < st < duration:
+                raise ValueError(f"payload.step_time must be inside the run (0, {duration:g}) s, got {st!r}")
+        elif step != 0.0:
+            raise ValueError("payload.step needs a payload.step_time")
 
-@dataclass
+
+@dataclass(kw_only=True)
 class LimitsConfig:
     """The actuators' torque limits, a saturation at the plant's input."""
 
@@ -191,8 +242,15 @@ class LimitsConfig:
     torque_micro: float | None = None
     """The same for each micro joint (the parallel mechanism: 8 N m)."""
 
+    def check(self) -> None:
+        for name in ("torque_macro", "torque_micro"):
+            v = getattr(self, name)
+            if v is not None and not (_number(v) and v > 0):
+                raise ValueError(f"limits.{name} must be a positive number of N m (.inf: unlimited) or null, "
+                                 f"got {v!r}")
 
-@dataclass
+
+@dataclass(kw_only=True)
 class ControlConfig:
     """The controller: its law and how it is sampled and run."""
 
@@ -223,6 +281,33 @@ class ControlConfig:
     :class:`~mami_drake.control.system.MamiController`, zero-order holds and the Python
     trajectory source). The exact plant with a continuous controller always runs the last."""
 
+    def check(self) -> None:
+        """The values, and the law's own checks (its ``__post_init__``), named by the law's field."""
+        if not isinstance(self.law, tuple(LAWS.values())):
+            raise ValueError(f"control.law must be the settings of one of the laws {', '.join(LAWS)}, "
+                             f"got {self.law!r}")
+        law = type(self.law).__name__
+        for f in dataclasses.fields(self.law):
+            nested = getattr(self.law, f.name)
+            if dataclasses.is_dataclass(nested):  # nested settings (the estimator's), by their path
+                try:
+                    _revalidate(nested)
+                except ValueError as exc:
+                    raise ValueError(f"control.law.{f.name} (!{law}): {_first_line(exc)}") from None
+        try:
+            _revalidate(self.law)
+        except ValueError as exc:  # the law's own message: named by the law's field it names
+            text = _first_line(exc)
+            named = [f.name for f in dataclasses.fields(self.law) if re.search(rf"\b{f.name}\b", text)]
+            where = f"control.law.{named[0]}" if named else "control.law"
+            raise ValueError(f"{where} (!{law}): {text}") from None
+        _positive("control.period", self.period)
+        _one_of("control.sampling", self.sampling, SAMPLINGS)
+        if self.hold_compensation is not None and not isinstance(self.hold_compensation, bool):
+            raise ValueError(f"control.hold_compensation must be true, false or null, got {self.hold_compensation!r}")
+        _one_of("control.backend", self.backend, CONTROLLER_BACKENDS)
+        _one_of("control.desired_motion", self.desired_motion, ("internal", "input"))
+
 
 def default_simulator_config() -> SimulatorConfig:
     """The project's integrator: Drake's error-controlled Runge-Kutta 3 at accuracy 1e-8 (far
@@ -247,7 +332,7 @@ def _simulator_from_values(values: tuple) -> SimulatorConfig:
 copyreg.pickle(SimulatorConfig, lambda c: (_simulator_from_values, (_simulator_values(c),)))
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, kw_only=True)
 class Scenario:
     """Everything that defines a run (loadable from YAML, see :mod:`mami_drake.scenario`).
 
@@ -285,9 +370,9 @@ class Scenario:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if isinstance(value, Mapping) and dataclasses.is_dataclass(hints[f.name]):
-                setattr(self, f.name, _group_from_mapping(hints[f.name], value, f.name))
+                setattr(self, f.name, _updated(hints[f.name](), value, f.name))
             elif isinstance(value, Mapping) and f.name == "motion":  # untagged: the paper's motion
-                setattr(self, f.name, _group_from_mapping(MotionConfig, value, f.name))
+                setattr(self, f.name, _updated(MotionConfig(), value, f.name))
         if isinstance(self.control, ControlConfig) and isinstance(self.control.law, str):
             self.control.law = law_settings_class(self.control.law)()
         self.validate()
@@ -295,8 +380,10 @@ class Scenario:
     # ------------------------------------------------------------------- validation
 
     def validate(self) -> Scenario:
-        """Checks every field, and the fields against each other (the one place a scenario is
-        validated; the nested settings' own checks run here too). Returns the scenario.
+        """Checks every field, and the fields against each other: the one place a scenario is
+        validated, run on construction, on loading, by :meth:`replace` and before a run. Each
+        group's own ``check`` (the nested settings' ``__post_init__``) runs here, then what
+        ties groups together. Returns the scenario.
 
         Raises:
             ValueError: naming the field by its full path (``motion.duration``).
@@ -312,11 +399,14 @@ class Scenario:
             raise ValueError(f"motion must be one of {kinds} (or a mapping of MotionConfig's fields), got "
                              f"{self.motion!r}")
         _check_mechanism(self.mechanism)
-        _check_motion(self.motion)
-        _check_plant(self.plant)
-        _check_control(self.control)
-        _check_payload(self.payload, self.duration)
-        _check_limits(self.limits)
+        if isinstance(self.motion, MotionConfig):
+            self.motion.check()
+        else:
+            _check_planned_motion(self.motion)
+        self.plant.check()
+        self.control.check()
+        self.payload.check(duration=self.duration)
+        self.limits.check()
         _revalidate(self.sensors)
         self.endpoint.check(control_period=self.control.period)
         _check_simulator(self.simulator)
@@ -350,8 +440,6 @@ class Scenario:
                 "endpoint.sensor needs the sampled controller (control.backend compiled or python, and a sampled "
                 "controller on the exact plant)"
             )
-        if p.welded is not None and p.kind != "exact":
-            raise ValueError(f"plant.welded {p.welded!r} welds joints of the exact plant only (plant.kind {p.kind!r})")
         self._check_gains()
         self._check_sensors()
         _ = self.trajectory  # validates amplitude, frequency and path_direction
@@ -494,7 +582,7 @@ class Scenario:
         """Whether the law is evaluated at the middle of each hold (there must be a hold)."""
         on = self.control.hold_compensation
         if on is None:
-            on = bool(getattr(self.control.law, "hold_compensation_default", False))
+            on = self.control.law.hold_compensation_default
         return on and self.held
 
     @property
@@ -638,98 +726,32 @@ def _check_mechanism(m) -> None:
         )
 
 
-def _check_plant(p: PlantConfig) -> None:
-    _one_of("plant.kind", p.kind, PLANTS)
-    _positive("plant.time_step", p.time_step)
-    if p.welded is not None:
-        _one_of("plant.welded", p.welded, ("micro", "macro"))
-    d = p.deviation
-    for name in ("stiffness", "friction", "transmission_error"):
-        v = getattr(d, name)
-        low = 1.0 / MAX_DEVIATION if name == "stiffness" else 0.0
-        if not (_number(v) and low <= v <= MAX_DEVIATION):
-            raise ValueError(f"plant.deviation.{name} must be a factor in [{low:g}, {MAX_DEVIATION:g}], got {v!r}")
-    phase = d.transmission_error_phase
-    if not (_number(phase) and abs(phase) <= 2 * math.pi):
-        raise ValueError(f"plant.deviation.transmission_error_phase must be an angle in [-2 pi, 2 pi] [rad], "
-                         f"got {phase!r}")
-    if p.actuation is not None and not (isinstance(p.actuation, str) and p.actuation):
-        raise ValueError(f"plant.actuation must be a file path, 'ideal' or null, got {p.actuation!r}")
-
-
-def _check_motion(m) -> None:
-    if not isinstance(m, MotionConfig):
-        if m.duration is not None:
-            _positive("motion.duration", m.duration)
-        v = m.initial_offset
-        ok = isinstance(v, (list, tuple)) and len(v) == PLANAR_TASK_DIM and all(_number(x) for x in v)
-        if not ok or not np.all(np.isfinite(np.asarray(v, dtype=float))):
-            raise ValueError(f"motion.initial_offset must be 3 finite numbers (dx, dy, dtheta), got {v!r}")
-        try:
-            plan = make_motion(m)
-        except MotionError as exc:
-            raise ValueError(f"{_first_line(exc)} (!{type(m).__name__})") from None
-        duration = plan.duration if m.duration is None else m.duration
-        if duration > MAX_DURATION:
-            raise ValueError(
-                f"motion.duration {duration:g} s is longer than the limit of {MAX_DURATION:g} s (a run keeps "
-                "every sample of its log in memory; split a longer study into runs)"
-            )
-        return
-    _positive("motion.duration", m.duration)
-    if m.duration > MAX_DURATION:
+def _check_duration(duration) -> None:
+    _positive("motion.duration", duration)
+    if duration > MAX_DURATION:
         raise ValueError(
-            f"motion.duration {m.duration:g} s is longer than the limit of {MAX_DURATION:g} s (a run keeps "
+            f"motion.duration {duration:g} s is longer than the limit of {MAX_DURATION:g} s (a run keeps "
             "every sample of its log in memory; split a longer study into runs)"
         )
-    _positive("motion.frequency", m.frequency)
-    for name in ("path_direction", "initial_offset"):
-        v = getattr(m, name)
-        ok = isinstance(v, (list, tuple)) and len(v) == PLANAR_TASK_DIM and all(_number(x) for x in v)
-        if not ok or not np.all(np.isfinite(np.asarray(v, dtype=float))):
-            raise ValueError(f"motion.{name} must be 3 finite numbers (dx, dy, dtheta), got {v!r}")
 
 
-def _check_payload(p: PayloadConfig, duration: float) -> None:
-    if p.nominal_mass is not None:
-        _positive("payload.nominal_mass", p.nominal_mass)
-    if not (_number(p.error) and math.isfinite(p.error)):
-        raise ValueError(f"payload.error must be a finite number, got {p.error!r}")
-    if p.error <= -1.0:
-        raise ValueError(f"payload.error {p.error!r} makes the plant's payload mass non-positive")
-    st, step = p.step_time, p.step
-    if not (_number(step) and math.isfinite(step) and step > -1.0):
-        raise ValueError(f"payload.step must be a finite number > -1 (a relative change), got {step!r}")
-    if st is not None:
-        if not (_number(st) and math.isfinite(st)) or not 0.0 < st < duration:
-            raise ValueError(f"payload.step_time must be inside the run (0, {duration:g}) s, got {st!r}")
-    elif step != 0.0:
-        raise ValueError("payload.step needs a payload.step_time")
+def _check_pose(name: str, v) -> None:
+    ok = isinstance(v, (list, tuple)) and len(v) == PLANAR_TASK_DIM and all(_number(x) for x in v)
+    if not ok or not np.all(np.isfinite(np.asarray(v, dtype=float))):
+        raise ValueError(f"{name} must be 3 finite numbers (dx, dy, dtheta), got {v!r}")
 
 
-def _check_limits(limits: LimitsConfig) -> None:
-    for name in ("torque_macro", "torque_micro"):
-        v = getattr(limits, name)
-        if v is not None and not (_number(v) and v > 0):
-            raise ValueError(f"limits.{name} must be a positive number of N m (.inf: unlimited) or null, got {v!r}")
-
-
-def _check_control(c: ControlConfig) -> None:
-    if not isinstance(c.law, tuple(LAWS.values())):
-        raise ValueError(f"control.law must be the settings of one of the laws {', '.join(LAWS)}, got {c.law!r}")
+def _check_planned_motion(m) -> None:
+    """A planned kind of :mod:`mami_drake.motions`: its own checks (building its plan) and the
+    fields every kind shares, ``duration`` (None: the plan's length) and ``initial_offset``."""
+    if m.duration is not None:
+        _positive("motion.duration", m.duration)
+    _check_pose("motion.initial_offset", m.initial_offset)
     try:
-        _revalidate(c.law)
-    except ValueError as exc:  # the law's own message: named by the law's field it names
-        text = str(exc).strip().splitlines()[0]
-        named = [f.name for f in dataclasses.fields(c.law) if re.search(rf"\b{f.name}\b", text)]
-        where = f"control.law.{named[0]}" if named else "control.law"
-        raise ValueError(f"{where} (!{type(c.law).__name__}): {text}") from None
-    _positive("control.period", c.period)
-    _one_of("control.sampling", c.sampling, SAMPLINGS)
-    if c.hold_compensation is not None and not isinstance(c.hold_compensation, bool):
-        raise ValueError(f"control.hold_compensation must be true, false or null, got {c.hold_compensation!r}")
-    _one_of("control.backend", c.backend, CONTROLLER_BACKENDS)
-    _one_of("control.desired_motion", c.desired_motion, ("internal", "input"))
+        plan = make_motion(m)
+    except MotionError as exc:
+        raise ValueError(f"{_first_line(exc)} (!{type(m).__name__})") from None
+    _check_duration(plan.duration if m.duration is None else m.duration)
 
 
 def _check_simulator(s: SimulatorConfig) -> None:
@@ -746,14 +768,6 @@ def _check_simulator(s: SimulatorConfig) -> None:
                          f"got {s.target_realtime_rate!r}")
     if s.start_time != 0.0:
         raise ValueError(f"simulator.start_time must be 0 (a run starts at t = 0), got {s.start_time!r}")
-
-
-def _group_from_mapping(cls, values: Mapping, where: str):
-    known = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(str(k) for k in values if k not in known)
-    if unknown:
-        raise ValueError(f"{where} has unknown field(s) {unknown}; known fields: {known}")
-    return _updated(cls(), values, where)  # a nested group given as a mapping: the fields it names
 
 
 def _updated(group, values: Mapping, where: str):
@@ -824,7 +838,8 @@ _RESOLVED: set[type] = set()
 
 
 def load_scenario(path: str | Path, *, defaults: Scenario | None = None) -> Scenario:
-    """The Scenario in a YAML file, on top of ``defaults`` (default: ``Scenario()``).
+    """The Scenario in a YAML file, on top of ``defaults`` (default: ``Scenario()``); a file it
+    names relative to itself is read from its folder (:func:`scenario_from_text`).
 
     Raises:
         ScenarioError: the file is missing, is not YAML, has an unknown field, or a
@@ -837,59 +852,60 @@ def load_scenario(path: str | Path, *, defaults: Scenario | None = None) -> Scen
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"cannot read scenario file {path}: {exc}") from None
-    scenario = scenario_from_text(text, where=str(path), defaults=defaults, folder=path.parent)
-    return _resolve_paths(scenario, path.parent)
-
-
-def _resolve_paths(scenario: Scenario, folder: Path) -> Scenario:
-    """A file path in a scenario file (``mechanism``, ``plant.actuation``,
-    ``endpoint.compensation.actuation``) that names no file from the working folder but does
-    from the scenario file's folder is read from there: a shipped scenario names its files
-    relative to itself, as a mechanism description does."""
-    def resolved(value):
-        if not isinstance(value, str) or value == "ideal" or Path(value).is_absolute() or Path(value).is_file():
-            return value
-        candidate = folder / value
-        return str(candidate.resolve()) if candidate.is_file() else value
-
-    mechanism = scenario.mechanism
-    if mechanism.lower().endswith((".yaml", ".yml")):
-        scenario.mechanism = resolved(mechanism)
-    scenario.plant.actuation = resolved(scenario.plant.actuation)
-    if isinstance(scenario.motion, Contour):
-        scenario.motion.file = resolved(scenario.motion.file)
-    scenario.endpoint.compensation.actuation = resolved(scenario.endpoint.compensation.actuation)
-    return scenario.validate()
+    return scenario_from_text(text, where=str(path), defaults=defaults, folder=path.parent)
 
 
 def scenario_from_text(text: str, *, where: str = "<scenario>", defaults: Scenario | None = None,
                        folder: Path | None = None) -> Scenario:
     """The Scenario in YAML text (see :func:`load_scenario`): the fields the text sets, on top
-    of ``defaults`` (default: ``Scenario()``), merged by ``yaml_load_typed(defaults=...)``: a
-    group (``simulator: {accuracy: 1e-9}``) sets only the fields it names, a law of the same
-    tag keeps the settings the text does not name, a list replaces the whole list."""
+    of ``defaults`` (default: ``Scenario()``), read by ``yaml_load_typed(schema=Scenario,
+    defaults=...)``, which merges field by field: a group (``simulator: {accuracy: 1e-9}``)
+    sets only the fields it names, a law of the same tag keeps the settings the text does not
+    name, a list replaces the whole list. Then validated once (:meth:`Scenario.validate`).
+
+    ``folder``: where a file path in the text (``mechanism``, ``plant.actuation``, a contour's
+    ``file``, ``endpoint.compensation.actuation``) is looked for when it names no file from the
+    working folder: a shipped scenario names its files relative to itself.
+
+    Raises:
+        ScenarioError: one line, ``where`` and the field by its full path.
+    """
     defaults = Scenario() if defaults is None else defaults
     _resolve_field_types(Scenario)
-    data = _parse(text, where)
+    data = _yaml_data(text, where)
     if data is None:  # an empty file (or only comments) changes nothing
-        return copy.deepcopy(defaults)
-    problem = _shape_problem(data, Scenario, ())
-    if problem:
-        raise ScenarioError(f"{where}: {problem}")
-    try:
-        scenario = yaml_load_typed(schema=Scenario, data=text, defaults=defaults)
-    except Exception as exc:  # Drake's RuntimeError or a conversion's ValueError: name the field
-        raise ScenarioError(f"{where}: {_loader_message(data, exc)}") from None
-    if folder is not None and isinstance(scenario.motion, Contour):
-        # A contour file named relative to the scenario file (read when the plan is validated).
-        f = scenario.motion.file
-        if isinstance(f, str) and f and not Path(f).is_absolute() and not Path(f).is_file():
-            if (Path(folder) / f).is_file():
-                scenario.motion.file = str((Path(folder) / f).resolve())
+        scenario = copy.deepcopy(defaults)
+    else:
+        try:
+            scenario = yaml_load_typed(schema=Scenario, data=text, defaults=defaults)
+        except (RuntimeError, ValueError, TypeError, AssertionError) as exc:  # Drake's loader: find the field
+            raise ScenarioError(f"{where}: {_refusal(data, defaults, exc)}") from None
+        misread = _misread(data, scenario, ())
+        if misread is not None:
+            raise ScenarioError(f"{where}: {_field_message(data, defaults, *misread)}")
+    if folder is not None:
+        _resolve_paths(scenario, Path(folder))
     try:
         return scenario.validate()
     except (ValueError, TypeError, OverflowError) as exc:
         raise ScenarioError(f"{where}: {_first_line(exc)}") from None
+
+
+def _resolve_paths(scenario: Scenario, folder: Path) -> None:
+    """A file path that names no file from the working folder but does from ``folder`` is
+    replaced by that file's absolute path (in place)."""
+    def resolved(value):
+        if not isinstance(value, str) or value in ("", "ideal") or Path(value).is_absolute() or Path(value).is_file():
+            return value
+        candidate = folder / value
+        return str(candidate.resolve()) if candidate.is_file() else value
+
+    if scenario.mechanism.lower().endswith((".yaml", ".yml")):
+        scenario.mechanism = resolved(scenario.mechanism)
+    scenario.plant.actuation = resolved(scenario.plant.actuation)
+    if isinstance(scenario.motion, Contour):
+        scenario.motion.file = resolved(scenario.motion.file)
+    scenario.endpoint.compensation.actuation = resolved(scenario.endpoint.compensation.actuation)
 
 
 def dump_scenario(scenario: Scenario) -> str:
@@ -912,242 +928,186 @@ def _first_line(exc: Exception) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _loader():
-    """A PyYAML SafeLoader reading tags the way Drake's does (``!Robust {...}`` becomes the
-    mapping with ``_tag: "!Robust"``) that refuses a mapping repeating a key (PyYAML and Drake
-    would keep the last one silently)."""
+# ------------------------------------------------- the one error wrapper around Drake's loader
+#
+# yaml_load_typed is the schema: it refuses an unknown field, a value of the wrong type, an
+# unknown tag. Its message names the bad value by its own key at most ("... for 'duration'"),
+# or not at all ("could not convert string to float: 'abc'"). The wrapper finds the field's
+# full path by asking the same loader again, about one entry of the file at a time, and words
+# the one line from the field's declared type. Before it: what the YAML parser lets through
+# (a key given twice, a tag on a list or a scalar); after it: what Drake reads without
+# complaint though the file wrote another shape (a string read as a list of its characters, a
+# scalar passed to a union's first member's constructor).
+
+
+def _yaml_data(text: str, where: str):
+    """The YAML text as the plain data Drake's loader reads (tags as ``_tag`` entries), after
+    refusing what that parse would let through: a key given twice in a mapping (PyYAML keeps
+    the last silently) and a tag on a list or a scalar (only a mapping may name its kind)."""
     import yaml
-
-    class Loader(yaml.SafeLoader):
-        def construct_mapping(self, node, deep=False):
-            if isinstance(node, yaml.MappingNode):
-                keys = [self.construct_object(k, deep=True) for k, _ in node.value]
-                repeated = sorted({str(k) for k in keys if keys.count(k) > 1})
-                if repeated:
-                    raise yaml.constructor.ConstructorError(
-                        None, None, f"field(s) {repeated} given more than once", node.start_mark
-                    )
-            return super().construct_mapping(node, deep=deep)
-
-    def tagged(loader, suffix, node):
-        if isinstance(node, yaml.MappingNode):
-            value = loader.construct_mapping(node, deep=True)
-            value["_tag"] = "!" + suffix
-            return value
-        if isinstance(node, yaml.SequenceNode):
-            return _Tagged("!" + suffix, loader.construct_sequence(node))
-        return _Tagged("!" + suffix, loader.construct_scalar(node))
-
-    Loader.add_multi_constructor("!", tagged)
-    return Loader
-
-
-@dataclass(frozen=True)
-class _Tagged:
-    """A tag on a scalar or a list (only a mapping may carry a law's tag)."""
-
-    tag: str
-    value: object
-
-
-def _parse(text: str, where: str):
-    """The YAML text as plain data, or a ScenarioError for bad YAML."""
-    import yaml
+    from pydrake.common.yaml import yaml_load_data
 
     try:
-        return yaml.load(text, Loader=_loader())  # noqa: S506 (a SafeLoader subclass)
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        problem = None if root is None else _node_problem(root, ())
+        data = None if root is None or problem else yaml_load_data(text)
     except yaml.YAMLError as exc:
         lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
         raise ScenarioError(f"{where}: not valid YAML: " + " ".join(lines[:3])) from None
+    if problem is None and data is not None and not isinstance(data, dict):
+        problem = f"expected a mapping of scenario fields, got {type(data).__name__}"
+    if problem is not None:
+        raise ScenarioError(f"{where}: {problem}")
+    return data
 
 
-def _law_tags() -> str:
-    return ", ".join(f"!{cls.__name__}" for cls in LAWS.values())
+def _node_problem(node, path: tuple) -> str | None:
+    import yaml
 
-
-def _shape_problem(data, cls, path: tuple) -> str | None:
-    """What is wrong with the shape of ``data`` for the config class ``cls`` (before any value
-    is converted), naming the field by its full path, or None: not a mapping, an unknown field
-    (a field of the flat form: where it lives now), a group that is not a mapping, a law
-    without a known tag, a list field that is not a list of scalars, a scalar field given a
-    list or a mapping."""
-    name = ".".join(path)
-    if not isinstance(data, dict):
-        if not path:
-            return f"expected a mapping of scenario fields, got {type(data).__name__}"
-        fields = ", ".join(_field_names(cls))
-        return f"field '{name}' must be a mapping of {cls.__name__} fields ({fields}), got {_shown(data)}"
-    known = _field_names(cls)
-    unknown = sorted(str(k) for k in data if k not in known and k != "_tag")
-    if not path:
-        flat = [k for k in unknown if k in FLAT_FIELDS]
-        flat += [k for k in ("plant",) if k in data and not isinstance(data[k], dict)]
-        if flat:
-            writes = "; ".join(f"'{k}' as {FLAT_FIELDS.get(k, 'plant: {kind: ...}')}" for k in flat)
-            return (f"the flat scenario form of the previous release is no longer read (docs/scenario.md): "
-                    f"write {writes}")
-    if unknown:
-        where = f"field '{name}' has " if path else ""
-        return f"{where}unknown field(s) {unknown}; known fields: {known}"
-    if "_tag" in data:  # a law's tag is taken off by _law_problem
-        return f"field '{name}' takes no tag, got {data['_tag']}"
-    hints = _hints(cls)
-    for key, value in data.items():
-        if key == "_tag":
-            continue
-        sub, tp = (*path, key), hints[key]
-        sub_name = ".".join(sub)
-        if cls is ControlConfig and key == "law":
-            problem = _law_problem(value, sub)
-        elif cls is Scenario and key == "motion":
-            problem = _motion_problem(value, sub)
-        elif tp is SimulatorConfig:
-            problem = _simulator_problem(value, sub)
-        elif dataclasses.is_dataclass(tp):
-            problem = _shape_problem(value, tp, sub)
-        elif typing.get_origin(tp) is list and typing.get_origin(typing.get_args(tp)[0]) is list:
-            ok = isinstance(value, list) and all(
-                isinstance(v, list) and not any(isinstance(x, (list, dict, _Tagged)) for x in v) for v in value)
-            problem = None if ok else f"field '{sub_name}' must be a list of lists of numbers, got {_shown(value)}"
-            if ok:
-                (item,) = typing.get_args(typing.get_args(tp)[0])
-                problem = next(filter(None, (_scalar_problem(x, item, sub_name) for v in value for x in v)), None)
-        elif typing.get_origin(tp) is list:
-            ok = isinstance(value, list) and not any(isinstance(v, (list, dict, _Tagged)) for v in value)
-            problem = None if ok else f"field '{sub_name}' must be a list of numbers, got {_shown(value)}"
-            if ok:
-                (item,) = typing.get_args(tp)
-                problem = next(filter(None, (_scalar_problem(v, item, sub_name) for v in value)), None)
-        elif isinstance(value, (list, dict, _Tagged)):
-            problem = f"field '{sub_name}' must be a single value, got {_shown(value)}"
-        else:
-            problem = _scalar_problem(value, tp, sub_name)
-        if problem:
-            return problem
-    return None
-
-
-
-def _law_problem(value, path: tuple) -> str | None:
-    name = ".".join(path)
-    if not isinstance(value, dict):
-        if isinstance(value, str) and value in LAWS:
-            return (f"field '{name}' must be a law's settings, written with its tag: "
-                    f"{name.split('.')[-1]}: !{LAWS[value].__name__} {{}}")
-        return f"field '{name}' must be a tagged mapping of a law's settings ({_law_tags()}), got {_shown(value)}"
-    tag = value.get("_tag", f"!{Robust.__name__}")
-    by_tag = {f"!{cls.__name__}": cls for cls in LAWS.values()}
-    if tag not in by_tag:
-        return f"field '{name}' has an unknown tag {tag}; choose from {_law_tags()}"
-    law = by_tag[tag]
-    mapping = {k: v for k, v in value.items() if k != "_tag"}
-    problem = _shape_problem(mapping, law, path)
-    return None if problem is None else f"{problem} ({tag})"
-
-
-def _motion_tags() -> str:
-    return ", ".join(f"!{cls.__name__}" for cls in MOTION_KINDS)
-
-
-def _motion_problem(value, path: tuple) -> str | None:
-    """The shape of ``motion``: an untagged mapping (the paper's MotionConfig) or a mapping tagged
-    with a kind of :mod:`mami_drake.motions`."""
-    name = ".".join(path)
-    if not isinstance(value, dict):
-        return (f"field '{name}' must be a mapping of MotionConfig's fields or a tagged motion "
-                f"({_motion_tags()}), got {_shown(value)}")
-    by_tag = {f"!{cls.__name__}": cls for cls in MOTION_KINDS}
-    tag = value.get("_tag")
-    if tag is None:
-        return _shape_problem(value, MotionConfig, path)
-    if tag not in by_tag:
-        return f"field '{name}' has an unknown tag {tag}; choose from {_motion_tags()} (untagged: the paper's motion)"
-    mapping = {k: v for k, v in value.items() if k != "_tag"}
-    problem = _shape_problem(mapping, by_tag[tag], path)
-    return None if problem is None else f"{problem} ({tag})"
-
-
-def _simulator_problem(value, path: tuple) -> str | None:
-    name = ".".join(path)
-    if not isinstance(value, dict) or "_tag" in value:
-        return f"field '{name}' must be a mapping of SimulatorConfig fields ({', '.join(_SIMULATOR_FIELDS)}), " \
-               f"got {_shown(value)}"
-    unknown = sorted(str(k) for k in value if k not in _SIMULATOR_FIELDS)
-    if unknown:
-        return f"field '{name}' has unknown field(s) {unknown}; known fields: {list(_SIMULATOR_FIELDS)}"
-    types = {f.name: f.type for f in SimulatorConfig.__fields__}
-    for key, v in value.items():
-        if isinstance(v, (list, dict, _Tagged)):
-            return f"field '{name}.{key}' must be a single value, got {_shown(v)}"
-        problem = _scalar_problem(v, types[key], f"{name}.{key}")
-        if problem:
-            return problem
-    return None
-
-
-def _scalar_problem(value, tp, name: str) -> str | None:
-    """Whether Drake's loader takes the YAML scalar ``value`` for a field of type ``tp`` (its
-    rules: an int for a float, a whole float for an int, a number written as a string, the bools
-    true and false; None for an optional field), else the message naming the field."""
-    args = typing.get_args(tp)
-    if type(None) in args:
-        if value is None:
-            return None
-        (tp,) = [a for a in args if a is not type(None)]
-    kinds = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}
-    if tp not in kinds:
+    name = ".".join(path) or "the file"
+    if node.tag.startswith("!") and not isinstance(node, yaml.MappingNode):
+        kind = "a list" if isinstance(node, yaml.SequenceNode) else "a single value"
+        return f"field '{name}' has the tag {node.tag} on {kind}: a tag names the kind of a mapping of settings"
+    if isinstance(node, yaml.SequenceNode):
+        return next(filter(None, (_node_problem(item, path) for item in node.value)), None)
+    if not isinstance(node, yaml.MappingNode):
         return None
-    ok = type(value) is tp
-    if tp is float:
-        ok = ok or type(value) is int or (type(value) is str and _parses(float, value))
-    elif tp is int:
-        ok = ok or (type(value) is float and value.is_integer()) or (type(value) is str and _parses(int, value))
-    elif tp is bool:
-        ok = ok or value in ("true", "false")
-    if ok:
-        return None
-    null = " or null" if type(None) in args else ""
-    return f"field '{name}' must be {kinds[tp]}{null}, got {value!r}"
+    keys = [k.value for k, _ in node.value]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        where = "" if not path else f" in field '{name}'"
+        return f"field(s) {repeated} given more than once{where}"
+    return next(filter(None, (_node_problem(v, (*path, k.value)) for k, v in node.value)), None)
 
 
-def _parses(kind, text: str) -> bool:
+def _loads(data: dict, defaults: Scenario):
+    """Whether Drake's loader reads ``data`` onto ``defaults``: the Scenario, or None."""
+    import yaml
+
     try:
-        kind(text)
-    except ValueError:
-        return False
-    return True
+        return yaml_load_typed(schema=Scenario, data=yaml.safe_dump(data), defaults=defaults)
+    except (RuntimeError, ValueError, TypeError, AssertionError):
+        return None
 
 
-def _field_names(cls) -> list[str]:
-    return [f.name for f in dataclasses.fields(cls)]
+def _entry(data: dict, path: tuple, leaf: dict) -> dict:
+    """The part of ``data`` that leads to the mapping at ``path`` (each mapping on the way
+    keeping only its tag) holding only ``leaf``'s entries."""
+    if not path:
+        return leaf
+    node = data[path[0]]
+    return {path[0]: {**({"_tag": node["_tag"]} if "_tag" in node else {}), **_entry(node, path[1:], leaf)}}
 
 
-def _shown(value) -> str:
-    if isinstance(value, _Tagged):
-        return f"{value.tag} {value.value!r}"
-    if isinstance(value, dict) and "_tag" in value:
-        return f"{value['_tag']} {({k: v for k, v in value.items() if k != '_tag'})!r}"
-    return repr(value)
+def _refusal(data: dict, defaults: Scenario, exc: Exception) -> str:
+    """The one line for data Drake's loader refuses: the flat form's fields where they live
+    now, else the entry the loader refuses on its own, found by going down the mappings of
+    config objects (each entry of a mapping loaded alone, on the same defaults)."""
+    flat = [k for k in data if k in FLAT_FIELDS] + (["plant"] if "plant" in data and not isinstance(
+        data["plant"], dict) else [])
+    if flat:
+        writes = "; ".join(f"'{k}' as {FLAT_FIELDS.get(k, 'plant: {kind: ...}')}" for k in flat)
+        return f"the flat scenario form is no longer read (docs/scenario.md): write {writes}"
+    path, node = (), data
+    while True:
+        bad = [k for k in node if k != "_tag" and _loads(_entry(data, path, {k: node[k]}), defaults) is None]
+        if not bad:  # every entry loads on its own (not expected of Drake's field-by-field merge)
+            return _first_line(exc)
+        path, node = (*path, bad[0]), node[bad[0]]
+        if not (isinstance(node, dict) and _is_config(_object_at(data, path, defaults))):
+            return _field_message(data, defaults, path, node)
 
 
-def _loader_message(data: dict, exc: Exception) -> str:
-    """Drake's loader names a bad value by its own field name only ("... for 'duration' ..."):
-    the message with the field's full path, found in the (well-shaped) data."""
-    text = _first_line(exc)
-    paths = []
-    for path in _paths(data, ()):
-        if f"'{path[-1]}'" in text:
-            paths.append(".".join(path))
-    if len(paths) == 1:
-        return f"field '{paths[0]}' has a bad value: {text}"
-    return text
+def _object_at(data: dict, path: tuple, defaults: Scenario):
+    """The config object Drake's loader makes at ``path`` of ``data`` (the tags on the way
+    choosing the kinds), or None where it refuses the way there."""
+    obj = _loads(_entry(data, path, {}), defaults)
+    for key in path:
+        obj = None if obj is None else getattr(obj, key)
+    return obj
 
 
-def _paths(data: dict, path: tuple):
-    for key, value in data.items():
-        if key == "_tag":
-            continue
-        if isinstance(value, dict):
-            yield from _paths(value, (*path, key))
-        else:
-            yield (*path, key)
+def _misread(raw, loaded, path: tuple):
+    """(path, value) of the first entry Drake read as another shape than the file wrote (a
+    string or a scalar read as a list, a scalar read as a group or a law), or None."""
+    if isinstance(loaded, list) != isinstance(raw, list) or (_is_config(loaded) and not isinstance(raw, dict)):
+        return path, raw
+    if isinstance(raw, dict):
+        for key, value in raw.items():
+            if key == "_tag":
+                continue
+            got = loaded[key] if isinstance(loaded, dict) else getattr(loaded, key)
+            found = _misread(value, got, (*path, key))
+            if found is not None:
+                return found
+    elif isinstance(raw, list) and any(_misread(v, g, path) for v, g in zip(raw, loaded, strict=True)):
+        return path, raw  # the list field as the file wrote it
+    return None
+
+
+def _is_config(value) -> bool:
+    return dataclasses.is_dataclass(value) or isinstance(value, SimulatorConfig)
+
+
+def _field_types(cls) -> dict:
+    """name -> declared type of each field of a config class (a dataclass or Drake's)."""
+    if dataclasses.is_dataclass(cls):
+        hints = _hints(cls)
+        return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+    return {f.name: f.type for f in cls.__fields__}
+
+
+def _field_message(data: dict, defaults: Scenario, path: tuple, value) -> str:
+    """The line for the entry at ``path`` (value ``value``): an unknown field of its mapping,
+    an unknown or misplaced tag, else the type its field declares and what the file wrote."""
+    types = _field_types(type(_object_at(data, path[:-1], defaults)))
+    name, parent = ".".join(path), ".".join(path[:-1])
+    if path[-1] not in types:
+        node = data
+        for key in path[:-1]:
+            node = node[key]
+        unknown = sorted(str(k) for k in node if k not in types and k != "_tag")
+        where = f"field '{parent}' has " if parent else ""
+        tag = f" ({node['_tag']})" if "_tag" in node else ""
+        return f"{where}unknown field(s) {unknown}{tag}; known fields: {list(types)}"
+    tp = types[path[-1]]
+    members = _kinds(tp)
+    tag = value.get("_tag") if isinstance(value, dict) else None
+    if tag is not None and not members:
+        return f"field '{name}' takes no tag, got {tag}"
+    if tag is not None and tag not in [f"!{m.__name__}" for m in members]:
+        return (f"field '{name}' has an unknown tag {tag}; choose from "
+                f"{', '.join(f'!{m.__name__}' for m in members)} (no tag: {members[0].__name__})")
+    hint = next((f" (a kind is written with its tag: {path[-1]}: !{m.__name__} {{}})" for m in members
+                 if isinstance(value, str) and value.replace("_", "").lower() == m.__name__.lower()), "")
+    shown = {k: v for k, v in value.items() if k != "_tag"} if isinstance(value, dict) else value
+    return f"field '{name}' must be {_expected(tp)}, got {shown!r}{hint}"
+
+
+def _kinds(tp) -> tuple:
+    """The config classes of a tagged union (the law, the motion), else ()."""
+    members = [a for a in typing.get_args(tp) if a is not type(None)]
+    if typing.get_origin(tp) in (typing.Union, types.UnionType) and all(dataclasses.is_dataclass(m) for m in members):
+        return tuple(members)
+    return ()
+
+
+_WORDS = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}
+
+
+def _expected(tp) -> str:
+    """What a field of declared type ``tp`` takes, in words."""
+    args = typing.get_args(tp)
+    if _kinds(tp):
+        return (f"a mapping of the fields of {args[0].__name__} or one tagged with its kind "
+                f"({', '.join(f'!{m.__name__}' for m in args)})")
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):  # X | None
+        (inner,) = [a for a in args if a is not type(None)]
+        return f"{_expected(inner)} or null"
+    if typing.get_origin(tp) is list:
+        item = _expected(args[0])
+        return "a list of " + (item.replace("a list", "lists") if item.startswith("a list") else
+                               item.removeprefix("a ").removeprefix("an ") + "s")
+    if tp in _WORDS:
+        return _WORDS[tp]
+    return f"a mapping of the fields of {tp.__name__} ({', '.join(_field_types(tp))})"

@@ -307,6 +307,15 @@ BAD = [
     ("a_tag_on_a_group", "motion: !Robust {duration: 1}\n", "motion"),
     ("malformed_yaml", "control: [robust\n", "not valid YAML"),
     ("not_a_mapping", "- 1\n- 2\n", "mapping"),
+    # What Drake's loader reads without complaint though the file wrote another shape:
+    ("a_string_for_a_list", "motion: {path_direction: '110'}\n", "motion.path_direction"),  # its characters
+    ("a_string_for_a_law", "control: {law: '123456'}\n", "control.law"),  # Robust(lambdas='123456')
+    ("a_number_for_the_motion", "motion: 3\n", "field 'motion'"),  # MotionConfig(3) had amplitude 3
+    ("a_string_in_a_list_of_lists", "endpoint: {sensor: {dropouts: ['12']}}\n", "endpoint.sensor.dropouts"),
+    ("a_tag_on_a_list", "control: {law: !Robust {lambdas: !Foo [1]}}\n", "control.law.lambdas"),
+    ("a_tag_on_a_plain_group", "plant: !Foo {kind: exact}\n", "field 'plant' takes no tag"),
+    ("a_nested_law_setting", "control: {law: !Adaptive {estimator: {confidence: -1}}}\n",
+     "control.law.estimator (!Adaptive)"),
 ]
 
 
@@ -327,6 +336,33 @@ def test_the_bad_field_is_named_even_after_good_ones(tmp_path):
     with pytest.raises(ScenarioError, match="'seed'"):
         load_scenario(path)
     assert load_scenario(_write(tmp_path, "plant: {time_step: 1e-3}\n")).plant.time_step == 1e-3
+
+
+SHIPPED = sorted((ROOT / "models" / "scenarios").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.stem for p in SHIPPED])
+def test_every_shipped_scenario_loads_and_its_dump_loads_back_equal(tmp_path, path):
+    s = load_scenario(path)
+    assert s != Scenario() or path.stem == "paper"  # each file changes something (paper.yaml: the defaults)
+    assert load_scenario(_write(tmp_path, dump_scenario(s))) == s
+
+
+def _docs_scenarios():
+    """The YAML blocks of docs/ that are scenarios (the others: a mechanism description, an
+    actuation file, a cluster's settings), each with where it is."""
+    import re
+
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        for i, block in enumerate(re.findall(r"```yaml\n(.*?)```", page.read_text(), re.S)):
+            if not re.search(r"^(end_effector_frame|actuation|distributed):", block, re.M):
+                yield pytest.param(block, id=f"{page.stem}-{i}")
+
+
+@pytest.mark.parametrize("text", list(_docs_scenarios()))
+def test_every_scenario_written_in_the_docs_loads(text):
+    s = scenario_from_text(text, folder=ROOT / "models" / "scenarios")
+    assert s != Scenario() and scenario_from_text(dump_scenario(s)) == s
 
 
 def test_missing_file(tmp_path):

@@ -107,6 +107,9 @@ class LawSettingsBase:
     """"weighted" or "paper" for a law with both forms of Theorem 1; None: one form."""
     estimates_payload: ClassVar[bool] = False
     """True for a law with a payload estimator (then it has ``make_estimator``)."""
+    hold_compensation_default: ClassVar[bool] = False
+    """Whether a sampled controller evaluates the law at the middle of each hold when the
+    scenario's ``control.hold_compensation`` is None (docs/hold_compensation.md)."""
     relative_mass_uncertainty: ClassVar[float | None] = None
     """r of the payload's interval set [m_nom (1 - r), m_nom (1 + r)] for a law that has one
     (the robust law's bounds, the adaptive law's projection; a field there); None: none."""
