@@ -1158,13 +1158,35 @@ def _run(argv: list[str] | None, state: dict) -> int:
                 laws = (s.control.law.name,)
             elif args.func in (_cmd_robot, _cmd_control):
                 _lcm_settings(args)  # a bad URL or limit is refused before anything compiles
-                laws = (_scenario_from_args(args).control.law.name,)
+                s = _scenario_from_args(args)
+                _check_plant_payload(s)
+                laws = (s.control.law.name,)
+            elif args.func in (_cmd_reproduce, _cmd_faults):  # every run on the given payload
+                _check_plant_payload(_scenario_from_args(args))
+            elif args.command == "certificate":
+                from mami_drake.studies.certificate import certificate_base
+
+                _check_plant_payload(certificate_base(duration=args.duration, payload_error=args.payload_error))
             elif args.func in (_cmd_check, _cmd_certify):
                 laws = ()
+            _refuse_a_payload_error_the_study_replaces(args)
             if args.func is not _cmd_microstage:  # it warms its cases' laws itself, once it knows them
                 warm_up(announce=sys.stderr, laws=laws)
             return args.func(args)
     return args.func(args)
+
+
+_PAYLOAD_ERRORS_OF = {"montecarlo": "draws each run's payload error in [-R, R] (--payload-range)",
+                      "tradeoff": "runs each of --payload-errors"}
+"""The studies that set each run's payload error themselves (``microstage`` refuses it in its own
+command, which warms up later)."""
+
+
+def _refuse_a_payload_error_the_study_replaces(args) -> None:
+    """``--payload-error`` given to a study that replaces it in every run: refused, not ignored."""
+    what = _PAYLOAD_ERRORS_OF.get(args.command)
+    if what is not None and getattr(args, "payload_error", None) is not None:
+        raise CliError(f"{args.command} {what}; --payload-error is simulate's")
 
 
 def _import_drake() -> None:

@@ -10,8 +10,10 @@
 
 from __future__ import annotations
 
+import argparse
 import io
 import time
+from pathlib import Path
 
 import pytest
 
@@ -93,25 +95,79 @@ def _no_warm_up(**kw):
     raise AssertionError("warmed up before refusing the input")
 
 
+def _subcommands() -> dict[str, argparse.ArgumentParser]:
+    """Every command of the CLI, from its parser (a new command is covered the day it is added)."""
+    (sub,) = [a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    return dict(sub.choices)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+NEEDS = {"montecarlo": ["--runs", "2"], "microstage": ["--short"],
+         "iso9283": ["--scenario", str(ROOT / "models" / "scenarios" / "parallel_macro_micro.yaml")]}
+"""What a command needs besides --out to get as far as its --out check."""
+WITH_OUT = sorted(n for n, p in _subcommands().items() if any("--out" in a.option_strings for a in p._actions))
+
+
+def test_the_commands_with_an_out_are_found():
+    assert {"simulate", "montecarlo", "microstage", "diagram", "report", "iso9283"} <= set(WITH_OUT)
+
+
 @pytest.mark.skipif(not __import__("os").path.isdir("/sys/kernel"), reason="needs a Linux /sys")
-@pytest.mark.parametrize("command", [["microstage", "--short"], ["montecarlo", "--runs", "2"], ["simulate"]])
+@pytest.mark.parametrize("command", WITH_OUT)
 def test_an_out_the_file_system_refuses_is_refused_before_the_warm_up(command, monkeypatch, capsys):
+    """/sys passes the permission bits for root but refuses a new directory (a run used to end
+    in a traceback there, its results lost): every command refuses it first, in one line."""
     monkeypatch.setattr(warmup, "warm_up", _no_warm_up)
-    rc = cli.main([*command, "--out", "/sys/mami-drake-test/out"])
+    out = "/sys/mami-drake-test/out" + (".png" if command == "diagram" else "")
+    rc = cli.main([command, *NEEDS.get(command, []), "--out", out])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1, err
-    assert err.startswith("mami-drake: error: --out /sys/mami-drake-test/out: cannot write in"), err
+    assert err.startswith(f"mami-drake: error: --out {out}: cannot write in"), err
     assert err.count("error") == 1  # the prefix once
 
 
-def test_a_payload_error_the_actuators_cannot_carry_is_refused_before_the_warm_up(monkeypatch, capsys, tmp_path):
+def _takes_a_value(action) -> bool:
+    return bool(action.option_strings) and action.nargs is None and not isinstance(
+        action, (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._HelpAction))
+
+
+@pytest.mark.parametrize("command", sorted(_subcommands()))
+def test_an_argument_error_names_the_program_and_the_command_once(command, capsys):
+    """mami-drake: error: COMMAND: argument --X: expected one argument (the prefix was doubled:
+    "mami-drake: error: mami-drake simulate: ...")."""
+    option = next(o for a in _subcommands()[command]._actions if _takes_a_value(a) for o in a.option_strings)
+    assert cli.main([command, option]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"mami-drake: error: {command}: argument {option}: expected one argument", err
+
+
+PAYLOAD_REFUSED = {c: "payload.error 5 makes the plant's payload 180 kg" for c in
+                   ("simulate", "reproduce", "faults", "robot", "control", "certificate")}
+PAYLOAD_REFUSED.update({c: "--payload-error is simulate's" for c in ("montecarlo", "tradeoff", "microstage")})
+"""Each command that takes --payload-error and runs on it (refused: the plant's payload is more than
+its actuators move along the plan), or replaces it in every run (refused: it would be ignored)."""
+
+
+@pytest.mark.parametrize("command", sorted(PAYLOAD_REFUSED))
+def test_a_payload_error_the_actuators_cannot_carry_is_refused_before_the_warm_up(command, monkeypatch, capsys,
+                                                                                   tmp_path):
     monkeypatch.setattr(warmup, "warm_up", _no_warm_up)
-    rc = cli.main(["simulate", "--payload-error", "5", "--out", str(tmp_path / "run")])
+    rc = cli.main([command, *NEEDS.get(command, []), "--payload-error", "5", "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1, err
-    assert err.startswith("mami-drake: error: payload.error 5 makes the plant's payload 180 kg"), err
-    rc = cli.main(["simulate", "--payload-error", "-1", "--out", str(tmp_path / "run")])
-    assert rc == 2 and "non-positive" in capsys.readouterr().err
+    assert err.startswith("mami-drake: error: ") and PAYLOAD_REFUSED[command] in err, err
+    assert not (tmp_path / "run").exists()
+    if command == "simulate":
+        rc = cli.main(["simulate", "--payload-error", "-1", "--out", str(tmp_path / "run")])
+        assert rc == 2 and "non-positive" in capsys.readouterr().err
+
+
+def test_every_command_that_takes_a_payload_error_is_judged_above():
+    """A command with --payload-error that runs simulations is in PAYLOAD_REFUSED; the others
+    compute without running one (report: the model at that payload; diagram: the picture;
+    certify: the a-priori bound)."""
+    takes = {n for n, p in _subcommands().items() if any("--payload-error" in a.option_strings for a in p._actions)}
+    assert takes - set(PAYLOAD_REFUSED) == {"report", "diagram", "certify"}
 
 
 def _d(**kw):

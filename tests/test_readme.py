@@ -233,15 +233,25 @@ def test_the_architecture_page_names_every_package_module():
         assert f"{folder.name}/" in text, folder.name
 
 
+def test_the_prerequisites_name_graphviz_which_the_diagram_command_runs():
+    """``mami-drake diagram`` runs Graphviz's ``dot`` (viz/diagram.py), so the README lists it."""
+    assert 'shutil.which("dot")' in (ROOT / "mami_drake" / "viz" / "diagram.py").read_text()
+    prerequisites = _section(README, "Prerequisites")
+    assert "[Graphviz](https://graphviz.org)" in prerequisites and "`dot` on the `PATH`" in prerequisites
+
+
 def test_gitignore_covers_a_second_venv_and_every_output_folder_the_readme_names():
     import shutil
     import subprocess
 
     if shutil.which("git") is None or not (ROOT / ".git").exists():
         pytest.skip("not a git checkout")
-    outs = set(re.findall(r"--out ([\w.]+)(?=[\s`])", README))
-    outs = {o for o in outs if o != "DIR"}
-    assert {"results", "ms", "run", "mc", "tr"} <= outs
+    pages = [README] + [p.read_text() for p in sorted((ROOT / "docs").glob("*.md"))]
+    outs = {o for text in pages for o in re.findall(r"--out ([\w./-]+)(?=[\s`])", text)}
+    tracked = set(subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split())
+    # the placeholders, a place outside the checkout, and a committed file a command regenerates
+    outs = {o for o in outs if o not in ("DIR", "X") and not o.startswith("/") and o not in tracked}
+    assert {"results", "ms", "run", "mc", "tr", "iso_industrial", "ms_ind"} <= outs
     paths = [f"{o}/x" if "." not in o else o for o in sorted(outs)] + [".venv2/x", "venv/x", ".venv-test/x"]
     for path in paths:
         proc = subprocess.run(["git", "check-ignore", "-q", "--no-index", path], cwd=ROOT)

@@ -57,12 +57,10 @@ def certificate_runs(*, duration: float = DEFAULT_DURATION, payload_error: float
         resume: keep the checks ``journal`` holds (it must hold these runs: the same laws, each
             with the same scenario) and run the others.
     """
-    from mami_drake.scenario import load_scenario, paper_scenario_path
     from mami_drake.studies.runner import Journal, map_journaled
 
     laws = _check_inputs(duration, payload_error, processes, laws)
-    base = load_scenario(paper_scenario_path()).replace(plant={"kind": "exact"}, motion={"duration": duration},
-                                                         payload={"error": payload_error})
+    base = certificate_base(duration=duration, payload_error=payload_error)
     tasks = [(name, base.replace(control={"law": _law(name)})) for name in laws]
     params = {"runs": {name: s.to_dict() for name, s in tasks}}
     book = Journal(journal, "certificate", params, resume=resume) if journal is not None else None
@@ -73,6 +71,17 @@ def certificate_runs(*, duration: float = DEFAULT_DURATION, payload_error: float
         if book:
             book.close()
     return {name: _check_from_record(r) for (name, _), r in zip(tasks, records, strict=True)}
+
+
+def certificate_base(*, duration: float = DEFAULT_DURATION, payload_error: float = 0.2):
+    """The study's scenario before its law: the paper's, on the exact plant, for ``duration``
+    with the plant's payload ``payload_error`` off the nominal (the CLI checks that its actuators
+    carry that payload along the plan before anything runs)."""
+    from mami_drake.scenario import load_scenario, paper_scenario_path
+
+    _check_inputs(duration, payload_error, 1, LAWS)
+    return load_scenario(paper_scenario_path()).replace(plant={"kind": "exact"}, motion={"duration": duration},
+                                                         payload={"error": payload_error})
 
 
 def _check_inputs(duration, payload_error, processes, laws) -> tuple:
