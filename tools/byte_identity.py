@@ -46,12 +46,15 @@ CASES = {
 
 VOLATILE = ("compil", "monte carlo:", "faults:")
 """Output lines that hold wall-clock times (compile and progress lines), left out of the text check."""
+SOURCE = "source_tree.txt"
+"""The file of OUT naming the tree that ran (its paths appear in the metrics; compare ignores them)."""
 WALL_CLOCK_KEYS = ("wall_time_s",)
 """Keys of the JSON files that hold wall-clock times, left out of their check."""
 
 
 def run(src: Path, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
+    (out / SOURCE).write_text(str(src))
     env = dict(os.environ, PYTHONPATH=str(src))
     for name, args in CASES.items():
         start = time.perf_counter()
@@ -72,6 +75,9 @@ def _without_wall_clock(value):
 
 def _text(path: Path, root: Path) -> list[str]:
     text = path.read_text(errors="replace").replace(str(root), "OUT")
+    source = root / SOURCE
+    if source.exists():
+        text = text.replace(source.read_text(), "SRC")
     if path.suffix == ".json":
         text = json.dumps(_without_wall_clock(json.loads(text)), indent=1, sort_keys=True)
     return [line for line in text.splitlines() if not line.startswith(VOLATILE)]
@@ -79,7 +85,8 @@ def _text(path: Path, root: Path) -> list[str]:
 
 def compare(a: Path, b: Path) -> int:
     differences = 0
-    for f in sorted(p for p in a.rglob("*") if p.is_file() and p.suffix not in (".png", ".html", ".svg")):
+    for f in sorted(p for p in a.rglob("*") if p.is_file() and p.suffix not in (".png", ".html", ".svg")
+                    and p.name != SOURCE):
         rel = f.relative_to(a)
         g = b / rel
         if not g.exists():
