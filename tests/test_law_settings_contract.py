@@ -67,3 +67,50 @@ def test_the_certificate_reads_the_laws_own_gains(law, changes):
     assert c.relative_mass_uncertainty == changes.get("relative_mass_uncertainty")
     if law == "resolved_acceleration":
         assert c.lambdas == (7.0,) * 3 + (3.0,) * 3
+
+
+def test_a_new_law_packs_and_reads_its_own_parameters_without_touching_shared_code():
+    """A law defined outside the package (here) with a float and an int of its own: its module
+    packs them (``LawKernel.parameters``) and its kernel reads them by its own names; nothing in
+    params.py or period.py names them. The law scales T^s by its float and, when its int is 1,
+    adds its float again: T = (g + flag g) T^s."""
+    import numpy as np
+
+    from mami_drake.control.common import augmented, stabilizing
+    from mami_drake.control.gains import FeedbackGains
+    from mami_drake.control.laws.base import KernelLaw
+    from mami_drake.control.laws.params import LI_NDIAG, LawKernel, law_lambdas, law_own, law_own_int
+    from mami_drake.kernels.jit import OK, njit
+    from mami_drake.mechanisms import load_mechanism
+
+    GAIN, FLAG = 0, 0  # its own float 0 and int 0
+
+    @njit(cache=False)
+    def scaled_kernel(LF, LI, Gt, U, Ud, H, inertia, bias, I_m, N_m, h_ll, desired, m_hat, radius):
+        m = U.size // 2
+        x = augmented(U, Ud, desired, m)
+        ok, T, sigma = stabilizing(law_lambdas(LF, m), Gt, H, inertia, bias, x, desired, m)
+        g = law_own(LF, m, GAIN)
+        return OK, (g + law_own_int(LI, FLAG) * g) * T, np.zeros(LI[LI_NDIAG]), np.zeros(0), 0.0
+
+    @dataclasses.dataclass
+    class Scaled(LawSettingsBase):
+        name: ClassVar[str] = "scaled_stabilizing_plugin"
+        gain: float = 0.5
+        doubled: bool = True
+        kernel: ClassVar = LawKernel(
+            scaled_kernel, parameters=lambda s, model, true: ((s.gain,), (1 if s.doubled else 0,)))
+
+        def feedback_gains(self, task_dim):
+            return FeedbackGains()
+
+    model = load_mechanism("parallel")
+    rng = np.random.default_rng(7)
+    phi = model.phi0 + rng.uniform(-0.02, 0.02, model.n_phi)
+    step = model.step(phi, rng.normal(scale=0.2, size=model.n_phi))
+    desired = rng.normal(scale=0.01, size=3 * model.task_dim)
+    reference = KernelLaw(Stabilizing(), model)(step, desired, 0.0).torque
+    for gain, doubled in ((0.5, True), (2.0, False)):
+        torque = KernelLaw(Scaled(gain=gain, doubled=doubled), model)(step, desired, 0.0).torque
+        # The same T^s times an exact power-of-two factor: equal to the bit.
+        np.testing.assert_array_equal(torque, (gain * (2 if doubled else 1)) * reference)
