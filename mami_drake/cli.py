@@ -296,6 +296,34 @@ def _limits_warning(metrics: dict, log: dict) -> str | None:
     return "warning: " + "; ".join(parts) if parts else None
 
 
+STAGE_WARM_UP_SCENARIO = "parallel_macro_micro.yaml"
+"""The shipped scenario whose first control periods compile the end-point stage's kernels."""
+STAGE_WARM_UP_DURATION = 0.002
+"""[s]: two control periods, twenty of the stage's samples: every kernel of a (b) run is called."""
+
+
+def _warm_up_the_stage(*, announce) -> None:
+    """Compiles (or loads) the kernels a macro-micro (b) run adds to the laws' (the actuated plant's
+    derivative, the end-point stage's 10 kHz step, its outputs and the macro compensation) by a
+    2 ms run of the shipped (b) scenario, whose result is dropped; nothing runs when numba's
+    cache already holds them."""
+    from mami_drake.kernels import endpoint as stage
+    from mami_drake.kernels.jit import is_cached
+    from mami_drake.plants import actuation_kernel
+    from mami_drake.resources import models_dir
+    from mami_drake.run import simulate
+    from mami_drake.scenario import load_scenario
+    from mami_drake.warmup import compile_progress
+
+    kernels = (stage.stage_step, stage.stage_loop_outputs, stage.stage_actuation, stage.stage_compensation_outputs,
+               actuation_kernel.actuated_plant_derivative)
+    if all(is_cached(k) for k in kernels):
+        return
+    s = load_scenario(models_dir() / "scenarios" / STAGE_WARM_UP_SCENARIO)
+    with compile_progress(announce):
+        simulate(s.replace(motion={"duration": STAGE_WARM_UP_DURATION}))
+
+
 def _cmd_reproduce(args) -> int:
     from mami_drake.studies.comparison import reproduce, reproduce_on_judges
 
@@ -1172,6 +1200,10 @@ def _run(argv: list[str] | None, state: dict) -> int:
             _refuse_a_payload_error_the_study_replaces(args)
             if args.func is not _cmd_microstage:  # it warms its cases' laws itself, once it knows them
                 warm_up(announce=sys.stderr, laws=laws)
+            if args.func is _cmd_reproduce:
+                # The main command also compiles the end-point stage's kernels, so that every later
+                # command (the first results' `microstage --short` among them) finds them cached.
+                _warm_up_the_stage(announce=sys.stderr)
             return args.func(args)
     return args.func(args)
 
