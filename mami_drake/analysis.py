@@ -378,17 +378,25 @@ class LyapunovCheck:
     """Whether the controller read encoders (or an observer's estimate) instead of the plant's
     state: Theorem 1 assumes the state is known."""
 
+    compliant_gears: bool = False
+    """Whether the plant's macro joints have compliant gears (the log's ``compliant_joints`` is
+    not empty): the plant is then not Eq. (1), the rigid model Theorem 1 is proven on, and the
+    law reads the encoders corrected for the deflection. Theorem 1 does not apply; the disturbed
+    Theorem 1 and the (b) a-priori certificate do (docs/certificate.md §11)."""
+
     @property
     def assumptions_hold(self) -> bool:
-        """Whether Theorem 1's setting held: the controller knew the state, and the commanded
-        torque reached the plant at every sample. A saturated run voids the theorem from
-        ``saturated_from`` on; ``holds`` then only reports what V did."""
-        return self.saturated_from is None and not self.state_from_sensors
+        """Whether Theorem 1's setting held: the rigid plant of Eq. (1), the controller knew the
+        state, and the commanded torque reached the plant at every sample. A saturated run voids
+        the theorem from ``saturated_from`` on; ``holds`` then only reports what V did."""
+        return self.saturated_from is None and not self.state_from_sensors and not self.compliant_gears
 
     @property
     def verdict(self) -> str:
-        """"holds", "violated", "void (saturated from t = ... s)" or "void (measured state; V
-        held|violated)"."""
+        """"holds", "violated", "not applicable (compliant gears: ...)", "void (saturated from
+        t = ... s)" or "void (measured state; V held|violated)"."""
+        if self.compliant_gears:
+            return f"not applicable ({COMPLIANT_GEARS_REASON}; V {'held' if self.holds else 'left'} its bound)"
         if self.saturated_from is not None:
             return f"void (saturated from t = {self.saturated_from:.4g} s)"
         if self.state_from_sensors:
@@ -422,6 +430,12 @@ def _field(log, name: str, shape_tail: tuple[int, ...]) -> np.ndarray:
         bad = int(np.count_nonzero(~np.isfinite(a)))
         raise ValueError(f"log field {name!r} has {bad} NaN or infinite entries")
     return a
+
+
+COMPLIANT_GEARS_REASON = ("compliant gears: Theorem 1 is of the rigid plant of Eq. (1); the disturbed Theorem 1 "
+                          "and the (b) a-priori certificate apply")
+"""Why Theorem 1's V bound is not applicable to a run on compliant gears (the same reason the
+a-posteriori certificate gives)."""
 
 
 def check_lyapunov_log(log: Mapping, gains: FeedbackGains, rtol: float = 0.0) -> LyapunovCheck:
@@ -501,6 +515,7 @@ def check_lyapunov_log(log: Mapping, gains: FeedbackGains, rtol: float = 0.0) ->
         holds=bool(worst <= rtol),
         saturated_from=_saturated_from(log, t),
         state_from_sensors=bool(log["state_from_sensors"]) if "state_from_sensors" in log else False,
+        compliant_gears=bool("compliant_joints" in log and np.asarray(log["compliant_joints"]).size > 0),
     )
 
 

@@ -234,7 +234,11 @@ def _summary(scenario, metrics: dict) -> str:
                      f"(+-{scenario.control.law.relative_mass_uncertainty:g}): Theorem 1 does not apply")
     check = metrics.get("lyapunov_check")
     if check is not None and not check["holds"] and metrics.get("payload_within_declared_set") is not False:
-        if check["assumptions_hold"]:
+        if check.get("compliant_gears"):  # the rigid theorem's hypotheses do not hold
+            notes.append(f"V left its bound (Eq. 94; worst relative violation {check['worst_relative_violation']:.3g}): "
+                         "not applicable on compliant gears (the disturbed Theorem 1 and the (b) a-priori "
+                         "certificate apply)")
+        elif check["assumptions_hold"]:
             notes.append(f"Theorem 1's V bound (Eq. 94) VIOLATED (worst relative violation "
                          f"{check['worst_relative_violation']:.3g})")
         else:  # saturated, or the state read from sensors: the theorem's setting does not hold
@@ -396,16 +400,20 @@ def _cmd_check(args) -> int:
           f"lambda = {tuple(gains.lambdas)}, s = {gains.q_scale:g} (from {source})")
     print(f"  delta_m = {d['delta_m']:.6g}, 1/(4 delta_m) = {d['v_ultimate']:.6g}, V0 = {d['V0']:.6g}, "
           f"V_max = {d['V_max']:.6g}, V_final = {d['V_final']:.6g}")
-    print(f"  V bound (Eq. 94):      {_v_bound_text(d)}")
+    compliant = bool(d.get("compliant_gears"))
+    print(f"  V bound (Eq. 94):      {_v_bound_text(d)}" + (" (not applicable: compliant gears)" if compliant else ""))
     print(f"  eps envelope (Cor. 1): {_bound_text(d['eps_envelope_holds'], d['eps_envelope_margin'], ' m')}; "
           f"the projected envelope: {_headroom(d['eps_projected_margin'], ' m')}")
     print(f"  dV/dt (Eq. 161):       a sufficient condition, not the verdict: met at "
           f"{d['dvdt_fraction']:.4g} of the samples, {_headroom(d['dvdt_margin'], '', 'at the worst')}")
     if d["v_log_mismatch"] is not None:
         print(f"  logged V vs V(eps):    {d['v_log_mismatch']:.3g} relative")
-    if not d["assumptions_hold"]:
+    if d["saturated_from"] is not None:
         print(f"  torque saturated from t = {d['saturated_from']:.6g} s: Theorem 1 does not apply from there")
-    print(f"  Theorem 1 V bound: {'holds' if d['holds'] else 'VIOLATED'} (rtol {d['rtol']:g})")
+    if compliant:
+        print(f"  Theorem 1 V bound: {d['verdict']}")
+    else:
+        print(f"  Theorem 1 V bound: {'holds' if d['holds'] else 'VIOLATED'} (rtol {d['rtol']:g})")
     from mami_drake.verification.certificate import certificate_exit, certificate_for_log_file, certificate_lines
 
     metrics = path.parent / "metrics.json"
@@ -424,7 +432,7 @@ def _cmd_check(args) -> int:
         code = CHECK_VIOLATED_EXIT
     if cert is not None and cert.get("status") == "log inconsistent":
         return CHECK_NOT_CERTIFIED_EXIT  # the log itself is not to be trusted, V bound included
-    if not d["holds"]:
+    if not d["holds"] and not compliant:  # on compliant gears the rigid V bound is not applicable
         return CHECK_VIOLATED_EXIT
     return code
 
@@ -556,8 +564,8 @@ def _add_verification_commands(sub) -> None:
     chk = sub.add_parser(
         "check",
         help="check a logged run (log.npz) against Theorem 1 / Corollary 1 and print the margins",
-        description="Exit 0 if the V bound (Eq. 94) and the a-posteriori certificate hold, 3 if either is "
-        "violated, 4 if a hypothesis of the certificate failed or the log is inconsistent, 2 on a bad file or option. "
+        description="Exit 0 if the V bound (Eq. 94) and the a-posteriori certificate hold (or are not applicable: "
+        "compliant gears, another law), 3 if either is violated, 4 if a hypothesis of the certificate failed or the log is inconsistent, 2 on a bad file or option. "
         "Gains: --q-scale/--lambdas, else the metrics.json beside the log, else the defaults.",
     )
     chk.add_argument("log", help="a log.npz with t, eps, eps_dot (and optionally V)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from mami_drake import cli
@@ -156,3 +157,58 @@ def test_every_shortcut_reaches_its_scenario_field():
         if flag == "--payload-step":
             s.payload.step_time = None
         assert s == Scenario(), flag
+
+
+def _v_leaving_log(compliant: bool) -> dict:
+    """A log whose V leaves its bound (Eq. 94): eps_x grows from rest to 0.3 m in 0.2 s (V0 = 0,
+    V_bound <= 1/(4 delta_m) = 0.126, V reaches 8x that); with ``compliant_joints`` the log of a
+    plant on compliant gears."""
+    t = np.linspace(0.0, 0.2, 201)
+    eps, eps_dot = np.zeros((t.size, 6)), np.zeros((t.size, 6))
+    eps[:, 0] = 0.3 * (t / 0.2) ** 2
+    eps_dot[:, 0] = 0.6 * t / 0.2**2
+    log = {"t": t, "eps": eps, "eps_dot": eps_dot}
+    if compliant:
+        log["compliant_joints"] = np.array([0, 1, 2])
+    return log
+
+
+@pytest.mark.parametrize("compliant", [False, True])
+def test_check_on_compliant_gears_says_the_rigid_v_bound_is_not_applicable(tmp_path, capsys, compliant):
+    """Theorem 1 is of the rigid plant of Eq. (1). On compliant gears V left its bound on every (b)
+    run and `check` exited 3 for it; its hypotheses do not hold there, so the verdict is "not
+    applicable (compliant gears ...)" and the exit 0 (as the a-posteriori certificate's). The same
+    log on a rigid plant is a violation, exit 3."""
+    from mami_drake.analysis import check_lyapunov_log
+    from mami_drake.control.gains import FeedbackGains
+
+    log = _v_leaving_log(compliant)
+    r = check_lyapunov_log(log, FeedbackGains())
+    assert not r.holds and r.worst_relative_violation > 1.0  # V is far above its bound either way
+    assert r.compliant_gears is compliant and r.assumptions_hold is not compliant
+    np.savez(tmp_path / "log.npz", **log)
+    code = main(["check", str(tmp_path / "log.npz")])
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("  Theorem 1 V bound:"))
+    if compliant:
+        assert code == 0 and line.startswith("  Theorem 1 V bound: not applicable (compliant gears")
+        assert "V left its bound" in line and "VIOLATED" not in line
+    else:
+        assert code == 3 and "VIOLATED" in line
+
+
+def test_the_simulate_summary_on_compliant_gears_does_not_call_v_leaving_its_bound_a_violation():
+    """The summary of a run whose V left its bound: VIOLATED on the rigid plant, "not applicable
+    on compliant gears" on a (b) plant (the log's compliant_joints), the worst violation named in both."""
+    from mami_drake.analysis import check_lyapunov_log
+    from mami_drake.control.gains import FeedbackGains
+    from mami_drake.simulation import Scenario
+
+    for compliant in (False, True):
+        check = check_lyapunov_log(_v_leaving_log(compliant), FeedbackGains()).as_dict()
+        metrics = {"peak_position_error": 1e-3, "peak_small_joint_excursion": 0.01, "peak_torque_norm": 100.0,
+                   "lyapunov_check": check}
+        line = cli._summary(Scenario(), metrics)
+        assert f"{check['worst_relative_violation']:.3g}" in line
+        assert ("VIOLATED" in line) is not compliant
+        assert ("not applicable on compliant gears" in line) is compliant

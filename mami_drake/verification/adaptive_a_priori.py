@@ -1,0 +1,476 @@
+"""The adaptive law's a-priori certificate: a bound on ||e_xy(t_k)|| from the scenario alone.
+
+The a-posteriori certificate of an adaptive run (:mod:`.certificate`) admits the masses within
+the radius the estimator claims (a 3-sigma statement, floored at 0.1 % of m~), and reads the
+robust term the law applied from the log. This one needs neither (docs/certificate.md §12). It
+bounds the estimator's error from the plan's excitation and the estimator's own gains:
+
+- **the regression's residual.** Over a period [t_(k-1), t_k] with the torque T held, the
+  estimator (:mod:`mami_drake.control.estimation`) forms, at the period's midpoint state,
+  y_w - dm phi_w = L~^-1 (T - I(m) a - N(m)) =: eta_k, a = (phidot_k - phidot_(k-1)) / h: the
+  midpoint rule's error, O(h^2). It is computed on the plan (:func:`regression_residual_on_plan`):
+  one hold of the true model (at both ends of the declared set) from the plan's state under the
+  torque that gives the plan's acceleration at the hold's middle, integrated by RK4, then the
+  estimator's own formula;
+- **the excitation.** phi_w,k = L~^-1 (I_m a + N_m) at the plan's midpoints, within a band of
+  relative half-width ``regressor_margin`` on the run;
+- **the error.** With forgetting lam = exp(-h / T_f), dm_hat_k - dm = sum_i lam^(k-i) phi_w,i .
+  eta_i / S_k (recursive least squares on a scalar, exactly), so
+
+      |m_hat_k - m| <= rho_k = sum_i lam^(k-i) |phi_w,i|_hi |eta_i|_hi / sum_i lam^(k-i) |phi_w,i|_lo^2
+
+  once S_lo,k >= ``min_excitation`` (before, m_hat = m~ and |m_hat - m| <= r m~); the projection
+  onto the declared set only moves m_hat closer to m. This is the derived rate: it falls as the
+  plan's excitation accumulates, and floors at the midpoint rule's error over the excitation;
+- **the radius the estimator claims** (which sizes the robust term): confidence x the standard
+  error sqrt(E_k / (S_k n_eff n)) + the floor, with E_k <= sum_i lam^(k-i) (|eta_i|_hi + rho_i
+  |phi_w,i|_hi)^2; and the robust term's beta, radius ||L_hat^-1 (I_m Sigma + N_m)|| (1 + r') / (1 - r')
+  (the weighted interval bounds about m_hat, docs/theorem1.md §6.1);
+- **the robust term.** ||L~^-1 T^r|| <= sqrt(1 + r) beta min(1, ||z||), ||z|| <= alpha beta
+  ||L_hat^-1 G~^T B^T P x||, with ||x|| bounded at each sample by the certificate's own
+  component envelopes (an induction over the samples: x_k is bounded from the inputs of holds
+  before k, which bound T^r at k).
+
+Each of the six components of eps obeys eps_i'' + 2 lambda_i eps_i' + lambda_i^2 eps_i = w_i
+(§1), so each has the exact sampled channel of §1 and an L1 envelope on eps_i and eps_i'. The
+inputs are §2's: the payload residual G~ I(m)^-1 (T^r - (m - m_hat) v) over the masses with
+|m - m_hat| <= rho_k in the declared set, the prediction factor, the hold remainder (from the
+plan's rates and the model's drift under the held plan torque, §2.2), the spread within a hold.
+The plate's envelope is the L1 envelope of e_xy with the xy input bound.
+
+Its hypotheses (:class:`AdaptiveAPrioriSettings`) are checked on a run
+(:func:`check_adaptive_a_priori_on_run`): the regressor inside its band and the residual
+inside its bound, the estimate and the claimed radius inside theirs (the consequences), the
+law's beta inside its bound, and the run's own payload input at the true mass inside the a-priori
+one (the model at the run's states within ``model_margin`` of the plan's).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mami_drake.verification.certificate import (
+    AFTER,
+    INTEGRATOR_ERROR_BOUND,
+    held_torque_drift,
+    model_terms,
+    settings_from_scenario,
+)
+from mami_drake.verification.inputs import SMOOTH_MARGIN, hold_remainder_bound, plan_rates, prediction_factor
+
+__all__ = ["AdaptiveAPriori", "AdaptiveAPrioriSettings", "adaptive_a_priori_certificate",
+           "adaptive_a_priori_lines", "check_adaptive_a_priori_on_run", "regression_residual_on_plan",
+           "run_regression"]
+
+
+@dataclass(frozen=True)
+class AdaptiveAPrioriSettings:
+    """What the adaptive a-priori certificate assumes beyond the scenario (module docstring);
+    each is checked on a run by :func:`check_adaptive_a_priori_on_run`."""
+
+    model_margin: float = 0.05
+    """Relative raise of every model-derived bound for the run's states being off the plan's
+    (the error is micrometres; the small joints deflect by up to 4e-4 rad on the paper's runs)."""
+    regressor_margin: float = 0.05
+    """The run's weighted regressor |phi_w,k| stays within (1 +- this) x the plan's."""
+    residual_margin: float = 1.0
+    """The run's regression residual |eta_k| at the true mass stays within (1 + this) x the
+    largest of the plan's one-hold residuals over the neighbouring ``residual_every`` holds."""
+    residual_every: int = 10
+    """The one-hold residual is integrated on every this-many-th hold of the plan (and taken as the
+    largest of the two neighbouring points in between: it moves at the plan's rates, a grid, not a
+    proof between its points; the run's residual is checked at every hold)."""
+    residual_floor: float = 1e-9
+    """[rad/s^2] Added to the residual's bound: the regression's floating-point floor (the
+    torque minus I a, ~1e-13 relative of 100 N m through L~^-1)."""
+    sigma_tube: float = 0.5
+    """[rad/s^2] ||Sigma_run - Sigma_plan|| beyond the initial offset's free response (the
+    stabilizing acceleration's feedback part G~^-1 K x, Eq. (74)); checked through the law's
+    logged beta, which grows with ||Sigma||."""
+    accel_guess: float = 1.0
+    """[m/s^2] The first guess of sup |e''| for the hold remainder's midpoint term; the bound is
+    recomputed with the induction's own value until it covers it."""
+
+
+@dataclass(frozen=True)
+class AdaptiveAPriori:
+    """The adaptive law's a-priori certificate of a scenario (module docstring).
+
+    Attributes:
+        t: the law's sample times [s]; envelope: the bound on ||e_xy(t_k)||; x_bound: (12, n)
+            bounds on |eps_i|, |eps_dot_i|; estimate_bound: rho_k >= |m_hat_k - m| [kg];
+            radius_bound: the claimed radius's bound [kg]; beta_bound, z_bound: the robust
+            term's; W: (n - 1,) the xy input bound per hold; P_xy: its payload part;
+            H: the hold remainder (xy); phi_lo, phi_hi, eta_hi: the regressor's band and the
+            residual's bound per period (index k: the period ending at t_k); peak_after: max of
+            the envelope after AFTER; tier: "a priori".
+    """
+
+    t: np.ndarray = field(repr=False)
+    envelope: np.ndarray = field(repr=False)
+    x_bound: np.ndarray = field(repr=False)
+    estimate_bound: np.ndarray = field(repr=False)
+    radius_bound: np.ndarray = field(repr=False)
+    beta_bound: np.ndarray = field(repr=False)
+    z_bound: np.ndarray = field(repr=False)
+    W: np.ndarray = field(repr=False)
+    P_xy: np.ndarray = field(repr=False)
+    H: float
+    phi_lo: np.ndarray = field(repr=False)
+    phi_hi: np.ndarray = field(repr=False)
+    eta_hi: np.ndarray = field(repr=False)
+    peak_after: float
+    m_nominal: float
+    settings: AdaptiveAPrioriSettings
+    law: str = "adaptive"
+    tier: str = "a priori"
+
+    def as_dict(self) -> dict:
+        after = self.t >= AFTER - 1e-12
+        return {"tier": self.tier, "law": self.law, "peak": float(self.envelope.max()), "peak_after": self.peak_after,
+                "estimate_bound_after": float(self.estimate_bound[after].max()),
+                "radius_bound_after": float(self.radius_bound[after].max()), "hold_remainder": self.H}
+
+
+def _stepper(model):
+    """model_step(phi, phidot) -> (inertia, bias, I_m, N_m) at one state, the closure warm-started
+    from the previous call (the compiled kernel; the mechanism's step where it has none)."""
+    try:
+        kernel = model.compiled_kernel()
+    except Exception:  # noqa: BLE001 - no kernel for this mechanism: the reference step
+        kernel = None
+    state = {"y": kernel.home_hint() if kernel is not None else None}
+
+    def at(phi, phidot):
+        if kernel is not None:
+            r = kernel.step(phi, phidot, state["y"])
+            if int(r["status"]) == 0:
+                state["y"] = r["y"]
+                return r["inertia"], r["bias"], r["I_m"], r["N_m"]
+        st = model.step(phi, phidot)
+        I_m, N_m = model.payload_sensitivity(st)
+        return st.inertia, st.bias, I_m, N_m
+
+    return at
+
+
+def run_regression(model, phi, phidot, torque, m: float, h: float):
+    """(|phi_w,k|, |eta_k|), k = 1..n-1: the estimator's weighted regressor and its residual at
+    the mass m (module docstring) for the periods ending at the samples of a motion (phi, phidot
+    at the samples, torque[k - 1] held over period k), the model at each period's midpoint (the
+    average of its two samples, as :func:`~mami_drake.control.estimation.estimator_midpoint`)."""
+    phi, phidot, torque = (np.asarray(v, dtype=float) for v in (phi, phidot, torque))
+    n = phi.shape[0]
+    terms = model_terms(model, 0.5 * (phi[1:] + phi[:-1]), 0.5 * (phidot[1:] + phidot[:-1]))
+    dm = m - float(model.payload_mass)
+    a = (phidot[1:] - phidot[:-1]) / h
+    L = np.linalg.cholesky(terms["inertia"])
+    reg = np.einsum("kij,kj->ki", terms["I_m"], a) + terms["N_m"]
+    res = torque[: n - 1] - np.einsum("kij,kj->ki", terms["inertia"] + dm * terms["I_m"], a) - \
+        (terms["bias"] + dm * terms["N_m"])
+    phi_w = np.linalg.solve(L, reg[..., None])[..., 0]
+    eta = np.linalg.solve(L, res[..., None])[..., 0]
+    return np.linalg.norm(phi_w, axis=1), np.linalg.norm(eta, axis=1)
+
+
+RK_SUBSTEPS = 4
+"""RK4 steps per hold for the one-hold residual: the motion under a held torque is smooth on
+the plan's time scale (0.5 Hz), and RK4's error at h / 4 is ~(h / 4)^5 |phi^(5)| (1e-20 rad),
+against the residual's h^2 |phi^(4)| / 24 (~1e-9 rad/s^2)."""
+
+
+def regression_residual_on_plan(model, phi, phid, mid_phi, mid_phid, mid_phidd, h: float, masses,
+                                every: int) -> np.ndarray:
+    """|eta| of the estimator's regression over the holds k = 0, every, 2 every, .. of the plan
+    (module docstring): for each true mass in ``masses``, one hold of that model from the plan's
+    state at t_k under the torque that gives the plan's acceleration at the hold's middle
+    (I(m) phiddot_mid + N(m) at the plan's middle state: what the compensated law holds),
+    integrated by RK4 (:data:`RK_SUBSTEPS`), then the estimator's own formula. The largest over
+    the masses; (count,) at the holds taken."""
+    at = _stepper(model)
+    m_nom = float(model.payload_mass)
+    ks = np.arange(0, phi.shape[0] - 1, every)
+    out = np.zeros(ks.size)
+    dt = h / RK_SUBSTEPS
+    for i, k in enumerate(ks):
+        for m in masses:
+            dm = m - m_nom
+            I0, N0, I_m, N_m = at(mid_phi[k], mid_phid[k])
+            T = (I0 + dm * I_m) @ mid_phidd[k] + N0 + dm * N_m
+
+            def f(q, v, T=T, dm=dm):
+                I1, N1, Im1, Nm1 = at(q, v)
+                return v, np.linalg.solve(I1 + dm * Im1, T - N1 - dm * Nm1)
+
+            q, v = phi[k].copy(), phid[k].copy()
+            for _ in range(RK_SUBSTEPS):
+                k1 = f(q, v)
+                k2 = f(q + 0.5 * dt * k1[0], v + 0.5 * dt * k1[1])
+                k3 = f(q + 0.5 * dt * k2[0], v + 0.5 * dt * k2[1])
+                k4 = f(q + dt * k3[0], v + dt * k3[1])
+                q = q + dt / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+                v = v + dt / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+            _, eta = run_regression(model, np.stack([phi[k], q]), np.stack([phid[k], v]), T[None, :], m, h)
+            out[i] = max(out[i], float(eta[0]))
+    return out
+
+
+def _component_channel(lam: float, h: float, n: int) -> dict:
+    """The exact sampled channel of one component (docs/certificate.md §1), its responses for
+    n holds: the position and rate rows' response to a unit hold-mean input (g_e, g_v, absolute:
+    the rate's changes sign) and to unit kicks of the state's position and rate (for the
+    intra-hold remainder rho_k), and rho_e, rho_v."""
+    from mami_drake.verification.channel import _phi_gamma, sampled_channel
+
+    phi, gamma = _phi_gamma(lam, h)
+    ch = sampled_channel((lam, lam), h, 1)
+    out = {k: np.empty(n) for k in ("g_e", "g_v", "ke_e", "kv_e", "ke_v", "kv_v")}
+    xi, pe, pv = gamma.copy(), np.array([1.0, 0.0]), np.array([0.0, 1.0])
+    for i in range(n):
+        out["g_e"][i], out["g_v"][i] = abs(xi[0]), abs(xi[1])
+        out["ke_e"][i], out["ke_v"][i] = abs(pe[0]), abs(pe[1])
+        out["kv_e"][i], out["kv_v"][i] = abs(pv[0]), abs(pv[1])
+        xi, pe, pv = phi @ xi, phi @ pe, phi @ pv
+    out.update(phi=phi, rho_e=ch.rho_e, rho_v=ch.rho_v)
+    return out
+
+
+def _rows_gain(terms, m_nom, m_lo, m_hi, rows) -> np.ndarray:
+    """sup over m in [m_lo, m_hi] of ||[G~ I(m)^-1 L~]_rows|| at each state, on the pieces of
+    :func:`~.a_priori._pieces` (||S|| <= 1 / (1 - rel) about each piece's centre)."""
+    from mami_drake.verification.a_priori import _pieces
+
+    G, I0, I_m = terms["G_tilde"], terms["inertia"], terms["I_m"]
+    Lt = np.linalg.cholesky(I0)
+    B = np.zeros(G.shape[0])
+    for a_c, b_c in _pieces(m_lo, m_hi):
+        m_c = 0.5 * (a_c + b_c)
+        rel = 0.5 * (b_c - a_c) / m_c
+        L = np.linalg.cholesky(I0 + (m_c - m_nom) * I_m)
+        GL = np.swapaxes(np.linalg.solve(L, np.swapaxes(G[:, rows, :], -1, -2)), -1, -2)
+        g = np.linalg.norm(GL, ord=2, axis=(1, 2))
+        LL = np.linalg.norm(np.linalg.solve(L, Lt), ord=2, axis=(1, 2))
+        B = np.maximum(B, g * LL / (1.0 - rel))
+    return B
+
+
+def _ends(v: np.ndarray) -> np.ndarray:
+    """max(v_k, v_(k+1)) for the holds k = 0..n-2 (a bound at both ends of each hold)."""
+    return np.maximum(v[..., :-1], v[..., 1:])
+
+
+def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = AdaptiveAPrioriSettings()
+                                  ) -> AdaptiveAPriori:
+    """The adaptive law's a-priori certificate of ``scenario`` (module docstring); no simulation.
+
+    Raises:
+        ValueError: a law, plant, estimator or loop this certificate does not cover (one line), or
+            the true payload outside the declared set.
+    """
+    from mami_drake.analysis import lyapunov_P
+    from mami_drake.control.gains import FeedbackGains
+    from mami_drake.verification.a_priori import plan_states
+    from mami_drake.verification.channel import expm_channel, sampled_channel
+
+    cs = settings_from_scenario(scenario)
+    if cs.law != "adaptive":
+        raise ValueError(f"this a-priori certificate is the adaptive law's, not the {cs.law} law's")
+    if cs.plant != "exact" or not cs.sampled:
+        raise ValueError(f"the a-priori certificate is of the exact plant under a sampled controller, not "
+                         f"{cs.plant} / {'sampled' if cs.sampled else 'continuous'}")
+    if getattr(scenario.plant, "actuation", "ideal") != "ideal" or scenario.endpoint.sensor.enabled:
+        raise ValueError("the adaptive law's a-priori certificate is of the rigid exact plant (Eq. (1)) with the "
+                         "state known: no actuation file, no end-point stage (the pair's is docs/certificate.md §11)")
+    if scenario.payload.step_time is not None or getattr(scenario.sensors, "active", False):
+        raise ValueError("the a-priori certificate covers one payload mass and the state known to the controller")
+    law = scenario.control.law
+    est = law.estimator
+    if est.regression == "endpoint":
+        raise ValueError("the adaptive law's a-priori certificate bounds the encoders' regression, not the "
+                         "end-point one")
+    nominal, true_model = scenario.models()
+    m_nom, m_true = float(nominal.payload_mass), float(true_model.payload_mass)
+    r = float(cs.relative_mass_uncertainty)
+    if abs(m_true - m_nom) > r * m_nom * (1.0 + 1e-12):
+        raise ValueError(f"the true payload {m_true:g} kg is outside the declared set {m_nom:g} kg +- {r:.0%}: "
+                         "the certificate's hypothesis fails before the run")
+    s = settings
+    mu = s.model_margin
+    h = cs.period
+    n = int(round(scenario.duration / h)) + 1
+    t2, phi2, phid2, phidd2, *_ = plan_states(nominal, cs, 2 * n - 1, h / 2.0)
+    t, phi, phid, phidd = t2[::2], phi2[::2], phid2[::2], phidd2[::2]
+    terms = model_terms(nominal, phi, phid)
+    m_lo, m_hi = m_nom * (1.0 - r), m_nom * (1.0 + r)
+    declared = r * m_nom
+
+    # The excitation and the residual (periods k = 1..n-1, index k - 1).
+    phi_plan, _ = run_regression(nominal, phi, phid, np.zeros((n, phi.shape[1])), m_nom, h)
+    phi_lo = np.maximum(1.0 - s.regressor_margin, 0.0) * phi_plan
+    phi_hi = (1.0 + s.regressor_margin) * phi_plan
+    every = max(1, int(s.residual_every))
+    eta_grid = regression_residual_on_plan(nominal, phi, phid, phi2[1::2], phid2[1::2], phidd2[1::2], h,
+                                           (m_lo, m_nom, m_hi), every)
+    idx = np.arange(n - 1) // every
+    eta_hi = np.maximum(eta_grid[np.minimum(idx, eta_grid.size - 1)], eta_grid[np.minimum(idx + 1, eta_grid.size - 1)])
+    eta_hi = eta_hi * (1.0 + s.residual_margin) + s.residual_floor
+
+    # The estimator's error and its claimed radius (module docstring).
+    lam = math.exp(-h / est.forgetting_time)
+    n_phi = nominal.n_phi
+    rho = np.empty(n)
+    radius = np.empty(n)
+    rho[0], radius[0] = declared, declared
+    S = num = E = n_eff = 0.0
+    for k in range(1, n):
+        i = k - 1
+        S = lam * S + phi_lo[i] ** 2
+        num = lam * num + phi_hi[i] * eta_hi[i]
+        n_eff = lam * n_eff + 1.0
+        bound = min(num / S, 2.0 * declared) if S > 0 else 2.0 * declared
+        excited = S >= est.min_excitation
+        rho[k] = bound if excited else max(declared, bound)
+        E = lam * E + (eta_hi[i] + rho[k] * phi_hi[i]) ** 2
+        if excited:
+            radius[k] = min(declared, est.confidence * math.sqrt(E / (S * max(n_eff, 1.0) * n_phi))
+                            + est.radius_floor * m_nom)
+        else:
+            radius[k] = declared
+    rho = rho * (1.0 + 1e-9)  # the recursion's rounding (sums of 2000 positive terms)
+
+    # The input's factors at the plan's samples.
+    lams = np.asarray(cs.lambdas, dtype=float)
+    m = lams.size
+    off = np.asarray(scenario.motion.initial_offset, dtype=float)
+    e0 = np.concatenate([off, off])
+    xf = np.array([[expm_channel(float(li), float(tk)) @ np.array([e0[i], 0.0]) for i, li in enumerate(lams)]
+                   for tk in t])
+    Kx = -(lams**2) * xf[:, :, 0] - 2.0 * lams * xf[:, :, 1]
+    dS = s.sigma_tube + np.linalg.norm(np.linalg.solve(terms["G_tilde"], Kx[..., None])[..., 0], axis=1) * (1.0 + mu)
+    Lt = np.linalg.cholesky(terms["inertia"])
+    v_plan = np.einsum("kij,kj->ki", terms["I_m"], phidd) + terms["N_m"]
+    Lv = np.linalg.norm(np.linalg.solve(Lt, v_plan[..., None])[..., 0], axis=1) * (1.0 + mu) + \
+        np.linalg.norm(np.linalg.solve(Lt, terms["I_m"]), ord=2, axis=(1, 2)) * dS
+    rows_sets = [[0, 1]] + [[c] for c in range(m)]
+    B = np.array([_rows_gain(terms, m_nom, m_lo, m_hi, rows) for rows in rows_sets]) * (1.0 + mu)
+    B_h = _ends(B) * (1.0 + SMOOTH_MARGIN)
+    Lv_h = _ends(Lv) * (1.0 + SMOOTH_MARGIN)
+    P_law = np.asarray(lyapunov_P(FeedbackGains(tuple(lams), cs.q_scale)), dtype=float)
+    Mt = np.linalg.solve(Lt, np.einsum("kji,jl->kil", terms["G_tilde"], P_law[m:, :]))  # L~^-1 G~^T B^T P
+    col = _ends(np.linalg.norm(Mt, axis=1).T).T * (1.0 + mu) / math.sqrt(1.0 - r)  # (n-1, 2m)
+    # The claimed radius's beta at each hold (the larger radius of its two ends: the law reads the
+    # estimate at the hold's start; the radius is the one of the sample).
+    rad_h = radius[:-1]
+    rel = np.minimum(rad_h / (m_nom * (1.0 - r)), 1.0 - 1e-9)
+    beta = rad_h * Lv_h / math.sqrt(1.0 - r) * (1.0 + rel) / (1.0 - rel)
+    rho_h = rho[:-1]
+    # The hold remainder per row set: the plan's rates on the rows plus the model's drift under
+    # the held plan torque at the set's masses.
+    jerk_p, snap_p = plan_rates(cs.amplitude, cs.frequency, cs.direction)
+    d = np.asarray(cs.direction, dtype=float)
+    w = 2.0 * math.pi * cs.frequency
+    j = np.arange(n - 1)
+    start = {k: vv[j] for k, vv in terms.items()}
+    end = {k: vv[j + 1] for k, vv in terms.items()}
+    jerks, snaps = [], []
+    for rows in rows_sets:
+        if rows == [0, 1]:
+            jp, sp = jerk_p, snap_p
+        else:
+            dc = abs(float(d[rows[0] % (m // 2)]))
+            jp, sp = cs.amplitude * w**3 * dc, cs.amplitude * w**4 * dc
+        d1 = d2 = 0.0
+        for mass in (m_lo, m_nom, m_hi):
+            dm = mass - m_nom
+            T_plan = np.einsum("kij,kj->ki", terms["inertia"] + dm * terms["I_m"], phidd) + terms["bias"] + \
+                dm * terms["N_m"]
+            a1, a2 = held_torque_drift(start, end, T_plan[j], m_nom, np.full(n - 1, mass), h, rows=rows)
+            d1, d2 = max(d1, a1), max(d2, a2)
+        jerks.append(jp + d1 * (1.0 + mu))
+        snaps.append(sp + d2 * (1.0 + mu))
+    c_pred = prediction_factor((float(lams[0]), float(lams[1])), h, cs.compensated)
+    comps = [_component_channel(float(li), h, n) for li in lams]
+    ch_xy = sampled_channel((float(lams[0]), float(lams[1])), h, n)
+    accel = np.full(len(rows_sets), s.accel_guess)
+    for _ in range(4):
+        res = _induction(n, h, lams, comps, B_h, beta, col, rho_h, Lv_h, r, c_pred, cs.compensated, jerks, snaps,
+                         accel, e0)
+        if np.all(res["accel"] <= accel):
+            break
+        accel = np.maximum(accel, res["accel"] * 1.05)
+    else:
+        raise ValueError("the adaptive a-priori certificate's bound on |e''| did not close (the induction diverges)")
+    W, D = res["W"][0], res["D"][0]
+    env = ch_xy.envelope(np.array([e0[0], 0.0]), np.array([e0[1], 0.0]), W, D, additive=INTEGRATOR_ERROR_BOUND)
+    env = np.minimum(env, np.hypot(res["X"][0], res["X"][1]) + INTEGRATOR_ERROR_BOUND)
+    after = t >= AFTER - 1e-12
+    return AdaptiveAPriori(t=t, envelope=env, x_bound=np.vstack([res["X"], res["Xd"]]), estimate_bound=rho,
+                           radius_bound=radius, beta_bound=beta, z_bound=res["z"], W=W, P_xy=res["P"][0],
+                           H=float(res["H"][0]), phi_lo=phi_lo, phi_hi=phi_hi, eta_hi=eta_hi,
+                           peak_after=float(env[after].max()), m_nominal=m_nom, settings=s)
+
+
+def _induction(n, h, lams, comps, B_h, beta, col, rho_h, Lv_h, r, c_pred, compensated, jerks, snaps, accel, e0):
+    """The samples in order: the component bounds X_k (|eps_i|), Xd_k (|eps_i'|) from the
+    inputs of the holds before k, then the robust term's bound at k from them, then hold k's
+    inputs W and spreads D per row set (xy, then each component)."""
+    from mami_drake.verification.certificate import first_order_feedback_term
+
+    m = lams.size
+    nr = B_h.shape[0]
+    lam_r = np.array([max(lams[0], lams[1])] + list(lams))
+    H = np.array([hold_remainder_bound(lambdas_xy=(lam_r[q], lam_r[q]), h=h, compensated=compensated,
+                                       jerk=jerks[q], snap=snaps[q], accel=float(accel[q])) for q in range(nr)])
+    shrink = 1.0 - 2.0 * lam_r * h - lam_r**2 * h * h
+    W = np.zeros((nr, n - 1))
+    D = np.zeros((nr, n - 1))
+    P = np.zeros((nr, n - 1))
+    X = np.zeros((m, n))
+    Xd = np.zeros((m, n))
+    z = np.zeros(n - 1)
+    acc_used = np.zeros(nr)
+    free = np.array([[c["phi"] if False else None for c in comps]])  # placeholder (unused)
+    del free
+    xi = [np.array([e0[c], 0.0]) for c in range(m)]
+    fp = 4.0 * n * np.finfo(float).eps
+    for k in range(n):
+        for c in range(m):
+            ch = comps[c]
+            if k > 0:
+                gw = W[1 + c, :k][::-1]
+                gd = D[1 + c, :k][::-1]
+                pos = ch["g_e"][:k] @ gw + (ch["ke_e"][:k] * ch["rho_e"] + ch["kv_e"][:k] * ch["rho_v"]) @ gd
+                vel = ch["g_v"][:k] @ gw + (ch["ke_v"][:k] * ch["rho_e"] + ch["kv_v"][:k] * ch["rho_v"]) @ gd
+            else:
+                pos = vel = 0.0
+            X[c, k] = (abs(xi[c][0]) + pos) * (1.0 + fp)
+            Xd[c, k] = (abs(xi[c][1]) + vel) * (1.0 + fp)
+            xi[c] = ch["phi"] @ xi[c]
+        if k == n - 1:
+            break
+        xs = np.concatenate([X[:, k], Xd[:, k]])
+        z[k] = beta[k] * float(col[k] @ xs)
+        TR = math.sqrt(1.0 + r) * beta[k] * min(1.0, z[k])
+        for q in range(nr):
+            lq = lam_r[q]
+            if q == 0:
+                eb, edb = math.hypot(X[0, k], X[1, k]), math.hypot(Xd[0, k], Xd[1, k])
+            else:
+                eb, edb = X[q - 1, k], Xd[q - 1, k]
+            P[q, k] = B_h[q, k] * (TR + rho_h[k] * Lv_h[k])
+            R = B_h[q, k] * TR
+            w0 = P[q, k] * (1.0 + c_pred) + c_pred * R + H[q]
+            ed_sup = (edb + h * (w0 + lq**2 * eb)) / shrink[q]
+            e_sup = eb + h * ed_sup
+            if not compensated:
+                w0 = w0 + first_order_feedback_term(w0, lq, h, e_sup, ed_sup)
+                ed_sup = (edb + h * (w0 + lq**2 * eb)) / shrink[q]
+                e_sup = eb + h * ed_sup
+            W[q, k] = w0
+            edd = w0 + lq**2 * e_sup + 2.0 * lq * ed_sup
+            acc_used[q] = max(acc_used[q], edd)
+            D[q, k] = h * (jerks[q] + lq**2 * ed_sup + 2.0 * lq * edd)
+    return {"W": W, "D": D, "P": P, "X": X, "Xd": Xd, "z": z, "H": H, "accel": acc_used}
