@@ -235,7 +235,8 @@ def _summary(scenario, metrics: dict) -> str:
     check = metrics.get("lyapunov_check")
     if check is not None and not check["holds"] and metrics.get("payload_within_declared_set") is not False:
         if check.get("compliant_gears"):  # the rigid theorem's hypotheses do not hold
-            notes.append(f"V left its bound (Eq. 94; worst relative violation {check['worst_relative_violation']:.3g}): "
+            worst = check["worst_relative_violation"]
+            notes.append(f"V left its bound (Eq. 94; worst relative violation {worst:.3g}): "
                          "not applicable on compliant gears (the disturbed Theorem 1 and the (b) a-priori "
                          "certificate apply)")
         elif check["assumptions_hold"]:
@@ -565,7 +566,8 @@ def _add_verification_commands(sub) -> None:
         "check",
         help="check a logged run (log.npz) against Theorem 1 / Corollary 1 and print the margins",
         description="Exit 0 if the V bound (Eq. 94) and the a-posteriori certificate hold (or are not applicable: "
-        "compliant gears, another law), 3 if either is violated, 4 if a hypothesis of the certificate failed or the log is inconsistent, 2 on a bad file or option. "
+        "compliant gears, another law), 3 if either is violated, 4 if a hypothesis of the certificate failed or "
+        "the log is inconsistent, 2 on a bad file or option. "
         "Gains: --q-scale/--lambdas, else the metrics.json beside the log, else the defaults.",
     )
     chk.add_argument("log", help="a log.npz with t, eps, eps_dot (and optionally V)")

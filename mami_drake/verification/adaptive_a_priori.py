@@ -55,6 +55,7 @@ import numpy as np
 from mami_drake.verification.certificate import (
     AFTER,
     INTEGRATOR_ERROR_BOUND,
+    STATE_TOLERANCE,
     held_torque_drift,
     model_terms,
     settings_from_scenario,
@@ -63,7 +64,7 @@ from mami_drake.verification.inputs import SMOOTH_MARGIN, hold_remainder_bound, 
 
 __all__ = ["AdaptiveAPriori", "AdaptiveAPrioriSettings", "adaptive_a_priori_certificate",
            "adaptive_a_priori_lines", "check_adaptive_a_priori_on_run", "regression_residual_on_plan",
-           "run_regression"]
+           "run_regression", "adaptive_a_priori_for_log"]
 
 
 @dataclass(frozen=True)
@@ -281,7 +282,7 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
     if cs.plant != "exact" or not cs.sampled:
         raise ValueError(f"the a-priori certificate is of the exact plant under a sampled controller, not "
                          f"{cs.plant} / {'sampled' if cs.sampled else 'continuous'}")
-    if getattr(scenario.plant, "actuation", "ideal") != "ideal" or scenario.endpoint.sensor.enabled:
+    if scenario.plant.actuation not in (None, "ideal") or scenario.endpoint.sensor.enabled:
         raise ValueError("the adaptive law's a-priori certificate is of the rigid exact plant (Eq. (1)) with the "
                          "state known: no actuation file, no end-point stage (the pair's is docs/certificate.md §11)")
     if scenario.payload.step_time is not None or getattr(scenario.sensors, "active", False):
@@ -309,8 +310,13 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
 
     # The excitation and the residual (periods k = 1..n-1, index k - 1).
     phi_plan, _ = run_regression(nominal, phi, phid, np.zeros((n, phi.shape[1])), m_nom, h)
-    phi_lo = np.maximum(1.0 - s.regressor_margin, 0.0) * phi_plan
-    phi_hi = (1.0 + s.regressor_margin) * phi_plan
+    # The first period's torque is computed on m~ (nothing is known yet): its acceleration, and
+    # with it the regressor, is off the plan's by up to |m - m~| ||I(m)^-1 I_m|| <= r / (1 - r)
+    # relative (kappa <= 1, docs/theorem1.md §6.1); later periods' by the error's feedback only.
+    margin = np.full(n - 1, s.regressor_margin)
+    margin[0] += r / (1.0 - r)
+    phi_lo = np.maximum(1.0 - margin, 0.0) * phi_plan
+    phi_hi = (1.0 + margin) * phi_plan
     every = max(1, int(s.residual_every))
     eta_grid = regression_residual_on_plan(nominal, phi, phid, phi2[1::2], phid2[1::2], phidd2[1::2], h,
                                            (m_lo, m_nom, m_hi), every)
@@ -404,7 +410,10 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
     else:
         raise ValueError("the adaptive a-priori certificate's bound on |e''| did not close (the induction diverges)")
     W, D = res["W"][0], res["D"][0]
-    env = ch_xy.envelope(np.array([e0[0], 0.0]), np.array([e0[1], 0.0]), W, D, additive=INTEGRATOR_ERROR_BOUND)
+    # The initial state's tolerance on both axes, position and rate: |c Phi^k e_1| <= 1 and
+    # |c Phi^k e_2| <= 1 / (lambda e) < 1, so at most 2 sqrt(2) STATE_TOLERANCE.
+    env = ch_xy.envelope(np.array([e0[0], 0.0]), np.array([e0[1], 0.0]), W, D,
+                         additive=INTEGRATOR_ERROR_BOUND + 2.0 * math.sqrt(2.0) * STATE_TOLERANCE)
     env = np.minimum(env, np.hypot(res["X"][0], res["X"][1]) + INTEGRATOR_ERROR_BOUND)
     after = t >= AFTER - 1e-12
     return AdaptiveAPriori(t=t, envelope=env, x_bound=np.vstack([res["X"], res["Xd"]]), estimate_bound=rho,
@@ -432,9 +441,10 @@ def _induction(n, h, lams, comps, B_h, beta, col, rho_h, Lv_h, r, c_pred, compen
     Xd = np.zeros((m, n))
     z = np.zeros(n - 1)
     acc_used = np.zeros(nr)
-    free = np.array([[c["phi"] if False else None for c in comps]])  # placeholder (unused)
-    del free
+    # The initial state: the offset, at rest, to the closure's tolerance (the logged eps(0) is the
+    # model's pose minus the plan, ~1e-16 m on the paper's runs; STATE_TOLERANCE is 1e-9).
     xi = [np.array([e0[c], 0.0]) for c in range(m)]
+    x_tol = STATE_TOLERANCE
     fp = 4.0 * n * np.finfo(float).eps
     for k in range(n):
         for c in range(m):
@@ -446,8 +456,8 @@ def _induction(n, h, lams, comps, B_h, beta, col, rho_h, Lv_h, r, c_pred, compen
                 vel = ch["g_v"][:k] @ gw + (ch["ke_v"][:k] * ch["rho_e"] + ch["kv_v"][:k] * ch["rho_v"]) @ gd
             else:
                 pos = vel = 0.0
-            X[c, k] = (abs(xi[c][0]) + pos) * (1.0 + fp)
-            Xd[c, k] = (abs(xi[c][1]) + vel) * (1.0 + fp)
+            X[c, k] = (abs(xi[c][0]) + pos + x_tol * ch["ke_e"][k] + x_tol * ch["kv_e"][k]) * (1.0 + fp)
+            Xd[c, k] = (abs(xi[c][1]) + vel + x_tol * ch["ke_v"][k] + x_tol * ch["kv_v"][k]) * (1.0 + fp)
             xi[c] = ch["phi"] @ xi[c]
         if k == n - 1:
             break
@@ -474,3 +484,123 @@ def _induction(n, h, lams, comps, B_h, beta, col, rho_h, Lv_h, r, c_pred, compen
             acc_used[q] = max(acc_used[q], edd)
             D[q, k] = h * (jerks[q] + lq**2 * ed_sup + 2.0 * lq * edd)
     return {"W": W, "D": D, "P": P, "X": X, "Xd": Xd, "z": z, "H": H, "accel": acc_used}
+
+
+ESTIMATE_ROUNDING = 1e-9
+"""Relative slack of the estimate's and the radius's comparisons with their bounds (the
+estimator's sums, ~1e-15 relative per step over 2000 steps, and the kg scale of m)."""
+
+
+def check_adaptive_a_priori_on_run(ap: AdaptiveAPriori, scenario, log) -> dict:
+    """The adaptive a-priori certificate against a run: ||e_xy(t_k)|| against the envelope at
+    every sample, and each hypothesis (and consequence) with its own verdict: the regressor in
+    its band and the residual under its bound (the estimator's formula on the logged states and
+    torques at the true mass), the estimate within its bound of the true mass and the claimed
+    radius under its bound, the law's beta and ||z|| under theirs, the error's components under
+    the induction's bounds, and the run's payload input at the true mass under the a-priori one
+    (the model at the run's states within ``model_margin`` of the plan's)."""
+    from mami_drake.verification.a_priori import window_ratio
+    from mami_drake.verification.inputs import payload_input
+
+    t = np.asarray(log["t"], dtype=float)
+    n = min(t.size, ap.t.size)
+    eps, eps_dot = np.asarray(log["eps"], dtype=float)[:n], np.asarray(log["eps_dot"], dtype=float)[:n]
+    measured = np.linalg.norm(eps[:, :2], axis=1)
+    out = {"holds": bool(np.all(measured <= ap.envelope[:n]))}
+    gap = ap.envelope[1:n] - measured[1:]
+    i = int(np.argmin(gap))
+    out["margin"], out["margin_t"] = float(gap[i]), float(t[1 + i])
+    out["ratio"], out["ratio_t0"] = window_ratio(t[:n], ap.envelope[:n], measured, t_end=float(t[n - 1]))
+    after = t[:n] >= AFTER - 1e-12
+    out["peak_measured_after"] = float(measured[after].max()) if after.any() else float("nan")
+    m_true = (np.asarray(log["payload_mass_true_at"], dtype=float)[:n] if "payload_mass_true_at" in log
+              else np.full(n, float(np.asarray(log["payload_mass_true"]))))
+    hyp = {}
+    model = scenario.models()[0]
+    phi, phidot = np.asarray(log["phi"], dtype=float)[:n], np.asarray(log["phidot"], dtype=float)[:n]
+    torque = np.asarray(log["torque"], dtype=float)[:n]
+    pw, eta = run_regression(model, phi, phidot, torque, float(m_true[0]), float(ap.t[1] - ap.t[0]))
+    lo, hi = ap.phi_lo[: n - 1], ap.phi_hi[: n - 1]
+    band = float(np.max(np.maximum(lo - pw, pw - hi) / np.maximum(hi, 1e-300)))
+    hyp["the regressor inside its band"] = (bool(np.all((pw >= lo) & (pw <= hi))),
+                                            f"largest excess {max(band, 0.0):.3g} of the bound")
+    use = float(np.max(eta / ap.eta_hi[: n - 1]))
+    hyp["the regression residual inside its bound"] = (bool(use <= 1.0), f"largest use {use:.3g}")
+    if "m_hat" in log:
+        err = np.abs(np.asarray(log["m_hat"], dtype=float)[:n] - m_true)
+        use = float(np.max(err / ap.estimate_bound[:n]))
+        hyp["the estimate within its bound of the true mass"] = (
+            bool(np.all(err <= ap.estimate_bound[:n] * (1.0 + ESTIMATE_ROUNDING) + ESTIMATE_ROUNDING * m_true)),
+            f"largest use {use:.3g}; bound after {AFTER:g} s {ap.estimate_bound[:n][after].max():.3g} kg")
+        rad = np.asarray(log["radius"], dtype=float)[:n]
+        use = float(np.max(rad / ap.radius_bound[:n]))
+        inside = bool(np.all(rad <= ap.radius_bound[:n] * (1.0 + ESTIMATE_ROUNDING)))
+        hyp["the claimed radius inside its bound"] = (inside, f"largest use {use:.3g}")
+    if "beta" in log:
+        beta = np.asarray(log["beta"], dtype=float)[: n - 1]
+        use = float(np.max(beta / ap.beta_bound[: n - 1]))
+        hyp["beta inside its bound"] = (bool(np.all(beta <= ap.beta_bound[: n - 1])), f"largest use {use:.3g}")
+    if "z_norm" in log:
+        z = np.asarray(log["z_norm"], dtype=float)[: n - 1]
+        zb = np.maximum(ap.z_bound[: n - 1], 1e-300)
+        use = float(np.max(np.where(z > 0, z / zb, 0.0)))
+        inside = bool(np.all(z <= ap.z_bound[: n - 1] * (1.0 + ESTIMATE_ROUNDING)))
+        hyp["||z|| inside its bound"] = (inside, f"largest use {use:.3g}")
+    xs = np.abs(np.hstack([eps, eps_dot])).T
+    use = float(np.max(xs / np.maximum(ap.x_bound[:, :n], 1e-300)))
+    hyp["the error's components inside the induction's bounds"] = (bool(np.all(xs <= ap.x_bound[:, :n])),
+                                                                  f"largest use {use:.3g}")
+    if "torque_robust" in log:
+        terms = model_terms(model, phi, phidot, np.asarray(log["q"], dtype=float)[:n] if "q" in log else None)
+        j = np.arange(n - 1)
+        start = {k: v[j] for k, v in terms.items()}
+        T_r = np.asarray(log["torque_robust"], dtype=float)[:n]
+        m_hat = np.asarray(log["m_hat"], dtype=float)[:n] if "m_hat" in log else np.full(n, ap.m_nominal)
+        p = payload_input(start, (torque - T_r)[j], T_r[j], ap.m_nominal, m_hat[j], float(m_true[0]))
+        pxy = np.linalg.norm(p[:, :2], axis=1)
+        use = float(np.max(pxy / np.maximum(ap.P_xy[: n - 1], 1e-300)))
+        hyp["the run's payload input inside the a-priori one"] = (bool(use <= 1.0), f"largest use {use:.3g}")
+    out["hypotheses"] = {k: {"holds": v[0], "detail": v[1]} for k, v in hyp.items()}
+    out["hypotheses_hold"] = all(v[0] for v in hyp.values())
+    return out
+
+
+def adaptive_a_priori_lines(ap: AdaptiveAPriori) -> list[str]:
+    """What ``mami-drake certify`` prints for the adaptive law."""
+    s = ap.settings
+    after = ap.t >= AFTER - 1e-12
+    return [
+        f"certificate (a priori: from the scenario alone, before any run; adaptive, L1 with the estimator's derived "
+        f"convergence): envelope peak {ap.envelope.max():.4g} m, after {AFTER:g} s {ap.peak_after:.4g} m, at the end "
+        f"{ap.envelope[-1]:.4g} m",
+        f"  the estimate: |m_hat - m| <= {ap.estimate_bound[1]:.3g} kg from the first period, "
+        f"<= {ap.estimate_bound[after].max():.3g} kg after {AFTER:g} s (the plan's excitation and the estimator's "
+        f"forgetting; the regression's residual at most {ap.eta_hi.max():.3g}); the claimed radius <= "
+        f"{ap.radius_bound[after].max():.3g} kg",
+        f"  hypotheses (checked on a run by `mami-drake check`): the regressor within {s.regressor_margin:.0%} of "
+        f"the plan's, the residual within {1 + s.residual_margin:g}x the plan's one-hold residual, the model at the "
+        f"run's states within {s.model_margin:.0%} of the plan's, Sigma within {s.sigma_tube:g} rad/s^2 of the "
+        "plan's beyond the initial offset's response, one payload mass",
+        "  certified at the samples t_k = k h only; the motion between samples is not bounded",
+    ]
+
+
+def adaptive_a_priori_for_log(log, scenario) -> list[str]:
+    """``mami-drake check``'s adaptive a-priori lines for a run of ``scenario``."""
+    try:
+        ap = adaptive_a_priori_certificate(scenario)
+        r = check_adaptive_a_priori_on_run(ap, scenario, log)
+    except (ValueError, KeyError, TypeError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        return [f"  certificate (a priori): not computed ({msg})"]
+    hyp = r["hypotheses_hold"]
+    word = ("holds" if r["holds"] else "VIOLATED") if hyp else "HYPOTHESIS FAILED"
+    lines = [f"  certificate (a priori: from the scenario alone; adaptive): envelope after {AFTER:g} s "
+             f"{ap.peak_after:.4g} m, measured {r['peak_measured_after']:.4g} m; smallest margin {r['margin']:.3g} m "
+             f"at t = {r['margin_t']:.4g} s; largest window ratio {r['ratio']:.3g}x (t0 = {r['ratio_t0']:g} s)"]
+    for name, v in r["hypotheses"].items():
+        lines.append(f"  certificate (a priori): hypothesis: {name}: {'held' if v['holds'] else 'FAILED'}"
+                     + (f" ({v['detail']})" if v["detail"] else ""))
+    lines.append(f"  certificate (a priori): {word}"
+                 + ("" if hyp else " (the a-priori envelope does not apply to this run)"))
+    return lines
