@@ -431,6 +431,8 @@ def _cmd_check(args) -> int:
     code = max(certificate_exit(cert), pair_exit(pair))
     if code == 0 and any(line.startswith("  certificate (a priori): VIOLATED") for line in prior):
         code = CHECK_VIOLATED_EXIT
+    if any(line.startswith("  certificate (a priori): HYPOTHESIS FAILED") for line in prior):
+        code = max(code, CHECK_NOT_CERTIFIED_EXIT)  # the a-priori envelope does not apply to this run
     if cert is not None and cert.get("status") == "log inconsistent":
         return CHECK_NOT_CERTIFIED_EXIT  # the log itself is not to be trusted, V bound included
     if not d["holds"] and not compliant:  # on compliant gears the rigid V bound is not applicable
@@ -448,6 +450,14 @@ def _cmd_certify(args) -> int:
         from mami_drake.verification.endpoint_a_priori import endpoint_a_priori_certificate, endpoint_a_priori_lines
 
         print("\n".join(endpoint_a_priori_lines(endpoint_a_priori_certificate(scenario))))
+        return 0
+    from mami_drake.verification.certificate import settings_from_scenario
+
+    if settings_from_scenario(scenario).law == "adaptive":
+        # The adaptive law: the estimator's convergence derived from the plan (docs/certificate.md §12).
+        from mami_drake.verification.adaptive_a_priori import adaptive_a_priori_certificate, adaptive_a_priori_lines
+
+        print("\n".join(adaptive_a_priori_lines(adaptive_a_priori_certificate(scenario))))
         return 0
     try:
         ap = a_priori_certificate(scenario)

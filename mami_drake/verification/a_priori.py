@@ -249,8 +249,8 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
 
     cs = settings_from_scenario(scenario)
     if cs.law not in LAWS:
-        raise ValueError(f"no a-priori certificate for the {cs.law} law yet (the robust weighted law, oracle or "
-                         "interval bounds)")
+        raise ValueError(f"no a-priori certificate of this construction for the {cs.law} law (the robust weighted "
+                         "law, oracle or interval bounds; the adaptive law's is adaptive_a_priori)")
     if cs.plant != "exact" or not cs.sampled:
         raise ValueError(f"the a-priori certificate is of the exact plant under a sampled controller, not "
                          f"{cs.plant} / {'sampled' if cs.sampled else 'continuous'}")
@@ -466,9 +466,13 @@ def a_priori_for_log_file(log, metrics) -> list[str]:
         return ["  certificate (a priori): not computed (no metrics.json with the run's scenario beside the log)"]
     try:
         law = settings_from_metrics(metrics["scenario"]).law
+        if law == "adaptive":  # the estimator's derived convergence (adaptive_a_priori)
+            from mami_drake.verification.adaptive_a_priori import adaptive_a_priori_for_log
+
+            return adaptive_a_priori_for_log(log, scenario_of_record(metrics["scenario"]))
         if law not in LAWS:
-            raise ValueError(f"no a-priori certificate for the {law} law yet (the robust weighted law, oracle or "
-                             "interval bounds)")
+            raise ValueError(f"no a-priori certificate for the {law} law (the robust weighted law, oracle or "
+                             "interval bounds, and the adaptive law)")
         scenario = scenario_of_record(metrics["scenario"])
         ap = a_priori_certificate(scenario)
         post = check_certificate_log(log, settings_from_metrics(metrics["scenario"]))

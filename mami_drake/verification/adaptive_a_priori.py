@@ -308,18 +308,38 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
     m_lo, m_hi = m_nom * (1.0 - r), m_nom * (1.0 + r)
     declared = r * m_nom
 
-    # The excitation and the residual (periods k = 1..n-1, index k - 1).
-    phi_plan, _ = run_regression(nominal, phi, phid, np.zeros((n, phi.shape[1])), m_nom, h)
+    # The excitation and the residual (periods k = 1..n-1, index k - 1), on the plan displaced by
+    # the initial offset's free response (exact in each component's channel): the joints move by
+    # G~^-1 eps_free, their rates by G~^-1 eps_free' and their accelerations by G~^-1 K x_free
+    # (U_dot = G~ phidot; first order in the offset, millimetres against the plan's 0.15 m).
+    lams_all = np.asarray(cs.lambdas, dtype=float)
+    off = np.asarray(scenario.motion.initial_offset, dtype=float)
+    e0 = np.concatenate([off, off])
+    G2 = model_terms(nominal, phi2, phid2)["G_tilde"] if np.any(off != 0) else None
+    if G2 is not None:
+        xf2 = np.array([[expm_channel(float(li), float(tk)) @ np.array([e0[i], 0.0])
+                         for i, li in enumerate(lams_all)] for tk in t2])
+        Kx2 = -(lams_all**2) * xf2[:, :, 0] - 2.0 * lams_all * xf2[:, :, 1]
+        phi_d = phi2 + np.linalg.solve(G2, xf2[:, :, 0][..., None])[..., 0]
+        phid_d = phid2 + np.linalg.solve(G2, xf2[:, :, 1][..., None])[..., 0]
+        phidd_d = phidd2 + np.linalg.solve(G2, Kx2[..., None])[..., 0]
+    else:
+        phi_d, phid_d, phidd_d = phi2, phid2, phidd2
+    phi_plan, _ = run_regression(nominal, phi_d[::2], phid_d[::2], np.zeros((n, phi.shape[1])), m_nom, h)
     # The first period's torque is computed on m~ (nothing is known yet): its acceleration, and
     # with it the regressor, is off the plan's by up to |m - m~| ||I(m)^-1 I_m|| <= r / (1 - r)
     # relative (kappa <= 1, docs/theorem1.md §6.1); later periods' by the error's feedback only.
+    # Beyond the free response the accelerations stay within sigma_tube of the plan's (the
+    # hypothesis the law's beta checks), which moves phi_w by ||L~^-1 I_m|| sigma_tube at most.
     margin = np.full(n - 1, s.regressor_margin)
     margin[0] += r / (1.0 - r)
-    phi_lo = np.maximum(1.0 - margin, 0.0) * phi_plan
-    phi_hi = (1.0 + margin) * phi_plan
+    L_s = np.linalg.cholesky(terms["inertia"])
+    tube = _ends(np.linalg.norm(np.linalg.solve(L_s, terms["I_m"]), ord=2, axis=(1, 2))) * s.sigma_tube * (1.0 + mu)
+    phi_lo = np.maximum((1.0 - margin) * phi_plan - tube, 0.0)
+    phi_hi = (1.0 + margin) * phi_plan + tube
     every = max(1, int(s.residual_every))
-    eta_grid = regression_residual_on_plan(nominal, phi, phid, phi2[1::2], phid2[1::2], phidd2[1::2], h,
-                                           (m_lo, m_nom, m_hi), every)
+    eta_grid = regression_residual_on_plan(nominal, phi_d[::2], phid_d[::2], phi_d[1::2], phid_d[1::2],
+                                           phidd_d[1::2], h, (m_lo, m_nom, m_hi), every)
     idx = np.arange(n - 1) // every
     eta_hi = np.maximum(eta_grid[np.minimum(idx, eta_grid.size - 1)], eta_grid[np.minimum(idx + 1, eta_grid.size - 1)])
     eta_hi = eta_hi * (1.0 + s.residual_margin) + s.residual_floor
@@ -348,10 +368,8 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
     rho = rho * (1.0 + 1e-9)  # the recursion's rounding (sums of 2000 positive terms)
 
     # The input's factors at the plan's samples.
-    lams = np.asarray(cs.lambdas, dtype=float)
+    lams = lams_all
     m = lams.size
-    off = np.asarray(scenario.motion.initial_offset, dtype=float)
-    e0 = np.concatenate([off, off])
     xf = np.array([[expm_channel(float(li), float(tk)) @ np.array([e0[i], 0.0]) for i, li in enumerate(lams)]
                    for tk in t])
     Kx = -(lams**2) * xf[:, :, 0] - 2.0 * lams * xf[:, :, 1]
@@ -510,7 +528,10 @@ def check_adaptive_a_priori_on_run(ap: AdaptiveAPriori, scenario, log) -> dict:
     gap = ap.envelope[1:n] - measured[1:]
     i = int(np.argmin(gap))
     out["margin"], out["margin_t"] = float(gap[i]), float(t[1 + i])
-    out["ratio"], out["ratio_t0"] = window_ratio(t[:n], ap.envelope[:n], measured, t_end=float(t[n - 1]))
+    t_end = float(t[n - 1])
+    t0s = np.round(np.arange(AFTER, min(1.5, t_end - 0.1) + 1e-9, 0.1), 10)  # the windows [t0, t_end] the run has
+    out["ratio"], out["ratio_t0"] = (window_ratio(t[:n], ap.envelope[:n], measured, t0s=t0s, t_end=t_end)
+                                     if t0s.size else (float("nan"), float("nan")))
     after = t[:n] >= AFTER - 1e-12
     out["peak_measured_after"] = float(measured[after].max()) if after.any() else float("nan")
     m_true = (np.asarray(log["payload_mass_true_at"], dtype=float)[:n] if "payload_mass_true_at" in log
