@@ -402,7 +402,11 @@ def _cmd_check(args) -> int:
     print(f"  delta_m = {d['delta_m']:.6g}, 1/(4 delta_m) = {d['v_ultimate']:.6g}, V0 = {d['V0']:.6g}, "
           f"V_max = {d['V_max']:.6g}, V_final = {d['V_final']:.6g}")
     compliant = bool(d.get("compliant_gears"))
-    print(f"  V bound (Eq. 94):      {_v_bound_text(d)}" + (" (not applicable: compliant gears)" if compliant else ""))
+    if compliant:  # the rigid theorem's bound, reported as what V did, not as a verdict
+        seen = _v_bound_text(d).replace("VIOLATED, ", "V left it, ").replace("holds, ", "V stayed under it, ")
+        print(f"  V bound (Eq. 94):      not applicable (compliant gears); {seen}")
+    else:
+        print(f"  V bound (Eq. 94):      {_v_bound_text(d)}")
     print(f"  eps envelope (Cor. 1): {_bound_text(d['eps_envelope_holds'], d['eps_envelope_margin'], ' m')}; "
           f"the projected envelope: {_headroom(d['eps_projected_margin'], ' m')}")
     print(f"  dV/dt (Eq. 161):       a sufficient condition, not the verdict: met at "

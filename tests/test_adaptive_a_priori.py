@@ -80,7 +80,8 @@ def test_a_failed_hypothesis_and_a_violated_envelope_get_their_own_verdicts(runs
     e_xy raised above the envelope: not "holds", its margin negative at that sample."""
     s, log, ap = runs["+20 %"]
     bad = dict(log)
-    bad["payload_mass_true"] = np.asarray(float(np.asarray(log["payload_mass_true"])) * 1.25 / 1.2)
+    for key in ("payload_mass_true", "payload_mass_true_at"):
+        bad[key] = np.asarray(log[key], dtype=float) * 1.25 / 1.2
     r = check_adaptive_a_priori_on_run(ap, s, bad)
     assert not r["hypotheses"]["the estimate within its bound of the true mass"]["holds"]
     assert not r["hypotheses_hold"]

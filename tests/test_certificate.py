@@ -464,8 +464,10 @@ def test_metrics_json_and_mami_drake_check_carry_the_verdict(runs, tmp_path, cap
     assert "certificate (a posteriori: from this run's logged torques and states; adaptive, L1)" in out
     assert "certificate: holds" in out
     assert INTER_SAMPLE_NOTE in out  # only the samples are certified, and it says so
-    # check compares the run with both tiers; the adaptive law has no a-priori tier yet, and says so.
-    assert "certificate (a priori): not computed (no a-priori certificate for the adaptive law yet" in out
+    # check compares the run with both tiers: the adaptive law's a-priori one (from the scenario
+    # alone, the estimator's convergence derived from the plan) holds too, every hypothesis held.
+    assert "certificate (a priori: from the scenario alone; adaptive)" in out
+    assert "  certificate (a priori): holds" in out and "HYPOTHESIS FAILED" not in out
     # The tightest margin is printed with where it is, after t = 0 (the t = 0 term is the
     # integrator's 1e-9 m by construction).
     d = metrics["certificate"]

@@ -451,7 +451,13 @@ def scenario_of_record(d) -> object:
     control = {k: v for k, v in d.get("control", {}).items() if k != "law"}
     s = base.replace(**groups, control=control)
     if name is not None:
-        s = s.with_law(law_settings_class(name)(**law))
+        cls = law_settings_class(name)
+        default = cls()
+        for f in dataclasses.fields(cls):  # a nested settings group (the estimator's) from its record
+            sub = getattr(default, f.name)
+            if isinstance(law.get(f.name), dict) and dataclasses.is_dataclass(sub):
+                law[f.name] = type(sub)(**law[f.name])
+        s = s.with_law(cls(**law))
     return s
 
 
