@@ -212,3 +212,16 @@ def test_the_simulate_summary_on_compliant_gears_does_not_call_v_leaving_its_bou
         assert f"{check['worst_relative_violation']:.3g}" in line
         assert ("VIOLATED" in line) is not compliant
         assert ("not applicable on compliant gears" in line) is compliant
+
+
+@pytest.mark.parametrize(("word", "code"), [("holds", 0), ("VIOLATED", 3), ("HYPOTHESIS FAILED", 4)])
+def test_check_exits_with_the_a_priori_tiers_verdict(tmp_path, capsys, monkeypatch, word, code):
+    """The a-priori tier's verdict sets check's exit as the (b) tier's does: a failed hypothesis
+    (the envelope does not apply to the run) 4, a violated envelope 3 (on a log whose other checks
+    pass: the compliant log's rigid V bound is not applicable, so it alone would exit 0)."""
+    line = f"  certificate (a priori): {word}" + (" (the a-priori envelope does not apply to this run)"
+                                                 if word == "HYPOTHESIS FAILED" else "")
+    monkeypatch.setattr(cli, "_a_priori_comparison", lambda log, metrics: [line])
+    np.savez(tmp_path / "log.npz", **_v_leaving_log(compliant=True))
+    assert main(["check", str(tmp_path / "log.npz")]) == code
+    assert line in capsys.readouterr().out
