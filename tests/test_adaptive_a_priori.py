@@ -50,7 +50,7 @@ def runs():
 def test_the_envelope_is_above_every_sample_and_every_hypothesis_holds(runs, case):
     """On each run the a-priori envelope is above ||e_xy|| at every sample, every hypothesis
     held (each checked at every sample or hold), and the largest window ratio is within the
-    issue's <= 10x (measured 4.2x / 6.2x on the paper's 2 s runs, docs/certificate.md §12.3)."""
+    issue's <= 10x (measured 2.5x / 4.4x on the paper's 2 s runs, docs/certificate.md §12.3)."""
     s, log, ap = runs[case]
     r = check_adaptive_a_priori_on_run(ap, s, log)
     assert r["holds"] and r["margin"] > 0
@@ -121,3 +121,35 @@ def test_certify_prints_the_adaptive_certificate_without_simulating(tmp_path, ca
     assert main(["certify", "--scenario", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "end-point" in err[0]
+
+
+@pytest.mark.parametrize("lam", [5.0, 10.0, 50.0])
+def test_the_intra_hold_remainder_bound_covers_the_exact_remainder(lam):
+    """|rho_k| <= |m1| sup|w'| + c2 sup|w''| per row (the linear part of w over the hold exactly,
+    the rest by w''), against rho_k integrated for random cubic inputs over one hold; and it is
+    tighter than the spread's rho_e h sup|w'| for a linear input (3x at lambda h = 0.01: the
+    kernel's first moment, h^3 / 12 against h^3 / 4)."""
+    from mami_drake.verification.adaptive_a_priori import _component_channel
+    from mami_drake.verification.channel import expm_channel
+
+    h = 1e-3
+    ch = _component_channel(lam, h, 2)
+    nodes, weights = np.polynomial.legendre.leggauss(200)
+    s = 0.5 * h * (nodes + 1.0)
+    K = np.array([expm_channel(lam, h - si)[:, 1] - expm_channel(lam, h / 2.0)[:, 1] for si in s])
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(200):
+        c = rng.normal(size=4) * np.array([1.0, 1e2, 1e4, 1e6])  # w = sum c_i (s - h/2)^i
+        x = s - h / 2.0
+        w = c[0] + c[1] * x + c[2] * x**2 + c[3] * x**3
+        wbar = 0.5 * weights @ w  # the hold mean
+        rho = 0.5 * h * weights @ (K * (w - wbar)[:, None])
+        d1 = np.abs(c[1] + 2 * c[2] * x + 3 * c[3] * x**2).max()
+        d2 = np.abs(2 * c[2] + 6 * c[3] * x).max()
+        bound = ch["m1"] * d1 + ch["c2"] * d2
+        assert np.all(np.abs(rho) <= bound * (1 + 1e-9) + 1e-30)
+        worst = max(worst, float(np.max(np.abs(rho) / bound)))
+    assert worst > 0.5  # attained to within a factor of 2 (a linear w attains the first part)
+    # The spread form charges rho_(e,v) x h sup|w'|: 2.5-3x the first moment's at these lambdas.
+    assert ch["m1"][0] * 2.5 < ch["rho_e"] * h and ch["m1"][1] * 2.5 < ch["rho_v"] * h

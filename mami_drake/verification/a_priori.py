@@ -126,11 +126,12 @@ class APriori:
                 "model_margin": self.settings.model_margin}
 
 
-def plan_states(model, settings, n: int, h: float):
+def plan_states(model, settings, n: int, h: float, times=None):
     """(t, phi, phidot, phiddot, u_d, u_d_dot, u_d_ddot) at the n control samples t_k = k h of the
-    plan, the small joints at nominal (the inverse kinematics of u_d; u_dot = G_l phidot_l,
-    u_ddot = G_l phiddot_l + Gdot phidot, Eqs. (2-3))."""
-    t = np.arange(n) * h
+    plan (or at ``times``, increasing), the small joints at nominal (the inverse kinematics of u_d;
+    u_dot = G_l phidot_l, u_ddot = G_l phiddot_l + Gdot phidot, Eqs. (2-3))."""
+    t = np.arange(n) * h if times is None else np.asarray(times, dtype=float)
+    n = t.size
     w = 2.0 * math.pi * settings.frequency
     d = np.asarray(settings.direction, dtype=float)
     A = settings.amplitude

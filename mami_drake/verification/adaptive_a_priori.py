@@ -186,21 +186,23 @@ against the residual's h^2 |phi^(4)| / 24 (~1e-9 rad/s^2)."""
 def regression_residual_on_plan(model, phi, phid, mid_phi, mid_phid, mid_phidd, h: float, masses,
                                 every: int) -> np.ndarray:
     """|eta| of the estimator's regression over the holds k = 0, every, 2 every, .. of the plan
-    (module docstring): for each true mass in ``masses``, one hold of that model from the plan's
-    state at t_k under the torque that gives the plan's acceleration at the hold's middle
-    (I(m) phiddot_mid + N(m) at the plan's middle state: what the compensated law holds),
-    integrated by RK4 (:data:`RK_SUBSTEPS`), then the estimator's own formula. The largest over
-    the masses; (count,) at the holds taken."""
+    (module docstring; ``mid_*``: the plan at those holds' middles): for each true mass in
+    ``masses``, one hold of that model from the plan's state at t_k under the torque that gives
+    the plan's acceleration at the hold's middle (I(m) phiddot_mid + N(m) at the plan's middle
+    state: what the compensated law holds), integrated by RK4 (:data:`RK_SUBSTEPS`), then the
+    estimator's own formula. The largest over the masses; (count,) at the holds taken."""
     at = _stepper(model)
     m_nom = float(model.payload_mass)
     ks = np.arange(0, phi.shape[0] - 1, every)
+    if mid_phi.shape[0] != ks.size:
+        raise ValueError(f"the middle states must be those of the {ks.size} holds taken, got {mid_phi.shape[0]}")
     out = np.zeros(ks.size)
     dt = h / RK_SUBSTEPS
     for i, k in enumerate(ks):
         for m in masses:
             dm = m - m_nom
-            I0, N0, I_m, N_m = at(mid_phi[k], mid_phid[k])
-            T = (I0 + dm * I_m) @ mid_phidd[k] + N0 + dm * N_m
+            I0, N0, I_m, N_m = at(mid_phi[i], mid_phid[i])
+            T = (I0 + dm * I_m) @ mid_phidd[i] + N0 + dm * N_m
 
             def f(q, v, T=T, dm=dm):
                 I1, N1, Im1, Nm1 = at(q, v)
@@ -224,7 +226,7 @@ def _component_channel(lam: float, h: float, n: int) -> dict:
     n holds: the position and rate rows' response to a unit hold-mean input (g_e, g_v, absolute:
     the rate's changes sign) and to unit kicks of the state's position and rate (for the
     intra-hold remainder rho_k), and rho_e, rho_v."""
-    from mami_drake.verification.channel import _phi_gamma, sampled_channel
+    from mami_drake.verification.channel import _phi_gamma, expm_channel, sampled_channel
 
     phi, gamma = _phi_gamma(lam, h)
     ch = sampled_channel((lam, lam), h, 1)
@@ -235,7 +237,24 @@ def _component_channel(lam: float, h: float, n: int) -> dict:
         out["ke_e"][i], out["ke_v"][i] = abs(pe[0]), abs(pe[1])
         out["kv_e"][i], out["kv_v"][i] = abs(pv[0]), abs(pv[1])
         xi, pe, pv = phi @ xi, phi @ pe, phi @ pv
-    out.update(phi=phi, rho_e=ch.rho_e, rho_v=ch.rho_v)
+    # The intra-hold remainder rho_k = int_0^h K(s) (w(s) - wbar) ds, K(s) = (e^(A (h - s)) -
+    # e^(A h/2)) b, with w's Taylor expansion about the hold's middle: w(s) - wbar = w'_m (s - h/2)
+    # + rho2(s) - mean(rho2), |rho2(s)| <= sup|w''| (s - h/2)^2 / 2, |mean(rho2)| <= sup|w''| h^2 / 24.
+    # So |rho_k| <= |m1| sup|w'| + c2 sup|w''| per row, m1 = int K(s) (s - h/2) ds and
+    # c2 = int |K(s)| ((s - h/2)^2 / 2 + h^2 / 24) ds: the linear part exactly, where
+    # sup|w - wbar| <= h sup|w'| charged int |K| h (3x more at lambda h = 0.01). K changes sign
+    # at s = h/2 only; each half is integrated by Gauss-Legendre (smooth there).
+    nodes, weights = np.polynomial.legendre.leggauss(64)
+    mid = expm_channel(lam, h / 2.0)[:, 1]
+    m1 = np.zeros(2)
+    c2 = np.zeros(2)
+    for a0, b0 in ((0.0, h / 2.0), (h / 2.0, h)):
+        ss = a0 + 0.5 * (b0 - a0) * (nodes + 1.0)
+        K = np.array([expm_channel(lam, h - si)[:, 1] - mid for si in ss])  # (nodes, 2)
+        wq = 0.5 * (b0 - a0) * weights
+        m1 += wq @ (K * (ss - h / 2.0)[:, None])
+        c2 += wq @ (np.abs(K) * ((ss - h / 2.0) ** 2 / 2.0 + h * h / 24.0)[:, None])
+    out.update(phi=phi, rho_e=ch.rho_e, rho_v=ch.rho_v, m1=np.abs(m1) * (1.0 + 1e-12), c2=c2 * (1.0 + 1e-12))
     return out
 
 
@@ -302,8 +321,16 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
     mu = s.model_margin
     h = cs.period
     n = int(round(scenario.duration / h)) + 1
-    t2, phi2, phid2, phidd2, *_ = plan_states(nominal, cs, 2 * n - 1, h / 2.0)
-    t, phi, phid, phidd = t2[::2], phi2[::2], phid2[::2], phidd2[::2]
+    # The plan at the samples and at the middles of the holds whose residual is integrated.
+    every = max(1, int(s.residual_every))
+    ks = np.arange(0, n - 1, every)
+    t_all = np.concatenate([np.arange(n) * h, ks * h + h / 2.0])
+    order = np.argsort(t_all, kind="stable")
+    t2, phi2, phid2, phidd2, *_ = plan_states(nominal, cs, t_all.size, h, times=t_all[order])
+    back = np.empty_like(order)
+    back[order] = np.arange(order.size)
+    t2, phi2, phid2, phidd2 = t2[back], phi2[back], phid2[back], phidd2[back]  # samples, then middles
+    t, phi, phid, phidd = t2[:n], phi2[:n], phid2[:n], phidd2[:n]
     terms = model_terms(nominal, phi, phid)
     m_lo, m_hi = m_nom * (1.0 - r), m_nom * (1.0 + r)
     declared = r * m_nom
@@ -325,7 +352,7 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
         phidd_d = phidd2 + np.linalg.solve(G2, Kx2[..., None])[..., 0]
     else:
         phi_d, phid_d, phidd_d = phi2, phid2, phidd2
-    phi_plan, _ = run_regression(nominal, phi_d[::2], phid_d[::2], np.zeros((n, phi.shape[1])), m_nom, h)
+    phi_plan, _ = run_regression(nominal, phi_d[:n], phid_d[:n], np.zeros((n, phi.shape[1])), m_nom, h)
     # The first period's torque is computed on m~ (nothing is known yet): its acceleration, and
     # with it the regressor, is off the plan's by up to |m - m~| ||I(m)^-1 I_m|| <= r / (1 - r)
     # relative (kappa <= 1, docs/theorem1.md §6.1); later periods' by the error's feedback only.
@@ -337,9 +364,8 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
     tube = _ends(np.linalg.norm(np.linalg.solve(L_s, terms["I_m"]), ord=2, axis=(1, 2))) * s.sigma_tube * (1.0 + mu)
     phi_lo = np.maximum((1.0 - margin) * phi_plan - tube, 0.0)
     phi_hi = (1.0 + margin) * phi_plan + tube
-    every = max(1, int(s.residual_every))
-    eta_grid = regression_residual_on_plan(nominal, phi_d[::2], phid_d[::2], phi_d[1::2], phid_d[1::2],
-                                           phidd_d[1::2], h, (m_lo, m_nom, m_hi), every)
+    eta_grid = regression_residual_on_plan(nominal, phi_d[:n], phid_d[:n], phi_d[n:], phid_d[n:],
+                                           phidd_d[n:], h, (m_lo, m_nom, m_hi), every)
     idx = np.arange(n - 1) // every
     eta_hi = np.maximum(eta_grid[np.minimum(idx, eta_grid.size - 1)], eta_grid[np.minimum(idx + 1, eta_grid.size - 1)])
     eta_hi = eta_hi * (1.0 + s.residual_margin) + s.residual_floor
@@ -427,7 +453,9 @@ def adaptive_a_priori_certificate(scenario, settings: AdaptiveAPrioriSettings = 
         accel = np.maximum(accel, res["accel"] * 1.05)
     else:
         raise ValueError("the adaptive a-priori certificate's bound on |e''| did not close (the induction diverges)")
-    W, D = res["W"][0], res["D"][0]
+    # The xy channel's intra-hold term is rho_e D, rho_v D: the spread that gives the tighter kicks.
+    W = res["W"][0]
+    D = np.maximum(res["KE"][0] / ch_xy.rho_e, res["KV"][0] / ch_xy.rho_v)
     # The initial state's tolerance on both axes, position and rate: |c Phi^k e_1| <= 1 and
     # |c Phi^k e_2| <= 1 / (lambda e) < 1, so at most 2 sqrt(2) STATE_TOLERANCE.
     env = ch_xy.envelope(np.array([e0[0], 0.0]), np.array([e0[1], 0.0]), W, D,
@@ -454,6 +482,8 @@ def _induction(n, h, lams, comps, B_h, beta, col, rho_h, Lv_h, r, c_pred, compen
     shrink = 1.0 - 2.0 * lam_r * h - lam_r**2 * h * h
     W = np.zeros((nr, n - 1))
     D = np.zeros((nr, n - 1))
+    KE = np.zeros((nr, n - 1))  # the intra-hold remainder's bound, position and rate rows
+    KV = np.zeros((nr, n - 1))
     P = np.zeros((nr, n - 1))
     X = np.zeros((m, n))
     Xd = np.zeros((m, n))
@@ -469,9 +499,9 @@ def _induction(n, h, lams, comps, B_h, beta, col, rho_h, Lv_h, r, c_pred, compen
             ch = comps[c]
             if k > 0:
                 gw = W[1 + c, :k][::-1]
-                gd = D[1 + c, :k][::-1]
-                pos = ch["g_e"][:k] @ gw + (ch["ke_e"][:k] * ch["rho_e"] + ch["kv_e"][:k] * ch["rho_v"]) @ gd
-                vel = ch["g_v"][:k] @ gw + (ch["ke_v"][:k] * ch["rho_e"] + ch["kv_v"][:k] * ch["rho_v"]) @ gd
+                ge, gv = KE[1 + c, :k][::-1], KV[1 + c, :k][::-1]
+                pos = ch["g_e"][:k] @ gw + ch["ke_e"][:k] @ ge + ch["kv_e"][:k] @ gv
+                vel = ch["g_v"][:k] @ gw + ch["ke_v"][:k] @ ge + ch["kv_v"][:k] @ gv
             else:
                 pos = vel = 0.0
             X[c, k] = (abs(xi[c][0]) + pos + x_tol * ch["ke_e"][k] + x_tol * ch["kv_e"][k]) * (1.0 + fp)
@@ -500,8 +530,13 @@ def _induction(n, h, lams, comps, B_h, beta, col, rho_h, Lv_h, r, c_pred, compen
             W[q, k] = w0
             edd = w0 + lq**2 * e_sup + 2.0 * lq * ed_sup
             acc_used[q] = max(acc_used[q], edd)
-            D[q, k] = h * (jerks[q] + lq**2 * ed_sup + 2.0 * lq * edd)
-    return {"W": W, "D": D, "P": P, "X": X, "Xd": Xd, "z": z, "H": H, "accel": acc_used}
+            w1 = jerks[q] + lq**2 * ed_sup + 2.0 * lq * edd  # sup |w'| over the hold
+            w2 = snaps[q] + 2.0 * lq * jerks[q] + lq**2 * edd  # sup |w''|: e^(4) + 2 lambda e^(3) + lambda^2 e''
+            D[q, k] = h * w1
+            ch = comps[0] if q == 0 else comps[q - 1]
+            KE[q, k] = ch["m1"][0] * w1 + ch["c2"][0] * w2
+            KV[q, k] = ch["m1"][1] * w1 + ch["c2"][1] * w2
+    return {"W": W, "D": D, "KE": KE, "KV": KV, "P": P, "X": X, "Xd": Xd, "z": z, "H": H, "accel": acc_used}
 
 
 ESTIMATE_ROUNDING = 1e-9
