@@ -474,8 +474,18 @@ def _cmd_certify(args) -> int:
 def _a_priori_comparison(log: dict, metrics: dict | None) -> list[str]:
     """``check``'s lines comparing the run with its scenario's a-priori certificate (none when the
     scenario has none: another law, plant or loop)."""
-    from mami_drake.verification.a_priori import a_priori_for_log_file
+    from mami_drake.verification.a_priori import a_priori_for_log_file, scenario_of_record
+    from mami_drake.verification.certificate import settings_from_metrics
 
+    if metrics and "scenario" in metrics and settings_from_metrics(metrics["scenario"]).law == "adaptive":
+        # The adaptive law's tier: the estimator's convergence derived from the plan (docs/certificate.md §12).
+        from mami_drake.verification.adaptive_a_priori import adaptive_a_priori_for_log
+
+        try:
+            scenario = scenario_of_record(metrics["scenario"])
+        except (ValueError, KeyError, TypeError) as exc:
+            return [f"  certificate (a priori): not computed ({str(exc).splitlines()[0]})"]
+        return adaptive_a_priori_for_log(log, scenario)
     return a_priori_for_log_file(log, metrics)
 
 

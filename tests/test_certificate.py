@@ -735,7 +735,7 @@ def test_certify_prints_the_a_priori_certificate_without_simulating(tmp_path, ca
     simulator is not called (it raises here). A law it does not cover: one line, exit 2."""
     import mami_drake.simulation as simulation
     from mami_drake.cli import main
-    from mami_drake.control.laws import Adaptive, Robust
+    from mami_drake.control.laws import Robust
     from mami_drake.scenario import dump_scenario
 
     def no_run(*a, **k):
@@ -748,7 +748,8 @@ def test_certify_prints_the_a_priori_certificate_without_simulating(tmp_path, ca
     out = capsys.readouterr().out
     assert out.startswith("certificate (a priori: from the scenario alone, before any run; robust_interval")
     assert "only" in out and "between samples is not bounded" in out
-    path.write_text(dump_scenario(_scenario(motion={"duration": 0.3}).with_law(Adaptive())))
+    # (the adaptive law has its own tier: tests/test_adaptive_a_priori.py)
+    path.write_text(dump_scenario(_scenario(motion={"duration": 0.3}).with_law(Robust(form="paper"))))
     assert main(["certify", "--scenario", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "no a-priori certificate for the adaptive law" in err[0]
+    assert len(err) == 1 and "no a-priori certificate" in err[0] and "robust_paper" in err[0], err

@@ -473,13 +473,9 @@ def a_priori_for_log_file(log, metrics) -> list[str]:
         return ["  certificate (a priori): not computed (no metrics.json with the run's scenario beside the log)"]
     try:
         law = settings_from_metrics(metrics["scenario"]).law
-        if law == "adaptive":  # the estimator's derived convergence (adaptive_a_priori)
-            from mami_drake.verification.adaptive_a_priori import adaptive_a_priori_for_log
-
-            return adaptive_a_priori_for_log(log, scenario_of_record(metrics["scenario"]))
         if law not in LAWS:
-            raise ValueError(f"no a-priori certificate for the {law} law (the robust weighted law, oracle or "
-                             "interval bounds, and the adaptive law)")
+            raise ValueError(f"no a-priori certificate of this construction for the {law} law (the robust weighted "
+                             "law, oracle or interval bounds; the adaptive law's is adaptive_a_priori)")
         scenario = scenario_of_record(metrics["scenario"])
         ap = a_priori_certificate(scenario)
         post = check_certificate_log(log, settings_from_metrics(metrics["scenario"]))
