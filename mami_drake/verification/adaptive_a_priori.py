@@ -1,8 +1,8 @@
 """The adaptive law's a-priori certificate: a bound on ||e_xy(t_k)|| from the scenario alone.
 
-The a-posteriori certificate of an adaptive run (:mod:`.certificate`) admits the masses within
-the radius the estimator claims (a 3-sigma statement, floored at 0.1 % of m~), and reads the
-robust term the law applied from the log. This one needs neither (docs/certificate.md §12). It
+The a-posteriori certificate of an adaptive run (:mod:`mami_drake.verification.certificate`)
+admits the masses within the radius the estimator claims (a 3-sigma statement, floored at 0.1 %
+of m~), and reads the robust term the law applied from the log. This one needs neither (docs/certificate.md §12). It
 bounds the estimator's error from the plan's excitation and the estimator's own gains:
 
 - **the regression's residual.** Over a period [t_(k-1), t_k] with the torque T held, the
