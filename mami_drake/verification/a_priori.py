@@ -126,11 +126,12 @@ class APriori:
                 "model_margin": self.settings.model_margin}
 
 
-def plan_states(model, settings, n: int, h: float):
+def plan_states(model, settings, n: int, h: float, times=None):
     """(t, phi, phidot, phiddot, u_d, u_d_dot, u_d_ddot) at the n control samples t_k = k h of the
-    plan, the small joints at nominal (the inverse kinematics of u_d; u_dot = G_l phidot_l,
-    u_ddot = G_l phiddot_l + Gdot phidot, Eqs. (2-3))."""
-    t = np.arange(n) * h
+    plan (or at ``times``, increasing), the small joints at nominal (the inverse kinematics of u_d;
+    u_dot = G_l phidot_l, u_ddot = G_l phiddot_l + Gdot phidot, Eqs. (2-3))."""
+    t = np.arange(n) * h if times is None else np.asarray(times, dtype=float)
+    n = t.size
     w = 2.0 * math.pi * settings.frequency
     d = np.asarray(settings.direction, dtype=float)
     A = settings.amplitude
@@ -249,8 +250,8 @@ def a_priori_certificate(scenario, settings: APrioriSettings = APrioriSettings()
 
     cs = settings_from_scenario(scenario)
     if cs.law not in LAWS:
-        raise ValueError(f"no a-priori certificate for the {cs.law} law yet (the robust weighted law, oracle or "
-                         "interval bounds)")
+        raise ValueError(f"no a-priori certificate of this construction for the {cs.law} law (the robust weighted "
+                         "law, oracle or interval bounds; the adaptive law's is adaptive_a_priori)")
     if cs.plant != "exact" or not cs.sampled:
         raise ValueError(f"the a-priori certificate is of the exact plant under a sampled controller, not "
                          f"{cs.plant} / {'sampled' if cs.sampled else 'continuous'}")
@@ -451,7 +452,13 @@ def scenario_of_record(d) -> object:
     control = {k: v for k, v in d.get("control", {}).items() if k != "law"}
     s = base.replace(**groups, control=control)
     if name is not None:
-        s = s.with_law(law_settings_class(name)(**law))
+        cls = law_settings_class(name)
+        default = cls()
+        for f in dataclasses.fields(cls):  # a nested settings group (the estimator's) from its record
+            sub = getattr(default, f.name)
+            if isinstance(law.get(f.name), dict) and dataclasses.is_dataclass(sub):
+                law[f.name] = type(sub)(**law[f.name])
+        s = s.with_law(cls(**law))
     return s
 
 
@@ -467,8 +474,8 @@ def a_priori_for_log_file(log, metrics) -> list[str]:
     try:
         law = settings_from_metrics(metrics["scenario"]).law
         if law not in LAWS:
-            raise ValueError(f"no a-priori certificate for the {law} law yet (the robust weighted law, oracle or "
-                             "interval bounds)")
+            raise ValueError(f"no a-priori certificate of this construction for the {law} law (the robust weighted "
+                             "law, oracle or interval bounds; the adaptive law's is adaptive_a_priori)")
         scenario = scenario_of_record(metrics["scenario"])
         ap = a_priori_certificate(scenario)
         post = check_certificate_log(log, settings_from_metrics(metrics["scenario"]))
