@@ -118,9 +118,15 @@ def test_first_result_is_one_short_command_with_its_cold_and_warm_time_measured(
     args = _parser().parse_args(body.split()[1:])
     assert args.short
     section = _section(README, "First results in minutes")
-    cold, warm = (float(v) for v in re.findall(r"\*\*(\d+(?:\.\d+)?) s (?:cold|warm)\*\*", section))
-    assert 0 < warm < 300 and warm < cold < 900  # minutes: under 5 once compiled
-    assert len(re.findall(r"load average\s+[0-9.]+", section)) == 2  # each figure with its machine's load
+    def figure(kind):
+        (v,) = re.findall(rf"\*\*(\d+(?:\.\d+)?) s {kind}\*\*", section)
+        return float(v)
+
+    after_main, warm, cold = figure("after the main command"), figure("warm"), figure("cold")
+    # The first run after the main command (which compiles every kernel) within 3 minutes, and
+    # every figure in minutes: under 5 once compiled.
+    assert 0 < warm <= after_main < 180 and after_main < cold < 900
+    assert len(re.findall(r"load average\s+[0-9.]+", section)) == 3  # each figure with its machine's load
     from mami_drake.studies.microstage import SHORT_DURATION, study_cases
 
     assert f"first {SHORT_DURATION:g} s" in section
