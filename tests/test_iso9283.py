@@ -55,7 +55,7 @@ def test_a_pose_run_rests_at_each_pose_once():
 
 def test_the_cycles_differ_in_seed_payload_and_friction_within_the_stated_sets():
     base = load_scenario("models/scenarios/parallel_macro_micro.yaml")
-    settings = IsoSettings(cycles=6, path_cycles=1, path_speeds=(1.0,))
+    settings = IsoSettings(cycles=6, path_cycles=1, path_speeds=(1.0,), fast_circle_feed=None)
     tasks = [t for t in iso_tasks("b", base, settings) if t[1] == "pose"]
     r = base.control.law.relative_mass_uncertainty
     seeds = [t[3].seed for t in tasks]
@@ -68,6 +68,31 @@ def test_the_cycles_differ_in_seed_payload_and_friction_within_the_stated_sets()
     # Same settings, same tasks (reproducible draws).
     again = [t for t in iso_tasks("b", base, settings) if t[1] == "pose"]
     assert [t[3] for t in again] == [t[3] for t in tasks]
+
+
+def test_the_fast_circle_is_the_fastest_the_plan_checks_pass_with_a_whole_turn_at_full_feed():
+    from mami_drake.motions import make_motion
+    from mami_drake.run import check_motion
+    from mami_drake.studies.iso9283 import _fast_circle, fastest_circle_feed
+    from mami_drake.trajectories import InfeasibleMotion
+
+    base = load_scenario("models/scenarios/parallel_macro_micro.yaml")
+    settings = IsoSettings(fast_circle_resolution=0.02)
+    radius = 0.5 * settings.small_circle_diameter
+    feed, refusal = fastest_circle_feed(base, [0.0, 0.0], radius, settings)
+    # 700 mm/s on a 5 mm radius is 98 m/s^2 centripetal: refused, in one line naming the torque.
+    assert 0.0 < feed < settings.fast_circle_feed and "needs" in refusal and "\n" not in refusal
+    check_motion(base.replace(motion=_fast_circle([0.0, 0.0], radius, feed, settings)[0]))
+    faster = feed + settings.fast_circle_resolution * settings.fast_circle_feed
+    with pytest.raises(InfeasibleMotion):
+        check_motion(base.replace(motion=_fast_circle([0.0, 0.0], radius, faster, settings)[0]))
+    # Its cruise is at the full feed and at least one whole turn long.
+    motion, (c0, c1) = _fast_circle([0.0, 0.0], radius, feed, settings)
+    plan = make_motion(motion)
+    for t in np.linspace(c0, c1, 7):
+        _, v, _ = plan.exact(t)
+        assert np.hypot(v[0], v[1]) == pytest.approx(feed, rel=1e-9)
+    assert (c1 - c0) * feed >= 2.0 * np.pi * radius * (1.0 - 1e-12)
 
 
 def test_ap_and_rp_follow_their_definitions():
@@ -86,6 +111,32 @@ def test_ap_and_rp_follow_their_definitions():
         assert fig["RP"][j] == pytest.approx(lj.mean() + 3 * lj.std(ddof=1), rel=1e-12)
     # The bias is AP, the scatter RP: AP ~ |bias| (2.8 um expected), RP ~ 0.1 um x (1.25 + 3 x 0.65).
     assert fig["AP_max"] > 5 * fig["RP_max"]
+    assert "AP_theta" not in fig  # runs without the orientation: no orientation parts, not zeros
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_the_orientation_parts_of_ap_and_rp_follow_their_definitions(seed):
+    rng = np.random.default_rng(seed)
+    poses = iso_poses([0.0, 0.0], 0.1)
+    commanded = poses[[1, 2, 3, 4, 0]]
+    bias = rng.normal(scale=5e-6, size=5)  # [rad] per pose; the commanded theta is 0 (theta held)
+    bias[2] = -4e-5  # the largest magnitude, negative: AP_theta_max is |AP_c|, AP_c keeps its sign
+    cycles = [{"attained": commanded.tolist(), "attained_theta": (bias + rng.normal(scale=1e-6, size=5)).tolist(),
+               "stabilization": [0.01] * 5, "overshoot": [0.0] * 5} for _ in range(30)]
+    fig = pose_figures(cycles, poses)
+    theta = np.array([c["attained_theta"] for c in cycles])
+    for j in range(5):  # ISO 9283 7.2.1: AP_c = c_bar - c_c; 7.2.2: RP_c = +-3 S_c, S_c with n - 1
+        assert fig["AP_theta"][j] == pytest.approx(theta[:, j].mean(), rel=1e-12)
+        s_c = np.sqrt(np.sum((theta[:, j] - theta[:, j].mean()) ** 2) / (len(cycles) - 1))
+        assert fig["RP_theta"][j] == pytest.approx(3.0 * s_c, rel=1e-12)
+    assert fig["AP_theta"][2] < 0 and fig["AP_theta_max"] == pytest.approx(-fig["AP_theta"][2], rel=1e-12)
+    # The 30-cycle mean of the 1 urad scatter is within 1 urad of the bias (5.5 sigma of the mean).
+    np.testing.assert_allclose(fig["AP_theta"], bias, atol=1e-6)
+    # RP_theta ~ 3 urad (3 x the 1 urad scatter): S_c of 30 draws is within 40 % of sigma (> 3 sigma of its spread).
+    assert 1.8e-6 < fig["RP_theta_max"] < 4.2e-6
+    # The position parts are untouched by the orientation: every cycle at the commanded position.
+    # (the mean of 30 equal floats is that float to within rounding, 1e-16 of 0.04 m)
+    assert fig["AP_max"] == pytest.approx(0.0, abs=1e-15) and fig["RP_max"] == pytest.approx(0.0, abs=1e-15)
 
 
 def test_at_is_the_mean_contour_error_and_rt_its_spread():
@@ -142,3 +193,59 @@ def test_bad_iso_options_are_one_line(tmp_path, capsys, argv, message):
                *argv])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and message in err and "\n" not in err
+
+
+class _Interrupted(Exception):
+    """What the test raises in place of a Ctrl-C, after some runs (KeyboardInterrupt would stop pytest)."""
+
+
+@pytest.mark.slow
+def test_an_interrupted_iso_study_resumes_to_the_uninterrupted_report(tmp_path, monkeypatch):
+    import json
+
+    from mami_drake.studies import iso9283
+
+    # A small study (a 4 mm square, 2 mm circles, short dwells) on the macro alone with ideal
+    # actuators: every kind of task, 2 cycles of each, in seconds of simulated time.
+    base = load_scenario("models/scenarios/parallel_macro_alone.yaml").replace(plant={"actuation": "ideal"})
+    settings = IsoSettings(cycles=2, path_cycles=2, path_speeds=(1.0,), max_side=0.004, dwell=0.03,
+                           measure_window=0.005, large_circle_diameter=0.004, small_circle_diameter=0.002,
+                           rectangle=(0.004, 0.002), fast_circle_feed=0.05)
+    scenarios = {"small": base}
+    full = iso9283.run_iso(tmp_path / "full", scenarios, settings)
+    n = len(iso9283.iso_tasks("small", base, settings))
+    real, ran = iso9283._run_task, []
+
+    def stops_after_three(task):
+        if len(ran) == 3:
+            raise _Interrupted
+        ran.append((task[1], task[2]))
+        return real(task)
+
+    monkeypatch.setattr(iso9283, "_run_task", stops_after_three)
+    with pytest.raises(_Interrupted):
+        iso9283.run_iso(tmp_path / "part", scenarios, settings)
+    journal = (tmp_path / "part" / iso9283.JOURNAL).read_text().splitlines()
+    assert len(journal) == 1 + 3  # the header and the three runs that finished
+    done = {json.loads(line)["index"] for line in journal[1:]}
+    first = list(ran)
+    ran.clear()
+
+    def counts(task):
+        ran.append((task[1], task[2]))
+        return real(task)
+
+    monkeypatch.setattr(iso9283, "_run_task", counts)
+    resumed = iso9283.run_iso(tmp_path / "part", scenarios, settings, resume=True)
+    # Only the runs the interruption left were run, each once; the three finished ones were not.
+    assert len(ran) == n - 3 and not set(ran) & set(first) and len(set(ran)) == len(ran)
+    after = (tmp_path / "part" / iso9283.JOURNAL).read_text().splitlines()
+    assert after[:4] == journal and {json.loads(line)["index"] for line in after[4:]} == set(range(n)) - done
+
+    def numbers(summary):  # every figure but the runs' wall time
+        return json.loads(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "wall_time_s"}
+                                      for k, v in summary["scenarios"].items()}))
+
+    assert numbers(resumed) == numbers(full)
+    assert (tmp_path / "part" / "iso9283.md").read_text() == (tmp_path / "full" / "iso9283.md").read_text()
+    assert "circle_fast" in resumed["scenarios"]["small"] and resumed["scenarios"]["small"]["pose"]["cycles"] == 2

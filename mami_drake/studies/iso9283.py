@@ -87,6 +87,12 @@ class IsoSettings:
     """[m] (ISO: 10 % of the large one)."""
     rectangle: tuple[float, float] = (0.1, 0.05)
     """(width, height) [m] of the cornering rectangle."""
+    fast_circle_feed: float | None = 0.7
+    """[m/s] The feed of the high-speed small circle (the ABB anchor's 700 mm/s), or the fastest
+    the up-front plan checks allow on the mechanism below it (:func:`fastest_circle_feed`);
+    None: not run."""
+    fast_circle_resolution: float = 0.01
+    """The fast circle's feed is found to this fraction of ``fast_circle_feed``."""
     friction_tolerance: float = 0.2
     """The plant's friction drawn in 1 +- this per cycle (the actuation files state no tolerance
     for the breakaway, which they assume at 1.3 F_c: +-20 % is this study's stated one)."""
@@ -144,6 +150,54 @@ def iso_poses(center, side: float) -> np.ndarray:
 # ----------------------------------------------------------------------------- the runs
 
 
+def _fast_circle(center, radius: float, feed: float, settings: IsoSettings):
+    """The small circle at ``feed``, with as many turns as put one whole turn at the full feed
+    between the jerk-limited start and stop; and that cruise's (start, end) [s] in the plan."""
+    from mami_drake.motions import Circle, JerkLimitedProfile
+
+    a, j = settings.max_acceleration, settings.max_jerk
+    circumference = 2.0 * np.pi * radius
+    # Each ramp is at most feed^2 / (2 a) + feed a / (2 j) long (the double S with its
+    # acceleration reached; shorter when it is not).
+    ramps = feed**2 / a + feed * a / j
+    turns = float(np.ceil((ramps + circumference) / circumference))
+    motion = Circle(center=list(center), radius=radius, feed=feed, turns=turns, max_acceleration=a, max_jerk=j)
+    times, states = JerkLimitedProfile(turns * circumference, feed, a, j).knots
+    cruise = [k for k in range(len(times) - 1) if states[k][1] == states[k + 1][1] and states[k][2] == 0.0
+              and states[k][1] > 0.0]
+    k = cruise[0]
+    return motion, (motion.dwell + float(times[k]), motion.dwell + float(times[k + 1]))
+
+
+def fastest_circle_feed(base, center, radius: float, settings: IsoSettings) -> tuple[float, str | None]:
+    """(feed [m/s], the refusal at ``settings.fast_circle_feed`` or None): the fastest feed on
+    the circle up to ``fast_circle_feed`` that the up-front checks (workspace, conditioning,
+    planned torque) pass, by bisection to ``fast_circle_resolution`` of it."""
+    from mami_drake.run import check_motion
+    from mami_drake.studies.runner import RUN_ERRORS, failure_text
+    from mami_drake.trajectories import InfeasibleMotion, NearSingularMotion
+
+    errors = (*RUN_ERRORS, InfeasibleMotion, NearSingularMotion)
+    model = base.models()[0]
+
+    def refusal(feed):
+        try:
+            check_motion(base.replace(motion=_fast_circle(center, radius, feed, settings)[0]), model)
+        except errors as exc:
+            return failure_text(exc)
+        return None
+
+    target = settings.fast_circle_feed
+    first = refusal(target)
+    if first is None:
+        return target, None
+    lo, hi = 0.0, target
+    while hi - lo > settings.fast_circle_resolution * target:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if refusal(mid) is None else (lo, mid)
+    return lo, first
+
+
 def _cycle_scenario(base, motion, index: int, settings: IsoSettings):
     """The base scenario with ``motion`` and cycle ``index``'s draws: the sensor's noise seed, the
     payload inside the law's declared set, the friction within the tolerance."""
@@ -186,6 +240,14 @@ def iso_tasks(label: str, base, settings: IsoSettings) -> list[tuple]:
             for i in range(settings.path_cycles):
                 tasks.append((label, f"{name}@{fraction:g}", i, _cycle_scenario(base, motion, i, settings),
                               {**geo, "feed": feed}))
+    if settings.fast_circle_feed is not None:
+        feed, first = fastest_circle_feed(base, center, r_small, settings)
+        if feed > 0.0:
+            motion, cruise = _fast_circle(center, r_small, feed, settings)
+            for i in range(settings.path_cycles):
+                tasks.append((label, "circle_fast", i, _cycle_scenario(base, motion, i, settings),
+                              {"kind": "circle", "center": center.tolist(), "radius": r_small, "feed": feed,
+                               "target": settings.fast_circle_feed, "refusal": first, "cruise": list(cruise)}))
     w, h = settings.rectangle
     rect = Rectangle(center=center.tolist(), width=w, height=h, feed=settings.rated_speed, **limits)
     from mami_drake.motions import rectangle_corners
@@ -209,6 +271,20 @@ def rest_intervals(plan) -> list[tuple[float, float]]:
     return out
 
 
+def _stroke_use(rows) -> dict:
+    """{micro joint: the largest fraction of its range, from phi0 toward the side it went, the run
+    used}: how near the stroke the run came (the exact plant refuses a joint past its range)."""
+    nm = int(rows["n_macro"])
+    phi, phi0, lo, hi = rows["phi"], rows["phi0"], rows["phi_lower"], rows["phi_upper"]
+    out = {}
+    for j in range(nm, phi.shape[1]):
+        d = phi[:, j] - phi0[j]
+        up, down = hi[j] - phi0[j], phi0[j] - lo[j]
+        if np.isfinite(up) and np.isfinite(down) and up > 0 and down > 0:
+            out[str(rows["joint_names"][j])] = float(max(np.max(d) / up, np.max(-d) / down, 0.0))
+    return out
+
+
 def _run_task(task) -> dict:
     """One run on a worker (picklable): the figures its test needs, and a thinned trace."""
     from mami_drake.run import simulate
@@ -226,15 +302,18 @@ def _run_task(task) -> dict:
     plan = scenario.trajectory
     out = {"refused": None, "wall_time_s": r.wall_time, "seed": scenario.seed,
            "payload_error": scenario.payload.error, "friction": scenario.plant.deviation.friction}
+    out["stroke_use"] = _stroke_use(rows)
     if test == "pose":
         rests = rest_intervals(plan)[1:]  # the first: the start at P1
         targets = np.asarray(geo["poses"])[[1, 2, 3, 4, 0]]
-        attained, stab, over, approach_from = [], [], [], np.asarray(geo["poses"])[[0, 1, 2, 3, 4]]
+        attained, attained_theta, stab, over = [], [], [], []
+        approach_from = np.asarray(geo["poses"])[[0, 1, 2, 3, 4]]
         trace = None
         for k, (t0, t1) in enumerate(rests):
             inside = (t >= t0) & (t <= t1)
             window = (t >= t1 - geo["window"]) & (t <= t1)
             attained.append((pose[window, :2].mean(axis=0) - home[:2]).tolist())
+            attained_theta.append(float(pose[window, 2].mean() - home[2]))
             err = np.linalg.norm(e[inside, :2], axis=1)
             outside = np.flatnonzero(err > geo["band"])
             stab.append(float(t[inside][outside[-1]] - t0) if outside.size else 0.0)
@@ -244,7 +323,7 @@ def _run_task(task) -> dict:
             if k == 0 and cycle == 0:
                 step = max(1, int(inside.sum() // TRACE_POINTS))
                 trace = {"t": (t[inside][::step] - t0).tolist(), "e": err[::step].tolist()}
-        out.update(attained=attained, stabilization=stab, overshoot=over, trace=trace)
+        out.update(attained=attained, attained_theta=attained_theta, stabilization=stab, overshoot=over, trace=trace)
     elif test == "corner":
         corners = np.asarray(geo["corners"])
         xy = pose[:, :2] - home[:2]
@@ -282,6 +361,10 @@ def _run_task(task) -> dict:
         step = max(1, int(moving.sum() // (2 * TRACE_POINTS)))
         out.update(t=t[moving][::step].tolist(), deviation=dev[moving][::step].tolist(),
                    peak=float(np.max(np.abs(dev[moving]))))
+        if "cruise" in geo:  # the dynamic radial error at the full feed (the ramps left out)
+            c0, c1 = geo["cruise"]
+            cruise = (t >= c0) & (t <= c1)
+            out.update(cruise_min=float(dev[cruise].min()), cruise_max=float(dev[cruise].max()))
     return out
 
 
@@ -304,6 +387,15 @@ def pose_figures(results: list[dict], poses, dwell: float | None = None) -> dict
     ap = np.linalg.norm(bary - commanded, axis=1)
     lij = np.linalg.norm(att - bary, axis=2)
     rp = lij.mean(axis=0) + 3.0 * (lij.std(axis=0, ddof=1) if len(ok) > 1 else 0.0)
+    orientation = {}
+    if all("attained_theta" in r for r in ok):
+        # The orientation parts (ISO 9283 7.2.1, 7.2.2: AP_a, AP_b, AP_c and RP_a, RP_b, RP_c): in the
+        # plane only c, the rotation about z, the plate's theta (commanded 0: theta held).
+        theta = np.array([r["attained_theta"] for r in ok])  # (cycles, 5)
+        ap_theta = theta.mean(axis=0)  # AP_c = c_bar - c_c, signed
+        rp_theta = 3.0 * (theta.std(axis=0, ddof=1) if len(ok) > 1 else np.zeros(theta.shape[1]))  # RP_c = +-3 S_c
+        orientation = {"AP_theta": ap_theta.tolist(), "RP_theta": rp_theta.tolist(),
+                       "AP_theta_max": float(np.max(np.abs(ap_theta))), "RP_theta_max": float(rp_theta.max())}
     stab = np.array([r["stabilization"] for r in ok])
     over = np.array([r["overshoot"] for r in ok])
     unsettled = int(np.count_nonzero(stab >= dwell - UNSETTLED_MARGIN)) if dwell is not None else 0
@@ -314,10 +406,15 @@ def pose_figures(results: list[dict], poses, dwell: float | None = None) -> dict
         tt, ee = np.asarray(trace["t"]), np.asarray(trace["e"])
         late = tt >= tt[-1] - FLOOR_WINDOW
         floor = {"floor_rms": float(np.sqrt(np.mean(ee[late] ** 2))), "floor_peak": float(ee[late].max())}
+    stroke = {}
+    for r in ok:
+        for name, v in (r.get("stroke_use") or {}).items():
+            stroke[name] = max(stroke.get(name, 0.0), v)
     return {"cycles": len(ok), "AP": ap.tolist(), "RP": rp.tolist(), "AP_max": float(ap.max()),
+            "stroke_use": stroke,
             "RP_max": float(rp.max()), "stabilization_max": float(stab.max()),
             "stabilization_mean": float(stab.mean()), "overshoot_max": float(over.max()),
-            "unsettled": unsettled, "settle_count": int(stab.size), "missing": missing, **floor,
+            "unsettled": unsettled, "settle_count": int(stab.size), "missing": missing, **floor, **orientation,
             "refused": [r["refused"] for r in results if r.get("refused")]}
 
 
@@ -336,7 +433,11 @@ def path_figures(results: list[dict]) -> dict:
     if len(ok) > 1:
         spread = np.abs(dev - mean)
         rt = float(np.max(spread.mean(axis=0) + 3.0 * spread.std(axis=0, ddof=1)))
-    return {"cycles": len(ok), "AT": at, "RT": rt, "peak": float(max(r["peak"] for r in ok)), "missing": missing}
+    out = {"cycles": len(ok), "AT": at, "RT": rt, "peak": float(max(r["peak"] for r in ok)), "missing": missing}
+    if all("cruise_min" in r for r in ok):
+        out.update(cruise_min=float(min(r["cruise_min"] for r in ok)),
+                   cruise_max=float(max(r["cruise_max"] for r in ok)))
+    return out
 
 
 # ----------------------------------------------------------------------------- the study
@@ -357,6 +458,9 @@ def run_iso(out_dir, scenarios: dict, settings: IsoSettings = IsoSettings(), *, 
     for label, s in scenarios.items():
         (out / f"scenario_{label}.yaml").write_text(dump_scenario(s))
         tasks += iso_tasks(label, s, settings)
+    # Cycle-major: every test's cycle 0 (of every scenario) before any cycle 1, so that a study
+    # stopped part-way has the same cycles of every test (the sort is stable).
+    tasks.sort(key=lambda task: task[2])
     params = {"settings": asdict(settings), "scenarios": {k: s.to_dict() for k, s in scenarios.items()}}
     if report_only:
         if not (out / JOURNAL).is_file():
@@ -377,6 +481,13 @@ def run_iso(out_dir, scenarios: dict, settings: IsoSettings = IsoSettings(), *, 
         row["pose"] = pose_figures([res for task, res in mine if task[1] == "pose"], geo["poses"], settings.dwell)
         for test in dict.fromkeys(task[1] for task, _ in mine if task[1] not in ("pose", "corner")):
             row[test] = path_figures([res for task, res in mine if task[1] == test])
+            if test == "circle_fast":
+                fast = next(task[4] for task, _ in mine if task[1] == test)
+                row[test].update({k: fast[k] for k in ("feed", "target", "refusal")})
+        if settings.fast_circle_feed is not None and "circle_fast" not in row:
+            r_small = 0.5 * settings.small_circle_diameter
+            row["circle_fast"] = {"feed": 0.0, "target": settings.fast_circle_feed,
+                                  "refusal": fastest_circle_feed(scenarios[label], geo["center"], r_small, settings)[1]}
         corner = [res for task, res in mine if task[1] == "corner"][0]
         row["corner"] = ({"refused": corner.get("refused") or "not run"} if corner.get("refused") or
                          corner.get("missing") else
@@ -397,6 +508,10 @@ than 650 um, dynamic radial errors up to about +-250 um on a small circle at 700
 
 
 def _um(v) -> str:
+    return "-" if v is None else f"{1e6 * v:.3g}"
+
+
+def _urad(v) -> str:
     return "-" if v is None else f"{1e6 * v:.3g}"
 
 
@@ -421,6 +536,10 @@ def format_report(summary: dict) -> str:
     rows.append(("pose cycles", [cycles(k) for k in labels], "-"))
     rows.append(("AP (max over P1..P5) [um]", [_um(get(k, "pose", "AP_max")) for k in labels], "-"))
     rows.append(("RP (max over P1..P5) [um]", [_um(get(k, "pose", "RP_max")) for k in labels], "< 37"))
+    rows.append(("AP_theta, orientation (ISO AP_c; largest magnitude over P1..P5) [urad]",
+                 [_urad(get(k, "pose", "AP_theta_max")) for k in labels], "-"))
+    rows.append(("RP_theta, orientation (ISO RP_c = +-3 S_c; max over P1..P5) [urad]",
+                 [_urad(get(k, "pose", "RP_theta_max")) for k in labels], "-"))
     band = f"{1e6 * st['band']:g}"
     def stab(k):
         v, n, m = get(k, "pose", "stabilization_max"), get(k, "pose", "unsettled"), get(k, "pose", "settle_count")
@@ -431,6 +550,15 @@ def format_report(summary: dict) -> str:
         return f"{1e3 * v:.4g}"
 
     rows.append((f"stabilization time to +-{band} um (max) [ms]", [stab(k) for k in labels], "-"))
+    def stroke(k):
+        use = get(k, "pose", "stroke_use")
+        if not use:
+            return "-"
+        name = max(use, key=use.get)
+        return f"{100 * use[name]:.3g} ({name})"
+
+    rows.append(("micro stroke used in the pose moves (max over cycles; the joint) [%]",
+                 [stroke(k) for k in labels], "-"))
     rows.append(("position overshoot (max) [um]", [_um(get(k, "pose", "overshoot_max")) for k in labels], "-"))
     rows.append((f"||e_xy|| at rest, last {1e3 * FLOOR_WINDOW:g} ms of a dwell: RMS / peak [um]",
                  [f"{_um(get(k, 'pose', 'floor_rms'))} / {_um(get(k, 'pose', 'floor_peak'))}" for k in labels], "-"))
@@ -445,7 +573,20 @@ def format_report(summary: dict) -> str:
         rows.append((f"RT {what} at {feed:g} mm/s [um]", [_um(get(k, t, "RT")) for k in labels], "-"))
     rows.append(("cornering round-off (max) [um]", [_um(get(k, "corner", "round_off_max")) for k in labels], "-"))
     rows.append(("cornering overshoot (max) [um]", [_um(get(k, "corner", "overshoot_max")) for k in labels], "-"))
-    rows.append(("small circle at 700 mm/s, dynamic radial error [um]", ["not run" for _ in labels], "+-250"))
+    if st.get("fast_circle_feed") is not None:
+        def fast(k):
+            f = get(k, "circle_fast")
+            if not f or not f.get("feed"):
+                return "refused at any feed"
+            if f.get("cruise_min") is None:
+                return "not run"
+            return f"{1e6 * f['cruise_min']:+.3g} / {1e6 * f['cruise_max']:+.3g} at {1e3 * f['feed']:.3g} mm/s"
+
+        rows.append((f"{1e3 * st['small_circle_diameter']:g} mm circle at {1e3 * st['fast_circle_feed']:g} mm/s or "
+                     "the fastest the plan checks allow: dynamic radial error at the full feed, min / max [um]",
+                     [fast(k) for k in labels], "+-250 (a small circle at 700 mm/s)"))
+        rows.append(("AT / RT, that circle [um]",
+                     [f"{_um(get(k, 'circle_fast', 'AT'))} / {_um(get(k, 'circle_fast', 'RT'))}" for k in labels], "-"))
     head = "| criterion | " + " | ".join(labels) + " | ABB IRB 1600 (Slamani et al. 2012) |"
     lines = [
         "# ISO 9283 tests, adapted to a planar manipulator",
@@ -463,6 +604,11 @@ def format_report(summary: dict) -> str:
     for name, values, anchor in rows:
         lines.append(f"| {name} | " + " | ".join(values) + f" | {anchor} |")
     lines += _comparison(summary)
+    for k in labels:
+        f = get(k, "circle_fast")
+        if f and f.get("refusal"):
+            lines.append(f"\n{k}: the {1e3 * st['small_circle_diameter']:g} mm circle at "
+                         f"{1e3 * st['fast_circle_feed']:g} mm/s is refused up front: {f['refusal']}")
     refused = {k: summary["scenarios"][k]["pose"].get("refused") for k in labels}
     for k, v in refused.items():
         if v:
