@@ -205,10 +205,11 @@ def test_an_interrupted_iso_study_resumes_to_the_uninterrupted_report(tmp_path, 
 
     from mami_drake.studies import iso9283
 
-    # A small study (a 4 mm square, 2 mm circles, short dwells) on the macro alone with ideal
-    # actuators: every kind of task, 2 cycles of each, in seconds of simulated time.
-    base = load_scenario("models/scenarios/parallel_macro_alone.yaml").replace(plant={"actuation": "ideal"})
-    settings = IsoSettings(cycles=2, path_cycles=2, path_speeds=(1.0,), max_side=0.004, dwell=0.03,
+    # A small study (a 4 mm square, 2 mm circles at 20 mm/s, short dwells) on the macro alone
+    # with ideal actuators: every kind of task, 2 cycles of each, in seconds of simulated time.
+    base = load_scenario("models/scenarios/parallel_macro_alone.yaml").replace(
+        plant={"actuation": "ideal"}, endpoint={"compensation": {"enabled": False}})
+    settings = IsoSettings(cycles=2, path_cycles=2, path_speeds=(1.0,), rated_speed=0.02, max_side=0.004, dwell=0.03,
                            measure_window=0.005, large_circle_diameter=0.004, small_circle_diameter=0.002,
                            rectangle=(0.004, 0.002), fast_circle_feed=0.05)
     scenarios = {"small": base}

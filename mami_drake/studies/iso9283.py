@@ -289,12 +289,13 @@ def _run_task(task) -> dict:
     """One run on a worker (picklable): the figures its test needs, and a thinned trace."""
     from mami_drake.run import simulate
     from mami_drake.studies.runner import RUN_ERRORS, failure_text
+    from mami_drake.trajectories import InfeasibleMotion, NearSingularMotion
 
     label, test, cycle, scenario, geo = task
     start = time.perf_counter()
     try:
         r = simulate(scenario)
-    except RUN_ERRORS as exc:
+    except (*RUN_ERRORS, InfeasibleMotion, NearSingularMotion) as exc:  # a plan refused up front is a data point
         return {"refused": failure_text(exc), "wall_time_s": time.perf_counter() - start}
     rows = r.endpoint
     t, pose, e = rows["t_pose"], rows["pose"], rows["e_true"]
@@ -659,48 +660,72 @@ def _ran(res: dict) -> bool:
     return not res.get("refused") and not res.get("missing")
 
 
+def _column_name(label: str) -> str:
+    """A column's name in the figures: (a) / (b) by the scenario's convention, else its label."""
+    if label.endswith("_macro_alone"):
+        return f"(a) macro robot alone ({label[: -len('_macro_alone')]})"
+    if label.endswith("_macro_micro"):
+        return f"(b) macro-micro pair ({label[: -len('_macro_micro')]})"
+    return label
+
+
+def _path_title(test: str, summary: dict) -> str:
+    st = summary["settings"]
+    if test == "circle_fast":
+        feeds = {round(1e3 * (v.get("circle_fast") or {}).get("feed", 0.0)) for v in summary["scenarios"].values()}
+        feed = " / ".join(f"{f:g}" for f in sorted(feeds))
+        return (f"{1e3 * st['small_circle_diameter']:g} mm circle at {feed} mm/s (the fastest the plan checks "
+                f"allow up to {1e3 * st['fast_circle_feed']:g} mm/s)")
+    name, frac = test.split("@")
+    what = {"line": "diagonal line", "circle_large": f"{1e3 * st['large_circle_diameter']:g} mm circle",
+            "circle_small": f"{1e3 * st['small_circle_diameter']:g} mm circle"}[name]
+    return f"{what} at {1e3 * st['rated_speed'] * float(frac):g} mm/s ({100 * float(frac):g} % of the rated speed)"
+
+
 def _figures(out: Path, tasks, results, summary) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    dpi = 150
     labels = list(summary["scenarios"])
     # The error along each path (cycle 0 of each path at each speed).
-    paths = [t for t in summary["scenarios"][labels[0]] if "@" in t]
+    paths = [t for t in summary["scenarios"][labels[0]] if "@" in t or t == "circle_fast"]
+    paths = [t for t in paths if any(tn == t and _ran(res) for (_, tn, *_), res in zip(tasks, results, strict=True))]
     if paths:
-        fig, axes = plt.subplots(len(paths), 1, figsize=(8, 2.2 * len(paths)), squeeze=False)
+        fig, axes = plt.subplots(len(paths), 1, figsize=(8, 2.3 * len(paths)), squeeze=False)
         for ax, test in zip(axes[:, 0], paths, strict=True):
             for (lab, tname, cyc, *_), res in zip(tasks, results, strict=True):
                 if tname == test and cyc == 0 and _ran(res):
                     t = np.asarray(res["t"])
-                    ax.plot(t - t[0], 1e6 * np.asarray(res["deviation"]), lw=0.8, label=lab)
-            ax.set_ylabel("contour error [um]")
-            ax.set_title(test.replace("@", " at ") + " x rated speed", fontsize=9)
+                    ax.plot(t - t[0], 1e6 * np.asarray(res["deviation"]), lw=0.7, label=_column_name(lab))
+            ax.set_ylabel("contour error [\u00b5m]")
+            ax.set_title(_path_title(test, summary), fontsize=9)
             ax.set_yscale("symlog", linthresh=1.0)
             ax.grid(True, alpha=0.3)
-        axes[0, 0].legend(fontsize=7)
-        axes[-1, 0].set_xlabel("time from the path's start [s]")
+        axes[0, 0].legend(fontsize=7, loc="upper right")
+        axes[-1, 0].set_xlabel("time from the path's start (cycle 0) [s]")
         fig.tight_layout()
-        fig.savefig(out / "iso_paths.png", dpi=110)
+        fig.savefig(out / "iso_paths.png", dpi=dpi)
         plt.close(fig)
     # The stabilization transient (cycle 0, the move P1 -> P2).
     band = summary["settings"]["band"]
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for (lab, tname, cyc, *_), res in zip(tasks, results, strict=True):
         if tname == "pose" and cyc == 0 and _ran(res) and res.get("trace"):
-            ax.semilogy(1e3 * np.asarray(res["trace"]["t"]), 1e6 * np.maximum(res["trace"]["e"], 1e-12), lw=0.8,
-                        label=lab)
-    ax.axhline(1e6 * band, color="k", ls="--", lw=0.8, label=f"band +-{1e6 * band:g} um")
-    ax.set_xlabel("time after the plan arrives at P2 [ms]")
-    ax.set_ylabel("||e_xy|| [um]")
+            ax.semilogy(1e3 * np.asarray(res["trace"]["t"]), 1e6 * np.maximum(res["trace"]["e"], 1e-12), lw=0.7,
+                        label=_column_name(lab))
+    ax.axhline(1e6 * band, color="k", ls="--", lw=0.8, label=f"band \u00b1{1e6 * band:g} \u00b5m")
+    ax.set_xlabel("time after the plan arrives at P2 (cycle 0) [ms]")
+    ax.set_ylabel("position error $\\|e_{xy}\\|$ [\u00b5m]")
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "iso_stabilization.png", dpi=110)
+    fig.savefig(out / "iso_stabilization.png", dpi=dpi)
     plt.close(fig)
     # The cycles' scatter at each pose.
-    fig, axes = plt.subplots(len(labels), 5, figsize=(13, 2.7 * len(labels)), squeeze=False)
+    fig, axes = plt.subplots(len(labels), 5, figsize=(13, 2.9 * len(labels)), squeeze=False)
     names = ["P2", "P3", "P4", "P5", "P1"]
     for i, lab in enumerate(labels):
         poses = np.asarray(summary["scenarios"][lab]["square"]["poses"])[[1, 2, 3, 4, 0]]
@@ -708,18 +733,21 @@ def _figures(out: Path, tasks, results, summary) -> None:
                         if la == lab and tname == "pose" and _ran(res)])
         for j in range(5):
             ax = axes[i, j]
+            ax.plot(0.0, 0.0, "kx", ms=7, label="commanded")
             if att.size:
                 d = 1e6 * (att[:, j] - poses[j])
-                ax.plot(d[:, 0], d[:, 1], ".", ms=4)
-                ax.plot(*d.mean(axis=0), "r+", ms=10)
-            ax.set_title(f"{lab}: {names[j]}", fontsize=8)
+                ax.plot(d[:, 0], d[:, 1], ".", ms=4, label=f"attained ({len(d)} cycles)")
+                ax.plot(*d.mean(axis=0), "r+", ms=10, label="barycentre")
+            ax.set_title(f"{names[j]}", fontsize=9)
             ax.set_aspect("equal", adjustable="datalim")
             ax.grid(True, alpha=0.3)
             if j == 0:
-                ax.set_ylabel("dy [um]")
-            ax.set_xlabel("dx [um]", fontsize=8)
+                ax.set_ylabel(f"{_column_name(lab)}\ndy [\u00b5m]", fontsize=8)
+            ax.set_xlabel("dx [\u00b5m]", fontsize=8)
+            ax.tick_params(labelsize=7)
+        axes[i, 0].legend(fontsize=6, loc="best")
     fig.tight_layout()
-    fig.savefig(out / "iso_poses.png", dpi=110)
+    fig.savefig(out / "iso_poses.png", dpi=dpi)
     plt.close(fig)
     # The corner in close-up (the rectangle's second corner).
     fig, axes = plt.subplots(1, len(labels), figsize=(4 * len(labels), 4), squeeze=False)
@@ -734,13 +762,14 @@ def _figures(out: Path, tasks, results, summary) -> None:
         half = min(1e6 * CLOSE_UP, max(CLOSE_UP_MIN, 4.0 * 1e6 * reach))  # [um] the window scales with the error
         ax.set_xlim(-half, half)
         ax.set_ylim(-half, half)
-        ax.set_title(f"{lab}: corner close-up", fontsize=9)
-        ax.set_xlabel("x - corner [um]")
-        ax.set_ylabel("y - corner [um]")
+        ax.set_aspect("equal")
+        ax.set_title(f"{_column_name(lab)}", fontsize=9)
+        ax.set_xlabel("x - corner [\u00b5m]")
+        ax.set_ylabel("y - corner [\u00b5m]")
         ax.legend(fontsize=7)
         ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "iso_corner.png", dpi=110)
+    fig.savefig(out / "iso_corner.png", dpi=dpi)
     plt.close(fig)
 
 
