@@ -250,3 +250,19 @@ def test_an_interrupted_iso_study_resumes_to_the_uninterrupted_report(tmp_path, 
     assert numbers(resumed) == numbers(full)
     assert (tmp_path / "part" / "iso9283.md").read_text() == (tmp_path / "full" / "iso9283.md").read_text()
     assert "circle_fast" in resumed["scenarios"]["small"] and resumed["scenarios"]["small"]["pose"]["cycles"] == 2
+
+
+def test_the_runs_start_with_the_pose_cycles_and_end_with_the_slowest_feed():
+    from mami_drake.studies.iso9283 import _priority
+
+    tests = ["line@0.1", "corner", "circle_large@1", "pose", "circle_fast", "line@0.5", "circle_small@1"]
+    tasks = [(label, test, cycle, None, None) for label in ("a", "b") for test in tests for cycle in range(3)
+             if test != "corner" or cycle == 0]
+    order = sorted(tasks, key=lambda t: -_priority(t))  # the runner starts the heaviest weight first
+    kinds = [t[1] for t in order]
+    assert kinds[:6] == ["pose"] * 6 and kinds[6:8] == ["corner"] * 2 and kinds[-6:] == ["line@0.1"] * 6
+    assert max(i for i, k in enumerate(kinds) if k.endswith("@1")) < min(i for i, k in enumerate(kinds)
+                                                                         if k == "line@0.5")
+    # Within a test the cycles go in order, the scenarios interleaved: a part-way study has the
+    # same cycles of (a) and (b).
+    assert [(t[0], t[2]) for t in order[:6]] == [("a", 0), ("b", 0), ("a", 1), ("b", 1), ("a", 2), ("b", 2)]

@@ -257,6 +257,24 @@ def iso_tasks(label: str, base, settings: IsoSettings) -> list[tuple]:
     return tasks
 
 
+def _priority(task) -> float:
+    """The order the runs are started in, highest first (their results and journal indices do not
+    depend on it): the pose cycles, the corner, the fast circle, then the paths from the fastest
+    feed to the slowest, each test's cycles in order, the scenarios interleaved. A study stopped
+    part-way then has the most cycles of the cheapest figures (a 10 % line is 23 s of simulated
+    time, a pose cycle about 4)."""
+    _, test, cycle, *_ = task
+    if test == "pose":
+        rank = 0.0
+    elif test == "corner":
+        rank = 1.0
+    elif test == "circle_fast":
+        rank = 2.0
+    else:
+        rank = 4.0 - float(test.split("@")[1])  # 100 % -> 3, 50 % -> 3.5, 10 % -> 3.9
+    return -(rank * 1e4 + cycle)
+
+
 def rest_intervals(plan) -> list[tuple[float, float]]:
     """(start, end) [s] of each stretch where the plan holds still (its dwells), from its knots."""
     t, p, v = plan.times, plan.positions, plan.velocities
@@ -471,7 +489,7 @@ def run_iso(out_dir, scenarios: dict, settings: IsoSettings = IsoSettings(), *, 
     else:
         with Journal(out / JOURNAL, "iso9283", params, resume=resume) as book:
             results = map_journaled(_run_task, tasks, book, processes=processes, scheduler=scheduler,
-                                    progress=progress, desc="iso9283")
+                                    progress=progress, desc="iso9283", weight=_priority)
     summary = {"settings": asdict(settings), "scenarios": {}}
     for label in scenarios:
         mine = [(task, res) for task, res in zip(tasks, results, strict=True) if task[0] == label]
