@@ -452,7 +452,8 @@ def path_figures(results: list[dict]) -> dict:
     if len(ok) > 1:
         spread = np.abs(dev - mean)
         rt = float(np.max(spread.mean(axis=0) + 3.0 * spread.std(axis=0, ddof=1)))
-    out = {"cycles": len(ok), "AT": at, "RT": rt, "peak": float(max(r["peak"] for r in ok)), "missing": missing}
+    out = {"cycles": len(ok), "AT": at, "RT": rt, "peak": float(max(r["peak"] for r in ok)), "missing": missing,
+           "refused": [r["refused"] for r in results if r.get("refused")]}
     if all("cruise_min" in r for r in ok):
         out.update(cruise_min=float(min(r["cruise_min"] for r in ok)),
                    cruise_max=float(max(r["cruise_max"] for r in ok)))
@@ -571,7 +572,7 @@ def format_report(summary: dict) -> str:
     rows.append((f"stabilization time to +-{band} um (max) [ms]", [stab(k) for k in labels], "-"))
     def stroke(k):
         use = get(k, "pose", "stroke_use")
-        if not use:
+        if not use or not any(use.values()):
             return "-"
         name = max(use, key=use.get)
         return f"{100 * use[name]:.3g} ({name})"
@@ -597,9 +598,14 @@ def format_report(summary: dict) -> str:
             f = get(k, "circle_fast")
             if not f or not f.get("feed"):
                 return "refused at any feed"
+            refused = f.get("refused") or []
             if f.get("cruise_min") is None:
-                return "not run"
-            return f"{1e6 * f['cruise_min']:+.3g} / {1e6 * f['cruise_max']:+.3g} at {1e3 * f['feed']:.3g} mm/s"
+                n = len(refused) + (f.get("cycles") or 0)
+                if not refused:
+                    return "not run"
+                return f"refused in the run at {1e3 * f['feed']:.3g} mm/s ({len(refused)} of {n})"
+            text = f"{1e6 * f['cruise_min']:+.3g} / {1e6 * f['cruise_max']:+.3g} at {1e3 * f['feed']:.3g} mm/s"
+            return text + (f" ({len(refused)} cycles refused)" if refused else "")
 
         rows.append((f"{1e3 * st['small_circle_diameter']:g} mm circle at {1e3 * st['fast_circle_feed']:g} mm/s or "
                      "the fastest the plan checks allow: dynamic radial error at the full feed, min / max [um]",
@@ -628,6 +634,9 @@ def format_report(summary: dict) -> str:
         if f and f.get("refusal"):
             lines.append(f"\n{k}: the {1e3 * st['small_circle_diameter']:g} mm circle at "
                          f"{1e3 * st['fast_circle_feed']:g} mm/s is refused up front: {f['refusal']}")
+        if f and f.get("refused"):
+            lines.append(f"\n{k}: the {1e3 * st['small_circle_diameter']:g} mm circle at {1e3 * f['feed']:.3g} mm/s "
+                         f"is refused in the run: {f['refused'][0]}")
     refused = {k: summary["scenarios"][k]["pose"].get("refused") for k in labels}
     for k, v in refused.items():
         if v:
