@@ -49,7 +49,9 @@ FLOOR_WINDOW = 0.1
 UNSETTLED_MARGIN = 1e-3
 """[s] A stabilization time this close to the dwell's end is "not inside the band by the end"."""
 TRACE_POINTS = 1500
-"""Samples a run's thinned traces keep (figures only; the figures of merit use every sample)."""
+"""Samples a run's thinned traces keep. The pose figures, the corner's and a path's peak and
+cruise extremes use every sample; AT and RT are computed on the paths' thinned traces (2 x this
+many samples per run: every 11th of the sensor's on the 100 mm circle at 100 mm/s)."""
 
 
 @dataclass(frozen=True)
