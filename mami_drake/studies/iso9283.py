@@ -582,7 +582,7 @@ def format_report(summary: dict) -> str:
     rows.append(("micro stroke used in the pose moves (max over cycles; the joint) [%]",
                  [stroke(k) for k in labels], "-"))
     rows.append(("position overshoot (max) [um]", [_um(get(k, "pose", "overshoot_max")) for k in labels], "-"))
-    rows.append((f"||e_xy|| at rest, last {1e3 * FLOOR_WINDOW:g} ms of a dwell: RMS / peak [um]",
+    rows.append((f"\\|\\|e_xy\\|\\| at rest, last {1e3 * FLOOR_WINDOW:g} ms of a dwell: RMS / peak [um]",
                  [f"{_um(get(k, 'pose', 'floor_rms'))} / {_um(get(k, 'pose', 'floor_peak'))}" for k in labels], "-"))
     tests = [t for t in summary["scenarios"][labels[0]] if "@" in t]
     for t in tests:
