@@ -142,6 +142,14 @@ def agree(got, want, kappa: float):
     assert err <= 100 * want.size * EPS * kappa * scale, (err, scale, kappa)
 
 
+def agree_robust(out, T_s, T_r, bounds, kappa: float):
+    """The robust law's output against T^s + T^r and its bounds, each as :func:`agree`."""
+    agree(out.diagnostics["torque_robust"], T_r, kappa)
+    agree(out.torque, T_s + T_r, kappa)
+    for key, value in bounds.items():
+        agree(out.diagnostics[key], value, kappa)
+
+
 def cond(*matrices) -> float:
     return max(float(np.linalg.cond(A)) for A in matrices)
 
@@ -357,10 +365,7 @@ def test_robust_weighted_oracle_is_the_errata_form(name, error):
         T_r, bounds = robust_weighted(s, settings.lambdas, settings.q_scale, s.I, s.N, I_true=I_t, N_true=N_t)
         out = law(s.step, s.desired, 0.0)
         kappa = cond(s.G_tilde, s.I, I_t)
-        agree(out.diagnostics["torque_robust"], T_r, kappa)
-        agree(out.torque, T_s + T_r, kappa)
-        for key, value in bounds.items():
-            agree(out.diagnostics[key], value, kappa)
+        agree_robust(out, T_s, T_r, bounds, kappa)
 
 
 @pytest.mark.parametrize("error", [PAPER_ERROR, -PAPER_ERROR])
@@ -376,10 +381,7 @@ def test_robust_paper_oracle_is_eqs_70_to_107_as_printed(name, error):
         assert bounds["alpha"] > 0  # Assumption 1 at this state (else the law refuses it)
         out = law(s.step, s.desired, 0.0)
         kappa = cond(s.G_tilde, s.I, I_t)
-        agree(out.diagnostics["torque_robust"], T_r, kappa)
-        agree(out.torque, T_s + T_r, kappa)
-        for key, value in bounds.items():
-            agree(out.diagnostics[key], value, kappa)
+        agree_robust(out, T_s, T_r, bounds, kappa)
 
 
 def test_robust_weighted_interval_is_the_errata_form(name):
@@ -393,10 +395,7 @@ def test_robust_weighted_interval_is_the_errata_form(name):
         T_r, bounds = robust_weighted(s, settings.lambdas, settings.q_scale, s.I, s.N, interval=(r, p.m_nom, I_m, N_m))
         out = law(s.step, s.desired, 0.0)
         kappa = cond(s.G_tilde, s.I)
-        agree(out.diagnostics["torque_robust"], T_r, kappa)
-        agree(out.torque, T_s + T_r, kappa)
-        for key, value in bounds.items():
-            agree(out.diagnostics[key], value, kappa)
+        agree_robust(out, T_s, T_r, bounds, kappa)
 
 
 def test_adaptive_is_the_weighted_interval_law_about_the_estimate(name):
